@@ -1,0 +1,50 @@
+# The two commands of the README.  Both work on a fresh machine with Python 3.11+, pip and make.
+PY      ?= python3
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+export NUMBA_CACHE_DIR := $(CURDIR)/.numba_cache
+export MNS_CHROMIUM ?= /usr/bin/chromium
+
+.PHONY: run test lint typecheck unit browser chromium fuzz soak bench clean venv
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[test,design]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/mns serve --config configs/suite.toml
+
+chromium:
+	@if command -v chromium >/dev/null 2>&1; then echo "chromium: $$(command -v chromium)"; \
+	elif [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	else echo "chromium missing: run 'sudo apt-get install chromium'"; exit 1; fi
+
+lint: $(STAMP)
+	$(BIN)/ruff check servo twin app tests
+	$(BIN)/ruff format --check servo twin app tests
+
+typecheck: $(STAMP)
+	$(BIN)/mypy
+
+unit: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not browser" --timeout=900
+
+browser: $(STAMP) chromium
+	$(BIN)/python -m pytest -q -m browser --timeout=900
+
+test: $(STAMP) chromium lint typecheck
+	$(BIN)/python -m pytest -q --timeout=900
+
+fuzz: $(STAMP)
+	MNS_FUZZ_EXAMPLES=1000 $(BIN)/python -m pytest -q tests/app/test_schemathesis.py --timeout=7200
+
+bench: $(STAMP)
+	$(BIN)/mns bench
+
+clean:
+	rm -rf $(VENV) .numba_cache .pytest_cache .mypy_cache .ruff_cache
