@@ -78,6 +78,7 @@ class Motor(Model):
     gain_table_torque_Nm: list[NonNeg]
     gain_table_ratio: list[Pos]
     encoder_bits: Annotated[int, Field(ge=8, le=32)]
+    brake_torque_Nm: Pos = Field(description="holding brake torque at the motor shaft, N·m")
 
     @model_validator(mode="after")
     def _check(self) -> Motor:

@@ -1,0 +1,473 @@
+"""The compiled inner loop: servo controllers and full plants of n manipulators.
+
+One call of :func:`run` advances every manipulator by ``n_ticks`` servo periods.  Per
+tick and manipulator:
+
+1. the absolute motor encoders are read (quantized, optionally noisy or faulted);
+2. joint positions follow from them under the stiff assumption (Sec. IV);
+3. the controller computes motor torques: computed torque, eq. (10), with the linear
+   loop C(z) (mode ``CTC``), a parallel PID (``PID``), a given torque (``TORQUE``) or
+   torque off with the holding brakes on (``BRAKE``);
+4. the amplifier delivers the commanded torque times its gain table, saturated;
+5. the full plant of eqs. (4)-(7) (cable stretch included) advances ``substeps`` RK4
+   steps, with LuGre friction at each motor shaft updated exactly for the bristle state
+   (exponential update at frozen velocity) and held over the sub-step, and with the
+   magnetic joint torques of a first-order surrogate ``T0 + J (q_all - q_lin)``.
+
+Everything is preallocated; nothing in the loop allocates or calls Python.  Array layouts
+are given by the index constants below; :mod:`servo.sim` builds them from configs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from servo.dynamics import (
+    NP,
+    NT,
+    NZP,
+    RHO,
+    bias_full,
+    bias_reduced,
+    joints_from_motors,
+    mass_full,
+    mass_reduced,
+    motor_angles,
+    motor_from_gen_force_reduced,
+    spring_torque,
+)
+
+# controller modes
+CTC, PID, TORQUE, BRAKE = 0, 1, 2, 3
+
+# friction parameters, fric[m, j, :]
+(F_FC_POS, F_FC_NEG, F_FS_POS, F_FS_NEG, F_FV_POS, F_FV_NEG, F_VS, F_SIG0, F_SIG1,
+ F_BACKDRIVE, F_RIPPLE, F_RIPPLE_PERIOD, F_LOADCOEF, F_BRAKE) = range(14)
+NFRIC = 14
+
+# motor / amplifier parameters, motor[m, j, :]
+NTAB = 8
+M_PEAK, M_RES, M_NTAB = 0, 1, 2
+M_TAB_T = 3
+M_TAB_R = M_TAB_T + NTAB
+M_CTAB_R = M_TAB_R + NTAB  # the controller's (identified) table, same torques
+NMOTOR = M_CTAB_R + NTAB
+
+# controller parameters, ctrl[m, j, :]
+(C_B0, C_B1, C_B2, C_B3, C_A1, C_A2, C_A3, C_KP, C_KI, C_KD, C_TAUD, C_ILIM,
+ C_FC_POS, C_FC_NEG, C_FV_POS, C_FV_NEG, C_FCOMP, C_TMEST, C_VEPS) = range(19)
+NCTRL = 19
+
+# controller state, cstate[m, j, :]
+S_W1, S_W2, S_W3, S_INT, S_DF, S_EPREV = range(6)
+NCSTATE = 6
+
+# log channels, log[k, m, j, :]
+L_REF, L_POS_MOTOR, L_POS_LOAD, L_TAU_CMD, L_TAU_MOTOR, L_VEL_LOAD, L_FRICTION, L_VEL_REF = range(8)
+NLOG = 8
+
+# faults, fault[m, j, :]: code and value
+FAULT_NONE, FAULT_ENC_FREEZE, FAULT_ENC_JUMP, FAULT_ENC_NAN, FAULT_AMP_OFF, FAULT_AMP_SAT = range(6)
+
+
+@njit(cache=True, inline="always")
+def _table(x, motor, j, col):
+    """Piecewise-linear gain-table lookup at |commanded torque| x."""
+    n = int(motor[j, M_NTAB])
+    if x <= motor[j, M_TAB_T]:
+        return motor[j, col]
+    for i in range(1, n):
+        t1 = motor[j, M_TAB_T + i]
+        if x <= t1:
+            t0 = motor[j, M_TAB_T + i - 1]
+            r0 = motor[j, col + i - 1]
+            r1 = motor[j, col + i]
+            return r0 + (r1 - r0) * (x - t0) / (t1 - t0)
+    return motor[j, col + n - 1]
+
+
+@njit(cache=True, inline="always")
+def _smooth_sign(v, eps):
+    return math.tanh(v / eps)
+
+
+@njit(cache=True)
+def _external(m, q_all, tm0, q_lin, jac, n_man, piston_phi, piston_tau, piston_n, out):
+    """Magnetic (and air-piston) generalized forces on manipulator m, shape (3,)."""
+    for i in range(3):
+        acc = tm0[m, i]
+        for k in range(3 * n_man):
+            acc += jac[m, i, k] * (q_all[k] - q_lin[k])
+        out[i] = acc
+    n = piston_n[m]
+    if n >= 2:
+        phi = q_all[3 * m + 2]
+        if phi <= piston_phi[m, 0]:
+            out[2] += piston_tau[m, 0]
+        elif phi >= piston_phi[m, n - 1]:
+            out[2] += piston_tau[m, n - 1]
+        else:
+            for i in range(1, n):
+                if phi <= piston_phi[m, i]:
+                    f = (phi - piston_phi[m, i - 1]) / (piston_phi[m, i] - piston_phi[m, i - 1])
+                    out[2] += piston_tau[m, i - 1] + f * (piston_tau[m, i] - piston_tau[m, i - 1])
+                    break
+
+
+@njit(cache=True, inline="always")
+def _accel(q, qd, Q, p, locked, M, b, rhs, out):
+    """qdd of the full model with locked coordinates held (qdd = 0)."""
+    mass_full(q, p, M)
+    bias_full(q, qd, p, b)
+    for i in range(4):
+        rhs[i] = Q[i] - b[i]
+    # block (zeta, phi) = (0, 2) and block (theta, alpha) = (1, 3)
+    for blk in range(2):
+        i0 = 0 if blk == 0 else 1
+        i1 = 2 if blk == 0 else 3
+        l0 = locked[i0] != 0
+        l1 = locked[i1] != 0
+        if l0 and l1:
+            out[i0] = 0.0
+            out[i1] = 0.0
+        elif l0:
+            out[i0] = 0.0
+            out[i1] = rhs[i1] / M[i1, i1]
+        elif l1:
+            out[i1] = 0.0
+            out[i0] = rhs[i0] / M[i0, i0]
+        else:
+            det = M[i0, i0] * M[i1, i1] - M[i0, i1] * M[i1, i0]
+            out[i0] = (M[i1, i1] * rhs[i0] - M[i0, i1] * rhs[i1]) / det
+            out[i1] = (M[i0, i0] * rhs[i1] - M[i1, i0] * rhs[i0]) / det
+
+
+@njit(cache=True)
+def run(n_ticks, period, substeps, mode, ref, log, log_every,
+        q, qd, z, tau_prev, cstate, enc_hold,
+        mech, fric, motor, ctrl, locked, friction_on,
+        tm0, q_lin, jac, piston_phi, piston_tau, piston_n,
+        fault, noise_counts, seed):
+    """Advance all manipulators by ``n_ticks`` servo periods.
+
+    Parameters
+    ----------
+    n_ticks : int
+    period : float
+        Servo period Ts, s.
+    substeps : int
+        Plant RK4 steps per servo period.
+    mode : ndarray of int64, shape (n,)
+        Controller mode per manipulator (CTC, PID, TORQUE, BRAKE).
+    ref : ndarray, shape (n_ticks, n, 3, 3)
+        Per tick, manipulator and joint: reference position, velocity, acceleration
+        (m or rad and derivatives).  In TORQUE mode ``ref[..., 0]`` is the motor torque.
+    log : ndarray, shape (n_log, n, 3, NLOG)
+        Filled every ``log_every`` ticks (the first at tick ``log_every - 1``).
+    q, qd : ndarray, shape (n, 4)
+        Full plant state (zeta, theta, phi, alpha), updated in place.
+    z : ndarray, shape (n, 3)
+        LuGre bristle states at the motor shafts, rad, in place.
+    tau_prev : ndarray, shape (n, 3)
+        Delivered motor torques of the last tick, N·m, in place.
+    cstate : ndarray, shape (n, 3, NCSTATE)
+        Controller states, in place.
+    enc_hold : ndarray, shape (n, 3)
+        Last good encoder readings (motor rad), for the freeze fault, in place.
+    mech : ndarray, shape (n, NPARAM)
+    fric : ndarray, shape (n, 3, NFRIC)
+    motor : ndarray, shape (n, 3, NMOTOR)
+    ctrl : ndarray, shape (n, 3, NCTRL)
+    locked : ndarray of int64, shape (n, 4)
+        Nonzero holds a plant coordinate fixed (the fixture's absent Zeta; a locked load).
+    friction_on : int
+    tm0, q_lin, jac : ndarray, shapes (n, 3), (3 n,), (n, 3, 3 n)
+        Magnetic surrogate: generalized forces T0 + J (q_all - q_lin).
+    piston_phi, piston_tau : ndarray, shape (n, K); piston_n : ndarray of int64, shape (n,)
+        The air-piston torque table on Phi (fixture), empty when piston_n < 2.
+    fault : ndarray, shape (n, 3, 2)
+        Fault code and value per joint (FAULT_*).
+    noise_counts : float
+        Encoder noise, standard deviation in counts.
+    seed : int
+        Seed of the encoder noise (deterministic runs); < 0 leaves the generator as is.
+
+    Returns
+    -------
+    n_logged : int
+    """
+    n = q.shape[0]
+    if seed >= 0:
+        np.random.seed(seed)
+    h = period / substeps
+    M4 = np.empty((4, 4))
+    b4 = np.empty(4)
+    rhs4 = np.empty(4)
+    M3 = np.empty((3, 3))
+    b3 = np.empty(3)
+    rhs3 = np.empty(3)
+    g3 = np.empty(3)
+    u3 = np.empty(3)
+    qm = np.empty(3)
+    ang = np.empty(3)
+    enc = np.empty(3)
+    v3 = np.empty(3)
+    ext = np.empty(3)
+    ext_est = np.empty(3)
+    tau_cmd = np.empty((n, 3))
+    tau_del = np.empty((n, 3))
+    ffric = np.zeros((n, 3))
+    Q = np.empty(4)
+    k1q = np.empty(4)
+    k1v = np.empty(4)
+    k2q = np.empty(4)
+    k2v = np.empty(4)
+    k3q = np.empty(4)
+    k3v = np.empty(4)
+    k4q = np.empty(4)
+    k4v = np.empty(4)
+    qs = np.empty(4)
+    vs = np.empty(4)
+    q_all = np.empty(3 * n)
+    q_meas_all = np.empty(3 * n)
+    qm_all = np.empty((n, 3))
+    cv = np.empty(3)
+    n_logged = 0
+    for k in range(n_ticks):
+        # ---- 1-2: encoders and stiff joint estimates --------------------------------
+        for m in range(n):
+            p = mech[m]
+            motor_angles(q[m], p, ang)
+            for j in range(3):
+                res = motor[m, j, M_RES]
+                a = ang[j]
+                if noise_counts > 0.0:
+                    a += noise_counts * res * np.random.standard_normal()
+                e = math.floor(a / res + 0.5) * res
+                code = int(fault[m, j, 0])
+                if code == FAULT_ENC_FREEZE:
+                    e = enc_hold[m, j]
+                elif code == FAULT_ENC_JUMP:
+                    e += fault[m, j, 1]
+                elif code == FAULT_ENC_NAN:
+                    e = math.nan
+                if code != FAULT_ENC_FREEZE:
+                    enc_hold[m, j] = e
+                enc[j] = e
+            joints_from_motors(enc, p, qm)
+            for j in range(3):
+                qm_all[m, j] = qm[j]
+                q_meas_all[3 * m + j] = qm[j]
+                q_all[3 * m + j] = q[m, j]
+        # ---- 3-4: controllers and amplifiers ------------------------------------------
+        for m in range(n):
+            p = mech[m]
+            md = mode[m]
+            for j in range(3):
+                qm[j] = qm_all[m, j]
+            if md == CTC:
+                # linear loop C(z) per joint on e = r - q (DF2T, b0 = 0 for matched C(z))
+                for j in range(3):
+                    e = ref[k, m, j, 0] - qm[j]
+                    c = ctrl[m, j]
+                    s = cstate[m, j]
+                    y = c[C_B0] * e + s[S_W1]
+                    s[S_W1] = c[C_B1] * e - c[C_A1] * y + s[S_W2]
+                    s[S_W2] = c[C_B2] * e - c[C_A2] * y + s[S_W3]
+                    s[S_W3] = c[C_B3] * e - c[C_A3] * y
+                    g3[j] = ref[k, m, j, 2] + y  # r_ddot + v
+                    v3[j] = ref[k, m, j, 1]  # desired velocities (Sec. IV)
+                mass_reduced(qm, p, M3)
+                bias_reduced(qm, v3, p, b3)
+                _external(m, q_meas_all, tm0, q_lin, jac, n, piston_phi, piston_tau,
+                          piston_n, ext_est)
+                # friction compensation at the motor shafts from desired velocities
+                cv[0] = p[NZP] * v3[0]
+                cv[1] = p[NT] * v3[1]
+                cv[2] = p[NP] * p[RHO] * v3[2]
+                fz = 0.0
+                ft = 0.0
+                fp = 0.0
+                for j in range(3):
+                    c = ctrl[m, j]
+                    sg = _smooth_sign(cv[j], c[C_VEPS])
+                    if sg >= 0.0:
+                        f = c[C_FC_POS] * sg + c[C_FV_POS] * cv[j]
+                    else:
+                        f = c[C_FC_NEG] * sg + c[C_FV_NEG] * cv[j]
+                    f *= c[C_FCOMP]
+                    if j == 0:
+                        fz = f
+                    elif j == 1:
+                        ft = f
+                    else:
+                        fp = f
+                tm_scale = 1.0 - ctrl[m, 0, C_TMEST]
+                for i in range(3):
+                    acc = 0.0
+                    for jj in range(3):
+                        acc += M3[i, jj] * g3[jj]
+                    rhs3[i] = acc + b3[i] - tm_scale * ext_est[i]
+                rhs3[0] += p[NZP] * fz
+                rhs3[1] += p[NT] * ft
+                rhs3[2] += p[RHO] * p[NP] * fp
+                motor_from_gen_force_reduced(rhs3, p, u3)
+            elif md == PID:
+                for j in range(3):
+                    c = ctrl[m, j]
+                    s = cstate[m, j]
+                    e = ref[k, m, j, 0] - qm[j]
+                    # derivative of the error, first-order filter tau_d (Tustin-free
+                    # backward form), integrator with clamping anti-windup
+                    de = (e - s[S_EPREV]) / period
+                    s[S_EPREV] = e
+                    a_f = period / (c[C_TAUD] + period)
+                    s[S_DF] += a_f * (de - s[S_DF])
+                    s[S_INT] += c[C_KI] * e * period
+                    lim = c[C_ILIM]
+                    if s[S_INT] > lim:
+                        s[S_INT] = lim
+                    elif s[S_INT] < -lim:
+                        s[S_INT] = -lim
+                    u3[j] = c[C_KP] * e + s[S_INT] + c[C_KD] * s[S_DF]
+            elif md == TORQUE:
+                for j in range(3):
+                    u3[j] = ref[k, m, j, 0]
+            else:
+                for j in range(3):
+                    u3[j] = 0.0
+            for j in range(3):
+                u = u3[j]
+                if md == CTC or md == PID:
+                    # amplifier table inverse (Sec. III): command u / ratio(|u|)
+                    r = _table(abs(u), motor[m], j, M_CTAB_R)
+                    u = u / r
+                peak = motor[m, j, M_PEAK]
+                code = int(fault[m, j, 0])
+                if code == FAULT_AMP_SAT:
+                    peak = min(peak, fault[m, j, 1])
+                if u > peak:
+                    u = peak
+                elif u < -peak:
+                    u = -peak
+                if not math.isfinite(u):
+                    u = 0.0
+                tau_cmd[m, j] = u
+                d = u * _table(abs(u), motor[m], j, M_TAB_R)
+                if code == FAULT_AMP_OFF or md == BRAKE:
+                    d = 0.0
+                tau_del[m, j] = d
+        # ---- 5: plants ------------------------------------------------------------------
+        for m in range(n):
+            p = mech[m]
+            braking = mode[m] == BRAKE
+            for _ in range(substeps):
+                _external(m, q_all, tm0, q_lin, jac, n, piston_phi, piston_tau, piston_n, ext)
+                # friction at the contacts (velocities referred to the motor shafts)
+                if friction_on != 0 or braking:
+                    cv[0] = p[NZP] * qd[m, 0]
+                    cv[1] = p[NT] * qd[m, 1]
+                    cv[2] = p[NP] * (qd[m, 3] - qd[m, 1])
+                    ks = spring_torque(q[m], p)
+                    for j in range(3):
+                        fr = fric[m, j]
+                        v = cv[j]
+                        if j == 0 and locked[m, 0] != 0:
+                            ffric[m, j] = 0.0
+                            continue
+                        pos_dir = v > 0.0 or (v == 0.0 and z[m, j] >= 0.0)
+                        backdriven = tau_del[m, j] * v < 0.0
+                        bd = fr[F_BACKDRIVE] if backdriven else 1.0
+                        if friction_on != 0:
+                            fc = (fr[F_FC_POS] if pos_dir else fr[F_FC_NEG]) * bd
+                            fv = (fr[F_FV_POS] if pos_dir else fr[F_FV_NEG]) * bd
+                            fs = fr[F_FS_POS] if pos_dir else fr[F_FS_NEG]
+                            if j == 0:
+                                x = p[NZP] * q[m, 0]
+                            elif j == 1:
+                                x = p[NT] * q[m, 1]
+                            else:
+                                x = p[NP] * (q[m, 3] - q[m, 1])
+                            fs *= 1.0 + fr[F_RIPPLE] * math.sin(2.0 * math.pi * x / fr[F_RIPPLE_PERIOD])
+                            if j == 2:
+                                load = abs(ks) / p[NP]
+                            else:
+                                load = abs(tau_del[m, j])
+                            fs += fr[F_LOADCOEF] * load
+                        else:
+                            fc = 0.0
+                            fv = 0.0
+                            fs = 0.0
+                        if braking:
+                            fc += fr[F_BRAKE]
+                            fs += fr[F_BRAKE]
+                        gv = fc + (fs - fc) * math.exp(-(v / fr[F_VS]) ** 2)
+                        if gv < 1e-9:
+                            gv = 1e-9
+                        sig0 = fr[F_SIG0]
+                        z0 = z[m, j]
+                        av = sig0 * abs(v) / gv
+                        if av > 0.0:
+                            zss = gv / sig0 if v > 0.0 else -gv / sig0
+                            z1 = zss + (z0 - zss) * math.exp(-av * h)
+                        else:
+                            z1 = z0
+                        z[m, j] = z1
+                        zdot = (z1 - z0) / h
+                        ffric[m, j] = sig0 * z1 + fr[F_SIG1] * zdot + fv * v
+                else:
+                    for j in range(3):
+                        ffric[m, j] = 0.0
+                tz = tau_del[m, 0] - ffric[m, 0]
+                tt = tau_del[m, 1] - ffric[m, 1]
+                tp = tau_del[m, 2]
+                fp_ = ffric[m, 2]
+                Q[0] = p[NZP] * tz + ext[0]
+                Q[1] = p[NT] * tt + (1.0 - p[NP]) * tp + p[NP] * fp_ + ext[1]
+                Q[2] = ext[2]
+                Q[3] = p[NP] * (tp - fp_)
+                # RK4 on (q, qd) with Q held over the sub-step
+                lk = locked[m]
+                _accel(q[m], qd[m], Q, p, lk, M4, b4, rhs4, k1v)
+                for i in range(4):
+                    k1q[i] = qd[m, i]
+                    qs[i] = q[m, i] + 0.5 * h * k1q[i]
+                    vs[i] = qd[m, i] + 0.5 * h * k1v[i]
+                _accel(qs, vs, Q, p, lk, M4, b4, rhs4, k2v)
+                for i in range(4):
+                    k2q[i] = vs[i]
+                    qs[i] = q[m, i] + 0.5 * h * k2q[i]
+                    vs[i] = qd[m, i] + 0.5 * h * k2v[i]
+                _accel(qs, vs, Q, p, lk, M4, b4, rhs4, k3v)
+                for i in range(4):
+                    k3q[i] = vs[i]
+                    qs[i] = q[m, i] + h * k3q[i]
+                    vs[i] = qd[m, i] + h * k3v[i]
+                _accel(qs, vs, Q, p, lk, M4, b4, rhs4, k4v)
+                for i in range(4):
+                    k4q[i] = vs[i]
+                    if lk[i] != 0:
+                        qd[m, i] = 0.0
+                        continue
+                    q[m, i] += h / 6.0 * (k1q[i] + 2.0 * k2q[i] + 2.0 * k3q[i] + k4q[i])
+                    qd[m, i] += h / 6.0 * (k1v[i] + 2.0 * k2v[i] + 2.0 * k3v[i] + k4v[i])
+            for j in range(3):
+                tau_prev[m, j] = tau_del[m, j]
+        # ---- log ---------------------------------------------------------------------------
+        if log_every > 0 and (k + 1) % log_every == 0 and n_logged < log.shape[0]:
+            for m in range(n):
+                for j in range(3):
+                    lg = log[n_logged, m, j]
+                    lg[L_REF] = ref[k, m, j, 0]
+                    lg[L_VEL_REF] = ref[k, m, j, 1]
+                    lg[L_POS_MOTOR] = qm_all[m, j]
+                    lg[L_POS_LOAD] = q[m, j]
+                    lg[L_VEL_LOAD] = qd[m, j]
+                    lg[L_TAU_CMD] = tau_cmd[m, j]
+                    lg[L_TAU_MOTOR] = tau_del[m, j]
+                    lg[L_FRICTION] = ffric[m, j]
+            n_logged += 1
+    return n_logged
