@@ -41,24 +41,28 @@ def _is_numeric_leaf(x: Any) -> bool:
     return False
 
 
-def _strip(node: Any, path: str, sources: dict[str, str]) -> Any:
+def _strip(node: Any, path: str, sources: dict[str, str], prefix: str = "") -> Any:
+    # ``prefix`` (the file's stem) only qualifies the field in error messages, as
+    # format_validation_error does, so every message names the field the same way.
+    where = f"{prefix}.{path}" if prefix and path else (path or prefix)
     if isinstance(node, dict):
         if set(node) == {"value", "source"}:
             src = node["source"]
-            if not isinstance(src, str) or not src.split(":")[0].split(" ")[0] in SOURCE_KINDS:
+            if not isinstance(src, str) or src.split(":")[0].split(" ")[0] not in SOURCE_KINDS:
                 raise ConfigError(
-                    f"{path}.source must begin with one of {', '.join(SOURCE_KINDS)}; "
-                    f"got {src!r}"
+                    f"{where}.source must begin with one of {', '.join(SOURCE_KINDS)}; got {src!r}"
                 )
             sources[path] = src
             return node["value"]
-        return {k: _strip(v, f"{path}.{k}" if path else k, sources) for k, v in node.items()}
+        return {
+            k: _strip(v, f"{path}.{k}" if path else k, sources, prefix) for k, v in node.items()
+        }
     if isinstance(node, list) and node and all(isinstance(v, dict) for v in node):
-        return [_strip(v, f"{path}[{i}]", sources) for i, v in enumerate(node)]
+        return [_strip(v, f"{path}[{i}]", sources, prefix) for i, v in enumerate(node)]
     if _is_numeric_leaf(node):
         raise ConfigError(
-            f"{path} must state its source as {{ value = ..., source = \"paper|derived|assumed"
-            f" ...\" }}; got a bare {node!r}"
+            f'{where} must state its source as {{ value = ..., source = "paper|derived|assumed'
+            f' ..." }}; got a bare {node!r}'
         )
     return node
 
@@ -83,12 +87,17 @@ def load_toml_with_sources(path: str | Path) -> Sourced:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {str(p)!r} is not valid TOML: {exc}") from None
     sources: dict[str, str] = {}
-    data = _strip(raw, "", sources)
+    data = _strip(raw, "", sources, p.stem)
     return Sourced(data=data, sources=sources)
 
 
 def format_validation_error(prefix: str, exc: Any) -> str:
-    """One line naming the field, the value and the rule from a pydantic ValidationError."""
+    """One line naming the field, the value and the rule from a pydantic ValidationError.
+
+    A model-level rule (a ``model_validator``) reports on the whole table; when its
+    message begins with one of the table's keys, that key is folded into the field and
+    its value shown, so the line still names field, value and rule.
+    """
     parts = []
     for err in exc.errors()[:3]:
         loc = ".".join(str(x) for x in err.get("loc", ()))
@@ -96,14 +105,24 @@ def format_validation_error(prefix: str, exc: Any) -> str:
         msg = err.get("msg", "invalid")
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, ") :]
+        if msg.startswith("Input should be "):  # pydantic's wording, the house's rule wording
+            msg = "must be " + msg[len("Input should be ") :]
+        inp = err.get("input")
         if err.get("type") == "extra_forbidden":
-            parts.append(f"{field} is not a known setting")
+            shown = "a table" if isinstance(inp, dict) else repr(inp)
+            parts.append(f"{field} is not a known setting; got {shown}")
         elif err.get("type") == "missing":
             parts.append(f"{field} is required but missing")
+        elif isinstance(inp, dict):
+            key = msg.split(" ", 1)[0]
+            if key in inp and not isinstance(inp[key], dict) and " " in msg:
+                rest = msg.split(" ", 1)[1]
+                shown = "" if "got " in rest or repr(inp[key]) in rest else f"; got {inp[key]!r}"
+                parts.append(f"{field}.{key} {rest}{shown}")
+            else:
+                parts.append(f"{field}: {msg}")
         else:
-            inp = err.get("input")
-            shown = repr(inp) if not isinstance(inp, dict) else "a table"
-            parts.append(f"{field} {msg}; got {shown}")
+            parts.append(f"{field} {msg}; got {inp!r}")
     more = len(exc.errors()) - 3
     if more > 0:
         parts.append(f"and {more} more")
