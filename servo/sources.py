@@ -121,6 +121,8 @@ def format_validation_error(prefix: str, exc: Any) -> str:
                 parts.append(f"{field}.{key} {rest}{shown}")
             else:
                 parts.append(f"{field}: {msg}")
+        elif err.get("type") == "value_error" and "got " in msg:  # validator shows the value
+            parts.append(f"{field} {msg}")
         else:
             parts.append(f"{field} {msg}; got {inp!r}")
     more = len(exc.errors()) - 3
