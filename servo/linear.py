@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -79,7 +80,9 @@ def loop_tf(loop: LinearLoop) -> tuple[FloatArray, FloatArray]:
 def freqresp(num: ArrayLike, den: ArrayLike, w: ArrayLike) -> NDArray[np.complex128]:
     """G(j w) of the continuous transfer function num/den at angular frequencies w (rad/s)."""
     s = 1j * np.asarray(w, dtype=float)
-    return np.polyval(num, s) / np.polyval(den, s)
+    n = np.asarray(num, dtype=complex)
+    d = np.asarray(den, dtype=complex)
+    return np.asarray(np.polyval(n, s) / np.polyval(d, s), dtype=np.complex128)
 
 
 def series(
@@ -123,7 +126,7 @@ class DiscreteFilter:
         zinv = np.exp(-1j * np.asarray(w, dtype=float) * self.Ts)
         return np.polyval(self.b[::-1], zinv) / np.polyval(self.a[::-1], zinv)
 
-    def zpk(self) -> tuple[NDArray[np.complex128], NDArray[np.complex128]]:
+    def zpk(self) -> tuple[NDArray[Any], NDArray[Any]]:
         """Zeros and poles in the z plane (trailing padding removed)."""
         return np.roots(np.trim_zeros(self.b, "b")), np.roots(np.trim_zeros(self.a, "b"))
 
@@ -326,7 +329,7 @@ def margins(num_L: ArrayLike, den_L: ArrayLike) -> Margins:
     # N conj(D) = (nr + j ni)(dr - j di)
     re = np.polysub(np.polymul(nr, dr), np.polymul(-ni, di))
     im = np.polysub(np.polymul(ni, dr), np.polymul(nr, di))
-    mag2 = np.polysub(
+    mag2: FloatArray = np.polysub(
         np.polyadd(np.polymul(nr, nr), np.polymul(ni, ni)),
         np.polyadd(np.polymul(dr, dr), np.polymul(di, di)),
     )
