@@ -89,7 +89,9 @@ class Motor(Model):
             )
         t = self.gain_table_torque_Nm
         if len(t) != len(self.gain_table_ratio) or len(t) < 2:
-            raise ValueError("gain_table_torque_Nm and gain_table_ratio must have the same length >= 2")
+            raise ValueError(
+                "gain_table_torque_Nm and gain_table_ratio must have the same length >= 2"
+            )
         if any(b <= a for a, b in zip(t, t[1:], strict=False)):
             raise ValueError("gain_table_torque_Nm must be strictly increasing")
         return self
@@ -161,7 +163,9 @@ class ZetaPhiBound(Model):
     phi_ref: Annotated[float, Field(gt=0, le=math.pi / 2, allow_inf_nan=False)]
 
     def zeta_max(self, phi: float) -> float:
-        return self.zeta_max_at_phi0 - self.drop * (1 - math.cos(phi)) / (1 - math.cos(self.phi_ref))
+        return self.zeta_max_at_phi0 - self.drop * (1 - math.cos(phi)) / (
+            1 - math.cos(self.phi_ref)
+        )
 
 
 class Joints(Model):
@@ -290,7 +294,9 @@ class FixtureConfig(Model):
     @model_validator(mode="after")
     def _no_zeta(self) -> FixtureConfig:
         if self.manipulator.joints.zeta.enabled:
-            raise ValueError("the fixture has no Zeta joint: manipulator.joints.zeta.enabled must be false")
+            raise ValueError(
+                "the fixture has no Zeta joint: manipulator.joints.zeta.enabled must be false"
+            )
         return self
 
     @property

@@ -63,7 +63,13 @@ def pack_mechanism(m: Mechanism, gamma: float, g: float = G_STANDARD) -> np.ndar
     p[IQZ], p[D1], p[D2], p[D3], p[L1] = m.I_Qz, m.d1, m.d2, m.d3, m.L1
     p[NZ], p[PLS], p[IZM], p[IZR], p[ILS] = m.N_Z, m.P, m.I_Z, m.I_ZR, m.I_LS
     p[NT1], p[NT2], p[ITM], p[ITR1], p[ITR2], p[ITS] = (
-        m.N_T1, m.N_T2, m.I_T, m.I_TR1, m.I_TR2, m.I_TS)
+        m.N_T1,
+        m.N_T2,
+        m.I_T,
+        m.I_TR1,
+        m.I_TR2,
+        m.I_TS,
+    )
     p[NP], p[IPM], p[IPR], p[IPS] = m.N_P, m.I_P, m.I_PR, m.I_PS
     p[RPHI], p[RALPHA], p[KC] = m.r_phi, m.r_alpha, m.k
     p[GAMMA], p[GRAV] = gamma, g
@@ -73,8 +79,9 @@ def pack_mechanism(m: Mechanism, gamma: float, g: float = G_STANDARD) -> np.ndar
 
 def derive(p: np.ndarray) -> None:
     """Fill the derived entries of ``p`` in place from the primary ones."""
-    p[MZ] = (p[MM] + p[MQ] + p[MOC] + p[NZ] ** 2 * p[PLS] ** 2 * (p[IZM] + p[IZR])
-             + p[PLS] ** 2 * p[ILS])
+    p[MZ] = (
+        p[MM] + p[MQ] + p[MOC] + p[NZ] ** 2 * p[PLS] ** 2 * (p[IZM] + p[IZR]) + p[PLS] ** 2 * p[ILS]
+    )
     p[NT] = p[NT1] * p[NT2]
     p[JT0] = p[NT] ** 2 * (p[ITM] + p[ITR1]) + p[NT2] ** 2 * p[ITR2] + p[ITS] + p[IQZ]
     p[IPT] = p[IPM] + p[IPR]
@@ -96,8 +103,13 @@ def mass_full(q, p, out):
     out[0, 0] = p[MZ]
     out[0, 2] = p[MM] * p[D3] * s
     out[2, 0] = out[0, 2]
-    out[1, 1] = (p[MM] * p[D3] ** 2 * s * s + p[JT0] + s * s * p[IX] + c * c * p[IZ]
-                 + p[IPT] * (p[NP] - 1.0) ** 2)
+    out[1, 1] = (
+        p[MM] * p[D3] ** 2 * s * s
+        + p[JT0]
+        + s * s * p[IX]
+        + c * c * p[IZ]
+        + p[IPT] * (p[NP] - 1.0) ** 2
+    )
     out[1, 3] = p[NP] * (1.0 - p[NP]) * p[IPT]
     out[3, 1] = out[1, 3]
     out[2, 2] = p[MM] * p[D3] ** 2 + p[IY]
@@ -125,8 +137,7 @@ def bias_full(q, qd, p, out):
     ks = spring_torque(q, p)
     out[0] = p[MM] * p[D3] * c * qd[2] ** 2 - (p[MM] + p[MQ] + p[MOC]) * g * sg
     out[1] = 2.0 * mdd * s * c * qd[1] * qd[2] + ks - p[MM] * g * p[D3] * s * cg * ct
-    out[2] = (-c * s * mdd * qd[1] ** 2 + ks * p[RHO]
-              - p[MM] * g * p[D3] * (s * sg + st * c * cg))
+    out[2] = -c * s * mdd * qd[1] ** 2 + ks * p[RHO] - p[MM] * g * p[D3] * (s * sg + st * c * cg)
     out[3] = -ks
 
 
@@ -155,8 +166,10 @@ def energy_full(q, qd, p):
     sg = math.sin(p[GAMMA])
     cg = math.cos(p[GAMMA])
     g = p[GRAV]
-    ug = (p[MM] * g * ((p[L1] - q[0] + p[D3] * c) * sg - p[D3] * s * math.sin(q[1]) * cg)
-          + (p[MQ] * g * (p[L1] - q[0] + p[D1]) + p[MOC] * g * (p[L1] - q[0] + p[D1] + p[D2])) * sg)
+    ug = (
+        p[MM] * g * ((p[L1] - q[0] + p[D3] * c) * sg - p[D3] * s * math.sin(q[1]) * cg)
+        + (p[MQ] * g * (p[L1] - q[0] + p[D1]) + p[MOC] * g * (p[L1] - q[0] + p[D1] + p[D2])) * sg
+    )
     st = q[2] * p[RPHI] - (q[3] - q[1]) * p[RALPHA]
     us = 0.5 * p[KC] * st * st
     return T, ug, us
@@ -183,8 +196,13 @@ def mass_reduced(q, p, out):
     c = math.cos(q[2])
     rho = p[RHO]
     m24 = p[NP] * (1.0 - p[NP]) * p[IPT]
-    m22 = (p[MM] * p[D3] ** 2 * s * s + p[JT0] + s * s * p[IX] + c * c * p[IZ]
-           + p[IPT] * (p[NP] - 1.0) ** 2)
+    m22 = (
+        p[MM] * p[D3] ** 2 * s * s
+        + p[JT0]
+        + s * s * p[IX]
+        + c * c * p[IZ]
+        + p[IPT] * (p[NP] - 1.0) ** 2
+    )
     out[0, 0] = p[MZ]
     out[0, 1] = 0.0
     out[1, 0] = 0.0

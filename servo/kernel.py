@@ -44,8 +44,22 @@ from servo.dynamics import (
 CTC, PID, TORQUE, BRAKE = 0, 1, 2, 3
 
 # friction parameters, fric[m, j, :]
-(F_FC_POS, F_FC_NEG, F_FS_POS, F_FS_NEG, F_FV_POS, F_FV_NEG, F_VS, F_SIG0, F_SIG1,
- F_BACKDRIVE, F_RIPPLE, F_RIPPLE_PERIOD, F_LOADCOEF, F_BRAKE) = range(14)
+(
+    F_FC_POS,
+    F_FC_NEG,
+    F_FS_POS,
+    F_FS_NEG,
+    F_FV_POS,
+    F_FV_NEG,
+    F_VS,
+    F_SIG0,
+    F_SIG1,
+    F_BACKDRIVE,
+    F_RIPPLE,
+    F_RIPPLE_PERIOD,
+    F_LOADCOEF,
+    F_BRAKE,
+) = range(14)
 NFRIC = 14
 
 # motor / amplifier parameters, motor[m, j, :]
@@ -57,8 +71,27 @@ M_CTAB_R = M_TAB_R + NTAB  # the controller's (identified) table, same torques
 NMOTOR = M_CTAB_R + NTAB
 
 # controller parameters, ctrl[m, j, :]
-(C_B0, C_B1, C_B2, C_B3, C_A1, C_A2, C_A3, C_KP, C_KI, C_KD, C_TAUD, C_ILIM,
- C_FC_POS, C_FC_NEG, C_FV_POS, C_FV_NEG, C_FCOMP, C_TMEST, C_VEPS) = range(19)
+(
+    C_B0,
+    C_B1,
+    C_B2,
+    C_B3,
+    C_A1,
+    C_A2,
+    C_A3,
+    C_KP,
+    C_KI,
+    C_KD,
+    C_TAUD,
+    C_ILIM,
+    C_FC_POS,
+    C_FC_NEG,
+    C_FV_POS,
+    C_FV_NEG,
+    C_FCOMP,
+    C_TMEST,
+    C_VEPS,
+) = range(19)
 NCTRL = 19
 
 # controller state, cstate[m, j, :]
@@ -146,11 +179,36 @@ def _accel(q, qd, Q, p, locked, M, b, rhs, out):
 
 
 @njit(cache=True)
-def run(n_ticks, period, substeps, mode, ref, log, log_every,
-        q, qd, z, tau_prev, cstate, enc_hold,
-        mech, fric, motor, ctrl, locked, friction_on,
-        tm0, q_lin, jac, piston_phi, piston_tau, piston_n,
-        fault, noise_counts, seed):
+def run(
+    n_ticks,
+    period,
+    substeps,
+    mode,
+    ref,
+    log,
+    log_every,
+    q,
+    qd,
+    z,
+    tau_prev,
+    cstate,
+    enc_hold,
+    mech,
+    fric,
+    motor,
+    ctrl,
+    locked,
+    friction_on,
+    tm0,
+    q_lin,
+    jac,
+    piston_phi,
+    piston_tau,
+    piston_n,
+    fault,
+    noise_counts,
+    seed,
+):
     """Advance all manipulators by ``n_ticks`` servo periods.
 
     Parameters
@@ -201,7 +259,7 @@ def run(n_ticks, period, substeps, mode, ref, log, log_every,
     """
     n = q.shape[0]
     if seed >= 0:
-        np.random.seed(seed)
+        np.random.seed(seed)  # noqa: NPY002 - numba supports only the legacy API
     h = period / substeps
     M4 = np.empty((4, 4))
     b4 = np.empty(4)
@@ -245,7 +303,7 @@ def run(n_ticks, period, substeps, mode, ref, log, log_every,
                 res = motor[m, j, M_RES]
                 a = ang[j]
                 if noise_counts > 0.0:
-                    a += noise_counts * res * np.random.standard_normal()
+                    a += noise_counts * res * np.random.standard_normal()  # noqa: NPY002
                 e = math.floor(a / res + 0.5) * res
                 code = int(fault[m, j, 0])
                 if code == FAULT_ENC_FREEZE:
@@ -282,8 +340,9 @@ def run(n_ticks, period, substeps, mode, ref, log, log_every,
                     v3[j] = ref[k, m, j, 1]  # desired velocities (Sec. IV)
                 mass_reduced(qm, p, M3)
                 bias_reduced(qm, v3, p, b3)
-                _external(m, q_meas_all, tm0, q_lin, jac, n, piston_phi, piston_tau,
-                          piston_n, ext_est)
+                _external(
+                    m, q_meas_all, tm0, q_lin, jac, n, piston_phi, piston_tau, piston_n, ext_est
+                )
                 # friction compensation at the motor shafts from desired velocities
                 cv[0] = p[NZP] * v3[0]
                 cv[1] = p[NT] * v3[1]
@@ -391,7 +450,9 @@ def run(n_ticks, period, substeps, mode, ref, log, log_every,
                                 x = p[NT] * q[m, 1]
                             else:
                                 x = p[NP] * (q[m, 3] - q[m, 1])
-                            fs *= 1.0 + fr[F_RIPPLE] * math.sin(2.0 * math.pi * x / fr[F_RIPPLE_PERIOD])
+                            fs *= 1.0 + fr[F_RIPPLE] * math.sin(
+                                2.0 * math.pi * x / fr[F_RIPPLE_PERIOD]
+                            )
                             if j == 2:
                                 load = abs(ks) / p[NP]
                             else:
@@ -404,7 +465,7 @@ def run(n_ticks, period, substeps, mode, ref, log, log_every,
                         if braking:
                             fc += fr[F_BRAKE]
                             fs += fr[F_BRAKE]
-                        gv = fc + (fs - fc) * math.exp(-(v / fr[F_VS]) ** 2)
+                        gv = fc + (fs - fc) * math.exp(-((v / fr[F_VS]) ** 2))
                         if gv < 1e-9:
                             gv = 1e-9
                         sig0 = fr[F_SIG0]

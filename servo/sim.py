@@ -30,7 +30,7 @@ from servo.dynamics import (
     motor_angles,
     pack_mechanism,
 )
-from servo.linear import discretize_loop
+from servo.linear import discretize
 
 JOINTS = ("zeta", "theta", "phi")
 MODES = {"ctc": K.CTC, "pid": K.PID, "torque": K.TORQUE, "brake": K.BRAKE}
@@ -121,9 +121,9 @@ def motor_row(joint: Joint) -> np.ndarray:
 
 def ctrl_row(cfg: ControllerConfig, joint_name: str, joint: Joint, period: float) -> np.ndarray:
     row = np.zeros(K.NCTRL)
-    b, a = discretize_loop(getattr(cfg.ctc, joint_name), period)
-    row[K.C_B0 : K.C_B3 + 1] = b
-    row[K.C_A1 : K.C_A3 + 1] = a[1:]
+    filt = discretize(getattr(cfg.ctc, joint_name), period)
+    row[K.C_B0 : K.C_B3 + 1] = filt.b
+    row[K.C_A1 : K.C_A3 + 1] = filt.a[1:]
     pid = getattr(cfg.pid, joint_name)
     row[K.C_KP], row[K.C_KI], row[K.C_KD] = pid.kp, pid.ki, pid.kd
     row[K.C_TAUD] = pid.derivative_filter_s
@@ -165,7 +165,9 @@ class Simulator:
         self.n = n
         Ts = self.timing.period_s
         self.period_s = Ts
-        self.mech = np.stack([pack_mechanism(s.manipulator.mechanism, s.gamma_rad) for s in self.plants])
+        self.mech = np.stack(
+            [pack_mechanism(s.manipulator.mechanism, s.gamma_rad) for s in self.plants]
+        )
         self.fric = np.zeros((n, 3, K.NFRIC))
         self.motor = np.zeros((n, 3, K.NMOTOR))
         self.ctrl = np.zeros((n, 3, K.NCTRL))
@@ -203,7 +205,11 @@ class Simulator:
         self.cstate = np.zeros((n, 3, K.NCSTATE))
         self.enc_hold = np.zeros((n, 3))
         self._seeded = False
-        j0 = np.zeros((n, 3)) if self.joints is None else np.asarray(self.joints, float).reshape(n, 3)
+        j0 = (
+            np.zeros((n, 3))
+            if self.joints is None
+            else np.asarray(self.joints, float).reshape(n, 3)
+        )
         self.place(j0)
 
     # ---- state ---------------------------------------------------------------------------
@@ -224,7 +230,9 @@ class Simulator:
             grav_phi = self._gravity_phi(m)
             # spring torque needed at the drum: ks * rho = -(ext_phi + grav_phi)
             ks_needed = (ext[2] + grav_phi) / p[RHO]
-            self.q[m, 3] = joints[m, 1] + p[RHO] * joints[m, 2] - ks_needed / (p[KC] * p[RALPHA] ** 2)
+            self.q[m, 3] = (
+                joints[m, 1] + p[RHO] * joints[m, 2] - ks_needed / (p[KC] * p[RALPHA] ** 2)
+            )
         self.z[:] = 0.0
         self.cstate[:] = 0.0
         ang = np.empty(3)
@@ -236,8 +244,12 @@ class Simulator:
         """Generalized gravity force on phi (the negative of dU_g/dphi), N·m."""
         p = self.mech[m]
         th, ph = self.q[m, 1], self.q[m, 2]
-        return p[MM] * p[GRAV] * p[D3] * (math.sin(ph) * math.sin(p[GAMMA])
-                                          + math.sin(th) * math.cos(ph) * math.cos(p[GAMMA]))
+        return (
+            p[MM]
+            * p[GRAV]
+            * p[D3]
+            * (math.sin(ph) * math.sin(p[GAMMA]) + math.sin(th) * math.cos(ph) * math.cos(p[GAMMA]))
+        )
 
     def external_torques(self, q_all: np.ndarray) -> np.ndarray:
         """Magnetic + piston generalized forces at joints ``q_all`` (3 n,), shape (n, 3)."""
@@ -245,8 +257,18 @@ class Simulator:
         buf = np.empty(3)
         qa = np.ascontiguousarray(q_all, dtype=float)
         for m in range(self.n):
-            K._external(m, qa, self.tm0, self.q_lin, self.jac, self.n, self.piston_phi,
-                        self.piston_tau, self.piston_n, buf)
+            K._external(
+                m,
+                qa,
+                self.tm0,
+                self.q_lin,
+                self.jac,
+                self.n,
+                self.piston_phi,
+                self.piston_tau,
+                self.piston_n,
+                buf,
+            )
             out[m] = buf
         return out
 
@@ -302,11 +324,36 @@ class Simulator:
         seed = -1 if self._seeded else int(self.seed)
         self._seeded = True
         t0 = self.time_s
-        K.run(n_ticks, self.period_s, int(self.timing.substeps), self.modes, ref, raw, log_every,
-              self.q, self.qd, self.z, self.tau_prev, self.cstate, self.enc_hold,
-              self.mech, self.fric, self.motor, self.ctrl, self.locked, self.friction_on,
-              self.tm0, self.q_lin, self.jac, self.piston_phi, self.piston_tau, self.piston_n,
-              self.fault, self.noise_counts, seed)
+        K.run(
+            n_ticks,
+            self.period_s,
+            int(self.timing.substeps),
+            self.modes,
+            ref,
+            raw,
+            log_every,
+            self.q,
+            self.qd,
+            self.z,
+            self.tau_prev,
+            self.cstate,
+            self.enc_hold,
+            self.mech,
+            self.fric,
+            self.motor,
+            self.ctrl,
+            self.locked,
+            self.friction_on,
+            self.tm0,
+            self.q_lin,
+            self.jac,
+            self.piston_phi,
+            self.piston_tau,
+            self.piston_n,
+            self.fault,
+            self.noise_counts,
+            seed,
+        )
         self.time_s = t0 + n_ticks * self.period_s
         return SimLog.from_raw(t0, self.period_s * log_every, raw)
 
@@ -327,9 +374,13 @@ def plants_for(cfg) -> list[PlantSpec]:
     """PlantSpecs of a fixture (one manipulator with the air piston) or a suite (two)."""
     if isinstance(cfg, FixtureConfig):
         return [
-            PlantSpec(cfg.manipulator, cfg.base.gamma_rad, zeta_enabled=False,
-                      piston_phi_rad=tuple(cfg.air_piston.phi_rad),
-                      piston_torque_Nm=tuple(cfg.air_piston.torque_Nm))
+            PlantSpec(
+                cfg.manipulator,
+                cfg.base.gamma_rad,
+                zeta_enabled=False,
+                piston_phi_rad=tuple(cfg.air_piston.phi_rad),
+                piston_torque_Nm=tuple(cfg.air_piston.torque_Nm),
+            )
         ]
     return [
         PlantSpec(cfg.manipulator, cfg.side(name).base.gamma_rad, zeta_enabled=True)
@@ -337,8 +388,14 @@ def plants_for(cfg) -> list[PlantSpec]:
     ]
 
 
-def simulator_for(cfg, mode: str = "ctc", joints: np.ndarray | None = None, seed: int = 0,
-                  timing: ServoTiming | None = None) -> Simulator:
+def simulator_for(
+    cfg,
+    mode: str = "ctc",
+    joints: np.ndarray | None = None,
+    seed: int = 0,
+    timing: ServoTiming | None = None,
+) -> Simulator:
     """A :class:`Simulator` for a fixture or suite configuration."""
-    return Simulator(plants_for(cfg), timing or cfg.servo, cfg.controller, mode=mode,
-                     joints=joints, seed=seed)
+    return Simulator(
+        plants_for(cfg), timing or cfg.servo, cfg.controller, mode=mode, joints=joints, seed=seed
+    )

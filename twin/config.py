@@ -36,7 +36,9 @@ class Magnet(Model):
     z the face normal toward the patient, y up at home), centred at the frame origin."""
 
     shape: Literal["cuboid", "cylinder"]
-    dimension_m: list[Pos] = Field(description="(a, b, c) for a cuboid, (diameter, height) for a cylinder")
+    dimension_m: list[Pos] = Field(
+        description="(a, b, c) for a cuboid, (diameter, height) for a cylinder"
+    )
     polarization_T: tuple[Real, Real, Real] = Field(description="J in the magnet frame, T")
     density_kg_m3: Pos
 
@@ -44,7 +46,9 @@ class Magnet(Model):
     def _check(self) -> Magnet:
         n = 3 if self.shape == "cuboid" else 2
         if len(self.dimension_m) != n:
-            raise ValueError(f"dimension_m must have {n} entries for a {self.shape}; got {len(self.dimension_m)}")
+            raise ValueError(
+                f"dimension_m must have {n} entries for a {self.shape}; got {len(self.dimension_m)}"
+            )
         j = math.sqrt(sum(x * x for x in self.polarization_T))
         if not 0 < j <= 1.45:
             raise ValueError(f"|polarization_T| must be in (0, 1.45] T (NdFeB); got {j:.3f}")
@@ -114,10 +118,14 @@ class SuiteConfig(Model):
         mm = self.manipulator.mechanism.M_M
         if abs(m - mm) > 0.05 * mm:
             raise ValueError(
-                f"magnet volume x density = {m:.1f} kg must match manipulator.mechanism.M_M = {mm} kg within 5 %"
+                f"magnet volume x density = {m:.1f} kg must match "
+                f"manipulator.mechanism.M_M = {mm} kg within 5 %"
             )
         if not self.manipulator.joints.zeta.enabled:
-            raise ValueError("the suite's manipulators have a Zeta joint: manipulator.joints.zeta.enabled must be true")
+            raise ValueError(
+                "the suite's manipulators have a Zeta joint: "
+                "manipulator.joints.zeta.enabled must be true"
+            )
         return self
 
     @property
