@@ -1,0 +1,572 @@
+"""The live twin: both manipulators, their servos, the planner and the magnetics.
+
+:class:`LiveTwin` is what the console's worker process drives.  Time advances only in
+:meth:`LiveTwin.advance`, in blocks of servo ticks aligned to the planner period; at each
+planner tick it refreshes the magnetic surrogate the compiled loop reads, samples the
+active motion (a PVT path, a jog, a controlled stop or a hold) into the servo references,
+runs :mod:`servo.kernel`, checks the machine-level safety conditions (following error,
+hard limits, non-finite values) and records the full-rate signals.
+
+Joints are arrays of shape (2, 3): rows ``left``, ``right``; columns zeta (m), theta,
+phi (rad).  The six joints flattened are indexed ``3 * manipulator + joint``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from servo.sim import Simulator, simulator_for
+from twin.config import MANIPULATORS, SuiteConfig
+from twin.kinematics import JOINTS, as_joints, joints_dict
+from twin.magnetics import field_at, magnetic_surrogate
+
+MODES = ("stopped", "ready", "moving", "stopping", "fault")
+
+
+class Unreachable(ValueError):
+    """A field target the suite cannot produce; ``nearest`` is the nearest feasible
+    direction (unit vector) or None."""
+
+    def __init__(self, reason: str, nearest: list[float] | None = None) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.nearest = nearest
+
+
+# --- motions: reference generators over the six joints -------------------------------------
+@dataclass
+class Hold:
+    """Hold positions ``r`` (6,)."""
+
+    r: np.ndarray
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = t.size
+        return np.tile(self.r, (n, 1)), np.zeros((n, 6)), np.zeros((n, 6))
+
+    def finished(self, t: float) -> bool:
+        return True
+
+
+@dataclass
+class PVTPath:
+    """Cubic Hermite interpolation through PVT points (Sec. IV).
+
+    ``times`` (K,) absolute simulated times, ``pos`` and ``vel`` (K, 6).
+    """
+
+    times: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        tk = self.times
+        tt = np.clip(t, tk[0], tk[-1])
+        i = np.clip(np.searchsorted(tk, tt, side="right") - 1, 0, tk.size - 2)
+        h = (tk[i + 1] - tk[i])[:, None]
+        s = ((tt - tk[i])[:, None]) / h
+        p0, p1 = self.pos[i], self.pos[i + 1]
+        v0, v1 = self.vel[i] * h, self.vel[i + 1] * h
+        s2, s3 = s * s, s * s * s
+        r = (
+            (2 * s3 - 3 * s2 + 1) * p0
+            + (s3 - 2 * s2 + s) * v0
+            + (-2 * s3 + 3 * s2) * p1
+            + (s3 - s2) * v1
+        )
+        rd = ((6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * v0 + (-6 * s2 + 6 * s) * p1
+              + (3 * s2 - 2 * s) * v1) / h  # fmt: skip
+        rdd = ((12 * s - 6) * p0 + (6 * s - 4) * v0 + (-12 * s + 6) * p1 + (6 * s - 2) * v1) / h**2
+        after = t >= tk[-1]
+        rd[after] = 0.0
+        rdd[after] = 0.0
+        return r, rd, rdd
+
+    def finished(self, t: float) -> bool:
+        return t >= self.times[-1]
+
+
+@dataclass
+class Stop:
+    """Controlled stop (IEC 60204-1 category 2) from reference state (r0, v0): every
+    joint decelerates along the current path tangent, synchronized so all reach
+    standstill together at ``t0 + duration``, no joint beyond its acceleration limit."""
+
+    t0: float
+    r0: np.ndarray
+    v0: np.ndarray
+    duration: float
+
+    @staticmethod
+    def plan(t0: float, r0: np.ndarray, v0: np.ndarray, a_max: np.ndarray) -> Stop:
+        T = float(np.max(np.abs(v0) / a_max))
+        return Stop(t0, r0.copy(), v0.copy(), T)
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        T = self.duration
+        if T <= 0:
+            n = t.size
+            return np.tile(self.r0, (n, 1)), np.zeros((n, 6)), np.zeros((n, 6))
+        tau = np.clip(t - self.t0, 0.0, T)[:, None]
+        a = -self.v0 / T
+        r = self.r0 + self.v0 * tau + 0.5 * a * tau**2
+        rd = self.v0 + a * tau
+        rdd = np.where(tau < T, a, 0.0) * np.ones_like(r)
+        return r, rd, rdd
+
+    def finished(self, t: float) -> bool:
+        return t >= self.t0 + self.duration
+
+
+@dataclass
+class Jog:
+    """Velocity jog of one joint: accelerates to ``velocity``, lasts until ``expires``
+    (200 ms after the last command), then decelerates; slows down near soft limits and
+    never passes them (nor the zeta-phi bound)."""
+
+    index: int
+    velocity: float
+    expires: float
+    a_max: float
+    r: np.ndarray
+    v: float = 0.0
+
+    def sample_with(
+        self, t: np.ndarray, twin: LiveTwin
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = t.size
+        dt = twin.period_s
+        r = np.empty((n, 6))
+        rd = np.zeros((n, 6))
+        rdd = np.zeros((n, 6))
+        lo, hi, zone = (
+            twin.soft_lo[self.index],
+            twin.soft_hi[self.index],
+            twin.slow_zone[self.index],
+        )
+        pos = self.r.copy()
+        for k in range(n):
+            target = self.velocity if t[k] < self.expires else 0.0
+            x = pos[self.index]
+            # slow down near the soft limits: |v| <= v_jog * distance / zone
+            if target > 0:
+                target = min(target, abs(self.velocity) * max(hi - x, 0.0) / zone)
+            elif target < 0:
+                target = max(target, -abs(self.velocity) * max(x - lo, 0.0) / zone)
+            target = twin.bound_jog(self.index, pos, target)
+            dv = np.clip(target - self.v, -self.a_max * dt, self.a_max * dt)
+            self.v += dv
+            pos[self.index] = min(max(x + self.v * dt, lo), hi)
+            r[k] = pos
+            rd[k, self.index] = self.v
+            rdd[k, self.index] = dv / dt
+        self.r = pos
+        return r, rd, rdd
+
+    def finished(self, t: float) -> bool:
+        return t >= self.expires and abs(self.v) < 1e-12
+
+
+class LiveTwin:
+    """Both manipulators of the suite with their servos, for the console's worker.
+
+    Parameters
+    ----------
+    cfg : SuiteConfig
+    joints : dict or ndarray (2, 3), optional
+        Initial joints (the last recorded pose after a restart); home by default.
+    """
+
+    def __init__(self, cfg: SuiteConfig, joints: dict | np.ndarray | None = None) -> None:
+        self.cfg = cfg
+        q0 = np.zeros((2, 3)) if joints is None else as_joints(joints)
+        if not np.all(np.isfinite(q0)):
+            raise ValueError("initial joints must be finite")
+        self.sim: Simulator = simulator_for(cfg, mode="ctc", joints=q0)
+        self.period_s = cfg.servo.period_s
+        self.planner_ticks = max(1, int(round(cfg.servo.planner_period_s / self.period_s)))
+        jl = [cfg.manipulator.joints[j].limits for j in JOINTS]
+        self.soft_lo = np.array([jl[j].soft[0] for j in range(3)] * 2)
+        self.soft_hi = np.array([jl[j].soft[1] for j in range(3)] * 2)
+        self.hard_lo = np.array([jl[j].hard[0] for j in range(3)] * 2)
+        self.hard_hi = np.array([jl[j].hard[1] for j in range(3)] * 2)
+        self.v_max = np.array([jl[j].velocity_max for j in range(3)] * 2)
+        self.a_max = np.array([jl[j].acceleration_max for j in range(3)] * 2)
+        self.v_jog = np.array([jl[j].jog_velocity_max for j in range(3)] * 2)
+        self.slow_zone = np.array(list(cfg.safety.soft_limit_slowdown_zone) * 2)
+        self.fe_max = np.array(list(cfg.safety.following_error_max) * 2)
+        self.mode = "stopped"
+        self.alarms: list[str] = []
+        self.fault_reason: str | None = None
+        self._brake_after_stop = False
+        r0 = q0.reshape(6).copy()
+        self.ref_r = r0.copy()
+        self.ref_v = np.zeros(6)
+        self.motion: Hold | PVTPath | Stop | Jog = Hold(r0)
+        self.target: dict | None = None
+        self.plan: dict | None = None
+        self.eta_end: float | None = None
+        self.field_T = np.zeros(3)
+        self._last = self._empty_last()
+        self._rec: list[dict[str, np.ndarray]] = []
+        self._surrogate_joints: np.ndarray | None = None
+        self._refresh_magnetics(force=True)
+
+    # ---- properties ----------------------------------------------------------------------
+    @property
+    def time_s(self) -> float:
+        return self.sim.time_s
+
+    def joints(self) -> dict:
+        """Current joints (from the encoders, stiff assumption), for persistence."""
+        return joints_dict(self._last["position"].reshape(2, 3))
+
+    # ---- planning --------------------------------------------------------------------------
+    def plan_field(self, direction, magnitude_T: float | None = None, point_m=None) -> dict:
+        """Plan a field rotation to ``direction`` without moving; raises :class:`Unreachable`."""
+        from twin.fieldpath import plan_rotation  # noqa: PLC0415 - heavy, on demand
+
+        start = self._last["position"].reshape(2, 3)
+        result = plan_rotation(self.cfg, start, direction, magnitude_T=magnitude_T, point_m=point_m)
+        if not result.success:
+            raise Unreachable(result.reason, result.nearest_feasible_direction)
+        return result.to_json()
+
+    def start_plan(self, plan: dict) -> None:
+        """Start a planned move (from :meth:`plan_field`), replacing any motion with
+        position and velocity continuous."""
+        times = np.asarray(plan["times_s"], float)
+        pos = np.asarray(plan["joints"], float).reshape(len(times), 6)
+        vel = np.asarray(plan["velocities"], float).reshape(len(times), 6)
+        start = self.ref_r.copy()
+        # the plan was made from the pose at planning time: join from the current
+        # reference with a short blend if the machine has moved since
+        t0 = self.time_s
+        times = t0 + (times - times[0])
+        pos = pos.copy()
+        vel = vel.copy()
+        pos[0] = start
+        vel[0] = self.ref_v
+        self.motion = PVTPath(times, pos, vel)
+        self.plan = plan
+        self.target = {
+            "direction": plan.get("direction"),
+            "magnitude_T": plan.get("magnitude_T"),
+            "point_m": plan.get("point_m"),
+        }
+        self.eta_end = float(times[-1])
+        self._set_mode("moving")
+
+    def move_joints(self, goal: np.ndarray, duration: float | None = None) -> float:
+        """Point-to-point move of all six joints to ``goal`` (2, 3) within the velocity and
+        acceleration limits, all arriving together; returns the duration, s."""
+        goal = as_joints(goal).reshape(6)
+        self._check_goal(goal)
+        d = np.abs(goal - self.ref_r)
+        # cubic (Hermite) rest-to-rest: v_peak = 1.5 d / T, a_peak = 6 d / T^2
+        T = float(np.max(np.maximum(1.5 * d / self.v_max, np.sqrt(6.0 * d / self.a_max))))
+        T = max(T, 2 * self.cfg.servo.planner_period_s)
+        if duration is not None:
+            if duration < T:
+                raise ValueError(
+                    f"duration {duration:.3f} s is below the fastest the limits allow ({T:.3f} s)"
+                )
+            T = duration
+        t0 = self.time_s
+        self.motion = PVTPath(
+            np.array([t0, t0 + T]),
+            np.stack([self.ref_r, goal]),
+            np.stack([self.ref_v, np.zeros(6)]),
+        )
+        self.eta_end = t0 + T
+        self._set_mode("moving")
+        return T
+
+    def _check_goal(self, goal: np.ndarray) -> None:
+        if not np.all(np.isfinite(goal)):
+            raise ValueError("goal joints must be finite")
+        bad = (goal < self.soft_lo) | (goal > self.soft_hi)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(
+                f"{MANIPULATORS[i // 3]}.{JOINTS[i % 3]} goal {goal[i]:.4g} is outside "
+                f"its soft limits [{self.soft_lo[i]:.4g}, {self.soft_hi[i]:.4g}]"
+            )
+        zb = self.cfg.manipulator.zeta_phi_bound
+        for m in range(2):
+            if goal[3 * m] > zb.zeta_max(goal[3 * m + 2]) + 1e-12:
+                raise ValueError(
+                    f"{MANIPULATORS[m]}.zeta goal {goal[3 * m]:.4g} m violates the "
+                    f"zeta-phi bound {zb.zeta_max(goal[3 * m + 2]):.4g} m"
+                )
+
+    def jog(
+        self,
+        manipulator: str,
+        joint: str,
+        velocity: float | None = None,
+        delta: float | None = None,
+    ) -> None:
+        """Jog one joint: a velocity jog (limited to the jog speed, lasting 200 ms unless
+        repeated) or a step of ``delta``."""
+        i = 3 * MANIPULATORS.index(manipulator) + JOINTS.index(joint)
+        if velocity is not None:
+            v = float(np.clip(velocity, -self.v_jog[i], self.v_jog[i]))
+            if isinstance(self.motion, Jog) and self.motion.index == i:
+                self.motion.velocity = v
+                self.motion.expires = self.time_s + 0.2
+            else:
+                self.motion = Jog(
+                    i, v, self.time_s + 0.2, self.a_max[i], self.ref_r.copy(), float(self.ref_v[i])
+                )
+            self._set_mode("moving")
+        elif delta is not None:
+            goal = self.ref_r.copy()
+            goal[i] = goal[i] + float(delta)
+            self._check_goal(goal)
+            d = abs(float(delta))
+            T = max(
+                1.5 * d / self.v_jog[i],
+                math.sqrt(6.0 * d / self.a_max[i]),
+                2 * self.cfg.servo.planner_period_s,
+            )
+            t0 = self.time_s
+            self.motion = PVTPath(
+                np.array([t0, t0 + T]),
+                np.stack([self.ref_r, goal]),
+                np.stack([self.ref_v, np.zeros(6)]),
+            )
+            self._set_mode("moving")
+
+    def bound_jog(self, index: int, pos: np.ndarray, target_v: float) -> float:
+        """Limit a jog velocity so the zeta-phi bound (req. (vi)) is never crossed."""
+        m, j = divmod(index, 3)
+        zb = self.cfg.manipulator.zeta_phi_bound
+        zeta, phi = pos[3 * m], pos[3 * m + 2]
+        margin = zb.zeta_max(phi) - zeta
+        if j == 0 and target_v > 0:
+            return min(target_v, max(margin, 0.0) / self.slow_zone[0] * abs(target_v))
+        if j == 2 and margin < self.slow_zone[0]:
+            # phi moving away from 0 lowers the bound: allow only motion toward phi = 0
+            if phi * target_v > 0:
+                return target_v * max(margin, 0.0) / self.slow_zone[0]
+        return target_v
+
+    # ---- stopping --------------------------------------------------------------------------
+    def stop(self, category: int = 2) -> float:
+        """Controlled stop along the path at the joints' acceleration limits, then hold
+        (category 2) or brakes and torque off (category 1).  Returns the planned stopping
+        time, s (from now)."""
+        if self.mode == "fault" and category == 2:
+            return 0.0
+        st = Stop.plan(self.time_s, self.ref_r, self.ref_v, self.a_max)
+        self.motion = st
+        self._brake_after_stop = category == 1
+        self.eta_end = None
+        self.target = None if category == 1 else self.target
+        self._set_mode("stopping" if st.duration > 0 else "stopped")
+        return st.duration
+
+    def hold(self) -> None:
+        """After a stop or a fault: hold the current position under servo, ready to move."""
+        if self.mode == "fault":
+            self.fault_reason = None
+            self.sim.set_mode("ctc")
+            self.sim.cstate[:] = 0.0
+        r = self._last["position"].copy()
+        self.ref_r = r
+        self.ref_v = np.zeros(6)
+        self.motion = Hold(r)
+        self._set_mode("ready")
+
+    def fault(self, reason: str, immediate: bool = False) -> None:
+        """Fault stop (category 1): controlled stop, then brakes and torque off; with
+        ``immediate`` (the servo's measurement cannot be trusted) brakes at once."""
+        if self.mode == "fault":
+            return
+        self.fault_reason = reason
+        self._alarm(reason)
+        if immediate:
+            self.sim.set_mode("brake")
+            self.motion = Hold(self.ref_r.copy())
+            self.ref_v[:] = 0.0
+        else:
+            self.stop(category=1)
+        self.mode = "fault"
+
+    # ---- time ------------------------------------------------------------------------------
+    def advance(self, n_ticks: int) -> None:
+        """Run servo and plants for ``n_ticks`` servo periods."""
+        done = 0
+        while done < n_ticks:
+            k_now = int(round(self.time_s / self.period_s))
+            to_boundary = self.planner_ticks - (k_now % self.planner_ticks)
+            n = min(n_ticks - done, to_boundary)
+            if k_now % self.planner_ticks == 0:
+                self._refresh_magnetics()
+            self._run_block(n)
+            done += n
+
+    def _run_block(self, n: int) -> None:
+        t = self.time_s + self.period_s * np.arange(1, n + 1)
+        if isinstance(self.motion, Jog):
+            r, rd, rdd = self.motion.sample_with(t, self)
+        else:
+            r, rd, rdd = self.motion.sample(t)
+        ref = np.empty((n, 2, 3, 3))
+        ref[:, :, :, 0] = r.reshape(n, 2, 3)
+        ref[:, :, :, 1] = rd.reshape(n, 2, 3)
+        ref[:, :, :, 2] = rdd.reshape(n, 2, 3)
+        log = self.sim.run(ref)
+        self.ref_r = r[-1].copy()
+        self.ref_v = rd[-1].copy()
+        pos = log.position_motor[-1].reshape(6)
+        k = min(n, 20)
+        if n > 1:
+            vel = (log.position_motor[-1] - log.position_motor[-k]).reshape(6) / (
+                (k - 1) * self.period_s
+            )
+        else:
+            vel = self._last["velocity"]
+        fe = (log.reference - log.position_motor).reshape(n, 6)
+        self._last = {
+            "position": pos.copy(),
+            "velocity": vel,
+            "following_error": fe[-1].copy(),
+            "motor_torque": log.torque_motor_Nm[-1].reshape(6).copy(),
+        }
+        self._record(log)
+        self._supervise(log, fe)
+        self._progress()
+
+    def _progress(self) -> None:
+        t = self.time_s
+        if self.mode == "moving" and self.motion.finished(t):
+            self.motion = Hold(self.ref_r.copy())
+            self.ref_v[:] = 0.0
+            self.eta_end = None
+            self._set_mode("ready")
+        elif (
+            self.mode in ("stopping", "fault")
+            and isinstance(self.motion, Stop)
+            and self.motion.finished(t)
+        ):
+            self.motion = Hold(self.ref_r.copy())
+            self.ref_v[:] = 0.0
+            if self._brake_after_stop:
+                self.sim.set_mode("brake")
+                self._brake_after_stop = False
+            if self.mode == "stopping":
+                self._set_mode("stopped")
+
+    def _supervise(self, log, fe: np.ndarray) -> None:
+        pos = log.position_motor.reshape(-1, 6)
+        if not (
+            np.all(np.isfinite(pos))
+            and np.all(np.isfinite(self.sim.q))
+            and np.all(np.isfinite(log.torque_command_Nm))
+        ):
+            self.fault(
+                "non-finite value in the joint measurements or the servo state: brakes applied",
+                immediate=True,
+            )
+            return
+        if self.mode == "fault":
+            return
+        worst = np.max(np.abs(fe), axis=0)
+        over = worst > self.fe_max
+        if over.any():
+            i = int(np.argmax(over / self.fe_max))
+            unit, scale = ("mm", 1e3) if i % 3 == 0 else ("deg", 180 / math.pi)
+            self.fault(
+                f"following error on {MANIPULATORS[i // 3]} {JOINTS[i % 3]}: "
+                f"{worst[i] * scale:.2f} {unit} exceeds {self.fe_max[i] * scale:.2f} {unit}"
+            )
+            return
+        lo = pos.min(axis=0) < self.hard_lo
+        hi = pos.max(axis=0) > self.hard_hi
+        if lo.any() or hi.any():
+            i = int(np.argmax(lo | hi))
+            self.fault(
+                f"{MANIPULATORS[i // 3]} {JOINTS[i % 3]} reached its hard limit", immediate=True
+            )
+
+    # ---- magnetics -------------------------------------------------------------------------
+    def _refresh_magnetics(self, force: bool = False) -> None:
+        q = self.sim.joint_positions
+        if not np.all(np.isfinite(q)):
+            return
+        T0, q_lin, J = magnetic_surrogate(self.cfg, q)
+        self.sim.set_surrogate(T0, q_lin, J)
+        self.field_T = field_at(self.cfg, q, np.asarray(self.cfg.target.point_m))
+
+    # ---- snapshots and recordings ------------------------------------------------------
+    def _empty_last(self) -> dict[str, np.ndarray]:
+        return {
+            "position": self.ref_r.copy() if hasattr(self, "ref_r") else np.zeros(6),
+            "velocity": np.zeros(6),
+            "following_error": np.zeros(6),
+            "motor_torque": np.zeros(6),
+        }
+
+    def snapshot(self) -> dict:
+        """The /state object (CONTRACT.md) as plain JSON-able values, SI."""
+        joints: dict = {}
+        for m, name in enumerate(MANIPULATORS):
+            joints[name] = {
+                j: {
+                    key: float(self._last[key][3 * m + i])
+                    for key in ("position", "velocity", "following_error", "motor_torque")
+                }
+                for i, j in enumerate(JOINTS)
+            }
+        b = self.field_T
+        eta = None if self.eta_end is None else max(0.0, self.eta_end - self.time_s)
+        return {
+            "time_s": self.time_s,
+            "mode": self.mode,
+            "joints": joints,
+            "field_T": [float(x) for x in b],
+            "field_magnitude_T": float(np.linalg.norm(b)),
+            "target": self.target,
+            "alarms": list(self.alarms),
+            "eta_s": eta,
+        }
+
+    def _record(self, log) -> None:
+        cols: dict[str, np.ndarray] = {"t_s": log.t_s}
+        for m, name in enumerate(MANIPULATORS):
+            for i, j in enumerate(JOINTS):
+                cols[f"{name}.{j}.reference"] = log.reference[:, m, i]
+                cols[f"{name}.{j}.position_motor"] = log.position_motor[:, m, i]
+                cols[f"{name}.{j}.position_load"] = log.position_load[:, m, i]
+                cols[f"{name}.{j}.torque_command_Nm"] = log.torque_command_Nm[:, m, i]
+                cols[f"{name}.{j}.torque_motor_Nm"] = log.torque_motor_Nm[:, m, i]
+        n = log.t_s.size
+        for a, key in enumerate(("field_x_T", "field_y_T", "field_z_T")):
+            cols[key] = np.full(n, self.field_T[a])
+        self._rec.append(cols)
+
+    def recording_chunk(self) -> dict[str, np.ndarray]:
+        """Full-rate signals since the last call (CONTRACT recording columns)."""
+        if not self._rec:
+            return {}
+        out = {k: np.concatenate([c[k] for c in self._rec]) for k in self._rec[0]}
+        self._rec.clear()
+        return out
+
+    # ---- internals -------------------------------------------------------------------------
+    def _set_mode(self, mode: str) -> None:
+        if self.mode == "fault" and mode != "ready":
+            return
+        self.mode = mode
+
+    def _alarm(self, text: str) -> None:
+        self.alarms.append(text)
+        del self.alarms[:-20]
+
+    def clear_alarms(self) -> None:
+        self.alarms.clear()
