@@ -213,6 +213,7 @@ class LiveTwin:
         self._last = self._empty_last()
         self._rec: list[dict[str, np.ndarray]] = []
         self._surrogate_joints: np.ndarray | None = None
+        self._surrogate_time = 0.0
         self._refresh_magnetics(force=True)
 
     # ---- properties ----------------------------------------------------------------------
@@ -495,12 +496,29 @@ class LiveTwin:
             )
 
     # ---- magnetics -------------------------------------------------------------------------
+    #: refresh the magnetic surrogate when any joint has moved this far from its
+    #: linearization point (m, rad): its error is second order in the distance
+    SURROGATE_RADIUS = np.array([0.002, 0.005, 0.005] * 2)
+    #: and at least this often, s
+    SURROGATE_MAX_AGE_S = 0.5
+
     def _refresh_magnetics(self, force: bool = False) -> None:
         q = self.sim.joint_positions
         if not np.all(np.isfinite(q)):
             return
-        T0, q_lin, J = magnetic_surrogate(self.cfg, q)
-        self.sim.set_surrogate(T0, q_lin, J)
+        qf = q.reshape(6)
+        lin = self._surrogate_joints
+        stale = (
+            force
+            or lin is None
+            or np.any(np.abs(qf - lin) > self.SURROGATE_RADIUS)
+            or self.time_s - self._surrogate_time >= self.SURROGATE_MAX_AGE_S
+        )
+        if stale:
+            T0, q_lin, J = magnetic_surrogate(self.cfg, q)
+            self.sim.set_surrogate(T0, q_lin, J)
+            self._surrogate_joints = q_lin
+            self._surrogate_time = self.time_s
         self.field_T = field_at(self.cfg, q, np.asarray(self.cfg.target.point_m))
 
     # ---- snapshots and recordings ------------------------------------------------------
