@@ -1,0 +1,153 @@
+"""The browser pages: the navigation console, the service jog page, the login, their files.
+
+Plain HTML, CSS and JavaScript from ``static/`` (no build step).  The pages themselves are
+public (they hold no data); every number on them comes from the authenticated API.
+``GET /api/v1/ui/config`` gives the pages what they show from ``configs/suite.toml``
+(limits, jog speeds, magnitudes, the stale-telemetry threshold), in SI.
+
+Wiring (``app/main.py``): ``app.include_router(pages.router)``; the suite is read from
+``app.state.cfg`` when set, else loaded from the settings' config path.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.responses import FileResponse, RedirectResponse, Response
+
+from app.routes.viser_proxy import _require
+
+router = APIRouter()
+
+STATIC = Path(__file__).resolve().parent.parent.parent / "static"
+_PAGES = {"/": "index.html", "/console": "index.html", "/jog": "jog.html", "/login": "login.html"}
+_TYPES = {
+    ".html": "text/html; charset=utf-8",
+    ".js": "text/javascript; charset=utf-8",
+    ".css": "text/css; charset=utf-8",
+    ".svg": "image/svg+xml",
+    ".png": "image/png",
+    ".json": "application/json",
+    ".txt": "text/plain; charset=utf-8",
+}
+# The pages embed the scene from the same origin only; scripts and styles are local files.
+_CSP = (
+    "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; "
+    "img-src 'self' data: blob:; connect-src 'self'; worker-src 'self'; "
+    "frame-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'self'"
+)
+
+
+def _file(path: Path, *, page: bool = False) -> Response:
+    headers = {"cache-control": "no-cache", "x-content-type-options": "nosniff"}
+    if page:
+        headers["content-security-policy"] = _CSP
+        headers["referrer-policy"] = "same-origin"
+    media = _TYPES.get(path.suffix.lower(), "application/octet-stream")
+    return FileResponse(path, media_type=media, headers=headers)
+
+
+def _page(name: str) -> Response:
+    return _file(STATIC / name, page=True)
+
+
+@router.get("/", include_in_schema=False)
+async def console_page() -> Response:
+    return _page("index.html")
+
+
+@router.get("/console", include_in_schema=False)
+async def console_alias() -> RedirectResponse:
+    return RedirectResponse("/", status_code=307)
+
+
+@router.get("/jog", include_in_schema=False)
+async def jog_page() -> Response:
+    return _page("jog.html")
+
+
+@router.get("/login", include_in_schema=False)
+async def login_page() -> Response:
+    return _page("login.html")
+
+
+@router.get("/static/{path:path}", include_in_schema=False)
+async def static_file(path: str) -> Response:
+    parts = [p for p in path.split("/") if p not in ("", ".")]
+    if not parts or any(p == ".." or p.startswith(".") or "\\" in p for p in parts):
+        raise HTTPException(404, {"code": "not_found", "message": "no such file"})
+    f = STATIC.joinpath(*parts)
+    if not f.is_file():
+        raise HTTPException(404, {"code": "not_found", "message": "no such file"})
+    return _file(f)
+
+
+@lru_cache(maxsize=4)
+def _load_suite(path: str) -> Any:
+    from twin.config import load_suite
+
+    return load_suite(path)
+
+
+def _suite(request: Request) -> Any:
+    cfg = getattr(request.app.state, "cfg", None)
+    if cfg is not None and getattr(cfg, "kind", "") == "suite":
+        return cfg
+    settings = getattr(request.app.state, "settings", None)
+    if settings is None:
+        from app.settings import Settings
+
+        settings = Settings()  # type: ignore[call-arg]
+    return _load_suite(str(settings.config_path()))
+
+
+def ui_config(cfg: Any) -> dict[str, Any]:
+    """What the pages need from the suite, SI units (m, rad, s, T)."""
+    man = cfg.manipulator
+    joints: dict[str, Any] = {}
+    for j in ("zeta", "theta", "phi"):
+        lim = man.joints[j].limits
+        joints[j] = {
+            "unit": "m" if j == "zeta" else "rad",
+            "soft": list(lim.soft),
+            "hard": list(lim.hard),
+            "velocity_max": lim.velocity_max,
+            "jog_velocity_max": lim.jog_velocity_max,
+        }
+    b = man.zeta_phi_bound
+    return {
+        "manipulators": list(cfg.manipulator_names),
+        "joints": joints,
+        "zeta_phi_bound": {
+            "zeta_max_at_phi0": b.zeta_max_at_phi0,
+            "drop": b.drop,
+            "phi_ref": b.phi_ref,
+            "formula": "zeta <= zeta_max_at_phi0 - drop (1 - cos phi) / (1 - cos phi_ref)",
+        },
+        "target": {
+            "point_m": list(cfg.target.point_m),
+            "field_magnitude_T": cfg.target.field_magnitude_T,
+            "field_magnitude_choices_T": list(cfg.target.field_magnitude_choices_T),
+            "direction_tolerance_rad": cfg.target.direction_tolerance_rad,
+            "navigation_radius_m": cfg.target.navigation_radius_m,
+        },
+        "safety": {
+            "stale_telemetry_s": cfg.safety.stale_telemetry_s,
+            "heartbeat_timeout_s": cfg.safety.heartbeat_timeout_s,
+        },
+        "hidden_heartbeat_limit_s": HIDDEN_HEARTBEAT_LIMIT_S,
+    }
+
+
+# How long the console keeps its lease while its tab is hidden (the page says so).
+HIDDEN_HEARTBEAT_LIMIT_S = 60.0
+
+
+@router.get("/api/v1/ui/config", tags=["pages"])
+async def get_ui_config(request: Request) -> dict[str, Any]:
+    """Limits, jog speeds, field magnitudes and timing the pages show (SI units)."""
+    await _require(request)
+    return ui_config(_suite(request))

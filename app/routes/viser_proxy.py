@@ -1,0 +1,335 @@
+"""The 3D scene on the console's origin: a cookie-authenticated reverse proxy of viser.
+
+Viser has no authentication and cannot be mounted inside FastAPI (it runs its own HTTP
+and WebSocket server).  It listens on 127.0.0.1 only; browsers reach it here, under
+``/viser/``, after login:
+
+- ``GET /viser/...``: viser's page and files, relayed with httpx;
+- ``WS /viser/``: viser's WebSocket, relayed with the ``websockets`` library (the client's
+  ``viser-v<version>`` subprotocol passed through), after the session cookie and the Origin
+  are checked.
+
+And a small bridge between the scene and the console page (the scene never moves a magnet;
+the page sends the REST command with its own login, lease and audit):
+
+- ``GET /api/v1/scene/choice``: the direction the gizmo points at, with a sequence number
+  that grows each time a user turns it;
+- ``POST /api/v1/scene/choice``: turn the gizmo to the page's choice (a preset);
+- ``POST /api/v1/scene/plan``: show (or, with ``{"plan": null}``, hide) the ghost of a
+  planned pose with its ETA.
+
+Wiring (``app/main.py``): ``app.include_router(viser_proxy.router)``, and at start-up
+``app.state.scene`` (a :class:`twin.scene.Scene`) and ``app.state.viser_port``
+(``server.get_port()``).  Authentication: ``app.state.cookie_user`` may be set to a
+callable ``(conn, csrf: bool) -> user | None`` (sync or async); without it the session
+cookie is checked here with :mod:`app.auth`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import inspect
+import logging
+import math
+import os
+import threading
+from typing import Any
+from urllib.parse import urlsplit
+
+import httpx
+from fastapi import APIRouter, HTTPException, Request, WebSocket
+from fastapi.responses import RedirectResponse, Response
+from pydantic import BaseModel, Field
+from starlette.requests import HTTPConnection
+from starlette.websockets import WebSocketDisconnect
+
+log = logging.getLogger(__name__)
+
+router = APIRouter()
+
+PREFIX = "/viser"
+SESSION_COOKIES = ("mns_session", "session")
+CSRF_HEADER = "x-csrf-token"
+_HOP = {
+    "connection",
+    "keep-alive",
+    "proxy-authenticate",
+    "proxy-authorization",
+    "te",
+    "trailers",
+    "transfer-encoding",
+    "upgrade",
+    "content-length",
+}
+
+
+# ------------------------------------------------------------------------------ auth
+def _session_cookie(conn: HTTPConnection) -> str | None:
+    try:
+        from app import auth
+
+        names = (getattr(auth, "SESSION_COOKIE", None), *SESSION_COOKIES)
+    except ImportError:  # pragma: no cover - the app always has auth
+        names = (None, *SESSION_COOKIES)
+    for name in names:
+        if name and conn.cookies.get(name):
+            return conn.cookies[name]
+    return None
+
+
+def _default_user(conn: HTTPConnection, csrf: bool) -> Any:
+    """The user of the session cookie (and, with ``csrf``, the matching X-CSRF-Token)."""
+    from app import auth
+    from app.settings import Settings
+
+    token = _session_cookie(conn)
+    if not token:
+        return None
+    settings = getattr(conn.app.state, "settings", None) or Settings()  # type: ignore[call-arg]
+    try:
+        claims = auth.decode_token(settings.signing_key(), token, "session")
+    except auth.AuthError:
+        return None
+    if csrf:
+        sent = conn.headers.get(CSRF_HEADER, "")
+        if not sent or auth.csrf_hash(sent) != claims.get("csrf"):
+            raise HTTPException(403, {"code": "csrf", "message": "missing or wrong X-CSRF-Token"})
+    db = getattr(conn.app.state, "db", None)
+    if db is None:
+        return auth.User(str(claims["sub"]), "observer")
+    return auth.get_user(db, str(claims["sub"]))
+
+
+async def session_user(conn: HTTPConnection, csrf: bool = False) -> Any:
+    """The logged-in user of a browser connection, or None."""
+    hook = getattr(conn.app.state, "cookie_user", None)
+    user = hook(conn, csrf) if hook is not None else _default_user(conn, csrf)
+    if inspect.isawaitable(user):
+        user = await user
+    return user
+
+
+async def _require(conn: HTTPConnection, csrf: bool = False) -> Any:
+    user = await session_user(conn, csrf)
+    if user is None:
+        raise HTTPException(401, {"code": "not_authenticated", "message": "log in first"})
+    return user
+
+
+def _same_origin(conn: HTTPConnection) -> bool:
+    origin = conn.headers.get("origin")
+    if origin is None:
+        return False
+    host = conn.headers.get("host", "")
+    o = urlsplit(origin)
+    if o.netloc == host:
+        return True
+    settings = getattr(conn.app.state, "settings", None)
+    return origin in (getattr(settings, "allowed_origins", None) or [])
+
+
+def _port(conn: HTTPConnection) -> int:
+    port = getattr(conn.app.state, "viser_port", None) or os.environ.get("MNS_VISER_PORT")
+    if not port:
+        raise HTTPException(503, {"code": "unavailable", "message": "the 3D scene is not running"})
+    return int(port)
+
+
+# ------------------------------------------------------------------------------ HTTP
+def _client(conn: HTTPConnection) -> httpx.AsyncClient:
+    c = getattr(conn.app.state, "_viser_http", None)
+    if c is None or c.is_closed:
+        c = httpx.AsyncClient(timeout=httpx.Timeout(10.0, connect=2.0))
+        conn.app.state._viser_http = c
+    return c
+
+
+@router.get(PREFIX, include_in_schema=False)
+async def viser_root() -> RedirectResponse:
+    return RedirectResponse(PREFIX + "/", status_code=307)
+
+
+@router.api_route(PREFIX + "/{path:path}", methods=["GET", "HEAD"], include_in_schema=False)
+async def viser_http(path: str, request: Request) -> Response:
+    if await session_user(request) is None:
+        if path in ("", "index.html"):
+            return RedirectResponse("/login?next=/", status_code=303)
+        raise HTTPException(401, {"code": "not_authenticated", "message": "log in first"})
+    port = _port(request)
+    url = f"http://127.0.0.1:{port}/{path}"
+    headers = {"accept-encoding": request.headers.get("accept-encoding", "identity")}
+    try:
+        req = _client(request).build_request(
+            request.method, url, params=request.query_params, headers=headers
+        )
+        up = await _client(request).send(req, stream=True)
+    except httpx.HTTPError as exc:
+        raise HTTPException(
+            502, {"code": "unavailable", "message": f"the 3D scene does not answer: {exc}"}
+        ) from exc
+    try:
+        body = b"".join([chunk async for chunk in up.aiter_raw()])
+    finally:
+        await up.aclose()
+    out = {k: v for k, v in up.headers.items() if k.lower() not in _HOP}
+    out["cache-control"] = "no-store"
+    out["x-frame-options"] = "SAMEORIGIN"
+    return Response(body, status_code=up.status_code, headers=out)
+
+
+# ------------------------------------------------------------------------- WebSocket
+@router.websocket(PREFIX)
+@router.websocket(PREFIX + "/")
+@router.websocket(PREFIX + "/{path:path}")
+async def viser_ws(ws: WebSocket, path: str = "") -> None:
+    import websockets
+    from websockets.asyncio.client import connect
+
+    if not _same_origin(ws):
+        await ws.close(code=1008, reason="origin not allowed")
+        return
+    try:
+        user = await session_user(ws)
+    except HTTPException:
+        user = None
+    if user is None:
+        await ws.close(code=1008, reason="not authenticated")
+        return
+    try:
+        port = _port(ws)
+    except HTTPException:
+        await ws.close(code=1011, reason="the 3D scene is not running")
+        return
+    asked = [
+        p.strip() for p in ws.headers.get("sec-websocket-protocol", "").split(",") if p.strip()
+    ]
+    try:
+        upstream = await connect(
+            f"ws://127.0.0.1:{port}/",
+            subprotocols=asked or None,  # type: ignore[arg-type]
+            max_size=50 * 1024 * 1024,
+            compression=None,
+            open_timeout=5,
+        )
+    except (OSError, websockets.exceptions.WebSocketException, TimeoutError):
+        await ws.close(code=1011, reason="the 3D scene does not answer")
+        return
+    await ws.accept(subprotocol=upstream.subprotocol)
+
+    async def down() -> None:
+        async for msg in upstream:
+            if isinstance(msg, bytes):
+                await ws.send_bytes(msg)
+            else:
+                await ws.send_text(msg)
+
+    async def up() -> None:
+        while True:
+            m = await ws.receive()
+            if m["type"] == "websocket.disconnect":
+                return
+            if m.get("bytes") is not None:
+                await upstream.send(m["bytes"])
+            elif m.get("text") is not None:
+                await upstream.send(m["text"])
+
+    tasks = [asyncio.create_task(down()), asyncio.create_task(up())]
+    try:
+        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for t in tasks:
+            t.cancel()
+        for t in tasks:
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await t
+        await upstream.close()
+        with contextlib.suppress(RuntimeError, WebSocketDisconnect):
+            await ws.close()
+
+
+# -------------------------------------------------------------------- scene bridge
+class _ChoiceBook:
+    """The gizmo's latest direction, written from viser's thread, read by requests."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.seq = 0
+        self.direction: list[float] | None = None
+
+    def publish(self, d: Any) -> None:
+        with self.lock:
+            self.seq += 1
+            self.direction = [float(x) for x in d]
+
+
+def _book(conn: HTTPConnection) -> _ChoiceBook:
+    """The choice book, registered with the scene's gizmo the first time it is needed."""
+    book = getattr(conn.app.state, "_scene_choice", None)
+    if book is None:
+        book = _ChoiceBook()
+        conn.app.state._scene_choice = book
+        scene = getattr(conn.app.state, "scene", None)
+        if scene is not None:
+            scene.on_direction(book.publish)
+    return book
+
+
+def attach(app: Any, scene: Any) -> None:
+    """Register the scene with the app (call at start-up, after building the scene)."""
+    app.state.scene = scene
+    book = _ChoiceBook()
+    app.state._scene_choice = book
+    scene.on_direction(book.publish)
+
+
+class Choice(BaseModel):
+    direction: tuple[float, float, float] = Field(
+        description="field direction to show on the gizmo, world frame (any length > 0)"
+    )
+
+
+class ChoiceOut(BaseModel):
+    seq: int = Field(description="grows by one each time a user turns the gizmo")
+    direction: list[float] | None = Field(description="unit vector, world frame")
+
+
+class PlanIn(BaseModel):
+    plan: dict[str, Any] | None = Field(description="a /field/plan answer; null hides the ghost")
+
+
+@router.get("/api/v1/scene/choice", response_model=ChoiceOut, tags=["scene"])
+async def get_choice(request: Request) -> ChoiceOut:
+    """The direction chosen with the 3D gizmo (the page decides what to do with it)."""
+    await _require(request)
+    book = _book(request)
+    with book.lock:
+        return ChoiceOut(seq=book.seq, direction=book.direction)
+
+
+@router.post("/api/v1/scene/choice", response_model=ChoiceOut, tags=["scene"])
+async def set_choice(body: Choice, request: Request) -> ChoiceOut:
+    """Turn the gizmo to the page's choice; visual only, moves nothing."""
+    await _require(request, csrf=True)
+    d = body.direction
+    if not all(math.isfinite(x) for x in d) or math.hypot(*d) == 0:
+        raise HTTPException(
+            422, {"code": "invalid", "message": "direction must be finite, non-zero"}
+        )
+    scene = getattr(request.app.state, "scene", None)
+    if scene is not None:
+        scene.set_choice(d)
+    book = _book(request)
+    with book.lock:
+        return ChoiceOut(seq=book.seq, direction=book.direction)
+
+
+@router.post("/api/v1/scene/plan", tags=["scene"])
+async def show_plan(body: PlanIn, request: Request) -> dict[str, bool]:
+    """Show the ghost of a planned pose of both magnets with its ETA; visual only."""
+    await _require(request, csrf=True)
+    scene = getattr(request.app.state, "scene", None)
+    if scene is None:
+        return {"shown": False}
+    await asyncio.to_thread(scene.show_plan, body.plan)
+    return {"shown": body.plan is not None}

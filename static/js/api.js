@@ -1,0 +1,144 @@
+// Shared by the console and the jog page: REST calls with the session cookie and the
+// CSRF header, errors in words, units.  The API is SI; pages show mm, deg and mT.
+export const API = "/api/v1";
+export const EP = {
+  login: API + "/auth/login",        // POST {username, password} -> sets the HttpOnly cookie
+  logout: API + "/auth/logout",
+  me: API + "/auth/me",              // {name, role, csrf_token?}
+  state: API + "/state",
+  telemetry: API + "/telemetry",     // WebSocket
+  acquire: API + "/control/acquire",
+  release: API + "/control/release",
+  heartbeat: API + "/control/heartbeat",
+  plan: API + "/field/plan",
+  target: API + "/field/target",
+  jog: API + "/jog",
+  stop: API + "/stop",
+  reset: API + "/reset",
+  vectors: API + "/vectors",
+  experiments: API + "/experiments",
+  identify: API + "/identify",
+  jobs: API + "/jobs/",
+  uiConfig: API + "/ui/config",
+  sceneChoice: API + "/scene/choice",
+  scenePlan: API + "/scene/plan",
+};
+
+export const DEG = 180 / Math.PI;
+export const fmt = (v, d = 1) => (v === null || v === undefined || !isFinite(v)) ? "–" : Number(v).toFixed(d);
+
+function readCookie(name) {
+  const m = document.cookie.split(/;\s*/).find((c) => c.startsWith(name + "="));
+  return m ? decodeURIComponent(m.slice(name.length + 1)) : "";
+}
+
+export function csrfToken() {
+  return sessionStorage.getItem("mns_csrf") || readCookie("mns_csrf") || readCookie("csrf_token") || "";
+}
+
+export function setCsrf(token) { if (token) sessionStorage.setItem("mns_csrf", token); }
+
+export class ApiError extends Error {
+  constructor(status, code, message, detail) { super(message); this.status = status; this.code = code; this.detail = detail; }
+}
+
+export function errorWords(status, body) {
+  const d = body && body.detail;
+  if (d && typeof d === "object" && !Array.isArray(d)) return [d.code || String(status), d.message || JSON.stringify(d)];
+  if (Array.isArray(d)) return ["invalid", d.map((e) => (e.loc || []).join(".") + ": " + e.msg).join("; ")];
+  if (typeof d === "string") return [String(status), d];
+  return [String(status), `HTTP ${status}`];
+}
+
+// fetch with the cookie; state-changing requests carry X-CSRF-Token.
+export async function api(path, { method = "GET", body, keepalive = false, form = false } = {}) {
+  const headers = { Accept: "application/json" };
+  if (method !== "GET") headers["X-CSRF-Token"] = csrfToken();
+  let payload;
+  if (body !== undefined) {
+    if (form) { payload = new URLSearchParams(body); headers["Content-Type"] = "application/x-www-form-urlencoded"; }
+    else { payload = JSON.stringify(body); headers["Content-Type"] = "application/json"; }
+  }
+  const r = await fetch(path, { method, headers, body: payload, credentials: "same-origin", keepalive, cache: "no-store" });
+  let data = null;
+  const text = await r.text();
+  try { data = text ? JSON.parse(text) : null; } catch { data = text; }
+  if (!r.ok) {
+    const [code, msg] = errorWords(r.status, data);
+    throw new ApiError(r.status, code, msg, data && data.detail);
+  }
+  return data;
+}
+
+// The logged-in user or null (and the CSRF token, when the server gives it here).
+export async function whoami() {
+  try {
+    const me = await api(EP.me);
+    if (me && me.csrf_token) setCsrf(me.csrf_token);
+    return me;
+  } catch (e) {
+    if (e.status === 401 || e.status === 403) return null;
+    throw e;
+  }
+}
+
+export async function requireLogin() {
+  const me = await whoami();
+  if (!me) { location.replace("/login?next=" + encodeURIComponent(location.pathname)); throw new Error("not logged in"); }
+  return me;
+}
+
+export async function logout() {
+  try { await api(EP.logout, { method: "POST" }); } catch { /* gone anyway */ }
+  sessionStorage.removeItem("mns_csrf");
+  location.replace("/login");
+}
+
+// STOP: any role, never blocked by the page; keepalive so it leaves even while unloading.
+export async function sendStop() {
+  return api(EP.stop, { method: "POST", body: {}, keepalive: true });
+}
+
+export function say(el, text, kind = "") {
+  el.textContent = text;
+  el.className = "msg" + (kind ? " " + kind : "");
+}
+
+// Lease holder name from a state snapshot (lease may be an object, a name or null).
+export function leaseHolder(state) {
+  const l = state && state.lease;
+  if (!l) return null;
+  if (typeof l === "string") return l;
+  return l.holder || l.user || null;
+}
+
+// Joint value from a snapshot: joints[m][j] may be an object {position, ...} or a number.
+export function jointValue(state, m, j, key = "position") {
+  const v = state && state.joints && state.joints[m] && state.joints[m][j];
+  if (v === undefined || v === null) return NaN;
+  if (typeof v === "number") return key === "position" ? v : NaN;
+  const k = { position: ["position", "position_load"], velocity: ["velocity"],
+    following_error: ["following_error", "following_error_m", "following_error_rad"],
+    motor_torque: ["motor_torque_Nm", "motor_torque", "torque_motor_Nm", "torque_Nm"] }[key] || [key];
+  for (const kk of k) if (typeof v[kk] === "number") return v[kk];
+  return NaN;
+}
+
+// Field vector at the target (T) from a snapshot.
+export function fieldVector(state) {
+  if (!state) return null;
+  const f = state.field_T || (state.field && (state.field.field_T || state.field.B_T || state.field.vector_T)) || state.field;
+  return Array.isArray(f) && f.length === 3 ? f : null;
+}
+
+export function alarmWords(a) {
+  if (typeof a === "string") return a;
+  return (a && (a.message || a.text || a.code)) || JSON.stringify(a);
+}
+
+export const norm = (v) => Math.hypot(v[0], v[1], v[2]);
+export const unit = (v) => { const n = norm(v); return [v[0] / n, v[1] / n, v[2] / n]; };
+export const angleBetween = (a, b) => {
+  const c = (a[0] * b[0] + a[1] * b[1] + a[2] * b[2]) / (norm(a) * norm(b));
+  return Math.acos(Math.max(-1, Math.min(1, c)));
+};

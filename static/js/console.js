@@ -1,0 +1,342 @@
+// The navigation console (clinician).  Directions in the world frame of CONTRACT.md:
+// +x patient right, +y anterior, +z head.  The API is SI; the page shows deg and mT.
+import { api, EP, DEG, fmt, requireLogin, logout, sendStop, say, leaseHolder, fieldVector,
+  alarmWords, unit, norm, angleBetween, csrfToken, ApiError } from "./api.js";
+
+const $ = (id) => document.getElementById(id);
+const AXIAL = {
+  anterior: [0, 1, 0], posterior: [0, -1, 0], left: [-1, 0, 0], right: [1, 0, 0],
+  "anterior-left": [-1, 1, 0], "anterior-right": [1, 1, 0],
+  "posterior-left": [-1, -1, 0], "posterior-right": [1, -1, 0],
+};
+const MOTION_ROLES = ["clinician", "admin"];
+
+const S = {
+  me: null, cfg: null, state: null, lastTimeS: null, lastFreshMs: 0, stale: true,
+  chosen: [0, 1, 0], tiltDeg: 0, axial: "anterior", plan: null, planFor: null,
+  move: null, choiceSeq: null, worker: null,
+  metrics: { presetClickAt: null, previewAt: null, goClickAt: null, goAnsweredAt: null, firstMotionAt: null },
+};
+window.__mns = S; // for the browser tests and for debugging
+
+// ---------------------------------------------------------------------------- direction
+function fromAngles(azDeg, elDeg) {
+  const a = azDeg / DEG, e = elDeg / DEG;
+  return [-Math.cos(e) * Math.sin(a), Math.cos(e) * Math.cos(a), Math.sin(e)];
+}
+function toAngles(d) {
+  const u = unit(d);
+  return [Math.atan2(-u[0], u[1]) * DEG, Math.asin(Math.max(-1, Math.min(1, u[2]))) * DEG];
+}
+const magnitude = () => Number(document.querySelector("input[name=magnitude]:checked").value);
+
+function choose(d, { fromGizmo = false, source = "" } = {}) {
+  if (!d || !(norm(d) > 0)) return;
+  S.chosen = unit(d);
+  const [az, el] = toAngles(S.chosen);
+  $("azimuth").value = Math.round(az);
+  $("elevation").value = Math.round(el);
+  $("chosen").textContent = `az ${fmt(az, 0)}°, el ${fmt(el, 0)}°  (x ${fmt(S.chosen[0], 2)}, y ${fmt(S.chosen[1], 2)}, z ${fmt(S.chosen[2], 2)})`;
+  invalidatePlan(source ? `Direction from ${source}; preview it before Go.` : "");
+  if (!fromGizmo) api(EP.sceneChoice, { method: "POST", body: { direction: S.chosen } }).catch(() => {});
+}
+
+function presetDirection(name) {
+  if (name === "head") return [0, 0, 1];
+  if (name === "feet") return [0, 0, -1];
+  const a = unit(AXIAL[name]);
+  const t = S.tiltDeg / DEG;
+  return [Math.cos(t) * a[0], Math.cos(t) * a[1] + 0, Math.cos(t) * a[2] + Math.sin(t)];
+}
+
+function invalidatePlan(text = "") {
+  if (S.plan) api(EP.scenePlan, { method: "POST", body: { plan: null } }).catch(() => {});
+  S.plan = null; S.planFor = null;
+  $("eta").textContent = "–";
+  if (text) say($("plan-msg"), text);
+  refreshControls();
+}
+
+// ---------------------------------------------------------------------------- controls
+function canCommand() { return S.me && MOTION_ROLES.includes(S.me.role); }
+function holdLease() { return S.me && leaseHolder(S.state) === S.me.name; }
+
+function refreshControls() {
+  const blocked = S.stale || !canCommand();
+  for (const el of document.querySelectorAll("[data-motion]")) el.disabled = blocked;
+  $("go").disabled = blocked || !S.plan || !!S.move;
+  $("stop").disabled = false; // never
+}
+
+function showError(el, e) {
+  let t = e instanceof ApiError ? `${e.message} (${e.code})` : String(e.message || e);
+  if (e instanceof ApiError && e.detail && e.detail.nearest_feasible_direction) {
+    const n = e.detail.nearest_feasible_direction;
+    const [az, el2] = toAngles(n);
+    t += ` Nearest reachable: az ${fmt(az, 0)}°, el ${fmt(el2, 0)}°.`;
+  }
+  say(el, t, "err");
+}
+
+async function preview() {
+  S.metrics.previewAt = performance.now();
+  say($("plan-msg"), "Planning…");
+  const body = { direction: S.chosen, magnitude_T: magnitude() };
+  try {
+    const plan = await api(EP.plan, { method: "POST", body });
+    if (plan && plan.success === false) throw new ApiError(422, "unreachable", plan.reason || "unreachable", plan);
+    S.plan = plan; S.planFor = body;
+    const eta = plan.duration_s ?? plan.eta_s;
+    $("eta").textContent = fmt(eta, 1);
+    say($("plan-msg"), `Planned: ${fmt(eta, 1)} s to ${fmt(magnitude() * 1000, 0)} mT. Check the pale blue ghost, then Go.`, "ok");
+    api(EP.scenePlan, { method: "POST", body: { plan } }).catch(() => {});
+  } catch (e) {
+    S.plan = null;
+    showError($("plan-msg"), e);
+  }
+  refreshControls();
+}
+
+async function ensureLease() {
+  if (holdLease()) return;
+  const r = await api(EP.acquire, { method: "POST", body: {} });
+  S.worker.postMessage({ cmd: "lease", held: true });
+  return r;
+}
+
+async function go() {
+  if (!S.plan) return;
+  S.metrics.goClickAt = performance.now();
+  try {
+    await ensureLease();
+    const plan = await api(EP.target, { method: "POST", body: S.planFor });
+    S.metrics.goAnsweredAt = performance.now();
+    const dur = plan.duration_s ?? plan.eta_s ?? (S.plan.duration_s || 1);
+    S.move = { t0: S.state ? S.state.time_s : null, dur, wall0: performance.now(), direction: S.planFor.direction, seenMoving: false };
+    say($("plan-msg"), `Moving: ETA ${fmt(dur, 1)} s.`);
+  } catch (e) {
+    showError($("plan-msg"), e);
+  }
+  refreshControls();
+}
+
+async function stop() {
+  try {
+    const r = await sendStop();
+    say($("plan-msg"), `STOP sent: stopping in at most ${fmt(r && r.planned_stopping_time_s, 2)} s.`, "err");
+  } catch (e) {
+    showError($("plan-msg"), e);
+  }
+}
+
+// ---------------------------------------------------------------------------- lease
+async function takeLease(takeover = false) {
+  try {
+    await api(EP.acquire, { method: "POST", body: takeover ? { takeover: true } : {} });
+    S.worker.postMessage({ cmd: "lease", held: true });
+    say($("lease-msg"), "You are in control. Heartbeats go every 150 ms from a background worker.", "ok");
+    $("lease-takeover").classList.add("hidden");
+  } catch (e) {
+    showError($("lease-msg"), e);
+    if (e.status === 409) $("lease-takeover").classList.remove("hidden");
+  }
+}
+async function releaseLease() {
+  try {
+    await api(EP.release, { method: "POST", body: {} });
+    S.worker.postMessage({ cmd: "lease", held: false });
+    say($("lease-msg"), "Control released.");
+  } catch (e) { showError($("lease-msg"), e); }
+}
+
+// ---------------------------------------------------------------------------- telemetry
+function onState(st) {
+  const now = performance.now();
+  if (st.time_s === undefined || st.time_s !== S.lastTimeS) { S.lastFreshMs = now; S.lastTimeS = st.time_s; }
+  const prev = S.state;
+  S.state = st;
+  // The first motion after a Go: joints changing or mode "moving".
+  if (S.metrics.goClickAt !== null && S.metrics.firstMotionAt === null && prev) {
+    if (st.mode === "moving" || jointsMoved(prev, st)) S.metrics.firstMotionAt = now;
+  }
+  render(st);
+}
+
+function jointsMoved(a, b) {
+  for (const m of ["left", "right"]) for (const j of ["zeta", "theta", "phi"]) {
+    const va = a.joints?.[m]?.[j], vb = b.joints?.[m]?.[j];
+    const pa = typeof va === "object" ? va.position : va, pb = typeof vb === "object" ? vb.position : vb;
+    if (Math.abs((pb ?? 0) - (pa ?? 0)) > 1e-5) return true;
+  }
+  return false;
+}
+
+function render(st) {
+  const mode = st.mode || "–";
+  const me = $("mode"); me.textContent = mode; me.className = "mode " + mode;
+  const holder = leaseHolder(st);
+  $("lease-status").textContent = holder ? (S.me && holder === S.me.name ? "Control: you" : `Control: ${holder}`) : "Control: free";
+  S.worker && S.worker.postMessage({ cmd: "lease", held: !!(S.me && holder === S.me.name) });
+  const b = fieldVector(st);
+  const tgt = (st.target && (st.target.direction || st.target.direction_unit)) || (S.move && S.move.direction);
+  if (b) {
+    $("field-magnitude").textContent = fmt(norm(b) * 1000, 1);
+    const [az, el] = toAngles(b);
+    $("field-dir").textContent = `az ${fmt(az, 0)}°, el ${fmt(el, 0)}°`;
+    $("field-error").textContent = tgt ? fmt(angleBetween(b, tgt) * DEG, 2) : "–";
+  }
+  const alarms = (st.alarms || []).map(alarmWords);
+  const ul = $("alarms");
+  ul.replaceChildren(...(alarms.length ? alarms.map((t) => { const li = document.createElement("li"); li.textContent = t; return li; })
+    : [Object.assign(document.createElement("li"), { className: "none", textContent: "None" })]));
+  const latched = st.stop_latched || mode === "stopped" || mode === "fault";
+  $("latched-banner").classList.toggle("hidden", !latched);
+  $("latch-reason").textContent = st.latch_reason || (mode === "fault" ? "fault" : "STOP pressed");
+  if (S.move) {
+    const t0 = S.move.t0, dur = Math.max(S.move.dur, 1e-3);
+    const frac = t0 !== null && st.time_s !== undefined ? (st.time_s - t0) / dur : (performance.now() - S.move.wall0) / 1000 / dur;
+    $("progress").value = Math.max(0, Math.min(1, frac));
+    if (mode === "moving") S.move.seenMoving = true;
+    if ((S.move.seenMoving || frac > 0.2) && mode !== "moving") {
+      const ok = mode === "ready";
+      say($("plan-msg"), ok ? "Move complete." : `Move ended: ${mode}.`, ok ? "ok" : "err");
+      if (ok) $("progress").value = 1;
+      S.move = null;
+      invalidatePlan();
+    }
+  }
+}
+
+function staleTick() {
+  const age = S.lastFreshMs ? performance.now() - S.lastFreshMs : Infinity;
+  const limit = ((S.cfg && S.cfg.safety && S.cfg.safety.stale_telemetry_s) || 0.25) * 1000;
+  const stale = !(age <= limit);
+  $("telemetry-age").textContent = isFinite(age) ? fmt(age, 0) : "–";
+  $("stale-age").textContent = isFinite(age) ? `${fmt(age, 0)} ms` : "not yet received";
+  if (stale !== S.stale) {
+    S.stale = stale;
+    $("stale-banner").classList.toggle("hidden", !stale);
+    refreshControls();
+  }
+}
+
+async function pollChoice() {
+  if (document.hidden) return;
+  try {
+    const c = await api(EP.sceneChoice);
+    if (S.choiceSeq !== null && c.seq > S.choiceSeq && c.direction) choose(c.direction, { fromGizmo: true, source: "the 3D gizmo" });
+    S.choiceSeq = c.seq;
+  } catch { /* the scene is optional */ }
+}
+
+// ---------------------------------------------------------------------------- vectors
+async function loadVectors() {
+  try {
+    const r = await api(EP.vectors);
+    const list = Array.isArray(r) ? r : (r && (r.vectors || r.items)) || [];
+    const sel = $("vector-list");
+    sel.replaceChildren(Object.assign(document.createElement("option"), { value: "", textContent: list.length ? "choose…" : "none saved" }));
+    for (const v of list) {
+      const o = document.createElement("option");
+      o.value = JSON.stringify(v);
+      const [az, el] = toAngles(v.direction);
+      o.textContent = `${v.name}: az ${fmt(az, 0)}°, el ${fmt(el, 0)}°` + (v.magnitude_T ? `, ${fmt(v.magnitude_T * 1000, 0)} mT` : "");
+      sel.append(o);
+    }
+  } catch (e) { say($("vector-msg"), "Saved vectors unavailable: " + e.message, "err"); }
+}
+async function saveVector() {
+  const name = $("vector-name").value.trim();
+  if (!name) { say($("vector-msg"), "Give the vector a name.", "err"); return; }
+  try {
+    await api(EP.vectors, { method: "POST", body: { name, direction: S.chosen, magnitude_T: magnitude() } });
+    say($("vector-msg"), `Saved "${name}".`, "ok");
+    loadVectors();
+  } catch (e) { showError($("vector-msg"), e); }
+}
+function recallVector() {
+  const v = $("vector-list").value;
+  if (!v) return;
+  const vec = JSON.parse(v);
+  if (vec.magnitude_T) {
+    for (const r of document.querySelectorAll("input[name=magnitude]")) r.checked = Math.abs(Number(r.value) - vec.magnitude_T) < 1e-6;
+  }
+  choose(vec.direction, { source: `saved vector "${vec.name}"` });
+}
+
+// ---------------------------------------------------------------------------- start
+function isTyping(t) { return t && (t.tagName === "INPUT" && t.type !== "radio") || (t && (t.tagName === "SELECT" || t.tagName === "TEXTAREA")); }
+
+function wire() {
+  $("stop").addEventListener("click", stop);
+  document.addEventListener("keydown", (ev) => {
+    if (ev.key === "Escape" || (ev.key === " " && !isTyping(ev.target))) { ev.preventDefault(); stop(); return; }
+    if (isTyping(ev.target)) return;
+    const step = { ArrowLeft: [-1, 0], ArrowRight: [1, 0], ArrowUp: [0, 1], ArrowDown: [0, -1] }[ev.key];
+    if (step) {
+      ev.preventDefault();
+      const az = Number($("azimuth").value) + step[0], el = Math.max(-90, Math.min(90, Number($("elevation").value) + step[1]));
+      choose(fromAngles(((az + 540) % 360) - 180, el), { source: "a 1° nudge" });
+    }
+  });
+  for (const b of document.querySelectorAll("[data-preset]")) {
+    b.addEventListener("click", () => {
+      S.metrics = { presetClickAt: performance.now(), previewAt: null, goClickAt: null, goAnsweredAt: null, firstMotionAt: null };
+      if (AXIAL[b.dataset.preset]) S.axial = b.dataset.preset;
+      choose(presetDirection(b.dataset.preset), { source: `preset ${b.textContent.trim()}` });
+      for (const o of document.querySelectorAll("[data-preset]")) o.setAttribute("aria-pressed", String(o === b));
+    });
+  }
+  for (const b of document.querySelectorAll("[data-tilt]")) {
+    b.addEventListener("click", () => {
+      S.tiltDeg = Number(b.dataset.tilt);
+      for (const o of document.querySelectorAll("[data-tilt]")) o.setAttribute("aria-pressed", String(o === b));
+      choose(presetDirection(S.axial), { source: "the tilt" });
+    });
+  }
+  const fromInputs = () => choose(fromAngles(Number($("azimuth").value), Number($("elevation").value)), { source: "azimuth/elevation" });
+  $("azimuth").addEventListener("change", fromInputs);
+  $("elevation").addEventListener("change", fromInputs);
+  for (const r of document.querySelectorAll("input[name=magnitude]")) r.addEventListener("change", () => invalidatePlan("Strength changed; preview again."));
+  $("preview").addEventListener("click", preview);
+  $("go").addEventListener("click", go);
+  $("reset").addEventListener("click", async () => {
+    try { await ensureLease(); await api(EP.reset, { method: "POST", body: {} }); say($("plan-msg"), "Reset: ready.", "ok"); }
+    catch (e) { showError($("plan-msg"), e); }
+  });
+  $("lease-take").addEventListener("click", () => takeLease(false));
+  $("lease-takeover").addEventListener("click", () => takeLease(true));
+  $("lease-release").addEventListener("click", releaseLease);
+  $("vector-save").addEventListener("click", saveVector);
+  $("vector-recall").addEventListener("click", recallVector);
+  $("logout").addEventListener("click", (e) => { e.preventDefault(); logout(); });
+  document.addEventListener("visibilitychange", () => S.worker && S.worker.postMessage({ cmd: "visibility", hidden: document.hidden }));
+}
+
+async function main() {
+  wire();
+  refreshControls();
+  S.me = await requireLogin();
+  $("user-name").textContent = `${S.me.name} (${S.me.role})`;
+  if (!canCommand()) say($("plan-msg"), `Your role (${S.me.role}) can watch and STOP; commanding the field needs a clinician.`);
+  try { S.cfg = await api(EP.uiConfig); } catch { S.cfg = null; }
+  if (S.cfg) {
+    $("hidden-limit").textContent = fmt(S.cfg.hidden_heartbeat_limit_s, 0);
+    $("hb-timeout").textContent = fmt(S.cfg.safety.heartbeat_timeout_s, 1);
+  }
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  S.worker = new Worker("/static/js/telemetry-worker.js");
+  S.worker.onmessage = (ev) => {
+    const m = ev.data;
+    if (m.type === "state") onState(m.state);
+    else if (m.type === "heartbeat" && !m.ok && m.status && m.status !== 200) say($("lease-msg"), `Heartbeat refused (HTTP ${m.status}).`, "err");
+  };
+  S.worker.postMessage({ cmd: "start", wsUrl: `${proto}//${location.host}${EP.telemetry}`, heartbeatUrl: EP.heartbeat,
+    csrf: csrfToken(), hiddenLimitS: S.cfg ? S.cfg.hidden_heartbeat_limit_s : 60 });
+  setInterval(staleTick, 50);
+  setInterval(pollChoice, 300);
+  choose(S.chosen);
+  loadVectors();
+}
+
+main().catch((e) => console.error(e));

@@ -1,0 +1,287 @@
+// The service jog page.  Joint units: zeta m (shown mm), theta and phi rad (shown deg).
+import { api, EP, DEG, fmt, requireLogin, logout, sendStop, say, leaseHolder, jointValue,
+  csrfToken, ApiError } from "./api.js";
+
+const $ = (id) => document.getElementById(id);
+const JOG_ROLES = ["service", "admin"];
+const PERIOD_MS = 100;      // a velocity jog lasts 200 ms unless repeated (CONTRACT.md)
+const WINDOW_S = 10;        // live plot window
+
+const S = {
+  me: null, cfg: null, state: null, lastTimeS: null, lastFreshMs: 0, stale: true,
+  jog: null, worker: null, buf: { t: [], pos: [], err: [], tq: [] }, plots: {}, jogsSent: 0,
+};
+window.__mnsJog = S;
+
+const sel = () => ({ m: $("manipulator").value, j: $("joint").value });
+const scale = (j) => (j === "zeta" ? 1000 : DEG);           // SI -> display
+const unitOf = (j) => (j === "zeta" ? "mm" : "°");
+const canJog = () => S.me && JOG_ROLES.includes(S.me.role);
+const jcfg = (j) => S.cfg && S.cfg.joints && S.cfg.joints[j];
+
+function speedSI() {
+  const c = jcfg(sel().j);
+  const vmax = c ? c.jog_velocity_max : (sel().j === "zeta" ? 0.02 : 0.15);
+  return vmax * Number($("speed").value) / 100;
+}
+
+function refreshControls() {
+  const blocked = S.stale || !canJog();
+  for (const el of document.querySelectorAll("[data-jog]")) el.disabled = blocked;
+  $("stop").disabled = false;
+  if (blocked && S.jog) endJog("controls disabled");
+}
+
+function showError(el, e) { say(el, e instanceof ApiError ? `${e.message} (${e.code})` : String(e.message || e), "err"); }
+
+async function ensureLease() {
+  if (S.me && leaseHolder(S.state) === S.me.name) return;
+  await api(EP.acquire, { method: "POST", body: {} });
+  S.worker.postMessage({ cmd: "lease", held: true });
+}
+
+// ------------------------------------------------------------------------- hold to jog
+async function beginJog(sign, btn, ev) {
+  if (btn.disabled || S.jog) return;
+  if (ev && ev.pointerId !== undefined) { try { btn.setPointerCapture(ev.pointerId); } catch { /* ok */ } }
+  const { m, j } = sel();
+  const jog = { m, j, v: sign * speedSI(), btn, timer: null, alive: true };
+  S.jog = jog;
+  btn.classList.add("active");
+  try { await ensureLease(); } catch (e) { showError($("jog-msg"), e); endJog(); return; }
+  if (!jog.alive) return;
+  const send = () => {
+    if (!jog.alive) return;
+    S.jogsSent += 1;
+    api(EP.jog, { method: "POST", body: { manipulator: m, joint: j, velocity: jog.v } })
+      .catch((e) => { showError($("jog-msg"), e); endJog(); });
+  };
+  send();
+  jog.timer = setInterval(send, PERIOD_MS);
+  say($("jog-msg"), `Jogging ${m} ${j} at ${fmt(jog.v * scale(j), 1)} ${unitOf(j)}/s.`);
+}
+
+function endJog(why = "") {
+  const jog = S.jog;
+  if (!jog) return;
+  jog.alive = false;
+  clearInterval(jog.timer);
+  jog.btn.classList.remove("active");
+  S.jog = null;
+  api(EP.jog, { method: "POST", body: { manipulator: jog.m, joint: jog.j, velocity: 0 }, keepalive: true }).catch(() => {});
+  say($("jog-msg"), "Released: stopped" + (why ? ` (${why})` : "") + ".");
+}
+
+async function stepJog(sign) {
+  const { m, j } = sel();
+  const delta = sign * Number($("step-size").value) / scale(j);
+  try {
+    await ensureLease();
+    await api(EP.jog, { method: "POST", body: { manipulator: m, joint: j, delta } });
+    say($("jog-msg"), `Step of ${fmt(delta * scale(j), 2)} ${unitOf(j)} on ${m} ${j}.`);
+  } catch (e) { showError($("jog-msg"), e); }
+}
+
+// ------------------------------------------------------------------------- telemetry
+function onState(st) {
+  const now = performance.now();
+  if (st.time_s === undefined || st.time_s !== S.lastTimeS) { S.lastFreshMs = now; S.lastTimeS = st.time_s; }
+  S.state = st;
+  const { m, j } = sel();
+  const k = scale(j);
+  const pos = jointValue(st, m, j) * k, err = jointValue(st, m, j, "following_error") * k;
+  const tq = jointValue(st, m, j, "motor_torque");
+  $("position").textContent = fmt(pos, 2);
+  $("following-error").textContent = fmt(err, 3);
+  $("torque").textContent = fmt(tq, 2);
+  const t = st.time_s ?? now / 1000;
+  const b = S.buf;
+  b.t.push(t); b.pos.push(pos); b.err.push(err); b.tq.push(tq);
+  while (b.t.length && b.t[0] < t - WINDOW_S) { b.t.shift(); b.pos.shift(); b.err.shift(); b.tq.shift(); }
+  const mode = st.mode || "–";
+  const me = $("mode"); me.textContent = mode; me.className = "mode " + mode;
+  const holder = leaseHolder(st);
+  $("lease-status").textContent = holder ? (S.me && holder === S.me.name ? "Control: you" : `Control: ${holder}`) : "Control: free";
+  S.worker.postMessage({ cmd: "lease", held: !!(S.me && holder === S.me.name) });
+  const latched = st.stop_latched || mode === "stopped" || mode === "fault";
+  $("latched-banner").classList.toggle("hidden", !latched);
+  $("latch-reason").textContent = st.latch_reason || (mode === "fault" ? "fault" : "STOP pressed");
+  drawLimitBar(j, jointValue(st, m, j));
+}
+
+function drawLimitBar(j, q) {
+  const c = jcfg(j);
+  if (!c) return;
+  const [h0, h1] = c.hard, [s0, s1] = c.soft, span = h1 - h0;
+  const bar = $("limitbar");
+  const soft = bar.querySelector(".soft");
+  soft.style.left = `${(100 * (s0 - h0)) / span}%`;
+  soft.style.width = `${(100 * (s1 - s0)) / span}%`;
+  if (isFinite(q)) bar.querySelector(".pos").style.left = `${Math.max(0, Math.min(100, (100 * (q - h0)) / span))}%`;
+}
+
+function onJointChange() {
+  const { m, j } = sel();
+  const c = jcfg(j), k = scale(j), u = unitOf(j);
+  for (const el of document.querySelectorAll(".unit")) el.textContent = u;
+  if (c) {
+    $("soft").textContent = `${fmt(c.soft[0] * k, 1)} … ${fmt(c.soft[1] * k, 1)} ${u}`;
+    $("hard").textContent = `${fmt(c.hard[0] * k, 1)} … ${fmt(c.hard[1] * k, 1)} ${u}`;
+  }
+  $("speed-value").textContent = `${fmt(speedSI() * k, 1)} ${u}/s`;
+  $("plot-title").textContent = `${m} ${j}`;
+  S.buf = { t: [], pos: [], err: [], tq: [] };
+  makeLivePlots();
+}
+
+// ------------------------------------------------------------------------- plots
+function plotWidth(id) { return Math.max(320, $(id).parentElement.clientWidth - 24); }
+
+function makePlot(id, title, series, data, opts = {}) {
+  const el = $(id);
+  el.replaceChildren();
+  return new uPlot({
+    title, width: plotWidth(id), height: opts.height || 180,
+    scales: { x: { time: false, ...(opts.xlog ? { distr: 3 } : {}) } },
+    axes: [{ label: opts.xlabel || "time (s)" }, { label: opts.ylabel || "" }],
+    series: [{}, ...series.map((s, i) => ({ label: s, stroke: ["#0b5fd6", "#ff8c00", "#1c7c3c", "#c83cc8"][i % 4], width: 2 }))],
+  }, data, el);
+}
+
+function makeLivePlots() {
+  const { j } = sel();
+  const u = unitOf(j);
+  S.plots.pos = makePlot("plot-pos", `position (${u})`, ["position"], [[], []], { ylabel: u });
+  S.plots.err = makePlot("plot-err", `following error (${u})`, ["following error"], [[], []], { ylabel: u });
+  S.plots.tq = makePlot("plot-torque", "motor torque (N·m)", ["torque"], [[], []], { ylabel: "N·m" });
+}
+
+function refreshPlots() {
+  if (document.hidden || !S.plots.pos) return;
+  const b = S.buf;
+  S.plots.pos.setData([b.t.slice(), b.pos.slice()]);
+  S.plots.err.setData([b.t.slice(), b.err.slice()]);
+  S.plots.tq.setData([b.t.slice(), b.tq.slice()]);
+}
+
+// ------------------------------------------------------------------------- experiments
+async function runJob(path, body, msgEl) {
+  say(msgEl, "Running…");
+  let r = await api(path, { method: "POST", body });
+  const id = r && (r.job_id || (r.status && r.id));
+  while (id && r && r.status !== "done" && r.status !== "failed" && !r.result && !r.samples) {
+    await new Promise((res) => setTimeout(res, 500));
+    r = await api(EP.jobs + encodeURIComponent(id));
+    say(msgEl, `Running… (${r.status || "pending"})`);
+  }
+  if (r && r.status === "failed") throw new Error(r.error || r.message || "the job failed");
+  return (r && r.result) || r;
+}
+
+async function runExperiment() {
+  const { m, j } = sel();
+  const kind = $("exp-kind").value;
+  const body = { kind, manipulator: m, joint: j, controller: $("exp-controller").value, target: "sim" };
+  body[j === "zeta" ? "amplitude_mm" : "amplitude_deg"] = Number($("exp-amplitude").value);
+  if (kind === "sine") body.frequency = Number($("exp-frequency").value);
+  try {
+    const r = await runJob(EP.experiments, body, $("exp-msg"));
+    say($("exp-msg"), `${r.kind || kind} on ${m} ${j} done.`, "ok");
+    const met = r.metrics || {};
+    $("exp-metrics").textContent = Object.entries(met).map(([k, v]) => `${k}: ${v === null ? "n/a" : fmt(v, 4)}`).join(" · ");
+    const s = r.samples || {};
+    const k = r.unit === "m" || j === "zeta" ? 1000 : DEG, u = k === 1000 ? "mm" : "°";
+    const cv = (a) => (a || []).map((x) => x * k);
+    makePlot("exp-plot", `${r.kind || kind}: position (${u})`, ["reference", "planned", "load", "motor"],
+      [s.t_s || [], cv(s.reference), cv(s.reference_planned), cv(s.position_load), cv(s.position_motor)], { ylabel: u });
+    makePlot("exp-plot-torque", "motor torque (N·m)", ["command", "delivered"],
+      [s.t_s || [], s.torque_command_Nm || [], s.torque_motor_Nm || []], { ylabel: "N·m" });
+  } catch (e) { showError($("exp-msg"), e); }
+}
+
+async function runIdentify() {
+  const { m, j } = sel();
+  const kind = $("id-kind").value;
+  try {
+    const r = await runJob(EP.identify, { kind, manipulator: m, joint: j, target: "sim" }, $("id-msg"));
+    say($("id-msg"), `Identification ${kind} done.`, "ok");
+    const shown = { ...r };
+    for (const key of ["frequency_hz", "magnitude_db", "phase_deg"]) if (Array.isArray(shown[key])) shown[key] = `[${shown[key].length} values]`;
+    $("id-result").textContent = JSON.stringify(shown, null, 2);
+    $("id-result").classList.remove("hidden");
+    if (Array.isArray(r.frequency_hz)) {
+      makePlot("id-plot", "frequency response: magnitude (dB)", ["magnitude"], [r.frequency_hz, r.magnitude_db],
+        { xlog: true, xlabel: "frequency (Hz)", ylabel: "dB" });
+    }
+  } catch (e) { showError($("id-msg"), e); }
+}
+
+// ------------------------------------------------------------------------- start
+function staleTick() {
+  const age = S.lastFreshMs ? performance.now() - S.lastFreshMs : Infinity;
+  const limit = ((S.cfg && S.cfg.safety && S.cfg.safety.stale_telemetry_s) || 0.25) * 1000;
+  const stale = !(age <= limit);
+  $("stale-age").textContent = isFinite(age) ? `${fmt(age, 0)} ms` : "not yet received";
+  if (stale !== S.stale) { S.stale = stale; $("stale-banner").classList.toggle("hidden", !stale); refreshControls(); }
+}
+
+function wire() {
+  $("stop").addEventListener("click", () => { endJog("STOP"); sendStop().then((r) => say($("jog-msg"), "STOP sent.", "err"), (e) => showError($("jog-msg"), e)); });
+  document.addEventListener("keydown", (ev) => { if (ev.key === "Escape") { ev.preventDefault(); $("stop").click(); } });
+  for (const [id, sign] of [["jog-neg", -1], ["jog-pos", 1]]) {
+    const b = $(id);
+    b.addEventListener("pointerdown", (ev) => { ev.preventDefault(); beginJog(sign, b, ev); });
+    for (const e of ["pointerup", "pointerleave", "pointercancel", "lostpointercapture"]) b.addEventListener(e, () => endJog());
+    b.addEventListener("keydown", (ev) => { if ((ev.key === "Enter" || ev.key === " ") && !ev.repeat) { ev.preventDefault(); beginJog(sign, b); } });
+    b.addEventListener("keyup", (ev) => { if (ev.key === "Enter" || ev.key === " ") endJog(); });
+    b.addEventListener("blur", () => endJog("focus lost"));
+    b.addEventListener("contextmenu", (ev) => ev.preventDefault());
+  }
+  window.addEventListener("blur", () => endJog("window lost focus"));
+  document.addEventListener("visibilitychange", () => { if (document.hidden) endJog("page hidden"); S.worker && S.worker.postMessage({ cmd: "visibility", hidden: document.hidden }); });
+  $("step-neg").addEventListener("click", () => stepJog(-1));
+  $("step-pos").addEventListener("click", () => stepJog(1));
+  $("speed").addEventListener("input", () => { const { j } = sel(); $("speed-value").textContent = `${fmt(speedSI() * scale(j), 1)} ${unitOf(j)}/s`; });
+  $("manipulator").addEventListener("change", onJointChange);
+  $("joint").addEventListener("change", onJointChange);
+  $("reset").addEventListener("click", async () => {
+    try { await ensureLease(); await api(EP.reset, { method: "POST", body: {} }); say($("jog-msg"), "Reset: ready.", "ok"); }
+    catch (e) { showError($("jog-msg"), e); }
+  });
+  $("lease-take").addEventListener("click", async () => {
+    try { await api(EP.acquire, { method: "POST", body: {} }); S.worker.postMessage({ cmd: "lease", held: true }); say($("jog-msg"), "You are in control.", "ok"); }
+    catch (e) { showError($("jog-msg"), e); if (e.status === 409) $("lease-takeover").classList.remove("hidden"); }
+  });
+  $("lease-takeover").addEventListener("click", async () => {
+    try { await api(EP.acquire, { method: "POST", body: { takeover: true } }); S.worker.postMessage({ cmd: "lease", held: true }); $("lease-takeover").classList.add("hidden"); }
+    catch (e) { showError($("jog-msg"), e); }
+  });
+  $("lease-release").addEventListener("click", async () => {
+    endJog();
+    try { await api(EP.release, { method: "POST", body: {} }); S.worker.postMessage({ cmd: "lease", held: false }); say($("jog-msg"), "Control released."); }
+    catch (e) { showError($("jog-msg"), e); }
+  });
+  $("exp-run").addEventListener("click", runExperiment);
+  $("id-run").addEventListener("click", runIdentify);
+  $("logout").addEventListener("click", (e) => { e.preventDefault(); logout(); });
+}
+
+async function main() {
+  wire();
+  refreshControls();
+  S.me = await requireLogin();
+  $("user-name").textContent = `${S.me.name} (${S.me.role})`;
+  if (!canJog()) { $("role-note").classList.remove("hidden"); $("role-name").textContent = S.me.role; }
+  try { S.cfg = await api(EP.uiConfig); } catch { S.cfg = null; }
+  onJointChange();
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  S.worker = new Worker("/static/js/telemetry-worker.js");
+  S.worker.onmessage = (ev) => { if (ev.data.type === "state") onState(ev.data.state); };
+  S.worker.postMessage({ cmd: "start", wsUrl: `${proto}//${location.host}${EP.telemetry}`, heartbeatUrl: EP.heartbeat,
+    csrf: csrfToken(), hiddenLimitS: S.cfg ? S.cfg.hidden_heartbeat_limit_s : 60 });
+  setInterval(staleTick, 50);
+  setInterval(refreshPlots, 100);
+  refreshControls();
+}
+
+main().catch((e) => console.error(e));

@@ -1,0 +1,82 @@
+// Web Worker: holds the telemetry WebSocket and sends the lease heartbeats.
+//
+// Browsers throttle timers of hidden tabs to about once a second (Chrome), which would let
+// a lease with a 0.5 s timeout lapse; a worker's timers keep time.  Policy, stated on the
+// console page: while the console is hidden, heartbeats go on for at most `hiddenLimitS`
+// seconds (a move in progress finishes); after that they stop, the server's supervisor
+// brings any motion to a controlled stop and frees the lease.
+"use strict";
+
+let ws = null;
+let wsUrl = "";
+let heartbeatUrl = "/api/v1/control/heartbeat";
+let csrf = "";
+let leaseHeld = false;
+let hiddenSince = null;
+let hiddenLimitS = 60;
+let periodMs = 150;
+let hbTimer = null;
+let reconnectTimer = null;
+let lastHbOk = 0;
+
+function post(msg) { self.postMessage(msg); }
+
+function connect() {
+  if (!wsUrl) return;
+  try { ws = new WebSocket(wsUrl); } catch (e) { post({ type: "ws", status: "error", error: String(e) }); retry(); return; }
+  ws.onopen = () => post({ type: "ws", status: "open" });
+  ws.onmessage = (ev) => {
+    let data;
+    try { data = JSON.parse(ev.data); } catch { return; }
+    if (data && data.type === "heartbeat_ack") { lastHbOk = Date.now(); return; }
+    if (data && data.type && data.type !== "state" && !("joints" in data)) { post({ type: "message", data }); return; }
+    post({ type: "state", state: data.state || data, t: Date.now() });
+  };
+  ws.onclose = (ev) => { post({ type: "ws", status: "closed", code: ev.code, reason: ev.reason }); ws = null; retry(); };
+  ws.onerror = () => post({ type: "ws", status: "error" });
+}
+
+function retry() {
+  if (reconnectTimer) return;
+  reconnectTimer = setTimeout(() => { reconnectTimer = null; connect(); }, 500);
+}
+
+async function beat() {
+  if (!leaseHeld) return;
+  if (hiddenSince !== null && (Date.now() - hiddenSince) / 1000 > hiddenLimitS) {
+    post({ type: "heartbeat", ok: false, paused: true, why: "hidden" });
+    return;
+  }
+  if (ws && ws.readyState === WebSocket.OPEN) {
+    ws.send(JSON.stringify({ type: "heartbeat" }));
+    post({ type: "heartbeat", ok: true, via: "ws" });
+    return;
+  }
+  try {
+    const r = await fetch(heartbeatUrl, { method: "POST", credentials: "same-origin",
+      headers: { "X-CSRF-Token": csrf, "Content-Type": "application/json" }, body: "{}" });
+    post({ type: "heartbeat", ok: r.ok, via: "http", status: r.status });
+  } catch (e) {
+    post({ type: "heartbeat", ok: false, via: "http", error: String(e) });
+  }
+}
+
+self.onmessage = (ev) => {
+  const m = ev.data || {};
+  if (m.cmd === "start") {
+    wsUrl = m.wsUrl; heartbeatUrl = m.heartbeatUrl || heartbeatUrl; csrf = m.csrf || "";
+    if (m.hiddenLimitS) hiddenLimitS = m.hiddenLimitS;
+    if (m.periodMs) periodMs = m.periodMs;
+    connect();
+    if (!hbTimer) hbTimer = setInterval(beat, periodMs);
+  } else if (m.cmd === "lease") {
+    const was = leaseHeld; leaseHeld = !!m.held;
+    if (leaseHeld && !was) beat();
+  } else if (m.cmd === "csrf") {
+    csrf = m.csrf || "";
+  } else if (m.cmd === "visibility") {
+    hiddenSince = m.hidden ? Date.now() : null;
+  } else if (m.cmd === "send" && ws && ws.readyState === WebSocket.OPEN) {
+    ws.send(JSON.stringify(m.data));
+  }
+};
