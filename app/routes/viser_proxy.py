@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hmac
 import inspect
 import logging
 import math
@@ -44,12 +45,13 @@ from pydantic import BaseModel, Field
 from starlette.requests import HTTPConnection
 from starlette.websockets import WebSocketDisconnect
 
+from app.auth import csrf_hash
+
 log = logging.getLogger(__name__)
 
 router = APIRouter()
 
 PREFIX = "/viser"
-SESSION_COOKIES = ("mns_session", "session")
 CSRF_HEADER = "x-csrf-token"
 _HOP = {
     "connection",
@@ -65,40 +67,23 @@ _HOP = {
 
 
 # ------------------------------------------------------------------------------ auth
-def _session_cookie(conn: HTTPConnection) -> str | None:
-    try:
-        from app import auth
-
-        names = (getattr(auth, "SESSION_COOKIE", None), *SESSION_COOKIES)
-    except ImportError:  # pragma: no cover - the app always has auth
-        names = (None, *SESSION_COOKIES)
-    for name in names:
-        if name and conn.cookies.get(name):
-            return conn.cookies[name]
-    return None
-
-
 def _default_user(conn: HTTPConnection, csrf: bool) -> Any:
     """The user of the session cookie (and, with ``csrf``, the matching X-CSRF-Token)."""
-    from app import auth
-    from app.settings import Settings
+    from app import deps
+    from app.errors import ApiError
 
-    token = _session_cookie(conn)
+    token = conn.cookies.get(deps.SESSION_COOKIE)
     if not token:
         return None
-    settings = getattr(conn.app.state, "settings", None) or Settings()  # type: ignore[call-arg]
     try:
-        claims = auth.decode_token(settings.signing_key(), token, "session")
-    except auth.AuthError:
+        user, claims, _ = deps.resolve_user(conn.app.state.settings, conn.app.state.db, None, token)
+    except ApiError:
         return None
     if csrf:
         sent = conn.headers.get(CSRF_HEADER, "")
-        if not sent or auth.csrf_hash(sent) != claims.get("csrf"):
+        if not sent or not hmac.compare_digest(csrf_hash(sent), str(claims.get("csrf", ""))):
             raise HTTPException(403, {"code": "csrf", "message": "missing or wrong X-CSRF-Token"})
-    db = getattr(conn.app.state, "db", None)
-    if db is None:
-        return auth.User(str(claims["sub"]), "observer")
-    return auth.get_user(db, str(claims["sub"]))
+    return user
 
 
 async def session_user(conn: HTTPConnection, csrf: bool = False) -> Any:

@@ -1,0 +1,156 @@
+"""Users, passwords (argon2id via pwdlib) and tokens (JWT via PyJWT).
+
+Two kinds of token, both short JWTs signed with the server key (HS256):
+
+- ``access``: the bearer token of ``POST /auth/token`` (``expires_in`` s, default 900);
+- ``session``: the browser's HttpOnly cookie, which also carries the hash of the CSRF
+  token the page must echo in ``X-CSRF-Token`` (double submit, bound to the session).
+
+The role is read from the database on every request, so a role change or a deleted
+user takes effect at once; the token only says who.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import secrets
+import time
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import jwt
+from pwdlib import PasswordHash
+
+from app.db import Database
+
+Role = Literal["observer", "clinician", "service", "admin"]
+ROLES: tuple[str, ...] = ("observer", "clinician", "service", "admin")
+NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+MIN_PASSWORD = 8
+ALGORITHM = "HS256"
+
+_hasher = PasswordHash.recommended()
+_DUMMY_HASH = _hasher.hash(secrets.token_hex(16))
+
+
+@dataclass(frozen=True)
+class User:
+    name: str
+    role: str
+
+
+class AuthError(Exception):
+    """A token that cannot be used: ``code`` is ``not_authenticated`` or ``token_expired``."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+def hash_password(password: str) -> str:
+    return _hasher.hash(password)
+
+
+def check_name(name: str) -> str:
+    if not NAME_RE.match(name):
+        raise ValueError(f"user name must match {NAME_RE.pattern}; got {name!r}")
+    return name
+
+
+def check_password(password: str) -> str:
+    if len(password) < MIN_PASSWORD:
+        raise ValueError(f"password must have at least {MIN_PASSWORD} characters")
+    return password
+
+
+def add_user(db: Database, name: str, role: str, password: str) -> User:
+    """Create a user; raises ValueError (bad name, role or password, or name taken)."""
+    check_name(name)
+    check_password(password)
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {', '.join(ROLES)}; got {role!r}")
+    if get_user(db, name) is not None:
+        raise ValueError(f"user {name!r} exists")
+    db.execute(
+        "INSERT INTO users (name, role, password_hash) VALUES (?, ?, ?)",
+        (name, role, hash_password(password)),
+    )
+    return User(name, role)
+
+
+def set_password(db: Database, name: str, password: str) -> None:
+    check_password(password)
+    db.execute("UPDATE users SET password_hash = ? WHERE name = ?", (hash_password(password), name))
+
+
+def get_user(db: Database, name: str) -> User | None:
+    rows = db.query("SELECT name, role FROM users WHERE name = ?", (name,))
+    return User(rows[0]["name"], rows[0]["role"]) if rows else None
+
+
+def list_users(db: Database) -> list[dict[str, Any]]:
+    return db.query("SELECT name, role, created_utc FROM users ORDER BY name")
+
+
+def delete_user(db: Database, name: str) -> bool:
+    return db.execute("DELETE FROM users WHERE name = ?", (name,)).rowcount > 0
+
+
+def count_users(db: Database) -> int:
+    return int(db.query("SELECT COUNT(*) AS n FROM users")[0]["n"])
+
+
+def authenticate(db: Database, name: str, password: str) -> User | None:
+    """The user if the password matches; constant work whether or not the name exists."""
+    rows = db.query("SELECT name, role, password_hash FROM users WHERE name = ?", (name,))
+    if not rows:
+        _hasher.verify(password, _DUMMY_HASH)
+        return None
+    ok, new_hash = _hasher.verify_and_update(password, rows[0]["password_hash"])
+    if not ok:
+        return None
+    if new_hash:
+        db.execute("UPDATE users SET password_hash = ? WHERE name = ?", (new_hash, name))
+    return User(rows[0]["name"], rows[0]["role"])
+
+
+def csrf_hash(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def make_token(
+    key: str, user: User, kind: Literal["access", "session"], lifetime_s: float, csrf: str = ""
+) -> tuple[str, int]:
+    now = int(time.time())
+    exp = now + int(lifetime_s)
+    claims: dict[str, Any] = {
+        "sub": user.name,
+        "typ": kind,
+        "iat": now,
+        "exp": exp,
+        "jti": secrets.token_hex(8),
+    }
+    if csrf:
+        claims["csrf"] = csrf_hash(csrf)
+    return jwt.encode(claims, key, algorithm=ALGORITHM), exp - now
+
+
+def decode_token(key: str, token: str, kind: str, leeway_s: float = 0.0) -> dict[str, Any]:
+    """Verify signature, type and expiry (``leeway_s`` past expiry still accepted)."""
+    try:
+        claims = jwt.decode(
+            token,
+            key,
+            algorithms=[ALGORITHM],
+            leeway=leeway_s,
+            options={"require": ["sub", "exp", "typ"]},
+        )
+    except jwt.ExpiredSignatureError as exc:
+        raise AuthError("token_expired", "the login has expired; log in again") from exc
+    except jwt.InvalidTokenError as exc:
+        raise AuthError("not_authenticated", f"invalid token: {exc}") from exc
+    if claims.get("typ") != kind:
+        raise AuthError("not_authenticated", f"a {kind} token is needed here")
+    return claims

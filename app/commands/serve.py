@@ -1,0 +1,95 @@
+"""``mns serve``: the console and REST API on the live twin (uvicorn)."""
+
+from __future__ import annotations
+
+import argparse
+import secrets
+import sys
+from pathlib import Path
+
+from servo.sources import ConfigError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "serve",
+        help="run the console and REST API on the simulated twin",
+        description="Run the console and REST API. Data (users, audit, recordings) lives "
+        "under $MNS_DATA_DIR (default ~/.local/share/mns).",
+    )
+    p.add_argument("--config", type=Path, help="suite TOML (default configs/suite.toml)")
+    p.add_argument(
+        "--host",
+        default=None,
+        help="address to bind (default 127.0.0.1; anything else serves the LAN without TLS)",
+    )
+    p.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
+    p.set_defaults(func=run)
+
+
+def _demo_users(db) -> list[tuple[str, str, str]]:
+    from app import auth
+
+    made = []
+    for role in auth.ROLES:
+        pw = secrets.token_urlsafe(12)
+        auth.add_user(db, role, role, pw)
+        made.append((role, role, pw))
+    return made
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from app.db import Database
+    from app.main import create_app
+    from app.settings import Settings
+    from twin.config import load_suite
+
+    overrides: dict = {}
+    if args.config is not None:
+        overrides["config"] = args.config
+    if args.host is not None:
+        overrides["host"] = args.host
+    if args.port is not None:
+        if not 0 < args.port < 65536:
+            raise ConfigError(f"--port must be in 1..65535; got {args.port}")
+        overrides["port"] = args.port
+    settings = Settings(**overrides)
+    if not settings.config_path().is_file():
+        raise ConfigError(f"--config {settings.config_path()}: no such file")
+    load_suite(settings.config_path())  # exit 2 with the reason before anything starts
+    settings.ensure_data_dir()
+
+    from app import auth
+
+    db = Database(settings.db_path)
+    if auth.count_users(db) == 0:
+        made = _demo_users(db)
+        print(
+            "No users yet: created demo users (shown once; change with mns user add):",
+            file=sys.stderr,
+        )
+        for name, role, pw in made:
+            print(f"  {name:10s} role {role:10s} password {pw}", file=sys.stderr)
+    db.close()
+    if settings.host not in ("127.0.0.1", "localhost", "::1"):
+        print(
+            f"WARNING: serving on {settings.host}, reachable from the network, over plain "
+            "HTTP: passwords and tokens travel unencrypted. Put a TLS proxy in front and set "
+            "MNS_COOKIE_SECURE=1.",
+            file=sys.stderr,
+        )
+    shown = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
+    url = f"http://{shown}:{settings.port}"
+    print(
+        f"mns: console at {url}/  (API docs {url}/docs; data in {settings.data_dir})",
+        file=sys.stderr,
+    )
+    print(
+        "mns: log in with a user above or one made by `mns user add NAME --role ROLE`; "
+        f"scripts: POST {url}/api/v1/auth/token",
+        file=sys.stderr,
+    )
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    return 0

@@ -1,0 +1,110 @@
+"""Errors as JSON ``{"detail": {"code", "message"}}`` with stable codes (CONTRACT.md).
+
+Codes: ``not_authenticated``, ``token_expired``, ``forbidden``, ``csrf``, ``lease_required``,
+``lease_held``, ``stop_latched``, ``stopping``, ``unreachable``, ``limit``, ``invalid``,
+``not_found``, ``conflict``, ``busy``, ``unavailable``.  Every refused state-changing
+request is written to the audit trail by the handlers here before the answer goes out.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+_STATUS_CODES = {
+    400: "invalid",
+    401: "not_authenticated",
+    403: "forbidden",
+    404: "not_found",
+    405: "invalid",
+    409: "conflict",
+    413: "invalid",
+    415: "invalid",
+    422: "invalid",
+    423: "stop_latched",
+    429: "busy",
+}
+
+
+class ApiError(Exception):
+    """An answer other than success, with a stable code and words for a person."""
+
+    def __init__(self, status: int, code: str, message: str, **extra: Any) -> None:
+        super().__init__(message)
+        self.status = status
+        self.code = code
+        self.message = message
+        self.extra = extra
+
+    def detail(self) -> dict[str, Any]:
+        return {"code": self.code, "message": self.message, **self.extra}
+
+
+def _raw_params(request: Request) -> dict[str, Any]:
+    given = getattr(request.state, "audit_params", None)
+    if given is not None:
+        return given
+    body = getattr(request, "_body", None)
+    if not body:
+        return dict(request.query_params)
+    try:
+        data = json.loads(body)
+    except (ValueError, UnicodeDecodeError):
+        return {"body_bytes": len(body)}
+    return data if isinstance(data, dict) else {"body": data}
+
+
+def _audit_refusal(request: Request, status: int, detail: Any) -> int | None:
+    if request.method in ("GET", "HEAD", "OPTIONS"):
+        return None
+    from app.audit import record_refusal
+
+    return record_refusal(request, _raw_params(request), status, detail)
+
+
+def _response(request: Request, status: int, detail: Any, headers: dict | None = None):
+    audit_id = _audit_refusal(request, status, detail)
+    headers = dict(headers or {})
+    if audit_id is not None:
+        headers["X-Audit-Id"] = str(audit_id)
+    return JSONResponse({"detail": jsonable_encoder(detail)}, status, headers=headers)
+
+
+def install(app: FastAPI) -> None:
+    @app.exception_handler(ApiError)
+    async def _api_error(request: Request, exc: ApiError):
+        headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        return _response(request, exc.status, exc.detail(), headers)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        if isinstance(exc.detail, dict) and "code" in exc.detail:
+            detail = exc.detail
+        else:
+            code = _STATUS_CODES.get(exc.status_code, "error")
+            detail = {"code": code, "message": str(exc.detail)}
+        return _response(request, exc.status_code, detail, getattr(exc, "headers", None))
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError):
+        # the input is not echoed: it may be a password
+        raw = [
+            {k: v for k, v in e.items() if k not in ("input", "ctx", "url")} for e in exc.errors()
+        ]
+        errors = jsonable_encoder(raw, custom_encoder={Exception: str})
+        parts = []
+        for e in errors[:5]:
+            loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body")
+            parts.append(f"{loc}: {e.get('msg', 'invalid')}" if loc else e.get("msg", "invalid"))
+        detail = {
+            "code": "invalid",
+            "message": "; ".join(parts) or "invalid input",
+            "errors": errors,
+        }
+        return _response(request, 422, detail)

@@ -1,0 +1,100 @@
+"""The operator-in-control lease, in simulated time (it lives in the worker).
+
+One holder at a time.  The holder renews it with heartbeats; a lease without a
+heartbeat for ``timeout_s`` of simulated time is stale and the supervisor frees it.
+A second user gets ``lease_held`` (409) unless they ask for a takeover, which an admin
+or a user of the holder's own role may do; the supervisor audits it with both names.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+
+class Refused(Exception):
+    """A command the supervisor will not carry out (HTTP status, stable code, words)."""
+
+    def __init__(self, status: int, code: str, message: str, **extra: Any) -> None:
+        super().__init__(message)
+        self.status = status
+        self.code = code
+        self.message = message
+        self.extra = extra
+
+
+@dataclass
+class Lease:
+    holder: str
+    role: str
+    acquired_s: float
+    last_heartbeat_s: float
+
+
+class LeaseBook:
+    def __init__(self, timeout_s: float) -> None:
+        self.timeout_s = float(timeout_s)
+        self.lease: Lease | None = None
+
+    @property
+    def holder(self) -> str | None:
+        return self.lease.holder if self.lease else None
+
+    def acquire(self, user: str, role: str, takeover: bool, now_s: float) -> str | None:
+        """Take the lease; returns the previous holder's name on a takeover, else None."""
+        cur = self.lease
+        if cur is None or cur.holder == user:
+            acquired = cur.acquired_s if cur is not None else now_s
+            self.lease = Lease(user, role, acquired, now_s)
+            return None
+        if not takeover:
+            raise Refused(
+                409,
+                "lease_held",
+                f"{cur.holder} ({cur.role}) is in control; ask them to release, "
+                f"or take over (admin or {cur.role})",
+                holder=cur.holder,
+            )
+        if role != "admin" and role != cur.role:
+            raise Refused(
+                403,
+                "forbidden",
+                f"a takeover from {cur.holder} ({cur.role}) needs the role admin or {cur.role}",
+                holder=cur.holder,
+            )
+        self.lease = Lease(user, role, now_s, now_s)
+        return cur.holder
+
+    def require(self, user: str) -> Lease:
+        if self.lease is None:
+            raise Refused(409, "lease_required", "take control first (POST /control/acquire)")
+        if self.lease.holder != user:
+            raise Refused(
+                409,
+                "lease_required",
+                f"{self.lease.holder} is in control, not {user}",
+                holder=self.lease.holder,
+            )
+        return self.lease
+
+    def heartbeat(self, user: str, now_s: float) -> None:
+        self.require(user).last_heartbeat_s = now_s
+
+    def release(self, user: str) -> None:
+        self.require(user)
+        self.lease = None
+
+    def deadline_s(self) -> float | None:
+        return None if self.lease is None else self.lease.last_heartbeat_s + self.timeout_s
+
+    def stale(self, now_s: float) -> bool:
+        d = self.deadline_s()
+        return d is not None and now_s >= d
+
+    def as_dict(self, now_s: float) -> dict[str, Any] | None:
+        if self.lease is None:
+            return None
+        d = asdict(self.lease)
+        d["heartbeat_age_s"] = max(0.0, now_s - self.lease.last_heartbeat_s)
+        d["timeout_s"] = self.timeout_s
+        return d

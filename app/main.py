@@ -1,0 +1,112 @@
+"""The FastAPI application: settings, storage, the live-loop worker, the routers.
+
+``create_app()`` builds it; ``mns serve`` runs it under uvicorn.  The lifespan opens
+the database, starts the worker process (which may compile numba kernels on its first
+run) and the job runner, and stops them in the reverse order.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+
+from app import errors
+from app.db import Database
+from app.routes import (
+    audit,
+    auth,
+    control,
+    experiments,
+    field,
+    health,
+    ik,
+    jobs,
+    jog,
+    recordings,
+    state,
+    stop,
+    users,
+    vectors,
+)
+from app.settings import Settings
+from app.worker import StateHub, WorkerClient, WorkerConfig
+
+API = "/api/v1"
+ROUTERS = (
+    health,
+    auth,
+    state,
+    control,
+    field,
+    jog,
+    stop,
+    ik,
+    experiments,
+    jobs,
+    audit,
+    recordings,
+    users,
+    vectors,
+)
+STATIC = Path(__file__).resolve().parent.parent / "static"
+
+
+def worker_config(settings: Settings) -> WorkerConfig:
+    return WorkerConfig(
+        config_path=str(settings.config_path()),
+        twin=settings.twin,
+        db_path=str(settings.db_path),
+        recordings_dir=str(settings.recordings_dir),
+        pose_path=str(settings.pose_path),
+        state_rate_hz=settings.state_rate_hz,
+        persist_period_s=settings.persist_period_s,
+    )
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        from twin.config import load_suite
+
+        settings.ensure_data_dir()
+        settings.signing_key()
+        app.state.cfg = load_suite(settings.config_path())
+        app.state.db = Database(settings.db_path)
+        hub = StateHub()
+        hub.attach(asyncio.get_running_loop())
+        app.state.hub = hub
+        worker = WorkerClient(
+            worker_config(settings), hub.publish_threadsafe, settings.worker_start_timeout_s
+        )
+        await asyncio.get_running_loop().run_in_executor(None, worker.start)
+        app.state.worker = worker
+        app.state.jobs = jobs.JobManager(settings.job_timeout_s)
+        try:
+            yield
+        finally:
+            app.state.jobs.close()
+            await asyncio.get_running_loop().run_in_executor(None, worker.close)
+            app.state.db.close()
+
+    app = FastAPI(
+        title="Magnetic navigation suite",
+        version="1.0",
+        description="Console and scripting API of the live digital twin. SI units throughout.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.worker = None
+    app.state.db = None
+    errors.install(app)
+    for r in ROUTERS:
+        app.include_router(r.router, prefix=API)
+    if STATIC.is_dir() and any(STATIC.iterdir()):
+        app.mount("/", StaticFiles(directory=STATIC, html=True), name="static")
+    return app

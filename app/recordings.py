@@ -1,0 +1,156 @@
+"""Full-rate recordings of the live loop, one per lease session.
+
+A session starts when someone takes the lease and ends when the lease is gone and the
+machine stands still (so a stop after a lost heartbeat is in it).  The worker appends
+the twin's full-rate chunks to ``recordings/<id>/data.f64``: rows of float64 in the
+column order of :data:`COLUMNS` (CONTRACT.md), raw and append-only, so a killed process
+leaves at most a torn last row, which the reader drops.  The index is the
+``recordings`` table.  Missing signals are written as NaN.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import secrets
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.db import Database
+
+JOINTS = ("zeta", "theta", "phi")
+MANIPULATORS = ("left", "right")
+SIGNALS = ("reference", "position_motor", "position_load", "torque_command_Nm", "torque_motor_Nm")
+COLUMNS: tuple[str, ...] = (
+    ("t_s",)
+    + tuple(f"{m}.{j}.{s}" for m in MANIPULATORS for j in JOINTS for s in SIGNALS)
+    + ("field_x_T", "field_y_T", "field_z_T")
+)
+DATA_FILE = "data.f64"
+ID_CHARS = set("abcdefghijklmnopqrstuvwxyz0123456789-TZ")
+
+
+def valid_id(rec_id: str) -> bool:
+    return 0 < len(rec_id) <= 64 and set(rec_id) <= ID_CHARS
+
+
+class Recorder:
+    """Worker side: one open session at a time."""
+
+    def __init__(self, db: Database, root: Path) -> None:
+        self.db = db
+        self.root = Path(root)
+        self.current_id: str | None = None
+        self._file: io.FileIO | None = None
+
+    @property
+    def active(self) -> bool:
+        return self._file is not None
+
+    def start(self, user: str, time_s: float) -> str:
+        self.stop()
+        rec_id = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + "-" + secrets.token_hex(3)
+        path = self.root / rec_id
+        path.mkdir(parents=True, exist_ok=True)
+        (path / "columns.json").write_text(json.dumps(COLUMNS))
+        self._file = io.FileIO(path / DATA_FILE, "ab")
+        self.current_id = rec_id
+        self.db.execute(
+            "INSERT INTO recordings (id, user, start_time_s, columns, path) VALUES (?, ?, ?, ?, ?)",
+            (rec_id, user, time_s, json.dumps(COLUMNS), str(path)),
+        )
+        return rec_id
+
+    def append(self, chunk: dict[str, Any]) -> int:
+        """Write one chunk of the twin's ``recording_chunk()``; returns the rows written."""
+        if self._file is None or not chunk:
+            return 0
+        t = np.asarray(chunk.get("t_s", ()), dtype=np.float64)
+        n = t.shape[0]
+        if n == 0:
+            return 0
+        block = np.full((n, len(COLUMNS)), np.nan)
+        for i, c in enumerate(COLUMNS):
+            v = chunk.get(c)
+            if v is not None:
+                a = np.asarray(v, dtype=np.float64).reshape(-1)
+                if a.shape[0] == n:
+                    block[:, i] = a
+        self._file.write(block.tobytes())
+        return n
+
+    def stop(self) -> None:
+        if self._file is None:
+            return
+        self._file.close()
+        self._file = None
+        self.db.execute(
+            "UPDATE recordings SET ended_utc = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ?",
+            (self.current_id,),
+        )
+        self.current_id = None
+
+
+# ---- web side ------------------------------------------------------------------------
+def _rows(path: Path) -> int:
+    f = path / DATA_FILE
+    return f.stat().st_size // (8 * len(COLUMNS)) if f.exists() else 0
+
+
+def _duration(path: Path, rows: int) -> float | None:
+    if rows == 0:
+        return None
+    data = np.memmap(path / DATA_FILE, dtype=np.float64, mode="r", shape=(rows, len(COLUMNS)))
+    return float(data[-1, 0] - data[0, 0])
+
+
+def list_recordings(db: Database, limit: int = 100, before: str | None = None) -> list[dict]:
+    sql, args = "SELECT * FROM recordings", list[Any]()
+    if before:
+        sql += " WHERE id < ?"
+        args.append(before)
+    sql += " ORDER BY id DESC LIMIT ?"
+    args.append(limit)
+    out = []
+    for r in db.query(sql, args):
+        rows = _rows(Path(r["path"]))
+        duration = _duration(Path(r["path"]), rows)
+        out.append(
+            {
+                "id": r["id"],
+                "user": r["user"],
+                "started_utc": r["started_utc"],
+                "ended_utc": r["ended_utc"],
+                "start_time_s": r["start_time_s"],
+                "rows": rows,
+                "duration_s": duration,
+                "csv": f"/api/v1/recordings/{r['id']}.csv",
+            }
+        )
+    return out
+
+
+def get_path(db: Database, rec_id: str) -> Path | None:
+    if not valid_id(rec_id):
+        return None
+    rows = db.query("SELECT path FROM recordings WHERE id = ?", (rec_id,))
+    return Path(rows[0]["path"]) if rows else None
+
+
+def iter_csv(path: Path, decimate: int = 1, block_rows: int = 20000) -> Iterator[bytes]:
+    """The CSV of a recording, every ``decimate``-th row, in blocks (streamed)."""
+    yield (",".join(COLUMNS) + "\n").encode()
+    n = _rows(path)
+    if n == 0:
+        return
+    data = np.memmap(path / DATA_FILE, dtype=np.float64, mode="r", shape=(n, len(COLUMNS)))
+    step = block_rows - block_rows % decimate or decimate
+    for start in range(0, n, step):
+        block = np.asarray(data[start : start + step : decimate])
+        buf = io.StringIO()
+        np.savetxt(buf, block, fmt="%.10g", delimiter=",")
+        yield buf.getvalue().encode()

@@ -1,0 +1,136 @@
+"""Logins: bearer tokens for scripts, an HttpOnly session cookie (+ CSRF) for browsers.
+
+A few failed passwords in a row for one name slow that name down (429 for 30 s); the
+stop endpoint never passes through here, so nothing slows a STOP.
+"""
+
+from __future__ import annotations
+
+import secrets
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Request, Response
+from fastapi.security import OAuth2PasswordRequestForm
+from pydantic import BaseModel, Field
+from starlette.concurrency import run_in_threadpool
+
+from app import auth
+from app.deps import (
+    CSRF_COOKIE,
+    SESSION_COOKIE,
+    AppSettings,
+    Audit,
+    CurrentUser,
+    Db,
+    oauth2,
+    resolve_user,
+)
+from app.errors import ApiError
+from app.routes.models import Strict, errors
+
+router = APIRouter(prefix="/auth", tags=["auth"])
+
+MAX_FAILURES = 5
+LOCKOUT_S = 30.0
+_failures: dict[str, tuple[int, float]] = {}
+
+
+class TokenOut(BaseModel):
+    access_token: str
+    token_type: str = Field(default="bearer", description='always "bearer"')
+    expires_in: int = Field(description="lifetime of the token, s")
+
+
+class LoginIn(Strict):
+    username: str = Field(min_length=1, max_length=64)
+    password: str = Field(min_length=1, max_length=1024)
+
+
+class SessionOut(BaseModel):
+    user: str
+    role: str
+    csrf_token: str = Field(description="send it back in X-CSRF-Token on POST/PUT/DELETE")
+    expires_in: int = Field(description="lifetime of the session, s")
+
+
+class MeOut(BaseModel):
+    user: str
+    role: str
+
+
+async def _check_password(db, name: str, password: str) -> auth.User:
+    n, until = _failures.get(name, (0, 0.0))
+    if n >= MAX_FAILURES and time.monotonic() < until:
+        raise ApiError(429, "busy", f"too many failed logins for {name!r}; wait {LOCKOUT_S:.0f} s")
+    user = await run_in_threadpool(auth.authenticate, db, name, password)
+    if user is None:
+        n = n + 1 if n < MAX_FAILURES else 1
+        _failures[name] = (n, time.monotonic() + LOCKOUT_S)
+        raise ApiError(401, "not_authenticated", "wrong user name or password")
+    _failures.pop(name, None)
+    return user
+
+
+@router.post("/token", response_model=TokenOut, responses=errors(401, 429))
+async def token(
+    request: Request,
+    form: Annotated[OAuth2PasswordRequestForm, Depends()],
+    db: Db,
+    settings: AppSettings,
+    au: Audit,
+) -> TokenOut:
+    """OAuth2 password flow: form fields ``username``, ``password``."""
+    request.state.audit_params = {"username": form.username}
+    user = await _check_password(db, form.username, form.password)
+    request.state.user = user
+    tok, exp = auth.make_token(settings.signing_key(), user, "access", settings.token_expire_s)
+    await au.ok({"username": user.name}, "token issued")
+    return TokenOut(access_token=tok, expires_in=exp)
+
+
+@router.post("/refresh", response_model=TokenOut, responses=errors(401))
+async def refresh(
+    request: Request,
+    settings: AppSettings,
+    db: Db,
+    bearer: Annotated[str | None, Depends(oauth2)],
+) -> TokenOut:
+    """A fresh bearer token for a valid (unexpired) bearer token or session."""
+    user, _, _ = resolve_user(settings, db, bearer, request.cookies.get(SESSION_COOKIE))
+    tok, exp = auth.make_token(settings.signing_key(), user, "access", settings.token_expire_s)
+    return TokenOut(access_token=tok, expires_in=exp)
+
+
+@router.post("/login", response_model=SessionOut, responses=errors(401, 429))
+async def login(
+    request: Request, body: LoginIn, response: Response, db: Db, settings: AppSettings, au: Audit
+) -> SessionOut:
+    """Browser login: sets the HttpOnly session cookie and the CSRF cookie."""
+    user = await _check_password(db, body.username, body.password)
+    request.state.user = user
+    csrf = secrets.token_urlsafe(24)
+    tok, exp = auth.make_token(
+        settings.signing_key(), user, "session", settings.session_expire_s, csrf
+    )
+    # the cookie outlives the session by the STOP grace so an expired page can still stop
+    max_age = exp + int(settings.stop_grace_s)
+    common = {"samesite": "strict", "secure": settings.cookie_secure, "path": "/"}
+    response.set_cookie(SESSION_COOKIE, tok, max_age=max_age, httponly=True, **common)  # type: ignore[arg-type]
+    response.set_cookie(CSRF_COOKIE, csrf, max_age=max_age, httponly=False, **common)  # type: ignore[arg-type]
+    await au.ok({"username": user.name}, "session opened")
+    return SessionOut(user=user.name, role=user.role, csrf_token=csrf, expires_in=exp)
+
+
+@router.post("/logout", status_code=204)
+async def logout(response: Response) -> Response:
+    """Clears the session cookies."""
+    out = Response(status_code=204)
+    out.delete_cookie(SESSION_COOKIE, path="/")
+    out.delete_cookie(CSRF_COOKIE, path="/")
+    return out
+
+
+@router.get("/me", response_model=MeOut, responses=errors(401))
+async def me(user: CurrentUser) -> MeOut:
+    return MeOut(user=user.name, role=user.role)

@@ -1,0 +1,171 @@
+"""``POST /experiments`` and ``POST /identify``: the options and answers of
+``mns experiment`` and ``mns identify`` (service role), as background jobs (202).
+
+``"target": "sim"`` (default) runs on a separate simulated twin; ``"live"`` needs the
+lease and runs on the live loop under the supervisor.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Request
+from pydantic import Field, model_validator
+from starlette.concurrency import run_in_threadpool
+
+from app import recordings
+from app.deps import Audit, Db, Live, Service, call_worker
+from app.errors import ApiError
+from app.routes.jobs import JobOut, Jobs, job_out
+from app.routes.models import JointName, Manipulator, Strict, errors
+
+router = APIRouter(tags=["experiments"])
+
+ConfigName = Literal["suite", "fixture"]
+Target = Literal["sim", "live"]
+
+
+def _config_path(request: Request, name: str) -> str:
+    if name == "fixture":
+        from twin.config import DEFAULT_FIXTURE
+
+        return str(DEFAULT_FIXTURE)
+    return str(request.app.state.settings.config_path())
+
+
+class ExperimentIn(Strict):
+    kind: Literal["step", "sine"] = Field(description="a step or a sine reference")
+    joint: JointName
+    amplitude_deg: Annotated[float, Field(allow_inf_nan=False, ge=-180, le=180)] | None = Field(
+        default=None, description="theta, phi: step size or sine peak, deg (as the CLI's option)"
+    )
+    amplitude_mm: Annotated[float, Field(allow_inf_nan=False, ge=-300, le=300)] | None = Field(
+        default=None, description="zeta: step size or sine peak, mm (as the CLI's option)"
+    )
+    frequency_hz: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] | None = Field(
+        default=None, description="sine frequency, Hz (sine only)"
+    )
+    cycles: Annotated[int, Field(ge=1, le=100)] = Field(default=3, description="sine cycles")
+    manipulator: Manipulator = "left"
+    controller: Literal["ctc", "pid"] = "ctc"
+    move_time_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] | None = Field(
+        default=None, description="step move time, s (default: the fastest the limits allow)"
+    )
+    duration_s: Annotated[float, Field(gt=0, le=120, allow_inf_nan=False)] | None = Field(
+        default=None, description="step run length, s (default 1 s)"
+    )
+    sample_rate_hz: Annotated[float, Field(gt=0, le=2000, allow_inf_nan=False)] | None = Field(
+        default=None, description="output sample rate, Hz (default: the servo rate)"
+    )
+    config: ConfigName = Field(default="suite", description="the server's suite or the fixture")
+    target: Target = "sim"
+
+    @model_validator(mode="after")
+    def _check(self) -> ExperimentIn:
+        if (self.amplitude_deg is None) == (self.amplitude_mm is None):
+            raise ValueError("give exactly one of amplitude_deg and amplitude_mm")
+        if self.joint == "zeta" and self.amplitude_mm is None:
+            raise ValueError("zeta is linear: give amplitude_mm")
+        if self.joint != "zeta" and self.amplitude_deg is None:
+            raise ValueError(f"{self.joint} is rotary: give amplitude_deg")
+        if self.kind == "sine" and self.frequency_hz is None:
+            raise ValueError("a sine needs frequency_hz")
+        if self.config == "fixture" and (self.joint == "zeta" or self.manipulator == "right"):
+            raise ValueError("the fixture has Theta and Phi of one manipulator only")
+        return self
+
+    def argv(self, config_path: str) -> list[str]:
+        a = ["experiment", self.kind, "--joint", self.joint]
+        if self.amplitude_deg is not None:
+            a += ["--amplitude-deg", repr(self.amplitude_deg)]
+        if self.amplitude_mm is not None:
+            a += ["--amplitude-mm", repr(self.amplitude_mm)]
+        if self.kind == "sine":
+            a += ["--frequency", repr(self.frequency_hz), "--cycles", str(self.cycles)]
+        if self.config != "fixture":
+            a += ["--manipulator", self.manipulator]
+        a += ["--controller", self.controller, "--config", config_path]
+        for opt, v in (
+            ("--move-time", self.move_time_s),
+            ("--duration", self.duration_s if self.kind == "step" else None),
+            ("--sample-rate", self.sample_rate_hz),
+        ):
+            if v is not None:
+                a += [opt, repr(v)]
+        return a
+
+
+class IdentifyIn(Strict):
+    experiment: Literal["gain", "compliance", "frequency-response", "stiction", "friction"]
+    joint: JointName | None = None
+    manipulator: Manipulator | None = None
+    config: ConfigName = Field(default="suite", description="the server's suite or the fixture")
+    from_recording: str | None = Field(
+        default=None, max_length=64, description="identify from this recording (GET /recordings)"
+    )
+    target: Target = "sim"
+
+    def argv(self, config_path: str) -> list[str]:
+        a = ["identify", self.experiment, "--config", config_path]
+        if self.joint:
+            a += ["--joint", self.joint]
+        if self.manipulator:
+            a += ["--manipulator", self.manipulator]
+        return a
+
+
+async def _live(worker, user, options: dict[str, Any]) -> None:
+    await call_worker(worker, "live_experiment", {"user": user.name, **options})
+
+
+def _export_csv(db, rec_id: str) -> str:
+    path = recordings.get_path(db, rec_id)
+    if path is None:
+        raise ApiError(422, "invalid", f"no recording {rec_id!r}")
+    fd, out = tempfile.mkstemp(prefix="mns-rec-", suffix=".csv")
+    with os.fdopen(fd, "wb") as f:
+        for block in recordings.iter_csv(path):
+            f.write(block)
+    return out
+
+
+@router.post(
+    "/experiments",
+    status_code=202,
+    response_model=JobOut,
+    responses=errors(401, 403, 409, 422, 423, 429),
+)
+async def experiments(
+    body: ExperimentIn, request: Request, user: Service, jobs: Jobs, worker: Live, au: Audit
+) -> JobOut:
+    params = body.model_dump()
+    if body.target == "live":
+        await _live(worker, user, params)
+    job = jobs.submit("experiment", user.name, body.argv(_config_path(request, body.config)))
+    await au.ok(params, {"job": job.id}, status=202)
+    return job_out(job)
+
+
+@router.post(
+    "/identify",
+    status_code=202,
+    response_model=JobOut,
+    responses=errors(401, 403, 409, 422, 423, 429),
+)
+async def identify(
+    body: IdentifyIn, request: Request, user: Service, jobs: Jobs, worker: Live, db: Db, au: Audit
+) -> JobOut:
+    params = body.model_dump()
+    if body.target == "live":
+        await _live(worker, user, params)
+    argv = body.argv(_config_path(request, body.config))
+    cleanup: list[str] = []
+    if body.from_recording:
+        csv = await run_in_threadpool(_export_csv, db, body.from_recording)
+        cleanup.append(csv)
+        argv += ["--from-csv", csv]
+    job = jobs.submit("identify", user.name, argv, cleanup)
+    await au.ok(params, {"job": job.id}, status=202)
+    return job_out(job)

@@ -1,0 +1,89 @@
+"""``POST /ik``: the body and answer of ``mns ik`` (any role); moves nothing."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body
+from pydantic import Field, model_validator
+from starlette.concurrency import run_in_threadpool
+
+from app.deps import AppSettings, CurrentUser
+from app.errors import ApiError
+from app.routes.jobs import run_tool, tool_available
+from app.routes.models import Direction, Finite, Strict, Vector3, errors
+
+router = APIRouter(tags=["ik"])
+
+IK_TIMEOUT_S = 120.0
+Joints = dict[str, dict[str, Finite]]
+
+
+class IKIn(Strict):
+    direction: Direction | None = Field(
+        default=None, description="one field direction, world frame"
+    )
+    directions: Annotated[list[Direction], Field(min_length=1, max_length=500)] | None = Field(
+        default=None, description="several directions; the answer is {results: [...]}"
+    )
+    magnitude_T: Annotated[float, Field(gt=0, le=0.2, allow_inf_nan=False)] | None = Field(
+        default=None, description="field magnitude, T (default: the config's)"
+    )
+    point_m: Vector3 | None = Field(
+        default=None, description="where, world frame, m (default: target)"
+    )
+    current: Joints | None = Field(
+        default=None,
+        description='joints to stay near, {"left": {"zeta": m, "theta": rad, "phi": rad}, '
+        '"right": {...}} (default: home)',
+    )
+
+    @model_validator(mode="after")
+    def _one(self) -> IKIn:
+        if (self.direction is None) == (self.directions is None):
+            raise ValueError("give exactly one of direction and directions")
+        if self.current is not None:
+            for m, js in self.current.items():
+                if m not in ("left", "right") or not set(js) <= {"zeta", "theta", "phi"}:
+                    raise ValueError("current: manipulators left/right, joints zeta/theta/phi")
+        return self
+
+
+@router.post("/ik", responses=errors(401, 422, 503))
+async def ik(body: Annotated[IKIn, Body()], user: CurrentUser, settings: AppSettings) -> Any:
+    if not tool_available("ik"):
+        raise ApiError(503, "unavailable", "the IK tool (mns ik) is not installed")
+    files: list[str] = []
+    argv = ["ik"]
+    try:
+        if body.direction is not None:
+            argv += ["--direction", *map(repr, body.direction)]
+        else:
+            files.append(_tmp_json([list(d) for d in body.directions or []]))
+            argv += ["--directions", files[-1]]
+        if body.magnitude_T is not None:
+            argv += ["--magnitude-T", repr(body.magnitude_T)]
+        if body.point_m is not None:
+            argv += ["--point", *map(repr, body.point_m)]
+        if body.current is not None:
+            files.append(_tmp_json(body.current))
+            argv += ["--current", files[-1]]
+        res = await run_in_threadpool(run_tool, argv, IK_TIMEOUT_S)
+    finally:
+        for f in files:
+            os.unlink(f)
+    if res.returncode == 2:
+        raise ApiError(422, "invalid", res.error or "invalid input")
+    if res.returncode != 0 or res.result is None:
+        raise ApiError(500, "failed", f"mns ik failed: {res.error}")
+    return res.result
+
+
+def _tmp_json(obj: Any) -> str:
+    fd, path = tempfile.mkstemp(prefix="mns-ik-", suffix=".json")
+    with os.fdopen(fd, "w") as f:
+        json.dump(obj, f)
+    return path

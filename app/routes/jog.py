@@ -1,0 +1,48 @@
+"""``POST /jog``: the service engineer moves one joint (service role, lease)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter
+from pydantic import BaseModel, Field, model_validator
+
+from app.deps import Audit, LeaseHolder, Live, Service, call_worker
+from app.routes.models import JointName, Manipulator, Strict, errors
+
+router = APIRouter(tags=["jog"])
+
+Small = Annotated[float, Field(allow_inf_nan=False, ge=-10, le=10)]
+
+
+class JogIn(Strict):
+    manipulator: Manipulator
+    joint: JointName
+    velocity: Small | None = Field(
+        default=None,
+        description="m/s (zeta) or rad/s; lasts 200 ms unless repeated; at most the "
+        "joint's jog_velocity_max",
+    )
+    delta: Small | None = Field(
+        default=None,
+        description="relative move, m (zeta) or rad; the result within the soft limits",
+    )
+
+    @model_validator(mode="after")
+    def _one(self) -> JogIn:
+        if (self.velocity is None) == (self.delta is None):
+            raise ValueError("give exactly one of velocity and delta")
+        return self
+
+
+class JogOut(BaseModel):
+    accepted: bool
+    time_s: float = Field(description="simulated time of acceptance, s")
+
+
+@router.post("/jog", response_model=JogOut, responses=errors(401, 403, 409, 422, 423))
+async def jog(body: JogIn, user: Service, holder: LeaseHolder, worker: Live, au: Audit) -> Any:
+    p = body.model_dump()
+    res = await call_worker(worker, "jog", {"user": user.name, **p})
+    await au.ok(p, "jog accepted")
+    return res

@@ -1,0 +1,51 @@
+"""Request and response pieces shared by the routers; every number is SI."""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+Manipulator = Literal["left", "right"]
+JointName = Literal["zeta", "theta", "phi"]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Coord = Annotated[float, Field(allow_inf_nan=False, ge=-1e3, le=1e3)]
+
+
+def _nonzero(v: tuple[float, float, float]) -> tuple[float, float, float]:
+    n = math.sqrt(sum(x * x for x in v))
+    if not n > 1e-9:
+        raise ValueError("the direction must not be the zero vector")
+    return v
+
+
+Vector3 = tuple[Coord, Coord, Coord]
+Direction = Annotated[Vector3, AfterValidator(_nonzero)]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Detail(BaseModel):
+    code: str = Field(description="stable error code, e.g. lease_required, stop_latched")
+    message: str = Field(description="what went wrong, for a person")
+
+
+class ErrorOut(BaseModel):
+    detail: Detail
+
+
+def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` for the listed error statuses."""
+    words = {
+        401: "not authenticated",
+        403: "role not allowed (or CSRF token missing)",
+        409: "lease conflict",
+        422: "invalid or unreachable input",
+        423: "STOP latched",
+        429: "busy",
+        503: "live loop unavailable",
+    }
+    return {c: {"model": ErrorOut, "description": words.get(c, "error")} for c in codes}

@@ -1,0 +1,99 @@
+"""``GET /state`` and ``WS /telemetry``: the live loop's state, for any role.
+
+The WebSocket checks the login (session cookie, or a bearer token in the
+``Authorization`` header for scripts) and the Origin before it accepts: a browser's
+Origin must be this server's own (``http(s)://`` + the Host header) or one of
+``MNS_ALLOWED_ORIGINS``; a connection without an Origin (not a browser) must use a
+bearer token.  It then sends every state the worker publishes (``state_rate_hz``,
+50 Hz of simulated time by default) and closes with 1008 when the login expires.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from pydantic import BaseModel, ConfigDict, Field
+
+from app.deps import SESSION_COOKIE, CurrentUser, Live, resolve_user
+from app.errors import ApiError
+from app.routes.models import errors
+
+router = APIRouter(tags=["state"])
+
+
+class JointState(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    position: float | None = Field(default=None, description="m (zeta) or rad (theta, phi)")
+    velocity: float | None = Field(default=None, description="m/s or rad/s")
+    following_error: float | None = Field(
+        default=None, description="reference - position, m or rad"
+    )
+    motor_torque: float | None = Field(default=None, description="motor-shaft torque, N·m")
+
+
+class StateOut(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    time_s: float = Field(description="simulated time, s")
+    mode: str = Field(description="stopped, ready, moving, stopping or fault")
+    joints: dict[str, dict[str, JointState]] = Field(
+        description="per manipulator (left, right) and joint (zeta, theta, phi)"
+    )
+    field_T: list[float] | None = Field(default=None, description="field at the target, T")
+    target: dict[str, Any] | None = Field(default=None, description="the active field target")
+    alarms: list[str] = Field(default_factory=list, description="alarms in words")
+    eta_s: float | None = Field(default=None, description="time to the end of the move, s")
+    lease: dict[str, Any] | None = Field(
+        default=None, description="the operator in control, or null"
+    )
+    stop_latched: bool = Field(default=False, description="a STOP or fault awaits a reset")
+
+
+@router.get("/state", response_model=StateOut, responses=errors(401, 503))
+async def get_state(user: CurrentUser, worker: Live) -> Any:
+    if worker.state is None:
+        raise ApiError(503, "unavailable", "the live loop has not reported yet")
+    return worker.state
+
+
+def _origin_ok(ws: WebSocket) -> bool:
+    origin = ws.headers.get("origin")
+    if origin is None:
+        return True
+    host = ws.headers.get("host", "")
+    allowed = {f"http://{host}", f"https://{host}", *ws.app.state.settings.allowed_origins}
+    return origin in allowed
+
+
+@router.websocket("/telemetry")
+async def telemetry(ws: WebSocket) -> None:
+    settings = ws.app.state.settings
+    auth_header = ws.headers.get("authorization", "")
+    bearer = auth_header[7:].strip() if auth_header.lower().startswith("bearer ") else None
+    try:
+        if not _origin_ok(ws):
+            raise ApiError(403, "forbidden", "origin not allowed")
+        if bearer is None and ws.headers.get("origin") is None:
+            raise ApiError(401, "not_authenticated", "a script must send a bearer token")
+        user, claims, _ = resolve_user(
+            settings, ws.app.state.db, bearer, ws.cookies.get(SESSION_COOKIE)
+        )
+    except ApiError as exc:
+        await ws.close(code=1008, reason=exc.code)
+        return
+    await ws.accept()
+    hub = ws.app.state.hub
+    version = -1
+    exp = float(claims["exp"])
+    try:
+        while True:
+            if time.time() >= exp:
+                await ws.close(code=1008, reason="token_expired")
+                return
+            snap, version = await hub.next(version)
+            if snap is not None:
+                await ws.send_json(snap)
+    except (WebSocketDisconnect, RuntimeError):
+        return
+    _ = user

@@ -1,0 +1,58 @@
+"""``GET /users``, ``POST /users``, ``DELETE /users/{name}`` (admin)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Path
+from pydantic import BaseModel, Field
+from starlette.concurrency import run_in_threadpool
+
+from app import auth
+from app.deps import Admin, Audit, Db
+from app.errors import ApiError
+from app.routes.models import Strict, errors
+
+router = APIRouter(prefix="/users", tags=["users"])
+
+Role = auth.Role
+
+
+class UserIn(Strict):
+    name: str = Field(pattern=auth.NAME_RE.pattern, description="login name")
+    role: Role
+    password: str = Field(min_length=auth.MIN_PASSWORD, max_length=1024)
+
+
+class UserOut(BaseModel):
+    name: str
+    role: str
+    created_utc: str | None = None
+
+
+@router.get("", response_model=list[UserOut], responses=errors(401, 403))
+async def list_users(user: Admin, db: Db) -> list[UserOut]:
+    return [UserOut(**u) for u in await run_in_threadpool(auth.list_users, db)]
+
+
+@router.post("", status_code=201, response_model=UserOut, responses=errors(401, 403, 409, 422))
+async def add_user(body: UserIn, user: Admin, db: Db, au: Audit) -> UserOut:
+    if auth.get_user(db, body.name) is not None:
+        raise ApiError(409, "conflict", f"user {body.name!r} exists")
+    try:
+        await run_in_threadpool(auth.add_user, db, body.name, body.role, body.password)
+    except ValueError as exc:
+        raise ApiError(422, "invalid", str(exc)) from exc
+    await au.ok({"name": body.name, "role": body.role}, "user added", status=201)
+    return UserOut(name=body.name, role=body.role)
+
+
+@router.delete("/{name}", status_code=204, responses=errors(401, 403, 404, 409))
+async def delete_user(
+    name: Annotated[str, Path(max_length=64)], user: Admin, db: Db, au: Audit
+) -> None:
+    if name == user.name:
+        raise ApiError(409, "conflict", "you cannot delete yourself")
+    if not await run_in_threadpool(auth.delete_user, db, name):
+        raise ApiError(404, "not_found", f"no user {name!r}")
+    await au.ok({"name": name}, "user deleted", status=204)

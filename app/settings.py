@@ -1,0 +1,89 @@
+"""Server settings from the environment (``MNS_*``), via pydantic-settings.
+
+No secret lives in code: the JWT signing key comes from ``MNS_SECRET_KEY`` or, when that
+is unset, from ``$MNS_DATA_DIR/secret_key``, generated on first use with mode 0600.
+
+``MNS_DATA_DIR`` defaults to ``$XDG_DATA_HOME/mns`` (``~/.local/share/mns``): users,
+audit, saved vectors and recordings (``mns.db``, ``recordings/``), the last recorded pose
+(``last_pose.json``) and the key.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from pathlib import Path
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+def default_data_dir() -> Path:
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "mns"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="MNS_", extra="ignore", frozen=True)
+
+    data_dir: Path = Field(default_factory=default_data_dir, description="where data lives")
+    secret_key: SecretStr | None = Field(default=None, description="JWT signing key; default: file")
+    config: Path | None = Field(default=None, description="suite TOML; default configs/suite.toml")
+    host: str = "127.0.0.1"
+    port: int = 8000
+    token_expire_s: float = Field(default=900.0, gt=0, description="bearer token lifetime, s")
+    session_expire_s: float = Field(default=8 * 3600.0, gt=0, description="browser session, s")
+    stop_grace_s: float = Field(
+        default=600.0, ge=0, description="POST /stop accepts tokens expired this long ago, s"
+    )
+    allowed_origins: list[str] = Field(
+        default_factory=list, description="extra Origins allowed besides the server's own"
+    )
+    cookie_secure: bool = Field(default=False, description="mark cookies Secure (behind TLS)")
+    twin: str = Field(default="twin.live:LiveTwin", description="module:Class the worker drives")
+    state_rate_hz: float = Field(default=50.0, ge=30.0, le=200.0, description="telemetry rate, Hz")
+    persist_period_s: float = Field(
+        default=0.5, gt=0, description="last-pose persistence period, s"
+    )
+    worker_start_timeout_s: float = Field(
+        default=180.0, gt=0, description="numba may compile first"
+    )
+    job_timeout_s: float = Field(default=1800.0, gt=0, description="experiment/identify job cap, s")
+
+    @property
+    def db_path(self) -> Path:
+        return self.data_dir / "mns.db"
+
+    @property
+    def recordings_dir(self) -> Path:
+        return self.data_dir / "recordings"
+
+    @property
+    def pose_path(self) -> Path:
+        return self.data_dir / "last_pose.json"
+
+    def config_path(self) -> Path:
+        if self.config is not None:
+            return self.config
+        from twin.config import DEFAULT_SUITE
+
+        return DEFAULT_SUITE
+
+    def ensure_data_dir(self) -> Path:
+        self.data_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
+        self.recordings_dir.mkdir(exist_ok=True, mode=0o700)
+        return self.data_dir
+
+    def signing_key(self) -> str:
+        """The JWT key: ``MNS_SECRET_KEY`` or the data dir's ``secret_key`` (created 0600)."""
+        if self.secret_key is not None:
+            return self.secret_key.get_secret_value()
+        self.ensure_data_dir()
+        path = self.data_dir / "secret_key"
+        try:
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except FileExistsError:
+            return path.read_text().strip()
+        with os.fdopen(fd, "w") as f:
+            f.write(secrets.token_hex(32))
+        return path.read_text().strip()

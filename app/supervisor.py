@@ -1,0 +1,426 @@
+"""The safety supervisor: it sits between the commands and the twin, in the worker.
+
+Everything here runs in simulated time, between servo ticks:
+
+- the lease (:mod:`app.lease`): a stale heartbeat frees it; if the machine was moving,
+  a controlled stop (IEC 60204-1 category 2) follows and latches;
+- ``stop``: controlled stop for anyone, latched until the lease holder resets; motion
+  commands answer ``stop_latched`` (423) while latched;
+- faults: a following error above ``safety.following_error_max``, a joint beyond its
+  hard limit, a non-finite value in the state, or the loop's lag above
+  ``safety.lag_fault_s`` stop as category 1 (:meth:`LiveTwin.fault`) with an alarm in
+  words; lags above ``safety.lag_warn_s`` are counted;
+- the end of each stop is timed (``last_stop``: commanded, planned and actual
+  standstill times) so the stopping time can be checked in simulated time.
+
+No clocks, processes or files here: :mod:`app.worker` drives it, tests drive it
+directly with a fake twin.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, Protocol
+
+from app.lease import LeaseBook, Refused
+
+JOINTS = ("zeta", "theta", "phi")
+MANIPULATORS = ("left", "right")
+MOVING = ("moving", "stopping")
+#: below this speed on every joint (m/s, rad/s) the machine stands still
+STANDSTILL_SPEED = 1e-3
+EventSink = Callable[[str, dict[str, Any], str, float], None]
+
+
+class Twin(Protocol):
+    period_s: float
+    time_s: float
+
+    def advance(self, n_ticks: int) -> None: ...
+    def snapshot(self) -> dict: ...
+    def plan_field(self, direction, magnitude_T=None, point_m=None) -> dict: ...
+    def start_plan(self, plan: dict) -> None: ...
+    def jog(self, manipulator: str, joint: str, velocity, delta) -> None: ...
+    def stop(self, category: int = 2) -> float: ...
+    def hold(self) -> None: ...
+    def fault(self, reason: str) -> None: ...
+    def recording_chunk(self) -> dict: ...
+    def joints(self) -> dict: ...
+
+
+class RecorderLike(Protocol):
+    @property
+    def active(self) -> bool: ...
+
+    def start(self, user: str, time_s: float) -> str: ...
+    def stop(self) -> None: ...
+
+
+def _finite_walk(x: Any, path: str = "") -> str | None:
+    """The path of the first non-finite number in a nested snapshot, or None."""
+    if isinstance(x, float | int) and not isinstance(x, bool):
+        return None if math.isfinite(x) else path or "value"
+    if isinstance(x, dict):
+        for k, v in x.items():
+            bad = _finite_walk(v, f"{path}.{k}" if path else str(k))
+            if bad:
+                return bad
+    elif isinstance(x, list | tuple):
+        for i, v in enumerate(x):
+            bad = _finite_walk(v, f"{path}[{i}]")
+            if bad:
+                return bad
+    return None
+
+
+class Supervisor:
+    """Commands in, checks after every advance; ``state()`` is the ``/state`` object."""
+
+    def __init__(
+        self,
+        twin: Twin,
+        cfg: Any,
+        *,
+        unreachable: tuple[type[BaseException], ...] = (),
+        on_event: EventSink | None = None,
+        recorder: RecorderLike | None = None,
+        restored: dict[str, Any] | None = None,
+    ) -> None:
+        self.twin = twin
+        self.cfg = cfg
+        self.safety = cfg.safety
+        self.unreachable = unreachable
+        self.on_event = on_event
+        self.recorder = recorder
+        self.lease = LeaseBook(self.safety.heartbeat_timeout_s)
+        self.latched = False
+        self.latch_reason: str | None = None
+        self.fault_reason: str | None = None
+        self.alarms: list[str] = []
+        self.last_stop: dict[str, Any] | None = None
+        self.lag_s = 0.0
+        self.max_lag_s = 0.0
+        self.lag_warnings = 0
+        self.paused_s = 0.0
+        self._lag_warned = False
+        self._snap: dict[str, Any] = twin.snapshot()
+        self.restored = restored
+        if restored:
+            self.alarms.append(
+                f"restarted at the last recorded pose ({restored.get('utc', '?')}); "
+                "stopped, no motion resumed"
+            )
+
+    # ---- helpers ------------------------------------------------------------------
+    @property
+    def now(self) -> float:
+        return float(self.twin.time_s)
+
+    def _event(self, action: str, params: dict[str, Any], result: str) -> None:
+        if self.on_event is not None:
+            self.on_event(action, params, result, self.now)
+
+    def _mode(self) -> str:
+        return str(self._snap.get("mode", "stopped"))
+
+    def _require_motion(self, user: str) -> None:
+        self.lease.require(user)
+        if self.latched:
+            raise Refused(
+                423,
+                "stop_latched",
+                f"{self.latch_reason}; the lease holder must POST /reset first",
+            )
+
+    def _begin_stop(self, reason: str, category: int, latch: bool = True) -> float:
+        if category == 1:
+            self.twin.fault(reason)
+            planned = self._stopping_bound()
+        else:
+            planned = float(self.twin.stop(2))
+        if latch:
+            self.latched = True
+            self.latch_reason = reason
+        self.last_stop = {
+            "reason": reason,
+            "category": category,
+            "time_s": self.now,
+            "planned_stopping_time_s": planned,
+            "standstill_time_s": None,
+            "stopping_time_s": None,
+        }
+        self._snap = self.twin.snapshot()
+        if self._standstill():
+            self._mark_standstill()
+        return planned
+
+    def _standstill(self) -> bool:
+        if self._mode() in MOVING:
+            return False
+        for m in MANIPULATORS:
+            for j in JOINTS:
+                v = self._snap.get("joints", {}).get(m, {}).get(j, {}).get("velocity", 0.0)
+                if not abs(v) < STANDSTILL_SPEED:
+                    return False
+        return True
+
+    def _stopping_bound(self) -> float:
+        """Worst case over the joints of v/a_max at the current speed, plus detection."""
+        worst = 0.0
+        joints = self.cfg.manipulator.joints
+        for m in MANIPULATORS:
+            for j in JOINTS:
+                v = abs(self._snap.get("joints", {}).get(m, {}).get(j, {}).get("velocity", 0.0))
+                if math.isfinite(v):
+                    worst = max(worst, v / joints[j].limits.acceleration_max)
+        return worst + self.safety.stop_detection_s
+
+    def _mark_standstill(self) -> None:
+        ls = self.last_stop
+        if ls is not None and ls["standstill_time_s"] is None:
+            ls["standstill_time_s"] = self.now
+            ls["stopping_time_s"] = self.now - ls["time_s"]
+
+    def _fault(self, reason: str) -> None:
+        if self.fault_reason is not None:
+            return
+        self.fault_reason = reason
+        self.alarms.append(f"fault: {reason}")
+        if self._mode() == "fault":  # the twin stopped itself; latch and say why
+            self.latched = True
+            self.latch_reason = f"fault: {reason}"
+            self.last_stop = {
+                "reason": self.latch_reason,
+                "category": 1,
+                "time_s": self.now,
+                "planned_stopping_time_s": self._stopping_bound(),
+                "standstill_time_s": None,
+                "stopping_time_s": None,
+            }
+        else:
+            self._begin_stop(f"fault: {reason}", category=1)
+        self._event("fault", {}, reason)
+
+    # ---- the loop -----------------------------------------------------------------
+    def ticks_until_deadline(self) -> int | None:
+        """Servo ticks until the lease goes stale (so a chunk ends on it), or None."""
+        d = self.lease.deadline_s()
+        if d is None:
+            return None
+        return max(1, math.ceil((d - self.now) / self.twin.period_s - 1e-9))
+
+    def advance(self, n_ticks: int) -> dict[str, Any]:
+        if n_ticks > 0:
+            self.twin.advance(n_ticks)
+        self._snap = self.twin.snapshot()
+        self._check()
+        return self._snap
+
+    def _check(self) -> None:
+        snap = self._snap
+        if snap.get("mode") == "fault" and self.fault_reason is None:
+            why = getattr(self.twin, "fault_reason", None) or (snap.get("alarms") or ["?"])[-1]
+            self._fault(str(why))
+            return
+        bad = _finite_walk({"joints": snap.get("joints"), "field_T": snap.get("field_T")})
+        if bad:
+            self._fault(f"non-finite value in {bad}")
+            return
+        fe_max = self.safety.following_error_max
+        joints = self.cfg.manipulator.joints
+        for m in MANIPULATORS:
+            for i, j in enumerate(JOINTS):
+                js = snap.get("joints", {}).get(m, {}).get(j)
+                if not js:
+                    continue
+                fe = abs(js.get("following_error", 0.0))
+                if fe > fe_max[i]:
+                    self._fault(f"{m}.{j} following error {fe:.4g} exceeds {fe_max[i]:.4g}")
+                    return
+                lo, hi = joints[j].limits.hard
+                if not lo <= js.get("position", 0.0) <= hi:
+                    self._fault(f"{m}.{j} at {js['position']:.4g} beyond its hard limit")
+                    return
+        if self.lease.stale(self.now):
+            lease = self.lease.lease
+            assert lease is not None
+            self.lease.lease = None
+            words = f"lease of {lease.holder} lost: no heartbeat for {self.lease.timeout_s:.2f} s"
+            if self._mode() in MOVING and not self.latched:
+                self._begin_stop(words + "; controlled stop", category=2)
+                words += "; controlled stop"
+            self.alarms.append(words)
+            self._event("lease_lost", {"holder": lease.holder}, words)
+        if self.last_stop is not None and self._standstill():
+            self._mark_standstill()
+        rec = self.recorder
+        if rec is not None and rec.active and self.lease.lease is None:
+            if self._mode() not in MOVING:
+                rec.stop()
+
+    def note_lag(self, lag_s: float) -> None:
+        """Simulated time behind wall time after a chunk, s."""
+        self.lag_s = lag_s
+        self.max_lag_s = max(self.max_lag_s, lag_s)
+        if lag_s > self.safety.lag_warn_s:
+            if not self._lag_warned:
+                self.lag_warnings += 1
+            self._lag_warned = True
+        else:
+            self._lag_warned = False
+        if lag_s > self.safety.lag_fault_s:
+            self._fault(f"loop lag {lag_s:.3f} s exceeds {self.safety.lag_fault_s:.3f} s")
+
+    # ---- commands -----------------------------------------------------------------
+    def handle(self, kind: str, p: dict[str, Any]) -> Any:
+        fn = getattr(self, f"cmd_{kind}", None)
+        if fn is None:
+            raise Refused(422, "invalid", f"unknown command {kind!r}")
+        return fn(**p)
+
+    def cmd_state(self) -> dict[str, Any]:
+        return self.state()
+
+    def cmd_acquire(self, user: str, role: str, takeover: bool = False) -> dict[str, Any]:
+        previous = self.lease.acquire(user, role, takeover, self.now)
+        if previous is not None:
+            words = f"{user} ({role}) took over control from {previous}"
+            if self._mode() in MOVING:
+                self._begin_stop(words + "; controlled stop", category=2, latch=False)
+            self.alarms.append(words)
+            if self.recorder is not None and self.recorder.active:
+                self.recorder.stop()
+        if self.recorder is not None and not self.recorder.active:
+            self.recorder.start(user, self.now)
+        return {"lease": self.lease.as_dict(self.now), "took_over_from": previous}
+
+    def cmd_release(self, user: str) -> dict[str, Any]:
+        self.lease.release(user)
+        if self._mode() in MOVING and not self.latched:
+            self._begin_stop(f"{user} released control; controlled stop", 2, latch=False)
+        return {"lease": None}
+
+    def cmd_heartbeat(self, user: str) -> dict[str, Any]:
+        self.lease.heartbeat(user, self.now)
+        return {"lease": self.lease.as_dict(self.now)}
+
+    def cmd_plan(self, direction, magnitude_T=None, point_m=None) -> dict[str, Any]:
+        try:
+            return self.twin.plan_field(direction, magnitude_T=magnitude_T, point_m=point_m)
+        except self.unreachable as exc:
+            args = list(getattr(exc, "args", ()))
+            reason = str(getattr(exc, "reason", None) or (args[0] if args else "unreachable"))
+            nearest = getattr(exc, "nearest", args[1] if len(args) > 1 else None)
+            if nearest is not None:
+                nearest = [float(x) for x in nearest]
+            raise Refused(422, "unreachable", reason, nearest_feasible_direction=nearest) from exc
+
+    def cmd_target(self, user: str, direction, magnitude_T=None, point_m=None) -> dict[str, Any]:
+        self._require_motion(user)
+        plan = self.cmd_plan(direction, magnitude_T, point_m)
+        try:
+            self.twin.start_plan(plan)
+        except ValueError as exc:
+            raise Refused(422, "limit", str(exc)) from exc
+        self._snap = self.twin.snapshot()
+        return plan
+
+    def cmd_jog(self, user: str, manipulator: str, joint: str, velocity=None, delta=None):
+        self._require_motion(user)
+        lim = self.cfg.manipulator.joints[joint].limits
+        if velocity is not None and abs(velocity) > lim.jog_velocity_max:
+            raise Refused(
+                422,
+                "limit",
+                f"{joint} jog velocity {velocity:g} exceeds jog_velocity_max "
+                f"{lim.jog_velocity_max:g}",
+            )
+        if delta is not None:
+            pos = self._snap["joints"][manipulator][joint]["position"]
+            lo, hi = lim.soft
+            if not lo <= pos + delta <= hi:
+                raise Refused(
+                    422,
+                    "limit",
+                    f"{manipulator}.{joint} {pos:.4g} + {delta:g} leaves the soft limits "
+                    f"[{lo:.4g}, {hi:.4g}]",
+                )
+        try:
+            self.twin.jog(manipulator, joint, velocity, delta)
+        except ValueError as exc:
+            raise Refused(422, "limit", str(exc)) from exc
+        self._snap = self.twin.snapshot()
+        return {"accepted": True, "time_s": self.now}
+
+    def cmd_stop(self, user: str, role: str = "") -> dict[str, Any]:
+        reason = f"STOP by {user}"
+        planned = self._begin_stop(reason, category=2)
+        if reason not in self.alarms:
+            self.alarms.append(reason)
+        return {
+            "latched": True,
+            "time_s": self.now,
+            "planned_stopping_time_s": planned,
+            "mode": self._mode(),
+        }
+
+    def cmd_reset(self, user: str) -> dict[str, Any]:
+        self.lease.require(user)
+        if not self.latched:
+            return {"latched": False, "mode": self._mode(), "reset": False}
+        if not self._standstill():
+            raise Refused(423, "stopping", "still stopping; reset once at standstill")
+        bad = _finite_walk({"joints": self._snap.get("joints")})
+        if bad:
+            raise Refused(423, "fault", f"the cause persists: non-finite value in {bad}")
+        self.latched = False
+        self.latch_reason = None
+        self.fault_reason = None
+        self.alarms.clear()
+        self.twin.hold()
+        clear = getattr(self.twin, "clear_alarms", None)
+        if clear is not None:
+            clear()
+        self._snap = self.twin.snapshot()
+        return {"latched": False, "mode": self._mode(), "reset": True}
+
+    def cmd_live_experiment(self, user: str, **options: Any) -> dict[str, Any]:
+        self._require_motion(user)
+        run = getattr(self.twin, "run_experiment", None)
+        if run is None:
+            raise Refused(
+                422,
+                "unsupported",
+                "live experiments need LiveTwin.run_experiment, which this twin lacks; "
+                'use "target": "sim"',
+            )
+        return dict(run(options))
+
+    # ---- state --------------------------------------------------------------------
+    def state(self) -> dict[str, Any]:
+        s = dict(self._snap)
+        if self.fault_reason is not None:
+            s["mode"] = "fault"
+        elif self.latched and s.get("mode") not in MOVING:
+            s["mode"] = "stopped"
+        s["alarms"] = list(s.get("alarms") or []) + self.alarms
+        if self.lag_warnings:
+            s["alarms"].append(
+                f"loop lag over {self.safety.lag_warn_s * 1e3:.0f} ms counted "
+                f"{self.lag_warnings} times (max {self.max_lag_s * 1e3:.1f} ms)"
+            )
+        s["lease"] = self.lease.as_dict(self.now)
+        s["stop_latched"] = self.latched
+        s["latch_reason"] = self.latch_reason
+        s["last_stop"] = self.last_stop
+        s["loop"] = {
+            "lag_s": self.lag_s,
+            "max_lag_s": self.max_lag_s,
+            "lag_warnings": self.lag_warnings,
+            "lag_warn_s": self.safety.lag_warn_s,
+            "lag_fault_s": self.safety.lag_fault_s,
+            "paused_s": self.paused_s,
+        }
+        s["recording"] = getattr(self.recorder, "current_id", None)
+        return s

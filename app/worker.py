@@ -1,0 +1,435 @@
+"""The live loop's process, and the web process's handle on it.
+
+The worker (:func:`worker_main`, started with the ``spawn`` method) owns the twin and
+the :class:`~app.supervisor.Supervisor`.  Simulated time is locked to wall time: each
+pass advances the twin by the servo ticks that wall time has made due, in chunks that
+end on every telemetry instant and on the lease's heartbeat deadline, so the
+supervisor's checks happen on time in simulated time.  Commands are applied between
+chunks, that is at servo ticks.  While a command is handled (a field plan may take a
+while) simulated time pauses; the pause is reported as ``loop.paused_s`` and not as
+lag.  Lag (simulated time behind wall time after a chunk) is what the supervisor judges.
+
+The channel is one duplex pipe of tuples:
+
+- web -> worker: ``("cmd", id, kind, payload)`` and ``("shutdown",)``;
+- worker -> web: ``("ready", info)``, ``("state", snapshot)`` at ``state_rate_hz`` of
+  simulated time and after every command, ``("ack", id, ok, result_or_error)``.
+
+The worker persists the joints to ``last_pose.json`` every ``persist_period_s`` and at
+shutdown; a new worker starts the twin there, stopped.  If the worker dies, the client
+starts a new one, which comes up the same way and never resumes a motion.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import importlib
+import itertools
+import json
+import logging
+import math
+import multiprocessing as mp
+import os
+import signal
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("mns.worker")
+
+MAX_CHUNK_S = 0.02
+RECORD_CHUNK_S = 0.25
+#: how long the loop waits for a command when no tick is due, s (bounds command latency)
+IDLE_POLL_S = 0.003
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    config_path: str
+    twin: str
+    db_path: str
+    recordings_dir: str
+    pose_path: str
+    state_rate_hz: float = 50.0
+    persist_period_s: float = 0.5
+
+
+def plain(x: Any) -> Any:
+    """numpy values to plain Python, so everything that leaves is JSON-able."""
+    if isinstance(x, dict):
+        return {str(k): plain(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return plain(x.tolist())
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def load_twin_class(spec: str) -> tuple[type, tuple[type[BaseException], ...]]:
+    """``"module:Class"`` -> the class and the module's ``Unreachable`` (if any)."""
+    mod_name, _, cls_name = spec.partition(":")
+    mod = importlib.import_module(mod_name)
+    cls = getattr(mod, cls_name or "LiveTwin")
+    unreachable = getattr(mod, "Unreachable", None)
+    return cls, ((unreachable,) if isinstance(unreachable, type) else ())
+
+
+def read_pose(path: str | Path) -> dict[str, Any] | None:
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or not isinstance(data.get("joints"), dict):
+        return None
+    return data
+
+
+def write_pose(path: str | Path, joints: dict[str, Any], time_s: float) -> None:
+    """Atomic and durable: write, fsync, rename."""
+    path = Path(path)
+    tmp = path.with_suffix(".tmp")
+    doc = {
+        "joints": plain(joints),
+        "time_s": float(time_s),
+        "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    with open(tmp, "w") as f:
+        json.dump(doc, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+# ---- the worker process ---------------------------------------------------------------
+def worker_main(conn: Connection, wc: WorkerConfig) -> None:
+    """Entry point of the worker process."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops us with "shutdown"
+    logging.basicConfig(level=logging.INFO, format="worker: %(message)s")
+    from app import audit
+    from app.db import Database
+    from app.lease import Refused
+    from app.recordings import Recorder
+    from app.supervisor import Supervisor
+    from twin.config import load_suite
+
+    cfg = load_suite(wc.config_path)
+    cls, unreachable = load_twin_class(wc.twin)
+    restored = read_pose(wc.pose_path)
+    twin = cls(cfg, joints=restored["joints"] if restored else None)
+    db = Database(wc.db_path)
+    recorder = Recorder(db, Path(wc.recordings_dir))
+
+    def on_event(action: str, params: dict, result: str, t: float) -> None:
+        audit.append(
+            db,
+            user="supervisor",
+            role=None,
+            action=action,
+            params=params,
+            status=200,
+            result=result,
+            sim_time_s=t,
+        )
+
+    sup = Supervisor(
+        twin, cfg, unreachable=unreachable, on_event=on_event, recorder=recorder, restored=restored
+    )
+    period = float(twin.period_s)
+    pub_dt = 1.0 / wc.state_rate_hz
+    ppid = os.getppid()
+    conn.send(("ready", {"pid": os.getpid(), "period_s": period, "restored": restored}))
+
+    wall0 = time.monotonic()
+    sim0 = float(twin.time_s)
+    next_pub = sim0
+    next_rec = sim0 + RECORD_CHUNK_S
+    next_persist = wall0 + wc.persist_period_s
+    broken = False
+
+    def persist() -> None:
+        try:
+            write_pose(wc.pose_path, twin.joints(), twin.time_s)
+        except Exception:  # noqa: BLE001 - persistence must not stop the loop
+            log.exception("could not persist the pose")
+
+    try:
+        while True:
+            published = False
+            while conn.poll(0):
+                msg = conn.recv()
+                if msg[0] == "shutdown":
+                    return
+                _, cmd_id, kind, payload = msg
+                t0 = time.monotonic()
+                try:
+                    reply = ("ack", cmd_id, True, plain(sup.handle(kind, payload)))
+                except Refused as exc:
+                    err = {"status": exc.status, "code": exc.code, "message": exc.message}
+                    reply = ("ack", cmd_id, False, plain({**err, "extra": exc.extra}))
+                except Exception as exc:  # noqa: BLE001 - answer, never die on a command
+                    log.error("command %s failed:\n%s", kind, traceback.format_exc())
+                    err = {"status": 500, "code": "internal", "message": f"{kind}: {exc}"}
+                    reply = ("ack", cmd_id, False, {**err, "extra": {}})
+                dt = time.monotonic() - t0
+                wall0 += dt  # simulated time pauses while a command is handled
+                sup.paused_s += dt
+                conn.send(("state", plain(sup.state())))
+                conn.send(reply)
+                published = True
+
+            target = sim0 + (time.monotonic() - wall0)
+            due = int((target - twin.time_s) / period + 1e-6)
+            if due > 0 and not broken:
+                n = min(due, max(1, int(MAX_CHUNK_S / period)))
+                n = min(n, max(1, math.ceil((next_pub - twin.time_s) / period - 1e-6)))
+                hb = sup.ticks_until_deadline()
+                if hb is not None:
+                    n = min(n, hb)
+                try:
+                    sup.advance(n)
+                except Exception as exc:  # noqa: BLE001 - a broken twin is a fault
+                    log.error("twin.advance failed:\n%s", traceback.format_exc())
+                    broken = True
+                    sup.fault_reason = f"the twin failed: {exc}"
+                    sup.alarms.append(f"fault: the twin failed: {exc}")
+                lag = sim0 + (time.monotonic() - wall0) - twin.time_s
+                sup.note_lag(max(0.0, lag))
+                if lag > cfg.safety.lag_fault_s:  # faulted: relock the clock
+                    wall0, sim0 = time.monotonic(), float(twin.time_s)
+            if twin.time_s >= next_pub - 1e-9 and not published:
+                conn.send(("state", plain(sup.state())))
+                next_pub = max(next_pub + pub_dt, float(twin.time_s))
+            if twin.time_s >= next_rec:
+                chunk = twin.recording_chunk()
+                if recorder.active:
+                    recorder.append(chunk)
+                next_rec += RECORD_CHUNK_S
+            now = time.monotonic()
+            if now >= next_persist:
+                persist()
+                next_persist = now + wc.persist_period_s
+            if os.getppid() != ppid:
+                return
+            if due <= 1 or broken:
+                conn.poll(IDLE_POLL_S)
+    except (EOFError, BrokenPipeError, ConnectionResetError):
+        return
+    finally:
+        persist()
+        if recorder.active:
+            try:
+                recorder.append(twin.recording_chunk())
+            finally:
+                recorder.stop()
+        db.close()
+
+
+# ---- the web side ---------------------------------------------------------------------
+class WorkerUnavailable(Exception):
+    pass
+
+
+class WorkerRefused(Exception):
+    def __init__(self, status: int, code: str, message: str, extra: dict[str, Any]) -> None:
+        super().__init__(message)
+        self.status, self.code, self.message, self.extra = status, code, message, extra
+
+
+class WorkerClient:
+    """Starts the worker, keeps the latest state, sends commands and awaits their acks."""
+
+    def __init__(
+        self,
+        wc: WorkerConfig,
+        on_state: Callable[[dict[str, Any]], None] | None = None,
+        start_timeout_s: float = 180.0,
+    ) -> None:
+        self.wc = wc
+        self.on_state = on_state
+        self.start_timeout_s = start_timeout_s
+        self.state: dict[str, Any] | None = None
+        self.info: dict[str, Any] = {}
+        self.restarts = 0
+        self._ctx = mp.get_context("spawn")
+        self._ids = itertools.count(1)
+        self._pending: dict[int, concurrent.futures.Future] = {}
+        self._lock = threading.Lock()
+        self._closing = False
+        self._conn: Connection | None = None
+        self._proc: Any = None
+        self._reader: threading.Thread | None = None
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    @property
+    def alive(self) -> bool:
+        return self._proc is not None and self._proc.is_alive() and self._conn is not None
+
+    def start(self) -> None:
+        self._spawn()
+        self._reader = threading.Thread(
+            target=self._read_loop, name="mns-worker-reader", daemon=True
+        )
+        self._reader.start()
+
+    def _spawn(self) -> None:
+        parent, child = self._ctx.Pipe(duplex=True)
+        proc = self._ctx.Process(target=worker_main, args=(child, self.wc), name="mns-worker")
+        proc.daemon = True
+        proc.start()
+        child.close()
+        if not parent.poll(self.start_timeout_s):
+            proc.kill()
+            raise RuntimeError("the live-loop worker did not start in time")
+        try:
+            msg = parent.recv()
+        except EOFError as exc:
+            proc.join(5)
+            raise RuntimeError(
+                f"the live-loop worker died at start (exit {proc.exitcode})"
+            ) from exc
+        if msg[0] != "ready":
+            raise RuntimeError(f"unexpected first message from the worker: {msg[0]!r}")
+        self.info = msg[1]
+        self._proc, self._conn = proc, parent
+
+    def _read_loop(self) -> None:
+        while not self._closing:
+            conn = self._conn
+            try:
+                assert conn is not None
+                msg = conn.recv()
+            except (EOFError, OSError, AssertionError):
+                self._on_death()
+                continue
+            if msg[0] == "state":
+                self.state = msg[1]
+                if self.on_state is not None:
+                    self.on_state(msg[1])
+            elif msg[0] == "ack":
+                with self._lock:
+                    fut = self._pending.pop(msg[1], None)
+                if fut is not None and not fut.done():
+                    fut.set_result((msg[2], msg[3]))
+
+    def _on_death(self) -> None:
+        with self._lock:
+            self._conn = None
+            pending, self._pending = self._pending, {}
+        for fut in pending.values():
+            if not fut.done():
+                fut.set_exception(WorkerUnavailable("the live loop stopped"))
+        if self._proc is not None:
+            self._proc.join(5)
+        if self._closing:
+            return
+        log.error("the live-loop worker ended (exit %s); starting a new one", self._proc.exitcode)
+        if self.state is not None:
+            self.state = {**self.state, "mode": "fault", "alarms": ["the live loop restarted"]}
+        while not self._closing:
+            try:
+                self._spawn()
+                self.restarts += 1
+                return
+            except Exception:  # noqa: BLE001
+                log.exception("worker restart failed; retrying in 1 s")
+                time.sleep(1.0)
+
+    def submit(self, kind: str, payload: dict[str, Any]) -> concurrent.futures.Future:
+        fut: concurrent.futures.Future = concurrent.futures.Future()
+        cmd_id = next(self._ids)
+        with self._lock:
+            conn = self._conn
+            if conn is None:
+                fut.set_exception(WorkerUnavailable("the live loop is restarting"))
+                return fut
+            self._pending[cmd_id] = fut
+            try:
+                conn.send(("cmd", cmd_id, kind, payload))
+            except (OSError, ValueError) as exc:
+                self._pending.pop(cmd_id, None)
+                fut.set_exception(WorkerUnavailable(str(exc)))
+        return fut
+
+    async def call(self, kind: str, payload: dict[str, Any], timeout_s: float = 30.0) -> Any:
+        """Send a command; the result, or raises WorkerRefused / WorkerUnavailable."""
+        fut = self.submit(kind, payload)
+        try:
+            ok, result = await asyncio.wait_for(asyncio.wrap_future(fut), timeout_s)
+        except TimeoutError as exc:
+            raise WorkerUnavailable(
+                f"the live loop did not answer {kind} in {timeout_s} s"
+            ) from exc
+        if not ok:
+            raise WorkerRefused(
+                result["status"], result["code"], result["message"], result["extra"]
+            )
+        return result
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        self._closing = True
+        with self._lock:
+            conn = self._conn
+        if conn is not None:
+            try:
+                conn.send(("shutdown",))
+            except OSError:
+                pass
+        if self._proc is not None:
+            self._proc.join(timeout_s)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join(5)
+        if conn is not None:
+            conn.close()
+
+
+class StateHub:
+    """The latest state for WebSocket clients: the reader thread publishes, tasks await."""
+
+    def __init__(self) -> None:
+        self.latest: dict[str, Any] | None = None
+        self.version = 0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._event: asyncio.Event | None = None
+
+    def attach(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._event = asyncio.Event()
+
+    def publish_threadsafe(self, snap: dict[str, Any]) -> None:
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return
+        try:
+            loop.call_soon_threadsafe(self._publish, snap)
+        except RuntimeError:  # the loop closed meanwhile
+            pass
+
+    def _publish(self, snap: dict[str, Any]) -> None:
+        self.latest = snap
+        self.version += 1
+        ev, self._event = self._event, asyncio.Event()
+        if ev is not None:
+            ev.set()
+
+    async def next(self, after: int, timeout_s: float = 5.0) -> tuple[dict[str, Any] | None, int]:
+        """The first state newer than version ``after`` (or the latest after a timeout)."""
+        if self.version <= after and self._event is not None:
+            try:
+                await asyncio.wait_for(self._event.wait(), timeout_s)
+            except TimeoutError:
+                pass
+        return self.latest, self.version
