@@ -105,6 +105,11 @@ NLOG = 8
 # faults, fault[m, j, :]: code and value
 FAULT_NONE, FAULT_ENC_FREEZE, FAULT_ENC_JUMP, FAULT_ENC_NAN, FAULT_AMP_OFF, FAULT_AMP_SAT = range(6)
 
+# status bits, status[m, j], OR-ed over a run: what the drives report
+# (an absolute encoder's frame counter stops / its frame is invalid; the amplifier's
+# fault output; the commanded torque clipped at the amplifier's peak)
+ST_ENC_STALE, ST_ENC_INVALID, ST_AMP_FAULT, ST_AMP_SATURATED = 1, 2, 4, 8
+
 
 @njit(cache=True, inline="always")
 def _table(x, motor, j, col):
@@ -208,6 +213,7 @@ def run(
     fault,
     noise_counts,
     seed,
+    status,
 ):
     """Advance all manipulators by ``n_ticks`` servo periods.
 
@@ -252,6 +258,8 @@ def run(
         Encoder noise, standard deviation in counts.
     seed : int
         Seed of the encoder noise (deterministic runs); < 0 leaves the generator as is.
+    status : ndarray of int64, shape (n, 3)
+        Drive status bits (ST_*), OR-ed in place.
 
     Returns
     -------
@@ -308,10 +316,12 @@ def run(
                 code = int(fault[m, j, 0])
                 if code == FAULT_ENC_FREEZE:
                     e = enc_hold[m, j]
+                    status[m, j] |= ST_ENC_STALE
                 elif code == FAULT_ENC_JUMP:
                     e += fault[m, j, 1]
                 elif code == FAULT_ENC_NAN:
                     e = math.nan
+                    status[m, j] |= ST_ENC_INVALID
                 if code != FAULT_ENC_FREEZE:
                     enc_hold[m, j] = e
                 enc[j] = e
@@ -410,13 +420,18 @@ def run(
                     peak = min(peak, fault[m, j, 1])
                 if u > peak:
                     u = peak
+                    status[m, j] |= ST_AMP_SATURATED
                 elif u < -peak:
                     u = -peak
+                    status[m, j] |= ST_AMP_SATURATED
                 if not math.isfinite(u):
                     u = 0.0
                 tau_cmd[m, j] = u
                 d = u * _table(abs(u), motor[m], j, M_TAB_R)
-                if code == FAULT_AMP_OFF or md == BRAKE:
+                if code == FAULT_AMP_OFF:
+                    status[m, j] |= ST_AMP_FAULT
+                    d = 0.0
+                elif md == BRAKE:
                     d = 0.0
                 tau_del[m, j] = d
         # ---- 5: plants ------------------------------------------------------------------

@@ -195,6 +195,7 @@ class Simulator:
         self.q_lin = np.zeros(3 * n)
         self.jac = np.zeros((n, 3, 3 * n))
         self.fault = np.zeros((n, 3, 2))
+        self.status = np.zeros((n, 3), dtype=np.int64)
         self.modes = np.full(n, MODES[self.mode], dtype=np.int64)
         self.friction_on = 1
         self.noise_counts = float(self.timing.encoder_noise_counts)
@@ -300,6 +301,12 @@ class Simulator:
         self.fault[manipulator, joint, 0] = code
         self.fault[manipulator, joint, 1] = value
 
+    def take_status(self) -> np.ndarray:
+        """Drive status bits (servo.kernel.ST_*) accumulated since the last call, (n, 3)."""
+        st = self.status.copy()
+        self.status[:] = 0
+        return st
+
     def lock(self, manipulator: int, coords: Sequence[int]) -> None:
         """Hold plant coordinates (0 zeta, 1 theta, 2 phi, 3 alpha) fixed, e.g. a locked load."""
         for c in coords:
@@ -353,6 +360,7 @@ class Simulator:
             self.fault,
             self.noise_counts,
             seed,
+            self.status,
         )
         self.time_s = t0 + n_ticks * self.period_s
         return SimLog.from_raw(t0, self.period_s * log_every, raw)
