@@ -68,7 +68,8 @@ M_PEAK, M_RES, M_NTAB = 0, 1, 2
 M_TAB_T = 3
 M_TAB_R = M_TAB_T + NTAB
 M_CTAB_R = M_TAB_R + NTAB  # the controller's (identified) table, same torques
-NMOTOR = M_CTAB_R + NTAB
+M_JUMP = M_CTAB_R + NTAB  # largest plausible encoder change in one servo period, motor rad
+NMOTOR = M_JUMP + 1
 
 # controller parameters, ctrl[m, j, :]
 (
@@ -99,8 +100,18 @@ S_W1, S_W2, S_W3, S_INT, S_DF, S_EPREV = range(6)
 NCSTATE = 6
 
 # log channels, log[k, m, j, :]
-L_REF, L_POS_MOTOR, L_POS_LOAD, L_TAU_CMD, L_TAU_MOTOR, L_VEL_LOAD, L_FRICTION, L_VEL_REF = range(8)
-NLOG = 8
+(
+    L_REF,
+    L_POS_MOTOR,
+    L_POS_LOAD,
+    L_TAU_CMD,
+    L_TAU_MOTOR,
+    L_VEL_LOAD,
+    L_FRICTION,
+    L_VEL_REF,
+    L_STATUS,
+) = range(9)
+NLOG = 9
 
 # faults, fault[m, j, :]: code and value
 FAULT_NONE, FAULT_ENC_FREEZE, FAULT_ENC_JUMP, FAULT_ENC_NAN, FAULT_AMP_OFF, FAULT_AMP_SAT = range(6)
@@ -108,7 +119,10 @@ FAULT_NONE, FAULT_ENC_FREEZE, FAULT_ENC_JUMP, FAULT_ENC_NAN, FAULT_AMP_OFF, FAUL
 # status bits, status[m, j], OR-ed over a run: what the drives report
 # (an absolute encoder's frame counter stops / its frame is invalid; the amplifier's
 # fault output; the commanded torque clipped at the amplifier's peak)
-ST_ENC_STALE, ST_ENC_INVALID, ST_AMP_FAULT, ST_AMP_SATURATED = 1, 2, 4, 8
+ST_ENC_STALE, ST_ENC_INVALID, ST_AMP_FAULT, ST_AMP_SATURATED, ST_ENC_JUMP = 1, 2, 4, 8, 16
+#: status bits on which the drive itself brakes at once (safe torque off and holding
+#: brakes), as servo drives do on an encoder or power-stage fault
+ST_DRIVE_TRIP = ST_ENC_STALE | ST_ENC_INVALID | ST_AMP_FAULT | ST_ENC_JUMP
 
 
 @njit(cache=True, inline="always")
@@ -323,8 +337,15 @@ def run(
                     e = math.nan
                     status[m, j] |= ST_ENC_INVALID
                 if code != FAULT_ENC_FREEZE:
+                    last = enc_hold[m, j]
+                    if math.isfinite(last) and abs(e - last) > motor[m, j, M_JUMP]:
+                        status[m, j] |= ST_ENC_JUMP
                     enc_hold[m, j] = e
                 enc[j] = e
+                if status[m, j] & ST_DRIVE_TRIP:
+                    # the drives share one safety chain: every axis brakes
+                    for mm in range(n):
+                        mode[mm] = BRAKE
             joints_from_motors(enc, p, qm)
             for j in range(3):
                 qm_all[m, j] = qm[j]
@@ -430,6 +451,8 @@ def run(
                 d = u * _table(abs(u), motor[m], j, M_TAB_R)
                 if code == FAULT_AMP_OFF:
                     status[m, j] |= ST_AMP_FAULT
+                    for mm in range(n):
+                        mode[mm] = BRAKE
                     d = 0.0
                 elif md == BRAKE:
                     d = 0.0
@@ -545,5 +568,6 @@ def run(
                     lg[L_TAU_CMD] = tau_cmd[m, j]
                     lg[L_TAU_MOTOR] = tau_del[m, j]
                     lg[L_FRICTION] = ffric[m, j]
+                    lg[L_STATUS] = status[m, j]
             n_logged += 1
     return n_logged

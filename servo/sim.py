@@ -54,6 +54,7 @@ class SimLog:
     torque_command_Nm: np.ndarray
     torque_motor_Nm: np.ndarray
     friction_Nm: np.ndarray
+    status: np.ndarray
 
     @staticmethod
     def from_raw(t0: float, dt: float, raw: np.ndarray) -> SimLog:
@@ -69,6 +70,7 @@ class SimLog:
             torque_command_Nm=raw[:, :, :, K.L_TAU_CMD].copy(),
             torque_motor_Nm=raw[:, :, :, K.L_TAU_MOTOR].copy(),
             friction_Nm=raw[:, :, :, K.L_FRICTION].copy(),
+            status=raw[:, :, :, K.L_STATUS].astype(np.int64),
         )
 
 
@@ -176,6 +178,9 @@ class Simulator:
                 jt = s.manipulator.joints[name]
                 self.fric[m, j] = friction_row(jt.friction, jt)
                 self.motor[m, j] = motor_row(jt)
+                # an encoder step larger than three periods at the velocity limit
+                ratio = self.motor_ratio(m)[j]
+                self.motor[m, j, K.M_JUMP] = 3.0 * jt.limits.velocity_max * ratio * Ts + 1e-4
                 self.ctrl[m, j] = ctrl_row(self.controller, name, jt, Ts)
         self.locked = np.zeros((n, 4), dtype=np.int64)
         for m, s in enumerate(self.plants):

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from servo import kernel as K
 from servo.sim import Simulator, simulator_for
 from twin.config import MANIPULATORS, SuiteConfig
 from twin.kinematics import JOINTS, as_joints, joints_dict
@@ -198,9 +199,11 @@ class LiveTwin:
         self.v_jog = np.array([jl[j].jog_velocity_max for j in range(3)] * 2)
         self.slow_zone = np.array(list(cfg.safety.soft_limit_slowdown_zone) * 2)
         self.fe_max = np.array(list(cfg.safety.following_error_max) * 2)
+        self._sat_blocks = np.zeros(6, dtype=np.int64)
         self.mode = "stopped"
         self.alarms: list[str] = []
         self.fault_reason: str | None = None
+        self.fault_time: float | None = None
         self._brake_after_stop = False
         r0 = q0.reshape(6).copy()
         self.ref_r = r0.copy()
@@ -383,12 +386,13 @@ class LiveTwin:
         self.motion = Hold(r)
         self._set_mode("ready")
 
-    def fault(self, reason: str, immediate: bool = False) -> None:
+    def fault(self, reason: str, immediate: bool = False, at: float | None = None) -> None:
         """Fault stop (category 1): controlled stop, then brakes and torque off; with
         ``immediate`` (the servo's measurement cannot be trusted) brakes at once."""
         if self.mode == "fault":
             return
         self.fault_reason = reason
+        self.fault_time = self.time_s if at is None else at
         self._alarm(reason)
         if immediate:
             self.sim.set_mode("brake")
@@ -440,7 +444,7 @@ class LiveTwin:
             "motor_torque": log.torque_motor_Nm[-1].reshape(6).copy(),
         }
         self._record(log)
-        self._supervise(log, fe)
+        self._supervise(log, fe, self.sim.take_status())
         self._progress()
 
     def _progress(self) -> None:
@@ -463,8 +467,38 @@ class LiveTwin:
             if self.mode == "stopping":
                 self._set_mode("stopped")
 
-    def _supervise(self, log, fe: np.ndarray) -> None:
+    def _joint_name(self, i: int) -> str:
+        return f"{MANIPULATORS[i // 3]} {JOINTS[i % 3]}"
+
+    @staticmethod
+    def _trip_time(log, i: int, bit: int) -> float:
+        """Simulated time of the first servo tick whose drive status shows ``bit``."""
+        st = log.status.reshape(-1, 6)[:, i]
+        k = int(np.argmax((st & bit) != 0))
+        return float(log.t_s[k])
+
+    def _supervise(self, log, fe: np.ndarray, status: np.ndarray) -> None:
+        """Machine-level checks after every block of servo ticks.
+
+        Sensor and amplifier faults brake at once (the servo cannot be trusted without
+        its measurement or its torque); a following error over its bound is a
+        category 1 fault stop; saturation is an alarm."""
+        st = status.reshape(6)
         pos = log.position_motor.reshape(-1, 6)
+        for bit, words in (
+            (K.ST_ENC_INVALID, "reports an invalid frame"),
+            (K.ST_ENC_STALE, "stopped updating (its frame counter is frozen)"),
+            (K.ST_ENC_JUMP, "jumped between two samples by more than any motion can"),
+        ):
+            bad = (st & bit) != 0
+            if bad.any():
+                i = int(np.argmax(bad))
+                self.fault(
+                    f"encoder of {self._joint_name(i)} {words}: brakes applied",
+                    immediate=True,
+                    at=self._trip_time(log, i, bit),
+                )
+                return
         if not (
             np.all(np.isfinite(pos))
             and np.all(np.isfinite(self.sim.q))
@@ -475,15 +509,40 @@ class LiveTwin:
                 immediate=True,
             )
             return
+        amp = (st & K.ST_AMP_FAULT) != 0
+        if amp.any():
+            i = int(np.argmax(amp))
+            self.fault(
+                f"amplifier of {self._joint_name(i)} reports a fault: torque off, brakes applied",
+                immediate=True,
+                at=self._trip_time(log, i, K.ST_AMP_FAULT),
+            )
+            return
+        sat = (st & K.ST_AMP_SATURATED) != 0
+        self._sat_blocks = np.where(sat, self._sat_blocks + 1, 0)
+        for i in np.flatnonzero(self._sat_blocks == self.SATURATION_ALARM_BLOCKS):
+            self._alarm(f"amplifier of {self._joint_name(int(i))} saturated at its peak torque")
         if self.mode == "fault":
             return
         worst = np.max(np.abs(fe), axis=0)
+        # a joint whose drive is at its torque limit and falling behind cannot follow a
+        # controlled stop either: brake at once
+        losing = (self._sat_blocks > 0) & (worst > 0.25 * self.fe_max)
+        if losing.any():
+            i = int(np.argmax(losing))
+            unit, scale = ("mm", 1e3) if i % 3 == 0 else ("deg", 180 / math.pi)
+            self.fault(
+                f"{self._joint_name(i)} cannot follow at its torque limit (following error "
+                f"{worst[i] * scale:.2f} {unit}): brakes applied",
+                immediate=True,
+            )
+            return
         over = worst > self.fe_max
         if over.any():
             i = int(np.argmax(over / self.fe_max))
             unit, scale = ("mm", 1e3) if i % 3 == 0 else ("deg", 180 / math.pi)
             self.fault(
-                f"following error on {MANIPULATORS[i // 3]} {JOINTS[i % 3]}: "
+                f"following error on {self._joint_name(i)}: "
                 f"{worst[i] * scale:.2f} {unit} exceeds {self.fe_max[i] * scale:.2f} {unit}"
             )
             return
@@ -492,8 +551,11 @@ class LiveTwin:
         if lo.any() or hi.any():
             i = int(np.argmax(lo | hi))
             self.fault(
-                f"{MANIPULATORS[i // 3]} {JOINTS[i % 3]} reached its hard limit", immediate=True
+                f"{self._joint_name(i)} reached its hard limit: brakes applied", immediate=True
             )
+
+    #: consecutive saturated blocks (planner periods) before the saturation alarm
+    SATURATION_ALARM_BLOCKS = 3
 
     # ---- magnetics -------------------------------------------------------------------------
     #: refresh the magnetic surrogate when any joint has moved this far from its
