@@ -294,7 +294,7 @@ def _qp_step(JB, r, grad, w2, A, g, dq, act_tol, max_add, mu):
         for a in range(3):
             S[a, a] += mu * tr
         for a in range(3, m):
-            S[a, a] += 1e-10 * (S[a, a] + 1e-12)
+            S[a, a] += 1e-13 * (S[a, a] + 1e-12)
         lam = np.linalg.solve(S, rhs)
         for c in range(6):
             s = -grad[c]

@@ -1,0 +1,322 @@
+"""Field rotation planning: from the current field to a new direction along the great circle.
+
+Plan
+----
+1. The start field ``B0`` is the field at the point at the current joints.  The path
+   turns its direction along the great circle to the goal direction (slerp) in steps of
+   at most ``step_rad`` while its magnitude goes linearly from ``|B0|`` to the goal
+   magnitude (never below ``cfg.target.min_field_during_rotation_T`` if both ends are
+   above it).  Each intermediate field is solved by :func:`twin.ik.solve` warm-started
+   from the previous waypoint's joints (no restarts), so the joint path is continuous.
+2. Time parametrization (simple, documented for the PVT planner): all six joints move
+   along the waypoint path with one path parameter ``s`` (waypoint index), so they are
+   synchronized by construction.  With ``q'`` and ``q''`` the central differences of
+   the waypoints in ``s``, the speed ``sdot`` at each waypoint is capped by
+   ``|q'_j| sdot <= v_max_j`` and ``|q''_j| sdot^2 <= a_max_j / 2``, and ``sddot`` by
+   ``|q'_j| sddot <= a_max_j / 2``; a forward and a backward pass over ``sdot^2``
+   (the discretized time-optimal path parametrization, rest to rest) gives ``sdot`` at
+   every waypoint and the times from ``dt = 2 ds / (sdot_i + sdot_i+1)``.  Waypoint
+   velocities are ``q' sdot``.
+3. The waypoints (times, positions, velocities) are what a cubic PVT planner consumes;
+   :func:`sample` interpolates them the same way (cubic Hermite) at the servo rate.  If
+   the sampled velocity or acceleration exceeds a limit anywhere, the whole timing is
+   stretched uniformly (velocity scales with 1/k, acceleration with 1/k^2) until it fits.
+
+If the start field is below the minimum (e.g. at home, where the two magnets cancel at
+the target), there is no start direction to turn from: the plan is the direct joint
+move to the goal (``arc = False``) and says so.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from twin.config import SuiteConfig
+from twin.ik import IKResult, solve
+from twin.kinematics import JOINTS, as_joints
+from twin.magnetics import field_at
+
+ANTIPODAL_RAD = 1e-3  # ends closer than this to opposite: the circle is a free choice
+ANTIPODAL_TURNS = 8  # circles tried about the start direction for a half turn
+
+
+@dataclass(frozen=True)
+class FieldPath:
+    """A planned field rotation.
+
+    Attributes
+    ----------
+    success : bool
+        Every waypoint solved, within the limits.
+    reason : str
+        ``"ok"`` or what failed.
+    arc : bool
+        Whether the path follows the great circle (False: a direct move from a start
+        field below the minimum).
+    times_s : ndarray, shape (N,)
+        Waypoint times from the start, s.
+    joints : ndarray, shape (N, 2, 3)
+        Waypoint joints (zeta m, theta rad, phi rad) of left and right.
+    velocities : ndarray, shape (N, 2, 3)
+        Waypoint joint velocities (m/s, rad/s); zero at both ends.
+    fields_T : ndarray, shape (N, 3)
+        Planned field at each waypoint, T.
+    duration_s : float
+        The ETA: time of the last waypoint.
+    goal : IKResult
+        The solve of the last waypoint (the requested field).
+    """
+
+    success: bool
+    reason: str
+    arc: bool
+    times_s: np.ndarray
+    joints: np.ndarray
+    velocities: np.ndarray
+    fields_T: np.ndarray
+    duration_s: float
+    goal: IKResult
+
+
+def _slerp(b0: np.ndarray, b1: np.ndarray, n: int, turn: float = 0.0) -> np.ndarray:
+    """``n + 1`` unit vectors from ``b0`` to ``b1`` along the great circle, (n+1, 3).
+
+    For antipodal ends any great circle joins them: ``turn`` (rad) picks one, turned
+    about ``b0`` from the one through the world x axis (or y)."""
+    c = float(np.clip(b0 @ b1, -1.0, 1.0))
+    om = math.acos(c)
+    if om < 1e-9:
+        return np.repeat(b0[None], n + 1, axis=0)
+    if math.pi - om < ANTIPODAL_RAD:
+        ref = np.array([1.0, 0.0, 0.0]) if abs(b0[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        e1 = np.cross(b0, ref)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(b0, e1)
+        perp = math.cos(turn) * e1 + math.sin(turn) * e2
+        t = np.linspace(0.0, om, n + 1)[:, None]
+        return np.cos(t) * b0 + np.sin(t) * perp
+    t = np.linspace(0.0, 1.0, n + 1)[:, None]
+    return (np.sin((1 - t) * om) * b0 + np.sin(t * om) * b1) / math.sin(om)
+
+
+def _limits(cfg: SuiteConfig) -> tuple[np.ndarray, np.ndarray]:
+    v = np.array([cfg.manipulator.joints[j].limits.velocity_max for j in JOINTS] * 2)
+    a = np.array([cfg.manipulator.joints[j].limits.acceleration_max for j in JOINTS] * 2)
+    return v, a
+
+
+def time_parametrize(
+    cfg: SuiteConfig, joints: np.ndarray, servo_dt: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Times (N,) and velocities (N, 2, 3) of a rest-to-rest move through ``joints``
+    (N, 2, 3) within the velocity and acceleration limits, all joints synchronized (see
+    the module docstring for the method)."""
+    Q = np.asarray(joints, dtype=float).reshape(len(joints), 6)
+    n = len(Q)
+    vmax, amax = _limits(cfg)
+    if n == 1:
+        return np.zeros(1), np.zeros((1, 2, 3))
+    d1 = np.gradient(Q, axis=0)  # q' per unit s
+    d2 = np.zeros_like(Q)
+    if n >= 3:
+        d2[1:-1] = Q[2:] - 2 * Q[1:-1] + Q[:-2]
+    eps = 1e-12
+    sd_cap = np.min(vmax / (np.abs(d1) + eps), axis=1)
+    sd_cap = np.minimum(sd_cap, np.sqrt(np.min(0.5 * amax / (np.abs(d2) + eps), axis=1)))
+    sdd = np.min(0.5 * amax / (np.abs(d1) + eps), axis=1)
+    x = np.minimum(sd_cap**2, np.inf)
+    x[0] = x[-1] = 0.0
+    for i in range(n - 1):  # forward: accelerate
+        x[i + 1] = min(x[i + 1], x[i] + 2 * min(sdd[i], sdd[i + 1]))
+    for i in range(n - 1, 0, -1):  # backward: decelerate
+        x[i - 1] = min(x[i - 1], x[i] + 2 * min(sdd[i], sdd[i - 1]))
+    sd = np.sqrt(np.maximum(x, 0.0))
+    dt = 2.0 / np.maximum(sd[1:] + sd[:-1], 1e-12)
+    t = np.concatenate([[0.0], np.cumsum(dt)])
+    V = d1 * sd[:, None]
+    V[0] = V[-1] = 0.0
+    # stretch uniformly until the cubic interpolation at the servo rate fits the limits
+    dt_s = cfg.servo.period_s if servo_dt is None else servo_dt
+    for _ in range(20):
+        _, _, qd, qdd = sample(t, Q.reshape(n, 2, 3), V.reshape(n, 2, 3), dt_s)
+        rv = float(np.max(np.abs(qd.reshape(-1, 6)) / vmax))
+        ra = float(np.max(np.abs(qdd.reshape(-1, 6)) / amax))
+        k = max(rv, math.sqrt(ra))
+        if k <= 1.0:
+            break
+        k *= 1.001
+        t = t * k
+        V = V / k
+    return t, V.reshape(n, 2, 3)
+
+
+def sample(
+    times_s: np.ndarray, joints: np.ndarray, velocities: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Cubic Hermite interpolation of PVT waypoints at period ``dt`` (the servo rate).
+
+    Returns
+    -------
+    t : ndarray, shape (M,)
+    q, qd, qdd : ndarray, shape (M, 2, 3)
+        Position, velocity and acceleration at ``t``.
+    """
+    T = np.asarray(times_s, dtype=float)
+    Q = np.asarray(joints, dtype=float).reshape(len(T), -1)
+    V = np.asarray(velocities, dtype=float).reshape(len(T), -1)
+    t = np.arange(0.0, T[-1] + 0.5 * dt, dt)
+    t[-1] = min(t[-1], T[-1])
+    if len(T) == 1:
+        z = np.zeros((len(t), 2, 3))
+        return t, np.repeat(Q.reshape(1, 2, 3), len(t), axis=0), z, z.copy()
+    i = np.clip(np.searchsorted(T, t, side="right") - 1, 0, len(T) - 2)
+    h = (T[i + 1] - T[i])[:, None]
+    u = ((t - T[i])[:, None]) / h
+    p0, p1, v0, v1 = Q[i], Q[i + 1], V[i] * h, V[i + 1] * h
+    h00, h10, h01, h11 = (
+        2 * u**3 - 3 * u**2 + 1,
+        u**3 - 2 * u**2 + u,
+        -2 * u**3 + 3 * u**2,
+        u**3 - u**2,
+    )
+    q = h00 * p0 + h10 * v0 + h01 * p1 + h11 * v1
+    d00, d10, d01, d11 = 6 * u**2 - 6 * u, 3 * u**2 - 4 * u + 1, -6 * u**2 + 6 * u, 3 * u**2 - 2 * u
+    qd = (d00 * p0 + d10 * v0 + d01 * p1 + d11 * v1) / h
+    e00, e10, e01, e11 = 12 * u - 6, 6 * u - 4, -12 * u + 6, 6 * u - 2
+    qdd = (e00 * p0 + e10 * v0 + e01 * p1 + e11 * v1) / h**2
+    m = len(t)
+    return t, q.reshape(m, 2, 3), qd.reshape(m, 2, 3), qdd.reshape(m, 2, 3)
+
+
+def plan_rotation(
+    cfg: SuiteConfig,
+    current: np.ndarray | dict,
+    direction,
+    magnitude_T: float | None = None,
+    point_m=None,
+    step_rad: float = math.radians(1.0),
+) -> FieldPath:
+    """Plan the field rotation from the field at ``current`` joints to ``direction``.
+
+    Parameters
+    ----------
+    cfg : SuiteConfig
+    current : ndarray (2, 3) or CONTRACT joints dict
+    direction : array-like, shape (3,)
+        Goal direction (normalized here; zero or non-finite raises ``ValueError``).
+    magnitude_T : float, optional
+        Goal |B| (default ``cfg.target.field_magnitude_T``).
+    point_m : array-like, shape (3,), optional
+        Where (default the target).
+    step_rad : float
+        Largest angle between consecutive waypoint fields.
+
+    Returns
+    -------
+    FieldPath
+    """
+    q_cur = as_joints(current)
+    goal_direct = solve(cfg, direction, magnitude_T, point_m, current=q_cur)
+    b1, mag1, x = goal_direct.direction, goal_direct.magnitude_target_T, goal_direct.point_m
+    B0 = field_at(cfg, q_cur, x)
+    m0 = float(np.linalg.norm(B0))
+    bmin = cfg.target.min_field_during_rotation_T
+    if m0 < bmin:
+        q = np.stack([q_cur, goal_direct.joints])
+        t, V = time_parametrize(cfg, q)
+        return FieldPath(
+            goal_direct.success,
+            ("ok" if goal_direct.success else goal_direct.reason)
+            + f"; start field {m0 * 1e3:.1f} mT is below {bmin * 1e3:.0f} mT: direct move",
+            False, t, q, V, np.stack([B0, goal_direct.field_T]), float(t[-1]), goal_direct,
+        )  # fmt: skip
+    b0 = B0 / m0
+    om = math.acos(float(np.clip(b0 @ b1, -1.0, 1.0)))
+    n = max(1, math.ceil(om / step_rad))
+    mags = np.linspace(m0, mag1, n + 1)
+    turns = [0.0]
+    if math.pi - om < ANTIPODAL_RAD:
+        turns = [2 * math.pi * k / ANTIPODAL_TURNS for k in range(ANTIPODAL_TURNS)]
+    for turn in turns:
+        dirs = _slerp(b0, b1, n, turn)
+        qs = [q_cur]
+        fields = [B0]
+        res: IKResult = goal_direct
+        ok, reason = True, "ok"
+        for i in range(1, n + 1):
+            res = solve(cfg, dirs[i], mags[i], x, current=qs[-1], restarts=False,
+                        nearest_direction=False)  # fmt: skip
+            if not res.success:
+                ok, reason = False, f"waypoint {i} of {n}: {res.reason}"
+                break
+            qs.append(res.joints)
+            fields.append(res.field_T)
+        if ok:
+            break
+    if ok and not goal_direct.success:
+        ok, reason = False, goal_direct.reason
+    q = np.stack(qs)
+    t, V = time_parametrize(cfg, q)
+    return FieldPath(ok, reason, True, t, q, V, np.stack(fields), float(t[-1]), res)
+
+
+@dataclass(frozen=True)
+class PathCheck:
+    """A field path sampled at the servo rate.
+
+    Attributes
+    ----------
+    t_s : ndarray, shape (M,)
+    field_T : ndarray, shape (M, 3)
+    min_field_T : float
+        Smallest |B| over the samples.
+    max_off_arc_rad : float
+        Largest angle of the field direction out of the great circle's plane, or beyond
+        its ends.
+    max_velocity_ratio, max_acceleration_ratio : float
+        Largest |qd| / v_max and |qdd| / a_max over joints and samples.
+    """
+
+    t_s: np.ndarray
+    field_T: np.ndarray
+    min_field_T: float
+    max_off_arc_rad: float
+    max_velocity_ratio: float
+    max_acceleration_ratio: float
+
+
+def check_path(cfg: SuiteConfig, path: FieldPath, dt: float | None = None) -> PathCheck:
+    """Sample ``path`` at the servo period (default ``cfg.servo.period_s``) and measure
+    the field and the limits along it."""
+    dt = cfg.servo.period_s if dt is None else dt
+    t, q, qd, qdd = sample(path.times_s, path.joints, path.velocities, dt)
+    x = path.goal.point_m
+    B = np.array([field_at(cfg, qi, x) for qi in q])
+    mag = np.linalg.norm(B, axis=1)
+    b0 = path.fields_T[0] / np.linalg.norm(path.fields_T[0])
+    b1 = path.fields_T[-1] / np.linalg.norm(path.fields_T[-1])
+    u = B / mag[:, None]
+    ax = np.cross(b0, b1)
+    off = 0.0
+    if np.linalg.norm(ax) > 1e-9:
+        ax /= np.linalg.norm(ax)
+        out_of_plane = np.abs(np.arcsin(np.clip(u @ ax, -1, 1)))
+        om = math.acos(float(np.clip(b0 @ b1, -1, 1)))
+        proj = u - (u @ ax)[:, None] * ax
+        proj /= np.linalg.norm(proj, axis=1, keepdims=True)
+        a0 = np.arccos(np.clip(proj @ b0, -1, 1))
+        a1 = np.arccos(np.clip(proj @ b1, -1, 1))
+        beyond = np.maximum(0.0, np.maximum(a0, a1) - om)  # outside the arc's ends
+        off = float(np.max(np.maximum(out_of_plane, beyond)))
+    vmax, amax = _limits(cfg)
+    return PathCheck(
+        t,
+        B,
+        float(np.min(mag)),
+        off,
+        float(np.max(np.abs(qd.reshape(-1, 6)) / vmax)),
+        float(np.max(np.abs(qdd.reshape(-1, 6)) / amax)),
+    )
