@@ -1,0 +1,89 @@
+"""``mns experiment`` through the command line, as a script would call it (CONTRACT.md)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+from app.cli import main
+
+
+def _run(args, capsys):
+    rc = main(args)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_step_json(capsys, tmp_path):
+    png = tmp_path / "step.png"
+    rc, out, err = _run(
+        [
+            "experiment",
+            "step",
+            "--joint",
+            "phi",
+            "--amplitude-deg",
+            "3",
+            "--duration",
+            "0.5",
+            "--sample-rate",
+            "500",
+            "--json",
+            "--plot",
+            str(png),
+        ],
+        capsys,
+    )
+    assert rc == 0
+    d = json.loads(out)  # exactly one JSON object on stdout
+    assert d["kind"] == "step" and d["joint"] == "phi" and d["controller"] == "ctc"
+    assert d["unit"] == "rad" and d["manipulator"] == "left"
+    assert set(d["metrics"]) == {
+        "rise_time_s",
+        "settling_time_s",
+        "overshoot_pct",
+        "steady_state_error",
+        "max_tracking_error",
+        "torque_rms_Nm",
+        "torque_hf_rms_Nm",
+    }
+    t = d["samples"]["t_s"]
+    assert t[1] - t[0] == pytest.approx(1 / 500, rel=1e-9)
+    assert d["samples"]["reference"][-1] == pytest.approx(math.radians(3), rel=1e-12)
+    assert png.stat().st_size > 1000
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["experiment", "step", "--joint", "zeta", "--amplitude-mm", "5"],  # no zeta on the fixture
+        ["experiment", "step", "--joint", "phi", "--amplitude-deg", "90"],  # beyond the limits
+        ["experiment", "step", "--joint", "phi", "--amplitude-deg", "3", "--manipulator", "middle"],
+        ["experiment", "step", "--joint", "phi", "--amplitude-deg", "3", "--amplitude-mm", "3"],
+        ["experiment", "step", "--joint", "phi"],  # amplitude required
+        ["experiment", "sine", "--joint", "phi", "--amplitude-deg", "10"],  # frequency required
+        ["experiment", "step", "--joint", "phi", "--amplitude-mm", "3"],  # wrong unit
+    ],
+)
+def test_bad_arguments_exit_2_one_line(args, capsys):
+    try:
+        rc = main(args)
+    except SystemExit as exc:  # argparse
+        rc = exc.code
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_help_via_subprocess():
+    r = subprocess.run(
+        [sys.executable, "-m", "app.cli", "experiment", "sine", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 0 and "--frequency" in r.stdout and "--cycles" in r.stdout

@@ -1,0 +1,192 @@
+"""Issue #3 "What it must show", on the twin: the experiments and their metrics.
+
+Spec values are the paper's requirements of Sec. IV (i)-(iv); metric definitions are
+CONTRACT.md's.  Runs are a few simulated seconds each (the kernel is cached by numba).
+Where the twin does not meet a requirement the test is marked xfail with the measured
+cause (docs/servo.md), never loosened.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from servo.experiments import (
+    ExperimentError,
+    linearize_closed_loop,
+    run_experiment,
+    sine_metrics,
+    step_metrics,
+    torque_hf_rms,
+)
+
+DEG = math.pi / 180.0
+FS = 2000.0  # paper Sec. V: 0.5 ms servo period
+
+CABLE_UNDAMPED = (
+    "twin's cable has no damping: the CTC loop with C(s) of eq. (13) leaves the 55 Hz "
+    "cable mode at damping ratio -1.3 % (docs/servo.md, boundary-layer check)"
+)
+
+
+# --- metrics on signals of known shape ----------------------------------------------------
+def test_step_metrics_first_order():
+    """y = 1 - exp(-t/tau): rise 10-90 % = tau ln 9, 1 % settling = tau ln 100 (analytic)."""
+    tau = 0.05
+    t = np.arange(0, 2.0, 1 / FS)
+    y = 1 - np.exp(-t / tau)
+    m = step_metrics(t, np.ones_like(t), y, np.zeros_like(t), FS)
+    assert m.rise_time_s == pytest.approx(tau * math.log(9), abs=1.5 / FS)
+    # y_f is the mean of the last 10 %, 1 within 1e-16: the band is around it
+    assert m.settling_time_s == pytest.approx(tau * math.log(100), abs=1.5 / FS)
+    assert m.overshoot_pct == pytest.approx(0.0, abs=1e-9)
+    assert m.steady_state_error == pytest.approx(0.0, abs=1e-12)
+
+
+def test_step_metrics_from_initial_value_and_overshoot():
+    """y_0 != 0 (as after stiction) and a 20 % overshoot of a second-order response."""
+    t = np.arange(0, 3.0, 1 / FS)
+    zeta = -math.log(0.2) / math.sqrt(math.pi**2 + math.log(0.2) ** 2)  # 20 % overshoot
+    wn = 30.0
+    wd = wn * math.sqrt(1 - zeta**2)
+    s = 1 - np.exp(-zeta * wn * t) * (
+        np.cos(wd * t) + zeta / math.sqrt(1 - zeta**2) * np.sin(wd * t)
+    )
+    y = 0.5 + 0.1 * s
+    m = step_metrics(t, np.full_like(t, 0.6), y, np.zeros_like(t), FS)
+    assert m.overshoot_pct == pytest.approx(20.0, rel=1e-3)
+
+
+def test_torque_hf_rms_passes_high_and_stops_low():
+    """Butterworth 4th order at 20 Hz: a 100 Hz sine keeps its RMS (1/sqrt 2), 1 Hz is gone."""
+    t = np.arange(0, 4.0, 1 / FS)
+    hi = np.sin(2 * math.pi * 100 * t)
+    lo = 5 * np.sin(2 * math.pi * 1 * t)
+    sl = slice(int(FS), int(3 * FS))
+    assert torque_hf_rms(hi + lo, FS, sl) == pytest.approx(1 / math.sqrt(2), rel=1e-3)
+    assert torque_hf_rms(lo, FS, sl) < 1e-3
+
+
+def test_sine_metrics_after_first_cycle():
+    t = np.arange(0, 6.0, 1 / FS)
+    r = np.sin(math.pi * t)
+    y = r.copy()
+    y[t < 2.0] += 0.5  # the first cycle is not counted
+    y[t >= 2.0] += 0.01 * np.sin(7 * t[t >= 2.0])
+    m = sine_metrics(t, r, y, np.zeros_like(t), FS, 0.5)
+    assert m.rise_time_s is None and m.settling_time_s is None and m.overshoot_pct is None
+    assert m.max_tracking_error == pytest.approx(0.01, rel=1e-3)
+
+
+# --- the fixture at 36 psi ---------------------------------------------------------------
+def test_phi_step_3deg(fixture_cfg):
+    """Requirements (i)-(iii) on a 3 deg Phi step (paper Fig. 8: rise 30 ms, settle 70 ms)."""
+    r = run_experiment(fixture_cfg, kind="step", joint="phi", amplitude=3 * DEG)
+    m = r.metrics
+    assert m.rise_time_s is not None and m.rise_time_s <= 0.100
+    assert m.settling_time_s is not None and m.settling_time_s <= 0.300
+    assert m.steady_state_error <= 0.75 * DEG
+    d = r.to_dict()
+    assert set(d) == {
+        "kind",
+        "config",
+        "manipulator",
+        "joint",
+        "controller",
+        "unit",
+        "metrics",
+        "samples",
+    }
+    assert set(d["samples"]) == {
+        "t_s",
+        "reference",
+        "reference_planned",
+        "position_load",
+        "position_motor",
+        "torque_command_Nm",
+        "torque_motor_Nm",
+    }
+    assert d["samples"]["t_s"][0] == 0.0 and d["unit"] == "rad"
+    # the planner shapes the step within Phi's acceleration limit (config: 12 rad/s^2)
+    acc = np.diff(r.reference_planned, 2) * FS**2
+    assert np.max(np.abs(acc)) <= 12.0 * (1 + 1e-6)
+
+
+def test_theta_sine_90deg(fixture_cfg):
+    """Requirement (iv): Theta 90 deg at 0.5 Hz, max error after the first cycle <= 0.375 deg."""
+    r = run_experiment(
+        fixture_cfg, kind="sine", joint="theta", amplitude=90 * DEG, frequency=0.5, cycles=2
+    )
+    assert r.metrics.max_tracking_error <= 0.375 * DEG
+
+
+@pytest.mark.xfail(reason=CABLE_UNDAMPED, strict=True)
+def test_phi_sine_60deg(fixture_cfg):
+    """Requirement (iv): Phi 60 deg at 0.5 Hz, max error after the first cycle <= 0.75 deg."""
+    r = run_experiment(
+        fixture_cfg, kind="sine", joint="phi", amplitude=60 * DEG, frequency=0.5, cycles=2
+    )
+    assert r.metrics.max_tracking_error <= 0.75 * DEG
+
+
+@pytest.mark.xfail(reason=CABLE_UNDAMPED, strict=True)
+def test_boundary_layer_stable(fixture_cfg):
+    """Sec. II: the closed loop with the full model (cable) is stable at several poses."""
+    for pose in ([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.5, -0.8]):
+        lin = linearize_closed_loop(fixture_cfg, np.array([pose]), substeps=4)
+        assert lin.spectral_radius < 1.0, pose
+
+
+def test_boundary_layer_cable_mode(fixture_cfg):
+    """The linearization finds the cable mode near the paper's 54 Hz (Sec. III), and a
+    cable damping ratio of 2 % makes the loop stable (the sensitivity the docs report)."""
+    q = np.array([[0.0, 0.0, 0.0]])
+    lin = linearize_closed_loop(fixture_cfg, q, substeps=4)
+    assert 50.0 <= lin.cable_mode_hz <= 60.0
+    assert linearize_closed_loop(fixture_cfg, q, substeps=4, cable_damping_ratio=0.02).stable
+
+
+# --- the suite -----------------------------------------------------------------------------
+@pytest.mark.parametrize("manipulator", ["left", "right"])
+def test_suite_steps(suite_cfg, manipulator):
+    """(i)-(iii) per joint on the suite: 3 deg Theta and Phi, 5 mm Zeta (ss error <= 0.375 mm)."""
+    for joint, a, sse in (
+        ("phi", 3 * DEG, 0.75 * DEG),
+        ("theta", 3 * DEG, 0.375 * DEG),
+        ("zeta", 0.005, 0.375e-3),
+    ):
+        m = run_experiment(
+            suite_cfg, kind="step", joint=joint, amplitude=a, manipulator=manipulator, duration=0.6
+        ).metrics
+        assert m.steady_state_error <= sse, joint
+        assert m.settling_time_s is not None and m.settling_time_s <= 0.300, joint
+        if joint != "zeta":
+            assert m.rise_time_s <= 0.100, joint
+
+
+@pytest.mark.xfail(
+    reason="zeta acceleration_max 0.5 m/s^2 (config) makes the fastest 5 mm "
+    "move 200 ms; its 10-90 % rise is 112 ms (docs/servo.md)",
+    strict=True,
+)
+def test_suite_zeta_rise(suite_cfg):
+    m = run_experiment(suite_cfg, kind="step", joint="zeta", amplitude=0.005, duration=0.6).metrics
+    assert m.rise_time_s <= 0.100
+
+
+# --- arguments -------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"joint": "zeta", "amplitude": 0.005},  # the fixture has no zeta
+        {"joint": "phi", "amplitude": 90 * DEG},  # beyond the soft limits
+        {"joint": "phi", "amplitude": 3 * DEG, "manipulator": "right"},
+        {"joint": "phi", "amplitude": 3 * DEG, "move_time": 0.01},  # faster than the limits
+        {"joint": "phi", "amplitude": 80 * DEG, "kind": "sine", "frequency": 0.5},
+    ],
+)
+def test_bad_arguments(fixture_cfg, kw):
+    with pytest.raises(ExperimentError):
+        run_experiment(fixture_cfg, **kw)
