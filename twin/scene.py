@@ -214,8 +214,22 @@ def parse_snapshot(snapshot: Mapping[str, Any], last: SceneState | None = None) 
 
 def plan_joints(plan: Mapping[str, Any]) -> dict[str, tuple[float, float, float]] | None:
     """Goal joints of both manipulators from a ``/field/plan`` answer, or None."""
-    for key in ("joints", "goal_joints", "goal"):
+    for key in ("goal_joints", "goal", "joints"):
         js = plan.get(key)
+        if isinstance(js, list) and js:
+            # a PVT path: rows of six joints (left zeta, theta, phi, right ...); last = goal
+            try:
+                last = np.asarray(js[-1] if isinstance(js[0], list) else js, dtype=float).reshape(
+                    -1
+                )
+            except (TypeError, ValueError):
+                continue
+            if last.shape == (6,) and np.all(np.isfinite(last)):
+                return {
+                    "left": (float(last[0]), float(last[1]), float(last[2])),
+                    "right": (float(last[3]), float(last[4]), float(last[5])),
+                }
+            continue
         if isinstance(js, Mapping) and all(isinstance(js.get(m), Mapping) for m in MANIPULATORS):
             out = {}
             for m in MANIPULATORS:
@@ -236,7 +250,7 @@ def plan_duration_s(plan: Mapping[str, Any]) -> float | None:
 
 def plan_field_path(plan: Mapping[str, Any]) -> np.ndarray | None:
     """The planned field directions (unit vectors, shape (N, 3)) of a plan, if it has them."""
-    for key in ("field_path", "field_path_T", "path"):
+    for key in ("field_path", "field_path_T", "fields_T", "field_T", "path"):
         fp = plan.get(key)
         if isinstance(fp, Mapping):
             fp = fp.get("field_T") or fp.get("direction") or fp.get("points")
@@ -289,6 +303,10 @@ class Scene:
         self.frames = 0
         sc = server.scene
         sc.set_up_direction("+y")
+        # A view, not a tool: no viser panel, share button or logo in the clinician's way.
+        server.gui.configure_theme(
+            control_layout="collapsible", show_logo=False, show_share_button=False
+        )
         server.initial_camera.position = (1.6, 1.3, 2.2)
         server.initial_camera.look_at = (0.0, -0.1, 0.0)
         server.initial_camera.up = (0.0, 1.0, 0.0)

@@ -2,9 +2,9 @@
 // CSRF header, errors in words, units.  The API is SI; pages show mm, deg and mT.
 export const API = "/api/v1";
 export const EP = {
-  login: API + "/auth/login",        // POST {username, password} -> sets the HttpOnly cookie
+  login: API + "/auth/login",        // POST {username, password} -> HttpOnly cookie + csrf_token
   logout: API + "/auth/logout",
-  me: API + "/auth/me",              // {name, role, csrf_token?}
+  me: API + "/auth/me",              // {user, role}
   state: API + "/state",
   telemetry: API + "/telemetry",     // WebSocket
   acquire: API + "/control/acquire",
@@ -15,7 +15,7 @@ export const EP = {
   jog: API + "/jog",
   stop: API + "/stop",
   reset: API + "/reset",
-  vectors: API + "/vectors",
+  vectors: API + "/vectors",         // GET list; PUT /vectors/{name} {direction, magnitude_T}
   experiments: API + "/experiments",
   identify: API + "/identify",
   jobs: API + "/jobs/",
@@ -75,6 +75,7 @@ export async function whoami() {
   try {
     const me = await api(EP.me);
     if (me && me.csrf_token) setCsrf(me.csrf_token);
+    if (me && !me.name) me.name = me.user; // GET /auth/me answers {user, role}
     return me;
   } catch (e) {
     if (e.status === 401 || e.status === 403) return null;

@@ -12,7 +12,7 @@ const AXIAL = {
 const MOTION_ROLES = ["clinician", "admin"];
 
 const S = {
-  me: null, cfg: null, state: null, lastTimeS: null, lastFreshMs: 0, stale: true,
+  me: null, cfg: null, state: null, lastTimeS: null, lastFreshMs: 0, stale: null,
   chosen: [0, 1, 0], tiltDeg: 0, axial: "anterior", plan: null, planFor: null,
   move: null, choiceSeq: null, worker: null,
   metrics: { presetClickAt: null, previewAt: null, goClickAt: null, goAnsweredAt: null, firstMotionAt: null },
@@ -62,7 +62,7 @@ function canCommand() { return S.me && MOTION_ROLES.includes(S.me.role); }
 function holdLease() { return S.me && leaseHolder(S.state) === S.me.name; }
 
 function refreshControls() {
-  const blocked = S.stale || !canCommand();
+  const blocked = S.stale !== false || !canCommand();
   for (const el of document.querySelectorAll("[data-motion]")) el.disabled = blocked;
   $("go").disabled = blocked || !S.plan || !!S.move;
   $("stop").disabled = false; // never
@@ -249,7 +249,7 @@ async function saveVector() {
   const name = $("vector-name").value.trim();
   if (!name) { say($("vector-msg"), "Give the vector a name.", "err"); return; }
   try {
-    await api(EP.vectors, { method: "POST", body: { name, direction: S.chosen, magnitude_T: magnitude() } });
+    await api(EP.vectors + "/" + encodeURIComponent(name), { method: "PUT", body: { direction: S.chosen, magnitude_T: magnitude() } });
     say($("vector-msg"), `Saved "${name}".`, "ok");
     loadVectors();
   } catch (e) { showError($("vector-msg"), e); }

@@ -8,7 +8,7 @@ const PERIOD_MS = 100;      // a velocity jog lasts 200 ms unless repeated (CONT
 const WINDOW_S = 10;        // live plot window
 
 const S = {
-  me: null, cfg: null, state: null, lastTimeS: null, lastFreshMs: 0, stale: true,
+  me: null, cfg: null, state: null, lastTimeS: null, lastFreshMs: 0, stale: null,
   jog: null, worker: null, buf: { t: [], pos: [], err: [], tq: [] }, plots: {}, jogsSent: 0,
 };
 window.__mnsJog = S;
@@ -26,7 +26,7 @@ function speedSI() {
 }
 
 function refreshControls() {
-  const blocked = S.stale || !canJog();
+  const blocked = S.stale !== false || !canJog();
   for (const el of document.querySelectorAll("[data-jog]")) el.disabled = blocked;
   $("stop").disabled = false;
   if (blocked && S.jog) endJog("controls disabled");

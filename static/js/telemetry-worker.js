@@ -18,6 +18,8 @@ let periodMs = 150;
 let hbTimer = null;
 let reconnectTimer = null;
 let lastHbOk = 0;
+let wsHeartbeat = false;
+let inFlight = 0;
 
 function post(msg) { self.postMessage(msg); }
 
@@ -28,7 +30,7 @@ function connect() {
   ws.onmessage = (ev) => {
     let data;
     try { data = JSON.parse(ev.data); } catch { return; }
-    if (data && data.type === "heartbeat_ack") { lastHbOk = Date.now(); return; }
+    if (data && data.type === "heartbeat_ack") { lastHbOk = Date.now(); wsHeartbeat = true; return; }
     if (data && data.type && data.type !== "state" && !("joints" in data)) { post({ type: "message", data }); return; }
     post({ type: "state", state: data.state || data, t: Date.now() });
   };
@@ -47,17 +49,23 @@ async function beat() {
     post({ type: "heartbeat", ok: false, paused: true, why: "hidden" });
     return;
   }
-  if (ws && ws.readyState === WebSocket.OPEN) {
+  // Over the WebSocket only once the server has shown it takes heartbeats there
+  // (a {"type": "heartbeat_ack"}); else POST /control/heartbeat.
+  if (wsHeartbeat && ws && ws.readyState === WebSocket.OPEN) {
     ws.send(JSON.stringify({ type: "heartbeat" }));
     post({ type: "heartbeat", ok: true, via: "ws" });
     return;
   }
+  if (inFlight && Date.now() - inFlight < 1000) return; // one at a time
+  inFlight = Date.now();
   try {
     const r = await fetch(heartbeatUrl, { method: "POST", credentials: "same-origin",
       headers: { "X-CSRF-Token": csrf, "Content-Type": "application/json" }, body: "{}" });
     post({ type: "heartbeat", ok: r.ok, via: "http", status: r.status });
   } catch (e) {
     post({ type: "heartbeat", ok: false, via: "http", error: String(e) });
+  } finally {
+    inFlight = 0;
   }
 }
 
