@@ -1,0 +1,203 @@
+"""The console and the jog page in headless Chromium against a real server and twin
+(issue 6, "What it must show" 1 and 2).  Screenshots: artifacts/browser/."""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from tests.browser.conftest import ARTIFACTS, Server, shot
+
+pytestmark = pytest.mark.browser
+
+DEG = math.pi / 180
+
+
+def _wait(pred, timeout: float, what: str, period: float = 0.05):  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        last = pred()
+        if last:
+            return last
+        time.sleep(period)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}; last: {last!r}")
+
+
+def _angle(a, b) -> float:  # type: ignore[no-untyped-def]
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return math.acos(max(-1.0, min(1.0, c)))
+
+
+def _ready(server: Server, role: str) -> None:
+    """Clear a latched STOP and leave the lease free (as the lease holder would)."""
+    _wait(lambda: server.state().get("lease") is None, 5, "a free lease")
+    with server.api(role) as c:
+        c.post("/control/acquire", json={}).raise_for_status()
+        _wait(lambda: (server.state().get("lease") or {}).get("holder") == role, 5, "the lease")
+        if server.state().get("stop_latched"):
+            r = c.post("/reset", json={})
+            assert r.status_code == 200, r.text
+        c.post("/control/release", json={})
+
+
+def _twin_ready(page) -> None:  # type: ignore[no-untyped-def]
+    """Wait until the scene's WebGL canvas draws something other than a blank page."""
+    frame = page.frame_locator("#twin")
+    frame.locator("canvas").first.wait_for(state="visible", timeout=60_000)
+
+    def drawn() -> bool:
+        img = _pixels(page.locator("#twin").screenshot())
+        return float(img.std()) > 10.0
+
+    _wait(drawn, 60, "the 3D scene to render", period=0.5)
+
+
+def _pixels(png: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
+
+
+def _magnet_mask(img: np.ndarray) -> np.ndarray:
+    """Pixels of the magnets' north (red) and south (blue) halves."""
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    red = (r > 150) & (g < 90) & (b < 90)
+    blue = (b > 150) & (r < 90) & (g < 130)
+    return red | blue
+
+
+def test_login_and_the_scene_renders(login) -> None:  # type: ignore[no-untyped-def]
+    page = login("clinician", "/")
+    _twin_ready(page)
+    assert page.locator("#user-name").inner_text().startswith("clinician")
+    gl = (
+        page.frame_locator("#twin")
+        .locator("canvas")
+        .first.evaluate("c => !!(c.getContext('webgl2') || c.getContext('webgl'))")
+    )
+    assert gl, "the scene's canvas has no WebGL context"
+    assert _magnet_mask(_pixels(page.locator("#twin").screenshot())).sum() > 200
+    shot(page, "console")
+
+
+def test_preset_preview_go_moves_the_field_and_stop_stops(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    _ready(server, "clinician")
+    page = login("clinician", "/")
+    _twin_ready(page)
+    _wait(lambda: page.evaluate("window.__mns.stale === false"), 10, "fresh telemetry")
+    before = _pixels(page.locator("#twin").screenshot())
+
+    page.click("#preset-anterior-left")  # (-1, 1, 0)/sqrt(2): patient left and anterior
+    want = np.array([-1.0, 1.0, 0.0]) / math.sqrt(2)
+    page.click("#preview")
+    _wait(lambda: page.locator("#eta").inner_text() not in ("–", ""), 30, "the plan's ETA")
+    eta = float(page.locator("#eta").inner_text())
+    shot(page, "console_preview")
+    page.click("#go")
+
+    def arrived() -> dict | None:
+        s = server.state()
+        b = s.get("field_T")
+        return s if s.get("mode") == "ready" and b and _angle(b, want) < 1 * DEG else None
+
+    s = _wait(arrived, eta + 30, "the field to reach the preset within 1 deg")
+    assert _angle(s["field_T"], want) < 1 * DEG
+    page.wait_for_timeout(1500)  # let the scene catch up (30 Hz feed, software WebGL)
+    after = _pixels(page.locator("#twin").screenshot())
+    changed = int((_magnet_mask(before) != _magnet_mask(after)).sum())
+    assert changed > 200, f"only {changed} magnet pixels changed"
+    shot(page, "console_after_go")
+
+    # issue 6 item 2: time from the click on a preset to the first motion in telemetry
+    m = page.evaluate("window.__mns.metrics")
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    latency = {
+        "preset_click_to_first_motion_ms": m["firstMotionAt"] - m["presetClickAt"],
+        "go_click_to_first_motion_ms": m["firstMotionAt"] - m["goClickAt"],
+        "go_click_to_answer_ms": m["goAnsweredAt"] - m["goClickAt"],
+        "note": "the test clicks preset, preview and Go back to back; a person adds their own time",
+    }
+    (ARTIFACTS / "latency.json").write_text(json.dumps(latency, indent=2))
+    print("latency", latency)
+
+    # STOP during a move: back to anterior, then Escape
+    page.click("#preset-posterior-right")
+    page.click("#preview")
+    _wait(lambda: page.locator("#eta").inner_text() not in ("–", ""), 30, "the second plan")
+    page.click("#go")
+    _wait(lambda: server.state().get("mode") == "moving", 10, "the second move to start")
+    page.keyboard.press("Escape")
+    s = _wait(
+        lambda: (st := server.state()).get("stop_latched") and st.get("mode") == "stopped" and st,
+        5,
+        "standstill after STOP",
+    )
+    v = max(abs(s["joints"][m_][j]["velocity"]) for m_ in s["joints"] for j in s["joints"][m_])
+    assert v < 1e-3
+    _wait(lambda: page.locator("#latched-banner").is_visible(), 5, "the latched banner")
+    assert page.locator("#stop").is_enabled()
+    page.click("#reset")
+    _wait(lambda: not server.state().get("stop_latched"), 5, "the reset")
+
+
+def test_hold_to_jog_moves_and_release_stops(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    _ready(server, "service")
+    page = login("service", "/jog")
+    _wait(lambda: page.evaluate("window.__mnsJog.stale === false"), 10, "fresh telemetry")
+    page.select_option("#manipulator", "left")
+    page.select_option("#joint", "theta")
+    q0 = server.state()["joints"]["left"]["theta"]["position"]
+    btn = page.locator("#jog-pos")
+    btn.hover()
+    page.mouse.down()
+    page.wait_for_timeout(1500)
+    q_held = server.state()["joints"]["left"]["theta"]["position"]
+    page.mouse.up()
+    assert q_held - q0 > 0.5 * DEG, f"theta moved only {(q_held - q0) / DEG:.3f} deg while held"
+    page.wait_for_timeout(600)  # a jog lasts 200 ms unless repeated, then the joint brakes
+    q1 = server.state()["joints"]["left"]["theta"]["position"]
+    page.wait_for_timeout(800)
+    s = server.state()
+    q2 = s["joints"]["left"]["theta"]["position"]
+    assert abs(q2 - q1) < 0.05 * DEG, f"theta drifted {(q2 - q1) / DEG:.3f} deg after release"
+    assert abs(s["joints"]["left"]["theta"]["velocity"]) < 1e-3
+    page.wait_for_timeout(500)
+    shot(page, "jog")
+
+
+def test_clinician_cannot_use_the_jog_controls(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    page = login("clinician", "/jog")
+    page.wait_for_timeout(500)
+    assert page.locator("#role-note").is_visible()
+    for sel in ("#jog-pos", "#jog-neg", "#step-pos", "#exp-run", "#id-run"):
+        assert page.locator(sel).is_disabled(), sel
+    assert page.locator("#stop").is_enabled()
+    with server.api("clinician") as c:
+        r = c.post("/jog", json={"manipulator": "left", "joint": "phi", "velocity": 0.01})
+    assert r.status_code == 403
+
+
+def test_stale_telemetry_disables_motion_but_not_stop(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    page = login("clinician", "/")
+    _wait(lambda: page.evaluate("window.__mns.stale === false"), 10, "fresh telemetry")
+    assert page.locator("#stale-banner").is_hidden()
+    pid = server.worker_pid()
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        page.locator("#stale-banner").wait_for(state="visible", timeout=5000)
+        assert page.locator("#preview").is_disabled()
+        assert page.locator("#go").is_disabled()
+        assert page.locator("#stop").is_enabled()
+        shot(page, "console_stale")
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    page.locator("#stale-banner").wait_for(state="hidden", timeout=10_000)
