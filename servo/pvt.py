@@ -40,11 +40,12 @@ acceleration overshoot the bound by up to a third.
 
 Tolerance
 ---------
-Bounds hold to 1e-9 relative (:data:`LIMIT_RTOL`).  Sources: the rounding of
-r_ddot = 6 (q1 - q0)/h^2 - ... on short intervals (PVT points closer than
-:data:`MIN_KNOT_SPACING_S` = 1 us are merged, giving at most about 12 eps |q| / h^2 ~
-1e-3 rad/s^2 on a 1 us interval and far less on normal ones) and bisection tolerances of
-the replan solve (1e-12 relative).
+Bounds hold to 1e-9 relative (:data:`LIMIT_RTOL`).  Sources: rounding only.  The
+cubic's r_ddot = (v1 - v0)/h + (12 u - 6)((v0 + v1)/2 - (q1 - q0)/h)/h needs the
+increment q1 - q0 without cancellation, so trajectories carry it (``Trajectory.dq``)
+computed from the profile; the remaining error is about eps |v| / h (PVT points closer
+than :data:`MIN_KNOT_SPACING_S` = 1 us are merged).  The replan solve's bisection stops
+at 1e-12 relative, which moves the arrival by about 1e-12 m or rad.
 """
 
 from __future__ import annotations
@@ -293,6 +294,10 @@ class Trajectory(_ReferenceOps):
         The planner that made it (limits for replans).
     reason : str
         How it was made ("move", "replan", "replan: stop then move", ...).
+    dq : ndarray, shape (K - 1, n), optional
+        q[k+1] - q[k] computed from the profile without cancellation (default:
+        ``np.diff(q)``).  The second derivative of the cubic needs (q[k+1] - q[k])/h^2:
+        differencing absolute positions would cost eps |q| / h^2 of r_ddot.
 
     Notes
     -----
@@ -310,6 +315,7 @@ class Trajectory(_ReferenceOps):
     v: FloatArray
     planner: Planner = field(repr=False)
     reason: str = "move"
+    dq: FloatArray | None = field(default=None, repr=False)
 
     @property
     def start(self) -> float:  # type: ignore[override]
@@ -341,9 +347,9 @@ class Trajectory(_ReferenceOps):
         i = np.clip(np.searchsorted(self.t, tt, side="right") - 1, 0, K - 2)
         h = (self.t[i + 1] - self.t[i])[:, None]
         u = np.clip((tt - self.t[i])[:, None] / h, 0.0, 1.0)
-        q0, q1 = self.q[i], self.q[i + 1]
+        q0 = self.q[i]
         v0, v1 = self.v[i], self.v[i + 1]
-        dq = q1 - q0
+        dq = (self.dq if self.dq is not None else np.diff(self.q, axis=0))[i]
         u2 = u * u
         u3 = u2 * u
         r = q0 + (3 * u2 - 2 * u3) * dq + h * ((u3 - 2 * u2 + u) * v0 + (u3 - u2) * v1)
@@ -515,8 +521,14 @@ class Planner:
     def _to_trajectory(self, prof: _Profile, reason: str) -> Trajectory:
         t_knots = _knots(float(prof.t[0]), float(prof.t[-1]), prof.t, self.planner_period_s)
         q, v = prof.evaluate(t_knots)
+        # exact increments per knot interval (each lies inside one profile piece)
+        h = np.diff(t_knots)[:, None]
+        mid = 0.5 * (t_knots[:-1] + t_knots[1:])
+        piece = np.clip(np.searchsorted(prof.t, mid, side="right") - 1, 0, prof.acc.shape[0] - 1)
+        acc = np.where((mid < prof.t[-1])[:, None], prof.acc[piece], 0.0)
+        dq = v[:-1] * h + 0.5 * acc * h * h
         v[-1] = 0.0  # every profile ends at rest; drop the 1e-16 of integration round-off
-        return Trajectory(t=t_knots, q=q, v=v, planner=self, reason=reason)
+        return Trajectory(t=t_knots, q=q, v=v, planner=self, reason=reason, dq=dq)
 
     def violations(self, ref: Trajectory) -> list[str]:
         """What a trajectory breaks: soft limits, velocity, acceleration, bound (vi).
@@ -556,7 +568,7 @@ class Planner:
     def _line_law(self, q0: FloatArray, goal: FloatArray) -> tuple[float, float, float]:
         """(Ta, Tc, T) of the fastest shared trapezoid along s in [0, 1]."""
         d = np.abs(goal - q0)
-        moving = d > 0
+        moving = d > 1e-12 * (1.0 + np.abs(q0))  # below that a joint does not move: no 1/d
         if not np.any(moving):
             return 0.0, 0.0, 0.0
         V = float(np.min(self._arr("velocity_max")[moving] / d[moving]))
@@ -908,19 +920,27 @@ def _cruise(D: float, v0: float, a: float, vmax: float, T: float) -> float:
 
 
 def _relabel(tr: Trajectory, reason: str) -> Trajectory:
-    return Trajectory(tr.t, tr.q, tr.v, tr.planner, reason)
+    return Trajectory(tr.t, tr.q, tr.v, tr.planner, reason, tr.dq)
+
+
+def _increments(tr: Trajectory) -> FloatArray:
+    return tr.dq if tr.dq is not None else np.diff(tr.q, axis=0)
 
 
 def _tail(tr: Trajectory, t_now: float) -> Trajectory:
     """The part of ``tr`` after ``t_now`` with a PVT point at ``t_now``."""
     q0, v0 = tr.state(t_now)
     keep = tr.t > t_now + MIN_KNOT_SPACING_S
+    first = int(np.argmax(keep))
+    q = np.vstack([q0, tr.q[keep]])
+    dq = np.vstack([q[1:2] - q[0:1], _increments(tr)[first:]])
     return Trajectory(
         np.concatenate([[t_now], tr.t[keep]]),
-        np.vstack([q0, tr.q[keep]]),
+        q,
         np.vstack([v0, tr.v[keep]]),
         tr.planner,
         tr.reason,
+        dq,
     )
 
 
@@ -932,4 +952,5 @@ def _concat(a: Trajectory, b: Trajectory, reason: str) -> Trajectory:
         np.vstack([a.v, b.v[1:]]),
         a.planner,
         reason,
+        np.vstack([_increments(a), _increments(b)]),
     )

@@ -223,3 +223,17 @@ def test_phi_step_of_the_step_experiment():
     tr = p.move([0.0, 0.0], [0.0, math.radians(3.0)])
     # triangular law at 12 rad/s^2: T = 2 sqrt(0.05236 / 12) = 0.1321 s
     assert tr.duration == pytest.approx(2 * math.sqrt(math.radians(3.0) / 12.0), rel=1e-12)
+
+
+def test_replan_that_would_cross_the_bound_is_reshaped():
+    # zeta rising near its 0.22 m bound when the new goal tilts phi to 1 rad: the direct
+    # fixed-time replan would tilt phi before zeta has retreated (zeta_max(1.0) = 0.165 m)
+    tr = P3.move([0.15, 0.0, 0.0], [0.22, 0.0, 0.0])
+    t_now = 0.8 * tr.duration
+    q, v = tr.state(t_now)
+    direct = P3._fixed_time(t_now, q, v, np.array([0.10, 0.0, 1.0]), None)
+    assert "zeta-phi bound (vi)" in P3.violations(direct)
+    new = tr.replan(t_now, [0.10, 0.0, 1.0])
+    assert new.reason.startswith("replan: ")
+    np.testing.assert_allclose(new.sample([t_now])[1], tr.sample([t_now])[1], atol=1e-12)
+    _assert_within_limits(new, t_from=t_now)
