@@ -1,0 +1,809 @@
+"""The experiments of Sec. III run on a twin: they produce the signals the estimators read.
+
+Each ``run_*`` function builds a :class:`~servo.sim.Simulator` for a fixture (or suite)
+configuration, drives one joint as the paper did, and returns an :class:`IdRun`: the logged
+signals of the joint (the recordings' columns, CONTRACT.md) and the estimate computed from
+them by :mod:`servo.identification`.  The only things taken from the configuration besides
+the twin itself are data-sheet constants (rated torque and speed, gear ratio) and the
+controller as designed (for the nominal curve of Fig. 4): the estimators never see the
+twin's friction, stiffness or gain table.
+
+Encoder quantization is always on in the kernel; ``noise_counts`` (default 1 count rms)
+adds encoder noise as the issue asks.  The gain test runs on a small separate simulation of
+one motor with an inertia disk (:func:`disk_test_kernel`), with the amplifier table and the
+encoder resolution of the configured motor.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from servo import identification as ident
+from servo.config import FixtureConfig, Joint
+from servo.sim import JOINTS, SimLog, Simulator, simulator_for
+
+Progress = Callable[[str], None]
+
+
+def _quiet(msg: str) -> None:
+    del msg
+
+
+def stderr_progress(msg: str) -> None:
+    """Progress lines for long runs (the CLI's stderr)."""
+    print(msg, file=sys.stderr, flush=True)
+
+
+# --------------------------------------------------------------------------------------
+# Signals of one joint
+# --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class JointLog:
+    """The recordings' five signals of one joint, each shape (n,), and the time."""
+
+    t_s: np.ndarray
+    reference: np.ndarray
+    position_motor: np.ndarray
+    position_load: np.ndarray
+    torque_command_Nm: np.ndarray
+    torque_motor_Nm: np.ndarray
+
+    @staticmethod
+    def from_sim(log: SimLog, joint: int, manipulator: int = 0) -> JointLog:
+        return JointLog(
+            log.t_s.copy(),
+            log.reference[:, manipulator, joint].copy(),
+            log.position_motor[:, manipulator, joint].copy(),
+            log.position_load[:, manipulator, joint].copy(),
+            log.torque_command_Nm[:, manipulator, joint].copy(),
+            log.torque_motor_Nm[:, manipulator, joint].copy(),
+        )
+
+    @staticmethod
+    def from_recording(rec: ident.Recording, manipulator: str, joint: str) -> JointLog:
+        s = rec.joint(manipulator, joint)
+        return JointLog(
+            rec.t_s,
+            s["reference"],
+            s["position_motor"],
+            s["position_load"],
+            s["torque_command_Nm"],
+            s["torque_motor_Nm"],
+        )
+
+    @staticmethod
+    def concat(parts: Sequence[JointLog]) -> JointLog:
+        return JointLog(
+            *(
+                np.concatenate([getattr(p, f) for p in parts])
+                for f in (
+                    "t_s",
+                    "reference",
+                    "position_motor",
+                    "position_load",
+                    "torque_command_Nm",
+                    "torque_motor_Nm",
+                )
+            )
+        )
+
+    def write_csv(self, path: Any, manipulator: str, joint: str) -> None:
+        """This joint's signals in the recordings layout (other joints written as 0)."""
+        sig = {(manipulator, joint, s): getattr(self, s) for s in ident.CSV_SIGNALS}
+        ident.write_recording_csv(path, self.t_s, sig, [manipulator])
+
+
+@dataclass(frozen=True)
+class IdRun:
+    """One identification experiment: its log, the estimate, and what produced them."""
+
+    kind: str
+    joint: str
+    log: JointLog
+    result: Any
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class DataSheet:
+    """Data-sheet constants of one joint's drive: the estimators' only prior knowledge.
+
+    ``gear_ratio`` is motor rad per joint unit under the stiff assumption (N_Z P, N_T1 N_T2
+    or N_P r_phi / r_alpha).
+    """
+
+    rated_torque_Nm: float
+    rated_speed_rad_s: float
+    peak_torque_Nm: float
+    max_speed_rad_s: float
+    gear_ratio: float
+    encoder_bits: int
+    rotor_inertia_kg_m2: float
+
+
+def datasheet(cfg: FixtureConfig, joint: str) -> DataSheet:
+    """The data-sheet constants of ``joint`` in a configuration (motor and drive ratios)."""
+    jt: Joint = cfg.manipulator.joints[joint]
+    mech = cfg.manipulator.mechanism
+    ratio = {
+        "zeta": mech.N_Z * mech.P,
+        "theta": mech.N_T1 * mech.N_T2,
+        "phi": mech.N_P * mech.r_phi / mech.r_alpha,
+    }[joint]
+    rotor = {"zeta": mech.I_Z, "theta": mech.I_T, "phi": mech.I_P}[joint]
+    m = jt.motor
+    return DataSheet(
+        m.rated_torque_Nm,
+        m.rated_speed_rad_s,
+        m.peak_torque_Nm,
+        m.max_speed_rad_s,
+        ratio,
+        m.encoder_bits,
+        rotor,
+    )
+
+
+def vented(cfg: FixtureConfig) -> FixtureConfig:
+    """The fixture with its air piston vented (0 psi: no load on Phi)."""
+    ap = cfg.air_piston
+    return cfg.model_copy(
+        update={"air_piston": ap.model_copy(update={"torque_Nm": [0.0] * len(ap.torque_Nm)})}
+    )
+
+
+def _sim(
+    cfg: FixtureConfig, mode: str, joints: np.ndarray | None, noise_counts: float, seed: int
+) -> Simulator:
+    sim = simulator_for(cfg, mode=mode, joints=joints, seed=seed)
+    sim.noise_counts = float(noise_counts)
+    return sim
+
+
+def _joint_index(joint: str) -> int:
+    if joint not in JOINTS:
+        raise ValueError(f"joint must be one of {JOINTS}; got {joint!r}")
+    return JOINTS.index(joint)
+
+
+def move_profile(q0: float, q1: float, v_max: float, a_max: float, dt: float) -> np.ndarray:
+    """A smooth point-to-point move (position, velocity, acceleration), shape (n, 3).
+
+    Cosine-blended velocity (raised-cosine acceleration) within ``v_max`` and ``a_max``.
+    """
+    d = q1 - q0
+    if d == 0:
+        return np.zeros((0, 3)) + q0
+    # s(tau) = tau - sin(2 pi tau) / (2 pi): peak velocity 2 d/T, peak acceleration 2 pi d/T^2
+    T = max(2 * abs(d) / v_max, math.sqrt(2 * math.pi * abs(d) / a_max), 4 * dt)
+    n = int(math.ceil(T / dt))
+    tau = np.arange(1, n + 1) / n
+    s = tau - np.sin(2 * math.pi * tau) / (2 * math.pi)
+    sd = (1 - np.cos(2 * math.pi * tau)) / T
+    sdd = 2 * math.pi * np.sin(2 * math.pi * tau) / T**2
+    return np.column_stack([q0 + d * s, d * sd, d * sdd])
+
+
+def _ref_for(sim: Simulator, j: int, prof: np.ndarray) -> np.ndarray:
+    ref = sim.hold_reference(prof.shape[0])
+    ref[:, 0, j, :] = prof
+    return ref
+
+
+# --------------------------------------------------------------------------------------
+# 1. Gain: a motor with an inertia disk (separate small simulation)
+# --------------------------------------------------------------------------------------
+@njit(cache=True)
+def disk_test_kernel(
+    acc_ref,
+    dt,
+    inertia,
+    inertia_model,
+    kp,
+    kd,
+    peak,
+    res,
+    tab_t,
+    tab_r,
+    noise_counts,
+    viscous,
+    seed,
+    out_angle,
+    out_cmd,
+    out_true_acc,
+):
+    """One motor with a disk under PD control with acceleration feedforward.
+
+    Parameters
+    ----------
+    acc_ref : ndarray, shape (n,)
+        Desired acceleration per servo tick, rad/s².
+    dt : float
+        Servo period, s.
+    inertia : float
+        True rotor + disk inertia, kg·m²; ``inertia_model`` the controller's value.
+    kp, kd : float
+        PD gains on the motor angle, N·m/rad and N·m·s/rad.
+    peak : float
+        Amplifier peak torque, N·m.
+    res : float
+        Encoder resolution, rad per count.
+    tab_t, tab_r : ndarray
+        Amplifier gain table: delivered/commanded ratio at |commanded torque|.
+    noise_counts : float
+        Encoder noise, counts rms.
+    viscous : float
+        Bearing viscous friction, N·m·s/rad.
+    seed : int
+    out_angle, out_cmd, out_true_acc : ndarray, shape (n,)
+        Encoder angle (rad), commanded torque (N·m), true acceleration (rad/s²).
+    """
+    np.random.seed(seed)  # noqa: NPY002 (numba supports only the legacy API)
+    th = 0.0
+    om = 0.0
+    thr = 0.0
+    omr = 0.0
+    e_prev = 0.0
+    df = 0.0
+    nt = tab_t.size
+    for k in range(acc_ref.size):
+        a = th + noise_counts * res * np.random.standard_normal()  # noqa: NPY002
+        enc = math.floor(a / res + 0.5) * res
+        e = thr - enc
+        de = (e - e_prev) / dt if k > 0 else 0.0
+        e_prev = e
+        df += dt / (1e-3 + dt) * (de - df)
+        u = inertia_model * acc_ref[k] + kp * e + kd * df
+        if u > peak:
+            u = peak
+        elif u < -peak:
+            u = -peak
+        x = abs(u)
+        r = tab_r[nt - 1]
+        if x <= tab_t[0]:
+            r = tab_r[0]
+        else:
+            for i in range(1, nt):
+                if x <= tab_t[i]:
+                    r = tab_r[i - 1] + (tab_r[i] - tab_r[i - 1]) * (x - tab_t[i - 1]) / (
+                        tab_t[i] - tab_t[i - 1]
+                    )
+                    break
+        tau = u * r
+        # exact for constant torque over the tick with viscous loss
+        acc = (tau - viscous * om) / inertia
+        th += om * dt + 0.5 * acc * dt * dt
+        om += acc * dt
+        out_angle[k] = enc
+        out_cmd[k] = u
+        out_true_acc[k] = acc
+        # reference integrates the desired acceleration
+        thr += omr * dt + 0.5 * acc_ref[k] * dt * dt
+        omr += acc_ref[k] * dt
+
+
+@dataclass(frozen=True)
+class GainRun:
+    """The disk test: the gain estimate and the differentiators' rms acceleration errors."""
+
+    result: ident.GainResult
+    rms_error_algebraic: float
+    rms_error_central: float
+    relative_error_algebraic: float
+    disk_inertia_kg_m2: float
+    t_s: np.ndarray = field(repr=False)
+    angle_motor_rad: np.ndarray = field(repr=False)
+    torque_command_Nm: np.ndarray = field(repr=False)
+    true_acceleration: np.ndarray = field(repr=False)
+
+
+def run_gain(
+    cfg: FixtureConfig,
+    joint: str = "phi",
+    levels_Nm: Sequence[float] | None = None,
+    disk_inertia_kg_m2: float = 0.05,
+    segment_s: float = 0.2,
+    noise_counts: float = 1.0,
+    seed: int = 0,
+    window_s: float = 0.02,
+    progress: Progress = _quiet,
+) -> GainRun:
+    """Constant-acceleration profiles on a motor with an inertia disk (Sec. III).
+
+    Each level is a profile +a (``segment_s``), -a (2 ``segment_s``), +a (``segment_s``):
+    back to rest where it started, peak speed ``a segment_s``.  The acceleration levels
+    are chosen so the ideal torques (disk inertia times acceleration) are ``levels_Nm``
+    (default: 1 N·m up to 95 % of the peak torque).
+    """
+    ds = datasheet(cfg, joint)
+    mot = cfg.manipulator.joints[joint].motor
+    J = ds.rotor_inertia_kg_m2 + disk_inertia_kg_m2
+    dt = cfg.servo.period_s
+    lv = (
+        np.linspace(1.0, 0.95 * ds.peak_torque_Nm, 10)
+        if levels_Nm is None
+        else np.asarray(levels_Nm, float)
+    )
+    pieces = []
+    for T in lv:
+        a = T / J
+        if a * segment_s > ds.max_speed_rad_s:
+            raise ValueError(f"level {T} N·m would exceed the motor's maximum speed")
+        n = int(round(segment_s / dt))
+        pieces += [np.zeros(n // 2), np.full(n, a), np.full(2 * n, -a), np.full(n, a)]
+    pieces.append(np.zeros(int(round(segment_s / dt))))
+    acc_ref = np.concatenate(pieces)
+    n = acc_ref.size
+    ang = np.zeros(n)
+    cmd = np.zeros(n)
+    acc_true = np.zeros(n)
+    w = 2 * math.pi * 30.0  # servo bandwidth of the test rig, rad/s
+    progress(f"gain: {len(lv)} levels on a {J:.4f} kg m^2 rotor + disk")
+    disk_test_kernel(
+        acc_ref,
+        dt,
+        J,
+        J,
+        J * w * w,
+        2 * 0.7 * J * w,
+        mot.peak_torque_Nm,
+        2 * math.pi / 2**mot.encoder_bits,
+        np.asarray(mot.gain_table_torque_Nm, float),
+        np.asarray(mot.gain_table_ratio, float),
+        float(noise_counts),
+        0.0,
+        int(seed),
+        ang,
+        cmd,
+        acc_true,
+    )
+    t = dt * np.arange(1, n + 1)
+    res = ident.estimate_gain(t, ang, cmd, J, grid_Nm=mot.gain_table_torque_Nm, window_s=window_s)
+    alg = ident.algebraic_derivative(ang, dt, 2, window_s)
+    cen = ident.central_difference(ang, dt, 2)
+    # compare where the true acceleration is constant over the window (plateau interiors)
+    hw = int(math.ceil(window_s / dt))
+    jump = np.flatnonzero(np.diff(acc_ref) != 0)
+    mask = np.ones(n, bool)
+    for i in jump:
+        mask[max(0, i - hw - 50) : i + hw + 50] = False
+    mask &= np.isfinite(alg) & np.isfinite(cen) & (np.abs(acc_ref) > 0)
+    ea = alg[mask] - acc_true[mask]
+    ec = cen[mask] - acc_true[mask]
+    rel = float(np.sqrt(np.mean(ea**2)) / np.sqrt(np.mean(acc_true[mask] ** 2)))
+    return GainRun(
+        res,
+        float(np.sqrt(np.mean(ea**2))),
+        float(np.sqrt(np.mean(ec**2))),
+        rel,
+        disk_inertia_kg_m2,
+        t,
+        ang,
+        cmd,
+        acc_true,
+    )
+
+
+# --------------------------------------------------------------------------------------
+# 2. Compliance: load locked, torque steps
+# --------------------------------------------------------------------------------------
+def run_compliance(
+    cfg: FixtureConfig,
+    joint: str = "phi",
+    max_torque_Nm: float | None = None,
+    n_steps: int = 10,
+    step_s: float = 0.3,
+    noise_counts: float = 1.0,
+    seed: int = 0,
+    progress: Progress = _quiet,
+) -> IdRun:
+    """Lock the load (the magnet plate: theta and phi held), raise the motor torque in
+    ``n_steps`` steps from -max to +max and back down, and fit the settled angles.
+
+    The torque is applied open loop (torque mode); ``max_torque_Nm`` defaults to 90 % of
+    the peak torque: the friction that holds the shaft short of the spring's rest angle
+    (presliding included) biases the slope by about its share of the range (-1.6 % at the
+    rated torque, -0.1 % at 27 N·m on the fixture's Phi).  Theta is locked with Phi
+    because the Phi reducer case turns with Theta.
+    """
+    j = _joint_index(joint)
+    ds = datasheet(cfg, joint)
+    Tm = 0.9 * ds.peak_torque_Nm if max_torque_Nm is None else float(max_torque_Nm)
+    sim = _sim(cfg, "torque", None, noise_counts, seed)
+    sim.lock(0, [1, 2])
+    dt = sim.period_s
+    up = np.linspace(-Tm, Tm, 2 * n_steps + 1)
+    levels = np.concatenate([up, up[-2::-1]])
+    ns = int(round(step_s / dt))
+    tq = np.repeat(levels, ns)
+    pre = np.full(int(round(0.5 / dt)), levels[0])
+    ref = np.zeros((pre.size + tq.size, 1, 3, 3))
+    ref[:, 0, j, 0] = np.concatenate([pre, tq])
+    progress(f"compliance: {levels.size} torque steps of {step_s} s on {joint}")
+    log = sim.run(ref)
+    jl = JointLog.from_sim(log, j)
+    keep = slice(pre.size, None)
+    jl = JointLog(
+        *(
+            getattr(jl, f)[keep]
+            for f in (
+                "t_s",
+                "reference",
+                "position_motor",
+                "position_load",
+                "torque_command_Nm",
+                "torque_motor_Nm",
+            )
+        )
+    )
+    res = ident.estimate_compliance(jl.t_s, jl.position_motor * ds.gear_ratio, jl.torque_motor_Nm)
+    return IdRun("compliance", joint, jl, res)
+
+
+def compliance_from_log(jl: JointLog, ds: DataSheet) -> ident.ComplianceResult:
+    """The compliance estimate of a recorded (or simulated) loading test."""
+    return ident.estimate_compliance(jl.t_s, jl.position_motor * ds.gear_ratio, jl.torque_motor_Nm)
+
+
+# --------------------------------------------------------------------------------------
+# 3. Frequency response: small sine on a ramp (Fig. 4)
+# --------------------------------------------------------------------------------------
+def default_frequencies() -> np.ndarray:
+    """1-100 Hz, denser between 20 and 80 Hz where the cable mode lives."""
+    a = np.geomspace(1.0, 20.0, 14)
+    b = np.arange(22.0, 80.0, 2.0)
+    c = np.array([85.0, 92.0, 100.0])
+    return np.concatenate([a, b, c])
+
+
+def sine_amplitude(f_hz: float, ramp_speed: float, cap: float) -> float:
+    """Half the largest amplitude that keeps the ramp from reversing, at most ``cap``."""
+    return min(cap, 0.5 * ramp_speed / (2 * math.pi * f_hz))
+
+
+def run_frequency_response(
+    cfg: FixtureConfig,
+    joint: str = "phi",
+    freqs_hz: Sequence[float] | None = None,
+    ramp_from: float = math.radians(-20),
+    ramp_to: float = math.radians(20),
+    ramp_speed: float = math.radians(8),
+    cap: float = math.radians(0.5),
+    noise_counts: float = 1.0,
+    seed: int = 0,
+    refine: bool = True,
+    progress: Progress = _quiet,
+) -> IdRun:
+    """The paper's sweep: per frequency, a ramp from -20 to 20 deg at 8 deg/s plus a small
+    sine, under the computed-torque servo without acceleration feedforward; Y/R at that
+    frequency from the measured (motor-encoder) position.  With ``refine`` the resonance
+    is searched again at 0.5 Hz steps around the first estimate.
+    """
+    j = _joint_index(joint)
+    f_list = list(default_frequencies() if freqs_hz is None else np.asarray(freqs_hz, float))
+    parts: list[JointLog] = []
+    H: dict[float, complex] = {}
+
+    def one(f: float) -> None:
+        q0 = np.zeros((1, 3))
+        q0[0, j] = ramp_from
+        sim = _sim(cfg, "ctc", q0, noise_counts, seed + int(f * 1000))
+        dt = sim.period_s
+        T = (ramp_to - ramp_from) / ramp_speed
+        n = int(round(T / dt))
+        t = dt * np.arange(1, n + 1)
+        A = sine_amplitude(f, ramp_speed, cap)
+        w = 2 * math.pi * f
+        prof = np.column_stack(
+            [
+                ramp_from + ramp_speed * t + A * np.sin(w * t),
+                ramp_speed + A * w * np.cos(w * t),
+                np.zeros(n),
+            ]
+        )
+        log = sim.run(_ref_for(sim, j, prof))
+        jl = JointLog.from_sim(log, j)
+        parts.append(jl)
+        H[f] = frequency_point(jl, f)
+
+    progress(f"frequency response: {len(f_list)} frequencies on {joint}")
+    for i, f in enumerate(f_list):
+        one(float(f))
+        if (i + 1) % 10 == 0:
+            progress(f"  {i + 1}/{len(f_list)} ({f:.1f} Hz)")
+    b, a = controller_coefficients(cfg, joint)
+    res = _fr_estimate(H, b, a, cfg.servo.period_s)
+    if refine and math.isfinite(res.resonance_hz):
+        extra = [
+            f
+            for f in np.arange(res.resonance_hz - 3, res.resonance_hz + 3.01, 0.5)
+            if f > 0 and all(abs(f - g) > 0.2 for g in H)
+        ]
+        progress(f"  refining around {res.resonance_hz:.1f} Hz ({len(extra)} more)")
+        for f in extra:
+            one(float(f))
+        res = _fr_estimate(H, b, a, cfg.servo.period_s)
+    return IdRun(
+        "frequency-response",
+        joint,
+        JointLog.concat(parts),
+        res,
+        {"controller_b": b, "controller_a": a},
+    )
+
+
+def frequency_point(jl: JointLog, f_hz: float, skip_s: float = 0.5) -> complex:
+    """Y/R of one ramp run at ``f_hz`` over whole periods after ``skip_s``."""
+    t = jl.t_s - jl.t_s[0]
+    n_per = int((t[-1] - skip_s - 0.1) * f_hz)
+    if n_per < 1:
+        raise ValueError(f"run too short for {f_hz} Hz")
+    t1 = skip_s + n_per / f_hz
+    m = (t >= skip_s) & (t < t1)
+    return ident.response_point(jl.t_s[m], jl.reference[m], jl.position_motor[m], f_hz)
+
+
+def controller_coefficients(cfg: FixtureConfig, joint: str) -> tuple[np.ndarray, np.ndarray]:
+    """C(z) of the joint as the servo runs it (b, a), highest power of z first, for the
+    nominal curve: read from the compiled loop's own coefficient rows."""
+    from servo import kernel as K
+
+    sim = simulator_for(cfg)
+    row = sim.ctrl[0, _joint_index(joint)]
+    b = np.array(row[K.C_B0 : K.C_B3 + 1], float)
+    a = np.concatenate([[1.0], row[K.C_A1 : K.C_A3 + 1]])
+    return b, a
+
+
+def _fr_estimate(
+    H: dict[float, complex], b: np.ndarray, a: np.ndarray, Ts: float
+) -> ident.FrequencyResponse:
+    f = np.array(sorted(H))
+    resp = np.array([H[x] for x in f])
+    nom = ident.nominal_closed_loop(b, a, Ts, f)
+    return ident.estimate_frequency_response(f, resp, nom)
+
+
+def frequency_response_from_log(
+    jl: JointLog, b: np.ndarray, a: np.ndarray, Ts: float
+) -> ident.FrequencyResponse:
+    """Split a recorded sweep into its ramps (the reference jumps back at each start),
+    find each run's sine frequency from the reference, and estimate."""
+    r = jl.reference
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(r) < -0.5 * np.ptp(r)) + 1, [r.size]])
+    H: dict[float, complex] = {}
+    for s0, s1 in zip(starts[:-1], starts[1:], strict=False):
+        seg = JointLog(
+            *(
+                getattr(jl, k)[s0:s1]
+                for k in (
+                    "t_s",
+                    "reference",
+                    "position_motor",
+                    "position_load",
+                    "torque_command_Nm",
+                    "torque_motor_Nm",
+                )
+            )
+        )
+        f = _dominant_frequency(seg.t_s, seg.reference)
+        if math.isfinite(f):
+            H[round(f, 3)] = frequency_point(seg, f)
+    return _fr_estimate(H, b, a, Ts)
+
+
+def _dominant_frequency(t: np.ndarray, x: np.ndarray) -> float:
+    dt = float(np.median(np.diff(t)))
+    tc = t - t.mean()
+    resid = x - np.polyval(np.polyfit(tc, x, 3), tc)
+    n = 1 << int(math.ceil(math.log2(8 * resid.size)))
+    spec = np.abs(np.fft.rfft(resid * np.hanning(resid.size), n))
+    fr = np.fft.rfftfreq(n, dt)
+    spec[fr < 0.5] = 0
+    f0 = float(fr[int(np.argmax(spec))])
+    # refine by maximizing the fitted amplitude
+    grid = np.linspace(f0 * 0.98, f0 * 1.02, 41)
+    amp = np.array([abs(complex(ident.fourier_at(t, x, g))) for g in grid])
+    return float(grid[int(np.argmax(amp))])
+
+
+# --------------------------------------------------------------------------------------
+# 4. Stiction: small slow triangles at several positions
+# --------------------------------------------------------------------------------------
+def default_positions(joint: str) -> np.ndarray:
+    """Triangle centres spread over most of the joint's range (rad)."""
+    if joint == "phi":
+        return np.radians(np.arange(-60.0, 60.0, 10.0))
+    return np.radians(np.arange(-82.5, 90.0, 15.0))  # symmetric: odd loads cancel
+
+
+def triangle(amplitude: float, period_s: float, cycles: int, dt: float) -> np.ndarray:
+    """A triangle starting at its centre going up: (position, velocity, 0), shape (n, 3)."""
+    n = int(round(cycles * period_s / dt))
+    t = dt * np.arange(1, n + 1)
+    ph = (t / period_s + 0.25) % 1.0
+    x = amplitude * (1 - 4 * np.abs(ph - 0.5))
+    v = np.where(ph < 0.5, 4 * amplitude / period_s, -4 * amplitude / period_s)
+    return np.column_stack([x, v, np.zeros(n)])
+
+
+def run_stiction(
+    cfg: FixtureConfig,
+    joint: str = "phi",
+    positions: Sequence[float] | None = None,
+    amplitude: float | None = None,
+    motor_speed_rad_s: float = 0.05,
+    cycles: int = 2,
+    vent: bool = True,
+    noise_counts: float = 1.0,
+    seed: int = 0,
+    move_speed: float = math.radians(10.0),
+    progress: Progress = _quiet,
+) -> IdRun:
+    """Small slow triangles under the computed-torque servo at each of ``positions``;
+    breakaway torque per direction and position.
+
+    The triangle's period follows from ``motor_speed_rad_s``: slow against the Stribeck
+    velocity, so that the sliding friction is the breakaway itself (at 0.26 rad/s Theta's
+    reads 6 % high, its Stribeck curve rising toward the higher Coulomb level).
+    ``amplitude`` defaults to 0.25 deg (Phi) or 0.1 deg (Theta): a few motor degrees, far
+    beyond the presliding range.  ``vent`` releases the air piston: the directional values
+    need the load off (a constant load and a directional asymmetry look alike, see
+    :func:`servo.identification.estimate_breakaway`).
+    """
+    j = _joint_index(joint)
+    ds = datasheet(cfg, joint)
+    c = vented(cfg) if vent else cfg
+    pos = default_positions(joint) if positions is None else np.asarray(positions, float)
+    lim = cfg.manipulator.joints[joint].limits
+    if amplitude is None:
+        amplitude = math.radians(0.25 if joint == "phi" else 0.1)
+    period_s = 4 * amplitude * ds.gear_ratio / motor_speed_rad_s
+    q0 = np.zeros((1, 3))
+    q0[0, j] = pos[0]
+    sim = _sim(c, "ctc", q0, noise_counts, seed)
+    dt = sim.period_s
+    chunks = []
+    cur = float(pos[0])
+    tri = triangle(amplitude, period_s, cycles, dt)
+    for p in pos:
+        mv = move_profile(
+            cur, float(p), min(move_speed, lim.velocity_max), 0.25 * lim.acceleration_max, dt
+        )
+        if mv.shape[0]:
+            chunks.append(mv)
+        dwell = np.tile([float(p), 0.0, 0.0], (int(round(0.5 / dt)), 1))
+        chunks.append(dwell)
+        tr = tri.copy()
+        tr[:, 0] += float(p)
+        chunks.append(tr)
+        cur = float(p)
+    prof = np.concatenate(chunks)
+    progress(f"stiction: {pos.size} positions on {joint} ({prof.shape[0] * dt:.0f} s simulated)")
+    log = sim.run(_ref_for(sim, j, prof))
+    jl = JointLog.from_sim(log, j)
+    res = ident.estimate_breakaway(
+        jl.position_motor, jl.torque_motor_Nm, ds.rated_torque_Nm, amplitude
+    )
+    return IdRun("stiction", joint, jl, res, {"amplitude": amplitude, "vented": vent})
+
+
+def run_stiction_load(
+    cfg: FixtureConfig,
+    positions: Sequence[float] | None = None,
+    noise_counts: float = 1.0,
+    seed: int = 0,
+    progress: Progress = _quiet,
+) -> tuple[IdRun, IdRun, ident.LoadDependence]:
+    """Phi breakaway vented and at the fixture's pressure, and its load dependence."""
+    v = run_stiction(
+        cfg, "phi", positions, vent=True, noise_counts=noise_counts, seed=seed, progress=progress
+    )
+    p = run_stiction(
+        cfg,
+        "phi",
+        positions,
+        vent=False,
+        noise_counts=noise_counts,
+        seed=seed + 1,
+        progress=progress,
+    )
+    return v, p, ident.estimate_load_dependence([p.result], v.result)
+
+
+# --------------------------------------------------------------------------------------
+# 5. Friction: large sines (Fig. 5)
+# --------------------------------------------------------------------------------------
+FRICTION_FREQUENCIES_HZ = (0.05, 0.25, 0.4)
+
+
+def default_sine_amplitude(joint: str) -> float:
+    """Large sines: 50 deg on Phi (soft limit 62 deg), 90 deg on Theta."""
+    return math.radians(50.0 if joint == "phi" else 90.0)
+
+
+def run_friction(
+    cfg: FixtureConfig,
+    joint: str = "phi",
+    freqs_hz: Sequence[float] = FRICTION_FREQUENCIES_HZ,
+    amplitude: float | None = None,
+    cycles: float = 2.0,
+    vent: bool = True,
+    noise_counts: float = 1.0,
+    seed: int = 0,
+    load_degree: int = -1,
+    progress: Progress = _quiet,
+) -> IdRun:
+    """Large sines ``-A cos(2 pi f t)`` (starting at rest at -A) under the computed-torque
+    servo with the planner's acceleration feedforward, one after another; Coulomb and
+    viscous friction per direction of motion and of power flow from the motor torque.
+    """
+    j = _joint_index(joint)
+    ds = datasheet(cfg, joint)
+    c = vented(cfg) if vent else cfg
+    A = default_sine_amplitude(joint) if amplitude is None else float(amplitude)
+    q0 = np.zeros((1, 3))
+    q0[0, j] = -A
+    sim = _sim(c, "ctc", q0, noise_counts, seed)
+    dt = sim.period_s
+    parts = []
+    for f in freqs_hz:
+        n = int(round(cycles / f / dt))
+        t = dt * np.arange(1, n + 1)
+        w = 2 * math.pi * f
+        prof = np.column_stack(
+            [-A * np.cos(w * t), A * w * np.sin(w * t), A * w * w * np.cos(w * t)]
+        )
+        progress(f"friction: {f} Hz sine, {A * 180 / math.pi:.0f} deg on {joint}")
+        log = sim.run(_ref_for(sim, j, prof))
+        parts.append(JointLog.from_sim(log, j))
+    jl = JointLog.concat(parts)
+    res = friction_from_logs(parts, ds, load_degree=load_degree)
+    return IdRun(
+        "friction",
+        joint,
+        jl,
+        res,
+        {"amplitude": A, "vented": vent, "frequencies_hz": list(freqs_hz)},
+    )
+
+
+def friction_from_logs(
+    parts: Sequence[JointLog], ds: DataSheet, load_degree: int = -1
+) -> ident.FrictionResult:
+    """The friction estimate of one or more large-sine logs."""
+    segs = [(p.t_s, p.position_motor, p.torque_motor_Nm) for p in parts]
+    return ident.estimate_friction(
+        segs, ds.gear_ratio, ds.rated_torque_Nm, ds.rated_speed_rad_s, load_degree=load_degree
+    )
+
+
+def split_runs(jl: JointLog, max_gap_s: float | None = None) -> list[JointLog]:
+    """Split a log at gaps in time (separate runs concatenated in one file)."""
+    dt = float(np.median(np.diff(jl.t_s)))
+    gap = 1.5 * dt if max_gap_s is None else max_gap_s
+    cuts = np.flatnonzero(np.abs(np.diff(jl.t_s) - dt) > gap - dt) + 1
+    bounds = np.concatenate([[0], cuts, [jl.t_s.size]])
+    return [
+        JointLog(
+            *(
+                getattr(jl, k)[a:b]
+                for k in (
+                    "t_s",
+                    "reference",
+                    "position_motor",
+                    "position_load",
+                    "torque_command_Nm",
+                    "torque_motor_Nm",
+                )
+            )
+        )
+        for a, b in zip(bounds[:-1], bounds[1:], strict=False)
+        if b - a > 10
+    ]
