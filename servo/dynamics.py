@@ -50,7 +50,9 @@ JA = 34  # alpha inertia N_P^2 (I_P + I_PR) + I_PS, eq. (7)
 RHO = 35  # r_phi / r_alpha
 NT = 36  # N_T1 N_T2
 NZP = 37  # N_Z P, zeta motor rad per m
-NPARAM = 38
+SG = 38  # sin(gamma)
+CG = 39  # cos(gamma)
+NPARAM = 40
 
 G_STANDARD = 9.80665
 
@@ -88,6 +90,8 @@ def derive(p: np.ndarray) -> None:
     p[JA] = p[NP] ** 2 * p[IPT] + p[IPS]
     p[RHO] = p[RPHI] / p[RALPHA]
     p[NZP] = p[NZ] * p[PLS]
+    p[SG] = math.sin(p[GAMMA])
+    p[CG] = math.cos(p[GAMMA])
 
 
 # --- full model ------------------------------------------------------------------------
@@ -130,8 +134,8 @@ def bias_full(q, qd, p, out):
     c = math.cos(q[2])
     st = math.sin(q[1])
     ct = math.cos(q[1])
-    sg = math.sin(p[GAMMA])
-    cg = math.cos(p[GAMMA])
+    sg = p[SG]
+    cg = p[CG]
     g = p[GRAV]
     mdd = p[MM] * p[D3] ** 2 + p[IX] - p[IZ]
     ks = spring_torque(q, p)
@@ -163,8 +167,8 @@ def energy_full(q, qd, p):
             T += 0.5 * qd[i] * M[i, j] * qd[j]
     s = math.sin(q[2])
     c = math.cos(q[2])
-    sg = math.sin(p[GAMMA])
-    cg = math.cos(p[GAMMA])
+    sg = p[SG]
+    cg = p[CG]
     g = p[GRAV]
     ug = (
         p[MM] * g * ((p[L1] - q[0] + p[D3] * c) * sg - p[D3] * s * math.sin(q[1]) * cg)
@@ -219,8 +223,8 @@ def bias_reduced(q, qd, p, out):
     """C(q, qd) qd + k(q) of eq. (9) (gravity; the cable term vanishes), shape (3,)."""
     s = math.sin(q[2])
     c = math.cos(q[2])
-    sg = math.sin(p[GAMMA])
-    cg = math.cos(p[GAMMA])
+    sg = p[SG]
+    cg = p[CG]
     g = p[GRAV]
     mdd = p[MM] * p[D3] ** 2 + p[IX] - p[IZ]
     out[0] = p[MM] * p[D3] * c * qd[2] ** 2 - (p[MM] + p[MQ] + p[MOC]) * g * sg

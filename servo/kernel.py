@@ -503,7 +503,10 @@ def run(
                         if braking:
                             fc += fr[F_BRAKE]
                             fs += fr[F_BRAKE]
-                        gv = fc + (fs - fc) * math.exp(-((v / fr[F_VS]) ** 2))
+                        xs = v / fr[F_VS]
+                        xs *= xs
+                        # the Stribeck term is below 1e-7 of (fs - fc) past 4 vs
+                        gv = fc + (fs - fc) * math.exp(-xs) if xs < 16.0 else fc
                         if gv < 1e-9:
                             gv = 1e-9
                         sig0 = fr[F_SIG0]
@@ -511,7 +514,9 @@ def run(
                         av = sig0 * abs(v) / gv
                         if av > 0.0:
                             zss = gv / sig0 if v > 0.0 else -gv / sig0
-                            z1 = zss + (z0 - zss) * math.exp(-av * h)
+                            ah = av * h
+                            # exact update at frozen v; settled to rounding past ah = 40
+                            z1 = zss + (z0 - zss) * math.exp(-ah) if ah < 40.0 else zss
                         else:
                             z1 = z0
                         z[m, j] = z1

@@ -37,6 +37,47 @@ class Unreachable(ValueError):
         self.nearest = nearest
 
 
+class MagneticCoupling:
+    """The magnetic interaction as the compiled loop reads it: a first-order surrogate
+    ``T0 + J (q_all - q_lin)`` of the joint torques (:func:`twin.magnetics.magnetic_surrogate`),
+    refreshed when any joint leaves the neighbourhood of its linearization point (its
+    error is second order in that distance) or when it is older than a limit; and the
+    field at the target, computed at every refresh call (the planner period)."""
+
+    #: refresh radius per joint (m, rad, rad), both manipulators
+    RADIUS = np.array([0.002, 0.005, 0.005] * 2)
+    #: and at least this often, s
+    MAX_AGE_S = 0.5
+
+    def __init__(self, cfg: SuiteConfig, sim: Simulator) -> None:
+        self.cfg = cfg
+        self.sim = sim
+        self.point = np.asarray(cfg.target.point_m, dtype=float)
+        self.q_lin: np.ndarray | None = None
+        self.time_s = -math.inf
+        self.field_T = np.zeros(3)
+
+    def refresh(self, force: bool = False) -> int:
+        """Refresh if stale; returns 1 when the surrogate was recomputed."""
+        q = self.sim.joint_positions
+        if not np.all(np.isfinite(q)):
+            return 0
+        qf = q.reshape(6)
+        stale = (
+            force
+            or self.q_lin is None
+            or bool(np.any(np.abs(qf - self.q_lin) > self.RADIUS))
+            or self.sim.time_s - self.time_s >= self.MAX_AGE_S
+        )
+        if stale:
+            T0, q_lin, J = magnetic_surrogate(self.cfg, q)
+            self.sim.set_surrogate(T0, q_lin, J)
+            self.q_lin = q_lin
+            self.time_s = self.sim.time_s
+        self.field_T = field_at(self.cfg, q, self.point)
+        return int(stale)
+
+
 # --- motions: reference generators over the six joints -------------------------------------
 @dataclass
 class Hold:
@@ -215,8 +256,7 @@ class LiveTwin:
         self.field_T = np.zeros(3)
         self._last = self._empty_last()
         self._rec: list[dict[str, np.ndarray]] = []
-        self._surrogate_joints: np.ndarray | None = None
-        self._surrogate_time = 0.0
+        self.coupling = MagneticCoupling(cfg, self.sim)
         self._refresh_magnetics(force=True)
 
     # ---- properties ----------------------------------------------------------------------
@@ -558,30 +598,9 @@ class LiveTwin:
     SATURATION_ALARM_BLOCKS = 3
 
     # ---- magnetics -------------------------------------------------------------------------
-    #: refresh the magnetic surrogate when any joint has moved this far from its
-    #: linearization point (m, rad): its error is second order in the distance
-    SURROGATE_RADIUS = np.array([0.002, 0.005, 0.005] * 2)
-    #: and at least this often, s
-    SURROGATE_MAX_AGE_S = 0.5
-
     def _refresh_magnetics(self, force: bool = False) -> None:
-        q = self.sim.joint_positions
-        if not np.all(np.isfinite(q)):
-            return
-        qf = q.reshape(6)
-        lin = self._surrogate_joints
-        stale = (
-            force
-            or lin is None
-            or np.any(np.abs(qf - lin) > self.SURROGATE_RADIUS)
-            or self.time_s - self._surrogate_time >= self.SURROGATE_MAX_AGE_S
-        )
-        if stale:
-            T0, q_lin, J = magnetic_surrogate(self.cfg, q)
-            self.sim.set_surrogate(T0, q_lin, J)
-            self._surrogate_joints = q_lin
-            self._surrogate_time = self.time_s
-        self.field_T = field_at(self.cfg, q, np.asarray(self.cfg.target.point_m))
+        self.coupling.refresh(force)
+        self.field_T = self.coupling.field_T
 
     # ---- snapshots and recordings ------------------------------------------------------
     def _empty_last(self) -> dict[str, np.ndarray]:

@@ -1,0 +1,201 @@
+"""Benchmark of the twin's speed against a hand-written scipy peer (issue #8, item 1).
+
+The twin: both manipulators of the suite, full plants (cable stretch, LuGre friction,
+amplifier table, quantized encoders) with the magnetic interaction, both servos (CTC +
+C(z)) at 2 kHz, following a navigation-like reference on all six joints.  The magnetic
+surrogate is refreshed as in the live loop (:class:`twin.live.MagneticCoupling`).
+
+The peer: the same closed loop as an engineer would write it by hand: the controller in
+Python at each servo tick, the plant ODE (the same equations, bristle states included)
+integrated over each tick by ``scipy.integrate.solve_ivp`` (RK45), the magnetic torque
+held over the planner period.  Both run on one core.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from servo import dynamics as D
+from servo import kernel as K
+from servo.sim import simulator_for
+from twin.config import SuiteConfig
+from twin.live import MagneticCoupling
+
+#: a navigation-like reference: every joint a slow sine (amplitude, frequency)
+AMPLITUDES = np.array([0.02, 0.5, 0.35])  # m, rad, rad
+FREQUENCIES = np.array([0.1, 0.13, 0.17])  # Hz
+
+
+def reference(t: np.ndarray) -> np.ndarray:
+    """Reference (len(t), 2, 3, 3): position, velocity, acceleration of all six joints."""
+    w = 2 * math.pi * FREQUENCIES
+    ref = np.empty((t.size, 2, 3, 3))
+    base = np.array([0.05, 0.0, 0.0])
+    for m, sign in enumerate((1.0, -1.0)):
+        ph = w[None, :] * t[:, None]
+        ref[:, m, :, 0] = base + sign * AMPLITUDES * np.sin(ph)
+        ref[:, m, :, 1] = sign * AMPLITUDES * w * np.cos(ph)
+        ref[:, m, :, 2] = -sign * AMPLITUDES * w**2 * np.sin(ph)
+    return ref
+
+
+def twin_speed(cfg: SuiteConfig, seconds: float = 20.0) -> dict:
+    """Real-time factor of the compiled twin over ``seconds`` of simulated time."""
+    sim = simulator_for(cfg, mode="ctc", joints=reference(np.zeros(1))[0, :, :, 0])
+    coupling = MagneticCoupling(cfg, sim)
+    block = int(round(cfg.servo.planner_period_s / cfg.servo.period_s))
+    n_blocks = int(round(seconds / (block * cfg.servo.period_s)))
+    # warm up (numba's compilation is cached on disk, its loading is not timed)
+    sim.run(sim.hold_reference(block), log_every=0)
+    coupling.refresh(force=True)
+    t_start = sim.time_s
+    refreshes = 0
+    t0 = time.perf_counter()
+    for _ in range(n_blocks):
+        refreshes += coupling.refresh()
+        t = sim.time_s - t_start + cfg.servo.period_s * np.arange(1, block + 1)
+        sim.run(reference(t), log_every=0)
+    wall = time.perf_counter() - t0
+    sim_s = n_blocks * block * cfg.servo.period_s
+    err = np.abs(sim.joint_positions - reference(np.array([sim.time_s - t_start]))[0, :, :, 0])
+    return {
+        "simulated_s": sim_s,
+        "wall_s": wall,
+        "real_time_factor": sim_s / wall,
+        "surrogate_refreshes": refreshes,
+        "final_tracking_error": err.tolist(),
+    }
+
+
+def kernel_speed(cfg: SuiteConfig, seconds: float = 20.0) -> dict:
+    """Real-time factor of the kernel alone (magnetic surrogate held)."""
+    sim = simulator_for(cfg, mode="ctc", joints=reference(np.zeros(1))[0, :, :, 0])
+    block = int(round(cfg.servo.planner_period_s / cfg.servo.period_s))
+    n_blocks = int(round(seconds / (block * cfg.servo.period_s)))
+    refs = [
+        reference(cfg.servo.period_s * np.arange(k * block + 1, (k + 1) * block + 1))
+        for k in range(n_blocks)
+    ]
+    sim.run(sim.hold_reference(block), log_every=0)
+    t0 = time.perf_counter()
+    for r in refs:
+        sim.run(r, log_every=0)
+    wall = time.perf_counter() - t0
+    sim_s = n_blocks * block * cfg.servo.period_s
+    return {"simulated_s": sim_s, "wall_s": wall, "real_time_factor": sim_s / wall}
+
+
+# --- the peer ----------------------------------------------------------------------------
+def peer_speed(cfg: SuiteConfig, seconds: float = 0.2) -> dict:
+    """Real-time factor of the scipy ``solve_ivp`` peer over ``seconds``."""
+    sim = simulator_for(cfg, mode="ctc", joints=reference(np.zeros(1))[0, :, :, 0])
+    coupling = MagneticCoupling(cfg, sim)
+    coupling.refresh(force=True)
+    n = sim.n
+    Ts = cfg.servo.period_s
+    mech, fric, motor, ctrl = sim.mech, sim.fric, sim.motor, sim.ctrl
+    mass = D.mass_full.py_func
+    bias = D.bias_full.py_func
+    mass_r = D.mass_reduced.py_func
+    bias_r = D.bias_reduced.py_func
+    to_motor = D.motor_from_gen_force_reduced.py_func
+    x = np.concatenate([sim.q.reshape(-1), sim.qd.reshape(-1), np.zeros(3 * n)])
+    w = np.zeros((n, 3, 3))  # C(z) states
+    res = motor[:, :, K.M_RES]
+
+    def friction(z, v, p_f):
+        g = p_f[K.F_FC_POS] + (p_f[K.F_FS_POS] - p_f[K.F_FC_POS]) * math.exp(
+            -((v / p_f[K.F_VS]) ** 2)
+        )
+        zdot = v - p_f[K.F_SIG0] * abs(v) * z / g
+        return p_f[K.F_SIG0] * z + p_f[K.F_SIG1] * zdot + p_f[K.F_FV_POS] * v, zdot
+
+    def rhs(_t, xx, tau, ext):
+        q = xx[: 4 * n].reshape(n, 4)
+        qd = xx[4 * n : 8 * n].reshape(n, 4)
+        z = xx[8 * n :].reshape(n, 3)
+        dq = qd.copy()
+        dqd = np.empty((n, 4))
+        dz = np.empty((n, 3))
+        for m in range(n):
+            p = mech[m]
+            cv = [p[D.NZP] * qd[m, 0], p[D.NT] * qd[m, 1], p[D.NP] * (qd[m, 3] - qd[m, 1])]
+            f = np.empty(3)
+            for j in range(3):
+                f[j], dz[m, j] = friction(z[m, j], cv[j], fric[m, j])
+            Q = np.array([
+                p[D.NZP] * (tau[m, 0] - f[0]) + ext[m, 0],
+                p[D.NT] * (tau[m, 1] - f[1]) + (1 - p[D.NP]) * tau[m, 2] + p[D.NP] * f[2] + ext[m, 1],
+                ext[m, 2],
+                p[D.NP] * (tau[m, 2] - f[2]),
+            ])  # fmt: skip
+            M = np.empty((4, 4))
+            b = np.empty(4)
+            mass(q[m], p, M)
+            bias(q[m], qd[m], p, b)
+            dqd[m] = np.linalg.solve(M, Q - b)
+        return np.concatenate([dq.reshape(-1), dqd.reshape(-1), dz.reshape(-1)])
+
+    n_ticks = int(round(seconds / Ts))
+    block = int(round(cfg.servo.planner_period_s / Ts))
+    t0 = time.perf_counter()
+    for k in range(n_ticks):
+        if k % block == 0:
+            ext = sim.external_torques(x[: 4 * n].reshape(n, 4)[:, :3].reshape(-1))
+        r = reference(np.array([(k + 1) * Ts]))[0]
+        q = x[: 4 * n].reshape(n, 4)
+        tau = np.empty((n, 3))
+        for m in range(n):
+            p = mech[m]
+            ang = np.array(
+                [p[D.NZP] * q[m, 0], p[D.NT] * q[m, 1], p[D.NP] * q[m, 3] + (1 - p[D.NP]) * q[m, 1]]
+            )
+            enc = np.floor(ang / res[m] + 0.5) * res[m]
+            qm = np.array([enc[0] / p[D.NZP], enc[1] / p[D.NT], 0.0])
+            qm[2] = (enc[2] - qm[1]) / (p[D.NP] * p[D.RHO])
+            acc = np.empty(3)
+            for j in range(3):
+                c = ctrl[m, j]
+                e = r[m, j, 0] - qm[j]
+                y = c[K.C_B0] * e + w[m, j, 0]
+                w[m, j, 0] = c[K.C_B1] * e - c[K.C_A1] * y + w[m, j, 1]
+                w[m, j, 1] = c[K.C_B2] * e - c[K.C_A2] * y + w[m, j, 2]
+                w[m, j, 2] = c[K.C_B3] * e - c[K.C_A3] * y
+                acc[j] = r[m, j, 2] + y
+            Mr = np.empty((3, 3))
+            br = np.empty(3)
+            mass_r(qm, p, Mr)
+            bias_r(qm, r[m, :, 1], p, br)
+            g = Mr @ acc + br - (1 - ctrl[m, 0, K.C_TMEST]) * ext[m]
+            u = np.empty(3)
+            to_motor(g, p, u)
+            tau[m] = np.clip(u, -motor[m, :, K.M_PEAK], motor[m, :, K.M_PEAK])
+        sol = solve_ivp(rhs, (0.0, Ts), x, args=(tau, ext), method="RK45", rtol=1e-6, atol=1e-9)
+        x = sol.y[:, -1]
+    wall = time.perf_counter() - t0
+    sim_s = n_ticks * Ts
+    q = x[: 4 * n].reshape(n, 4)[:, :3]
+    err = np.abs(q - reference(np.array([sim_s]))[0, :, :, 0])
+    return {
+        "simulated_s": sim_s,
+        "wall_s": wall,
+        "real_time_factor": sim_s / wall,
+        "final_tracking_error": err.tolist(),
+    }
+
+
+def bench(cfg: SuiteConfig, seconds: float = 20.0, peer_seconds: float = 0.2) -> dict:
+    """All twin-speed figures with the ratio to the peer."""
+    twin = twin_speed(cfg, seconds)
+    kern = kernel_speed(cfg, seconds)
+    peer = peer_speed(cfg, peer_seconds)
+    return {
+        "twin": twin,
+        "kernel_only": kern,
+        "peer_solve_ivp": peer,
+        "ratio_twin_to_peer": twin["real_time_factor"] / peer["real_time_factor"],
+    }
