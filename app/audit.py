@@ -61,7 +61,7 @@ def record_refusal(request: Request, params: Any, status: int, detail: Any) -> i
     if db is None:
         return None
     user = getattr(request.state, "user", None)
-    name = getattr(user, "name", None)
+    name = getattr(user, "name", None) or getattr(request.state, "audit_user", None)
     role = getattr(user, "role", None)
     text = detail if isinstance(detail, str) else json.dumps(detail, default=str)
     return append(

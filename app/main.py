@@ -65,6 +65,7 @@ def worker_config(settings: Settings) -> WorkerConfig:
         pose_path=str(settings.pose_path),
         state_rate_hz=settings.state_rate_hz,
         persist_period_s=settings.persist_period_s,
+        lag_fault_s=settings.lag_fault_s,
     )
 
 

@@ -48,6 +48,11 @@ class Settings(BaseSettings):
     worker_start_timeout_s: float = Field(
         default=180.0, gt=0, description="numba may compile first"
     )
+    lag_fault_s: float | None = Field(
+        default=None,
+        gt=0,
+        description="override of the config's safety.lag_fault_s, s (a loaded test machine)",
+    )
     job_timeout_s: float = Field(default=1800.0, gt=0, description="experiment/identify job cap, s")
 
     @property

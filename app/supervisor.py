@@ -86,6 +86,7 @@ class Supervisor:
         on_event: EventSink | None = None,
         recorder: RecorderLike | None = None,
         restored: dict[str, Any] | None = None,
+        lag_fault_s: float | None = None,
     ) -> None:
         self.twin = twin
         self.cfg = cfg
@@ -93,6 +94,7 @@ class Supervisor:
         self.unreachable = unreachable
         self.on_event = on_event
         self.recorder = recorder
+        self.lag_fault_s = float(lag_fault_s or self.safety.lag_fault_s)
         self.lease = LeaseBook(self.safety.heartbeat_timeout_s)
         self.latched = False
         self.latch_reason: str | None = None
@@ -269,8 +271,8 @@ class Supervisor:
             self._lag_warned = True
         else:
             self._lag_warned = False
-        if lag_s > self.safety.lag_fault_s:
-            self._fault(f"loop lag {lag_s:.3f} s exceeds {self.safety.lag_fault_s:.3f} s")
+        if lag_s > self.lag_fault_s:
+            self._fault(f"loop lag {lag_s:.3f} s exceeds {self.lag_fault_s:.3f} s")
 
     # ---- commands -----------------------------------------------------------------
     def handle(self, kind: str, p: dict[str, Any]) -> Any:
@@ -419,7 +421,7 @@ class Supervisor:
             "max_lag_s": self.max_lag_s,
             "lag_warnings": self.lag_warnings,
             "lag_warn_s": self.safety.lag_warn_s,
-            "lag_fault_s": self.safety.lag_fault_s,
+            "lag_fault_s": self.lag_fault_s,
             "paused_s": self.paused_s,
         }
         s["recording"] = getattr(self.recorder, "current_id", None)

@@ -60,6 +60,7 @@ class WorkerConfig:
     pose_path: str
     state_rate_hz: float = 50.0
     persist_period_s: float = 0.5
+    lag_fault_s: float | None = None
 
 
 def plain(x: Any) -> Any:
@@ -142,7 +143,13 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         )
 
     sup = Supervisor(
-        twin, cfg, unreachable=unreachable, on_event=on_event, recorder=recorder, restored=restored
+        twin,
+        cfg,
+        unreachable=unreachable,
+        on_event=on_event,
+        recorder=recorder,
+        restored=restored,
+        lag_fault_s=wc.lag_fault_s,
     )
     period = float(twin.period_s)
     pub_dt = 1.0 / wc.state_rate_hz
@@ -204,7 +211,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                     sup.alarms.append(f"fault: the twin failed: {exc}")
                 lag = sim0 + (time.monotonic() - wall0) - twin.time_s
                 sup.note_lag(max(0.0, lag))
-                if lag > cfg.safety.lag_fault_s:  # faulted: relock the clock
+                if lag > sup.lag_fault_s:  # faulted: relock the clock
                     wall0, sim0 = time.monotonic(), float(twin.time_s)
             if twin.time_s >= next_pub - 1e-9 and not published:
                 conn.send(("state", plain(sup.state())))

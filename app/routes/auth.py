@@ -82,6 +82,7 @@ async def token(
 ) -> TokenOut:
     """OAuth2 password flow: form fields ``username``, ``password``."""
     request.state.audit_params = {"username": form.username}
+    request.state.audit_user = form.username
     user = await _check_password(db, form.username, form.password)
     request.state.user = user
     tok, exp = auth.make_token(settings.signing_key(), user, "access", settings.token_expire_s)
@@ -107,6 +108,7 @@ async def login(
     request: Request, body: LoginIn, response: Response, db: Db, settings: AppSettings, au: Audit
 ) -> SessionOut:
     """Browser login: sets the HttpOnly session cookie and the CSRF cookie."""
+    request.state.audit_user = body.username
     user = await _check_password(db, body.username, body.password)
     request.state.user = user
     csrf = secrets.token_urlsafe(24)

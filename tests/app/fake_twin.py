@@ -56,7 +56,10 @@ class FakeTwin:
         return self._k * self.period_s
 
     def joints(self) -> dict:
-        return {m: {j: float(self.q[3 * a + i]) for i, j in enumerate(JOINTS)} for a, m in enumerate(MANIPULATORS)}
+        return {
+            m: {j: float(self.q[3 * a + i]) for i, j in enumerate(JOINTS)}
+            for a, m in enumerate(MANIPULATORS)
+        }
 
     def plan_field(self, direction, magnitude_T=None, point_m=None) -> dict:
         d = np.asarray(direction, float)
@@ -65,11 +68,15 @@ class FakeTwin:
             raise Unreachable("the magnets cannot point the field straight down", [0.0, -0.8, 0.6])
         theta = 0.5 * math.atan2(d[0], d[2])
         phi = 0.8 * math.asin(max(-1.0, min(1.0, d[1])))
-        goal = [0.02, theta, phi, 0.02, -theta, phi]
+        zeta = 0.1 * abs(float(d[0]))  # slow (0.1 m/s): moves last about a second
+        goal = [zeta, theta, phi, zeta, -theta, phi]
         dq = np.abs(np.asarray(goal) - self.q)
         dur = float(np.max(dq / self.v_max + self.v_max / self.a_max))
         return {
-            "goal": {m: {j: goal[3 * a + i] for i, j in enumerate(JOINTS)} for a, m in enumerate(MANIPULATORS)},
+            "goal": {
+                m: {j: goal[3 * a + i] for i, j in enumerate(JOINTS)}
+                for a, m in enumerate(MANIPULATORS)
+            },
             "duration_s": dur,
             "direction": d.tolist(),
             "magnitude_T": magnitude_T or self.cfg.target.field_magnitude_T,
@@ -127,12 +134,18 @@ class FakeTwin:
                 want = self.jog_v
             elif self.goal is not None:
                 err = self.goal - self.q
-                want = np.sign(err) * np.minimum(self.v_max, np.sqrt(2 * self.a_max * np.abs(err)))
+                want = np.sign(err) * np.minimum(
+                    np.minimum(self.v_max, np.sqrt(2 * self.a_max * np.abs(err))), np.abs(err) / dt
+                )
             else:
                 want = np.zeros(6)
             dv = np.clip(want - self.v, -self.a_max * dt, self.a_max * dt)
             self.v += dv
             self.q += self.v * dt
+            if self.goal is not None:
+                near = (np.abs(self.goal - self.q) < 1e-7) & (np.abs(self.v) < 1e-3)
+                self.q[near] = self.goal[near]
+                self.v[near] = 0.0
             self._rec.append(np.concatenate([[self.time_s], self.q, self.v]))
         moving = np.any(np.abs(self.v) > 1e-9)
         if self.goal is not None and not moving and np.all(np.abs(self.goal - self.q) < 1e-6):

@@ -1,0 +1,429 @@
+"""``mns identify {gain,compliance,frequency-response,stiction,friction}`` (CONTRACT.md).
+
+Runs the paper's Sec. III experiment on a simulated twin of the configuration (or reads a
+log in the recordings' CSV layout with ``--from-csv``) and prints what it identified.  With
+``--json`` exactly one JSON object goes to stdout; progress goes to stderr.  ``--fragment``
+writes the identified values as a TOML fragment (:mod:`servo.id_fragment`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from servo.sources import ConfigError
+
+KINDS = ("gain", "compliance", "frequency-response", "stiction", "friction")
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "fixture.toml"
+
+
+def register(subparsers: Any) -> None:
+    p = subparsers.add_parser(
+        "identify",
+        help="run a Sec. III identification experiment on the twin or a recorded log",
+        description="Identify gain, compliance, frequency response, stiction or friction "
+        "(paper Sec. III) on a simulated twin of --config, or from a recorded CSV log. "
+        "Percentages are of the motor's rated torque.",
+    )
+    p.add_argument("kind", choices=KINDS)
+    p.add_argument("--joint", choices=("theta", "phi"), default="phi")
+    p.add_argument("--manipulator", choices=("left", "right"), default="left")
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=DEFAULT_CONFIG,
+        help="fixture configuration (default configs/fixture.toml)",
+    )
+    p.add_argument(
+        "--from-csv",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="identify from a log in the recordings' CSV layout instead",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--plot", type=Path, default=None, metavar="PNG")
+    p.add_argument(
+        "--fragment",
+        type=Path,
+        default=None,
+        metavar="TOML",
+        help="write the identified values as a config fragment",
+    )
+    p.add_argument(
+        "--save-csv",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write the twin run's log in the recordings' CSV layout",
+    )
+    p.add_argument(
+        "--noise-counts",
+        type=float,
+        default=1.0,
+        help="encoder noise of the twin, counts rms (default 1)",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run)
+
+
+def _fail(msg: str, code: int = 2) -> int:
+    print(f"mns identify: error: {msg}", file=sys.stderr)
+    return code
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    from servo import id_experiments as X
+    from servo import id_fragment as F
+    from servo import identification as ident
+    from servo.config import FixtureConfig, load_fixture
+
+    if args.noise_counts < 0 or not math.isfinite(args.noise_counts):
+        return _fail(f"--noise-counts must be >= 0; got {args.noise_counts}")
+    try:
+        cfg = load_fixture(args.config)
+    except ConfigError as exc:
+        return _fail(str(exc))
+    if not isinstance(cfg, FixtureConfig):
+        return _fail("--config must be a fixture configuration")
+    if args.from_csv is None and args.manipulator != "left":
+        return _fail("the fixture has one manipulator, 'left'")
+    ds = X.datasheet(cfg, args.joint)
+    rec = None
+    jl = None
+    if args.from_csv is not None:
+        try:
+            rec = ident.read_recording_csv(args.from_csv)
+            jl = X.JointLog.from_recording(rec, args.manipulator, args.joint)
+        except FileNotFoundError:
+            return _fail(f"--from-csv {str(args.from_csv)!r} does not exist")
+        except (OSError, ValueError) as exc:
+            return _fail(f"--from-csv: {exc}")
+    common = dict(noise_counts=args.noise_counts, seed=args.seed, progress=_progress)
+    out: dict[str, Any] = {
+        "kind": args.kind,
+        "config": str(args.config),
+        "manipulator": args.manipulator,
+        "joint": args.joint,
+        "source": "csv" if jl is not None else "twin",
+        "rated_torque_Nm": ds.rated_torque_Nm,
+        "rated_speed_rad_s": ds.rated_speed_rad_s,
+    }
+    frag_kw: dict[str, Any] = {}
+    plot: Any = None
+    log_for_csv = None
+    ok, reason = True, ""
+    kind = args.kind
+    if kind == "gain":
+        if jl is not None:
+            res = ident.estimate_gain(
+                jl.t_s,
+                jl.position_motor * ds.gear_ratio,
+                jl.torque_command_Nm,
+                ds.rotor_inertia_kg_m2 + 0.05,
+                grid_Nm=cfg.manipulator.joints[args.joint].motor.gain_table_torque_Nm,
+            )
+            extra: dict[str, Any] = {}
+        else:
+            g = X.run_gain(cfg, args.joint, **common)
+            res = g.result
+            extra = {
+                "acceleration_rms_error": {
+                    "algebraic": g.rms_error_algebraic,
+                    "central_difference": g.rms_error_central,
+                },
+                "acceleration_relative_error_algebraic": g.relative_error_algebraic,
+                "disk_inertia_kg_m2": g.disk_inertia_kg_m2,
+            }
+            log_for_csv = X.JointLog(
+                g.t_s,
+                np.zeros_like(g.t_s),
+                g.angle_motor_rad / ds.gear_ratio,
+                g.angle_motor_rad / ds.gear_ratio,
+                g.torque_command_Nm,
+                np.zeros_like(g.t_s),
+            )
+        out.update(
+            torque_command_Nm=list(res.torque_command_Nm),
+            ratio=list(res.ratio),
+            table_torque_Nm=list(res.table_torque_Nm),
+            table_ratio=list(res.table_ratio),
+            **extra,
+        )
+        ok, reason = res.ok, res.reason
+        frag_kw["gain"] = res
+        plot = ("gain", res)
+    elif kind == "compliance":
+        if jl is None:
+            r = X.run_compliance(cfg, args.joint, **common)
+            jl, res = r.log, r.result
+            log_for_csv = jl
+        else:
+            res = X.compliance_from_log(jl, ds)
+        out.update(
+            compliance_deg_per_Nm=res.compliance_deg_per_Nm,
+            residual_rms_deg=res.residual_rms_deg,
+            points={"torque_Nm": list(res.torque_Nm), "angle_motor_deg": list(res.angle_motor_deg)},
+        )
+        ok, reason = res.ok, res.reason
+        mech = cfg.manipulator.mechanism
+        if args.joint == "phi":
+            frag_kw["compliance"] = res
+            frag_kw["drive"] = (mech.N_P, mech.r_alpha)
+        plot = ("compliance", res)
+    elif kind == "frequency-response":
+        b, a = X.controller_coefficients(cfg, args.joint)
+        if jl is None:
+            r = X.run_frequency_response(cfg, args.joint, **common)
+            jl, fr = r.log, r.result
+            log_for_csv = jl
+        else:
+            fr = X.frequency_response_from_log(jl, b, a, cfg.servo.period_s)
+        out.update(
+            bandwidth_hz=_num(fr.bandwidth_hz),
+            resonance_hz=_num(fr.resonance_hz),
+            peak_db=_num(fr.peak_db),
+            frequency_hz=list(fr.frequency_hz),
+            magnitude_db=list(fr.magnitude_db),
+            phase_deg=list(fr.phase_deg),
+            nominal={
+                "magnitude_db": list(fr.nominal_magnitude_db),
+                "phase_deg": list(fr.nominal_phase_deg),
+            },
+        )
+        ok, reason = fr.ok, fr.reason
+        plot = ("frequency-response", fr)
+    elif kind == "stiction":
+        amp = math.radians(0.25 if args.joint == "phi" else 0.1)
+        if jl is None:
+            r = X.run_stiction(cfg, args.joint, **common)
+            jl, st = r.log, r.result
+            log_for_csv = jl
+            if args.joint == "phi":
+                p = X.run_stiction(
+                    cfg,
+                    "phi",
+                    vent=False,
+                    noise_counts=args.noise_counts,
+                    seed=args.seed + 1,
+                    progress=_progress,
+                )
+                ld = ident.estimate_load_dependence([p.result], st)
+                out["load_dependence"] = {
+                    "coefficient": _num(ld.coefficient),
+                    "breakaway_at_zero_load_pct": 100
+                    * ld.breakaway_at_zero_load_Nm
+                    / ds.rated_torque_Nm,
+                    "load_Nm": list(ld.load_Nm),
+                    "mean_breakaway_pct": [
+                        100 * x / ds.rated_torque_Nm for x in ld.mean_breakaway_Nm
+                    ],
+                }
+        else:
+            st = ident.estimate_breakaway(
+                jl.position_motor, jl.torque_motor_Nm, ds.rated_torque_Nm, amp
+            )
+        out["breakaway_pct"] = {k: _num(v) for k, v in st.breakaway_pct.items()}
+        out["by_position"] = {
+            "position": list(st.position),
+            "positive_pct": [100 * x / ds.rated_torque_Nm for x in st.positive_Nm],
+            "negative_pct": [100 * x / ds.rated_torque_Nm for x in st.negative_Nm],
+            "offset_Nm": list(st.offset_Nm),
+        }
+        ok, reason = st.ok, st.reason
+        frag_kw["stiction"] = st
+        plot = ("stiction", st)
+    else:
+        if jl is None:
+            r = X.run_friction(cfg, args.joint, **common)
+            jl, fr_res = r.log, r.result
+            log_for_csv = jl
+        else:
+            fr_res = X.friction_from_logs(X.split_runs(jl), ds)
+        ok, reason = fr_res.ok, fr_res.reason
+        if ok:
+            c, v = fr_res.coulomb_pct, fr_res.viscous_pct_at_rated_speed
+            out.update(
+                coulomb_pct={"positive": c["positive"], "negative": c["negative"]},
+                viscous_pct_at_rated_speed={"positive": v["positive"], "negative": v["negative"]},
+                backdriven={
+                    "coulomb_pct": {
+                        "positive": c["positive_backdriven"],
+                        "negative": c["negative_backdriven"],
+                    },
+                    "viscous_pct_at_rated_speed": {
+                        "positive": v["positive_backdriven"],
+                        "negative": v["negative_backdriven"],
+                    },
+                },
+                backdrive_factor=_num(fr_res.backdrive_factor),
+                inertia_kg_m2=fr_res.inertia_kg_m2,
+                residual_rms_Nm=fr_res.residual_rms_Nm,
+            )
+        frag_kw["friction"] = fr_res
+        plot = ("friction", (fr_res, ds))
+    if not ok:
+        return _fail(f"{kind}: {reason}", 1)
+    if args.save_csv is not None and log_for_csv is not None:
+        log_for_csv.write_csv(args.save_csv, args.manipulator, args.joint)
+    if args.fragment is not None:
+        frag = F.fragment_from_results(args.joint, Path(args.config).name, **frag_kw)
+        frag.write(args.fragment)
+        out["fragment"] = str(args.fragment)
+    if args.plot is not None:
+        _plot(plot, args.plot, args.joint)
+    if args.json:
+        print(json.dumps(out, allow_nan=False, default=_num))
+    else:
+        _print_human(out)
+    return 0
+
+
+def _num(x: Any) -> Any:
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return x
+
+
+def _print_human(out: dict[str, Any]) -> None:
+    k = out["kind"]
+    j = out["joint"]
+    if k == "gain":
+        pairs = ", ".join(
+            f"{t:.1f} N m: {r:.3f}"
+            for t, r in zip(out["torque_command_Nm"], out["ratio"], strict=False)
+        )
+        print(f"gain {j}: delivered/commanded {pairs}")
+        if "acceleration_rms_error" in out:
+            e = out["acceleration_rms_error"]
+            print(
+                f"acceleration rms error: algebraic {e['algebraic']:.3g} rad/s^2, "
+                f"central differences {e['central_difference']:.3g} rad/s^2"
+            )
+    elif k == "compliance":
+        print(
+            f"compliance {j}: {out['compliance_deg_per_Nm']:.4f} deg/N m "
+            f"(residual {out['residual_rms_deg']:.4f} deg)"
+        )
+    elif k == "frequency-response":
+        print(
+            f"frequency response {j}: bandwidth {out['bandwidth_hz']} Hz, "
+            f"resonance {out['resonance_hz']} Hz"
+        )
+    elif k == "stiction":
+        b = out["breakaway_pct"]
+        print(
+            f"stiction {j}: breakaway +{b['positive']:.2f} % / -{b['negative']:.2f} % "
+            "of rated torque"
+        )
+        if "load_dependence" in out:
+            print(f"load dependence: {out['load_dependence']['coefficient']} N m per N m of load")
+    else:
+        c, v = out["coulomb_pct"], out["viscous_pct_at_rated_speed"]
+        print(
+            f"friction {j}: Coulomb +{c['positive']:.2f} % / -{c['negative']:.2f} %, "
+            f"viscous at rated speed +{v['positive']:.2f} % / -{v['negative']:.2f} %, "
+            f"backdrive factor {out['backdrive_factor']}"
+        )
+
+
+def _plot(plot: Any, path: Path, joint: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    kind, res = plot
+    if kind == "frequency-response":
+        fig, (a1, a2) = plt.subplots(2, 1, figsize=(6.4, 5.2), sharex=True)
+        f = np.asarray(res.frequency_hz)
+        a1.semilogx(f, res.nominal_magnitude_db, "b-", label="nominal (springless)")
+        a1.semilogx(f, res.magnitude_db, "r.-", label="actual (twin)")
+        a1.axhline(res.magnitude_db[0] - 3, color="0.6", lw=0.8, ls=":")
+        a1.set_ylabel("magnitude, dB")
+        a1.legend(loc="lower left", fontsize=8)
+        a1.set_title(
+            f"{joint} reference to measured position: bandwidth "
+            f"{res.bandwidth_hz:.1f} Hz, cable mode {res.resonance_hz:.1f} Hz",
+            fontsize=9,
+        )
+        a2.semilogx(f, res.nominal_phase_deg, "b-")
+        a2.semilogx(f, res.phase_deg, "r.-")
+        a2.set_ylabel("phase, deg")
+        a2.set_xlabel("frequency, Hz")
+        for a in (a1, a2):
+            a.grid(True, which="both", lw=0.3)
+    elif kind == "friction":
+        from servo.identification import REGIMES, friction_model
+
+        fr, ds = res
+        fig, ax = plt.subplots(figsize=(6.4, 4.4))
+        v = np.asarray(fr.velocity_motor_rad_s)
+        y = np.asarray(fr.friction_Nm)
+        rg = np.asarray(fr.regime)
+        vl = v / ds.gear_ratio
+        ax.plot(vl, 100 * y / ds.rated_torque_Nm, ".", ms=1.5, color="0.6", label="measured")
+        colors = ("C0", "C1", "C2", "C3")
+        for r, name in enumerate(REGIMES):
+            m = rg == r
+            if not m.any():
+                continue
+            o = np.argsort(v[m])
+            fit = friction_model(v[m][o], rg[m][o], fr, ds.rated_torque_Nm, ds.rated_speed_rad_s)
+            ax.plot(
+                vl[m][o],
+                100 * fit / ds.rated_torque_Nm,
+                "-",
+                color=colors[r],
+                label=f"fit, {name.replace('_', ' ')}",
+            )
+        ax.set_xlabel(f"{joint} load velocity, rad/s")
+        ax.set_ylabel("friction, % of rated motor torque")
+        ax.grid(True, lw=0.3)
+        ax.legend(fontsize=7)
+    elif kind == "gain":
+        fig, ax = plt.subplots(figsize=(6.4, 4))
+        ax.plot(res.torque_command_Nm, res.ratio, "o-", label="identified")
+        ax.plot(res.table_torque_Nm, res.table_ratio, "s", mfc="none", label="table grid")
+        ax.set_xlabel("|commanded torque|, N m")
+        ax.set_ylabel("delivered / commanded")
+        ax.grid(True, lw=0.3)
+        ax.legend()
+    elif kind == "compliance":
+        fig, ax = plt.subplots(figsize=(6.4, 4))
+        T = np.asarray(res.torque_Nm)
+        ax.plot(T, res.angle_motor_deg, "o", label="settled steps")
+        ax.plot(
+            T,
+            res.compliance_deg_per_Nm * T + res.offset_deg,
+            "-",
+            label=f"fit {res.compliance_deg_per_Nm:.4f} deg/N m",
+        )
+        ax.set_xlabel("motor torque, N m")
+        ax.set_ylabel("motor shaft angle, deg")
+        ax.grid(True, lw=0.3)
+        ax.legend()
+    else:
+        fig, ax = plt.subplots(figsize=(6.4, 4))
+        p = np.degrees(res.position)
+        ax.plot(p, res.positive_Nm, "o-", label="positive")
+        ax.plot(p, res.negative_Nm, "s-", label="negative")
+        ax.set_xlabel(f"{joint}, deg")
+        ax.set_ylabel("breakaway torque, N m")
+        ax.grid(True, lw=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

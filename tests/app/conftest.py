@@ -1,0 +1,237 @@
+"""Fixtures for the web layer: a server on a fresh data dir, users of every role.
+
+Most tests drive the live loop with :class:`fake_twin.FakeTwin` (kinematics only) so
+they test the web layer, the supervisor and the channel, not the physics; tests that
+need the real :class:`twin.live.LiveTwin` say so in their names and module docstrings.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent.parent
+if str(HERE) not in sys.path:  # the spawned worker inherits sys.path and imports fake_twin
+    sys.path.insert(0, str(HERE))
+
+from app import auth  # noqa: E402
+from app.db import Database  # noqa: E402
+from app.main import create_app  # noqa: E402
+from app.settings import Settings  # noqa: E402
+
+FAKE = "fake_twin:FakeTwin"
+REAL = "twin.live:LiveTwin"
+KEY = "test-signing-key-0123456789abcdef0123456789abcdef"
+USERS = {
+    "obs": "observer",
+    "cli": "clinician",
+    "cli2": "clinician",
+    "svc": "service",
+    "svc2": "service",
+    "adm": "admin",
+}
+ORIGIN = "http://testserver"
+
+
+def password(name: str) -> str:
+    return f"pw-{name}-0123456789"
+
+
+def make_settings(data_dir: Path, **kw) -> Settings:
+    base = {
+        "data_dir": data_dir,
+        "secret_key": KEY,
+        "twin": FAKE,
+        "persist_period_s": 0.1,
+        "worker_start_timeout_s": 120.0,
+        # this machine is shared (load ~8 on 2 cores): a 100 ms scheduling gap would fault
+        # the loop; the lag fault itself is tested at unit level (test_supervisor.py)
+        "lag_fault_s": 5.0,
+    }
+    return Settings(**{**base, **kw})
+
+
+def seed_users(settings: Settings) -> None:
+    settings.ensure_data_dir()
+    db = Database(settings.db_path)
+    for name, role in USERS.items():
+        if auth.get_user(db, name) is None:
+            auth.add_user(db, name, role, password(name))
+    db.close()
+
+
+class Api:
+    """A TestClient with a bearer token per user: ``api.post("cli", "/stop")``."""
+
+    def __init__(self, client: TestClient, app) -> None:
+        self.c = client
+        self.app = app
+        self.tokens: dict[str, str] = {}
+
+    def headers(self, user: str | None) -> dict[str, str]:
+        if user is None:
+            return {}
+        if user not in self.tokens:
+            r = self.c.post(
+                "/api/v1/auth/token", data={"username": user, "password": password(user)}
+            )
+            assert r.status_code == 200, r.text
+            self.tokens[user] = r.json()["access_token"]
+        return {"Authorization": f"Bearer {self.tokens[user]}"}
+
+    def get(self, user: str | None, path: str, **kw) -> httpx.Response:
+        return self.c.get("/api/v1" + path, headers=self.headers(user), **kw)
+
+    def post(self, user: str | None, path: str, json=None, **kw) -> httpx.Response:
+        return self.c.post("/api/v1" + path, headers=self.headers(user), json=json, **kw)
+
+    def state(self, user: str = "obs") -> dict:
+        r = self.get(user, "/state")
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    def wait(
+        self, pred, timeout_s: float = 10.0, user: str = "obs", heartbeat: str | None = None
+    ) -> dict:
+        """Poll /state until ``pred(state)`` (sending ``heartbeat``'s heartbeats)."""
+        t_end = time.monotonic() + timeout_s
+        while True:
+            if heartbeat:
+                self.post(heartbeat, "/control/heartbeat")
+            s = self.state(user)
+            if pred(s):
+                return s
+            if time.monotonic() > t_end:
+                raise AssertionError(f"timed out; last state mode={s['mode']} alarms={s['alarms']}")
+            time.sleep(0.02)
+
+    def audit(self, user: str = "adm", **params) -> list[dict]:
+        r = self.get(user, "/audit", params={"limit": 1000, **params})
+        assert r.status_code == 200, r.text
+        return r.json()["items"]
+
+
+@contextlib.contextmanager
+def running_app(settings: Settings) -> Iterator[Api]:
+    seed_users(settings)
+    app = create_app(settings)
+    with TestClient(app, base_url=ORIGIN) as client:
+        a = Api(client, app)
+        for name in USERS:  # log in up front: argon2 takes a while, heartbeats don't wait
+            a.headers(name)
+        yield a
+
+
+@pytest.fixture
+def api(tmp_path: Path) -> Iterator[Api]:
+    """A fresh server (fake twin) on its own data dir."""
+    with running_app(make_settings(tmp_path / "data")) as a:
+        yield a
+
+
+@pytest.fixture(scope="module")
+def shared_api(tmp_path_factory) -> Iterator[Api]:
+    """One server for a module of tests that do not depend on each other's state."""
+    with running_app(make_settings(tmp_path_factory.mktemp("shared") / "data")) as a:
+        yield a
+
+
+# ---- a real uvicorn server in a child process ------------------------------------------
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    def __init__(self, data_dir: Path, twin: str = FAKE, port: int | None = None) -> None:
+        self.data_dir = data_dir
+        self.twin = twin
+        self.port = port or free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen | None = None
+        self.log = data_dir.parent / f"server-{self.port}.log"
+
+    def env(self) -> dict[str, str]:
+        env = dict(os.environ)
+        env.update(
+            MNS_DATA_DIR=str(self.data_dir),
+            MNS_SECRET_KEY=KEY,
+            MNS_TWIN=self.twin,
+            MNS_PERSIST_PERIOD_S="0.1",
+            MNS_LAG_FAULT_S="5.0",
+            PYTHONPATH=os.pathsep.join([str(HERE), str(REPO), env.get("PYTHONPATH", "")]),
+        )
+        env.setdefault("NUMBA_CACHE_DIR", str(REPO / ".numba_cache"))
+        return env
+
+    def start(self, timeout_s: float = 120.0) -> Server:
+        cmd = [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port)]
+        with open(self.log, "ab") as log:
+            self.proc = subprocess.Popen(
+                cmd, env=self.env(), cwd=REPO, stdout=log, stderr=log, start_new_session=True
+            )
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited {self.proc.returncode}: {self.log.read_text()}")
+            try:
+                if httpx.get(self.url + "/api/v1/health", timeout=1.0).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        raise RuntimeError(f"server did not come up: {self.log.read_text()}")
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        """Signal the server's process group (the server and its worker)."""
+        assert self.proc is not None
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, sig)
+        self.proc.wait(30)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, signal.SIGINT)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+    def token(self, user: str) -> str:
+        r = httpx.post(
+            self.url + "/api/v1/auth/token",
+            data={"username": user, "password": password(user)},
+            timeout=10,
+        )
+        assert r.status_code == 200, r.text
+        return r.json()["access_token"]
+
+
+@pytest.fixture
+def server_factory(tmp_path: Path) -> Iterator:
+    made: list[Server] = []
+
+    def make(data_dir: Path | None = None, twin: str = FAKE) -> Server:
+        d = data_dir or tmp_path / "data"
+        seed_users(make_settings(d))
+        s = Server(d, twin)
+        made.append(s)
+        return s.start()
+
+    yield make
+    for s in made:
+        s.stop()

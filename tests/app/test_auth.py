@@ -1,0 +1,143 @@
+"""Logins through the REST API: bearer tokens, refresh, expiry, browser sessions + CSRF."""
+
+from __future__ import annotations
+
+import os
+import stat
+import subprocess
+import sys
+import time
+
+import jwt
+from conftest import KEY, REPO, USERS, Api, make_settings, password
+
+from app.auth import User, make_token
+
+
+def test_token_answer_has_the_contract_keys(shared_api: Api) -> None:
+    r = shared_api.c.post(
+        "/api/v1/auth/token", data={"username": "cli", "password": password("cli")}
+    )
+    assert r.status_code == 200
+    body = r.json()
+    assert set(body) == {"access_token", "token_type", "expires_in"}
+    assert body["token_type"] == "bearer"
+    assert body["expires_in"] == 900  # default MNS_TOKEN_EXPIRE_S
+    claims = jwt.decode(body["access_token"], KEY, algorithms=["HS256"])
+    assert claims["sub"] == "cli" and claims["exp"] - claims["iat"] == 900
+
+
+def test_wrong_password_is_401_and_audited_without_the_password(shared_api: Api) -> None:
+    shared_api.headers("adm")
+    r = shared_api.c.post("/api/v1/auth/token", data={"username": "cli", "password": "nope-nope"})
+    assert r.status_code == 401
+    assert r.json()["detail"]["code"] == "not_authenticated"
+    row = shared_api.audit(action="/auth/token", who="cli")[0]
+    assert row["status"] == 401 and row["params"] == {"username": "cli"}
+    assert "nope-nope" not in str(shared_api.audit())
+
+
+def test_every_endpoint_but_health_and_token_needs_a_login(shared_api: Api) -> None:
+    assert shared_api.c.get("/api/v1/health").status_code == 200
+    for method, path in [
+        ("GET", "/state"),
+        ("POST", "/control/acquire"),
+        ("POST", "/field/plan"),
+        ("POST", "/stop"),
+        ("POST", "/reset"),
+        ("POST", "/ik"),
+        ("GET", "/audit"),
+        ("GET", "/recordings"),
+        ("GET", "/users"),
+        ("GET", "/jobs/abc"),
+    ]:
+        r = shared_api.c.request(method, "/api/v1" + path, json={})
+        assert r.status_code == 401, (path, r.text)
+        assert r.json()["detail"]["code"] == "not_authenticated"
+        assert r.headers["www-authenticate"] == "Bearer"
+
+
+def test_refresh_renews_and_expired_tokens_are_refused(shared_api: Api) -> None:
+    h = shared_api.headers("obs")
+    r = shared_api.c.post("/api/v1/auth/refresh", headers=h)
+    assert r.status_code == 200 and r.json()["access_token"] != h["Authorization"][7:]
+    old, _ = make_token(KEY, User("obs", "observer"), "access", -60)
+    r = shared_api.c.get("/api/v1/state", headers={"Authorization": f"Bearer {old}"})
+    assert r.status_code == 401 and r.json()["detail"]["code"] == "token_expired"
+    r = shared_api.c.post("/api/v1/auth/refresh", headers={"Authorization": f"Bearer {old}"})
+    assert r.status_code == 401
+    forged = jwt.encode({"sub": "adm", "typ": "access", "exp": time.time() + 60}, "y" * 40, "HS256")
+    r = shared_api.c.get("/api/v1/users", headers={"Authorization": f"Bearer {forged}"})
+    assert r.status_code == 401
+
+
+def test_stop_accepts_a_token_expired_less_than_ten_minutes_ago(shared_api: Api) -> None:
+    nine_min, _ = make_token(KEY, User("obs", "observer"), "access", -540)
+    eleven_min, _ = make_token(KEY, User("obs", "observer"), "access", -660)
+    r = shared_api.c.post("/api/v1/stop", headers={"Authorization": f"Bearer {nine_min}"})
+    assert r.status_code == 200, r.text
+    r = shared_api.c.post("/api/v1/stop", headers={"Authorization": f"Bearer {eleven_min}"})
+    assert r.status_code == 401
+    # the grace is for STOP only
+    r = shared_api.c.post("/api/v1/reset", headers={"Authorization": f"Bearer {nine_min}"})
+    assert r.status_code == 401
+
+
+def test_browser_session_cookie_with_csrf(api: Api) -> None:
+    c = api.c
+    r = c.post("/api/v1/auth/login", json={"username": "cli", "password": password("cli")})
+    assert r.status_code == 200, r.text
+    csrf = r.json()["csrf_token"]
+    cookie = r.headers.get_list("set-cookie")
+    session = next(h for h in cookie if h.startswith("mns_session="))
+    assert "HttpOnly" in session and "SameSite=strict" in session.replace("Strict", "strict")
+    assert c.get("/api/v1/auth/me").json() == {"user": "cli", "role": "clinician"}
+    # a state-changing request with the cookie but without the header: refused
+    r = c.post("/api/v1/control/acquire", json={})
+    assert r.status_code == 403 and r.json()["detail"]["code"] == "csrf"
+    r = c.post("/api/v1/control/acquire", json={}, headers={"X-CSRF-Token": "wrong"})
+    assert r.status_code == 403
+    r = c.post("/api/v1/control/acquire", json={}, headers={"X-CSRF-Token": csrf})
+    assert r.status_code == 200, r.text
+    # STOP is never refused for CSRF (SameSite=Strict keeps other sites out anyway)
+    assert c.post("/api/v1/stop").status_code == 200
+    c.post("/api/v1/auth/logout")
+    c.cookies.clear()
+    assert c.get("/api/v1/state").status_code == 401
+
+
+def test_user_add_reads_the_password_from_stdin(tmp_path) -> None:
+    env = {**os.environ, "MNS_DATA_DIR": str(tmp_path / "d")}
+    cmd = [sys.executable, "-m", "app.cli", "user", "add", "nurse", "--role", "clinician", "--json"]
+    p = subprocess.run(
+        cmd, input="a-long-password\n", capture_output=True, text=True, env=env, cwd=REPO
+    )
+    assert p.returncode == 0, p.stderr
+    assert '"role": "clinician"' in p.stdout
+    s = make_settings(tmp_path / "d", secret_key=None)
+    from app.auth import authenticate
+    from app.db import Database
+
+    assert authenticate(Database(s.db_path), "nurse", "a-long-password") == User(
+        "nurse", "clinician"
+    )
+    p = subprocess.run(cmd, input="short\n", capture_output=True, text=True, env=env, cwd=REPO)
+    assert p.returncode == 2 and "at least 8" in p.stderr
+    bad = [sys.executable, "-m", "app.cli", "user", "add", "x", "--role", "boss"]
+    p = subprocess.run(
+        bad, input="a-long-password\n", capture_output=True, text=True, env=env, cwd=REPO
+    )
+    assert p.returncode == 2 and "--role" in p.stderr
+
+
+def test_the_signing_key_is_generated_once_with_mode_0600(tmp_path) -> None:
+    s = make_settings(tmp_path / "d", secret_key=None)
+    k1 = s.signing_key()
+    assert len(k1) == 64 and s.signing_key() == k1
+    mode = stat.S_IMODE((tmp_path / "d" / "secret_key").stat().st_mode)
+    assert mode == 0o600
+
+
+def test_roles_of_the_seeded_users(shared_api: Api) -> None:
+    r = shared_api.get("adm", "/users")
+    assert {u["name"]: u["role"] for u in r.json()} == USERS

@@ -1,0 +1,99 @@
+"""Bad inputs answer 422 with a reason; nothing reaches the live loop."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from conftest import Api
+
+
+def _raw(api: Api, user: str, path: str, text: str):
+    h = {**api.headers(user), "Content-Type": "application/json"}
+    return api.c.post("/api/v1" + path, headers=h, content=text)
+
+
+@pytest.mark.parametrize(
+    "body,words",
+    [
+        ('{"direction": [NaN, 0, 1]}', "finite"),
+        ('{"direction": [Infinity, 0, 1]}', "finite"),
+        ('{"direction": [0, 0, 0]}', "zero vector"),
+        ('{"direction": [1, 0]}', "direction"),
+        ('{"direction": [1, 0, 0, 0]}', "direction"),
+        ('{"direction": [1, 0, 0], "magnitude_T": -0.1}', "magnitude_T"),
+        ('{"direction": [1, 0, 0], "magnitude_T": 5}', "magnitude_T"),
+        ('{"direction": [1, 0, 0], "colour": "red"}', "colour"),
+        ('{"direction": "up"}', "direction"),
+        ("not json", "JSON"),
+    ],
+)
+def test_field_rejects(shared_api: Api, body: str, words: str) -> None:
+    r = _raw(shared_api, "cli", "/field/plan", body)
+    assert r.status_code == 422, r.text
+    d = r.json()["detail"]
+    assert d["code"] == "invalid" and words.lower() in d["message"].lower(), d
+
+
+def test_point_outside_the_navigation_sphere_is_a_limit(shared_api: Api) -> None:
+    r = shared_api.post("cli", "/field/plan", {"direction": [1, 0, 0], "point_m": [0.3, 0, 0]})
+    assert r.status_code == 422 and r.json()["detail"]["code"] == "limit"
+    assert "navigation sphere" in r.json()["detail"]["message"]
+
+
+def test_unreachable_direction_names_the_nearest(shared_api: Api) -> None:
+    r = shared_api.post("cli", "/field/plan", {"direction": [0, -1, 0]})
+    assert r.status_code == 422
+    d = r.json()["detail"]
+    assert d["code"] == "unreachable" and d["nearest_feasible_direction"] == [0.0, -0.8, 0.6]
+
+
+def test_plan_moves_nothing(shared_api: Api) -> None:
+    before = shared_api.state()["joints"]
+    r = shared_api.post("cli", "/field/plan", {"direction": [0, 1, 1], "magnitude_T": 0.1})
+    assert r.status_code == 200 and "goal" in r.json()
+    assert shared_api.state()["joints"] == before
+
+
+@pytest.mark.parametrize(
+    "body,code",
+    [
+        ({"manipulator": "left", "joint": "phi"}, "invalid"),
+        ({"manipulator": "left", "joint": "phi", "velocity": 0.1, "delta": 0.1}, "invalid"),
+        ({"manipulator": "middle", "joint": "phi", "delta": 0.1}, "invalid"),
+        ({"manipulator": "left", "joint": "alpha", "delta": 0.1}, "invalid"),
+        ({"manipulator": "left", "joint": "phi", "velocity": 1.0}, "limit"),  # jog max 0.15
+        ({"manipulator": "left", "joint": "phi", "delta": 1.5}, "limit"),  # soft +-1.08 rad
+    ],
+)
+def test_jog_rejects(api: Api, body, code) -> None:
+    api.post("svc", "/control/acquire", {})
+    r = api.post("svc", "/jog", body)
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"]["code"] == code
+
+
+def test_experiment_options_are_checked(shared_api: Api) -> None:
+    bad = [
+        {"kind": "step", "joint": "zeta", "amplitude_deg": 3},
+        {"kind": "step", "joint": "phi", "amplitude_deg": 3, "amplitude_mm": 2},
+        {"kind": "sine", "joint": "phi", "amplitude_deg": 3},
+        {
+            "kind": "step",
+            "joint": "phi",
+            "amplitude_deg": 3,
+            "config": "fixture",
+            "manipulator": "right",
+        },
+        {"kind": "step", "joint": "phi", "amplitude_deg": 1000},
+    ]
+    for body in bad:
+        r = shared_api.post("svc", "/experiments", body)
+        assert r.status_code == 422, (body, r.text)
+
+
+def test_validation_errors_do_not_echo_passwords(shared_api: Api) -> None:
+    r = shared_api.post("adm", "/users", {"name": "n", "role": "observer", "password": "sekrit1"})
+    assert r.status_code == 422
+    assert "sekrit1" not in r.text
+    assert "sekrit1" not in json.dumps(shared_api.audit())

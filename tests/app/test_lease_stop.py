@@ -1,0 +1,126 @@
+"""The lease, STOP latch and reset, heartbeat loss, through the REST API (fake twin).
+
+Timings are asserted in simulated time, from the supervisor's ``last_stop`` record and
+the lease's heartbeat times in ``/state``.
+"""
+
+from __future__ import annotations
+
+import time
+
+from conftest import Api
+
+FIELD = {"direction": [1.0, 0.0, 0.0]}
+HEARTBEAT_TIMEOUT_S = 0.5  # configs/suite.toml [safety] heartbeat_timeout_s
+PERIOD_S = 0.0005  # configs/suite.toml [servo] period_s
+
+
+def test_single_lease_second_user_409(api: Api) -> None:
+    r = api.post("cli", "/control/acquire", {})
+    assert r.status_code == 200 and r.json()["lease"]["holder"] == "cli"
+    assert api.post("cli", "/control/acquire", {}).status_code == 200  # idempotent
+    r = api.post("svc", "/control/acquire", {})
+    assert r.status_code == 409
+    assert r.json()["detail"]["code"] == "lease_held" and "cli" in r.json()["detail"]["message"]
+    r = api.post("svc", "/control/heartbeat")
+    assert r.status_code == 409 and r.json()["detail"]["code"] == "lease_required"
+    assert api.state()["lease"]["holder"] == "cli"
+    assert api.post("cli", "/control/release").status_code == 200
+    assert api.state()["lease"] is None
+    assert api.post("svc", "/control/acquire", {}).status_code == 200
+
+
+def test_takeover_same_role_or_admin_audited_with_both_names(api: Api) -> None:
+    api.post("cli", "/control/acquire", {})
+    r = api.post("svc", "/control/acquire", {"takeover": True})
+    assert r.status_code == 403  # service may not take over from a clinician
+    r = api.post("cli2", "/control/acquire", {"takeover": True})
+    assert r.status_code == 200 and r.json()["took_over_from"] == "cli"
+    row = api.audit(action="/control/acquire", who="cli2")[0]
+    assert row["status"] == 200 and "cli2 took over control from cli" in row["result"]
+    assert row["params"]["previous_holder"] == "cli"
+    r = api.post("adm", "/control/acquire", {"takeover": True})
+    assert r.status_code == 200 and r.json()["took_over_from"] == "cli2"
+    r = api.post("cli2", "/field/target", FIELD)
+    assert r.status_code == 409 and r.json()["detail"]["code"] == "lease_required"
+
+
+def test_motion_needs_the_lease(api: Api) -> None:
+    r = api.post("cli", "/field/target", FIELD)
+    assert r.status_code == 409 and r.json()["detail"]["code"] == "lease_required"
+    r = api.post("svc", "/jog", {"manipulator": "left", "joint": "theta", "velocity": 0.1})
+    assert r.status_code == 409
+
+
+def test_stop_latches_until_the_holder_resets(api: Api) -> None:
+    assert api.post("cli", "/control/acquire", {}).status_code == 200
+    r = api.post("cli", "/field/target", FIELD)
+    assert r.status_code == 200, r.text
+    api.wait(lambda s: s["mode"] == "moving", heartbeat="cli")
+    r = api.post("obs", "/stop")  # any role, no lease needed
+    assert r.status_code == 200 and r.json()["latched"] is True
+    planned = r.json()["planned_stopping_time_s"]
+    r = api.post("cli", "/field/target", FIELD)
+    assert r.status_code == 423 and r.json()["detail"]["code"] == "stop_latched"
+    s = api.wait(lambda s: s["last_stop"]["standstill_time_s"] is not None, heartbeat="cli")
+    # the fake decelerates at a_max: standstill within the plan plus one chunk of ticks
+    assert s["last_stop"]["stopping_time_s"] <= planned + 0.02 + 1e-9
+    assert s["stop_latched"] and s["mode"] == "stopped"
+    assert any("STOP by obs" in a for a in s["alarms"])
+    r = api.post("obs", "/reset")
+    assert r.status_code == 409 and r.json()["detail"]["code"] == "lease_required"
+    r = api.post("cli", "/reset")
+    assert r.status_code == 200 and r.json()["reset"] is True
+    s = api.state()
+    assert not s["stop_latched"] and s["mode"] == "ready"
+    assert api.post("cli", "/field/target", {"direction": [0, 0, 1]}).status_code == 200
+
+
+def test_stop_is_never_rate_limited(api: Api) -> None:
+    for _ in range(100):
+        assert api.post("obs", "/stop").status_code == 200
+    assert len(api.audit(who="obs", action="/stop")) == 100
+
+
+def test_heartbeat_loss_stops_and_frees_the_lease(api: Api) -> None:
+    api.post("cli", "/control/acquire", {})
+    # keep the lease alive over a while of wall time: it survives
+    for _ in range(10):
+        assert api.post("cli", "/control/heartbeat").status_code == 200
+        time.sleep(0.1)
+    assert api.state()["lease"]["holder"] == "cli"
+    r = api.post("cli", "/field/target", {"direction": [-1.0, 0.3, 0.2]})
+    assert r.status_code == 200, (r.text, api.state())
+    hb = api.post("cli", "/control/heartbeat").json()["lease"]["last_heartbeat_s"]
+    s = api.wait(lambda s: s["lease"] is None, timeout_s=5)
+    s = api.wait(lambda s: s["last_stop"] and s["last_stop"]["standstill_time_s"] is not None)
+    stop = s["last_stop"]
+    assert "lease of cli lost" in stop["reason"]
+    # the stop starts at the heartbeat deadline, to the servo tick (simulated time)
+    assert abs(stop["time_s"] - (hb + HEARTBEAT_TIMEOUT_S)) <= PERIOD_S + 1e-9
+    assert stop["stopping_time_s"] <= stop["planned_stopping_time_s"] + 0.02 + 1e-9
+    assert s["stop_latched"] and s["mode"] == "stopped"
+    rows = api.audit(who="supervisor", action="lease_lost")
+    assert rows and "cli" in rows[0]["result"]
+    r = api.post("cli", "/field/target", FIELD)
+    assert r.status_code == 409  # the lease is gone
+
+
+def test_idle_lease_loss_frees_without_latching(api: Api) -> None:
+    api.post("svc", "/control/acquire", {})
+    s = api.wait(lambda s: s["lease"] is None, timeout_s=5)
+    assert not s["stop_latched"]
+    assert any("lease of svc lost" in a for a in s["alarms"])
+
+
+def test_jog_velocity_and_delta(api: Api) -> None:
+    api.post("svc", "/control/acquire", {})
+    r = api.post("svc", "/jog", {"manipulator": "right", "joint": "theta", "delta": 0.05})
+    assert r.status_code == 200, r.text
+    s = api.wait(lambda s: s["mode"] == "ready", heartbeat="svc")
+    assert abs(s["joints"]["right"]["theta"]["position"] - 0.05) < 1e-4
+    r = api.post("svc", "/jog", {"manipulator": "left", "joint": "phi", "velocity": 0.1})
+    assert r.status_code == 200
+    # a velocity jog lasts 200 ms unless repeated
+    s = api.wait(lambda s: s["mode"] == "ready", timeout_s=3, heartbeat="svc")
+    assert 0.015 < s["joints"]["left"]["phi"]["position"] < 0.03
