@@ -40,7 +40,8 @@ from twin.kinematics import JOINTS, as_joints
 from twin.magnetics import field_at
 
 ANTIPODAL_RAD = 1e-3  # ends closer than this to opposite: the circle is a free choice
-ANTIPODAL_TURNS = 8  # circles tried about the start direction for a half turn
+ANTIPODAL_TURNS = 8
+DIRECT_WAYPOINTS = 41  # circles tried about the start direction for a half turn
 
 
 @dataclass(frozen=True)
@@ -112,13 +113,13 @@ def time_parametrize(
     cfg: SuiteConfig, joints: np.ndarray, servo_dt: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Times (N,) and velocities (N, 2, 3) of a rest-to-rest move through ``joints``
-    (N, 2, 3) within the velocity and acceleration limits, all joints synchronized (see
+    (N >= 3, 2, 3) within the velocity and acceleration limits, all joints synchronized (see
     the module docstring for the method)."""
     Q = np.asarray(joints, dtype=float).reshape(len(joints), 6)
     n = len(Q)
     vmax, amax = _limits(cfg)
-    if n == 1:
-        return np.zeros(1), np.zeros((1, 2, 3))
+    if n < 3:
+        raise ValueError(f"time_parametrize needs at least 3 waypoints; got {n}")
     d1 = np.gradient(Q, axis=0)  # q' per unit s
     d2 = np.zeros_like(Q)
     if n >= 3:
@@ -225,17 +226,19 @@ def plan_rotation(
     m0 = float(np.linalg.norm(B0))
     bmin = cfg.target.min_field_during_rotation_T
     if m0 < bmin:
-        q = np.stack([q_cur, goal_direct.joints])
+        # a straight joint-space line, in enough waypoints for the timing to accelerate
+        u = np.linspace(0.0, 1.0, DIRECT_WAYPOINTS)[:, None, None]
+        q = (1 - u) * q_cur + u * goal_direct.joints
         t, V = time_parametrize(cfg, q)
         return FieldPath(
             goal_direct.success,
             ("ok" if goal_direct.success else goal_direct.reason)
             + f"; start field {m0 * 1e3:.1f} mT is below {bmin * 1e3:.0f} mT: direct move",
-            False, t, q, V, np.stack([B0, goal_direct.field_T]), float(t[-1]), goal_direct,
+            False, t, q, V, np.array([field_at(cfg, qi, x) for qi in q]), float(t[-1]), goal_direct,
         )  # fmt: skip
     b0 = B0 / m0
     om = math.acos(float(np.clip(b0 @ b1, -1.0, 1.0)))
-    n = max(1, math.ceil(om / step_rad))
+    n = max(2, math.ceil(om / step_rad))
     mags = np.linspace(m0, mag1, n + 1)
     turns = [0.0]
     if math.pi - om < ANTIPODAL_RAD:

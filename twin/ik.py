@@ -569,7 +569,7 @@ def _check_inputs(
 ) -> tuple[np.ndarray, float, np.ndarray]:
     d = np.asarray(direction, dtype=float)
     if d.shape != (3,) or not np.all(np.isfinite(d)):
-        raise ValueError(f"direction must be 3 finite numbers; got {np.asarray(direction)!r}")
+        raise ValueError(f"direction must be 3 finite numbers; got {d.tolist()}")
     nd = float(np.linalg.norm(d))
     if nd < 1e-12:
         raise ValueError("direction must not be the zero vector")
@@ -579,7 +579,7 @@ def _check_inputs(
     c0 = np.array(cfg.target.point_m, dtype=float)
     x = c0.copy() if point_m is None else np.asarray(point_m, dtype=float)
     if x.shape != (3,) or not np.all(np.isfinite(x)):
-        raise ValueError(f"point_m must be 3 finite numbers; got {point_m!r}")
+        raise ValueError(f"point_m must be 3 finite numbers; got {x.tolist()}")
     dist = float(np.linalg.norm(x - c0))
     if dist > cfg.target.navigation_radius_m + 1e-12:
         raise ValueError(
@@ -743,6 +743,12 @@ def _feasible_at(cfg, pk, q0, qs, d, mag, x, max_iter):
     return ok, q, it
 
 
+def _reproducible(cfg, q0, d, mag, x) -> bool:
+    """Whether :func:`solve` from ``q0`` (the caller's current joints) reaches ``d``: a
+    direction offered as feasible must be one the user can then ask for."""
+    return solve(cfg, d, mag, x, current=q0.reshape(2, 3), nearest_direction=False).success
+
+
 def _nearest_direction(cfg, pk, q0, q_best, b, mag, x, max_iter):
     """Search cones of growing half-angle (2, 5, 10, 20, 35, 60, 90 deg; 8 azimuths) about
     ``b`` for a direction reachable at ``mag``, warm-started from the best iterate; refine
@@ -760,7 +766,7 @@ def _nearest_direction(cfg, pk, q0, q_best, b, mag, x, max_iter):
             d = math.cos(a) * b + math.sin(a) * (math.cos(az) * e1 + math.sin(az) * e2)
             ok, q, it = _feasible_at(cfg, pk, q0, q_best.reshape(6), d, mag, x, max_iter)
             iters += it
-            if ok:
+            if ok and _reproducible(cfg, q0, d, mag, x):
                 hits.append((az, q))
                 break
         if hits:
@@ -771,7 +777,7 @@ def _nearest_direction(cfg, pk, q0, q_best, b, mag, x, max_iter):
                 d = math.cos(mid) * b + math.sin(mid) * (math.cos(az) * e1 + math.sin(az) * e2)
                 ok, q2, it = _feasible_at(cfg, pk, q0, q.reshape(6), d, mag, x, max_iter)
                 iters += it
-                if ok:
+                if ok and _reproducible(cfg, q0, d, mag, x):
                     hi, q = mid, q2
                 else:
                     lo = mid
