@@ -54,6 +54,7 @@ class RecorderLike(Protocol):
     def active(self) -> bool: ...
 
     def start(self, user: str, time_s: float) -> str: ...
+    def append(self, chunk: dict) -> int: ...
     def stop(self) -> None: ...
 
 
@@ -204,6 +205,11 @@ class Supervisor:
             self._begin_stop(f"fault: {reason}", category=1)
         self._event("fault", {}, reason)
 
+    def _rec_stop(self) -> None:
+        if self.recorder is not None and self.recorder.active:
+            self.recorder.append(self.twin.recording_chunk())
+            self.recorder.stop()
+
     # ---- the loop -----------------------------------------------------------------
     def ticks_until_deadline(self) -> int | None:
         """Servo ticks until the lease goes stale (so a chunk ends on it), or None."""
@@ -259,7 +265,7 @@ class Supervisor:
         rec = self.recorder
         if rec is not None and rec.active and self.lease.lease is None:
             if self._mode() not in MOVING:
-                rec.stop()
+                self._rec_stop()
 
     def note_lag(self, lag_s: float) -> None:
         """Simulated time behind wall time after a chunk, s."""
@@ -291,9 +297,9 @@ class Supervisor:
             if self._mode() in MOVING:
                 self._begin_stop(words + "; controlled stop", category=2, latch=False)
             self.alarms.append(words)
-            if self.recorder is not None and self.recorder.active:
-                self.recorder.stop()
+            self._rec_stop()
         if self.recorder is not None and not self.recorder.active:
+            self.twin.recording_chunk()  # what came before the session is not in it
             self.recorder.start(user, self.now)
         return {"lease": self.lease.as_dict(self.now), "took_over_from": previous}
 

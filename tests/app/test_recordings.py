@@ -1,0 +1,53 @@
+"""Recordings: one per lease session, full rate, CSV in the CONTRACT's columns."""
+
+from __future__ import annotations
+
+import csv
+import io
+
+from conftest import Api
+
+COLUMNS = (
+    ["t_s"]
+    + [
+        f"{m}.{j}.{s}"
+        for m in ("left", "right")
+        for j in ("zeta", "theta", "phi")
+        for s in (
+            "reference",
+            "position_motor",
+            "position_load",
+            "torque_command_Nm",
+            "torque_motor_Nm",
+        )
+    ]
+    + ["field_x_T", "field_y_T", "field_z_T"]
+)
+
+
+def test_a_session_is_recorded_and_served_as_csv(api: Api) -> None:
+    api.post("cli", "/control/acquire", {})
+    api.post("cli", "/field/target", {"direction": [1.0, 0.0, 1.0]})
+    api.wait(lambda s: s["mode"] == "ready", heartbeat="cli")
+    api.post("cli", "/control/release")
+    api.wait(lambda s: s["recording"] is None)
+    r = api.get("svc", "/recordings")
+    assert r.status_code == 200
+    assert r.json()["columns"] == COLUMNS
+    rec = r.json()["items"][0]
+    assert rec["user"] == "cli" and rec["ended_utc"] is not None and rec["rows"] > 100
+    full = api.get("svc", f"/recordings/{rec['id']}.csv")
+    assert full.status_code == 200 and full.headers["content-type"].startswith("text/csv")
+    rows = list(csv.reader(io.StringIO(full.text)))
+    assert rows[0] == COLUMNS
+    assert len(rows) - 1 == rec["rows"]
+    t = [float(x[0]) for x in rows[1:]]
+    period = 0.0005  # configs/suite.toml [servo] period_s: full rate
+    assert all(abs((b - a) - period) < 1e-9 for a, b in zip(t, t[1:], strict=False))
+    dec = api.get("svc", f"/recordings/{rec['id']}.csv", params={"decimate": 10})
+    drows = list(csv.reader(io.StringIO(dec.text)))
+    assert drows[0] == COLUMNS and len(drows) - 1 == -(-rec["rows"] // 10)
+    assert drows[1:3] == [rows[1], rows[11]]
+    assert api.get("svc", "/recordings/../../etc/passwd.csv").status_code == 404
+    assert api.get("svc", "/recordings/nope.csv").status_code == 404
+    assert api.get("svc", f"/recordings/{rec['id']}.csv", params={"decimate": 0}).status_code == 422

@@ -1,0 +1,60 @@
+"""A restarted live loop comes up stopped at the last recorded pose, never resuming.
+
+Two ways to die: the worker alone killed with SIGKILL mid-move (the web process starts
+a new one), and the whole server stopped and started again on the same data dir.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+from conftest import Api, make_settings, running_app
+
+MOVE = {"direction": [-1.0, 0.2, 0.3]}
+
+
+def _start_move(api: Api) -> None:
+    assert api.post("cli", "/control/acquire", {}).status_code == 200
+    assert api.post("cli", "/field/target", MOVE).status_code == 200
+    api.wait(lambda s: s["mode"] == "moving", heartbeat="cli")
+    time.sleep(0.3)  # mid-move, a pose or two persisted (every 0.1 s here)
+
+
+def test_worker_killed_mid_move_restarts_stopped_at_the_last_pose(api: Api, tmp_path) -> None:
+    _start_move(api)
+    worker = api.app.state.worker
+    pid = worker.pid
+    os.kill(pid, signal.SIGKILL)
+    t_end = time.monotonic() + 60
+    while worker.pid == pid or not worker.alive:
+        assert time.monotonic() < t_end, "no new worker"
+        time.sleep(0.05)
+    pose = json.loads((tmp_path / "data" / "last_pose.json").read_text())["joints"]
+    s = api.wait(lambda s: any("restarted at the last recorded pose" in a for a in s["alarms"]))
+    assert s["mode"] == "stopped" and s["lease"] is None and s["target"] is None
+    for m in ("left", "right"):
+        for j in ("zeta", "theta", "phi"):
+            js = s["joints"][m][j]
+            assert js["velocity"] == 0.0
+            assert abs(js["position"] - pose[m][j]) < 1e-12
+    assert abs(pose["left"]["zeta"]) > 1e-3  # it had moved: not home
+    time.sleep(0.5)
+    assert api.state()["joints"] == s["joints"]  # and it stays there
+
+
+def test_server_restart_comes_up_stopped_where_it_was(tmp_path) -> None:
+    settings = make_settings(tmp_path / "data")
+    with running_app(settings) as api:
+        _start_move(api)
+        api.post("cli", "/stop")
+        s = api.wait(lambda s: s["mode"] == "stopped", heartbeat="cli")
+        before = s["joints"]
+    with running_app(settings) as api:
+        s = api.state()
+        assert s["mode"] == "stopped" and not s["stop_latched"] and s["lease"] is None
+        for m in before:
+            for j in before[m]:
+                assert abs(s["joints"][m][j]["position"] - before[m][j]["position"]) < 1e-12

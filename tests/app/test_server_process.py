@@ -1,0 +1,84 @@
+"""Against a real server process (``mns serve`` under uvicorn, fake twin): the
+scripted-session example, and SIGKILL after N acknowledged commands losing none of
+them from the audit trail."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import httpx
+from conftest import REPO, password
+
+
+def test_sigkill_loses_no_acknowledged_command(server_factory, tmp_path) -> None:
+    srv = server_factory()
+    h = {"Authorization": f"Bearer {srv.token('cli')}"}
+    hs = {"Authorization": f"Bearer {srv.token('svc')}"}
+    acked: list[int] = []
+    with httpx.Client(base_url=srv.url + "/api/v1", timeout=10) as c:
+        script = [
+            (h, "/control/acquire", {}),
+            (hs, "/control/acquire", {}),  # refused 409: audited all the same
+            (h, "/field/plan", {"direction": [0, 0, 1]}),
+            (h, "/field/target", {"direction": [1, 0, 1]}),
+            (hs, "/jog", {"manipulator": "left", "joint": "phi", "delta": 0.1}),  # 403
+            (h, "/stop", None),
+            (h, "/field/target", {"direction": [1, 0, 0]}),  # 423
+            (h, "/stop", None),
+        ] * 3
+        for headers, path, body in script:
+            r = c.post(path, headers=headers, json=body)
+            if "x-audit-id" in r.headers:
+                acked.append(int(r.headers["x-audit-id"]))
+            c.post("/control/heartbeat", headers=h)
+        n = len(acked)
+        assert n >= 20  # every command but the plan is audited (a plan changes nothing)
+    srv.kill()  # SIGKILL, server and worker, right after the last answer
+    srv2 = server_factory(srv.data_dir)
+    ha = {"Authorization": f"Bearer {srv2.token('adm')}"}
+    items = httpx.get(srv2.url + "/api/v1/audit", params={"limit": 1000}, headers=ha).json()[
+        "items"
+    ]
+    ids = {row["id"] for row in items}
+    assert set(acked) <= ids, sorted(set(acked) - ids)
+
+
+def test_scripted_session_example(server_factory, tmp_path) -> None:
+    srv = server_factory()
+    out = tmp_path / "session.csv"
+    env = {**os.environ, "MNS_PASSWORD": password("cli"), "MNS_SERVICE_PASSWORD": password("svc")}
+    targets = tmp_path / "targets.json"
+    targets.write_text(
+        json.dumps(
+            [
+                {"direction": [1, 0, 1], "dwell_s": 0.3},
+                {"direction": [0, 1, 0], "magnitude_T": 0.1, "dwell_s": 0.3},
+            ]
+        )
+    )
+    cmd = [
+        sys.executable,
+        str(REPO / "examples" / "scripted_session.py"),
+        "--url",
+        srv.url,
+        "--user",
+        "cli",
+        "--service-user",
+        "svc",
+        "--targets",
+        str(targets),
+        "--out",
+        str(out),
+        "--decimate",
+        "20",
+    ]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    summary = json.loads(p.stdout)
+    rows = list(csv.reader(out.open()))
+    assert rows[0][0] == "t_s" and rows[0][-1] == "field_z_T" and len(rows[0]) == 34
+    assert len(rows) - 1 == -(-summary["rows"] // 20)
