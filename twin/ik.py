@@ -863,7 +863,7 @@ def bench_ik(cfg: SuiteConfig | None = None, n: int = 200, n_peer: int = 20, see
     from twin.config import DEFAULT_SUITE, load_suite
 
     cfg = load_suite(DEFAULT_SUITE) if cfg is None else cfg
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed + 1)  # not the stream of the directions themselves
     dirs = random_directions(n, seed)
     solve(cfg, dirs[0])  # compile
     cold, warm, sols = [], [], []
