@@ -97,3 +97,19 @@ def test_validation_errors_do_not_echo_passwords(shared_api: Api) -> None:
     assert r.status_code == 422
     assert "sekrit1" not in r.text
     assert "sekrit1" not in json.dumps(shared_api.audit())
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        {},
+        {"direction": [1, 0, 0], "directions": [[1, 0, 0]]},
+        {"direction": [0, 0, 0]},
+        {"directions": []},
+        {"direction": [1, 0, 0], "current": {"middle": {"zeta": 0.0}}},
+        {"direction": [1, 0, 0], "magnitude_T": 0},
+    ],
+)
+def test_ik_rejects_before_running_the_solver(shared_api: Api, body) -> None:
+    r = shared_api.post("obs", "/ik", body)
+    assert r.status_code == 422, r.text

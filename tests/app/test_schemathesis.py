@@ -1,0 +1,72 @@
+"""Property-based fuzzing of the REST API from its own ``/openapi.json`` (schemathesis),
+against a real server process, once per role: no answer may be a server error.
+
+``MNS_FUZZ_EXAMPLES`` sets the examples per operation and role (default 8, so the suite
+stays fast; ``make fuzz`` runs 1000).  ``POST /ik`` is left out: each call runs the IK
+solver in a child process (seconds); its validation is tested in test_inputs.py.
+"""
+
+from __future__ import annotations
+
+import os
+
+import httpx
+import pytest
+import schemathesis
+from conftest import FAKE, USERS, Server, make_settings, password, seed_users
+from hypothesis import HealthCheck, Phase, settings
+
+from app.main import create_app
+from app.settings import Settings
+
+EXAMPLES = int(os.environ.get("MNS_FUZZ_EXAMPLES", "8"))
+ROLES = ["obs", "cli", "svc", "adm"]
+
+
+@pytest.fixture(scope="module")
+def fuzz_server(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fuzz") / "data"
+    seed_users(make_settings(d))
+    srv = Server(d).start()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def tokens(fuzz_server) -> dict[str, dict[str, str]]:
+    out = {}
+    for u in USERS:
+        r = httpx.post(
+            fuzz_server.url + "/api/v1/auth/token",
+            data={"username": u, "password": password(u)},
+        )
+        out[u] = {"Authorization": f"Bearer {r.json()['access_token']}"}
+    return out
+
+
+# the same document the server serves at /openapi.json (built without starting it:
+# schemathesis' lazy fixture loader does not work with this pytest)
+OPENAPI = create_app(Settings(secret_key="unused", twin=FAKE)).openapi()
+schema = schemathesis.openapi.from_dict(OPENAPI).exclude(path="/api/v1/ik")
+
+
+def test_the_served_document_is_the_fuzzed_one(fuzz_server) -> None:
+    assert httpx.get(fuzz_server.url + "/openapi.json").json() == OPENAPI
+
+
+@schema.parametrize()
+@settings(
+    max_examples=EXAMPLES,
+    deadline=None,
+    suppress_health_check=list(HealthCheck),
+    phases=[Phase.explicit, Phase.generate],
+    derandomize=True,
+)
+def test_no_server_error(case, tokens, fuzz_server) -> None:
+    """Each generated request is sent as every role (and with no login at all)."""
+    for user in [*ROLES, None]:
+        headers = tokens[user] if user else {}
+        r = case.call(base_url=fuzz_server.url, headers=headers, timeout=30)
+        assert r.status_code < 500, (
+            f"as {user}: {case.method} {case.formatted_path} -> {r.status_code} {r.text}"
+        )
