@@ -303,33 +303,16 @@ class GainRun:
     true_acceleration: np.ndarray = field(repr=False)
 
 
-def run_gain(
-    cfg: FixtureConfig,
-    joint: str = "phi",
-    levels_Nm: Sequence[float] | None = None,
-    disk_inertia_kg_m2: float = 0.05,
-    segment_s: float = 0.2,
-    noise_counts: float = 1.0,
-    seed: int = 0,
-    window_s: float = 0.02,
-    progress: Progress = _quiet,
-) -> GainRun:
-    """Constant-acceleration profiles on a motor with an inertia disk (Sec. III).
-
-    Each level is a profile +a (``segment_s``), -a (2 ``segment_s``), +a (``segment_s``):
-    back to rest where it started, peak speed ``a segment_s``.  The acceleration levels
-    are chosen so the ideal torques (disk inertia times acceleration) are ``levels_Nm``
-    (default: 1 N·m up to 95 % of the peak torque).
-    """
-    ds = datasheet(cfg, joint)
-    mot = cfg.manipulator.joints[joint].motor
-    J = ds.rotor_inertia_kg_m2 + disk_inertia_kg_m2
-    dt = cfg.servo.period_s
-    lv = (
-        np.linspace(1.0, 0.95 * ds.peak_torque_Nm, 10)
-        if levels_Nm is None
-        else np.asarray(levels_Nm, float)
-    )
+def _disk_run(
+    lv: np.ndarray,
+    J: float,
+    dt: float,
+    segment_s: float,
+    ds: DataSheet,
+    mot: Any,
+    noise_counts: float,
+    seed: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     pieces = []
     for T in lv:
         a = T / J
@@ -344,7 +327,6 @@ def run_gain(
     cmd = np.zeros(n)
     acc_true = np.zeros(n)
     w = 2 * math.pi * 30.0  # servo bandwidth of the test rig, rad/s
-    progress(f"gain: {len(lv)} levels on a {J:.4f} kg m^2 rotor + disk")
     disk_test_kernel(
         acc_ref,
         dt,
@@ -363,6 +345,54 @@ def run_gain(
         cmd,
         acc_true,
     )
+    return acc_ref, ang, cmd, acc_true
+
+
+def run_gain(
+    cfg: FixtureConfig,
+    joint: str = "phi",
+    levels_Nm: Sequence[float] | None = None,
+    disk_inertia_kg_m2: float = 0.05,
+    segment_s: float = 0.2,
+    noise_counts: float = 1.0,
+    seed: int = 0,
+    window_s: float = 0.02,
+    progress: Progress = _quiet,
+) -> GainRun:
+    """Constant-acceleration profiles on a motor with an inertia disk (Sec. III).
+
+    Each level is a profile +a (``segment_s``), -a (2 ``segment_s``), +a (``segment_s``):
+    back to rest where it started, peak speed ``a segment_s``.  The acceleration levels
+    are chosen so the ideal torques (disk inertia times acceleration) are ``levels_Nm``
+    (default: 1 N·m, the gain table's torques, and 95 % of the peak torque).
+    """
+    ds = datasheet(cfg, joint)
+    mot = cfg.manipulator.joints[joint].motor
+    J = ds.rotor_inertia_kg_m2 + disk_inertia_kg_m2
+    dt = cfg.servo.period_s
+    if levels_Nm is None:
+        # the table's own torques (within the peak) plus both ends, so the table is read
+        # at measured points and not interpolated across its kinks
+        top = 0.95 * ds.peak_torque_Nm
+        grid = [t for t in mot.gain_table_torque_Nm if 0 < t <= top]
+        lv = np.unique(np.round(np.array([1.0, *grid, top]), 6))
+    else:
+        lv = np.asarray(levels_Nm, float)
+    progress(f"gain: {len(lv)} levels on a {J:.4f} kg m^2 rotor + disk")
+    acc_ref, ang, cmd, acc_true = _disk_run(lv, J, dt, segment_s, ds, mot, noise_counts, seed)
+    n = acc_ref.size
+    if levels_Nm is None:
+        # second pass: aim the delivered torques so the commands land on the table's
+        # torques (command = delivered / ratio), so its kinks are measured, not bridged
+        t1 = dt * np.arange(1, n + 1)
+        first = ident.estimate_gain(t1, ang, cmd, J, window_s=window_s)
+        if first.ok:
+            r = np.interp(lv, first.torque_command_Nm, first.ratio)
+            lv = lv * r
+            acc_ref, ang, cmd, acc_true = _disk_run(
+                lv, J, dt, segment_s, ds, mot, noise_counts, seed
+            )
+            n = acc_ref.size
     t = dt * np.arange(1, n + 1)
     res = ident.estimate_gain(t, ang, cmd, J, grid_Nm=mot.gain_table_torque_Nm, window_s=window_s)
     alg = ident.algebraic_derivative(ang, dt, 2, window_s)
@@ -807,3 +837,65 @@ def split_runs(jl: JointLog, max_gap_s: float | None = None) -> list[JointLog]:
         for a, b in zip(bounds[:-1], bounds[1:], strict=False)
         if b - a > 10
     ]
+
+
+# --------------------------------------------------------------------------------------
+# Round trip: the requirement (iv) sine with the controller's beliefs replaced
+# --------------------------------------------------------------------------------------
+def sine_tracking_error(
+    cfg: FixtureConfig,
+    joint: str = "phi",
+    amplitude: float = math.radians(60),
+    f_hz: float = 0.5,
+    cycles: float = 3.0,
+    controller_from: FixtureConfig | None = None,
+    noise_counts: float = 1.0,
+    seed: int = 0,
+) -> float:
+    """Max |reference - load| after the first cycle of ``-A cos(2 pi f t)`` on the twin of
+    ``cfg``, with the controller's friction compensation and amplifier inverse taken from
+    ``controller_from`` (e.g. an identified configuration) when given.  rad.
+    """
+    from servo.id_fragment import apply_to_controller
+
+    j = _joint_index(joint)
+    q0 = np.zeros((1, 3))
+    q0[0, j] = -amplitude
+    sim = _sim(cfg, "ctc", q0, noise_counts, seed)
+    if controller_from is not None:
+        apply_to_controller(sim, controller_from)
+    dt = sim.period_s
+    n = int(round(cycles / f_hz / dt))
+    t = dt * np.arange(1, n + 1)
+    w = 2 * math.pi * f_hz
+    prof = np.column_stack(
+        [
+            -amplitude * np.cos(w * t),
+            amplitude * w * np.sin(w * t),
+            amplitude * w * w * np.cos(w * t),
+        ]
+    )
+    log = sim.run(_ref_for(sim, j, prof))
+    e = log.reference[:, 0, j] - log.position_load[:, 0, j]
+    return float(np.max(np.abs(e[int(round(1 / f_hz / dt)) :])))
+
+
+def phi_sliding_is_stable(cfg: FixtureConfig, speed: float = math.radians(20)) -> bool:
+    """Whether the twin's Phi computed-torque loop stays quiet while Phi slides.
+
+    A 3 s ramp at ``speed``: the loop is judged unstable if the motor torque's rms
+    deviation from its smooth trend over the last 0.5 s exceeds 5 % of rated torque (the
+    cable mode growing without damping, see docs/identification.md).
+    """
+    q0 = np.array([[0.0, 0.0, math.radians(-30)]])
+    sim = _sim(vented(cfg), "ctc", q0, 0.0, 0)
+    dt = sim.period_s
+    n = int(round(3.0 / dt))
+    t = dt * np.arange(1, n + 1)
+    prof = np.column_stack([-math.radians(30) + speed * t, np.full(n, speed), np.zeros(n)])
+    log = sim.run(_ref_for(sim, 2, prof))
+    tq = log.torque_motor_Nm[-int(round(0.5 / dt)) :, 0, 2]
+    x = np.arange(tq.size)
+    resid = tq - np.polyval(np.polyfit(x, tq, 2), x)
+    rated = cfg.manipulator.joints.phi.motor.rated_torque_Nm
+    return bool(np.sqrt(np.mean(resid**2)) < 0.05 * rated)

@@ -166,21 +166,24 @@ def run(args: argparse.Namespace) -> int:
     elif kind == "compliance":
         if jl is None:
             r = X.run_compliance(cfg, args.joint, **common)
-            jl, res = r.log, r.result
+            jl, cres = r.log, r.result
             log_for_csv = jl
         else:
-            res = X.compliance_from_log(jl, ds)
+            cres = X.compliance_from_log(jl, ds)
         out.update(
-            compliance_deg_per_Nm=res.compliance_deg_per_Nm,
-            residual_rms_deg=res.residual_rms_deg,
-            points={"torque_Nm": list(res.torque_Nm), "angle_motor_deg": list(res.angle_motor_deg)},
+            compliance_deg_per_Nm=cres.compliance_deg_per_Nm,
+            residual_rms_deg=cres.residual_rms_deg,
+            points={
+                "torque_Nm": list(cres.torque_Nm),
+                "angle_motor_deg": list(cres.angle_motor_deg),
+            },
         )
-        ok, reason = res.ok, res.reason
+        ok, reason = cres.ok, cres.reason
         mech = cfg.manipulator.mechanism
         if args.joint == "phi":
-            frag_kw["compliance"] = res
+            frag_kw["compliance"] = cres
             frag_kw["drive"] = (mech.N_P, mech.r_alpha)
-        plot = ("compliance", res)
+        plot = ("compliance", cres)
     elif kind == "frequency-response":
         b, a = X.controller_coefficients(cfg, args.joint)
         if jl is None:

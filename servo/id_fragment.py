@@ -1,0 +1,207 @@
+"""Identified values as a TOML configuration fragment, and how it merges.
+
+A fragment is a small TOML file in the configuration's own layout (every number a
+``{ value, source }`` table, :mod:`servo.sources`) holding only what was identified::
+
+    [manipulator.joints.phi.friction]
+    coulomb_pct = { value = [11.0, 10.9], source = "derived: identified by mns identify
+    friction --joint phi on 2026-12-13 (fixture.toml)" }   (one line in the file)
+
+How it merges (:func:`merge_fragments`): the base configuration and each fragment are
+read with their sources, the fragments' tables are laid over the base key by key (a
+fragment's value replaces the base's, tables merge recursively, nothing else changes),
+and the result is validated as a whole, so a fragment cannot leave an invalid machine.
+Fragments are applied in the order given; the last one wins.
+
+On a real machine the merged configuration is what the controller believes: its friction
+compensation (eq. (10), T_f hat) reads ``friction.coulomb_pct`` and
+``viscous_pct_at_rated_speed``, its amplifier inverse reads ``motor.gain_table_ratio``.  On
+the twin the same configuration also defines the simulated plant, so merging a fragment
+into the twin's config would make the plant equal to its own estimate; to test an
+identification against a twin, :func:`apply_to_controller` writes the identified values into
+a running simulator's controller only and leaves the plant alone.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime as _dt
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from servo import identification as ident
+from servo import kernel as K
+from servo.config import FixtureConfig, validate_model
+from servo.sim import JOINTS, Simulator, ctrl_row, motor_row
+from servo.sources import ConfigError, load_toml_with_sources
+
+
+@dataclass(frozen=True)
+class Fragment:
+    """Identified values: dotted config path -> (value, source)."""
+
+    entries: dict[str, tuple[Any, str]]
+
+    def to_toml(self) -> str:
+        """The fragment as TOML text, grouped by table."""
+        tables: dict[str, list[str]] = {}
+        for path, (value, source) in self.entries.items():
+            table, key = path.rsplit(".", 1)
+            tables.setdefault(table, []).append(
+                f"{key} = {{ value = {_toml_value(value)}, source = {_toml_str(source)} }}"
+            )
+        out = ["# Identified by mns identify (servo/id_fragment.py); merge over a config."]
+        for table, lines in tables.items():
+            out.append("")
+            out.append(f"[{table}]")
+            out.extend(lines)
+        return "\n".join(out) + "\n"
+
+    def write(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_toml(), encoding="utf-8")
+
+    def merged(self, other: Fragment) -> Fragment:
+        return Fragment({**self.entries, **other.entries})
+
+
+def _toml_str(s: str) -> str:
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        x = float(v)
+        if not math.isfinite(x):
+            raise ValueError(f"cannot write a non-finite value {v!r} to a fragment")
+        return repr(round(x, 9))
+    return _toml_str(str(v))
+
+
+def source_text(
+    kind: str, joint: str, config_name: str, date: _dt.date | None = None, detail: str = ""
+) -> str:
+    """``derived: identified by mns identify KIND --joint J on DATE (config)``."""
+    d = (date or _dt.date.today()).isoformat()
+    extra = f"; {detail}" if detail else ""
+    return (
+        f"derived: identified by mns identify {kind} --joint {joint} on {d} ({config_name}){extra}"
+    )
+
+
+def fragment_from_results(
+    joint: str,
+    config_name: str,
+    *,
+    friction: ident.FrictionResult | None = None,
+    stiction: ident.BreakawayResult | None = None,
+    gain: ident.GainResult | None = None,
+    compliance: ident.ComplianceResult | None = None,
+    drive: tuple[float, float] | None = None,
+    date: _dt.date | None = None,
+) -> Fragment:
+    """A fragment from the identified results of one joint.
+
+    Parameters
+    ----------
+    joint : str
+    config_name : str
+        Named in the sources (which machine / config was identified).
+    friction, stiction, gain, compliance : results, optional
+    drive : (N_P, r_alpha), optional
+        Phi's reducer ratio and drum radius (data sheet / drawing), to turn a compliance
+        into the cable stiffness ``k = N_P^2 / (C r_alpha^2)`` (C in rad/N·m).
+    date : datetime.date, optional
+        Default today.
+    """
+    if joint not in JOINTS:
+        raise ValueError(f"joint must be one of {JOINTS}; got {joint!r}")
+    e: dict[str, tuple[Any, str]] = {}
+    fp = f"manipulator.joints.{joint}.friction"
+    if friction is not None and friction.ok:
+        src = source_text("friction", joint, config_name, date)
+        c, v = friction.coulomb_pct, friction.viscous_pct_at_rated_speed
+        e[f"{fp}.coulomb_pct"] = ([max(0.0, c["positive"]), max(0.0, c["negative"])], src)
+        e[f"{fp}.viscous_pct_at_rated_speed"] = (
+            [max(0.0, v["positive"]), max(0.0, v["negative"])],
+            src,
+        )
+        if math.isfinite(friction.backdrive_factor):
+            e[f"{fp}.backdrive_factor"] = (max(1.0, friction.backdrive_factor), src)
+    if stiction is not None and stiction.ok:
+        src = source_text("stiction", joint, config_name, date)
+        b = stiction.breakaway_pct
+        e[f"{fp}.stiction_pct"] = ([max(0.0, b["positive"]), max(0.0, b["negative"])], src)
+    if gain is not None and gain.ok:
+        src = source_text("gain", joint, config_name, date)
+        e[f"manipulator.joints.{joint}.motor.gain_table_ratio"] = (list(gain.table_ratio), src)
+    if compliance is not None and compliance.ok and drive is not None:
+        n_p, r_a = drive
+        c_rad = math.radians(compliance.compliance_deg_per_Nm)
+        src = source_text(
+            "compliance",
+            joint,
+            config_name,
+            date,
+            f"k = N_P^2 / (C r_alpha^2) from C = {compliance.compliance_deg_per_Nm:.4f} deg/N m",
+        )
+        e["manipulator.mechanism.k"] = (n_p**2 / (c_rad * r_a**2), src)
+    return Fragment(e)
+
+
+def _deep_merge(base: dict[str, Any], over: dict[str, Any], path: str = "") -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        p = f"{path}.{k}" if path else k
+        if isinstance(v, dict):
+            if k in out and not isinstance(out[k], dict):
+                raise ConfigError(f"fragment table {p} replaces a value of the config")
+            out[k] = _deep_merge(out.get(k, {}), v, p)
+        else:
+            if k not in base:
+                raise ConfigError(f"fragment sets {p}, which the config does not have")
+            out[k] = v
+    return out
+
+
+def merge_fragments(config_path: str | Path, fragments: Sequence[str | Path]) -> FixtureConfig:
+    """The configuration with the fragments laid over it (see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        A fragment that is not TOML, has a number without a source, names a key the config
+        does not have, or leaves an invalid configuration.
+    """
+    base = load_toml_with_sources(config_path)
+    data = copy.deepcopy(base.data)
+    for f in fragments:
+        data = _deep_merge(data, load_toml_with_sources(f).data)
+    cfg = validate_model(FixtureConfig, data, Path(config_path).stem)
+    assert isinstance(cfg, FixtureConfig)
+    return cfg
+
+
+def apply_to_controller(sim: Simulator, identified: FixtureConfig, manipulator: int = 0) -> None:
+    """Give a running twin's controller the identified values, leaving its plant alone.
+
+    Writes the friction compensation (Coulomb and viscous per direction) and the amplifier
+    inverse table of every joint of ``identified`` into ``sim``'s controller rows.
+    """
+    for j, name in enumerate(JOINTS):
+        jt = identified.manipulator.joints[name]
+        row = ctrl_row(sim.controller, name, jt, sim.period_s)
+        for idx in (K.C_FC_POS, K.C_FC_NEG, K.C_FV_POS, K.C_FV_NEG, K.C_VEPS):
+            sim.ctrl[manipulator, j, idx] = row[idx]
+        mrow = motor_row(jt)
+        n = int(mrow[K.M_NTAB])
+        if n == int(sim.motor[manipulator, j, K.M_NTAB]):
+            sim.motor[manipulator, j, K.M_CTAB_R : K.M_CTAB_R + n] = mrow[
+                K.M_CTAB_R : K.M_CTAB_R + n
+            ]

@@ -1,0 +1,234 @@
+"""Sec. III identification on the fixture twin (encoder quantization on, 1 count noise).
+
+Expected values come from the twin's own configuration (the truth the estimators never
+see): compliance N_P^2 / (k r_alpha^2); the cable mode of the two-inertia model
+sqrt(k (r_phi^2 / J_phi + r_alpha^2 / J_alpha)) (paper Sec. III: theoretical 54 Hz);
+friction percentages as configured.  Tolerances are the issue's (#7).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from servo import id_experiments as X
+from servo import id_fragment as F
+from servo import identification as ident
+from servo.sources import ConfigError
+
+
+def perturb(cfg, seed: int, frac: float = 0.3):
+    """A twin whose stiffness and friction values are scaled by up to +-frac (seeded)."""
+    rng = np.random.default_rng(seed)
+
+    def u() -> float:
+        return 1.0 + frac * rng.uniform(-1.0, 1.0)
+
+    mech = cfg.manipulator.mechanism
+    js = {}
+    for j in ("theta", "phi"):
+        jt = cfg.manipulator.joints[j]
+        f = jt.friction
+        f2 = f.model_copy(
+            update={
+                "coulomb_pct": tuple(x * u() for x in f.coulomb_pct),
+                "stiction_pct": tuple(x * u() for x in f.stiction_pct),
+                "viscous_pct_at_rated_speed": tuple(x * u() for x in f.viscous_pct_at_rated_speed),
+            }
+        )
+        js[j] = jt.model_copy(update={"friction": f2})
+    man = cfg.manipulator.model_copy(
+        update={
+            "mechanism": mech.model_copy(update={"k": mech.k * u()}),
+            "joints": cfg.manipulator.joints.model_copy(update=js),
+        }
+    )
+    return cfg.model_copy(update={"manipulator": man})
+
+
+def compliance_truth_deg(cfg) -> float:
+    m = cfg.manipulator.mechanism
+    return math.degrees(m.N_P**2 / (m.k * m.r_alpha**2))
+
+
+def cable_mode_hz(cfg) -> float:
+    m = cfg.manipulator.mechanism
+    j_phi = m.M_M * m.d3**2 + m.I_M[1]
+    j_a = m.N_P**2 * (m.I_P + m.I_PR) + m.I_PS
+    return math.sqrt(m.k * (m.r_phi**2 / j_phi + m.r_alpha**2 / j_a)) / (2 * math.pi)
+
+
+# ---- differentiation and gain ------------------------------------------------------------
+def test_algebraic_kernel_exact_on_quadratics():
+    dt = 1e-3
+    t = dt * np.arange(200)
+    x = 3.0 + 2.0 * t + 0.5 * 7.0 * t**2
+    a = ident.algebraic_derivative(x, dt, 2, 0.02)
+    v = ident.algebraic_derivative(x, dt, 1, 0.02)
+    ok = np.isfinite(a)
+    np.testing.assert_allclose(a[ok], 7.0, rtol=1e-8)
+    np.testing.assert_allclose(v[ok], 2.0 + 7.0 * t[ok], rtol=1e-8)
+
+
+def test_gain_table_and_noise_immunity(fixture_cfg):
+    g = X.run_gain(fixture_cfg, "phi")
+    table = fixture_cfg.manipulator.joints.phi.motor.gain_table_ratio
+    # paper Sec. III: the disk test recovers the amplifier table (here within 0.5 %)
+    np.testing.assert_allclose(g.result.table_ratio, table, rtol=5e-3)
+    # issue #7: the algebraic differentiator against central differences on quantized,
+    # noisy encoder data (rms acceleration error)
+    assert g.rms_error_central > 10 * g.rms_error_algebraic
+    assert g.relative_error_algebraic < 0.01
+
+
+# ---- perturbed twins -------------------------------------------------------------------
+SEEDS = [0, 1]
+SLOW_SEEDS = [2, 3, 4, 5, 6, 7]
+
+
+def _check_twin(cfg_base, seed):
+    c = perturb(cfg_base, seed)
+    msgs = []
+    comp = X.run_compliance(c, seed=seed).result
+    ec = comp.compliance_deg_per_Nm / compliance_truth_deg(c) - 1
+    assert abs(ec) < 0.05, f"compliance off by {ec:+.3%}"
+    for j in ("theta", "phi"):
+        f = c.manipulator.joints[j].friction
+        st = X.run_stiction(c, j, seed=seed).result
+        for i, d in enumerate(("positive", "negative")):
+            e = st.breakaway_pct[d] / f.stiction_pct[i] - 1
+            msgs.append(f"{j} stiction {d} {e:+.3%}")
+            assert abs(e) < 0.15, msgs[-1]
+        fr = X.run_friction(c, j, seed=seed).result
+        for i, d in enumerate(("positive", "negative")):
+            e = fr.coulomb_pct[d] / f.coulomb_pct[i] - 1
+            assert abs(e) < 0.10, f"{j} Coulomb {d} {e:+.3%}"
+            e = fr.viscous_pct_at_rated_speed[d] / f.viscous_pct_at_rated_speed[i] - 1
+            assert abs(e) < 0.10, f"{j} viscous {d} {e:+.3%}"
+    res = X.run_frequency_response(c, seed=seed).result
+    assert abs(res.resonance_hz - cable_mode_hz(c)) < 3.0
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_perturbed_twin_recovered(fixture_cfg, seed):
+    _check_twin(fixture_cfg, seed)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", SLOW_SEEDS)
+def test_perturbed_twin_recovered_more(fixture_cfg, seed):
+    _check_twin(fixture_cfg, seed)
+
+
+def test_nominal_bandwidth_and_cable_mode(fixture_cfg):
+    r = X.run_frequency_response(fixture_cfg).result
+    # paper Sec. III: bandwidth about 10 Hz, peak near 50 Hz, theoretical mode 54 Hz
+    assert 8.5 < r.bandwidth_hz < 11.5
+    assert abs(r.resonance_hz - cable_mode_hz(fixture_cfg)) < 3.0
+    assert abs(cable_mode_hz(fixture_cfg) - 54.0) < 1.0
+
+
+def test_phi_stiction_load_dependence(fixture_cfg):
+    v, p, ld = X.run_stiction_load(fixture_cfg)
+    coef = fixture_cfg.manipulator.joints.phi.friction.load_coefficient
+    assert ld.coefficient == pytest.approx(coef, rel=0.15)
+
+
+# ---- CSV round trip -----------------------------------------------------------------------
+def test_csv_identifies_like_the_run(fixture_cfg, tmp_path):
+    ds = X.datasheet(fixture_cfg, "phi")
+    comp = X.run_compliance(fixture_cfg)
+    comp.log.write_csv(tmp_path / "c.csv", "left", "phi")
+    rec = ident.read_recording_csv(tmp_path / "c.csv")
+    assert list(rec.signals)[:5] == [("left", "zeta", s) for s in ident.CSV_SIGNALS]
+    back = X.compliance_from_log(X.JointLog.from_recording(rec, "left", "phi"), ds)
+    assert back.compliance_deg_per_Nm == pytest.approx(comp.result.compliance_deg_per_Nm, rel=1e-9)
+    fr = X.run_friction(fixture_cfg, "phi", freqs_hz=(0.25, 0.4), cycles=1.0)
+    fr.log.write_csv(tmp_path / "f.csv", "left", "phi")
+    jl = X.JointLog.from_recording(ident.read_recording_csv(tmp_path / "f.csv"), "left", "phi")
+    back_f = X.friction_from_logs(X.split_runs(jl), ds)
+    for d in ("positive", "negative"):
+        assert back_f.coulomb_pct[d] == pytest.approx(fr.result.coulomb_pct[d], rel=1e-6)
+        assert back_f.viscous_pct_at_rated_speed[d] == pytest.approx(
+            fr.result.viscous_pct_at_rated_speed[d], rel=1e-6
+        )
+    sw = X.run_frequency_response(
+        fixture_cfg, freqs_hz=[3.0, 10.0, 30.0, 45.0, 54.0, 60.0], refine=False
+    )
+    sw.log.write_csv(tmp_path / "s.csv", "left", "phi")
+    jl = X.JointLog.from_recording(ident.read_recording_csv(tmp_path / "s.csv"), "left", "phi")
+    b, a = X.controller_coefficients(fixture_cfg, "phi")
+    back_s = X.frequency_response_from_log(jl, b, a, fixture_cfg.servo.period_s)
+    np.testing.assert_allclose(back_s.frequency_hz, sw.result.frequency_hz, rtol=1e-3)
+    np.testing.assert_allclose(back_s.magnitude_db, sw.result.magnitude_db, atol=0.05)
+
+
+def test_csv_rejects_unknown_columns(tmp_path):
+    p = tmp_path / "bad.csv"
+    p.write_text("t_s,left.phi.speed\n0,1\n1,2\n")
+    with pytest.raises(ValueError, match="unknown column"):
+        ident.read_recording_csv(p)
+
+
+# ---- fragment and round trip -------------------------------------------------------------
+def _round_trip(fixture_cfg, fixture_path, tmp_path, seed):
+    twin = perturb(fixture_cfg, seed)
+    fr = X.run_friction(twin, "phi").result
+    st = X.run_stiction(twin, "phi").result
+    g = X.run_gain(twin, "phi").result
+    frag = F.fragment_from_results("phi", "perturbed twin", friction=fr, stiction=st, gain=g)
+    path = tmp_path / "phi.toml"
+    frag.write(path)
+    text = path.read_text()
+    assert 'source = "derived: identified by mns identify friction --joint phi on' in text
+    merged = F.merge_fragments(fixture_path, [path])
+    got = merged.manipulator.joints.phi.friction.coulomb_pct
+    np.testing.assert_allclose(got, twin.manipulator.joints.phi.friction.coulomb_pct, rtol=0.1)
+    # requirement (iv) sine, 60 deg 0.5 Hz, on the perturbed twin (plant unchanged):
+    # controller believing the nominal config, the identified one, and the twin's truth
+    e_nominal = X.sine_tracking_error(twin, controller_from=fixture_cfg)
+    e_ident = X.sine_tracking_error(twin, controller_from=merged)
+    e_truth = X.sine_tracking_error(twin)
+    return e_nominal, e_ident, e_truth
+
+
+@pytest.mark.parametrize("seed", [0, 11])
+def test_fragment_round_trip_as_good_as_truth(fixture_cfg, fixture_path, tmp_path, seed):
+    e_nominal, e_ident, e_truth = _round_trip(fixture_cfg, fixture_path, tmp_path, seed)
+    assert e_ident <= e_truth * 1.03
+
+
+@pytest.mark.parametrize(
+    "seed",
+    [
+        0,
+        pytest.param(
+            11,
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason=(
+                    "measured: twin with 26 % less Phi Coulomb than nominal; max error "
+                    "4.27 mrad with the nominal (over-compensating) beliefs, 4.51 mrad with "
+                    "the identified ones and 4.51 mrad with the twin's exact values: the "
+                    "max-error metric favours over-compensation at reversals "
+                    "(docs/identification.md)"
+                ),
+            ),
+        ),
+    ],
+)
+def test_fragment_round_trip_no_worse_than_nominal(fixture_cfg, fixture_path, tmp_path, seed):
+    e_nominal, e_ident, e_truth = _round_trip(fixture_cfg, fixture_path, tmp_path, seed)
+    assert e_ident <= e_nominal * 1.001
+
+
+def test_fragment_unknown_key_refused(fixture_path, tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text(
+        "[manipulator.joints.phi.friction]\ncoulomb = { value = [1.0, 1.0], "
+        'source = "derived: test" }\n'
+    )
+    with pytest.raises(ConfigError, match="coulomb"):
+        F.merge_fragments(fixture_path, [p])
