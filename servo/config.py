@@ -62,6 +62,9 @@ class Mechanism(Model):
     r_phi: Pos = Field(description="magnet plate radius, m")
     r_alpha: Pos = Field(description="cable drum radius, m")
     k: Pos = Field(description="combined cable stiffness, N/m")
+    cable_damping_ratio: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = Field(
+        description="damping ratio of the cable mode (a damper in parallel with k)"
+    )
 
 
 class Motor(Model):

@@ -52,7 +52,9 @@ NT = 36  # N_T1 N_T2
 NZP = 37  # N_Z P, zeta motor rad per m
 SG = 38  # sin(gamma)
 CG = 39  # cos(gamma)
-NPARAM = 40
+CZETA = 40  # damping ratio of the cable mode
+CDAMP = 41  # cable damper, N s/m on the stretch rate (derived from CZETA)
+NPARAM = 42
 
 G_STANDARD = 9.80665
 
@@ -74,6 +76,7 @@ def pack_mechanism(m: Mechanism, gamma: float, g: float = G_STANDARD) -> np.ndar
     )
     p[NP], p[IPM], p[IPR], p[IPS] = m.N_P, m.I_P, m.I_PR, m.I_PS
     p[RPHI], p[RALPHA], p[KC] = m.r_phi, m.r_alpha, m.k
+    p[CZETA] = m.cable_damping_ratio
     p[GAMMA], p[GRAV] = gamma, g
     derive(p)
     return p
@@ -92,6 +95,12 @@ def derive(p: np.ndarray) -> None:
     p[NZP] = p[NZ] * p[PLS]
     p[SG] = math.sin(p[GAMMA])
     p[CG] = math.cos(p[GAMMA])
+    # a spring-damper between two inertias has zeta = c w / (2 k) (stretch coordinates);
+    # w from the two-inertia estimate of the cable mode: motor side J_alpha at the drum,
+    # load side the Phi inertia M_M d3^2 + I_y referred to the drum by rho^2
+    j_load = (p[MM] * p[D3] ** 2 + p[IY]) / p[RHO] ** 2
+    w_cable = math.sqrt(p[KC] * p[RALPHA] ** 2 * (1.0 / p[JA] + 1.0 / j_load))
+    p[CDAMP] = 2.0 * p[CZETA] * p[KC] / w_cable
 
 
 # --- full model ------------------------------------------------------------------------

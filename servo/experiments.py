@@ -15,8 +15,7 @@ Before t = 0 the servo holds the start pose for ``settle_s`` (not reported), so 
 starts settled (the PID's integrator is preloaded with the static holding torque, as a
 servo does on a bumpless enable).  The reported samples are at t = k Ts, k = 0..N, all
 taken at the same instant: the load position, the motor encoder reading and the torque
-the controller computes from it (the kernel's log mixes the encoder read at the start of
-a tick with the load at its end; the samples here are realigned).
+the controller computes from it (as the kernel logs them).
 """
 
 from __future__ import annotations
@@ -511,7 +510,6 @@ def run_experiment(
         refresh_surrogate()
         done += k
     assert settle_log is not None
-    load0 = float(settle_log.position_load[-1, m, j])
 
     # the reference of the moving joint
     move_s: float | None = None
@@ -541,9 +539,9 @@ def run_experiment(
     def cat(name: str) -> np.ndarray:
         return np.concatenate([getattr(lg, name)[:, m, j] for lg in logs])
 
-    # realign: sample i at t = i Ts holds the load at that instant (end of tick i - 1),
-    # the encoder read at the start of tick i and the torques of tick i
-    load = np.concatenate([[load0], cat("position_load")[:-1]])
+    # the kernel logs the load at the instant the encoders are read, and the torques
+    # computed from that reading
+    load = cat("position_load")
     motor = cat("position_motor")
     tau_cmd = cat("torque_command_Nm")
     tau_mot = cat("torque_motor_Nm")
@@ -759,7 +757,7 @@ def linearize_closed_loop(
     joints: np.ndarray,
     controller: str = "ctc",
     substeps: int = 8,
-    cable_damping_ratio: float = 0.0,
+    cable_damping_ratio: float | None = None,
 ) -> LinearizationResult:
     """Closed-loop eigenvalues of the sampled servo with the full model, about a rest pose.
 
@@ -771,9 +769,10 @@ def linearize_closed_loop(
     controller : {"ctc", "pid"}
     substeps : int
         RK4 steps per servo period for the ZOH plant map.
-    cable_damping_ratio : float
-        A viscous damper across the cable, sized as this damping ratio of the cable mode
-        with the drum side held (the model of eqs. (4)-(7) has none; for sensitivity).
+    cable_damping_ratio : float, optional
+        Override the configured cable damper (``mechanism.cable_damping_ratio``, sized on
+        the two-inertia cable mode) with a damper of this damping ratio with the drum
+        side held; for sensitivity studies.  None: the configured damper.
 
     Notes
     -----
@@ -786,7 +785,7 @@ def linearize_closed_loop(
     compensation does too.  This is the boundary-layer check of Sec. II: the fast cable
     dynamics with the controller inserted.
     """
-    from servo.dynamics import IPM, IPR, IPS, KC, RALPHA  # noqa: PLC0415
+    from servo.dynamics import CDAMP, IPM, IPR, IPS, KC, RALPHA  # noqa: PLC0415
 
     q0 = np.asarray(joints, float).reshape(len(cfg.manipulator_names), 3)
     sim = simulator_for(cfg, mode=controller, joints=q0)
@@ -800,6 +799,9 @@ def linearize_closed_loop(
     cd = np.zeros(n)
     for m in range(n):
         p = sim.mech[m]
+        if cable_damping_ratio is None:
+            cd[m] = p[CDAMP]
+            continue
         # drum-side inertia at the drum, the cable as a torsion spring k r_alpha^2 on it
         ja = p[NP] ** 2 * (p[IPM] + p[IPR]) + p[IPS]
         kt = p[KC] * p[RALPHA] ** 2

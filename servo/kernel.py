@@ -26,7 +26,10 @@ import numpy as np
 from numba import njit
 
 from servo.dynamics import (
+    CDAMP,
     NP,
+    RALPHA,
+    RPHI,
     NT,
     NZP,
     RHO,
@@ -314,6 +317,7 @@ def run(
     q_all = np.empty(3 * n)
     q_meas_all = np.empty(3 * n)
     qm_all = np.empty((n, 3))
+    qd_start = np.empty((n, 3))
     cv = np.empty(3)
     n_logged = 0
     for k in range(n_ticks):
@@ -351,6 +355,7 @@ def run(
                 qm_all[m, j] = qm[j]
                 q_meas_all[3 * m + j] = qm[j]
                 q_all[3 * m + j] = q[m, j]
+                qd_start[m, j] = qd[m, j]
         # ---- 3-4: controllers and amplifiers ------------------------------------------
         for m in range(n):
             p = mech[m]
@@ -414,7 +419,9 @@ def run(
                     # backward form), integrator with clamping anti-windup
                     de = (e - s[S_EPREV]) / period
                     s[S_EPREV] = e
-                    a_f = period / (c[C_TAUD] + period)
+                    # pole-zero matched first-order filter, as servo.pid documents it:
+                    # D = alpha D + (1 - alpha) de, alpha = exp(-Ts / tau)
+                    a_f = 1.0 - math.exp(-period / c[C_TAUD])
                     s[S_DF] += a_f * (de - s[S_DF])
                     s[S_INT] += c[C_KI] * e * period
                     lim = c[C_ILIM]
@@ -533,6 +540,13 @@ def run(
                 Q[1] = p[NT] * tt + (1.0 - p[NP]) * tp + p[NP] * fp_ + ext[1]
                 Q[2] = ext[2]
                 Q[3] = p[NP] * (tp - fp_)
+                if friction_on != 0:
+                    # cable damper in parallel with the spring of eq. (2), on the
+                    # stretch rate phi_dot r_phi + r_alpha (theta_dot - alpha_dot)
+                    fd = p[CDAMP] * (qd[m, 2] * p[RPHI] + p[RALPHA] * (qd[m, 1] - qd[m, 3]))
+                    Q[1] -= fd * p[RALPHA]
+                    Q[2] -= fd * p[RPHI]
+                    Q[3] += fd * p[RALPHA]
                 # RK4 on (q, qd) with Q held over the sub-step
                 lk = locked[m]
                 _accel(q[m], qd[m], Q, p, lk, M4, b4, rhs4, k1v)
@@ -568,8 +582,9 @@ def run(
                     lg[L_REF] = ref[k, m, j, 0]
                     lg[L_VEL_REF] = ref[k, m, j, 1]
                     lg[L_POS_MOTOR] = qm_all[m, j]
-                    lg[L_POS_LOAD] = q[m, j]
-                    lg[L_VEL_LOAD] = qd[m, j]
+                    # the load at the instant the encoders were read
+                    lg[L_POS_LOAD] = q_all[3 * m + j]
+                    lg[L_VEL_LOAD] = qd_start[m, j]
                     lg[L_TAU_CMD] = tau_cmd[m, j]
                     lg[L_TAU_MOTOR] = tau_del[m, j]
                     lg[L_FRICTION] = ffric[m, j]

@@ -38,7 +38,7 @@ MECHANISM_UNITS = {
     "N_Z": "1", "P": "rad/m", "I_Z": "kg·m²", "I_ZR": "kg·m²", "I_LS": "kg·m²",
     "N_T1": "1", "N_T2": "1", "I_T": "kg·m²", "I_TR1": "kg·m²", "I_TR2": "kg·m²",
     "I_TS": "kg·m²", "N_P": "1", "I_P": "kg·m²", "I_PR": "kg·m²", "I_PS": "kg·m²",
-    "r_phi": "m", "r_alpha": "m", "k": "N/m",
+    "r_phi": "m", "r_alpha": "m", "k": "N/m", "cable_damping_ratio": "1",
 }  # fmt: skip
 
 # Units by the last component of the name (STYLE.md: units in the name where ambiguous).

@@ -241,6 +241,16 @@ class Simulator:
             )
         self.z[:] = 0.0
         self.cstate[:] = 0.0
+        self.sync_encoders()
+
+    def set_state(self, q: np.ndarray, qd: np.ndarray) -> None:
+        """Set the full plant state (n, 4) directly (tests, restarts); the encoders'
+        last readings follow, so the jump detector sees no step."""
+        self.q[:] = q
+        self.qd[:] = qd
+        self.sync_encoders()
+
+    def sync_encoders(self) -> None:
         ang = np.empty(3)
         for m in range(self.n):
             motor_angles(self.q[m], self.mech[m], ang)

@@ -2,8 +2,7 @@
 
 Spec values are the paper's requirements of Sec. IV (i)-(iv); metric definitions are
 CONTRACT.md's.  Runs are a few simulated seconds each (the kernel is cached by numba).
-Where the twin does not meet a requirement the test is marked xfail with the measured
-cause (docs/servo.md), never loosened.
+Every requirement is asserted at the spec value, never loosened.
 """
 
 from __future__ import annotations
@@ -24,11 +23,6 @@ from servo.experiments import (
 
 DEG = math.pi / 180.0
 FS = 2000.0  # paper Sec. V: 0.5 ms servo period
-
-CABLE_UNDAMPED = (
-    "twin's cable has no damping: the CTC loop with C(s) of eq. (13) leaves the 55 Hz "
-    "cable mode at damping ratio -1.3 % (docs/servo.md, boundary-layer check)"
-)
 
 
 # --- metrics on signals of known shape ----------------------------------------------------
@@ -122,7 +116,6 @@ def test_theta_sine_90deg(fixture_cfg):
     assert r.metrics.max_tracking_error <= 0.375 * DEG
 
 
-@pytest.mark.xfail(reason=CABLE_UNDAMPED, strict=True)
 def test_phi_sine_60deg(fixture_cfg):
     """Requirement (iv): Phi 60 deg at 0.5 Hz, max error after the first cycle <= 0.75 deg."""
     r = run_experiment(
@@ -131,7 +124,6 @@ def test_phi_sine_60deg(fixture_cfg):
     assert r.metrics.max_tracking_error <= 0.75 * DEG
 
 
-@pytest.mark.xfail(reason=CABLE_UNDAMPED, strict=True)
 def test_boundary_layer_stable(fixture_cfg):
     """Sec. II: the closed loop with the full model (cable) is stable at several poses."""
     for pose in ([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.5, -0.8]):
@@ -145,6 +137,8 @@ def test_boundary_layer_cable_mode(fixture_cfg):
     q = np.array([[0.0, 0.0, 0.0]])
     lin = linearize_closed_loop(fixture_cfg, q, substeps=4)
     assert 50.0 <= lin.cable_mode_hz <= 60.0
+    # without its damper the cable mode is destabilized by the loop's lag at 54 Hz
+    assert not linearize_closed_loop(fixture_cfg, q, substeps=4, cable_damping_ratio=0.0).stable
     assert linearize_closed_loop(fixture_cfg, q, substeps=4, cable_damping_ratio=0.02).stable
 
 
@@ -166,11 +160,6 @@ def test_suite_steps(suite_cfg, manipulator):
             assert m.rise_time_s <= 0.100, joint
 
 
-@pytest.mark.xfail(
-    reason="zeta acceleration_max 0.5 m/s^2 (config) makes the fastest 5 mm "
-    "move 200 ms; its 10-90 % rise is 112 ms (docs/servo.md)",
-    strict=True,
-)
 def test_suite_zeta_rise(suite_cfg):
     m = run_experiment(suite_cfg, kind="step", joint="zeta", amplitude=0.005, duration=0.6).metrics
     assert m.rise_time_s <= 0.100

@@ -51,6 +51,7 @@ def _energy_drift(cfg, substeps: int, duration: float = 10.0) -> float:
     sim.q[:, 3] = sim.q[:, 1] + sim.mech[:, RHO] * sim.q[:, 2] + 2e-4
     sim.qd[:, :3] = rng.uniform([-0.02, -0.3, -0.3], [0.02, 0.3, 0.3], size=(2, 3))
     sim.qd[:, 3] = sim.qd[:, 1] + sim.mech[:, RHO] * sim.qd[:, 2]
+    sim.set_state(sim.q, sim.qd)
     e0, _ = _energy(sim)
     chunk = 400
     n_chunks = int(round(duration / (chunk * sim.period_s)))
@@ -130,7 +131,7 @@ def test_locked_load_compliance(fixture_cfg):
     assert slope == pytest.approx(0.15, rel=0.05)
 
 
-@njit(cache=True)
+@njit  # not cached: a test module's cache entry cannot be reloaded by module name
 def _rk4_reduced(q, qd, u, p, h, n):
     g = np.empty(3)
     out_q = np.empty((n, 3))
@@ -166,18 +167,19 @@ def test_singular_perturbation_convergence(suite_cfg):
         sim.friction_on = 0
         sim.mech[:, KC] *= factor
         # start rigid: the drum at alpha = theta + rho phi, at rest
-        sim.q[:] = 0.0
-        sim.qd[:] = 0.0
+        sim.set_state(np.zeros((2, 4)), np.zeros((2, 4)))
         n = int(duration / sim.period_s)
         ref = np.zeros((n, 2, 3, 3))
-        ref[:, :, :, 0] = [1.0, 2.0, 3.0]  # motor torques, N m
+        # motor torques, N m: a motion that stays within the velocity limits (a faster
+        # one would trip the drives' encoder-jump detector)
+        ref[:, :, :, 0] = [0.2, 2.0, 3.0]
         log = sim.run(ref)
         p = sim.mech[0]
         u = log.torque_motor_Nm[0, 0, :].copy()  # delivered (gain table applied)
         h = sim.period_s / substeps
-        red = _rk4_reduced(np.zeros(3), np.zeros(3), u, p, h, n * substeps)[
-            substeps - 1 :: substeps
-        ]
+        red_end = _rk4_reduced(np.zeros(3), np.zeros(3), u, p, h, n * substeps)
+        # the log holds the load at the start of each tick (when the encoders are read)
+        red = np.vstack([np.zeros((1, 3)), red_end[substeps - 1 :: substeps][:-1]])
         errors.append(np.abs(log.position_load[:, 0, :] - red).max())
     assert errors[1] < errors[0] and errors[2] < errors[1]
     assert errors[2] < 0.02 * errors[0], errors

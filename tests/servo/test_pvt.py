@@ -229,7 +229,7 @@ def test_replan_that_would_cross_the_bound_is_reshaped():
     # zeta rising near its 0.22 m bound when the new goal tilts phi to 1 rad: the direct
     # fixed-time replan would tilt phi before zeta has retreated (zeta_max(1.0) = 0.165 m)
     tr = P3.move([0.15, 0.0, 0.0], [0.22, 0.0, 0.0])
-    t_now = 0.8 * tr.duration
+    t_now = 0.9 * tr.duration  # late enough that zeta is still near the bound
     q, v = tr.state(t_now)
     direct = P3._fixed_time(t_now, q, v, np.array([0.10, 0.0, 1.0]), None)
     assert "zeta-phi bound (vi)" in P3.violations(direct)
