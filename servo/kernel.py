@@ -28,11 +28,11 @@ from numba import njit
 from servo.dynamics import (
     CDAMP,
     NP,
-    RALPHA,
-    RPHI,
     NT,
     NZP,
+    RALPHA,
     RHO,
+    RPHI,
     bias_full,
     bias_reduced,
     joints_from_motors,
