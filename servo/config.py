@@ -209,6 +209,10 @@ class CTCConfig(Model):
     phi: LinearLoop
     magnetic_estimate_error: Annotated[float, Field(ge=-1, le=1, allow_inf_nan=False)]
     friction_compensation: Annotated[float, Field(ge=0, le=1.5, allow_inf_nan=False)]
+    friction_smoothing_velocity_rad_s: Pos = Field(
+        description="motor-shaft velocity over which the Coulomb compensation changes sign "
+        "(tanh boundary layer), rad/s"
+    )
 
 
 class PIDGains(Model):
@@ -250,7 +254,6 @@ class ServoTiming(Model):
     substeps: Annotated[int, Field(ge=1, le=64)]
     planner_period_s: Annotated[float, Field(ge=0.01, le=0.05)]
     encoder_noise_counts: NonNeg = 0.0
-    encoder_quantization: bool = True
 
     @field_validator("period_s")
     @classmethod

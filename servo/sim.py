@@ -135,7 +135,7 @@ def ctrl_row(cfg: ControllerConfig, joint_name: str, joint: Joint, period: float
     row[K.C_FV_POS], row[K.C_FV_NEG] = fr[K.F_FV_POS], fr[K.F_FV_NEG]
     row[K.C_FCOMP] = cfg.ctc.friction_compensation
     row[K.C_TMEST] = cfg.ctc.magnetic_estimate_error
-    row[K.C_VEPS] = 0.5 * joint.friction.stribeck_velocity_rad_s
+    row[K.C_VEPS] = cfg.ctc.friction_smoothing_velocity_rad_s
     return row
 
 

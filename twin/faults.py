@@ -18,8 +18,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from servo import kernel as K
-from twin.config import SuiteConfig
-from twin.config import MANIPULATORS
+from twin.config import MANIPULATORS, SuiteConfig
 from twin.kinematics import JOINTS
 from twin.live import LiveTwin
 

@@ -270,14 +270,37 @@ class LiveTwin:
 
     # ---- planning --------------------------------------------------------------------------
     def plan_field(self, direction, magnitude_T: float | None = None, point_m=None) -> dict:
-        """Plan a field rotation to ``direction`` without moving; raises :class:`Unreachable`."""
+        """Plan a field rotation to ``direction`` without moving; raises :class:`Unreachable`.
+
+        Returns the plan as JSON-able values (SI): the goal joints of both manipulators,
+        the duration (ETA), the PVT waypoints of the six joints and the planned field
+        at each, which :meth:`start_plan` executes.
+        """
         from twin.fieldpath import plan_rotation  # noqa: PLC0415 - heavy, on demand
+        from twin.ik import result_json  # noqa: PLC0415
 
         start = self._last["position"].reshape(2, 3)
-        result = plan_rotation(self.cfg, start, direction, magnitude_T=magnitude_T, point_m=point_m)
-        if not result.success:
-            raise Unreachable(result.reason, result.nearest_feasible_direction)
-        return result.to_json()
+        path = plan_rotation(self.cfg, start, direction, magnitude_T=magnitude_T, point_m=point_m)
+        goal = result_json(self.cfg, path.goal)
+        if not path.success:
+            raise Unreachable(path.reason, goal.get("nearest_feasible_direction"))
+        n = path.times_s.size
+        return {
+            "direction": goal["direction"],
+            "magnitude_T": goal["magnitude_target_T"],
+            "point_m": goal["point_m"],
+            "goal": goal["joints"],
+            "field_T": goal["field_T"],
+            "direction_error_rad": goal["direction_error_rad"],
+            "duration_s": float(path.duration_s),
+            "arc": bool(path.arc),
+            "times_s": path.times_s.tolist(),
+            "joints": path.joints.reshape(n, 6).tolist(),
+            "velocities": path.velocities.reshape(n, 6).tolist(),
+            "field_path_T": path.fields_T.tolist(),
+            "start_joints": joints_dict(start),
+            "planned_at_s": self.time_s,
+        }
 
     def start_plan(self, plan: dict) -> None:
         """Start a planned move (from :meth:`plan_field`), replacing any motion with
