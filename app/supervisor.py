@@ -28,8 +28,9 @@ from app.lease import LeaseBook, Refused
 JOINTS = ("zeta", "theta", "phi")
 MANIPULATORS = ("left", "right")
 MOVING = ("moving", "stopping")
-#: below this speed on every joint (m/s, rad/s) the machine stands still
-STANDSTILL_SPEED = 1e-3
+#: below this fraction of its velocity_max on every joint the machine stands still (a
+#: drive's usual zero-speed detection: 1 % of the maximum speed)
+STANDSTILL_FRACTION = 0.01
 EventSink = Callable[[str, dict[str, Any], str, float], None]
 
 
@@ -161,10 +162,11 @@ class Supervisor:
     def _standstill(self) -> bool:
         if self._mode() in MOVING:
             return False
+        joints = self.cfg.manipulator.joints
         for m in MANIPULATORS:
             for j in JOINTS:
                 v = self._snap.get("joints", {}).get(m, {}).get(j, {}).get("velocity", 0.0)
-                if not abs(v) < STANDSTILL_SPEED:
+                if not abs(v) < STANDSTILL_FRACTION * joints[j].limits.velocity_max:
                     return False
         return True
 

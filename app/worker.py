@@ -151,6 +151,10 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         restored=restored,
         lag_fault_s=wc.lag_fault_s,
     )
+    # compile and warm up before the clock starts: a first advance may JIT the kernel
+    twin.advance(1)
+    twin.recording_chunk()
+    sup.advance(0)
     period = float(twin.period_s)
     pub_dt = 1.0 / wc.state_rate_hz
     ppid = os.getppid()

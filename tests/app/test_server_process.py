@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import httpx
 from conftest import REPO, password
@@ -82,3 +83,38 @@ def test_scripted_session_example(server_factory, tmp_path) -> None:
     rows = list(csv.reader(out.open()))
     assert rows[0][0] == "t_s" and rows[0][-1] == "field_z_T" and len(rows[0]) == 34
     assert len(rows) - 1 == -(-summary["rows"] // 20)
+
+
+def test_real_twin_server_jog_and_stop(server_factory) -> None:
+    """Needs the real twin (twin.live.LiveTwin): a full server on the physics."""
+    import pytest
+
+    pytest.importorskip("twin.live")
+    from conftest import REAL
+
+    srv = server_factory(twin=REAL)
+    h = {"Authorization": f"Bearer {srv.token('svc')}"}
+    with httpx.Client(base_url=srv.url + "/api/v1", timeout=30) as c:
+        assert c.post("/control/acquire", headers=h, json={}).status_code == 200
+        for _ in range(8):  # 0.8 s of velocity jog at the jog speed (0.2 rad/s)
+            r = c.post(
+                "/jog", headers=h, json={"manipulator": "left", "joint": "theta", "velocity": 0.2}
+            )
+            assert r.status_code == 200, r.text
+            assert c.post("/control/heartbeat", headers=h).status_code == 200
+            time.sleep(0.1)
+        stop = c.post("/stop", headers=h).json()
+        assert stop["latched"]
+        for _ in range(100):
+            c.post("/control/heartbeat", headers=h)
+            s = c.get("/state", headers=h).json()
+            if s["last_stop"]["standstill_time_s"] is not None:
+                break
+            time.sleep(0.05)
+        ls = s["last_stop"]
+        # v / a_max at the jog speed: 0.2 / 20 = 0.01 s, plus 2 ms detection, plus the
+        # 20 ms velocity window the twin reports standstill through
+        assert ls["stopping_time_s"] <= ls["planned_stopping_time_s"] + 0.002 + 0.02, ls
+        assert s["joints"]["left"]["theta"]["position"] > 0.1
+        assert c.post("/reset", headers=h).status_code == 200
+        assert c.get("/state", headers=h).json()["mode"] == "ready"
