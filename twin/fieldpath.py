@@ -109,6 +109,27 @@ def _limits(cfg: SuiteConfig) -> tuple[np.ndarray, np.ndarray]:
     return v, a
 
 
+def _monotone_slopes(t: np.ndarray, Q: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """Limit waypoint velocities so the cubic between waypoints never overshoots them
+    (Fritsch-Carlson): zero at a local extremum of a joint, and at most three times the
+    adjacent secants.  Every waypoint is within the soft limits, so the interpolated
+    reference is too (a joint resting against a limit over several waypoints otherwise
+    overshoots it)."""
+    sec = np.diff(Q, axis=0) / np.diff(t)[:, None]  # (N-1, 6)
+    out = V.copy()
+    for i in range(1, len(Q) - 1):
+        a, b = sec[i - 1], sec[i]
+        same = (a * b) > 0.0
+        lim = 3.0 * np.minimum(np.abs(a), np.abs(b))
+        v = np.where(
+            same,
+            np.sign(a) * np.minimum(np.abs(out[i]) * (np.sign(out[i]) == np.sign(a)), lim),
+            0.0,
+        )
+        out[i] = v
+    return out
+
+
 def time_parametrize(
     cfg: SuiteConfig, joints: np.ndarray, servo_dt: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -139,7 +160,9 @@ def time_parametrize(
     t = np.concatenate([[0.0], np.cumsum(dt)])
     V = d1 * sd[:, None]
     V[0] = V[-1] = 0.0
+    V = _monotone_slopes(t, Q, V)
     # stretch uniformly until the cubic interpolation at the servo rate fits the limits
+    # (a uniform stretch scales every slope and secant alike: monotonicity is kept)
     dt_s = cfg.servo.period_s if servo_dt is None else servo_dt
     for _ in range(20):
         _, _, qd, qdd = sample(t, Q.reshape(n, 2, 3), V.reshape(n, 2, 3), dt_s)
@@ -262,6 +285,10 @@ def plan_rotation(
     if ok and not goal_direct.success:
         ok, reason = False, goal_direct.reason
     q = np.stack(qs)
+    if not ok:
+        # a failed path is reported, not timed (it may hold fewer than three waypoints)
+        z = np.zeros(len(qs))
+        return FieldPath(False, reason, True, z, q, np.zeros_like(q), np.stack(fields), 0.0, res)
     t, V = time_parametrize(cfg, q)
     return FieldPath(ok, reason, True, t, q, V, np.stack(fields), float(t[-1]), res)
 

@@ -1,0 +1,182 @@
+"""Soak: simulated random navigation on the live twin, faster than real time.
+
+A clinician's session compressed: random field targets (80 or 100 mT), each planned and
+executed, a dwell, now and then a velocity jog, a controlled STOP mid-move and a reset.
+Checked throughout: no non-finite value in the state, no joint beyond its hard limits
+(and none beyond its soft limits or the zeta-phi bound by more than the servo's
+following error), no fault, and the process's memory flat.
+
+``python -m twin.soak --minutes 60`` is the hour of issue #8 (``make soak``); the tests
+run a few simulated minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from twin.config import SuiteConfig
+from twin.live import LiveTwin, Unreachable
+
+
+def rss_bytes() -> int:
+    """Resident set size of this process (Linux /proc), bytes."""
+    with open("/proc/self/status", encoding="ascii") as fh:
+        for line in fh:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+@dataclass
+class SoakReport:
+    simulated_s: float = 0.0
+    wall_s: float = 0.0
+    targets: int = 0
+    unreachable: int = 0
+    stops: int = 0
+    jogs: int = 0
+    nonfinite: int = 0
+    hard_limit_crossings: int = 0
+    soft_limit_excess_max: float = 0.0
+    soft_limit_excess_where: str = ""
+    bound_excess_max_m: float = 0.0
+    faults: list[str] = field(default_factory=list)
+    field_min_during_moves_T: float = math.inf
+    rss_start_bytes: int = 0
+    rss_end_bytes: int = 0
+    rss_slope_bytes_per_sim_hour: float = 0.0
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), indent=1)
+
+
+def _random_direction(rng: np.random.Generator) -> np.ndarray:
+    v = rng.normal(size=3)
+    return v / np.linalg.norm(v)
+
+
+def run(
+    cfg: SuiteConfig,
+    minutes: float = 60.0,
+    seed: int = 1,
+    dwell_s: tuple = (1.0, 6.0),
+    progress=None,
+) -> SoakReport:
+    """Run ``minutes`` of simulated navigation; returns the report (never raises on a
+    safety finding: it counts it)."""
+    rng = np.random.default_rng(seed)
+    twin = LiveTwin(cfg)
+    rep = SoakReport()
+    block = twin.planner_ticks
+    total_blocks = int(minutes * 60.0 / (block * twin.period_s))
+    zb = cfg.manipulator.zeta_phi_bound
+    rss_t, rss_v = [], []
+    rep.rss_start_bytes = rss_bytes()
+    t_wall = time.perf_counter()
+    twin.advance(block)
+    twin.hold()
+    next_event = 0.0
+    stop_pending = None
+    on_arc = False
+    for b in range(total_blocks):
+        t = twin.time_s
+        if twin.mode == "fault":
+            rep.faults.append(f"{t:.2f} s: {twin.fault_reason}")
+            twin.hold()
+        if stop_pending is not None and t >= stop_pending:
+            twin.stop()
+            rep.stops += 1
+            stop_pending = None
+        if t >= next_event and twin.mode in ("ready", "stopped"):
+            if twin.mode == "stopped":
+                twin.hold()
+            u = rng.random()
+            if u < 0.1:
+                m = ("left", "right")[rng.integers(2)]
+                j = ("zeta", "theta", "phi")[rng.integers(3)]
+                i = ("zeta", "theta", "phi").index(j)
+                v = float(rng.choice([-1.0, 1.0]) * twin.v_jog[i])
+                twin.jog(m, j, velocity=v)
+                on_arc = False
+                rep.jogs += 1
+                next_event = t + 0.25
+            else:
+                mag = float(rng.choice(cfg.target.field_magnitude_choices_T))
+                try:
+                    plan = twin.plan_field(_random_direction(rng), magnitude_T=mag)
+                except Unreachable:
+                    rep.unreachable += 1
+                    next_event = t + 0.1
+                else:
+                    twin.start_plan(plan)
+                    on_arc = bool(plan["arc"])
+                    rep.targets += 1
+                    if rng.random() < 0.1:
+                        stop_pending = t + rng.uniform(0.1, 0.9) * plan["duration_s"]
+                    next_event = t + plan["duration_s"] + rng.uniform(*dwell_s)
+        twin.advance(block)
+        snap = twin.snapshot()
+        q = twin.sim.joint_positions.reshape(6)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(snap["field_T"]))):
+            rep.nonfinite += 1
+        if np.any(q < twin.hard_lo) or np.any(q > twin.hard_hi):
+            rep.hard_limit_crossings += 1
+        ex6 = np.maximum(q - twin.soft_hi, twin.soft_lo - q)
+        if ex6.max() > rep.soft_limit_excess_max:
+            rep.soft_limit_excess_max = float(ex6.max())
+            rep.soft_limit_excess_where = (
+                f"{('left', 'right')[int(np.argmax(ex6)) // 3]}."
+                f"{('zeta', 'theta', 'phi')[int(np.argmax(ex6)) % 3]} "
+                f"at {t:.2f} s in {type(twin.motion).__name__}"
+            )
+        for m in range(2):
+            ex = q[3 * m] - zb.zeta_max(q[3 * m + 2])
+            rep.bound_excess_max_m = max(rep.bound_excess_max_m, float(ex))
+        if twin.mode == "moving" and on_arc:
+            rep.field_min_during_moves_T = min(
+                rep.field_min_during_moves_T, snap["field_magnitude_T"]
+            )
+        twin.recording_chunk()  # a console would write it to disk; here it is dropped
+        if b % 500 == 0:
+            rss_t.append(twin.time_s)
+            rss_v.append(rss_bytes())
+            if progress is not None:
+                progress(b / total_blocks)
+    rep.simulated_s = twin.time_s
+    rep.wall_s = time.perf_counter() - t_wall
+    rep.rss_end_bytes = rss_bytes()
+    if len(rss_t) >= 3:
+        # slope over the second half (after caches and the allocator have warmed up)
+        h = len(rss_t) // 2
+        slope = np.polyfit(np.array(rss_t[h:]), np.array(rss_v[h:], float), 1)[0]
+        rep.rss_slope_bytes_per_sim_hour = float(slope * 3600.0)
+    return rep
+
+
+def main(argv: list[str] | None = None) -> int:
+    from twin.config import DEFAULT_SUITE, load_suite  # noqa: PLC0415
+
+    ap = argparse.ArgumentParser(prog="python -m twin.soak", description=__doc__.split("\n")[0])
+    ap.add_argument("--minutes", type=float, default=60.0, help="simulated minutes")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    rep = run(
+        load_suite(DEFAULT_SUITE),
+        args.minutes,
+        args.seed,
+        progress=lambda f: print(f"soak {100 * f:5.1f} %", file=sys.stderr),
+    )
+    print(rep.to_json())
+    ok = rep.nonfinite == 0 and rep.hard_limit_crossings == 0 and not rep.faults
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
