@@ -1,0 +1,21 @@
+"""A bounded soak (issue #8): two simulated minutes of random navigation on the live
+twin.  The hour runs with ``make soak``; its figures are in docs/reliability.md."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from twin.soak import run
+
+
+def test_soak_two_minutes(suite_cfg):
+    rep = run(suite_cfg, minutes=2.0, seed=3)
+    assert rep.targets >= 10, rep  # it really navigated
+    assert rep.nonfinite == 0, rep
+    assert rep.hard_limit_crossings == 0, rep
+    assert rep.faults == [], rep
+    # the load may pass a soft limit by its cable stretch and following error only
+    fe = np.array(suite_cfg.safety.following_error_max)
+    assert rep.soft_limit_excess_max <= fe.min(), rep
+    assert rep.bound_excess_max_m <= fe[0], rep
+    assert rep.field_min_during_moves_T >= suite_cfg.target.min_field_during_rotation_T, rep
