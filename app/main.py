@@ -10,10 +10,8 @@ from __future__ import annotations
 import asyncio
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from pathlib import Path
 
 from fastapi import FastAPI
-from fastapi.staticfiles import StaticFiles
 
 from app import errors
 from app.db import Database
@@ -27,11 +25,13 @@ from app.routes import (
     ik,
     jobs,
     jog,
+    pages,
     recordings,
     state,
     stop,
     users,
     vectors,
+    viser_proxy,
 )
 from app.settings import Settings
 from app.worker import StateHub, WorkerClient, WorkerConfig
@@ -53,7 +53,19 @@ ROUTERS = (
     users,
     vectors,
 )
-STATIC = Path(__file__).resolve().parent.parent / "static"
+
+
+def _start_scene(app: FastAPI, settings: Settings):
+    """The viser scene on loopback, fed from the worker's snapshots at 30 Hz; reachable
+    by browsers only through the cookie-authenticated proxy under /viser/."""
+    from twin.scene import start_scene  # noqa: PLC0415 - viser is heavy
+
+    server, scene, feeder = start_scene(
+        app.state.cfg, settings.viser_port, get_snapshot=lambda: app.state.worker.state
+    )
+    viser_proxy.attach(app, scene)
+    app.state.viser_port = server.get_port()
+    return server, feeder
 
 
 def worker_config(settings: Settings) -> WorkerConfig:
@@ -89,9 +101,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         await asyncio.get_running_loop().run_in_executor(None, worker.start)
         app.state.worker = worker
         app.state.jobs = jobs.JobManager(settings.job_timeout_s)
+        scene = _start_scene(app, settings) if settings.scene else None
+        app.state.scene_wired = scene is not None
         try:
             yield
         finally:
+            if scene is not None:
+                server, feeder = scene
+                if feeder is not None:
+                    feeder.stop()
+                server.stop()
             app.state.jobs.close()
             await asyncio.get_running_loop().run_in_executor(None, worker.close)
             app.state.db.close()
@@ -108,6 +127,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     errors.install(app)
     for r in ROUTERS:
         app.include_router(r.router, prefix=API)
-    if STATIC.is_dir() and any(STATIC.iterdir()):
-        app.mount("/", StaticFiles(directory=STATIC, html=True), name="static")
+    # the pages (/, /jog, /login, /static/...) and the scene proxy (/viser/...) carry
+    # their own paths
+    app.include_router(pages.router)
+    app.include_router(viser_proxy.router)
     return app

@@ -54,6 +54,10 @@ class Settings(BaseSettings):
         description="override of the config's safety.lag_fault_s, s (a loaded test machine)",
     )
     job_timeout_s: float = Field(default=1800.0, gt=0, description="experiment/identify job cap, s")
+    viser_port: int = Field(
+        default=8090, ge=0, le=65535, description="loopback port of the 3D scene (proxied)"
+    )
+    scene: bool = Field(default=True, description="serve the 3D scene (viser) behind /viser/")
 
     @property
     def db_path(self) -> Path:

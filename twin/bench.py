@@ -127,9 +127,10 @@ def peer_speed(cfg: SuiteConfig, seconds: float = 0.2) -> dict:
             f = np.empty(3)
             for j in range(3):
                 f[j], dz[m, j] = friction(z[m, j], cv[j], fric[m, j])
+            q_theta = p[D.NT] * (tau[m, 1] - f[1]) + (1 - p[D.NP]) * tau[m, 2] + p[D.NP] * f[2]
             Q = np.array([
                 p[D.NZP] * (tau[m, 0] - f[0]) + ext[m, 0],
-                p[D.NT] * (tau[m, 1] - f[1]) + (1 - p[D.NP]) * tau[m, 2] + p[D.NP] * f[2] + ext[m, 1],
+                q_theta + ext[m, 1],
                 ext[m, 2],
                 p[D.NP] * (tau[m, 2] - f[2]),
             ])  # fmt: skip

@@ -21,8 +21,15 @@ import numpy as np
 from servo import kernel as K
 from servo.sim import Simulator, simulator_for
 from twin.config import MANIPULATORS, SuiteConfig
-from twin.kinematics import JOINTS, as_joints, joints_dict
-from twin.magnetics import field_at, magnetic_surrogate
+from twin.kinematics import JOINTS, as_joints, geometry, joints_dict, pose_kernel
+from twin.magnetics import (
+    SURROGATE_STEPS,
+    _surrogate_kernel,
+    field_points_kernel,
+    gauss_legendre,
+    joint_torques_kernel,
+    magnet_arrays,
+)
 
 MODES = ("stopped", "ready", "moving", "stopping", "fault")
 
@@ -39,43 +46,75 @@ class Unreachable(ValueError):
 
 class MagneticCoupling:
     """The magnetic interaction as the compiled loop reads it: a first-order surrogate
-    ``T0 + J (q_all - q_lin)`` of the joint torques (:func:`twin.magnetics.magnetic_surrogate`),
-    refreshed when any joint leaves the neighbourhood of its linearization point (its
-    error is second order in that distance) or when it is older than a limit; and the
-    field at the target, computed at every refresh call (the planner period)."""
+    ``T0 + J (q_all - q_lin)`` of the joint torques, and the field at the target.
 
-    #: refresh radius per joint (m, rad, rad), both manipulators
-    RADIUS = np.array([0.002, 0.005, 0.005] * 2)
-    #: and at least this often, s
-    MAX_AGE_S = 0.5
+    Refreshed at the planner period, at two depths: the value ``T0`` (one evaluation of
+    the magnet-magnet model) when any joint has left the neighbourhood ``T0_RADIUS`` of
+    ``q_lin``, and the Jacobian ``J`` too (13 evaluations, central differences) when any
+    joint has left ``J_RADIUS`` of the Jacobian's point or it is older than
+    ``MAX_AGE_S``.  The surrogate's error is second order in the distance from the
+    Jacobian's point and first order in the Jacobian's own change; with these radii it
+    stays below 1 % of the motors' rated torque (docs/magnetics.md).  The model is the
+    surface-charge quadrature of :mod:`twin.magnetics` at ``N_QUAD`` Gauss points per
+    face side (relative error 1e-4 against 8 points over random poses).
+    """
+
+    #: value refresh radius per joint (m, rad, rad), both manipulators
+    T0_RADIUS = np.array([0.002, 0.01, 0.01] * 2)
+    #: Jacobian refresh radius
+    J_RADIUS = np.array([0.01, 0.05, 0.05] * 2)
+    #: and the Jacobian at least this often, s
+    MAX_AGE_S = 1.0
+    N_QUAD = 3
 
     def __init__(self, cfg: SuiteConfig, sim: Simulator) -> None:
         self.cfg = cfg
         self.sim = sim
         self.point = np.asarray(cfg.target.point_m, dtype=float)
+        g = geometry(cfg)
+        ma = magnet_arrays(cfg)
+        gx, gw = gauss_legendre(self.N_QUAD)
+        self._args = (g.base_pos, g.base_rot, g.d3, g.L1, ma.dim, ma.pol, gx, gw)
+        self._fargs = (g.base_pos, g.base_rot, g.d3, g.L1, ma.dim, ma.pol)
+        self._P = np.empty((2, 3))
+        self._R = np.empty((2, 3, 3))
+        self._T0 = np.empty((2, 3))
+        self._J = np.zeros((2, 3, 6))
+        self._B = np.empty((1, 3))
         self.q_lin: np.ndarray | None = None
+        self.q_jac: np.ndarray | None = None
         self.time_s = -math.inf
         self.field_T = np.zeros(3)
 
     def refresh(self, force: bool = False) -> int:
-        """Refresh if stale; returns 1 when the surrogate was recomputed."""
+        """Refresh what is stale; returns 2 (value and Jacobian), 1 (value) or 0."""
         q = self.sim.joint_positions
         if not np.all(np.isfinite(q)):
             return 0
         qf = q.reshape(6)
-        stale = (
+        done = 0
+        if (
             force
-            or self.q_lin is None
-            or bool(np.any(np.abs(qf - self.q_lin) > self.RADIUS))
+            or self.q_jac is None
+            or bool(np.any(np.abs(qf - self.q_jac) > self.J_RADIUS))
             or self.sim.time_s - self.time_s >= self.MAX_AGE_S
-        )
-        if stale:
-            T0, q_lin, J = magnetic_surrogate(self.cfg, q)
-            self.sim.set_surrogate(T0, q_lin, J)
-            self.q_lin = q_lin
+        ):
+            _surrogate_kernel(q, *self._args, SURROGATE_STEPS, self._T0, self._J)
+            self.q_jac = qf.copy()
             self.time_s = self.sim.time_s
-        self.field_T = field_at(self.cfg, q, self.point)
-        return int(stale)
+            done = 2
+        elif self.q_lin is None or bool(np.any(np.abs(qf - self.q_lin) > self.T0_RADIUS)):
+            joint_torques_kernel(q, *self._args, self._T0)
+            done = 1
+        if done:
+            self.q_lin = qf.copy()
+            self.sim.set_surrogate(self._T0, self.q_lin, self._J)
+        base_pos, base_rot, d3, L1, dim, pol = self._fargs
+        for k in range(2):
+            pose_kernel(q[k], base_pos[k], base_rot[k], d3, L1, self._P[k], self._R[k])
+        field_points_kernel(self._P, self._R, dim, pol, self.point.reshape(1, 3), self._B)
+        self.field_T = self._B[0].copy()
+        return done
 
 
 # --- motions: reference generators over the six joints -------------------------------------
@@ -583,8 +622,8 @@ class LiveTwin:
             return
         sat = (st & K.ST_AMP_SATURATED) != 0
         self._sat_blocks = np.where(sat, self._sat_blocks + 1, 0)
-        for i in np.flatnonzero(self._sat_blocks == self.SATURATION_ALARM_BLOCKS):
-            self._alarm(f"amplifier of {self._joint_name(int(i))} saturated at its peak torque")
+        for k in np.flatnonzero(self._sat_blocks == self.SATURATION_ALARM_BLOCKS).tolist():
+            self._alarm(f"amplifier of {self._joint_name(k)} saturated at its peak torque")
         if self.mode == "fault":
             return
         worst = np.max(np.abs(fe), axis=0)

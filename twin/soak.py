@@ -136,8 +136,8 @@ def run(
                 f"{('zeta', 'theta', 'phi')[int(np.argmax(ex6)) % 3]} "
                 f"at {t:.2f} s in {type(twin.motion).__name__}"
             )
-        for m in range(2):
-            ex = q[3 * m] - zb.zeta_max(q[3 * m + 2])
+        for side in range(2):
+            ex = q[3 * side] - zb.zeta_max(float(q[3 * side + 2]))
             rep.bound_excess_max_m = max(rep.bound_excess_max_m, float(ex))
         if twin.mode == "moving" and on_arc:
             rep.field_min_during_moves_T = min(

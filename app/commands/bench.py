@@ -1,0 +1,102 @@
+"""``mns bench``: the benchmarks, each figure beside its peer's (issue #8).
+
+Sections (``--only`` picks some):
+
+- ``twin``: the dual-manipulator twin (full plants, friction, magnetics, both servos at
+  2 kHz) as a real-time factor on one core, against a hand-written ``solve_ivp`` loop;
+- ``ik``: warm and cold inverse solves against scipy.optimize + magpylib objects;
+- ``live``: a real console server under load (telemetry clients and REST requests):
+  loop period histogram, deadline misses, REST latency, command-to-first-motion,
+  telemetry age (see :mod:`app.loadbench`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+SECTIONS = ("twin", "ik", "live")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "bench", help="benchmarks against their peers", description=__doc__.split("\n")[0]
+    )
+    p.add_argument("--config", default=None, help="suite config (default configs/suite.toml)")
+    p.add_argument(
+        "--only", action="append", choices=SECTIONS, help="run only this section (repeatable)"
+    )
+    p.add_argument(
+        "--seconds",
+        type=float,
+        default=20.0,
+        help="simulated seconds of the twin benchmark (default 20)",
+    )
+    p.add_argument(
+        "--live-seconds",
+        type=float,
+        default=60.0,
+        help="wall seconds of the live-loop benchmark (default 60; issue #8 asks 600)",
+    )
+    p.add_argument(
+        "--clients", type=int, default=20, help="telemetry clients of the live benchmark"
+    )
+    p.add_argument("--rps", type=float, default=50.0, help="REST requests per second (live)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    from twin.config import DEFAULT_SUITE, load_suite  # noqa: PLC0415
+
+    if args.seconds <= 0 or args.live_seconds <= 0:
+        print("mns bench: error: --seconds and --live-seconds must be > 0", file=sys.stderr)
+        return 2
+    cfg = load_suite(args.config or DEFAULT_SUITE)
+    only = args.only or list(SECTIONS)
+    out: dict = {"cpu_count": os.cpu_count()}
+    if "twin" in only:
+        from twin.bench import bench  # noqa: PLC0415
+
+        _say("bench: twin speed (and the solve_ivp peer) ...")
+        out["twin"] = bench(cfg, seconds=args.seconds)
+    if "ik" in only:
+        from twin.ik import bench_ik  # noqa: PLC0415
+
+        _say("bench: inverse kinematics (and the scipy + magpylib peer) ...")
+        out["ik"] = bench_ik(cfg)
+    if "live" in only:
+        from app.loadbench import live_bench  # noqa: PLC0415
+
+        _say(f"bench: live loop under load for {args.live_seconds:g} s ...")
+        out["live"] = live_bench(
+            config=args.config, seconds=args.live_seconds, clients=args.clients, rps=args.rps
+        )
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(_human(out))
+    return 0
+
+
+def _human(out: dict) -> str:
+    lines = []
+    if "twin" in out:
+        t = out["twin"]
+        lines.append(
+            f"twin: {t['twin']['real_time_factor']:.0f}x real time "
+            f"(kernel alone {t['kernel_only']['real_time_factor']:.0f}x); "
+            f"solve_ivp peer {t['peer_solve_ivp']['real_time_factor']:.3f}x; "
+            f"ratio {t['ratio_twin_to_peer']:.0f}"
+        )
+    if "ik" in out:
+        lines.append("ik: " + json.dumps(out["ik"]))
+    if "live" in out:
+        lines.append("live: " + json.dumps(out["live"]))
+    return "\n".join(lines)
