@@ -19,7 +19,9 @@ directly with a fake twin.
 
 from __future__ import annotations
 
+import bisect
 import math
+import time
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -105,6 +107,7 @@ class Supervisor:
         self.last_stop: dict[str, Any] | None = None
         self.lag_s = 0.0
         self.max_lag_s = 0.0
+        self.lag_histogram = [0] * (len(self.LAG_BINS_S) + 1)
         self.lag_warnings = 0
         self.paused_s = 0.0
         self._lag_warned = False
@@ -269,10 +272,14 @@ class Supervisor:
             if self._mode() not in MOVING:
                 self._rec_stop()
 
+    #: upper edges of the lag histogram's bins, s (the last bin is open)
+    LAG_BINS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1)
+
     def note_lag(self, lag_s: float) -> None:
         """Simulated time behind wall time after a chunk, s."""
         self.lag_s = lag_s
         self.max_lag_s = max(self.max_lag_s, lag_s)
+        self.lag_histogram[bisect.bisect_left(self.LAG_BINS_S, lag_s)] += 1
         if lag_s > self.safety.lag_warn_s:
             if not self._lag_warned:
                 self.lag_warnings += 1
@@ -431,6 +438,10 @@ class Supervisor:
             "lag_warn_s": self.safety.lag_warn_s,
             "lag_fault_s": self.lag_fault_s,
             "paused_s": self.paused_s,
+            "lag_histogram_bins_s": list(self.LAG_BINS_S),
+            "lag_histogram": list(self.lag_histogram),
         }
         s["recording"] = getattr(self.recorder, "current_id", None)
+        # when this state left the live loop (Unix time, s): telemetry age at a client
+        s["published_unix_s"] = time.time()
         return s

@@ -42,8 +42,15 @@ def _ready(server: Server, role: str) -> None:
     _wait(lambda: server.state().get("lease") is None, 5, "a free lease")
     with server.api(role) as c:
         c.post("/control/acquire", json={}).raise_for_status()
-        _wait(lambda: (server.state().get("lease") or {}).get("holder") == role, 5, "the lease")
+
+        def held() -> bool:
+            # heartbeats while waiting: the lease lapses after 0.5 s without them
+            c.post("/control/heartbeat", json={})
+            return (server.state().get("lease") or {}).get("holder") == role
+
+        _wait(held, 5, "the lease", period=0.1)
         if server.state().get("stop_latched"):
+            c.post("/control/heartbeat", json={})
             r = c.post("/reset", json={})
             assert r.status_code == 200, r.text
         c.post("/control/release", json={})
