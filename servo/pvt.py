@@ -40,12 +40,20 @@ acceleration overshoot the bound by up to a third.
 
 Tolerance
 ---------
-Bounds hold to 1e-9 relative (:data:`LIMIT_RTOL`).  Sources: rounding only.  The
-cubic's r_ddot = (v1 - v0)/h + (12 u - 6)((v0 + v1)/2 - (q1 - q0)/h)/h needs the
-increment q1 - q0 without cancellation, so trajectories carry it (``Trajectory.dq``)
-computed from the profile; the remaining error is about eps |v| / h (PVT points closer
-than :data:`MIN_KNOT_SPACING_S` = 1 us are merged).  The replan solve's bisection stops
-at 1e-12 relative, which moves the arrival by about 1e-12 m or rad.
+Bounds hold to 1e-9 relative (:data:`LIMIT_RTOL`).  Sources: rounding only.  Every
+acceleration switch of the profile is a PVT point (grid points within
+:data:`MIN_KNOT_SPACING_S` of a switch are dropped, never the switch): a knot interval
+that spans a switch is not one quadratic, and its cubic overshoots the bound by about
+|a1 - a2| delta / h (the first version merged a switch delta < 1 us after a grid point
+into it; a jog whose hold was shortened by bisection then gave |r_ddot| = 0.8000000017
+for a_max = 0.8).  With every interval one quadratic, knots may be arbitrarily close, so
+the cubic is evaluated from increments computed from the profile, never by differencing:
+``Trajectory.dq`` = q1 - q0, ``Trajectory.dv`` = v1 - v0 and ``Trajectory.bend`` =
+(v0 + v1) h / 2 - dq (zero for a quadratic).  Then r_ddot = dv/h + (12 u - 6) bend/h^2
+has a rounding error of a few eps |a|, however short h is (the form (v1 - v0)/h + ...
+from absolute samples has eps |v| / h, 2e-9 relative at h = 1 us for Phi).  The replan
+solve's bisection stops at 1e-12 relative, which moves the arrival by about 1e-12 m or
+rad.
 """
 
 from __future__ import annotations
@@ -64,7 +72,8 @@ FloatArray = NDArray[np.float64]
 
 #: Relative tolerance to which velocity and acceleration bounds hold (module docstring).
 LIMIT_RTOL = 1e-9
-#: PVT points closer than this are merged (s).
+#: Grid points closer than this to an acceleration switch are dropped (s); switches are
+#: always PVT points.
 MIN_KNOT_SPACING_S = 1e-6
 #: Tolerance of the zeta-phi bound and the soft position limits (m or rad).
 POSITION_TOL = 1e-9
@@ -189,23 +198,20 @@ def _profile_from_phases(
 
 
 def _knots(t_start: float, t_end: float, breaks: FloatArray, period: float) -> FloatArray:
-    """Uniform planner grid plus breakpoints, merged below MIN_KNOT_SPACING_S."""
+    """The breakpoints (all of them) plus the planner grid points not within
+    MIN_KNOT_SPACING_S of a breakpoint.
+
+    Every interval between two returned knots lies inside one profile piece.
+    """
     n_grid = int(math.floor((t_end - t_start) / period + 1e-9))
     grid = t_start + period * np.arange(n_grid + 1)
-    cand = np.unique(np.concatenate([grid, breaks, [t_start, t_end]]))
-    cand = cand[(cand >= t_start) & (cand <= t_end)]
-    kept = [cand[0]]
-    for x in cand[1:]:
-        if x - kept[-1] >= MIN_KNOT_SPACING_S:
-            kept.append(x)
-    if kept[-1] != t_end:
-        if len(kept) > 1 and t_end - kept[-1] < MIN_KNOT_SPACING_S:
-            kept[-1] = t_end
-        else:
-            kept.append(t_end)
-    if len(kept) == 1:
-        kept.append(t_end + period)
-    return np.asarray(kept)
+    b = np.unique(np.concatenate([breaks, [t_start, t_end]]))
+    b = b[(b >= t_start) & (b <= t_end)]
+    gap = np.min(np.abs(grid[:, None] - b[None, :]), axis=1)
+    kept = np.unique(np.concatenate([b, grid[(gap >= MIN_KNOT_SPACING_S) & (grid < t_end)]]))
+    if kept.size == 1:
+        kept = np.array([t_end, t_end + period])
+    return kept
 
 
 # --------------------------------------------------------------------------------------
@@ -298,6 +304,12 @@ class Trajectory(_ReferenceOps):
         q[k+1] - q[k] computed from the profile without cancellation (default:
         ``np.diff(q)``).  The second derivative of the cubic needs (q[k+1] - q[k])/h^2:
         differencing absolute positions would cost eps |q| / h^2 of r_ddot.
+    dv : ndarray, shape (K - 1, n), optional
+        v[k+1] - v[k] from the profile (default: ``np.diff(v)``), for r_ddot = dv/h + ...
+    bend : ndarray, shape (K - 1, n), optional
+        (v[k] + v[k+1]) h / 2 - dq: the cubic's departure from a quadratic, 12 bend / h^3
+        being its jerk (default: computed from v and dq; exactly 0 for the planner's
+        intervals, each one piece of a piecewise-quadratic profile).
 
     Notes
     -----
@@ -305,9 +317,13 @@ class Trajectory(_ReferenceOps):
     h00 = 2u^3 - 3u^2 + 1, h10 = u^3 - 2u^2 + u, h01 = 3u^2 - 2u^3, h11 = u^3 - u^2::
 
         r = h00 q_k + h h10 v_k + h01 q_k+1 + h h11 v_k+1
+          = q_k + h01 dq + h (h10 v_k + h11 v_k+1)
+        r_dot = v_k + u dv + 6 u (u - 1) bend / h
+        r_ddot = dv / h + (12 u - 6) bend / h^2
 
-    and its first and second time derivatives.  Before t_0 the reference is (q_0, 0, 0)
-    if v_0 = 0; after t_K-1 it is (q_K-1, 0, 0) (every profile ends at rest).
+    (dq, dv, bend as above; the forms equal the Hermite derivatives identically).
+    Before t_0 the reference is (q_0, 0, 0) if v_0 = 0; after t_K-1 it is (q_K-1, 0, 0)
+    (every profile ends at rest).
     """
 
     t: FloatArray
@@ -316,6 +332,19 @@ class Trajectory(_ReferenceOps):
     planner: Planner = field(repr=False)
     reason: str = "move"
     dq: FloatArray | None = field(default=None, repr=False)
+    dv: FloatArray | None = field(default=None, repr=False)
+    bend: FloatArray | None = field(default=None, repr=False)
+
+    def increments(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(dq, dv, bend), each shape (K - 1, n): the stored ones or their defaults."""
+        dq = self.dq if self.dq is not None else np.diff(self.q, axis=0)
+        dv = self.dv if self.dv is not None else np.diff(self.v, axis=0)
+        if self.bend is not None:
+            bend = self.bend
+        else:
+            h = np.diff(self.t)[:, None]
+            bend = 0.5 * (self.v[:-1] + self.v[1:]) * h - dq
+        return dq, dv, bend
 
     @property
     def start(self) -> float:  # type: ignore[override]
@@ -349,14 +378,13 @@ class Trajectory(_ReferenceOps):
         u = np.clip((tt - self.t[i])[:, None] / h, 0.0, 1.0)
         q0 = self.q[i]
         v0, v1 = self.v[i], self.v[i + 1]
-        dq = (self.dq if self.dq is not None else np.diff(self.q, axis=0))[i]
+        dq_all, dv_all, bend_all = self.increments()
+        dq, dv, bend = dq_all[i], dv_all[i], bend_all[i]
         u2 = u * u
         u3 = u2 * u
         r = q0 + (3 * u2 - 2 * u3) * dq + h * ((u3 - 2 * u2 + u) * v0 + (u3 - u2) * v1)
-        rd = (6 * u - 6 * u2) * dq / h + (3 * u2 - 4 * u + 1) * v0 + (3 * u2 - 2 * u) * v1
-        # stable form: (v1 - v0)/h + (12u - 6)((v0 + v1)/2 - dq/h)/h
-        m = dq / h
-        rdd = (v1 - v0) / h + (12 * u - 6) * (0.5 * (v0 + v1) - m) / h
+        rd = v0 + u * dv + 6 * u * (u - 1) * bend / h
+        rdd = dv / h + (12 * u - 6) * (bend / h) / h  # not h * h: it underflows
         after = tt >= self.t[-1]
         before = tt < self.t[0]
         if np.any(after):
@@ -527,8 +555,18 @@ class Planner:
         piece = np.clip(np.searchsorted(prof.t, mid, side="right") - 1, 0, prof.acc.shape[0] - 1)
         acc = np.where((mid < prof.t[-1])[:, None], prof.acc[piece], 0.0)
         dq = v[:-1] * h + 0.5 * acc * h * h
+        dv = acc * h
         v[-1] = 0.0  # every profile ends at rest; drop the 1e-16 of integration round-off
-        return Trajectory(t=t_knots, q=q, v=v, planner=self, reason=reason, dq=dq)
+        return Trajectory(
+            t=t_knots,
+            q=q,
+            v=v,
+            planner=self,
+            reason=reason,
+            dq=dq,
+            dv=dv,
+            bend=np.zeros_like(dq),
+        )
 
     def violations(self, ref: Trajectory) -> list[str]:
         """What a trajectory breaks: soft limits, velocity, acceleration, bound (vi).
@@ -920,37 +958,49 @@ def _cruise(D: float, v0: float, a: float, vmax: float, T: float) -> float:
 
 
 def _relabel(tr: Trajectory, reason: str) -> Trajectory:
-    return Trajectory(tr.t, tr.q, tr.v, tr.planner, reason, tr.dq)
-
-
-def _increments(tr: Trajectory) -> FloatArray:
-    return tr.dq if tr.dq is not None else np.diff(tr.q, axis=0)
+    return Trajectory(tr.t, tr.q, tr.v, tr.planner, reason, tr.dq, tr.dv, tr.bend)
 
 
 def _tail(tr: Trajectory, t_now: float) -> Trajectory:
-    """The part of ``tr`` after ``t_now`` with a PVT point at ``t_now``."""
+    """The part of ``tr`` after ``t_now`` with a PVT point at ``t_now``.
+
+    The first interval is the rest of the cubic through ``t_now``, split at u without
+    differencing absolute samples: dq' = dq (1 - h01(u)) - h (h10(u) v0 + h11(u) v1),
+    dv' = (1 - u)(dv + 6 u bend / h), bend' = bend (1 - u)^3 (the jerk is unchanged).
+    """
     q0, v0 = tr.state(t_now)
-    keep = tr.t > t_now + MIN_KNOT_SPACING_S
-    first = int(np.argmax(keep))
-    q = np.vstack([q0, tr.q[keep]])
-    dq = np.vstack([q[1:2] - q[0:1], _increments(tr)[first:]])
+    keep = tr.t > t_now
+    first = int(np.argmax(keep))  # index of the first knot after t_now
+    dq, dv, bend = tr.increments()
+    i = max(first - 1, 0)
+    h = tr.t[first] - tr.t[i]
+    u = float(np.clip((t_now - tr.t[i]) / h, 0.0, 1.0))
+    vi, vn = tr.v[i], tr.v[first]
+    dq0 = dq[i] * (1 - (3 * u * u - 2 * u**3)) - h * (
+        (u**3 - 2 * u * u + u) * vi + (u**3 - u * u) * vn
+    )
+    dv0 = (1 - u) * (dv[i] + 6 * u * bend[i] / h)
+    bend0 = bend[i] * (1 - u) ** 3
     return Trajectory(
         np.concatenate([[t_now], tr.t[keep]]),
-        q,
+        np.vstack([q0, tr.q[keep]]),
         np.vstack([v0, tr.v[keep]]),
         tr.planner,
         tr.reason,
-        dq,
+        np.vstack([dq0, dq[first:]]),
+        np.vstack([dv0, dv[first:]]),
+        np.vstack([bend0, bend[first:]]),
     )
 
 
 def _concat(a: Trajectory, b: Trajectory, reason: str) -> Trajectory:
     """``a`` then ``b`` (b starts where a ends)."""
+    da, db = a.increments(), b.increments()
     return Trajectory(
         np.concatenate([a.t, b.t[1:]]),
         np.vstack([a.q, b.q[1:]]),
         np.vstack([a.v, b.v[1:]]),
         a.planner,
         reason,
-        np.vstack([_increments(a), _increments(b)]),
+        *(np.vstack([x, y]) for x, y in zip(da, db, strict=True)),
     )

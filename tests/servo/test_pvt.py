@@ -11,6 +11,7 @@ errors are floating-point rounding and the 1e-12 bisection of the replan solve.
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,12 @@ BOUND = CFG.manipulator.zeta_phi_bound
 TS = CFG.servo.period_s
 RTOL = 1e-9
 P3 = Planner.from_config(CFG.manipulator, CFG.servo, joints=NAMES)
-HYP = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+# PVT_EXAMPLES=3000 for a thorough run (the default keeps `make test` fast)
+HYP = settings(
+    max_examples=int(os.environ.get("PVT_EXAMPLES", "40")),
+    deadline=None,
+    suppress_health_check=[HealthCheck.filter_too_much],
+)
 
 
 def _feasible(q) -> bool:
@@ -165,6 +171,27 @@ def test_jog_within_limits(q0, joint, v, hold):
     _assert_within_limits(j)
     rd = j.sample(np.arange(0.0, j.end, TS))[1]
     assert np.max(np.abs(rd[:, joint])) <= LIM[joint].jog_velocity_max * (1 + RTOL)
+
+
+def test_jog_shortened_next_to_a_grid_point():
+    # found by hypothesis: the bisected hold puts zeta's deceleration 2.2e-11 s after the
+    # 0.5 s grid point; merging the two made one cubic span the switch (|r_ddot| was
+    # 0.8000000017 for a_max 0.8).  Every switch is now a PVT point.
+    j = P3.hold(np.array([0.01, 0.0, 0.0])).jog(0.0, 0, -0.03, 1.0)
+    assert j.reason.startswith("jog (shortened")
+    _assert_within_limits(j)
+    t = np.linspace(j.start, j.end, 20001)
+    assert np.max(np.abs(j.sample(t)[2][:, 0])) <= LIM[0].acceleration_max * (1 + RTOL)
+
+
+def test_knots_arbitrarily_close_keep_r_ddot():
+    # two switches 1e-13 s apart (the tiny interval is one quadratic): no eps |v| / h error
+    p = Planner.from_config(CFG.manipulator, CFG.servo, joints=NAMES)
+    prof_q0, v0 = np.array([0.1, 0.0, 0.0]), np.array([0.0, 5.0, -3.5])
+    s = p.stop_from(0.0123456789, prof_q0, v0, mode="fastest")
+    theta_stop = 5.0 / LIM[1].acceleration_max
+    tr = s.replan(0.0123456789 + theta_stop - 1e-13, [0.1, 0.3, -0.2])
+    _assert_within_limits(tr, t_from=0.0123456789 + theta_stop - 1e-13)
 
 
 def test_jog_stops_at_the_zeta_phi_bound():
