@@ -32,6 +32,7 @@ the result is checked on the true 1/s^2.
 from __future__ import annotations
 
 import argparse
+import cmath
 import json
 import math
 import sys
@@ -40,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from servo import linear
+from servo import linear, paramdoc
 from servo.config import FixtureConfig, HinfWeights, LinearLoop
 from servo.pvt import Planner
 
@@ -116,6 +117,11 @@ class ControllerChecks:
         The same step shaped by the planner (PVT, acceleration feedforward, eq. (10)).
     meets_time_specs : bool
         Shaped step: rise <= 100 ms and settling <= 300 ms (requirements (i), (ii)).
+    cable_mode_hz : float
+        The fixture's cable mode (full model at home, :func:`servo.paramdoc.cable_mode_hz`).
+    cable_loop_gain_db, cable_phase_deg : float
+        |P C| on 1/s^2 and the phase of C at the cable mode: the gain sets how hard the
+        loop drives the mode, a lagging phase takes damping from it (docs/servo.md).
     """
 
     gain: float
@@ -125,6 +131,9 @@ class ControllerChecks:
     step: StepMetrics
     step_feedforward: StepMetrics
     meets_time_specs: bool
+    cable_mode_hz: float
+    cable_loop_gain_db: float
+    cable_phase_deg: float
 
 
 @dataclass(frozen=True)
@@ -273,6 +282,10 @@ def check_controller(
     qf, _ = linear.simulate_sampled_loop(filt, rr, rd, rdd, feedforward=True)
     shaped = step_metrics(t, qf, step_amplitude)
 
+    f_cable = paramdoc.cable_mode_hz(cfg)[0]
+    s_c = 2j * math.pi * f_cable
+    C_c = complex(gain * np.prod(s_c - np.asarray(zeros)) / np.prod(s_c - np.asarray(poles)))
+
     def pairs(x: np.ndarray) -> list[list[float]]:
         return [[float(v.real), float(v.imag)] for v in np.sort_complex(np.asarray(x, complex))]
 
@@ -284,6 +297,9 @@ def check_controller(
         step=raw,
         step_feedforward=shaped,
         meets_time_specs=shaped.rise_time_s <= 0.1 and shaped.settling_time_s <= 0.3,
+        cable_mode_hz=f_cable,
+        cable_loop_gain_db=20 * math.log10(abs(C_c) / abs(s_c) ** 2),
+        cable_phase_deg=math.degrees(cmath.phase(C_c)),
     )
 
 
@@ -319,8 +335,11 @@ def _print_text(rep: DesignReport) -> None:
         ("  overshoot, %", lambda c: c.step.overshoot_pct),
         ("shaped step + FF: rise, ms (<= 100)", lambda c: 1e3 * c.step_feedforward.rise_time_s),
         ("  settling 1 %, ms (<= 300)", lambda c: 1e3 * c.step_feedforward.settling_time_s),
+        ("|PC| at the cable mode, dB", lambda c: c.cable_loop_gain_db),
+        ("  phase of C there, deg", lambda c: c.cable_phase_deg),
     ]
     print(f"gamma = {rep.gamma:.4g}, synthesized order {rep.full_order}, fast modes removed")
+    print(f"cable mode {rep.shipped.cable_mode_hz:.2f} Hz")
     print(f"{'':40s} {'synthesized':>12s} {'shipped (13)':>12s}")
     for name, f in rows:
         print(f"{name:40s} {f(rep.synthesized):12.4g} {f(rep.shipped):12.4g}")

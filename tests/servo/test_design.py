@@ -54,6 +54,33 @@ def test_synthesized_controller_stabilizes_the_double_integrator(report):
     assert len(report.synthesized.poles) <= 3  # fits the kernel's third-order filter
 
 
+def test_synthesized_controller_meets_the_ps_requirement(report):
+    # paper Sec. IV: |P S| <= -56 dB over 0-0.5 Hz on P = 1/s^2, from the config's weights
+    syn = report.synthesized
+    assert syn.analysis.ps_max_db <= -56.0
+    assert syn.analysis.ps_ok
+    # gamma < 1 makes it a guarantee of the weights: |P S| <= gamma / (|W3| W2) in the band
+    assert report.gamma < 1.0
+    w = CFG.controller.hinf
+    num, den = linear.zpk_to_tf(
+        syn.gain,
+        np.array([complex(*z) for z in syn.zeros]),
+        np.array([complex(*p) for p in syn.poles]),
+    )
+    f = np.linspace(0.01, 0.5, 50)
+    s = 2j * np.pi * f
+    L = linear.freqresp(num, den, 2 * np.pi * f) / s**2
+    ps = np.abs(1 / s**2 / (1 + L))
+    w3 = w.W3_gain * w.W3_corner_rad_s / np.abs(s + w.W3_corner_rad_s)
+    assert np.all(ps <= report.gamma / (w3 * w.W2) * (1 + 1e-6))
+    # margins a practitioner accepts (the shipped eq. (13): 46.8 deg, 9.9): >= 45 deg, >= 2
+    m = syn.analysis.margins
+    assert m.closed_loop_stable
+    assert m.phase_margin_deg >= 45.0
+    assert m.gain_margin >= 2.0
+    assert syn.meets_time_specs  # req. (i), (ii) on the shaped step with feedforward
+
+
 def test_fast_mode_removal_keeps_the_controller_below_1e3_rad_s():
     K, _ = design.synthesize(CFG.controller.hinf)
     g, z, p = design._zpk(ct, K)
