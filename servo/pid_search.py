@@ -4,8 +4,13 @@ The paper (Sec. V) could not tune a PID that met the spec and stayed stable on t
 fixture at 36 psi.  :func:`search` runs the parallel PID of the kernel (derivative
 filtered at 1 ms, integrator clamped) over the grid :data:`KP`, :data:`KI_OVER_KP`,
 :data:`KD` on the Phi sine of requirement (iv) (60 deg, 0.5 Hz, 3 cycles) and reports,
-for every gain set, whether it is stable and whether it meets the tracking spec
-(max error after the first cycle <= 0.75 deg), with its ``torque_hf_rms_Nm``.
+for every gain set, whether it is stable and whether it meets the spec, with its
+``torque_hf_rms_Nm``.  Meeting the spec means all of Sec. IV's requirements that a joint
+controller answers for, not the sine alone: (iv) max error after the first cycle <= 0.75
+deg (Theta 90 deg: 0.375 deg), and on the planner-shaped 3 deg step of the experiments
+(i) rise 10-90 % <= 100 ms, (ii) 1 % settling <= 300 ms, (iii) steady-state error <= 0.75
+deg (Theta 0.375 deg).  A PID that tracks the sine but rings or creeps after a step does
+not count.
 
 Stability is judged twice: the sampled closed loop linearized with the full model
 (cable included) about the start pose (:func:`servo.experiments.linearize_closed_loop`,
@@ -32,14 +37,34 @@ from servo.experiments import linearize_closed_loop, run_experiment
 KP: tuple[float, ...] = (200.0, 400.0, 800.0, 1600.0, 3200.0, 6400.0)
 #: Integral gains as multiples of kp, 1/s.
 KI_OVER_KP: tuple[float, ...] = (0.0, 5.0, 20.0)
-#: Derivative gains, N·m s per rad.
-KD: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0)
+#: Derivative gains, N·m s per rad.  With Phi's 12 kg m^2 (magnet plus drum and motor
+#: through the 30:1 drive) a motor N·m per rad gives 2.5 rad/s^2 of Phi: kp = 800 puts
+#: the PD crossover near the CTC's 7 Hz, 1600 near 10 Hz, 6400 near 20 Hz, and
+#: kd = 2 zeta w_c / 2.5 is 25, 35, 70 for zeta = 0.7; 160 over-damps the fastest.
+KD: tuple[float, ...] = (0.0, 5.0, 10.0, 20.0, 40.0, 80.0, 160.0)
 #: Derivative filter time constant, s (issue #3: 1 ms).
 DERIVATIVE_FILTER_S = 1.0e-3
 #: Tracking spec on Phi, rad: requirement (iv) = (iii), 0.75 deg.
 SPEC_RAD = math.radians(0.75)
 #: The sine of requirement (iv) on Phi.
 AMPLITUDE_RAD = math.radians(60.0)
+#: Per joint: (sine amplitude, spec) of requirements (iii), (iv), rad (paper Sec. IV).
+JOINT_SPECS: dict[str, tuple[float, float]] = {
+    "phi": (math.radians(60.0), math.radians(0.75)),
+    "theta": (math.radians(90.0), math.radians(0.375)),
+    "zeta": (0.0, 0.375e-3),  # no sine in (iv) for zeta: the step alone, 0.375 mm
+}
+#: The step of requirements (i)-(iii): 3 deg (issue #3 item 1), planner-shaped.
+STEP_RAD = math.radians(3.0)
+#: Per joint step (m or rad): zeta 5 mm (issue #3 item 5).
+STEP_SIZES: dict[str, float] = {"phi": STEP_RAD, "theta": STEP_RAD, "zeta": 5.0e-3}
+#: Zeta's grid (motor N·m per m, N·m s per m; the suite's zeta moves 300 kg through a
+#: screw, so its gains per metre are larger): kp x KI_OVER_KP x ZETA_KD.
+ZETA_KP: tuple[float, ...] = (1000.0, 2000.0, 4000.0, 8000.0, 16000.0, 32000.0)
+ZETA_KD: tuple[float, ...] = (0.0, 15.0, 30.0, 60.0, 120.0, 240.0)
+#: Requirements (i) and (ii), s.
+RISE_MAX_S = 0.100
+SETTLING_MAX_S = 0.300
 FREQUENCY_HZ = 0.5
 CYCLES = 3
 #: An error above this (rad) counts as diverged.
@@ -63,6 +88,10 @@ class PIDCandidate:
     max_tracking_error : float or None
         rad, after the first cycle.
     torque_hf_rms_Nm : float or None
+    step_rise_s, step_settling_s, step_error : float or None
+        The 3 deg step: rise 10-90 %, 1 % settling (s), steady-state error (rad).
+    spec_rad : float
+        The joint's tracking and steady-state spec, rad (requirements (iii), (iv)).
     """
 
     kp: float
@@ -72,15 +101,39 @@ class PIDCandidate:
     bounded: bool
     max_tracking_error: float | None
     torque_hf_rms_Nm: float | None
+    step_rise_s: float | None = None
+    step_settling_s: float | None = None
+    step_error: float | None = None
+    spec_rad: float = SPEC_RAD
+    sine_amplitude: float = AMPLITUDE_RAD
 
     @property
     def stable(self) -> bool:
         return self.spectral_radius < 1.0 and self.bounded
 
     @property
-    def meets_spec(self) -> bool:
+    def meets_sine(self) -> bool:
+        """Requirement (iv); True for a joint without a sine (zeta) once stable."""
+        if self.sine_amplitude == 0.0:
+            return self.stable
         e = self.max_tracking_error
-        return self.stable and e is not None and e <= SPEC_RAD
+        return self.stable and e is not None and e <= self.spec_rad
+
+    @property
+    def meets_step(self) -> bool:
+        r, t, e = self.step_rise_s, self.step_settling_s, self.step_error
+        return (
+            r is not None
+            and t is not None
+            and e is not None
+            and r <= RISE_MAX_S
+            and t <= SETTLING_MAX_S
+            and e <= self.spec_rad
+        )
+
+    @property
+    def meets_spec(self) -> bool:
+        return self.meets_sine and self.meets_step
 
 
 @dataclass(frozen=True)
@@ -123,7 +176,11 @@ class PIDSearchResult:
     @property
     def ctc_meets_spec(self) -> bool:
         e = self.ctc_max_tracking_error
-        return self.ctc_stable and e is not None and e <= SPEC_RAD
+        return self.ctc_stable and e is not None and e <= self.spec_rad
+
+    @property
+    def spec_rad(self) -> float:
+        return self.candidates[0].spec_rad if self.candidates else SPEC_RAD
 
     @property
     def holds(self) -> bool | None:
@@ -145,11 +202,26 @@ def with_pid(cfg, joint: str, kp: float, ki: float, kd: float):
     return cfg.model_copy(update={"controller": ctl.model_copy(update={"pid": pid})})
 
 
+def _sine(cfg, joint: str, controller: str):
+    return run_experiment(
+        cfg,
+        kind="sine",
+        joint=joint,
+        amplitude=JOINT_SPECS[joint][0],
+        frequency=FREQUENCY_HZ,
+        cycles=CYCLES,
+        controller=controller,
+    )
+
+
 def _bounded(res) -> bool:
+    """Finite, below DIVERGED_RAD after the first cycle, not growing from the second to
+    the last cycle.  The first cycle is left out of the size test: the sine starts at its
+    peak velocity (Theta 90 deg: 4.9 rad/s at t = 0), and even the CTC lags 12 deg there."""
     e = np.abs(res.reference - res.position_load)
-    if not np.all(np.isfinite(e)) or np.max(e) > DIVERGED_RAD:
-        return False
     t, T = res.t_s, 1.0 / FREQUENCY_HZ
+    if not np.all(np.isfinite(e)) or np.max(e[t >= T]) > DIVERGED_RAD:
+        return False
     second = e[(t >= T) & (t < 2 * T)]
     last = e[t >= t[-1] - T]
     return bool(np.max(last) <= 1.5 * np.max(second) + 1e-6)
@@ -161,23 +233,35 @@ def evaluate(args: tuple) -> PIDCandidate:
     c = with_pid(cfg, joint, kp, ki, kd)
     q0 = np.zeros((len(cfg.manipulator_names), 3))
     lin = linearize_closed_loop(c, q0, controller="pid", substeps=4)
-    res = run_experiment(
-        c,
-        kind="sine",
-        joint=joint,
-        amplitude=AMPLITUDE_RAD,
-        frequency=FREQUENCY_HZ,
-        cycles=CYCLES,
-        controller="pid",
+    amp, spec = JOINT_SPECS[joint]
+    step = run_experiment(
+        c, kind="step", joint=joint, amplitude=STEP_SIZES[joint], controller="pid"
     )
+    sm = step.metrics
+    if amp > 0.0:
+        res = _sine(c, joint, "pid")
+        bounded, err, hf = (
+            _bounded(res),
+            res.metrics.max_tracking_error,
+            res.metrics.torque_hf_rms_Nm,
+        )
+    else:
+        e = np.abs(step.reference - step.position_load)
+        bounded = bool(np.all(np.isfinite(e)) and sm.settling_time_s is not None)
+        err, hf = None, sm.torque_hf_rms_Nm
     return PIDCandidate(
         kp,
         ki,
         kd,
         lin.spectral_radius,
-        _bounded(res),
-        res.metrics.max_tracking_error,
-        res.metrics.torque_hf_rms_Nm,
+        bounded,
+        err,
+        hf,
+        sm.rise_time_s,
+        sm.settling_time_s,
+        sm.steady_state_error,
+        spec,
+        amp,
     )
 
 
@@ -209,7 +293,9 @@ def search(
     progress : callable, optional
         Called with (done, total).
     """
-    gains = grid() if gains is None else list(gains)
+    if gains is None:
+        gains = grid(ZETA_KP, KI_OVER_KP, ZETA_KD) if joint == "zeta" else grid()
+    gains = list(gains)
     tasks = [(cfg, joint, p, i, d) for p, i, d in gains]
     out: list[PIDCandidate] = []
     if workers > 1:
@@ -223,44 +309,57 @@ def search(
             out.append(evaluate(t))
             if progress:
                 progress(k + 1, len(tasks))
-    ctc = run_experiment(
-        cfg,
-        kind="sine",
-        joint=joint,
-        amplitude=AMPLITUDE_RAD,
-        frequency=FREQUENCY_HZ,
-        cycles=CYCLES,
-        controller="ctc",
-    )
+    if JOINT_SPECS[joint][0] > 0.0:
+        ctc = _sine(cfg, joint, "ctc")
+        ctc_ok = _bounded(ctc)
+    else:
+        ctc = run_experiment(
+            cfg, kind="step", joint=joint, amplitude=STEP_SIZES[joint], controller="ctc"
+        )
+        ctc_ok = ctc.metrics.settling_time_s is not None
     q0 = np.zeros((len(cfg.manipulator_names), 3))
     ctc_lin = linearize_closed_loop(cfg, q0, controller="ctc", substeps=4)
     return PIDSearchResult(
         candidates=tuple(out),
         ctc_max_tracking_error=ctc.metrics.max_tracking_error,
         ctc_torque_hf_rms_Nm=ctc.metrics.torque_hf_rms_Nm,
-        ctc_stable=ctc_lin.stable and _bounded(ctc),
+        ctc_stable=ctc_lin.stable and ctc_ok,
     )
 
 
 def report(res: PIDSearchResult) -> str:
     """A plain-text table of the search (degrees and N·m)."""
-    lines = ["kp      ki       kd    rho      bounded  max_err_deg  torque_hf_Nm  stable  spec"]
+    zeta = bool(res.candidates) and res.candidates[0].sine_amplitude == 0.0
+    unit, k = ("mm", 1e3) if zeta else ("deg", math.degrees(1.0))
+    lines = [
+        f"kp      ki       kd    rho      bounded  max_err_{unit}  torque_hf_Nm  "
+        f"rise_ms  settle_ms  ss_err_{unit}  stable  sine   step   spec"
+    ]
+
+    def f(x: float | None, scale: float, fmt: str) -> str:
+        return "n/a" if x is None else format(scale * x, fmt)
+
     for c in res.candidates:
-        e = "n/a" if c.max_tracking_error is None else f"{math.degrees(c.max_tracking_error):.3f}"
-        h = "n/a" if c.torque_hf_rms_Nm is None else f"{c.torque_hf_rms_Nm:.4f}"
+        e = f(c.max_tracking_error, k, ".3f")
+        h = f(c.torque_hf_rms_Nm, 1.0, ".4f")
         lines.append(
             f"{c.kp:<7g} {c.ki:<8g} {c.kd:<5g} {c.spectral_radius:.5f}  "
-            f"{c.bounded!s:<8} {e:<12} {h:<13} {c.stable!s:<7} {c.meets_spec}"
+            f"{c.bounded!s:<8} {e:<12} {h:<13} {f(c.step_rise_s, 1e3, '.1f'):<8} "
+            f"{f(c.step_settling_s, 1e3, '.1f'):<10} "
+            f"{f(c.step_error, k, '.3f'):<11} "
+            f"{c.stable!s:<7} {c.meets_sine!s:<6} {c.meets_step!s:<6} {c.meets_spec}"
         )
     ce = res.ctc_max_tracking_error
     lines.append(
         f"CTC: stable {res.ctc_stable}, max error "
-        f"{'n/a' if ce is None else f'{math.degrees(ce):.3f}'} deg, torque_hf_rms "
+        f"{'n/a' if ce is None else f'{k * ce:.3f}'} {unit}, torque_hf_rms "
         f"{res.ctc_torque_hf_rms_Nm}"
     )
     b = res.best
     lines.append(
-        f"stable: {len(res.stable)} of {len(res.candidates)}; meeting the spec: "
+        f"stable: {len(res.stable)} of {len(res.candidates)}; meeting the sine: "
+        f"{sum(c.meets_sine for c in res.candidates)}; the step: "
+        f"{sum(c.stable and c.meets_step for c in res.candidates)}; meeting the spec: "
         f"{len(res.meeting_spec)}; ratio {res.smoothness_ratio}; holds: {res.holds}"
     )
     if b is not None:
@@ -274,5 +373,8 @@ if __name__ == "__main__":  # pragma: no cover - a tool: python -m servo.pid_sea
     from twin.config import load_config
 
     path = sys.argv[1] if len(sys.argv) > 1 else "configs/fixture.toml"
-    r = search(load_config(path), progress=lambda k, n: print(f"{k}/{n}", file=sys.stderr))
+    jnt = sys.argv[2] if len(sys.argv) > 2 else "phi"
+    r = search(
+        load_config(path), joint=jnt, progress=lambda k, n: print(f"{k}/{n}", file=sys.stderr)
+    )
     print(report(r))

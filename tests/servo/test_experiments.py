@@ -142,27 +142,84 @@ def test_boundary_layer_cable_mode(fixture_cfg):
     assert linearize_closed_loop(fixture_cfg, q, substeps=4, cable_damping_ratio=0.02).stable
 
 
+# --- the PID baseline (issue #3 item 3) ------------------------------------------------------
+def test_default_pid_is_a_grid_point_that_meets_the_spec(fixture_cfg):
+    """The config's Phi PID (the grid's best, docs/img/pid_grid_phi.txt) meets (i)-(iv)
+    stably: the 60 deg sine within 0.75 deg, the 3 deg step within 100 / 300 ms, 0.75 deg."""
+    from servo import pid_search as ps
+
+    g = fixture_cfg.controller.pid.phi
+    assert (g.kp, g.ki, g.kd) in ps.grid()
+    c = ps.evaluate((fixture_cfg, "phi", g.kp, g.ki, g.kd))
+    assert c.stable and c.meets_sine and c.meets_step
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="twin: the best PID's torque_hf_rms is 0.78x the CTC's, not >= 5x: the CTC's "
+    "C(s) lags at the 55 Hz cable mode (closed-loop damping 1.5 %), the PID's derivative "
+    "damps it (6.8 %), and the 20-bit noiseless encoders give the derivative no noise to "
+    "chatter on (docs/servo.md, item 3)",
+)
+def test_paper_smoothness_finding(fixture_cfg):
+    from servo import pid_search as ps
+
+    g = fixture_cfg.controller.pid.phi
+    pid = ps.evaluate((fixture_cfg, "phi", g.kp, g.ki, g.kd))
+    ctc = ps._sine(fixture_cfg, "phi", "ctc").metrics
+    assert pid.torque_hf_rms_Nm >= ps.SMOOTHNESS_FACTOR * ctc.torque_hf_rms_Nm
+
+
 # --- the suite -----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def suite_surrogate(suite_cfg):
+    """The other manipulator's magnetic torque, as ``mns experiment`` wires it (item 5)."""
+    import functools
+
+    from twin.magnetics import magnetic_surrogate
+
+    return functools.partial(magnetic_surrogate, suite_cfg)
+
+
 @pytest.mark.parametrize("manipulator", ["left", "right"])
-def test_suite_steps(suite_cfg, manipulator):
-    """(i)-(iii) per joint on the suite: 3 deg Theta and Phi, 5 mm Zeta (ss error <= 0.375 mm)."""
+def test_suite_steps(suite_cfg, suite_surrogate, manipulator):
+    """(i)-(iii) per joint on the suite: 3 deg Theta and Phi, 5 mm Zeta (ss error <= 0.375 mm),
+    with the magnetic surrogate acting."""
     for joint, a, sse in (
         ("phi", 3 * DEG, 0.75 * DEG),
         ("theta", 3 * DEG, 0.375 * DEG),
         ("zeta", 0.005, 0.375e-3),
     ):
         m = run_experiment(
-            suite_cfg, kind="step", joint=joint, amplitude=a, manipulator=manipulator, duration=0.6
+            suite_cfg,
+            kind="step",
+            joint=joint,
+            amplitude=a,
+            manipulator=manipulator,
+            duration=0.6,
+            surrogate=suite_surrogate,
         ).metrics
         assert m.steady_state_error <= sse, joint
         assert m.settling_time_s is not None and m.settling_time_s <= 0.300, joint
-        if joint != "zeta":
-            assert m.rise_time_s <= 0.100, joint
+        assert m.rise_time_s is not None and m.rise_time_s <= 0.100, joint
 
 
-def test_suite_zeta_rise(suite_cfg):
-    m = run_experiment(suite_cfg, kind="step", joint="zeta", amplitude=0.005, duration=0.6).metrics
-    assert m.rise_time_s <= 0.100
+@pytest.mark.parametrize("manipulator", ["left", "right"])
+def test_suite_sines(suite_cfg, suite_surrogate, manipulator):
+    """(iv) on the suite with the magnetic surrogate: Theta 90 deg <= 0.375 deg, Phi 60 deg
+    <= 0.75 deg at 0.5 Hz (2 cycles: the metric is after the first)."""
+    for joint, a, spec in (("theta", 90 * DEG, 0.375 * DEG), ("phi", 60 * DEG, 0.75 * DEG)):
+        m = run_experiment(
+            suite_cfg,
+            kind="sine",
+            joint=joint,
+            amplitude=a,
+            frequency=0.5,
+            cycles=2,
+            manipulator=manipulator,
+            surrogate=suite_surrogate,
+        ).metrics
+        assert m.max_tracking_error <= spec, joint
 
 
 # --- arguments -------------------------------------------------------------------------------
