@@ -9,6 +9,7 @@ command; the experiments of Sec. V were run on the fixture).
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import sys
 from pathlib import Path
@@ -127,7 +128,8 @@ class _Progress:
 
 def run(args: argparse.Namespace) -> int:
     from servo.experiments import ExperimentError, run_experiment
-    from twin.config import load_config
+    from twin.config import SuiteConfig, load_config
+    from twin.magnetics import magnetic_surrogate
 
     path = args.config if args.config is not None else DEFAULT_CONFIG
     if not Path(path).is_file():
@@ -143,6 +145,11 @@ def run(args: argparse.Namespace) -> int:
         else (1.0 if kind == "step" else cycles / frequency if frequency and frequency > 0 else 0.0)
     )
     progress = _Progress(f"experiment {kind} {args.joint}") if run_s > PROGRESS_AFTER_S else None
+    surrogate = None
+    if isinstance(cfg, SuiteConfig):
+        # issue #3 item 5: the other manipulator's magnetic torque acts on the suite
+        # (servo may not import twin: the callable is handed down)
+        surrogate = functools.partial(magnetic_surrogate, cfg)
     try:
         res = run_experiment(
             cfg,
@@ -158,6 +165,7 @@ def run(args: argparse.Namespace) -> int:
             sample_rate=args.sample_rate,
             progress=progress,
             config_name=str(path),
+            surrogate=surrogate,
         )
     except ExperimentError as exc:
         raise ConfigError(str(exc)) from None

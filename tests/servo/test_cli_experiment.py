@@ -87,3 +87,25 @@ def test_help_via_subprocess():
         timeout=60,
     )
     assert r.returncode == 0 and "--frequency" in r.stdout and "--cycles" in r.stdout
+
+
+def test_suite_run_has_the_magnetic_surrogate(capsys):
+    # issue #3 item 5: on the suite the CLI hands twin.magnetics' surrogate to the servo;
+    # the run equals run_experiment with that surrogate, and differs from one without it
+    # (the coaxial attraction pulls zeta with 171 N at home)
+    import functools
+
+    from servo.experiments import run_experiment
+    from twin.config import DEFAULT_SUITE, load_config
+    from twin.magnetics import magnetic_surrogate
+
+    args = ["experiment", "step", "--joint", "zeta", "--amplitude-mm", "5", "--duration", "0.6"]
+    rc, out, _ = _run([*args, "--config", str(DEFAULT_SUITE), "--json"], capsys)
+    assert rc == 0
+    got = json.loads(out)["metrics"]["steady_state_error"]
+    cfg = load_config(DEFAULT_SUITE)
+    kw = dict(kind="step", joint="zeta", amplitude=0.005, duration=0.6)
+    with_mag = run_experiment(cfg, surrogate=functools.partial(magnetic_surrogate, cfg), **kw)
+    without = run_experiment(cfg, **kw)
+    assert got == pytest.approx(with_mag.metrics.steady_state_error, rel=1e-12)
+    assert abs(got - without.metrics.steady_state_error) > 1e-6
