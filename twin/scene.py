@@ -304,9 +304,8 @@ class Scene:
         sc = server.scene
         sc.set_up_direction("+y")
         # A view, not a tool: no viser panel, share button or logo in the clinician's way.
-        server.gui.configure_theme(
-            control_layout="collapsible", show_logo=False, show_share_button=False
-        )
+        server.gui.configure_theme(show_logo=False, show_share_button=False)
+        server.gui.main_panel.minimize()
         server.initial_camera.position = (1.6, 1.3, 2.2)
         server.initial_camera.look_at = (0.0, -0.1, 0.0)
         server.initial_camera.up = (0.0, 1.0, 0.0)
