@@ -4,11 +4,25 @@ A row holds who (user, role), when (UTC, and the simulated time when known), wha
 action and its parameters, passwords removed) and the result (HTTP status and words).
 The web process appends with ``synchronous=FULL``; the worker appends its own events
 (lease lost, faults) as user ``supervisor``.
+
+Write-ahead for commands that change the machine: :func:`begin` appends the row
+(status 0, result ``pending``) *before* the command is handed to the live loop and
+:func:`finish` fills in the outcome.  A command whose row cannot be written is not
+executed (the route answers 503 ``audit_unavailable``); a process killed between the
+two leaves a ``pending`` row, which says truthfully that the command was submitted and
+its outcome is unknown.  STOP is the exception (docs/reliability.md): it is executed
+first and audited after; a row that cannot be written then is kept in memory
+(:data:`_deferred`), raised as an alarm, and written, marked "recorded late", with the
+next row that can be.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import sqlite3
+import threading
+import time
 from typing import Any
 
 from fastapi import Request
@@ -17,6 +31,21 @@ from app.db import Database
 
 SECRET_KEYS = {"password", "new_password", "access_token", "token", "csrf_token"}
 MAX_PARAMS = 4000
+PENDING = "pending: accepted for execution, outcome not yet known"
+#: rows that could not be written (STOP, supervisor events), oldest first; bounded
+_deferred: list[tuple[Any, ...]] = []
+_deferred_lock = threading.Lock()
+MAX_DEFERRED = 10000
+log = logging.getLogger("mns.audit")
+
+_INSERT = (
+    "INSERT INTO audit (user, role, action, params, status, result, sim_time_s) "
+    "VALUES (?, ?, ?, ?, ?, ?, ?)"
+)
+
+
+class AuditFailed(Exception):
+    """The audit trail could not be written (the database refused the row)."""
 
 
 def _clean(params: Any) -> Any:
@@ -37,18 +66,91 @@ def append(
     status: int,
     result: Any,
     sim_time_s: float | None = None,
+    defer_on_failure: bool = False,
 ) -> int:
-    """Append one row; durable when this returns.  Returns the row id."""
+    """Append one row; durable when this returns.  Returns the row id.
+
+    Raises :class:`AuditFailed` if the database refuses it; with ``defer_on_failure``
+    the row is kept and written (marked "recorded late") with the next one that can be.
+    """
     p = json.dumps(_clean(params), default=str)
     if len(p) > MAX_PARAMS:
         p = json.dumps({"truncated": p[:MAX_PARAMS]})
     r = result if isinstance(result, str) else json.dumps(result, default=str)
-    cur = db.execute(
-        "INSERT INTO audit (user, role, action, params, status, result, sim_time_s) "
-        "VALUES (?, ?, ?, ?, ?, ?, ?)",
-        (user, role, action, p, int(status), r[:MAX_PARAMS], sim_time_s),
-    )
+    row = (user, role, action, p, int(status), r[:MAX_PARAMS], sim_time_s)
+    try:
+        flush_deferred(db)
+        cur = db.execute(_INSERT, row)
+    except sqlite3.Error as exc:
+        log.error("audit row not written (%s): %s %s by %s -> %s", exc, action, p, user, r)
+        if defer_on_failure:
+            utc = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+            words = f"recorded late (at {utc} the trail failed: {exc}): {row[5]}"
+            with _deferred_lock:
+                _deferred.append((*row[:5], words, row[6]))
+                del _deferred[:-MAX_DEFERRED]
+        raise AuditFailed(str(exc)) from exc
     return int(cur.lastrowid or 0)
+
+
+def flush_deferred(db: Database) -> int:
+    """Write the rows kept while the trail failed; raises sqlite3.Error if it still does."""
+    n = 0
+    while True:
+        with _deferred_lock:
+            if not _deferred:
+                return n
+            row = _deferred[0]
+        db.execute(_INSERT, row)
+        with _deferred_lock:
+            if _deferred and _deferred[0] is row:
+                _deferred.pop(0)
+        n += 1
+
+
+def deferred_count() -> int:
+    with _deferred_lock:
+        return len(_deferred)
+
+
+def begin(
+    db: Database,
+    *,
+    user: str | None,
+    role: str | None,
+    action: str,
+    params: Any,
+    sim_time_s: float | None = None,
+) -> int:
+    """Write-ahead row of a command about to be executed (status 0, ``pending``)."""
+    return append(
+        db,
+        user=user,
+        role=role,
+        action=action,
+        params=params,
+        status=0,
+        result=PENDING,
+        sim_time_s=sim_time_s,
+    )
+
+
+def finish(db: Database, row_id: int, status: int, result: Any, params: Any = None) -> None:
+    """The outcome of a :func:`begin` row (and its final parameters, if given); raises
+    :class:`AuditFailed`."""
+    r = result if isinstance(result, str) else json.dumps(result, default=str)
+    sets, args = "status = ?, result = ?", [int(status), r[:MAX_PARAMS]]
+    if params is not None:
+        p = json.dumps(_clean(params), default=str)
+        if len(p) > MAX_PARAMS:
+            p = json.dumps({"truncated": p[:MAX_PARAMS]})
+        sets += ", params = ?"
+        args.append(p)
+    try:
+        db.execute(f"UPDATE audit SET {sets} WHERE id = ?", (*args, int(row_id)))
+    except sqlite3.Error as exc:
+        log.error("audit row %s not completed (%s): %s", row_id, exc, r)
+        raise AuditFailed(str(exc)) from exc
 
 
 def action_of(request: Request) -> str:
@@ -57,6 +159,8 @@ def action_of(request: Request) -> str:
 
 
 def record_refusal(request: Request, params: Any, status: int, detail: Any) -> int | None:
+    """The refusal's row: completes the request's write-ahead row if it has one.  A
+    refusal that cannot be audited is still answered (nothing was executed); None then."""
     db: Database | None = getattr(request.app.state, "db", None)
     if db is None:
         return None
@@ -64,15 +168,22 @@ def record_refusal(request: Request, params: Any, status: int, detail: Any) -> i
     name = getattr(user, "name", None) or getattr(request.state, "audit_user", None)
     role = getattr(user, "role", None)
     text = detail if isinstance(detail, str) else json.dumps(detail, default=str)
-    return append(
-        db,
-        user=name,
-        role=role,
-        action=action_of(request),
-        params=params,
-        status=status,
-        result=f"refused: {text}",
-    )
+    begun = getattr(request.state, "audit_row", None)
+    try:
+        if begun is not None:
+            finish(db, begun, status, f"refused: {text}")
+            return int(begun)
+        return append(
+            db,
+            user=name,
+            role=role,
+            action=action_of(request),
+            params=params,
+            status=status,
+            result=f"refused: {text}",
+        )
+    except AuditFailed:
+        return None
 
 
 def page(db: Database, *, before: int | None, limit: int, user: str | None, action: str | None):

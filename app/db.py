@@ -3,6 +3,11 @@
 WAL journal, ``synchronous=FULL``: a commit is on disk before :func:`Database.execute`
 returns, so a row appended before an answer survives a SIGKILL right after it.  One
 connection per process, guarded by a lock (FastAPI runs sync code in a thread pool).
+
+Fault injection (``MNS_FAULT_INJECTION=1`` servers only, docs/reliability.md): with
+``fail_audit_writes`` set, every write to the ``audit`` table raises
+``sqlite3.OperationalError`` as a failing disk would; the other tables keep working so
+the test isolates the audit path.
 """
 
 from __future__ import annotations
@@ -50,6 +55,11 @@ CREATE TABLE IF NOT EXISTS recordings (
 """
 
 
+def _writes_audit(sql: str) -> bool:
+    head = sql.lstrip().upper()
+    return head.startswith(("INSERT", "UPDATE", "DELETE")) and " AUDIT" in head
+
+
 class Database:
     """A process's connection to ``mns.db``."""
 
@@ -57,6 +67,8 @@ class Database:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
+        #: fault injection: writes to the audit table fail (see the module docstring)
+        self.fail_audit_writes = False
         self._conn = sqlite3.connect(
             self.path, check_same_thread=False, isolation_level=None, timeout=30.0
         )
@@ -70,6 +82,8 @@ class Database:
 
     def execute(self, sql: str, params: Iterable[Any] = ()) -> sqlite3.Cursor:
         """Run one statement in autocommit mode (durable when it returns)."""
+        if self.fail_audit_writes and _writes_audit(sql):
+            raise sqlite3.OperationalError("disk I/O error (injected audit write failure)")
         with self._lock:
             return self._conn.execute(sql, tuple(params))
 

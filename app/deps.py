@@ -4,7 +4,8 @@ Aliases for route signatures: ``CurrentUser`` (any role), ``Clinician``, ``Servi
 ``Admin``, ``Operator`` (clinician or service; admin may hold the lease after a
 takeover), ``ServiceOrAdmin``, ``StopUser`` (any role; a token expired less than
 ``stop_grace_s`` ago still counts), ``LeaseHolder`` (the user in control), ``Live``
-(the worker), ``Db``, ``Cfg``, ``Audit``.
+(the worker), ``Db``, ``Cfg``, ``Audit``, ``Commands`` (the optional
+``Idempotency-Key`` and ``X-Command-Seq`` of a motion command).
 
 A bearer token wins over the cookie.  A cookie-authenticated request that changes state
 must carry ``X-CSRF-Token`` equal to the token issued at login (double submit, the hash
@@ -13,11 +14,20 @@ of which is bound into the session JWT).
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import hashlib
 import hmac
+import json
 import time
+from collections import OrderedDict
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
 from typing import Annotated, Any
 
-from fastapi import Depends, Request, Response
+from fastapi import Depends, Header, Request, Response
+from fastapi.encoders import jsonable_encoder
+from fastapi.responses import JSONResponse
 from fastapi.security import OAuth2PasswordBearer
 from starlette.concurrency import run_in_threadpool
 
@@ -161,32 +171,223 @@ async def call_worker(worker: WorkerClient, kind: str, payload: dict[str, Any]) 
 
 
 class Auditor:
-    """Writes the accepted command's row before the route returns its answer."""
+    """The request's audit row.
+
+    Commands that change the machine call :meth:`begin` before they are handed over
+    (write-ahead: a command that cannot be audited is refused with 503
+    ``audit_unavailable`` and never executed) and :meth:`ok` with the outcome.  Others
+    call :meth:`ok` alone, before the answer goes out.  STOP calls ``ok(required=False,
+    defer=True)`` after executing: it is never refused for the audit's sake.
+    """
 
     def __init__(self, request: Request, response: Response) -> None:
         self.request = request
         self.response = response
+        self.row: int | None = None
 
-    async def ok(self, params: Any, result: Any, status: int = 200) -> int:
+    def _fields(self) -> dict[str, Any]:
         user = getattr(self.request.state, "user", None)
-        state = self.request.app.state.worker.state if self.request.app.state.worker else None
-        sim = state.get("time_s") if state else None
-        row = await run_in_threadpool(
-            audit.append,
-            self.request.app.state.db,
-            user=getattr(user, "name", None),
-            role=getattr(user, "role", None),
-            action=audit.action_of(self.request),
-            params=params,
-            status=status,
-            result=result,
-            sim_time_s=sim,
-        )
+        worker = self.request.app.state.worker
+        state = worker.state if worker else None
+        return {
+            "user": getattr(user, "name", None),
+            "role": getattr(user, "role", None),
+            "action": audit.action_of(self.request),
+            "sim_time_s": state.get("time_s") if state else None,
+        }
+
+    async def begin(self, params: Any) -> int:
+        db = self.request.app.state.db
+        try:
+            row = await run_in_threadpool(audit.begin, db, params=params, **self._fields())
+        except audit.AuditFailed as exc:
+            raise ApiError(
+                503,
+                "audit_unavailable",
+                f"the audit trail cannot be written ({exc}); the command was not executed",
+            ) from exc
+        self.row = row
+        self.request.state.audit_row = row
+        self.response.headers["X-Audit-Id"] = str(row)
+        return row
+
+    async def ok(
+        self,
+        params: Any,
+        result: Any,
+        status: int = 200,
+        *,
+        required: bool = True,
+        defer: bool = False,
+    ) -> int | None:
+        """The outcome's row; its id (also in ``X-Audit-Id``), or None if it could not
+        be written and ``required`` is false."""
+        db = self.request.app.state.db
+        if self.row is not None:
+            try:
+                await run_in_threadpool(audit.finish, db, self.row, status, result, params)
+            except audit.AuditFailed:
+                # executed and on record as pending: answer as executed (a 503 now would
+                # invite a retry of a command that ran)
+                self.response.headers["X-Audit-Incomplete"] = "true"
+            return self.row
+        try:
+            row = await run_in_threadpool(
+                audit.append,
+                db,
+                params=params,
+                status=status,
+                result=result,
+                defer_on_failure=defer,
+                **self._fields(),
+            )
+        except audit.AuditFailed as exc:
+            if required:
+                raise ApiError(
+                    503, "audit_unavailable", f"the audit trail cannot be written ({exc})"
+                ) from exc
+            return None
         self.response.headers["X-Audit-Id"] = str(row)
         return row
 
 
 Audit = Annotated[Auditor, Depends(Auditor)]
+
+
+# ---- duplicated and reordered commands -------------------------------------------------
+IDEMPOTENCY_HEADER = "Idempotency-Key"
+SEQ_HEADER = "X-Command-Seq"
+#: how long an answer is kept for replay, s, and how many are kept
+IDEMPOTENCY_TTL_S = 600.0
+IDEMPOTENCY_MAX = 4096
+
+
+@dataclass
+class _Answer:
+    fingerprint: str
+    status: int
+    body: Any
+    audit_id: str | None
+    at: float
+
+
+class IdempotencyStore:
+    """Answers of commands sent with an ``Idempotency-Key``, per (user, action, key), in
+    the web process's memory for ``IDEMPOTENCY_TTL_S``; one execution per key at a time."""
+
+    def __init__(self) -> None:
+        self.answers: OrderedDict[tuple[str, str, str], _Answer] = OrderedDict()
+        self.locks: dict[tuple[str, str, str], asyncio.Lock] = {}
+
+    def get(self, key: tuple[str, str, str]) -> _Answer | None:
+        now = time.monotonic()
+        while self.answers:
+            k, a = next(iter(self.answers.items()))
+            if now - a.at <= IDEMPOTENCY_TTL_S and len(self.answers) <= IDEMPOTENCY_MAX:
+                break
+            del self.answers[k]
+        return self.answers.get(key)
+
+    def lock(self, key: tuple[str, str, str]) -> asyncio.Lock:
+        lk = self.locks.get(key)
+        if lk is None:
+            if len(self.locks) > IDEMPOTENCY_MAX:
+                for k in [k for k, v in self.locks.items() if not v.locked()]:
+                    del self.locks[k]
+            lk = self.locks[key] = asyncio.Lock()
+        return lk
+
+
+class CommandIds:
+    """The optional client command identifiers of a motion command (docs/reliability.md).
+
+    - ``Idempotency-Key`` (1-128 visible ASCII characters, unique per command): a
+      duplicate with the same key and the same body is not executed again; it gets the
+      first answer (same status and body; ``Idempotent-Replayed: true``, ``X-Audit-Id`` of
+      the execution) and an audit row of its own; the same key with another body is
+      refused 422 ``idempotency_mismatch``.  Successful answers are kept for 10 minutes.
+    - ``X-Command-Seq`` (an integer >= 0, increasing within one lease): a command whose
+      number is not above the highest accepted in the current lease is stale (it was
+      overtaken by a newer one) and refused 409 ``stale_command``; nothing moves.
+    """
+
+    def __init__(
+        self,
+        request: Request,
+        response: Response,
+        idempotency_key: Annotated[
+            str | None,
+            Header(
+                alias=IDEMPOTENCY_HEADER,
+                min_length=1,
+                max_length=128,
+                pattern=r"^[!-~]+$",
+                description="client command id: a duplicate is answered, not executed again",
+            ),
+        ] = None,
+        command_seq: Annotated[
+            int | None,
+            Header(
+                alias=SEQ_HEADER,
+                ge=0,
+                le=2**53,
+                description="increasing number of the command within the lease; an older "
+                "one arriving after a newer one is refused (stale_command)",
+            ),
+        ] = None,
+    ) -> None:
+        self.request = request
+        self.response = response
+        self.key = idempotency_key
+        self.seq = command_seq
+
+    def payload(self) -> dict[str, Any]:
+        return {} if self.seq is None else {"seq": self.seq}
+
+    async def once(self, params: Any, run: Callable[[], Awaitable[Any]]) -> Any:
+        """``run()`` once per key; a duplicate gets the stored answer."""
+        if self.key is None:
+            return await run()
+        app_state = self.request.app.state
+        store: IdempotencyStore | None = getattr(app_state, "idempotency", None)
+        if store is None:
+            store = app_state.idempotency = IdempotencyStore()
+        user = getattr(self.request.state, "user", None)
+        k = (str(getattr(user, "name", "")), audit.action_of(self.request), self.key)
+        fp = hashlib.sha256(
+            json.dumps(jsonable_encoder(params), sort_keys=True).encode()
+        ).hexdigest()
+        async with store.lock(k):
+            done = store.get(k)
+            if done is None:
+                res = await run()
+                body = jsonable_encoder(res)
+                store.answers[k] = _Answer(
+                    fp,
+                    self.response.status_code or 200,
+                    body,
+                    self.response.headers.get("X-Audit-Id"),
+                    time.monotonic(),
+                )
+                return body
+        if done.fingerprint != fp:
+            raise ApiError(
+                422,
+                "idempotency_mismatch",
+                f"{IDEMPOTENCY_HEADER} {self.key!r} was used for another command; "
+                "use a new key for a new command",
+            )
+        words = f"duplicate of audit #{done.audit_id} ({IDEMPOTENCY_HEADER} {self.key}); "
+        words += "answered from the first execution, not executed again"
+        with contextlib.suppress(ApiError):
+            await Auditor(self.request, Response()).ok(params, words, done.status)
+        headers = {"Idempotent-Replayed": "true"}
+        if done.audit_id is not None:
+            headers["X-Audit-Id"] = done.audit_id
+        return JSONResponse(done.body, done.status, headers=headers)
+
+
+Commands = Annotated[CommandIds, Depends(CommandIds)]
 
 
 def now_s() -> float:

@@ -2,13 +2,20 @@
 
 Codes: ``not_authenticated``, ``token_expired``, ``forbidden``, ``csrf``, ``lease_required``,
 ``lease_held``, ``stop_latched``, ``stopping``, ``unreachable``, ``limit``, ``invalid``,
-``not_found``, ``conflict``, ``busy``, ``unavailable``.  Every refused state-changing
-request is written to the audit trail by the handlers here before the answer goes out.
+``not_found``, ``conflict``, ``busy``, ``unavailable``; for the fault catalogue
+(docs/reliability.md): ``audit_unavailable`` (503: the command could not be audited and
+was not executed), ``storage_unavailable`` (503: the database refused a write),
+``stale_command`` (409: overtaken by a newer command of the lease), ``idempotency_mismatch``
+(422: an ``Idempotency-Key`` reused for another command).  Every refused state-changing
+request is written to the audit trail by the handlers here before the answer goes out
+(if the trail itself has failed, the refusal is still answered and logged).
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import sqlite3
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -90,6 +97,14 @@ def install(app: FastAPI) -> None:
             code = _STATUS_CODES.get(exc.status_code, "error")
             detail = {"code": code, "message": str(exc.detail)}
         return _response(request, exc.status_code, detail, getattr(exc, "headers", None))
+
+    @app.exception_handler(sqlite3.Error)
+    async def _storage_error(request: Request, exc: sqlite3.Error):
+        logging.getLogger("mns.storage").error(
+            "%s %s: database error: %s", request.method, request.url.path, exc
+        )
+        detail = {"code": "storage_unavailable", "message": f"the database refused it: {exc}"}
+        return _response(request, 503, detail)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError):

@@ -10,6 +10,10 @@ Everything here runs in simulated time, between servo ticks:
   hard limit, a non-finite value in the state, or the loop's lag above
   ``safety.lag_fault_s`` stop as category 1 (:meth:`LiveTwin.fault`) with an alarm in
   words; lags above ``safety.lag_warn_s`` are counted;
+- a worker started after its predecessor crashed (``crash``) comes up latched in a
+  fault that says so, at the last pose, until the lease holder resets;
+- reordered commands: a motion command may carry ``seq`` (``X-Command-Seq``); one not
+  above the highest accepted in the current lease is refused ``stale_command`` (409);
 - the end of each stop is timed (``last_stop``: commanded, planned and actual
   standstill times) so the stopping time can be checked in simulated time.
 
@@ -91,6 +95,7 @@ class Supervisor:
         recorder: RecorderLike | None = None,
         restored: dict[str, Any] | None = None,
         lag_fault_s: float | None = None,
+        crash: str | None = None,
     ) -> None:
         self.twin = twin
         self.cfg = cfg
@@ -113,11 +118,20 @@ class Supervisor:
         self._lag_warned = False
         self._snap: dict[str, Any] = twin.snapshot()
         self.restored = restored
+        self._last_seq: int | None = None
+        self.crash_words = ""
         if restored:
             self.alarms.append(
                 f"restarted at the last recorded pose ({restored.get('utc', '?')}); "
                 "stopped, no motion resumed"
             )
+        if crash:
+            where = "the last recorded pose" if restored else "home (no pose was recorded)"
+            self.crash_words = f"{crash}; stopped at {where}, reset to continue"
+            self.fault_reason = self.crash_words
+            self.latched = True
+            self.latch_reason = f"fault: {self.crash_words}"
+            self.alarms.append(f"fault: {self.crash_words}")
 
     # ---- helpers ------------------------------------------------------------------
     @property
@@ -131,7 +145,7 @@ class Supervisor:
     def _mode(self) -> str:
         return str(self._snap.get("mode", "stopped"))
 
-    def _require_motion(self, user: str) -> None:
+    def _require_motion(self, user: str, seq: int | None = None) -> None:
         self.lease.require(user)
         if self.latched:
             raise Refused(
@@ -139,6 +153,24 @@ class Supervisor:
                 "stop_latched",
                 f"{self.latch_reason}; the lease holder must POST /reset first",
             )
+        if seq is not None and self._last_seq is not None and seq <= self._last_seq:
+            raise Refused(
+                409,
+                "stale_command",
+                f"command {seq} is older than command {self._last_seq}, already accepted "
+                "in this lease (reordered or repeated); nothing was done",
+                last_seq=self._last_seq,
+            )
+
+    def _accept_seq(self, seq: int | None) -> None:
+        if seq is not None:
+            self._last_seq = int(seq)
+
+    def alarm(self, text: str) -> None:
+        """An alarm in words from outside the supervisor (the worker, the web process)."""
+        if text not in self.alarms:
+            self.alarms.append(text)
+            del self.alarms[:-50]
 
     def _begin_stop(self, reason: str, category: int, latch: bool = True) -> float:
         if category == 1:
@@ -212,8 +244,11 @@ class Supervisor:
 
     def _rec_stop(self) -> None:
         if self.recorder is not None and self.recorder.active:
-            self.recorder.append(self.twin.recording_chunk())
-            self.recorder.stop()
+            try:
+                self.recorder.append(self.twin.recording_chunk())
+                self.recorder.stop()
+            except Exception as exc:  # noqa: BLE001 - storage must not stop the loop
+                self.alarm(f"the recording could not be closed: {exc}")
 
     # ---- the loop -----------------------------------------------------------------
     def ticks_until_deadline(self) -> int | None:
@@ -300,7 +335,10 @@ class Supervisor:
         return self.state()
 
     def cmd_acquire(self, user: str, role: str, takeover: bool = False) -> dict[str, Any]:
+        before = self.lease.holder
         previous = self.lease.acquire(user, role, takeover, self.now)
+        if before != user:
+            self._last_seq = None  # a new lease numbers its commands afresh
         if previous is not None:
             words = f"{user} ({role}) took over control from {previous}"
             if self._mode() in MOVING:
@@ -309,7 +347,10 @@ class Supervisor:
             self._rec_stop()
         if self.recorder is not None and not self.recorder.active:
             self.twin.recording_chunk()  # what came before the session is not in it
-            self.recorder.start(user, self.now)
+            try:
+                self.recorder.start(user, self.now)
+            except Exception as exc:  # noqa: BLE001 - storage must not refuse control
+                self.alarm(f"the session could not be recorded: {exc}")
         return {"lease": self.lease.as_dict(self.now), "took_over_from": previous}
 
     def cmd_release(self, user: str) -> dict[str, Any]:
@@ -333,18 +374,29 @@ class Supervisor:
                 nearest = [float(x) for x in nearest]
             raise Refused(422, "unreachable", reason, nearest_feasible_direction=nearest) from exc
 
-    def cmd_target(self, user: str, direction, magnitude_T=None, point_m=None) -> dict[str, Any]:
-        self._require_motion(user)
+    def cmd_target(
+        self, user: str, direction, magnitude_T=None, point_m=None, seq: int | None = None
+    ) -> dict[str, Any]:
+        self._require_motion(user, seq)
         plan = self.cmd_plan(direction, magnitude_T, point_m)
         try:
             self.twin.start_plan(plan)
         except ValueError as exc:
             raise Refused(422, "limit", str(exc)) from exc
+        self._accept_seq(seq)
         self._snap = self.twin.snapshot()
         return plan
 
-    def cmd_jog(self, user: str, manipulator: str, joint: str, velocity=None, delta=None):
-        self._require_motion(user)
+    def cmd_jog(
+        self,
+        user: str,
+        manipulator: str,
+        joint: str,
+        velocity=None,
+        delta=None,
+        seq: int | None = None,
+    ):
+        self._require_motion(user, seq)
         lim = self.cfg.manipulator.joints[joint].limits
         if velocity is not None and abs(velocity) > lim.jog_velocity_max:
             raise Refused(
@@ -367,6 +419,7 @@ class Supervisor:
             self.twin.jog(manipulator, joint, velocity, delta)
         except ValueError as exc:
             raise Refused(422, "limit", str(exc)) from exc
+        self._accept_seq(seq)
         self._snap = self.twin.snapshot()
         return {"accepted": True, "time_s": self.now}
 
@@ -381,6 +434,11 @@ class Supervisor:
             "planned_stopping_time_s": planned,
             "mode": self._mode(),
         }
+
+    def cmd_alarm(self, text: str) -> dict[str, Any]:
+        """From the web process: an alarm it must raise (e.g. a STOP it could not audit)."""
+        self.alarm(str(text)[:500])
+        return {"alarms": len(self.alarms)}
 
     def cmd_reset(self, user: str) -> dict[str, Any]:
         self.lease.require(user)
@@ -442,6 +500,7 @@ class Supervisor:
             "lag_histogram": list(self.lag_histogram),
         }
         s["recording"] = getattr(self.recorder, "current_id", None)
+        s["live_loop"] = {"alive": True, "crash": self.crash_words or None}
         # when this state left the live loop (Unix time, s): telemetry age at a client
         s["published_unix_s"] = time.time()
         return s

@@ -17,13 +17,24 @@ The channel is one duplex pipe of tuples:
 
 The worker persists the joints to ``last_pose.json`` every ``persist_period_s`` and at
 shutdown; a new worker starts the twin there, stopped.  If the worker dies, the client
-starts a new one, which comes up the same way and never resumes a motion.
+notices at once (the pipe's end of file), reports ``mode: fault``, writes the last pose
+it was told (at most one state period old, newer than the worker's own file) and starts
+a new worker, which comes up latched in a fault ("the live loop crashed ..."), audits
+the crash and never resumes a motion; the lease holder resets it.
+
+Fault injection (docs/reliability.md) is accepted only when the server was started
+with ``MNS_FAULT_INJECTION=1`` in its environment (never by default): the command
+``inject`` with ``{"fault": "stall", "seconds": s}`` stops the loop for ``s`` of wall
+time, outside the command pause, so it counts as lag exactly as a descheduled process
+would; ``{"fault": "audit_write_failure", "on": bool}`` makes the worker's audit writes
+fail.
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import dataclasses
 import importlib
 import itertools
 import json
@@ -49,6 +60,14 @@ MAX_CHUNK_S = 0.02
 RECORD_CHUNK_S = 0.25
 #: how long the loop waits for a command when no tick is due, s (bounds command latency)
 IDLE_POLL_S = 0.003
+FAULT_INJECTION_ENV = "MNS_FAULT_INJECTION"
+#: the longest stall a fault injection may ask for, s
+MAX_STALL_S = 5.0
+
+
+def fault_injection_enabled() -> bool:
+    """True only when the server's environment says ``MNS_FAULT_INJECTION=1``."""
+    return os.environ.get(FAULT_INJECTION_ENV, "") == "1"
 
 
 @dataclass(frozen=True)
@@ -61,6 +80,8 @@ class WorkerConfig:
     state_rate_hz: float = 50.0
     persist_period_s: float = 0.5
     lag_fault_s: float | None = None
+    #: set on a worker started after its predecessor died: what happened, in words
+    crash: str | None = None
 
 
 def plain(x: Any) -> Any:
@@ -131,16 +152,20 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     recorder = Recorder(db, Path(wc.recordings_dir))
 
     def on_event(action: str, params: dict, result: str, t: float) -> None:
-        audit.append(
-            db,
-            user="supervisor",
-            role=None,
-            action=action,
-            params=params,
-            status=200,
-            result=result,
-            sim_time_s=t,
-        )
+        try:
+            audit.append(
+                db,
+                user="supervisor",
+                role=None,
+                action=action,
+                params=params,
+                status=200,
+                result=result,
+                sim_time_s=t,
+                defer_on_failure=True,
+            )
+        except audit.AuditFailed as exc:  # never stop the loop for it: say so instead
+            sup.alarm(f"audit trail unavailable ({exc}): {action} kept, to be recorded late")
 
     sup = Supervisor(
         twin,
@@ -150,11 +175,37 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         recorder=recorder,
         restored=restored,
         lag_fault_s=wc.lag_fault_s,
+        crash=wc.crash,
     )
+    injection = fault_injection_enabled()
+    stall_s = 0.0
+
+    def inject(fault: str = "", seconds: float = 0.0, on: bool = True) -> dict[str, Any]:
+        nonlocal stall_s
+        if not injection:
+            raise Refused(
+                403,
+                "fault_injection_disabled",
+                f"fault injection needs the server started with {FAULT_INJECTION_ENV}=1",
+            )
+        if fault == "stall":
+            if not 0.0 < float(seconds) <= MAX_STALL_S:
+                raise Refused(422, "invalid", f"stall seconds must be in (0, {MAX_STALL_S}]")
+            stall_s = float(seconds)
+            log.warning("fault injection: the loop stalls for %.3f s", stall_s)
+            return {"fault": fault, "seconds": stall_s}
+        if fault == "audit_write_failure":
+            db.fail_audit_writes = bool(on)
+            log.warning("fault injection: audit writes %s", "fail" if on else "work again")
+            return {"fault": fault, "on": bool(on)}
+        raise Refused(422, "invalid", f"unknown fault {fault!r}")
+
     # compile and warm up before the clock starts: a first advance may JIT the kernel
     twin.advance(1)
     twin.recording_chunk()
     sup.advance(0)
+    if wc.crash:
+        on_event("worker_restart", {"restored": bool(restored)}, sup.crash_words, sup.now)
     period = float(twin.period_s)
     pub_dt = 1.0 / wc.state_rate_hz
     ppid = os.getppid()
@@ -183,7 +234,10 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 _, cmd_id, kind, payload = msg
                 t0 = time.monotonic()
                 try:
-                    reply = ("ack", cmd_id, True, plain(sup.handle(kind, payload)))
+                    if kind == "inject":
+                        reply = ("ack", cmd_id, True, plain(inject(**payload)))
+                    else:
+                        reply = ("ack", cmd_id, True, plain(sup.handle(kind, payload)))
                 except Refused as exc:
                     err = {"status": exc.status, "code": exc.code, "message": exc.message}
                     reply = ("ack", cmd_id, False, plain({**err, "extra": exc.extra}))
@@ -197,9 +251,16 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 conn.send(("state", plain(sup.state())))
                 conn.send(reply)
                 published = True
+            if stall_s > 0.0:  # an injected stall: the loop does not run, time goes on
+                time.sleep(stall_s)
+                stall_s = 0.0
 
             target = sim0 + (time.monotonic() - wall0)
             due = int((target - twin.time_s) / period + 1e-6)
+            behind = target - twin.time_s
+            if behind > sup.lag_fault_s and not broken:
+                # judged before the late chunk runs, so the fault stop starts at once
+                sup.note_lag(behind)
             if due > 0 and not broken:
                 n = min(due, max(1, int(MAX_CHUNK_S / period)))
                 n = min(n, max(1, math.ceil((next_pub - twin.time_s) / period - 1e-6)))
@@ -271,6 +332,9 @@ class WorkerClient:
         self.state: dict[str, Any] | None = None
         self.info: dict[str, Any] = {}
         self.restarts = 0
+        #: one entry per worker death: exit code, when the client noticed (monotonic s)
+        self.crashes: list[dict[str, Any]] = []
+        self._fresh = False
         self._ctx = mp.get_context("spawn")
         self._ids = itertools.count(1)
         self._pending: dict[int, concurrent.futures.Future] = {}
@@ -295,9 +359,10 @@ class WorkerClient:
         )
         self._reader.start()
 
-    def _spawn(self) -> None:
+    def _spawn(self, wc: WorkerConfig | None = None) -> None:
         parent, child = self._ctx.Pipe(duplex=True)
-        proc = self._ctx.Process(target=worker_main, args=(child, self.wc), name="mns-worker")
+        self._fresh = False
+        proc = self._ctx.Process(target=worker_main, args=(child, wc or self.wc), name="mns-worker")
         proc.daemon = True
         proc.start()
         child.close()
@@ -326,6 +391,7 @@ class WorkerClient:
                 self._on_death()
                 continue
             if msg[0] == "state":
+                self._fresh = True
                 self.state = msg[1]
                 if self.on_state is not None:
                     self.on_state(msg[1])
@@ -336,6 +402,7 @@ class WorkerClient:
                     fut.set_result((msg[2], msg[3]))
 
     def _on_death(self) -> None:
+        t_detect = time.monotonic()
         with self._lock:
             self._conn = None
             pending, self._pending = self._pending, {}
@@ -346,12 +413,34 @@ class WorkerClient:
             self._proc.join(5)
         if self._closing:
             return
-        log.error("the live-loop worker ended (exit %s); starting a new one", self._proc.exitcode)
-        if self.state is not None:
-            self.state = {**self.state, "mode": "fault", "alarms": ["the live loop restarted"]}
+        code = self._proc.exitcode if self._proc is not None else None
+        log.error("the live-loop worker ended (exit %s); starting a new one", code)
+        words = f"the live loop crashed (exit {code}) and was restarted"
+        self.crashes.append({"exit": code, "detected_monotonic_s": t_detect})
+        last = self.state
+        if last is not None and self._fresh:
+            # the pose it last reported (one state period old at most) is newer than
+            # the one it persisted (persist_period_s old at most): start the new one there
+            try:
+                joints = {
+                    m: {j: float(v["position"]) for j, v in js.items()}
+                    for m, js in last["joints"].items()
+                }
+                write_pose(self.wc.pose_path, joints, float(last["time_s"]))
+            except (KeyError, TypeError, ValueError, OSError):
+                log.exception("could not write the last reported pose")
+        if last is not None:
+            self.state = {
+                **last,
+                "mode": "fault",
+                "alarms": [*last.get("alarms", []), f"{words}; restarting it, no motion"],
+                "live_loop": {"alive": False, "restarts": self.restarts},
+            }
+            if self.on_state is not None:
+                self.on_state(self.state)
         while not self._closing:
             try:
-                self._spawn()
+                self._spawn(dataclasses.replace(self.wc, crash=words))
                 self.restarts += 1
                 return
             except Exception:  # noqa: BLE001

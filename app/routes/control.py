@@ -6,13 +6,15 @@ heartbeat for ``safety.heartbeat_timeout_s`` loses it, and a moving machine stop
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from pydantic import BaseModel, Field
 
-from app.deps import Audit, Live, Operator, call_worker
+from app.deps import Audit, Live, Operator, ServiceOrAdmin, call_worker
+from app.errors import ApiError
 from app.routes.models import Strict, errors
+from app.worker import FAULT_INJECTION_ENV, MAX_STALL_S, fault_injection_enabled
 
 router = APIRouter(prefix="/control", tags=["control"])
 
@@ -37,6 +39,7 @@ class LeaseOut(BaseModel):
 async def acquire(user: Operator, worker: Live, au: Audit, body: AcquireIn | None = None) -> Any:
     takeover = bool(body and body.takeover)
     params = {"takeover": takeover}
+    await au.begin(params)
     res = await call_worker(
         worker, "acquire", {"user": user.name, "role": user.role, "takeover": takeover}
     )
@@ -48,6 +51,7 @@ async def acquire(user: Operator, worker: Live, au: Audit, body: AcquireIn | Non
 
 @router.post("/release", response_model=LeaseOut, responses=errors(401, 403, 409))
 async def release(user: Operator, worker: Live, au: Audit) -> Any:
+    await au.begin({})
     res = await call_worker(worker, "release", {"user": user.name})
     await au.ok({}, f"{user.name} released control")
     return res
@@ -58,3 +62,43 @@ async def heartbeat(user: Operator, worker: Live) -> Any:
     """Keeps the lease.  Accepted heartbeats are not audited (a keep-alive, not a
     command, several a second); refused ones are."""
     return await call_worker(worker, "heartbeat", {"user": user.name})
+
+
+class FaultIn(Strict):
+    fault: Literal["stall", "audit_write_failure"] = Field(
+        description="stall: the live loop does not run for `seconds`; audit_write_failure: "
+        "writes to the audit table fail (web process and worker) while `on`"
+    )
+    seconds: float = Field(default=0.0, ge=0.0, le=MAX_STALL_S, allow_inf_nan=False)
+    on: bool = True
+
+
+@router.post("/fault-injection", include_in_schema=False)
+async def fault_injection(
+    body: FaultIn, request: Request, user: ServiceOrAdmin, worker: Live, au: Audit
+) -> Any:
+    """Test servers only: refused (403 ``fault_injection_disabled``) unless the server
+    was started with ``MNS_FAULT_INJECTION=1``.  Audited like any command; not in the
+    OpenAPI document (docs/reliability.md describes it)."""
+    if not fault_injection_enabled():
+        raise ApiError(
+            403,
+            "fault_injection_disabled",
+            f"fault injection needs the server started with {FAULT_INJECTION_ENV}=1",
+        )
+    params = body.model_dump()
+    db = request.app.state.db
+    if body.fault == "audit_write_failure" and not body.on:
+        db.fail_audit_writes = False
+        res = await call_worker(worker, "inject", params)
+        await au.ok(params, "fault injection: audit writes work again")
+        return res
+    await au.begin(params)
+    if body.fault == "audit_write_failure":
+        await au.ok(params, "fault injection: audit writes fail from now on")
+        res = await call_worker(worker, "inject", params)
+        db.fail_audit_writes = True
+        return res
+    res = await call_worker(worker, "inject", params)
+    await au.ok(params, f"fault injection: loop stall of {body.seconds:.3f} s")
+    return res

@@ -141,6 +141,7 @@ async def experiments(
     body: ExperimentIn, request: Request, user: Service, jobs: Jobs, worker: Live, au: Audit
 ) -> JobOut:
     params = body.model_dump()
+    await au.begin(params)
     if body.target == "live":
         await _live(worker, user, params)
     job = jobs.submit("experiment", user.name, body.argv(_config_path(request, body.config)))
@@ -158,6 +159,7 @@ async def identify(
     body: IdentifyIn, request: Request, user: Service, jobs: Jobs, worker: Live, db: Db, au: Audit
 ) -> JobOut:
     params = body.model_dump()
+    await au.begin(params)
     if body.target == "live":
         await _live(worker, user, params)
     argv = body.argv(_config_path(request, body.config))

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter
 from pydantic import Field
 
-from app.deps import Audit, Cfg, Clinician, LeaseHolder, Live, call_worker
+from app.deps import Audit, Cfg, Clinician, Commands, LeaseHolder, Live, call_worker
 from app.errors import ApiError
 from app.routes.models import Direction, Strict, Vector3, errors
 
@@ -59,10 +59,25 @@ async def plan(body: FieldIn, user: Clinician, worker: Live, cfg: Cfg) -> dict[s
 
 @router.post("/target", responses=errors(401, 403, 409, 422, 423, 503))
 async def target(
-    body: FieldIn, user: Clinician, holder: LeaseHolder, worker: Live, cfg: Cfg, au: Audit
-) -> dict[str, Any]:
-    """Plans and starts the move (needs the lease); answers with the plan."""
+    body: FieldIn,
+    user: Clinician,
+    holder: LeaseHolder,
+    worker: Live,
+    cfg: Cfg,
+    au: Audit,
+    cmd: Commands,
+) -> Any:
+    """Plans and starts the move (needs the lease); answers with the plan.
+
+    Optional headers (docs/reliability.md): ``Idempotency-Key`` (a duplicate is answered
+    with the first answer, not executed again) and ``X-Command-Seq`` (an older command
+    arriving after a newer one is refused 409 ``stale_command``)."""
     p = _payload(body, cfg)
-    res = await call_worker(worker, "target", {"user": user.name, **p})
-    await au.ok(p, {"started": True, "duration_s": res.get("duration_s")})
-    return res
+
+    async def run() -> dict[str, Any]:
+        await au.begin({**p, **cmd.payload()})
+        res = await call_worker(worker, "target", {"user": user.name, **p, **cmd.payload()})
+        await au.ok({**p, **cmd.payload()}, {"started": True, "duration_s": res.get("duration_s")})
+        return res
+
+    return await cmd.once(p, run)

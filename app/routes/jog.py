@@ -7,7 +7,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter
 from pydantic import BaseModel, Field, model_validator
 
-from app.deps import Audit, LeaseHolder, Live, Service, call_worker
+from app.deps import Audit, Commands, LeaseHolder, Live, Service, call_worker
 from app.routes.models import JointName, Manipulator, Strict, errors
 
 router = APIRouter(tags=["jog"])
@@ -40,9 +40,17 @@ class JogOut(BaseModel):
     time_s: float = Field(description="simulated time of acceptance, s")
 
 
-@router.post("/jog", response_model=JogOut, responses=errors(401, 403, 409, 422, 423))
-async def jog(body: JogIn, user: Service, holder: LeaseHolder, worker: Live, au: Audit) -> Any:
+@router.post("/jog", response_model=JogOut, responses=errors(401, 403, 409, 422, 423, 503))
+async def jog(
+    body: JogIn, user: Service, holder: LeaseHolder, worker: Live, au: Audit, cmd: Commands
+) -> Any:
+    """Optional ``Idempotency-Key`` and ``X-Command-Seq`` as for ``/field/target``."""
     p = body.model_dump()
-    res = await call_worker(worker, "jog", {"user": user.name, **p})
-    await au.ok(p, "jog accepted")
-    return res
+
+    async def run() -> dict[str, Any]:
+        await au.begin({**p, **cmd.payload()})
+        res = await call_worker(worker, "jog", {"user": user.name, **p, **cmd.payload()})
+        await au.ok({**p, **cmd.payload()}, "jog accepted")
+        return JogOut.model_validate(res).model_dump()
+
+    return await cmd.once(p, run)

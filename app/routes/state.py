@@ -6,10 +6,17 @@ Origin must be this server's own (``http(s)://`` + the Host header) or one of
 ``MNS_ALLOWED_ORIGINS``; a connection without an Origin (not a browser) must use a
 bearer token.  It then sends every state the worker publishes (``state_rate_hz``,
 50 Hz of simulated time by default) and closes with 1008 when the login expires.
+
+The socket is read-only: it carries no commands (the lease heartbeats and every command
+go over HTTP, audited).  Whatever a client sends (text, bytes, JSON of any shape) is
+read and discarded, so a client cannot fill the server's buffers nor hide its own
+disconnect; a dropped socket ends only that client's stream, never a motion.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import time
 from typing import Any
 
@@ -83,9 +90,30 @@ async def telemetry(ws: WebSocket) -> None:
         await ws.close(code=1008, reason=exc.code)
         return
     await ws.accept()
+    drain = asyncio.create_task(_discard_incoming(ws))
+    try:
+        await _send_states(ws, float(claims["exp"]))
+    finally:
+        drain.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await drain
+    _ = user
+
+
+async def _discard_incoming(ws: WebSocket) -> None:
+    """Read and drop what the client sends; return when it goes away."""
+    try:
+        while True:
+            msg = await ws.receive()
+            if msg.get("type") == "websocket.disconnect":
+                return
+    except (WebSocketDisconnect, RuntimeError):
+        return
+
+
+async def _send_states(ws: WebSocket, exp: float) -> None:
     hub = ws.app.state.hub
     version = -1
-    exp = float(claims["exp"])
     try:
         while True:
             if time.time() >= exp:
@@ -94,6 +122,5 @@ async def telemetry(ws: WebSocket) -> None:
             snap, version = await hub.next(version)
             if snap is not None:
                 await ws.send_json(snap)
-    except (WebSocketDisconnect, RuntimeError):
+    except (WebSocketDisconnect, RuntimeError, OSError):
         return
-    _ = user

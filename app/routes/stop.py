@@ -7,18 +7,25 @@ still stops the machine.
 
 from __future__ import annotations
 
+import contextlib
 from typing import Any
 
 from fastapi import APIRouter
 from pydantic import BaseModel, Field
 
 from app.deps import Audit, LeaseHolder, Live, StopUser, call_worker
+from app.errors import ApiError
 from app.routes.models import errors
 
 router = APIRouter(tags=["stop"])
 
 
 class StopOut(BaseModel):
+    audited: bool = Field(
+        default=True,
+        description="false if the audit trail could not be written: the stop was executed "
+        "all the same, an alarm says so and the row is written when the trail works again",
+    )
     latched: bool
     time_s: float = Field(description="simulated time of the stop command, s")
     planned_stopping_time_s: float = Field(description="planned time to standstill, s")
@@ -33,14 +40,29 @@ class ResetOut(BaseModel):
 
 @router.post("/stop", response_model=StopOut, responses=errors(401, 503))
 async def stop(user: StopUser, worker: Live, au: Audit) -> Any:
+    """Executed first, audited after: a STOP is never refused because the audit trail
+    cannot be written (docs/reliability.md); ``audited`` says whether it was."""
     res = await call_worker(worker, "stop", {"user": user.name, "role": user.role})
-    await au.ok({}, f"STOP latched; planned stopping time {res['planned_stopping_time_s']:.3f} s")
-    return res
+    words = f"STOP latched; planned stopping time {res['planned_stopping_time_s']:.3f} s"
+    row = await au.ok({}, words, required=False, defer=True)
+    if row is None:
+        au.response.headers["X-Audit-Failed"] = "true"
+        with contextlib.suppress(ApiError):
+            await call_worker(
+                worker,
+                "alarm",
+                {
+                    "text": f"audit trail unavailable: STOP by {user.name} executed but not "
+                    "yet recorded (kept, to be recorded late)"
+                },
+            )
+    return {**res, "audited": row is not None}
 
 
-@router.post("/reset", response_model=ResetOut, responses=errors(401, 409, 423))
+@router.post("/reset", response_model=ResetOut, responses=errors(401, 409, 423, 503))
 async def reset(user: LeaseHolder, worker: Live, au: Audit) -> Any:
     """Clears a latched STOP or fault once the machine stands still and the cause is gone."""
+    await au.begin({})
     res = await call_worker(worker, "reset", {"user": user.name})
     await au.ok({}, "reset" if res["reset"] else "nothing latched")
     return res

@@ -37,6 +37,7 @@ async def list_users(user: Admin, db: Db) -> list[UserOut]:
 
 @router.post("", status_code=201, response_model=UserOut, responses=errors(401, 403, 409, 422))
 async def add_user(body: UserIn, user: Admin, db: Db, au: Audit) -> UserOut:
+    await au.begin({"name": body.name, "role": body.role})
     if auth.get_user(db, body.name) is not None:
         raise ApiError(409, "conflict", f"user {body.name!r} exists")
     try:
@@ -53,6 +54,7 @@ async def delete_user(
 ) -> None:
     if name == user.name:
         raise ApiError(409, "conflict", "you cannot delete yourself")
+    await au.begin({"name": name})
     if not await run_in_threadpool(auth.delete_user, db, name):
         raise ApiError(404, "not_found", f"no user {name!r}")
     await au.ok({"name": name}, "user deleted", status=204)

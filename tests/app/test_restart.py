@@ -34,7 +34,10 @@ def test_worker_killed_mid_move_restarts_stopped_at_the_last_pose(api: Api, tmp_
         time.sleep(0.05)
     pose = json.loads((tmp_path / "data" / "last_pose.json").read_text())["joints"]
     s = api.wait(lambda s: any("restarted at the last recorded pose" in a for a in s["alarms"]))
-    assert s["mode"] == "stopped" and s["lease"] is None and s["target"] is None
+    # a crash is a fault: latched until the lease holder resets, never a resumed motion
+    assert s["mode"] == "fault" and s["stop_latched"], s["alarms"]
+    assert any("the live loop crashed (exit -9)" in a for a in s["alarms"])
+    assert s["lease"] is None and s["target"] is None
     for m in ("left", "right"):
         for j in ("zeta", "theta", "phi"):
             js = s["joints"][m][j]
@@ -43,6 +46,13 @@ def test_worker_killed_mid_move_restarts_stopped_at_the_last_pose(api: Api, tmp_
     assert abs(pose["left"]["zeta"]) > 1e-3  # it had moved: not home
     time.sleep(0.5)
     assert api.state()["joints"] == s["joints"]  # and it stays there
+    row = api.audit(action="worker_restart")[0]
+    assert row["user"] == "supervisor" and "crashed (exit -9)" in row["result"]
+    assert api.post("cli", "/field/target", MOVE).status_code == 409  # the lease is gone
+    assert api.post("cli", "/control/acquire", {}).status_code == 200
+    assert api.post("cli", "/field/target", MOVE).status_code == 423  # latched
+    assert api.post("cli", "/reset").status_code == 200
+    assert api.state()["mode"] == "ready"
 
 
 def test_server_restart_comes_up_stopped_where_it_was(tmp_path) -> None:
