@@ -81,6 +81,11 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     data = tmp_path_factory.mktemp("mns_data")
     env = dict(os.environ, MNS_DATA_DIR=str(data), MNS_VISER_PORT=str(_free_port()))
     env.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".numba_cache"))
+    # Chromium renders WebGL in software (SwiftShader) on the same 2 cores as the live
+    # loop: the loop may lag by more than the config's 100 ms fault bound while a frame
+    # renders.  The lag fault itself is tested in tests/app; here it would only stop the
+    # machine under test.
+    env["MNS_LAG_FAULT_S"] = "5.0"
     passwords = {r: secrets.token_urlsafe(12) for r in ROLES}
     code = (
         "import sys\n"
