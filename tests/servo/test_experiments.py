@@ -156,10 +156,11 @@ def test_default_pid_is_a_grid_point_that_meets_the_spec(fixture_cfg):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="twin: the best PID's torque_hf_rms is 0.78x the CTC's, not >= 5x: the CTC's "
-    "C(s) lags at the 55 Hz cable mode (closed-loop damping 1.5 %), the PID's derivative "
-    "damps it (6.8 %), and the 20-bit noiseless encoders give the derivative no noise to "
-    "chatter on (docs/servo.md, item 3)",
+    reason="twin: the best PID's torque_hf_rms is 0.42x the CTC's, not >= 5x: 91 % of the "
+    "CTC's comes within 60 ms of the velocity reversals, from the 60 % Coulomb compensation "
+    "switching sign over its 1 rad/s boundary layer; its C(s) also lags at the 55 Hz cable "
+    "mode (closed-loop damping 1.5 %) where the PID's derivative damps it (6.8 %); the "
+    "20-bit noiseless encoders give the derivative nothing to chatter on (docs/servo.md)",
 )
 def test_paper_smoothness_finding(fixture_cfg):
     from servo import pid_search as ps
