@@ -251,6 +251,34 @@ class Jog:
         return t >= self.expires and abs(self.v) < 1e-12
 
 
+@dataclass
+class Scripted:
+    """An experiment's reference on one joint (index ``i`` of six), precomputed at the
+    servo rate from ``t0``; the other joints hold ``hold``."""
+
+    t0: float
+    period: float
+    i: int
+    r: np.ndarray
+    rd: np.ndarray
+    rdd: np.ndarray
+    hold: np.ndarray
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        k = np.clip(np.round((t - self.t0) / self.period).astype(np.int64) - 1, 0, self.r.size - 1)
+        after = (t - self.t0) > self.r.size * self.period
+        r = np.tile(self.hold, (t.size, 1))
+        rd = np.zeros((t.size, 6))
+        rdd = np.zeros((t.size, 6))
+        r[:, self.i] = self.r[k]
+        rd[:, self.i] = np.where(after, 0.0, self.rd[k])
+        rdd[:, self.i] = np.where(after, 0.0, self.rdd[k])
+        return r, rd, rdd
+
+    def finished(self, t: float) -> bool:
+        return t >= self.t0 + self.r.size * self.period
+
+
 class LiveTwin:
     """Both manipulators of the suite with their servos, for the console's worker.
 
@@ -295,6 +323,7 @@ class LiveTwin:
         self.field_T = np.zeros(3)
         self._last = self._empty_last()
         self._rec: list[dict[str, np.ndarray]] = []
+        self._experiment: dict | None = None
         self.coupling = MagneticCoupling(cfg, self.sim)
         self._refresh_magnetics(force=True)
 
@@ -460,6 +489,147 @@ class LiveTwin:
             if phi * target_v > 0:
                 return target_v * max(margin, 0.0) / self.slow_zone[0]
         return target_v
+
+    # ---- experiments on the live machine --------------------------------------------------
+    def start_experiment(
+        self,
+        kind: str,
+        manipulator: str,
+        joint: str,
+        amplitude: float,
+        frequency: float | None = None,
+        cycles: float = 3.0,
+        move_time: float | None = None,
+        duration: float | None = None,
+    ) -> float:
+        """Run ``mns experiment``'s step or sine on one joint of the live machine (the
+        others hold), from where it stands, within its limits; returns the duration, s.
+
+        The step is shaped by the planner like any move.  The sine is
+        q0 + A sin(2 pi f t) from the joint's present position q0; on the live machine its
+        first cycle is faded in (A (1 - cos(pi f t)) / 2 ... 1) so the reference starts at
+        rest, as the supervisor demands of any motion; CONTRACT's sine metrics start after
+        the first cycle, where the reference is the plain sine.
+        """
+        from servo.pvt import Planner  # noqa: PLC0415
+
+        if manipulator not in MANIPULATORS or joint not in JOINTS:
+            raise ValueError(f"unknown manipulator or joint {manipulator!r}.{joint!r}")
+        if not (math.isfinite(amplitude) and amplitude != 0.0):
+            raise ValueError(f"amplitude must be finite and non-zero; got {amplitude!r}")
+        i = 3 * MANIPULATORS.index(manipulator) + JOINTS.index(joint)
+        Ts = self.period_s
+        q0 = float(self.ref_r[i])
+        hold = self.ref_r.copy()
+        lim = self.cfg.manipulator.joints[joint].limits
+        if kind == "step":
+            run_s = 1.0 if duration is None else float(duration)
+            goal = hold.copy()
+            goal[i] = q0 + amplitude
+            self._check_goal(goal)
+            planner = Planner.from_config(self.cfg.manipulator, self.cfg.servo, joints=(joint,))
+            tr = planner.move([q0], [q0 + amplitude], t0=0.0, move_time=move_time)
+            if tr.duration >= run_s:
+                raise ValueError(
+                    f"duration {run_s:g} s is shorter than the move ({tr.duration:.3f} s)"
+                )
+            t = Ts * np.arange(1, int(round(run_s / Ts)) + 1)
+            r, rd, rdd = (x[:, 0] for x in tr.sample(t))
+            commanded = np.full(t.size, q0 + amplitude)
+        elif kind == "sine":
+            if frequency is None or not (math.isfinite(frequency) and frequency > 0):
+                raise ValueError(f"frequency must be > 0 Hz; got {frequency!r}")
+            if not cycles > 1:
+                raise ValueError(
+                    f"cycles must be > 1 (the metrics start after the first); got {cycles!r}"
+                )
+            w = 2 * math.pi * frequency
+            if (
+                abs(amplitude) * w > lim.velocity_max
+                or abs(amplitude) * w * w > lim.acceleration_max
+            ):
+                raise ValueError(
+                    f"{joint} sine of {abs(amplitude):.4g} at {frequency:g} Hz exceeds "
+                    f"its velocity or acceleration limit"
+                )
+            for x in (q0 + amplitude, q0 - amplitude):
+                g = hold.copy()
+                g[i] = x
+                self._check_goal(g)
+            t = Ts * np.arange(1, int(round(cycles / frequency / Ts)) + 1)
+            T1 = 1.0 / frequency
+            fade = np.where(t < T1, 0.5 * (1 - np.cos(math.pi * t / T1)), 1.0)
+            dfade = np.where(t < T1, 0.5 * math.pi / T1 * np.sin(math.pi * t / T1), 0.0)
+            ddfade = np.where(t < T1, 0.5 * (math.pi / T1) ** 2 * np.cos(math.pi * t / T1), 0.0)
+            sn, cs = np.sin(w * t), np.cos(w * t)
+            r = q0 + amplitude * fade * sn
+            rd = amplitude * (dfade * sn + fade * w * cs)
+            rdd = amplitude * (ddfade * sn + 2 * dfade * w * cs - fade * w * w * sn)
+            commanded = q0 + amplitude * sn
+        else:
+            raise ValueError(f"kind must be 'step' or 'sine'; got {kind!r}")
+        n = t.size
+        if rd[-1] != 0.0:
+            # after the sine, a controlled stop at the joint's acceleration limit (outside
+            # the measured window)
+            a = math.copysign(lim.acceleration_max, -rd[-1])
+            ts = Ts * np.arange(1, int(math.ceil(abs(rd[-1]) / lim.acceleration_max / Ts)) + 1)
+            ts = np.minimum(ts, abs(rd[-1]) / lim.acceleration_max)
+            r = np.concatenate([r, r[-1] + rd[-1] * ts + 0.5 * a * ts**2])
+            rdd = np.concatenate([rdd, np.full(ts.size, a)])
+            rd = np.concatenate([rd, rd[-1] + a * ts])
+        t0 = self.time_s
+        self.motion = Scripted(t0, Ts, i, r, rd, rdd, hold)
+        self.ref_v[:] = 0.0
+        self.eta_end = t0 + r.size * Ts
+        self._experiment = {
+            "kind": kind, "manipulator": manipulator, "joint": joint, "index": i, "t0": t0,
+            "commanded": commanded, "planned": r, "frequency": frequency, "amplitude": amplitude,
+            "move_time": move_time, "chunks": [], "done": False,
+        }  # fmt: skip
+        self._set_mode("moving")
+        return r.size * Ts
+
+    def experiment_result(self) -> dict | None:
+        """The CONTRACT JSON of the experiment once it has run (None while it runs or if
+        it was interrupted: then ``experiment_error`` says why)."""
+        from servo.experiments import (  # noqa: PLC0415
+            ExperimentResult,
+            sine_metrics,
+            step_metrics,
+        )
+
+        ex = self._experiment
+        if ex is None or not ex["chunks"]:
+            return None
+        if not isinstance(self.motion, Scripted) and not ex["done"] and self.mode != "ready":
+            return None
+        data = np.concatenate(ex["chunks"], axis=1)
+        n = ex["commanded"].size  # the measured window (a sine's stop tail is not in it)
+        if data.shape[1] < n:
+            return None
+        data = data[:, :n]
+        ex["done"] = True
+        t = data[0] - ex["t0"] - self.period_s  # the first sample is the experiment's t = 0
+        fs = 1.0 / self.period_s
+        load, tau_m = data[3], data[5]
+        if ex["kind"] == "step":
+            met = step_metrics(t, ex["commanded"], load, tau_m, fs)
+        else:
+            met = sine_metrics(t, ex["commanded"], load, tau_m, fs, ex["frequency"])
+        res = ExperimentResult(
+            kind=ex["kind"], config="live", manipulator=ex["manipulator"], joint=ex["joint"],
+            controller="ctc", unit="m" if ex["joint"] == "zeta" else "rad", metrics=met,
+            t_s=t, reference=ex["commanded"], reference_planned=ex["planned"],
+            position_load=load, position_motor=data[2], torque_command_Nm=data[4],
+            torque_motor_Nm=tau_m, amplitude=ex["amplitude"], frequency_hz=ex["frequency"],
+            move_time_s=ex["move_time"], sample_rate_hz=fs,
+        )  # fmt: skip
+        return res.to_dict()
+
+    @property
+    def experiment_running(self) -> bool:
+        return isinstance(self.motion, Scripted) and not self.motion.finished(self.time_s)
 
     # ---- stopping --------------------------------------------------------------------------
     def stop(self, category: int = 2) -> float:
@@ -710,6 +880,14 @@ class LiveTwin:
         for a, key in enumerate(("field_x_T", "field_y_T", "field_z_T")):
             cols[key] = np.full(n, self.field_T[a])
         self._rec.append(cols)
+        ex = self._experiment
+        if ex is not None and not ex["done"]:
+            m, j = divmod(ex["index"], 3)
+            ex["chunks"].append(np.stack([
+                log.t_s, log.reference[:, m, j], log.position_motor[:, m, j],
+                log.position_load[:, m, j], log.torque_command_Nm[:, m, j],
+                log.torque_motor_Nm[:, m, j],
+            ]))  # fmt: skip
 
     def recording_chunk(self) -> dict[str, np.ndarray]:
         """Full-rate signals since the last call (CONTRACT recording columns)."""

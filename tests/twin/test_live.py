@@ -1,0 +1,88 @@
+"""The live twin as the worker drives it: moves, jogs, stops, field plans, experiments."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from twin.live import LiveTwin, Unreachable
+
+DEG = math.pi / 180
+
+
+@pytest.fixture()
+def twin(suite_cfg):
+    t = LiveTwin(suite_cfg)
+    t.advance(t.planner_ticks)
+    t.hold()
+    return t
+
+
+def _seconds(t: LiveTwin, s: float) -> None:
+    t.advance(int(round(s / t.period_s)))
+
+
+def test_field_plan_reaches_the_direction(twin, suite_cfg):
+    plan = twin.plan_field([0.0, 1.0, 1.0])
+    twin.start_plan(plan)
+    assert twin.mode == "moving"
+    _seconds(twin, plan["duration_s"] + 0.3)
+    b = np.array(twin.snapshot()["field_T"])
+    assert twin.mode == "ready"
+    # issue #4: direction within 0.5 deg, |B| within 5 % of the request (80 mT default)
+    cos = b @ np.array([0.0, 1.0, 1.0]) / (np.linalg.norm(b) * math.sqrt(2))
+    assert math.acos(min(1.0, cos)) < 0.5 * DEG
+    assert np.linalg.norm(b) == pytest.approx(suite_cfg.target.field_magnitude_T, rel=0.05)
+
+
+def test_unreachable_plan_raises_with_nearest(twin):
+    with pytest.raises(Unreachable) as exc:
+        twin.plan_field([0.0, 1.0, 0.0], magnitude_T=0.1)  # 100 mT along y: > 83.7 mT reachable
+    assert exc.value.reason
+
+
+def test_velocity_jog_lasts_200_ms_unless_repeated(twin):
+    twin.jog("left", "theta", velocity=0.2)
+    _seconds(twin, 0.1)
+    assert twin.snapshot()["joints"]["left"]["theta"]["velocity"] > 0.1
+    _seconds(twin, 0.4)  # no repeat: it expired and decelerated
+    th = twin.snapshot()["joints"]["left"]["theta"]
+    assert abs(th["velocity"]) < 1e-3
+    assert twin.mode == "ready"
+    assert 0.02 < th["position"] < 0.2 * 0.2 + 0.02
+
+
+def test_stop_within_v_over_a_plus_detection(twin, suite_cfg):
+    twin.move_joints(np.array([[0.1, 1.5, 0.5], [0.1, -1.5, -0.5]]))
+    _seconds(twin, 0.5)
+    v = np.abs(twin.ref_v)
+    planned = twin.stop()
+    bound = float(np.max(v / twin.a_max)) + suite_cfg.safety.stop_detection_s
+    assert planned <= bound
+    _seconds(twin, planned + 0.05)
+    assert twin.mode == "stopped"
+    assert np.max(np.abs(twin.sim.joint_velocities)) < 1e-2
+
+
+def test_live_experiments_meet_the_spec(twin):
+    """Issue #5: experiments on the live loop, under its supervision (paper Sec. IV specs)."""
+    T = twin.start_experiment("step", "left", "phi", 3 * DEG)
+    _seconds(twin, T + 0.05)
+    m = twin.experiment_result()["metrics"]
+    assert m["rise_time_s"] <= 0.100 and m["settling_time_s"] <= 0.300
+    assert m["steady_state_error"] <= 0.75 * DEG
+    T = twin.start_experiment("sine", "right", "theta", 90 * DEG, frequency=0.5, cycles=3)
+    _seconds(twin, T + 0.05)
+    res = twin.experiment_result()
+    assert res["kind"] == "sine" and res["manipulator"] == "right"
+    assert res["metrics"]["max_tracking_error"] <= 0.375 * DEG
+    assert twin.mode == "ready"
+
+
+def test_experiment_refuses_what_the_limits_forbid(twin):
+    with pytest.raises(ValueError, match="limit"):
+        twin.start_experiment("sine", "left", "phi", 80 * DEG, frequency=0.5)
+    with pytest.raises(ValueError, match="soft limits"):
+        twin.start_experiment("step", "left", "theta", 4.0)
