@@ -316,7 +316,7 @@ class LiveTwin:
         r0 = q0.reshape(6).copy()
         self.ref_r = r0.copy()
         self.ref_v = np.zeros(6)
-        self.motion: Hold | PVTPath | Stop | Jog = Hold(r0)
+        self.motion: Hold | PVTPath | Stop | Jog | Scripted = Hold(r0)
         self.target: dict | None = None
         self.plan: dict | None = None
         self.eta_end: float | None = None
@@ -568,7 +568,6 @@ class LiveTwin:
             commanded = q0 + amplitude * sn
         else:
             raise ValueError(f"kind must be 'step' or 'sine'; got {kind!r}")
-        n = t.size
         if rd[-1] != 0.0:
             # after the sine, a controlled stop at the joint's acceleration limit (outside
             # the measured window)
