@@ -115,6 +115,9 @@ class Supervisor:
         self.lag_histogram = [0] * (len(self.LAG_BINS_S) + 1)
         self.lag_warnings = 0
         self.paused_s = 0.0
+        #: the last injected stall (fault injection only): its length and how far behind
+        #: wall time the loop found itself after it, s
+        self.injected_stall: dict[str, float] | None = None
         self._lag_warned = False
         self._snap: dict[str, Any] = twin.snapshot()
         self.restored = restored
@@ -498,6 +501,7 @@ class Supervisor:
             "paused_s": self.paused_s,
             "lag_histogram_bins_s": list(self.LAG_BINS_S),
             "lag_histogram": list(self.lag_histogram),
+            "injected_stall": self.injected_stall,
         }
         s["recording"] = getattr(self.recorder, "current_id", None)
         s["live_loop"] = {"alive": True, "crash": self.crash_words or None}

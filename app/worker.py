@@ -7,7 +7,9 @@ end on every telemetry instant and on the lease's heartbeat deadline, so the
 supervisor's checks happen on time in simulated time.  Commands are applied between
 chunks, that is at servo ticks.  While a command is handled (a field plan may take a
 while) simulated time pauses; the pause is reported as ``loop.paused_s`` and not as
-lag.  Lag (simulated time behind wall time after a chunk) is what the supervisor judges.
+lag.  Lag (simulated time behind wall time after a chunk) is what the supervisor judges;
+a pass that starts further behind than the lag fault is judged before its chunk runs,
+so a stalled loop stops the machine at the stalled instant, not one chunk later.
 
 The channel is one duplex pipe of tuples:
 
@@ -193,11 +195,11 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 raise Refused(422, "invalid", f"stall seconds must be in (0, {MAX_STALL_S}]")
             stall_s = float(seconds)
             log.warning("fault injection: the loop stalls for %.3f s", stall_s)
-            return {"fault": fault, "seconds": stall_s}
+            return {"fault": fault, "seconds": stall_s, "time_s": sup.now}
         if fault == "audit_write_failure":
             db.fail_audit_writes = bool(on)
             log.warning("fault injection: audit writes %s", "fail" if on else "work again")
-            return {"fault": fault, "on": bool(on)}
+            return {"fault": fault, "on": bool(on), "time_s": sup.now}
         raise Refused(422, "invalid", f"unknown fault {fault!r}")
 
     # compile and warm up before the clock starts: a first advance may JIT the kernel
@@ -251,13 +253,16 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 conn.send(("state", plain(sup.state())))
                 conn.send(reply)
                 published = True
+            stalled = 0.0
             if stall_s > 0.0:  # an injected stall: the loop does not run, time goes on
                 time.sleep(stall_s)
-                stall_s = 0.0
+                stalled, stall_s = stall_s, 0.0
 
             target = sim0 + (time.monotonic() - wall0)
             due = int((target - twin.time_s) / period + 1e-6)
             behind = target - twin.time_s
+            if stalled:
+                sup.injected_stall = {"seconds": stalled, "behind_s": behind, "time_s": sup.now}
             if behind > sup.lag_fault_s and not broken:
                 # judged before the late chunk runs, so the fault stop starts at once
                 sup.note_lag(behind)

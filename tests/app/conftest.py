@@ -156,9 +156,16 @@ def free_port() -> int:
 
 
 class Server:
-    def __init__(self, data_dir: Path, twin: str = FAKE, port: int | None = None) -> None:
+    def __init__(
+        self,
+        data_dir: Path,
+        twin: str = FAKE,
+        port: int | None = None,
+        extra_env: dict[str, str] | None = None,
+    ) -> None:
         self.data_dir = data_dir
         self.twin = twin
+        self.extra_env = dict(extra_env or {})
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc: subprocess.Popen | None = None
@@ -175,6 +182,8 @@ class Server:
             PYTHONPATH=os.pathsep.join([str(HERE), str(REPO), env.get("PYTHONPATH", "")]),
         )
         env.setdefault("NUMBA_CACHE_DIR", str(REPO / ".numba_cache"))
+        env.pop("MNS_FAULT_INJECTION", None)  # only where a test asks for it
+        env.update(self.extra_env)
         return env
 
     def start(self, timeout_s: float = 120.0) -> Server:
