@@ -1,0 +1,116 @@
+"""Hypothesis on ``WS /api/v1/telemetry``: arbitrary text, bytes and JSON sent by an
+authenticated client to a real server (fake twin).  The socket is read-only: whatever
+arrives is discarded, so no message may be an error on the server, end the stream, or
+change the machine (no command accepted: mode, lease, target and the audit trail stay
+as they were).
+
+``MNS_FUZZ_EXAMPLES`` sets the number of messages (default 40; ``make fuzz`` 1000).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import httpx
+import pytest
+from conftest import Server, make_settings, password, seed_users
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+websockets = pytest.importorskip("websockets")
+from websockets.sync.client import connect  # noqa: E402
+
+EXAMPLES = int(os.environ.get("MNS_FUZZ_EXAMPLES", "40"))
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=50),
+    lambda kids: st.lists(kids, max_size=5) | st.dictionaries(st.text(max_size=20), kids),
+    max_leaves=20,
+)
+commands = st.fixed_dictionaries(
+    {
+        "type": st.sampled_from(["heartbeat", "stop", "target", "jog", "reset", "acquire"]),
+        "direction": st.lists(st.floats(), min_size=0, max_size=4),
+        "user": st.sampled_from(["cli", "adm", "svc"]),
+    }
+)
+messages = st.one_of(
+    st.text(max_size=2000),
+    st.binary(max_size=4000),
+    json_values.map(lambda v: json.dumps(v, allow_nan=True)),
+    commands.map(json.dumps),
+)
+
+
+@pytest.fixture(scope="module")
+def ws_server(tmp_path_factory):
+    d = tmp_path_factory.mktemp("wsfuzz") / "data"
+    seed_users(make_settings(d))
+    srv = Server(d).start()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def tokens(ws_server) -> dict[str, str]:
+    out = {}
+    for u in ("obs", "cli", "adm"):
+        r = httpx.post(
+            ws_server.url + "/api/v1/auth/token", data={"username": u, "password": password(u)}
+        )
+        out[u] = r.json()["access_token"]
+    return out
+
+
+def _audit_top(srv, tokens) -> tuple[int, dict]:
+    r = httpx.get(
+        srv.url + "/api/v1/audit",
+        params={"limit": 1},
+        headers={"Authorization": f"Bearer {tokens['adm']}"},
+    )
+    row = r.json()["items"][0]
+    return row["id"], row
+
+
+def test_arbitrary_messages_are_discarded(ws_server, tokens) -> None:
+    url = ws_server.url.replace("http", "ws") + "/api/v1/telemetry"
+    h = {"Authorization": f"Bearer {tokens['cli']}"}
+    # the clinician is in control: a message that acted as a command could move something
+    assert httpx.post(ws_server.url + "/api/v1/control/acquire", headers=h).status_code == 200
+    audit0, _ = _audit_top(ws_server, tokens)
+    with connect(url, additional_headers=h, open_timeout=10, max_size=2**24) as ws:
+        first = json.loads(ws.recv(timeout=10))
+
+        @settings(
+            max_examples=EXAMPLES,
+            deadline=None,
+            derandomize=True,
+            suppress_health_check=list(HealthCheck),
+        )
+        @given(msg=messages)
+        def send_one(msg) -> None:
+            ws.send(msg)
+            s = json.loads(ws.recv(timeout=10))  # the stream goes on
+            assert s["mode"] == first["mode"] and s["target"] is None
+            assert not s["stop_latched"]
+            assert s["lease"] is None or s["lease"]["holder"] == "cli"
+            hb = httpx.post(ws_server.url + "/api/v1/control/heartbeat", headers=h)
+            if hb.status_code == 409:  # lapsed while hypothesis was generating: take it again
+                httpx.post(ws_server.url + "/api/v1/control/acquire", headers=h)
+
+        send_one()
+        s = json.loads(ws.recv(timeout=10))
+        assert s["mode"] == first["mode"] and not s["stop_latched"]
+    rows = httpx.get(
+        ws_server.url + "/api/v1/audit",
+        params={"limit": 1000},
+        headers={"Authorization": f"Bearer {tokens['adm']}"},
+    ).json()["items"]
+    new = [r for r in rows if r["id"] > audit0]
+    # no command but ours was audited, so none ran; the lease may lapse between examples
+    # (the heartbeats here follow the messages): the supervisor records it, we retake it
+    ours = {"lease_lost", "POST /control/acquire", "POST /control/heartbeat"}
+    assert all(r["action"] in ours for r in new), [r for r in new if r["action"] not in ours]
+    log = ws_server.log.read_text()
+    assert "Traceback" not in log and "Exception in ASGI" not in log, log[-3000:]
