@@ -41,7 +41,7 @@ test: $(STAMP) chromium lint typecheck
 	$(BIN)/python -m pytest -q --timeout=900
 
 fuzz: $(STAMP)
-	MNS_FUZZ_EXAMPLES=1000 $(BIN)/python -m pytest -q tests/app/test_schemathesis.py --timeout=7200
+	MNS_FUZZ_EXAMPLES=1000 $(BIN)/python -m pytest -q tests/app/test_schemathesis.py tests/app/test_ws_fuzz.py --timeout=7200
 
 bench: $(STAMP)
 	$(BIN)/mns bench

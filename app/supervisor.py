@@ -464,16 +464,46 @@ class Supervisor:
         return {"latched": False, "mode": self._mode(), "reset": True}
 
     def cmd_live_experiment(self, user: str, **options: Any) -> dict[str, Any]:
+        """Start ``mns experiment``'s step or sine on the live machine (the lease holder,
+        not latched); :meth:`cmd_live_experiment_result` reports it."""
         self._require_motion(user)
-        run = getattr(self.twin, "run_experiment", None)
-        if run is None:
+        start = getattr(self.twin, "start_experiment", None)
+        if start is None:
             raise Refused(
-                422,
-                "unsupported",
-                "live experiments need LiveTwin.run_experiment, which this twin lacks; "
-                'use "target": "sim"',
+                422, "unsupported", 'this twin runs no live experiments; use "target": "sim"'
             )
-        return dict(run(options))
+        if options.get("controller", "ctc") != "ctc":
+            raise Refused(
+                422, "invalid", "the live machine runs its computed-torque servo; "
+                'a PID comparison runs on "target": "sim"'
+            )  # fmt: skip
+        joint = options["joint"]
+        if joint == "zeta":
+            amplitude = float(options["amplitude_mm"]) * 1e-3
+        else:
+            amplitude = math.radians(float(options["amplitude_deg"]))
+        try:
+            duration = start(
+                options["kind"], options.get("manipulator", "left"), joint, amplitude,
+                frequency=options.get("frequency_hz"), cycles=float(options.get("cycles", 3)),
+                move_time=options.get("move_time_s"), duration=options.get("duration_s"),
+            )  # fmt: skip
+        except ValueError as exc:
+            raise Refused(422, "limit", str(exc)) from exc
+        self._snap = self.twin.snapshot()
+        return {"started": True, "duration_s": float(duration), "time_s": self.now}
+
+    def cmd_live_experiment_result(self, user: str = "") -> dict[str, Any]:
+        """``running``, ``done`` with the CONTRACT JSON, or ``failed`` with the reason (a
+        STOP, a fault or a lost lease interrupted it)."""
+        result = getattr(self.twin, "experiment_result", None)
+        res = result() if result is not None else None
+        if res is not None:
+            return {"status": "done", "result": res}
+        if getattr(self.twin, "experiment_running", False) and not self.latched:
+            return {"status": "running"}
+        why = self.latch_reason or self.fault_reason or "interrupted"
+        return {"status": "failed", "reason": str(why)}
 
     # ---- state --------------------------------------------------------------------
     def state(self) -> dict[str, Any]:

@@ -7,8 +7,10 @@ lease and runs on the live loop under the supervisor.
 
 from __future__ import annotations
 
+import asyncio
 import os
 import tempfile
+import time
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Request
@@ -116,8 +118,30 @@ class IdentifyIn(Strict):
         return a
 
 
-async def _live(worker, user, options: dict[str, Any]) -> None:
-    await call_worker(worker, "live_experiment", {"user": user.name, **options})
+async def _live(worker, user, options: dict[str, Any]) -> dict[str, Any]:
+    return await call_worker(worker, "live_experiment", {"user": user.name, **options})
+
+
+async def _follow_live(worker, job, duration_s: float) -> None:
+    """Poll the live loop until the experiment it runs has a result (or failed)."""
+    deadline = time.monotonic() + duration_s + 30.0
+    job.status = "running"
+    while time.monotonic() < deadline:
+        await asyncio.sleep(0.2)
+        try:
+            r = await worker.call("live_experiment_result", {})
+        except Exception as exc:  # noqa: BLE001 - the job reports, the loop goes on
+            job.status, job.error = "failed", f"the live loop did not answer: {exc}"
+            break
+        if r["status"] == "done":
+            job.status, job.result = "done", r["result"]
+            break
+        if r["status"] == "failed":
+            job.status, job.error = "failed", r["reason"]
+            break
+    else:
+        job.status, job.error = "failed", "the live experiment did not finish in time"
+    job.finished_utc = time.strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
 def _export_csv(db, rec_id: str) -> str:
@@ -143,7 +167,14 @@ async def experiments(
     params = body.model_dump()
     await au.begin(params)
     if body.target == "live":
-        await _live(worker, user, params)
+        started = await _live(worker, user, params)
+        job = jobs.track("experiment", user.name)
+        request.app.state.live_jobs = getattr(request.app.state, "live_jobs", set())
+        task = asyncio.create_task(_follow_live(worker, job, started["duration_s"]))
+        request.app.state.live_jobs.add(task)  # keep a reference until it ends
+        task.add_done_callback(request.app.state.live_jobs.discard)
+        await au.ok(params, {"job": job.id, "live": True}, status=202)
+        return job_out(job)
     job = jobs.submit("experiment", user.name, body.argv(_config_path(request, body.config)))
     await au.ok(params, {"job": job.id}, status=202)
     return job_out(job)
@@ -161,7 +192,15 @@ async def identify(
     params = body.model_dump()
     await au.begin(params)
     if body.target == "live":
-        await _live(worker, user, params)
+        # the Sec. III experiments lock the load or vent the air piston: not something
+        # to do to a suite at the patient's side.  What the live machine gives is its
+        # recordings (of jogs and live experiments), which /identify reads.
+        raise ApiError(
+            422,
+            "unsupported",
+            "identification does not run on the live machine; record a live experiment "
+            '(POST /experiments with "target": "live") and identify it with "from_recording"',
+        )
     argv = body.argv(_config_path(request, body.config))
     cleanup: list[str] = []
     if body.from_recording:

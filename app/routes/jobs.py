@@ -97,6 +97,13 @@ class JobManager:
         self._q.put(job)
         return job
 
+    def track(self, kind: str, user: str) -> Job:
+        """A job that something else runs (a live experiment followed by the web side)."""
+        job = Job(secrets.token_hex(8), kind, user, [], cleanup=[])
+        job.status = "running"
+        self.jobs[job.id] = job
+        return job
+
     def _run(self) -> None:
         while True:
             job = self._q.get()

@@ -1,0 +1,105 @@
+"""Experiments on the live machine (issue #5: ``"target": "live"``): the lease holder runs
+``mns experiment``'s step or sine on the live loop under the safety supervisor, and polls
+the job for the CONTRACT JSON.  On the real twin."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import pytest
+from conftest import REAL, make_settings, running_app
+
+pytest.importorskip("twin.live")
+
+DEG = math.pi / 180
+
+
+class Heartbeats:
+    def __init__(self, api, user: str) -> None:
+        self.api, self.user = api, user
+        self.run = True
+        self.t = threading.Thread(target=self._loop, daemon=True)
+
+    def _loop(self) -> None:
+        while self.run:
+            self.api.post(self.user, "/control/heartbeat", json={})
+            time.sleep(0.1)
+
+    def __enter__(self):
+        self.t.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.run = False
+        self.t.join(2)
+
+
+def _job(api, user: str, job_id: str, timeout_s: float) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        j = api.get(user, f"/jobs/{job_id}").json()
+        if j["status"] in ("done", "failed"):
+            return j
+        time.sleep(0.2)
+    raise AssertionError(f"job {job_id} did not finish in {timeout_s} s")
+
+
+@pytest.fixture(scope="module")
+def live_api(tmp_path_factory):
+    settings = make_settings(tmp_path_factory.mktemp("live") / "data", twin=REAL)
+    with running_app(settings) as a:
+        yield a
+
+
+def test_live_step_meets_the_spec(live_api):
+    api = live_api
+    assert api.post("svc", "/control/acquire", json={}).status_code == 200
+    with Heartbeats(api, "svc"):
+        api.post("svc", "/reset", json={})
+        body = {"kind": "step", "joint": "phi", "amplitude_deg": 3.0, "target": "live"}
+        r = api.post("svc", "/experiments", json=body)
+        assert r.status_code == 202, r.text
+        j = _job(api, "svc", r.json()["id"], 30)
+    assert j["status"] == "done", j
+    res = j["result"]
+    assert res["kind"] == "step" and res["config"] == "live" and res["unit"] == "rad"
+    m = res["metrics"]
+    # paper Sec. IV requirements (i)-(iii)
+    assert m["rise_time_s"] <= 0.100 and m["settling_time_s"] <= 0.300
+    assert m["steady_state_error"] <= 0.75 * DEG
+    assert len(res["samples"]["t_s"]) == len(res["samples"]["position_load"]) > 1000
+    api.post("svc", "/control/release", json={})
+
+
+def test_live_experiment_needs_the_lease_and_stop_interrupts_it(live_api):
+    api = live_api
+    body = {"kind": "sine", "joint": "theta", "amplitude_deg": 30.0, "frequency_hz": 0.5,
+            "target": "live"}  # fmt: skip
+    r = api.post("svc", "/experiments", json=body)
+    assert r.status_code == 409, r.text  # no lease
+    assert api.post("svc", "/control/acquire", json={}).status_code == 200
+    with Heartbeats(api, "svc"):
+        r = api.post("svc", "/experiments", json=body)
+        assert r.status_code == 202, r.text
+        time.sleep(1.0)
+        assert api.post("obs", "/stop", json={}).status_code == 200
+        j = _job(api, "svc", r.json()["id"], 30)
+        assert j["status"] == "failed" and "STOP" in j["error"], j
+        r = api.post("svc", "/experiments", json=body)
+        assert r.status_code == 423, r.text  # latched
+        api.wait(lambda s: s["mode"] == "stopped", 10)
+        assert api.post("svc", "/reset", json={}).status_code == 200
+    api.post("svc", "/control/release", json={})
+
+
+def test_live_pid_is_refused_with_a_reason(live_api):
+    api = live_api
+    assert api.post("svc", "/control/acquire", json={}).status_code == 200
+    with Heartbeats(api, "svc"):
+        body = {"kind": "step", "joint": "phi", "amplitude_deg": 3.0, "controller": "pid",
+                "target": "live"}  # fmt: skip
+        r = api.post("svc", "/experiments", json=body)
+        assert r.status_code == 422 and "sim" in r.json()["detail"]["message"], r.text
+    api.post("svc", "/control/release", json={})
