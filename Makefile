@@ -43,6 +43,9 @@ test: $(STAMP) chromium lint typecheck
 fuzz: $(STAMP)
 	MNS_FUZZ_EXAMPLES=1000 $(BIN)/python -m pytest -q tests/app/test_schemathesis.py tests/app/test_ws_fuzz.py --timeout=7200
 
+soak: $(STAMP)
+	$(BIN)/python -m twin.soak --minutes 60
+
 bench: $(STAMP)
 	$(BIN)/mns bench
 
