@@ -100,15 +100,17 @@ def main(argv: list[str] | None = None) -> int:
     if argv and "--json" in argv:
         print(json.dumps([asdict(r) for r in rows], indent=1))
         return 0
-    print("| fault | detected after | safe state | motion after detection | alarm |")
-    print("|---|---|---|---|---|")
+    print(
+        "| fault | speed at the fault | detected after | safe state | motion after detection | alarm |"
+    )
+    print("|---|---|---|---|---|---|")
     for r in rows:
         det = "no" if r.detection_time_s is None else f"{r.detection_time_s * 1e3:.1f} ms"
         state = f"{r.mode}, brakes {'on' if r.brakes_on else 'off'}, " + (
             "standstill" if r.standstill else "moving"
         )
         dev = f"{math.degrees(r.deviation_rad):.3f} deg, {r.deviation_m * 1e3:.3f} mm"
-        print(f"| {r.what} | {det} | {state} | {dev} | {r.alarm} |")
+        print(f"| {r.what} | {r.speed_at_fault:.2f} rad/s | {det} | {state} | {dev} | {r.alarm} |")
     return 0
 
 
