@@ -89,6 +89,35 @@ def kernel_speed(cfg: SuiteConfig, seconds: float = 20.0) -> dict:
     return {"simulated_s": sim_s, "wall_s": wall, "real_time_factor": sim_s / wall}
 
 
+def coupling_error(cfg: SuiteConfig, seconds: float = 10.0) -> dict:
+    """Largest error of the magnetic torques the kernel used (the refreshed surrogate)
+    against the full model (6 Gauss points), after every planner block of the benchmark's
+    motion; absolute (N, N·m, N·m) and as a share of each motor's rated torque."""
+    from twin.magnetics import joint_torques  # noqa: PLC0415
+
+    sim = simulator_for(cfg, mode="ctc", joints=reference(np.zeros(1))[0, :, :, 0])
+    coupling = MagneticCoupling(cfg, sim)
+    coupling.refresh(force=True)
+    block = int(round(cfg.servo.planner_period_s / cfg.servo.period_s))
+    mech = cfg.manipulator.mechanism
+    ratio = np.array(
+        [mech.N_Z * mech.P, mech.N_T1 * mech.N_T2, mech.N_P * mech.r_phi / mech.r_alpha]
+    )
+    rated = np.array(
+        [cfg.manipulator.joints[j].motor.rated_torque_Nm for j in ("zeta", "theta", "phi")]
+    )
+    worst = np.zeros(3)
+    for _ in range(int(round(seconds / (block * cfg.servo.period_s)))):
+        t = sim.time_s + cfg.servo.period_s * np.arange(1, block + 1)
+        sim.run(reference(t), log_every=0)
+        q = sim.joint_positions
+        err = np.abs(sim.external_torques(q.reshape(-1)) - joint_torques(cfg, q)).max(axis=0)
+        worst = np.maximum(worst, err)
+        coupling.refresh()
+    return {"max_error": worst.tolist(), "max_error_pct_of_rated_motor_torque":
+            (100 * worst / ratio / rated).tolist()}  # fmt: skip
+
+
 # --- the peer ----------------------------------------------------------------------------
 def peer_speed(cfg: SuiteConfig, seconds: float = 0.2) -> dict:
     """Real-time factor of the scipy ``solve_ivp`` peer over ``seconds``."""
@@ -196,6 +225,7 @@ def bench(cfg: SuiteConfig, seconds: float = 20.0, peer_seconds: float = 0.2) ->
     peer = peer_speed(cfg, peer_seconds)
     return {
         "twin": twin,
+        "coupling_error": coupling_error(cfg),
         "kernel_only": kern,
         "peer_solve_ivp": peer,
         "ratio_twin_to_peer": twin["real_time_factor"] / peer["real_time_factor"],
