@@ -113,6 +113,7 @@ class Supervisor:
         self.lag_s = 0.0
         self.max_lag_s = 0.0
         self.lag_histogram = [0] * (len(self.LAG_BINS_S) + 1)
+        self.scheduling = "normal"
         self.lag_warnings = 0
         self.paused_s = 0.0
         #: the last injected stall (fault injection only): its length and how far behind
@@ -531,6 +532,7 @@ class Supervisor:
             "paused_s": self.paused_s,
             "lag_histogram_bins_s": list(self.LAG_BINS_S),
             "lag_histogram": list(self.lag_histogram),
+            "scheduling": self.scheduling,
             "injected_stall": self.injected_stall,
         }
         s["recording"] = getattr(self.recorder, "current_id", None)

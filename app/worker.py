@@ -49,6 +49,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -134,6 +135,26 @@ def write_pose(path: str | Path, joints: dict[str, Any], time_s: float) -> None:
     os.replace(tmp, path)
 
 
+def realtime_scheduling(priority: int = 10) -> str:
+    """Ask the OS to run the live loop ahead of the web process and everything else:
+    SCHED_FIFO at ``priority`` where permitted (root, or CAP_SYS_NICE), else a raised nice
+    value, else nothing.  The loop sleeps between its blocks, and Linux keeps 5 % of each
+    second for other tasks (sched_rt_runtime_us), so it cannot starve the machine.
+    ``MNS_REALTIME=0`` leaves the scheduling alone.  Returns what was obtained."""
+    if os.environ.get("MNS_REALTIME", "1") in ("0", "false", "no"):
+        return "normal (MNS_REALTIME=0)"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return f"SCHED_FIFO {priority}"
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, -10)
+        return "nice -10"
+    except (AttributeError, OSError):
+        return "normal (no permission for real-time scheduling)"
+
+
 # ---- the worker process ---------------------------------------------------------------
 def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     """Entry point of the worker process."""
@@ -146,6 +167,8 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     from app.supervisor import Supervisor
     from twin.config import load_suite
 
+    scheduling = realtime_scheduling()
+    log.info("live loop scheduling: %s", scheduling)
     cfg = load_suite(wc.config_path)
     cls, unreachable = load_twin_class(wc.twin)
     restored = read_pose(wc.pose_path)
@@ -202,6 +225,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
             return {"fault": fault, "on": bool(on), "time_s": sup.now}
         raise Refused(422, "invalid", f"unknown fault {fault!r}")
 
+    sup.scheduling = scheduling
     # compile and warm up before the clock starts: a first advance may JIT the kernel
     twin.advance(1)
     twin.recording_chunk()
@@ -220,11 +244,18 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     next_persist = wall0 + wc.persist_period_s
     broken = False
 
-    def persist() -> None:
+    # the pose is written (with fsync) off the loop's thread: a slow disk must not make
+    # the live loop lag; one writer keeps the writes in order
+    writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mns-pose")
+
+    def _write(joints: dict, t: float) -> None:
         try:
-            write_pose(wc.pose_path, twin.joints(), twin.time_s)
+            write_pose(wc.pose_path, joints, t)
         except Exception:  # noqa: BLE001 - persistence must not stop the loop
             log.exception("could not persist the pose")
+
+    def persist() -> None:
+        writer.submit(_write, twin.joints(), float(twin.time_s))
 
     try:
         while True:
@@ -303,6 +334,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         return
     finally:
         persist()
+        writer.shutdown(wait=True)
         if recorder.active:
             try:
                 recorder.append(twin.recording_chunk())
