@@ -29,8 +29,6 @@ from conftest import REAL, Server, make_settings, seed_users
 from faultkit import Client, DelayProxy, Heartbeats, recording, stop_deviation, top_speed
 from faultkit import worker_pid as find_worker
 
-pytest.importorskip("twin.live")
-
 DEV_RAD, DEV_M = 0.05, 0.005  # issue 8: deviation from the planned stop
 HEARTBEAT_TIMEOUT_S = 0.5  # configs/suite.toml [safety]
 PERIOD_S = 0.0005  # configs/suite.toml [servo]

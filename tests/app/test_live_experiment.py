@@ -11,8 +11,6 @@ import time
 import pytest
 from conftest import REAL, make_settings, running_app
 
-pytest.importorskip("twin.live")
-
 DEG = math.pi / 180
 
 

@@ -87,9 +87,6 @@ def test_scripted_session_example(server_factory, tmp_path) -> None:
 
 def test_real_twin_server_jog_and_stop(server_factory) -> None:
     """Needs the real twin (twin.live.LiveTwin): a full server on the physics."""
-    import pytest
-
-    pytest.importorskip("twin.live")
     from conftest import REAL
 
     srv = server_factory(twin=REAL)

@@ -88,8 +88,9 @@ def _worst_stop_s(cfg) -> float:
 
 
 def _real(cfg):
-    live = pytest.importorskip("twin.live")
-    return live.LiveTwin(cfg)
+    from twin.live import LiveTwin
+
+    return LiveTwin(cfg)
 
 
 def test_real_twin_stop_at_speed_within_the_stopping_time(suite_cfg) -> None:

@@ -17,9 +17,7 @@ import pytest
 from conftest import Server, make_settings, password, seed_users
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-websockets = pytest.importorskip("websockets")
-from websockets.sync.client import connect  # noqa: E402
+from websockets.sync.client import connect
 
 EXAMPLES = int(os.environ.get("MNS_FUZZ_EXAMPLES", "40"))
 

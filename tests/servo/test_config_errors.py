@@ -12,7 +12,6 @@ faults are also checked through the CLI: exit code 2 and one line on stderr
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import re
 import subprocess
@@ -411,8 +410,6 @@ CLI_FAULTS = [
 @pytest.mark.parametrize("fault", CLI_FAULTS, ids=[f.id for f in CLI_FAULTS])
 def test_cli_exits_2_with_one_line(fault: Fault, sources, tmp_path, repo_root):
     """``mns experiment step ... --config BROKEN`` exits 2 with the loader's one line."""
-    if importlib.util.find_spec("app.commands.experiment") is None:
-        pytest.skip("mns experiment does not exist yet (app/commands/experiment.py)")
     path = _write(tmp_path, sources[F], fault)
     argv = ["experiment", "step", "--joint", "phi", "--amplitude-deg", "3", "--config", str(path)]
     env = dict(os.environ, PYTHONWARNINGS="ignore")
