@@ -135,6 +135,61 @@ def write_pose(path: str | Path, joints: dict[str, Any], time_s: float) -> None:
     os.replace(tmp, path)
 
 
+class Outbox:
+    """The worker's sends to the web process, off the live loop's thread.
+
+    A pipe blocks its writer when the reader falls behind; the web process (lower
+    priority, busy with telemetry clients) must never stall the loop that way.  A sender
+    thread writes: a command's state and acknowledgement in order, and of the periodic
+    states only the latest (a slow reader gets fresher states, not a backlog).
+    """
+
+    def __init__(self, conn: Connection) -> None:
+        self.conn = conn
+        self._q: list[Any] = []
+        self._latest: Any = None
+        self._cv = threading.Condition()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="mns-outbox", daemon=True)
+        self._thread.start()
+
+    def reply(self, state: Any, ack: Any) -> None:
+        """A command's answer, with the state it left (the web side reads them in order)."""
+        with self._cv:
+            self._latest = None  # older than this state
+            self._q += [state, ack]
+            self._cv.notify()
+
+    def state(self, state: Any) -> None:
+        """A periodic state; replaces one not yet sent."""
+        with self._cv:
+            self._latest = state
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._q and self._latest is None and not self._closed:
+                    self._cv.wait()
+                if self._closed and not self._q and self._latest is None:
+                    return
+                batch, self._q = self._q, []
+                if self._latest is not None:
+                    batch.append(self._latest)
+                    self._latest = None
+            try:
+                for msg in batch:
+                    self.conn.send(msg)
+            except (BrokenPipeError, OSError):
+                return
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify()
+        self._thread.join(2.0)
+
+
 def realtime_scheduling(priority: int = 10) -> str:
     """Ask the OS to run the live loop ahead of the web process and everything else:
     SCHED_FIFO at ``priority`` where permitted (root, or CAP_SYS_NICE), else a raised nice
@@ -236,6 +291,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     pub_dt = 1.0 / wc.state_rate_hz
     ppid = os.getppid()
     conn.send(("ready", {"pid": os.getpid(), "period_s": period, "restored": restored}))
+    outbox = Outbox(conn)
 
     wall0 = time.monotonic()
     sim0 = float(twin.time_s)
@@ -281,8 +337,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 dt = time.monotonic() - t0
                 wall0 += dt  # simulated time pauses while a command is handled
                 sup.paused_s += dt
-                conn.send(("state", plain(sup.state())))
-                conn.send(reply)
+                outbox.reply(("state", plain(sup.state())), reply)
                 published = True
             stalled = 0.0
             if stall_s > 0.0:  # an injected stall: the loop does not run, time goes on
@@ -315,7 +370,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 if lag > sup.lag_fault_s:  # faulted: relock the clock
                     wall0, sim0 = time.monotonic(), float(twin.time_s)
             if twin.time_s >= next_pub - 1e-9 and not published:
-                conn.send(("state", plain(sup.state())))
+                outbox.state(("state", plain(sup.state())))
                 next_pub = max(next_pub + pub_dt, float(twin.time_s))
             if twin.time_s >= next_rec:
                 chunk = twin.recording_chunk()
@@ -335,6 +390,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     finally:
         persist()
         writer.shutdown(wait=True)
+        outbox.close()
         if recorder.active:
             try:
                 recorder.append(twin.recording_chunk())
