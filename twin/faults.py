@@ -100,9 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     if argv and "--json" in argv:
         print(json.dumps([asdict(r) for r in rows], indent=1))
         return 0
-    print(
-        "| fault | speed at the fault | detected after | safe state | motion after detection | alarm |"
-    )
+    cols = ("fault", "speed at the fault", "detected after", "safe state",
+            "motion after detection", "alarm")  # fmt: skip
+    print("| " + " | ".join(cols) + " |")
     print("|---|---|---|---|---|---|")
     for r in rows:
         det = "no" if r.detection_time_s is None else f"{r.detection_time_s * 1e3:.1f} ms"
