@@ -24,6 +24,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from app.lease import Refused
+
 _STATUS_CODES = {
     400: "invalid",
     401: "not_authenticated",
@@ -39,15 +41,9 @@ _STATUS_CODES = {
 }
 
 
-class ApiError(Exception):
-    """An answer other than success, with a stable code and words for a person."""
-
-    def __init__(self, status: int, code: str, message: str, **extra: Any) -> None:
-        super().__init__(message)
-        self.status = status
-        self.code = code
-        self.message = message
-        self.extra = extra
+class ApiError(Refused):
+    """An answer other than success, with a stable code and words for a person (the
+    HTTP side of :class:`app.lease.Refused`: the same status, code, message, extra)."""
 
     def detail(self) -> dict[str, Any]:
         return {"code": self.code, "message": self.message, **self.extra}

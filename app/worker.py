@@ -57,6 +57,8 @@ from typing import Any
 
 import numpy as np
 
+from app.lease import Refused
+
 log = logging.getLogger("mns.worker")
 
 MAX_CHUNK_S = 0.02
@@ -217,7 +219,6 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     logging.basicConfig(level=logging.INFO, format="worker: %(message)s")
     from app import audit
     from app.db import Database
-    from app.lease import Refused
     from app.recordings import Recorder
     from app.supervisor import Supervisor
     from twin.config import load_suite
@@ -404,10 +405,8 @@ class WorkerUnavailable(Exception):
     pass
 
 
-class WorkerRefused(Exception):
-    def __init__(self, status: int, code: str, message: str, extra: dict[str, Any]) -> None:
-        super().__init__(message)
-        self.status, self.code, self.message, self.extra = status, code, message, extra
+class WorkerRefused(Refused):
+    """The live loop's refusal of a command, as the web side receives it."""
 
 
 class WorkerClient:
@@ -567,7 +566,7 @@ class WorkerClient:
             ) from exc
         if not ok:
             raise WorkerRefused(
-                result["status"], result["code"], result["message"], result["extra"]
+                result["status"], result["code"], result["message"], **result["extra"]
             )
         return result
 

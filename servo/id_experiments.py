@@ -44,6 +44,17 @@ def stderr_progress(msg: str) -> None:
 # --------------------------------------------------------------------------------------
 # Signals of one joint
 # --------------------------------------------------------------------------------------
+#: the signal fields of :class:`JointLog`, in order
+LOG_FIELDS = (
+    "t_s",
+    "reference",
+    "position_motor",
+    "position_load",
+    "torque_command_Nm",
+    "torque_motor_Nm",
+)
+
+
 @dataclass(frozen=True)
 class JointLog:
     """The recordings' five signals of one joint, each shape (n,), and the time."""
@@ -80,19 +91,11 @@ class JointLog:
 
     @staticmethod
     def concat(parts: Sequence[JointLog]) -> JointLog:
-        return JointLog(
-            *(
-                np.concatenate([getattr(p, f) for p in parts])
-                for f in (
-                    "t_s",
-                    "reference",
-                    "position_motor",
-                    "position_load",
-                    "torque_command_Nm",
-                    "torque_motor_Nm",
-                )
-            )
-        )
+        return JointLog(*(np.concatenate([getattr(p, f) for p in parts]) for f in LOG_FIELDS))
+
+    def sliced(self, sl: slice) -> JointLog:
+        """The same signals over ``sl`` of the samples."""
+        return JointLog(*(getattr(self, f)[sl] for f in LOG_FIELDS))
 
     def write_csv(self, path: Any, manipulator: str, joint: str) -> None:
         """This joint's signals in the recordings layout (other joints written as 0)."""
@@ -459,19 +462,7 @@ def run_compliance(
     log = sim.run(ref)
     jl = JointLog.from_sim(log, j)
     keep = slice(pre.size, None)
-    jl = JointLog(
-        *(
-            getattr(jl, f)[keep]
-            for f in (
-                "t_s",
-                "reference",
-                "position_motor",
-                "position_load",
-                "torque_command_Nm",
-                "torque_motor_Nm",
-            )
-        )
-    )
+    jl = jl.sliced(keep)
     res = ident.estimate_compliance(jl.t_s, jl.position_motor * ds.gear_ratio, jl.torque_motor_Nm)
     return IdRun("compliance", joint, jl, res)
 
@@ -609,19 +600,7 @@ def frequency_response_from_log(
     starts = np.concatenate([[0], np.flatnonzero(np.diff(r) < -0.5 * np.ptp(r)) + 1, [r.size]])
     H: dict[float, complex] = {}
     for s0, s1 in zip(starts[:-1], starts[1:], strict=False):
-        seg = JointLog(
-            *(
-                getattr(jl, k)[s0:s1]
-                for k in (
-                    "t_s",
-                    "reference",
-                    "position_motor",
-                    "position_load",
-                    "torque_command_Nm",
-                    "torque_motor_Nm",
-                )
-            )
-        )
+        seg = jl.sliced(slice(s0, s1))
         f = _dominant_frequency(seg.t_s, seg.reference)
         if math.isfinite(f):
             H[round(f, 3)] = frequency_point(seg, f)
@@ -821,21 +800,7 @@ def split_runs(jl: JointLog, max_gap_s: float | None = None) -> list[JointLog]:
     cuts = np.flatnonzero(np.abs(np.diff(jl.t_s) - dt) > gap - dt) + 1
     bounds = np.concatenate([[0], cuts, [jl.t_s.size]])
     return [
-        JointLog(
-            *(
-                getattr(jl, k)[a:b]
-                for k in (
-                    "t_s",
-                    "reference",
-                    "position_motor",
-                    "position_load",
-                    "torque_command_Nm",
-                    "torque_motor_Nm",
-                )
-            )
-        )
-        for a, b in zip(bounds[:-1], bounds[1:], strict=False)
-        if b - a > 10
+        jl.sliced(slice(a, b)) for a, b in zip(bounds[:-1], bounds[1:], strict=False) if b - a > 10
     ]
 
 

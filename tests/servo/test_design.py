@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip(
     "slycot", reason="slycot (GPL-2.0) is the optional 'design' extra; not installed"
 )
-ct = pytest.importorskip("control", reason="python-control is part of the 'design' extra")
+import control as ct  # in the test extra too
 
 from servo import design, linear  # noqa: E402
 from servo.config import load_fixture  # noqa: E402

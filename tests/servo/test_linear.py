@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import control as ct  # the test reference (test extra)
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -18,8 +19,6 @@ from scipy.signal import lfilter
 
 from servo import linear
 from servo.config import LinearLoop, load_fixture
-
-ct = pytest.importorskip("control", reason="python-control is the test reference (test extra)")
 
 ROOT = Path(__file__).resolve().parents[2]
 TS = 0.0005  # paper Sec. V: 0.5 ms

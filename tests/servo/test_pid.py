@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import math
 
+import control as ct  # the test reference (test extra)
 import numpy as np
 import pytest
 
 from servo.config import PIDGains
 from servo.pid import PIDState, pid_coefficients, pid_run, pid_step
-
-ct = pytest.importorskip("control", reason="python-control is the test reference (test extra)")
 
 TS = 0.0005  # paper Sec. V
 GAINS = PIDGains(kp=600.0, ki=3000.0, kd=10.0, derivative_filter_s=1e-3, integrator_limit_Nm=9.0)
