@@ -192,22 +192,34 @@ class Supervisor:
             "planned_stopping_time_s": planned,
             "standstill_time_s": None,
             "stopping_time_s": None,
+            "at_rest_time_s": None,
         }
         self._snap = self.twin.snapshot()
-        if self._standstill():
-            self._mark_standstill()
+        self._mark_standstill()
         return planned
 
     def _standstill(self) -> bool:
-        if self._mode() in MOVING:
-            return False
+        """At standstill and done stopping: what a reset needs."""
+        return self._mode() not in MOVING and self._below(self._standstill_speeds())
+
+    def _standstill_speeds(self) -> dict[str, float]:
         joints = self.cfg.manipulator.joints
+        return {j: STANDSTILL_FRACTION * joints[j].limits.velocity_max for j in JOINTS}
+
+    def _below(self, speeds: dict[str, float]) -> bool:
         for m in MANIPULATORS:
             for j in JOINTS:
                 v = self._snap.get("joints", {}).get(m, {}).get(j, {}).get("velocity", 0.0)
-                if not abs(v) < STANDSTILL_FRACTION * joints[j].limits.velocity_max:
+                if not abs(v) < speeds[j]:
                     return False
         return True
+
+    def _stop_reference_done(self) -> bool:
+        """The stop's reference has come to rest (the joints may still be settling)."""
+        mode = self._mode()
+        if mode == "moving":
+            return False
+        return mode != "stopping" or bool(getattr(self.twin, "settling", False))
 
     def _stopping_bound(self) -> float:
         """Worst case over the joints of v/a_max at the current speed, plus detection."""
@@ -221,10 +233,19 @@ class Supervisor:
         return worst + self.safety.stop_detection_s
 
     def _mark_standstill(self) -> None:
+        """Stamp the stop's standstill (every joint below 1 % of its velocity_max) and its
+        rest (below ``safety.standstill_velocity``: the twin's "stopped"), each once the
+        stop's reference has ended."""
         ls = self.last_stop
-        if ls is not None and ls["standstill_time_s"] is None:
+        if ls is None or not self._stop_reference_done():
+            return
+        if ls["standstill_time_s"] is None and self._below(self._standstill_speeds()):
             ls["standstill_time_s"] = self.now
             ls["stopping_time_s"] = self.now - ls["time_s"]
+        if ls.get("at_rest_time_s", 0.0) is None:
+            rest = dict(zip(JOINTS, self.safety.standstill_velocity, strict=True))
+            if self._below(rest):
+                ls["at_rest_time_s"] = self.now - ls["time_s"]
 
     def _fault(self, reason: str) -> None:
         if self.fault_reason is not None:
@@ -241,6 +262,7 @@ class Supervisor:
                 "planned_stopping_time_s": self._stopping_bound(),
                 "standstill_time_s": None,
                 "stopping_time_s": None,
+                "at_rest_time_s": None,
             }
         else:
             self._begin_stop(f"fault: {reason}", category=1)
@@ -304,7 +326,7 @@ class Supervisor:
                 words += "; controlled stop"
             self.alarms.append(words)
             self._event("lease_lost", {"holder": lease.holder}, words)
-        if self.last_stop is not None and self._standstill():
+        if self.last_stop is not None:
             self._mark_standstill()
         rec = self.recorder
         if rec is not None and rec.active and self.lease.lease is None:

@@ -96,6 +96,10 @@ class Safety(Model):
     stop_detection_s: Pos
     stale_telemetry_s: Pos
     soft_limit_slowdown_zone: tuple[Pos, Pos, Pos] = Field(description="zeta m, theta rad, phi rad")
+    standstill_velocity: tuple[Pos, Pos, Pos] = Field(
+        description="zeta m/s, theta rad/s, phi rad/s"
+    )
+    standstill_settle_max_s: Pos
     pacemaker_line_T: Pos
 
 

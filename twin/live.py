@@ -307,6 +307,10 @@ class LiveTwin:
         self.v_jog = np.array([jl[j].jog_velocity_max for j in range(3)] * 2)
         self.slow_zone = np.array(list(cfg.safety.soft_limit_slowdown_zone) * 2)
         self.fe_max = np.array(list(cfg.safety.following_error_max) * 2)
+        self.v_rest = np.array(list(cfg.safety.standstill_velocity) * 2)
+        self.settle_max_s = cfg.safety.standstill_settle_max_s
+        #: simulated time the stop trajectory ended, while the joints settle ("stopping")
+        self._settle_since: float | None = None
         self._sat_blocks = np.zeros(6, dtype=np.int64)
         self.mode = "stopped"
         self.alarms: list[str] = []
@@ -642,8 +646,18 @@ class LiveTwin:
         self._brake_after_stop = category == 1
         self.eta_end = None
         self.target = None if category == 1 else self.target
-        self._set_mode("stopping" if st.duration > 0 else "stopped")
+        self._set_mode("stopping" if st.duration > 0 or not self.at_rest() else "stopped")
         return st.duration
+
+    @property
+    def settling(self) -> bool:
+        """Stopping, the stop's reference ended, the joints not yet at rest."""
+        return self.mode == "stopping" and self._settle_since is not None
+
+    def at_rest(self) -> bool:
+        """Every joint's measured speed (encoder, over the last 10 ms) below its standstill
+        threshold (``safety.standstill_velocity``)."""
+        return bool(np.all(np.abs(self._last["velocity"]) < self.v_rest))
 
     def hold(self) -> None:
         """After a stop or a fault: hold the current position under servo, ready to move."""
@@ -736,6 +750,21 @@ class LiveTwin:
                 self.sim.set_mode("brake")
                 self._brake_after_stop = False
             if self.mode == "stopping":
+                self._settle_since = t
+        if self.mode == "stopping" and self._settle_since is not None:
+            # "stopped" means at rest, not only the reference: the joints settle first
+            # (the cable mode rings a few ms after the reference stops)
+            if self.at_rest():
+                self._set_mode("stopped")
+            elif t - self._settle_since >= self.settle_max_s:
+                moving = [
+                    self._joint_name(int(i))
+                    for i in np.flatnonzero(np.abs(self._last["velocity"]) >= self.v_rest)
+                ]
+                self._alarm(
+                    f"{', '.join(moving)} still moving {self.settle_max_s:g} s after the stop "
+                    "ended: reported stopped, check the drive"
+                )
                 self._set_mode("stopped")
 
     def _joint_name(self, i: int) -> str:
@@ -900,6 +929,8 @@ class LiveTwin:
     def _set_mode(self, mode: str) -> None:
         if self.mode == "fault" and mode != "ready":
             return
+        if mode != "stopping":
+            self._settle_since = None
         self.mode = mode
 
     def _alarm(self, text: str) -> None:

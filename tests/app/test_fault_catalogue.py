@@ -233,6 +233,11 @@ def test_heartbeat_loss_stops_the_move(c: Client, a_max) -> None:
     detect = ls["time_s"] - last_hb
     assert abs(detect - HEARTBEAT_TIMEOUT_S) <= PERIOD_S + 1e-9, (ls, last_hb)
     assert ls["stopping_time_s"] <= ls["planned_stopping_time_s"] + 0.02, ls
+    # at rest (below safety.standstill_velocity, mode "stopped") after the servo settles
+    s = c.wait(lambda s: s["last_stop"]["at_rest_time_s"] is not None, 5)
+    rest = s["last_stop"]["at_rest_time_s"]
+    assert ls["stopping_time_s"] <= rest <= ls["planned_stopping_time_s"] + 0.5, s["last_stop"]
+    assert s["mode"] == "stopped"
     assert s["lease"] is None and s["stop_latched"]
     assert any("no heartbeat for 0.50 s" in a for a in s["alarms"])
     row = next(r for r in c.audit(who="supervisor") if r["action"] == "lease_lost")
@@ -245,6 +250,7 @@ def test_heartbeat_loss_stops_the_move(c: Client, a_max) -> None:
         speed_at_stop_rad_s=round(dev.speed_at_stop, 3),
         planned_stop_s=round(ls["planned_stopping_time_s"], 4),
         stopping_time_s=round(ls["stopping_time_s"], 4),
+        at_rest_time_s=round(rest, 4),
         deviation_rad=dev.rad,
         deviation_m=dev.m,
     )

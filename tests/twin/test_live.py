@@ -62,8 +62,37 @@ def test_stop_within_v_over_a_plus_detection(twin, suite_cfg):
     bound = float(np.max(v / twin.a_max)) + suite_cfg.safety.stop_detection_s
     assert planned <= bound
     _seconds(twin, planned + 0.05)
-    assert twin.mode == "stopped"
+    assert twin.mode in ("stopping", "stopped")
     assert np.max(np.abs(twin.sim.joint_velocities)) < 1e-2
+    # "stopped" only once every joint is at rest, not when the reference is: the servo's
+    # lag settles within the settle bound, without the "still moving" alarm
+    t_end = twin.time_s + suite_cfg.safety.standstill_settle_max_s
+    while twin.mode == "stopping" and twin.time_s < t_end:
+        twin.advance(twin.planner_ticks)
+    assert twin.mode == "stopped"
+    v_rest = np.array(suite_cfg.safety.standstill_velocity)
+    assert np.all(np.abs(twin.sim.joint_velocities).reshape(2, 3) < 2 * v_rest)
+    assert not any("still moving" in a for a in twin.alarms)
+
+
+def test_stopped_is_reported_only_at_rest(twin, suite_cfg):
+    """A STOP at speed: every snapshot that says "stopped" has the joints at rest."""
+    twin.move_joints(np.array([[0.15, 2.0, 0.8], [0.15, -2.0, -0.8]]))
+    _seconds(twin, 0.6)
+    twin.stop()
+    v_rest = np.array(suite_cfg.safety.standstill_velocity * 2)
+    seen_stopping = False
+    for _ in range(100):
+        twin.advance(twin.planner_ticks)
+        snap = twin.snapshot()
+        v = np.array([[j["velocity"] for j in snap["joints"][m].values()] for m in snap["joints"]])
+        if snap["mode"] == "stopping":
+            seen_stopping = True
+        else:
+            assert snap["mode"] == "stopped"
+            assert np.all(np.abs(v.reshape(6)) < v_rest)
+            break
+    assert seen_stopping and twin.mode == "stopped"
 
 
 def test_live_experiments_meet_the_spec(twin):
