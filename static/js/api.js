@@ -143,3 +143,34 @@ export const angleBetween = (a, b) => {
   const c = (a[0] * b[0] + a[1] * b[1] + a[2] * b[2]) / (norm(a) * norm(b));
   return Math.acos(Math.max(-1, Math.min(1, c)));
 };
+
+// Telemetry freshness: how old the newest state is, as data, not as an arrival.  Each state
+// carries the server's publish stamp (published_unix_s).  Date.now() minus that stamp is
+// the latency plus the clock offset between server and browser; its minimum over a window
+// is the offset (plus the best latency), so a state's age at arrival is its excess over
+// that minimum.  States that queue up behind a busy page (a long render) arrive old and
+// count as old; a state whose simulated time did not advance (a paused loop re-sending its
+// last state) does not count as fresh at all.
+export function freshness(windowMs = 20000) {
+  const skews = []; // [arrival, performance.now() ms; skew, ms]
+  let lastTimeS = null, freshAt = 0;
+  return {
+    update(st) {
+      const now = performance.now();
+      const advancing = st.time_s === undefined || st.time_s !== lastTimeS;
+      lastTimeS = st.time_s;
+      let publishedAt = now;
+      const pub = Number(st.published_unix_s);
+      if (isFinite(pub) && pub > 0) {
+        const skew = Date.now() - 1000 * pub;
+        skews.push([now, skew]);
+        while (skews.length > 1 && now - skews[0][0] > windowMs) skews.shift();
+        let min = Infinity;
+        for (const s of skews) if (s[1] < min) min = s[1];
+        publishedAt = now - (skew - min);
+      }
+      if (advancing && publishedAt > freshAt) freshAt = publishedAt;
+    },
+    ageMs() { return freshAt ? performance.now() - freshAt : Infinity; },
+  };
+}

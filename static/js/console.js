@@ -1,6 +1,6 @@
 // The navigation console (clinician).  Directions in the world frame of CONTRACT.md:
 // +x patient right, +y anterior, +z head.  The API is SI; the page shows deg and mT.
-import { api, EP, DEG, fmt, requireLogin, logout, sendStop, say, leaseHolder, fieldVector,
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, leaseHolder, fieldVector,
   alarmWords, unit, norm, angleBetween, csrfToken, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -12,7 +12,7 @@ const AXIAL = {
 const MOTION_ROLES = ["clinician", "admin"];
 
 const S = {
-  me: null, cfg: null, state: null, lastTimeS: null, lastFreshMs: 0, stale: null,
+  me: null, cfg: null, state: null, fresh: freshness(), stale: null,
   chosen: [0, 1, 0], tiltDeg: 0, axial: "anterior", plan: null, planFor: null,
   move: null, choiceSeq: null, worker: null,
   metrics: { presetClickAt: null, previewAt: null, goClickAt: null, goAnsweredAt: null, firstMotionAt: null },
@@ -152,7 +152,7 @@ async function releaseLease() {
 // ---------------------------------------------------------------------------- telemetry
 function onState(st) {
   const now = performance.now();
-  if (st.time_s === undefined || st.time_s !== S.lastTimeS) { S.lastFreshMs = now; S.lastTimeS = st.time_s; }
+  S.fresh.update(st);
   const prev = S.state;
   S.state = st;
   // The first motion after a Go: joints changing or mode "moving".
@@ -208,7 +208,7 @@ function render(st) {
 }
 
 function staleTick() {
-  const age = S.lastFreshMs ? performance.now() - S.lastFreshMs : Infinity;
+  const age = S.fresh.ageMs();
   const limit = ((S.cfg && S.cfg.safety && S.cfg.safety.stale_telemetry_s) || 0.25) * 1000;
   const stale = !(age <= limit);
   $("telemetry-age").textContent = isFinite(age) ? fmt(age, 0) : "–";

@@ -1,5 +1,5 @@
 // The service jog page.  Joint units: zeta m (shown mm), theta and phi rad (shown deg).
-import { api, EP, DEG, fmt, requireLogin, logout, sendStop, say, leaseHolder, jointValue,
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, leaseHolder, jointValue,
   csrfToken, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -8,7 +8,7 @@ const PERIOD_MS = 100;      // a velocity jog lasts 200 ms unless repeated (CONT
 const WINDOW_S = 10;        // live plot window
 
 const S = {
-  me: null, cfg: null, state: null, lastTimeS: null, lastFreshMs: 0, stale: null,
+  me: null, cfg: null, state: null, fresh: freshness(), stale: null,
   jog: null, worker: null, buf: { t: [], pos: [], err: [], tq: [] }, plots: {}, jogsSent: 0,
 };
 window.__mnsJog = S;
@@ -85,7 +85,7 @@ async function stepJog(sign) {
 // ------------------------------------------------------------------------- telemetry
 function onState(st) {
   const now = performance.now();
-  if (st.time_s === undefined || st.time_s !== S.lastTimeS) { S.lastFreshMs = now; S.lastTimeS = st.time_s; }
+  S.fresh.update(st);
   S.state = st;
   const { m, j } = sel();
   const k = scale(j);
@@ -218,7 +218,7 @@ async function runIdentify() {
 
 // ------------------------------------------------------------------------- start
 function staleTick() {
-  const age = S.lastFreshMs ? performance.now() - S.lastFreshMs : Infinity;
+  const age = S.fresh.ageMs();
   const limit = ((S.cfg && S.cfg.safety && S.cfg.safety.stale_telemetry_s) || 0.25) * 1000;
   const stale = !(age <= limit);
   $("stale-age").textContent = isFinite(age) ? `${fmt(age, 0)} ms` : "not yet received";

@@ -195,12 +195,15 @@ def test_clinician_cannot_use_the_jog_controls(server: Server, login) -> None:  
 
 def test_stale_telemetry_disables_motion_but_not_stop(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     page = login("clinician", "/")
-    _wait(lambda: page.evaluate("window.__mns.stale === false"), 10, "fresh telemetry")
-    assert page.locator("#stale-banner").is_hidden()
+    _twin_ready(page)  # past the scene's first load, which can hold the page's thread for seconds
+    # one evaluation for both, so a long software-WebGL frame between them cannot interleave
+    fresh = "window.__mns.stale === false"
+    fresh += " && document.getElementById('stale-banner').classList.contains('hidden')"
+    _wait(lambda: page.evaluate(fresh), 20, "fresh telemetry with the banner hidden")
     pid = server.worker_pid()
     os.kill(pid, signal.SIGSTOP)
     try:
-        page.locator("#stale-banner").wait_for(state="visible", timeout=5000)
+        page.locator("#stale-banner").wait_for(state="visible", timeout=10_000)
         assert page.locator("#preview").is_disabled()
         assert page.locator("#go").is_disabled()
         assert page.locator("#stop").is_enabled()
@@ -208,3 +211,35 @@ def test_stale_telemetry_disables_motion_but_not_stop(server: Server, login) -> 
     finally:
         os.kill(pid, signal.SIGCONT)
     page.locator("#stale-banner").wait_for(state="hidden", timeout=10_000)
+
+
+def test_freshness_counts_the_data_age_not_the_arrival(login) -> None:  # type: ignore[no-untyped-def]
+    """Telemetry that queued behind a busy page, or a loop re-sending its last state, is not
+    fresh: the age comes from the server's publish stamp (clock offset removed)."""
+    page = login("observer", "/")
+    r = page.evaluate(
+        """async () => {
+        const { freshness } = await import('/static/js/api.js');
+        const f = freshness();
+        const offset = 3600;  // a server clock one hour ahead of this browser's
+        const pub = (ageS) => Date.now() / 1000 + offset - ageS;
+        const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+        const out = {};
+        out.none = f.ageMs();
+        f.update({ time_s: 1.0, published_unix_s: pub(0) });
+        out.first = f.ageMs();
+        await sleep(300);
+        f.update({ time_s: 1.3, published_unix_s: pub(0.3) });   // a backlog: 300 ms old
+        out.backlog = f.ageMs();
+        f.update({ time_s: 1.3, published_unix_s: pub(0) });     // paused: time_s repeated
+        out.repeated = f.ageMs();
+        f.update({ time_s: 1.6, published_unix_s: pub(0) });     // fresh again
+        out.fresh = f.ageMs();
+        return out;
+    }"""
+    )
+    assert r["none"] == float("inf")  # nothing received yet
+    assert r["first"] < 50
+    assert r["backlog"] > 250, r  # the backlog did not make it fresh
+    assert r["repeated"] > 250, r  # nor did a state whose simulated time stood still
+    assert r["fresh"] < 50, r
