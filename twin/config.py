@@ -99,6 +99,7 @@ class Safety(Model):
     standstill_velocity: tuple[Pos, Pos, Pos] = Field(
         description="zeta m/s, theta rad/s, phi rad/s"
     )
+    standstill_dwell_s: Pos
     standstill_settle_max_s: Pos
     pacemaker_line_T: Pos
 

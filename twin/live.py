@@ -309,6 +309,9 @@ class LiveTwin:
         self.fe_max = np.array(list(cfg.safety.following_error_max) * 2)
         self.v_rest = np.array(list(cfg.safety.standstill_velocity) * 2)
         self.settle_max_s = cfg.safety.standstill_settle_max_s
+        self.rest_dwell_s = cfg.safety.standstill_dwell_s
+        #: simulated time since which every joint has been below v_rest (None: not)
+        self._rest_since: float | None = None
         #: simulated time the stop trajectory ended, while the joints settle ("stopping")
         self._settle_since: float | None = None
         self._sat_blocks = np.zeros(6, dtype=np.int64)
@@ -326,6 +329,7 @@ class LiveTwin:
         self.eta_end: float | None = None
         self.field_T = np.zeros(3)
         self._last = self._empty_last()
+        self._pos_hist = np.empty((0, 6))
         self._rec: list[dict[str, np.ndarray]] = []
         self._experiment: dict | None = None
         self.coupling = MagneticCoupling(cfg, self.sim)
@@ -714,13 +718,7 @@ class LiveTwin:
         self.ref_r = r[-1].copy()
         self.ref_v = rd[-1].copy()
         pos = log.position_motor[-1].reshape(6)
-        k = min(n, 20)
-        if n > 1:
-            vel = (log.position_motor[-1] - log.position_motor[-k]).reshape(6) / (
-                (k - 1) * self.period_s
-            )
-        else:
-            vel = self._last["velocity"]
+        vel = self._window_velocity(log.position_motor.reshape(n, 6))
         fe = (log.reference - log.position_motor).reshape(n, 6)
         self._last = {
             "position": pos.copy(),
@@ -754,18 +752,38 @@ class LiveTwin:
         if self.mode == "stopping" and self._settle_since is not None:
             # "stopped" means at rest, not only the reference: the joints settle first
             # (the cable mode rings a few ms after the reference stops)
-            if self.at_rest():
+            if not self.at_rest():
+                self._rest_since = None
+            elif self._rest_since is None:
+                self._rest_since = t
+            if self._rest_since is not None and t - self._rest_since >= self.rest_dwell_s - 1e-9:
                 self._set_mode("stopped")
             elif t - self._settle_since >= self.settle_max_s:
                 moving = [
                     self._joint_name(int(i))
                     for i in np.flatnonzero(np.abs(self._last["velocity"]) >= self.v_rest)
                 ]
-                self._alarm(
-                    f"{', '.join(moving)} still moving {self.settle_max_s:g} s after the stop "
-                    "ended: reported stopped, check the drive"
-                )
+                if moving:
+                    self._alarm(
+                        f"{', '.join(moving)} still moving {self.settle_max_s:g} s after the "
+                        "stop ended: reported stopped, check the drive"
+                    )
                 self._set_mode("stopped")
+
+    #: servo ticks of the velocity window (10 ms at 2 kHz), whatever the chunk size
+    VELOCITY_WINDOW_TICKS = 20
+
+    def _window_velocity(self, positions: np.ndarray) -> np.ndarray:
+        """Encoder velocity over the last VELOCITY_WINDOW_TICKS ticks, across chunks: the
+        worker advances in chunks of a few ticks, and a window of the chunk alone would
+        see the cable mode's ripple (and decide "at rest" on it)."""
+        w = self.VELOCITY_WINDOW_TICKS + 1
+        hist = self._pos_hist
+        hist = positions[-w:].copy() if len(positions) >= w else np.vstack([hist, positions])[-w:]
+        self._pos_hist = hist
+        if len(hist) < 2:
+            return np.zeros(6)
+        return (hist[-1] - hist[0]) / ((len(hist) - 1) * self.period_s)
 
     def _joint_name(self, i: int) -> str:
         return f"{MANIPULATORS[i // 3]} {JOINTS[i % 3]}"
@@ -931,6 +949,7 @@ class LiveTwin:
             return
         if mode != "stopping":
             self._settle_since = None
+            self._rest_since = None
         self.mode = mode
 
     def _alarm(self, text: str) -> None:

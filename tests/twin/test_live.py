@@ -93,6 +93,12 @@ def test_stopped_is_reported_only_at_rest(twin, suite_cfg):
             assert np.all(np.abs(v.reshape(6)) < v_rest)
             break
     assert seen_stopping and twin.mode == "stopped"
+    # and it stays true: not a ringing joint caught at a zero crossing
+    for _ in range(15):
+        twin.advance(twin.planner_ticks)
+        snap = twin.snapshot()
+        v = np.array([[j["velocity"] for j in snap["joints"][m].values()] for m in snap["joints"]])
+        assert np.all(np.abs(v.reshape(6)) < v_rest), v
 
 
 def test_live_experiments_meet_the_spec(twin):
