@@ -199,8 +199,10 @@ class Supervisor:
         return planned
 
     def _standstill(self) -> bool:
-        """At standstill and done stopping: what a reset needs."""
-        return self._mode() not in MOVING and self._below(self._standstill_speeds())
+        """The stop's reference ended and every joint below 1 % of its velocity_max: what
+        a reset needs (``last_stop.standstill_time_s`` is set then; a reset while the joints
+        settle holds them where they are)."""
+        return self._stop_reference_done() and self._below(self._standstill_speeds())
 
     def _standstill_speeds(self) -> dict[str, float]:
         joints = self.cfg.manipulator.joints

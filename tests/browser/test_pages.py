@@ -149,7 +149,7 @@ def test_preset_preview_go_moves_the_field_and_stop_stops(server: Server, login)
         "standstill after STOP",
     )
     v = max(abs(s["joints"][m_][j]["velocity"]) for m_ in s["joints"] for j in s["joints"][m_])
-    assert v < 1e-3
+    assert v < 1e-3, (s["joints"], s["last_stop"], s["alarms"], s["time_s"])
     _wait(lambda: page.locator("#latched-banner").is_visible(), 5, "the latched banner")
     assert page.locator("#stop").is_enabled()
     page.click("#reset")
