@@ -101,6 +101,16 @@ def _rows(path: Path) -> int:
     return f.stat().st_size // (8 * len(COLUMNS)) if f.exists() else 0
 
 
+def read_recording(path: Path):  # -> servo.identification.Recording
+    """A recording's rows at full precision (the float64 the loop wrote), for the
+    estimators: the same columns as its CSV."""
+    from servo.identification import recording_from_columns  # noqa: PLC0415
+
+    rows = _rows(path)
+    data = np.memmap(path / DATA_FILE, dtype=np.float64, mode="r", shape=(rows, len(COLUMNS)))
+    return recording_from_columns(COLUMNS, np.array(data), str(path))
+
+
 def _duration(path: Path, rows: int) -> float | None:
     if rows == 0:
         return None

@@ -518,12 +518,42 @@ class Supervisor:
         self._snap = self.twin.snapshot()
         return {"started": True, "duration_s": float(duration), "time_s": self.now}
 
+    def cmd_live_identify(self, user: str, **options: Any) -> dict[str, Any]:
+        """Start a Sec. III identification (friction or stiction) on one joint of the live
+        machine (the lease holder, not latched); :meth:`cmd_live_experiment_result`
+        reports the estimate, with the session's recording that holds the same rows."""
+        self._require_motion(user)
+        start = getattr(self.twin, "start_identification", None)
+        if start is None:
+            raise Refused(
+                422, "unsupported", 'this twin identifies nothing live; use "target": "sim"'
+            )
+        amp = options.get("amplitude_deg")
+        try:
+            duration = start(
+                options["experiment"], options.get("manipulator") or "left",
+                options.get("joint") or "phi", frequencies_hz=options.get("frequencies_hz"),
+                cycles=options.get("cycles"),
+                amplitude=None if amp is None else math.radians(float(amp)),
+            )  # fmt: skip
+        except ValueError as exc:
+            raise Refused(422, "limit", str(exc)) from exc
+        self._snap = self.twin.snapshot()
+        return {
+            "started": True,
+            "duration_s": float(duration),
+            "time_s": self.now,
+            "recording": getattr(self.recorder, "current_id", None),
+        }
+
     def cmd_live_experiment_result(self, user: str = "") -> dict[str, Any]:
         """``running``, ``done`` with the CONTRACT JSON, or ``failed`` with the reason (a
         STOP, a fault or a lost lease interrupted it)."""
         result = getattr(self.twin, "experiment_result", None)
         res = result() if result is not None else None
         if res is not None:
+            if res.get("source") == "live" and self.recorder is not None:
+                res["recording"] = getattr(self.recorder, "current_id", None)
             return {"status": "done", "result": res}
         if getattr(self.twin, "experiment_running", False) and not self.latched:
             return {"status": "running"}

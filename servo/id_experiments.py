@@ -672,28 +672,16 @@ def run_stiction(
     pos = default_positions(joint) if positions is None else np.asarray(positions, float)
     lim = cfg.manipulator.joints[joint].limits
     if amplitude is None:
-        amplitude = math.radians(0.25 if joint == "phi" else 0.1)
-    period_s = 4 * amplitude * ds.gear_ratio / motor_speed_rad_s
+        amplitude = default_stiction_amplitude(joint)
+    period_s = stiction_period_s(amplitude, ds, motor_speed_rad_s)
     q0 = np.zeros((1, 3))
     q0[0, j] = pos[0]
     sim = _sim(c, "ctc", q0, noise_counts, seed)
     dt = sim.period_s
-    chunks = []
-    cur = float(pos[0])
-    tri = triangle(amplitude, period_s, cycles, dt)
-    for p in pos:
-        mv = move_profile(
-            cur, float(p), min(move_speed, lim.velocity_max), 0.25 * lim.acceleration_max, dt
-        )
-        if mv.shape[0]:
-            chunks.append(mv)
-        dwell = np.tile([float(p), 0.0, 0.0], (int(round(0.5 / dt)), 1))
-        chunks.append(dwell)
-        tr = tri.copy()
-        tr[:, 0] += float(p)
-        chunks.append(tr)
-        cur = float(p)
-    prof = np.concatenate(chunks)
+    prof = stiction_profile(
+        float(pos[0]), pos, amplitude, period_s, cycles,
+        min(move_speed, lim.velocity_max), 0.25 * lim.acceleration_max, dt,
+    )  # fmt: skip
     progress(f"stiction: {pos.size} positions on {joint} ({prof.shape[0] * dt:.0f} s simulated)")
     log = sim.run(_ref_for(sim, j, prof))
     jl = JointLog.from_sim(log, j)
@@ -737,6 +725,59 @@ def default_sine_amplitude(joint: str) -> float:
     return math.radians(50.0 if joint == "phi" else 90.0)
 
 
+def sine_sweep_profile(
+    amplitude: float, freqs_hz: Sequence[float], cycles: float, dt: float
+) -> np.ndarray:
+    """``-A cos(2 pi f t)`` for ``cycles`` cycles of each frequency in turn: (position,
+    velocity, acceleration), shape (n, 3).  It starts and ends each frequency at rest at
+    -A when ``cycles`` is a whole number (the friction experiment's large sines)."""
+    rows = []
+    for f in freqs_hz:
+        n = int(round(cycles / f / dt))
+        t = dt * np.arange(1, n + 1)
+        w = 2 * math.pi * f
+        c, s = np.cos(w * t), np.sin(w * t)
+        rows.append(np.column_stack([-amplitude * c, amplitude * w * s, amplitude * w * w * c]))
+    return np.concatenate(rows) if rows else np.zeros((0, 3))
+
+
+def stiction_profile(
+    start: float,
+    positions: Sequence[float] | np.ndarray,
+    amplitude: float,
+    period_s: float,
+    cycles: int,
+    move_speed: float,
+    move_acceleration: float,
+    dt: float,
+) -> np.ndarray:
+    """From ``start``: for each position, a smooth move there, 0.5 s at rest, then the small
+    triangle about it; (position, velocity, acceleration), shape (n, 3)."""
+    chunks = []
+    cur = float(start)
+    tri = triangle(amplitude, period_s, cycles, dt)
+    for p in positions:
+        mv = move_profile(cur, float(p), move_speed, move_acceleration, dt)
+        if mv.shape[0]:
+            chunks.append(mv)
+        chunks.append(np.tile([float(p), 0.0, 0.0], (int(round(0.5 / dt)), 1)))
+        tr = tri.copy()
+        tr[:, 0] += float(p)
+        chunks.append(tr)
+        cur = float(p)
+    return np.concatenate(chunks)
+
+
+def stiction_period_s(amplitude: float, ds: DataSheet, motor_speed_rad_s: float = 0.05) -> float:
+    """The triangle's period for a motor speed slow against the Stribeck velocity."""
+    return 4 * amplitude * ds.gear_ratio / motor_speed_rad_s
+
+
+def default_stiction_amplitude(joint: str) -> float:
+    """0.25 deg on Phi, 0.1 deg on Theta: a few motor degrees, beyond presliding."""
+    return math.radians(0.25 if joint == "phi" else 0.1)
+
+
 def run_friction(
     cfg: FixtureConfig,
     joint: str = "phi",
@@ -763,12 +804,7 @@ def run_friction(
     dt = sim.period_s
     parts = []
     for f in freqs_hz:
-        n = int(round(cycles / f / dt))
-        t = dt * np.arange(1, n + 1)
-        w = 2 * math.pi * f
-        prof = np.column_stack(
-            [-A * np.cos(w * t), A * w * np.sin(w * t), A * w * w * np.cos(w * t)]
-        )
+        prof = sine_sweep_profile(A, (f,), cycles, dt)
         progress(f"friction: {f} Hz sine, {A * 180 / math.pi:.0f} deg on {joint}")
         log = sim.run(_ref_for(sim, j, prof))
         parts.append(JointLog.from_sim(log, j))
@@ -864,3 +900,50 @@ def phi_sliding_is_stable(cfg: FixtureConfig, speed: float = math.radians(20)) -
     resid = tq - np.polyval(np.polyfit(x, tq, 2), x)
     rated = cfg.manipulator.joints.phi.motor.rated_torque_Nm
     return bool(np.sqrt(np.mean(resid**2)) < 0.05 * rated)
+
+
+# --------------------------------------------------------------------------------------
+# The CONTRACT JSON of an estimate (``mns identify --json``, the live machine's result)
+# --------------------------------------------------------------------------------------
+def json_number(x: Any) -> Any:
+    """A finite float, None for NaN or infinity, a list for an array."""
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return x
+
+
+def friction_json(res: ident.FrictionResult) -> dict[str, Any]:
+    """``coulomb_pct``, ``viscous_pct_at_rated_speed`` per direction, and the back-driven
+    values (CONTRACT.md, ``identify friction``)."""
+    c, v = res.coulomb_pct, res.viscous_pct_at_rated_speed
+    n = json_number
+
+    def pair(d: dict[str, float], suffix: str = "") -> dict[str, Any]:
+        return {"positive": n(d["positive" + suffix]), "negative": n(d["negative" + suffix])}
+
+    return {
+        "coulomb_pct": pair(c),
+        "viscous_pct_at_rated_speed": pair(v),
+        "backdriven": {
+            "coulomb_pct": pair(c, "_backdriven"),
+            "viscous_pct_at_rated_speed": pair(v, "_backdriven"),
+        },
+        "backdrive_factor": n(res.backdrive_factor),
+        "inertia_kg_m2": n(res.inertia_kg_m2),
+        "residual_rms_Nm": n(res.residual_rms_Nm),
+    }
+
+
+def stiction_json(st: ident.BreakawayResult, ds: DataSheet) -> dict[str, Any]:
+    """``breakaway_pct`` per direction and its values by position (``identify stiction``)."""
+    return {
+        "breakaway_pct": {k: json_number(v) for k, v in st.breakaway_pct.items()},
+        "by_position": {
+            "position": list(st.position),
+            "positive_pct": [100 * x / ds.rated_torque_Nm for x in st.positive_Nm],
+            "negative_pct": [100 * x / ds.rated_torque_Nm for x in st.negative_Nm],
+            "offset_Nm": list(st.offset_Nm),
+        },
+    }

@@ -962,8 +962,17 @@ def read_recording_csv(path: str | Path) -> Recording:
         arr = np.array([[float(x) for x in r] for r in rows[1:] if r], dtype=float)
     except ValueError as exc:
         raise ValueError(f"{path}: non-numeric value ({exc})") from None
+    return recording_from_columns(head, arr, str(path))
+
+
+def recording_from_columns(head: Sequence[str], arr: FloatArray, where: str) -> Recording:
+    """A :class:`Recording` from the recordings layout's column names and rows (shape
+    (n, len(head))); ``where`` names the source in errors."""
+    path = where
     if arr.ndim != 2 or arr.shape[0] < 2 or arr.shape[1] != len(head):
         raise ValueError(f"{path}: expected {len(head)} columns and at least 2 rows")
+    if head[0] != "t_s":
+        raise ValueError(f"{path}: the first column must be t_s; got {list(head[:1])}")
     sig: dict[tuple[str, str, str], FloatArray] = {}
     fieldv = np.zeros((arr.shape[0], 3))
     for i, h in enumerate(head[1:], start=1):

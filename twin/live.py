@@ -14,7 +14,9 @@ phi (rad).  The six joints flattened are indexed ``3 * manipulator + joint``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -597,6 +599,134 @@ class LiveTwin:
         self._set_mode("moving")
         return r.size * Ts
 
+    #: the Sec. III experiments the live machine runs (the others need a rig: an inertia
+    #: disk on the motor for the gain, the load locked for the compliance)
+    LIVE_IDENTIFICATION = ("friction", "stiction")
+    #: the friction fit's polynomial load in position: the suite's joints carry gravity
+    #: and the other magnet's torque, which the fixture's vented runs do not
+    LIVE_LOAD_DEGREE = 6
+
+    def start_identification(
+        self,
+        kind: str,
+        manipulator: str,
+        joint: str,
+        frequencies_hz: Sequence[float] | None = None,
+        cycles: int | None = None,
+        amplitude: float | None = None,
+    ) -> float:
+        """Run a Sec. III identification experiment on one joint of the live machine (the
+        others hold), from where it stands, within its limits; returns its duration, s.
+
+        ``friction``: the large sines of ``servo.id_experiments.run_friction``
+        (``-A cos(2 pi f t)`` per frequency, whole cycles, so each starts and ends at rest),
+        laid from the present position toward the side with room.  ``stiction``: the small
+        slow triangles of ``run_stiction`` about the present position.  The estimate comes
+        from the loop's own signals (:meth:`experiment_result`); the session's recording
+        holds the same rows, which ``mns identify --from-csv --window`` reads.
+        """
+        from servo import id_experiments as X  # noqa: PLC0415
+
+        if kind not in self.LIVE_IDENTIFICATION:
+            raise ValueError(
+                f"the live machine identifies {' and '.join(self.LIVE_IDENTIFICATION)}; "
+                f"{kind!r} needs its rig (POST /identify on the twin)"
+            )
+        if manipulator not in MANIPULATORS or joint not in ("theta", "phi"):
+            raise ValueError(
+                f"identification runs on theta or phi of left or right; got "
+                f"{manipulator!r}.{joint!r}"
+            )
+        i = 3 * MANIPULATORS.index(manipulator) + JOINTS.index(joint)
+        Ts = self.period_s
+        q0 = float(self.ref_r[i])
+        hold = self.ref_r.copy()
+        lim = self.cfg.manipulator.joints[joint].limits
+        ds = X.datasheet(self.cfg, joint)  # type: ignore[arg-type]
+        if kind == "friction":
+            freqs = tuple(X.FRICTION_FREQUENCIES_HZ if frequencies_hz is None else frequencies_hz)
+            n_cyc = 2 if cycles is None else int(cycles)
+            if not freqs or not all(math.isfinite(f) and f > 0 for f in freqs) or n_cyc < 1:
+                raise ValueError("friction needs frequencies > 0 Hz and at least one cycle")
+            # centred on where it stands (odd loads such as gravity average out): a move
+            # out to -A, the sines, the move back
+            room = 0.98 * min(self.soft_hi[i] - q0, q0 - self.soft_lo[i])
+            if amplitude is None:
+                A = min(X.default_sine_amplitude(joint), room)
+            else:
+                A = abs(float(amplitude))
+            if not (math.isfinite(A) and 0 < A <= room):
+                raise ValueError(
+                    f"{joint} sine amplitude {A:.4g} rad does not fit: at most {room:.4g} rad "
+                    f"either side of {q0:.4g} rad within the soft limits"
+                )
+            w = 2 * math.pi * max(freqs)
+            if A * w > lim.velocity_max or A * w * w > lim.acceleration_max:
+                raise ValueError(
+                    f"{joint} sine of {A:.4g} rad at {max(freqs):g} Hz exceeds its velocity "
+                    "or acceleration limit"
+                )
+            v_move, a_move = min(0.5 * lim.velocity_max, A), 0.25 * lim.acceleration_max
+            sweep = X.sine_sweep_profile(A, freqs, float(n_cyc), Ts)
+            sweep[:, 0] += q0
+            prof = np.concatenate([
+                X.move_profile(q0, q0 - A, v_move, a_move, Ts), sweep,
+                X.move_profile(q0 - A, q0, v_move, a_move, Ts),
+            ])  # fmt: skip
+            r, rd, rdd = prof[:, 0], prof[:, 1], prof[:, 2]
+            params: dict[str, Any] = {
+                "amplitude": A,
+                "frequencies_hz": list(freqs),
+                "cycles": n_cyc,
+                "load_degree": self.LIVE_LOAD_DEGREE,
+            }
+        else:
+            A = X.default_stiction_amplitude(joint) if amplitude is None else abs(amplitude)
+            n_cyc = 2 if cycles is None else int(cycles)
+            if not (math.isfinite(A) and A > 0) or n_cyc < 1:
+                raise ValueError("stiction needs an amplitude > 0 and at least one cycle")
+            period = X.stiction_period_s(A, ds)
+            prof = X.stiction_profile(
+                q0, [q0], A, period, n_cyc, lim.jog_velocity_max, 0.25 * lim.acceleration_max, Ts
+            )
+            r, rd, rdd = prof[:, 0], prof[:, 1], prof[:, 2]
+            params = {"amplitude": A, "period_s": period, "cycles": n_cyc}
+        for k in np.linspace(0, r.size - 1, 41).astype(int):
+            g = hold.copy()
+            g[i] = r[k]
+            self._check_goal(g)
+        if not np.all(np.abs(rd) <= lim.velocity_max + 1e-9):
+            raise ValueError(f"the {kind} reference exceeds {joint}'s velocity limit")
+        t0 = self.time_s
+        self.motion = Scripted(t0, Ts, i, r, rd, rdd, hold)
+        self.ref_v[:] = 0.0
+        self.eta_end = t0 + r.size * Ts
+        self._experiment = {
+            "kind": kind, "identify": True, "manipulator": manipulator, "joint": joint,
+            "index": i, "t0": t0, "commanded": r, "planned": r, "params": params,
+            "chunks": [], "done": False,
+        }  # fmt: skip
+        self._set_mode("moving")
+        return r.size * Ts
+
+    def _identification_result(self, ex: dict, data: np.ndarray) -> dict:
+        """What a live identification ran, and where its rows are: the estimate itself is
+        a second's work for the estimators, not for the live loop (the console runs
+        ``mns identify --from-recording --window`` on the session's recording)."""
+        self._id_log = data
+        return {
+            "kind": ex["kind"], "source": "live", "manipulator": ex["manipulator"],
+            "joint": ex["joint"], "window_s": [float(data[0, 0]), float(data[0, -1])],
+            "samples": int(data.shape[1]), **ex["params"],
+        }  # fmt: skip
+
+    def identification_log(self):  # -> servo.id_experiments.JointLog | None
+        """The last live identification's signals of its joint, as the loop saw them."""
+        from servo import id_experiments as X  # noqa: PLC0415
+
+        data = getattr(self, "_id_log", None)
+        return None if data is None else X.JointLog(*(data[k].copy() for k in range(6)))
+
     def experiment_result(self) -> dict | None:
         """The CONTRACT JSON of the experiment once it has run (None while it runs or if
         it was interrupted: then ``experiment_error`` says why)."""
@@ -617,6 +747,8 @@ class LiveTwin:
             return None
         data = data[:, :n]
         ex["done"] = True
+        if ex.get("identify"):
+            return self._identification_result(ex, data)
         t = data[0] - ex["t0"] - self.period_s  # the first sample is the experiment's t = 0
         fs = 1.0 / self.period_s
         load, tau_m = data[3], data[5]

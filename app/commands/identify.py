@@ -47,6 +47,29 @@ def register(subparsers: Any) -> None:
         metavar="FILE",
         help="identify from a log in the recordings' CSV layout instead",
     )
+    p.add_argument(
+        "--from-recording",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="identify from a console recording's directory (its float64 rows) instead",
+    )
+    p.add_argument(
+        "--window",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("T0", "T1"),
+        help="with --from-csv: only the rows with T0 <= t_s <= T1 (s; a live experiment's "
+        "window in a session's recording)",
+    )
+    p.add_argument(
+        "--load-degree",
+        type=int,
+        default=-1,
+        help="friction: a polynomial load in position of this degree is fitted beside the "
+        "friction (-1: none, the load removed; a live suite's gravity and magnetics need one)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", type=Path, default=None, metavar="PNG")
     p.add_argument(
@@ -87,35 +110,63 @@ def run(args: argparse.Namespace) -> int:
     from servo import id_fragment as F
     from servo import identification as ident
     from servo.config import FixtureConfig, load_fixture
+    from twin.config import load_config
 
     if args.noise_counts < 0 or not math.isfinite(args.noise_counts):
         return _fail(f"--noise-counts must be >= 0; got {args.noise_counts}")
+    if args.from_csv is not None and args.from_recording is not None:
+        return _fail("--from-csv and --from-recording exclude each other")
+    if args.window is not None and args.from_csv is None and args.from_recording is None:
+        return _fail("--window applies to --from-csv or --from-recording only")
+    if args.window is not None and not (
+        all(math.isfinite(x) for x in args.window) and args.window[0] < args.window[1]
+    ):
+        return _fail(f"--window needs finite T0 < T1; got {args.window}")
+    if not -1 <= args.load_degree <= 8 or args.load_degree == 0:
+        return _fail(f"--load-degree must be -1 or 1..8; got {args.load_degree}")
     try:
-        cfg = load_fixture(args.config)
+        # a recording's data sheet may come from the suite's configuration; the twin runs
+        # of Sec. III are the fixture's
+        from_log = args.from_csv is not None or args.from_recording is not None
+        # Any: a fixture for the twin runs (checked below), a suite's data sheet for a log
+        cfg: Any = load_config(args.config) if from_log else load_fixture(args.config)
     except ConfigError as exc:
         return _fail(str(exc))
-    if not isinstance(cfg, FixtureConfig):
+    if not from_log and not isinstance(cfg, FixtureConfig):
         return _fail("--config must be a fixture configuration")
-    if args.from_csv is None and args.manipulator != "left":
+    if not from_log and args.manipulator != "left":
         return _fail("the fixture has one manipulator, 'left'")
     ds = X.datasheet(cfg, args.joint)
     rec = None
     jl = None
-    if args.from_csv is not None:
+    if from_log:
         try:
-            rec = ident.read_recording_csv(args.from_csv)
+            if args.from_recording is not None:
+                from app.recordings import read_recording  # noqa: PLC0415
+
+                if not args.from_recording.is_dir():
+                    raise FileNotFoundError(args.from_recording)
+                rec = read_recording(args.from_recording)
+            else:
+                rec = ident.read_recording_csv(args.from_csv)
             jl = X.JointLog.from_recording(rec, args.manipulator, args.joint)
+            if args.window is not None:
+                t0, t1 = args.window
+                keep = np.flatnonzero((jl.t_s >= t0) & (jl.t_s <= t1))
+                if keep.size < 10:
+                    return _fail(f"--window {t0:g} {t1:g}: no rows in it")
+                jl = jl.sliced(slice(int(keep[0]), int(keep[-1]) + 1))
         except FileNotFoundError:
-            return _fail(f"--from-csv {str(args.from_csv)!r} does not exist")
+            return _fail(f"{str(args.from_csv or args.from_recording)!r} does not exist")
         except (OSError, ValueError) as exc:
-            return _fail(f"--from-csv: {exc}")
+            return _fail(f"{'--from-csv' if args.from_csv else '--from-recording'}: {exc}")
     common = dict(noise_counts=args.noise_counts, seed=args.seed, progress=_progress)
     out: dict[str, Any] = {
         "kind": args.kind,
         "config": str(args.config),
         "manipulator": args.manipulator,
         "joint": args.joint,
-        "source": "csv" if jl is not None else "twin",
+        "source": "twin" if jl is None else ("recording" if args.from_recording else "csv"),
         "rated_torque_Nm": ds.rated_torque_Nm,
         "rated_speed_rad_s": ds.rated_speed_rad_s,
     }
@@ -193,9 +244,9 @@ def run(args: argparse.Namespace) -> int:
         else:
             fr = X.frequency_response_from_log(jl, b, a, cfg.servo.period_s)
         out.update(
-            bandwidth_hz=_num(fr.bandwidth_hz),
-            resonance_hz=_num(fr.resonance_hz),
-            peak_db=_num(fr.peak_db),
+            bandwidth_hz=X.json_number(fr.bandwidth_hz),
+            resonance_hz=X.json_number(fr.resonance_hz),
+            peak_db=X.json_number(fr.peak_db),
             frequency_hz=list(fr.frequency_hz),
             magnitude_db=list(fr.magnitude_db),
             phase_deg=list(fr.phase_deg),
@@ -223,7 +274,7 @@ def run(args: argparse.Namespace) -> int:
                 )
                 ld = ident.estimate_load_dependence([p.result], st)
                 out["load_dependence"] = {
-                    "coefficient": _num(ld.coefficient),
+                    "coefficient": X.json_number(ld.coefficient),
                     "breakaway_at_zero_load_pct": 100
                     * ld.breakaway_at_zero_load_Nm
                     / ds.rated_torque_Nm,
@@ -236,13 +287,7 @@ def run(args: argparse.Namespace) -> int:
             st = ident.estimate_breakaway(
                 jl.position_motor, jl.torque_motor_Nm, ds.rated_torque_Nm, amp
             )
-        out["breakaway_pct"] = {k: _num(v) for k, v in st.breakaway_pct.items()}
-        out["by_position"] = {
-            "position": list(st.position),
-            "positive_pct": [100 * x / ds.rated_torque_Nm for x in st.positive_Nm],
-            "negative_pct": [100 * x / ds.rated_torque_Nm for x in st.negative_Nm],
-            "offset_Nm": list(st.offset_Nm),
-        }
+        out.update(X.stiction_json(st, ds))
         ok, reason = st.ok, st.reason
         frag_kw["stiction"] = st
         plot = ("stiction", st)
@@ -252,27 +297,10 @@ def run(args: argparse.Namespace) -> int:
             jl, fr_res = r.log, r.result
             log_for_csv = jl
         else:
-            fr_res = X.friction_from_logs(X.split_runs(jl), ds)
+            fr_res = X.friction_from_logs(X.split_runs(jl), ds, load_degree=args.load_degree)
         ok, reason = fr_res.ok, fr_res.reason
         if ok:
-            c, v = fr_res.coulomb_pct, fr_res.viscous_pct_at_rated_speed
-            out.update(
-                coulomb_pct={"positive": c["positive"], "negative": c["negative"]},
-                viscous_pct_at_rated_speed={"positive": v["positive"], "negative": v["negative"]},
-                backdriven={
-                    "coulomb_pct": {
-                        "positive": c["positive_backdriven"],
-                        "negative": c["negative_backdriven"],
-                    },
-                    "viscous_pct_at_rated_speed": {
-                        "positive": v["positive_backdriven"],
-                        "negative": v["negative_backdriven"],
-                    },
-                },
-                backdrive_factor=_num(fr_res.backdrive_factor),
-                inertia_kg_m2=fr_res.inertia_kg_m2,
-                residual_rms_Nm=fr_res.residual_rms_Nm,
-            )
+            out.update(X.friction_json(fr_res))
         frag_kw["friction"] = fr_res
         plot = ("friction", (fr_res, ds))
     if not ok:
@@ -286,18 +314,10 @@ def run(args: argparse.Namespace) -> int:
     if args.plot is not None:
         _plot(plot, args.plot, args.joint)
     if args.json:
-        print(json.dumps(out, allow_nan=False, default=_num))
+        print(json.dumps(out, allow_nan=False, default=X.json_number))
     else:
         _print_human(out)
     return 0
-
-
-def _num(x: Any) -> Any:
-    if isinstance(x, float | np.floating):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return x
 
 
 def _print_human(out: dict[str, Any]) -> None:

@@ -20,8 +20,8 @@ from starlette.concurrency import run_in_threadpool
 from app import recordings
 from app.deps import Audit, Db, Live, Service, call_worker
 from app.errors import ApiError
-from app.routes.jobs import JobOut, Jobs, job_out
-from app.routes.models import JointName, Manipulator, Strict, errors
+from app.routes.jobs import JobOut, Jobs, job_out, run_tool
+from app.routes.models import Finite, JointName, Manipulator, Strict, errors
 
 router = APIRouter(tags=["experiments"])
 
@@ -107,7 +107,42 @@ class IdentifyIn(Strict):
     from_recording: str | None = Field(
         default=None, max_length=64, description="identify from this recording (GET /recordings)"
     )
+    window_s: tuple[Finite, Finite] | None = Field(
+        default=None,
+        description="with from_recording: only its rows with t0 <= t_s <= t1 (s; a live "
+        "identification's answer gives its window)",
+    )
+    load_degree: Annotated[int, Field(ge=-1, le=8)] | None = Field(
+        default=None,
+        description="friction: the degree of the position-dependent load fitted beside it "
+        "(-1 none; a live suite joint needs one: the live answer says which)",
+    )
+    frequencies_hz: (
+        Annotated[
+            list[Annotated[float, Field(gt=0, le=2, allow_inf_nan=False)]],
+            Field(min_length=1, max_length=6),
+        ]
+        | None
+    ) = Field(
+        default=None,
+        description="live friction: the large sines' frequencies, Hz (default 0.05, 0.25, 0.4)",
+    )
+    cycles: Annotated[int, Field(ge=1, le=10)] | None = Field(
+        default=None, description="live friction or stiction: cycles per frequency (default 2)"
+    )
     target: Target = "sim"
+
+    @model_validator(mode="after")
+    def _check_options(self) -> IdentifyIn:
+        if self.window_s is not None and (
+            self.from_recording is None or not self.window_s[0] < self.window_s[1]
+        ):
+            raise ValueError("window_s needs from_recording and t0 < t1")
+        if self.target == "live" and self.from_recording is not None:
+            raise ValueError('"target": "live" runs an experiment; from_recording reads one')
+        if self.target != "live" and (self.frequencies_hz is not None or self.cycles is not None):
+            raise ValueError('frequencies_hz and cycles apply to "target": "live"')
+        return self
 
     def argv(self, config_path: str) -> list[str]:
         a = ["identify", self.experiment, "--config", config_path]
@@ -115,6 +150,10 @@ class IdentifyIn(Strict):
             a += ["--joint", self.joint]
         if self.manipulator:
             a += ["--manipulator", self.manipulator]
+        if self.window_s is not None:
+            a += ["--window", repr(float(self.window_s[0])), repr(float(self.window_s[1]))]
+        if self.load_degree is not None:
+            a += ["--load-degree", str(self.load_degree)]
         return a
 
 
@@ -122,25 +161,53 @@ async def _live(worker, user, options: dict[str, Any]) -> dict[str, Any]:
     return await call_worker(worker, "live_experiment", {"user": user.name, **options})
 
 
-async def _follow_live(worker, job, duration_s: float) -> None:
-    """Poll the live loop until the experiment it runs has a result (or failed)."""
+async def _wait_live(worker, duration_s: float) -> tuple[Any, str | None]:
+    """Poll the live loop until the experiment it runs has a result: (result, None), or
+    (None, why it failed)."""
     deadline = time.monotonic() + duration_s + 30.0
-    job.status = "running"
     while time.monotonic() < deadline:
         await asyncio.sleep(0.2)
         try:
             r = await worker.call("live_experiment_result", {})
         except Exception as exc:  # noqa: BLE001 - the job reports, the loop goes on
-            job.status, job.error = "failed", f"the live loop did not answer: {exc}"
-            break
+            return None, f"the live loop did not answer: {exc}"
         if r["status"] == "done":
-            job.status, job.result = "done", r["result"]
-            break
+            return r["result"], None
         if r["status"] == "failed":
-            job.status, job.error = "failed", r["reason"]
-            break
-    else:
-        job.status, job.error = "failed", "the live experiment did not finish in time"
+            return None, str(r["reason"])
+    return None, "the live experiment did not finish in time"
+
+
+async def _follow_live(worker, job, duration_s: float) -> None:
+    job.status = "running"
+    job.result, job.error = await _wait_live(worker, duration_s)
+    job.status = "done" if job.error is None else "failed"
+    job.finished_utc = time.strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+async def _follow_live_identify(worker, job, duration_s: float, argv: list[str], db, jobs) -> None:
+    """Wait for the live run, then estimate from the session's recording (its float64
+    rows over the run's window) in a child process, off the live loop."""
+    job.status = "running"
+    live, err = await _wait_live(worker, duration_s)
+    if err is None:
+        path = recordings.get_path(db, live.get("recording") or "")
+        if path is None:
+            err = "the session was not recorded: nothing to identify from"
+        else:
+            await asyncio.sleep(0.5)  # the recorder flushes every 0.25 s of simulated time
+            t0, t1 = live["window_s"]
+            more = ["--from-recording", str(path), "--window", repr(t0), repr(t1)]
+            if "load_degree" in live:
+                more += ["--load-degree", str(live["load_degree"])]
+            res = await run_in_threadpool(run_tool, [*argv, *more], jobs.timeout_s)
+            if res.error is not None:
+                err = res.error
+            else:
+                job.result = {**(res.result or {}), "live": live, "recording": live["recording"],
+                              "window_s": live["window_s"]}  # fmt: skip
+    job.error = err
+    job.status = "done" if err is None else "failed"
     job.finished_utc = time.strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
@@ -191,17 +258,36 @@ async def identify(
 ) -> JobOut:
     params = body.model_dump()
     await au.begin(params)
-    if body.target == "live":
-        # the Sec. III experiments lock the load or vent the air piston: not something
-        # to do to a suite at the patient's side.  What the live machine gives is its
-        # recordings (of jogs and live experiments), which /identify reads.
-        raise ApiError(
-            422,
-            "unsupported",
-            "identification does not run on the live machine; record a live experiment "
-            '(POST /experiments with "target": "live") and identify it with "from_recording"',
-        )
     argv = body.argv(_config_path(request, body.config))
+    if body.target == "live":
+        # friction and stiction are reference motions the live loop can run under its
+        # supervisor; the gain needs an inertia disk and the compliance a locked load
+        if body.experiment not in ("friction", "stiction"):
+            raise ApiError(
+                422,
+                "unsupported",
+                f"{body.experiment} needs its rig (an inertia disk, a locked load or a "
+                'sweep on the fixture): run it with "target": "sim" or on a recording',
+            )
+        options = {
+            "experiment": body.experiment, "manipulator": body.manipulator,
+            "joint": body.joint, "frequencies_hz": body.frequencies_hz, "cycles": body.cycles,
+        }  # fmt: skip
+        started = await call_worker(worker, "live_identify", {"user": user.name, **options})
+        job = jobs.track("identify", user.name)
+        live_argv = [
+            "identify", body.experiment, "--config", str(request.app.state.settings.config_path()),
+            "--manipulator", body.manipulator or "left", "--joint", body.joint or "phi",
+        ]  # fmt: skip
+        request.app.state.live_jobs = getattr(request.app.state, "live_jobs", set())
+        task = asyncio.create_task(
+            _follow_live_identify(worker, job, started["duration_s"], live_argv, db, jobs)
+        )
+        request.app.state.live_jobs.add(task)
+        task.add_done_callback(request.app.state.live_jobs.discard)
+        await au.ok(params, {"job": job.id, "live": True, "recording": started["recording"]},
+                    status=202)  # fmt: skip
+        return job_out(job)
     cleanup: list[str] = []
     if body.from_recording:
         csv = await run_in_threadpool(_export_csv, db, body.from_recording)

@@ -101,3 +101,50 @@ def test_live_pid_is_refused_with_a_reason(live_api):
         r = api.post("svc", "/experiments", json=body)
         assert r.status_code == 422 and "sim" in r.json()["detail"]["message"], r.text
     api.post("svc", "/control/release", json={})
+
+
+def test_live_friction_identification_and_its_recording_agree(live_api):
+    """Issue 7 must-show 4 through the API: the live loop runs the large sines under the
+    supervisor, the job estimates from the session's recording (its float64 rows); the
+    same recording's CSV, identified with "from_recording" and the answer's window, gives
+    the same values."""
+    api = live_api
+    assert api.post("svc", "/control/acquire", json={}).status_code == 200
+    with Heartbeats(api, "svc"):
+        api.post("svc", "/reset", json={})
+        body = {"experiment": "friction", "joint": "phi", "manipulator": "right",
+                "target": "live", "frequencies_hz": [0.4], "cycles": 2}  # fmt: skip
+        r = api.post("svc", "/identify", json=body)
+        assert r.status_code == 202, r.text
+        live = _job(api, "svc", r.json()["id"], 90)
+        assert live["status"] == "done", live
+        res = live["result"]
+        assert res["live"]["source"] == "live" and res["source"] == "recording"
+        body = {"experiment": "friction", "joint": "phi", "manipulator": "right",
+                "from_recording": res["recording"], "window_s": res["window_s"],
+                "load_degree": res["live"]["load_degree"]}  # fmt: skip
+        r = api.post("svc", "/identify", json=body)
+        assert r.status_code == 202, r.text
+        csv = _job(api, "svc", r.json()["id"], 90)
+    api.post("svc", "/control/release", json={})
+    assert csv["status"] == "done", csv
+    c = csv["result"]
+    assert c["source"] == "csv"
+    for d in ("positive", "negative"):
+        assert c["coulomb_pct"][d] == pytest.approx(res["coulomb_pct"][d], rel=1e-4)
+        assert c["viscous_pct_at_rated_speed"][d] == pytest.approx(
+            res["viscous_pct_at_rated_speed"][d], rel=1e-4
+        )
+
+
+def test_live_identification_refuses_what_needs_a_rig(live_api):
+    api = live_api
+    assert api.post("svc", "/control/acquire", json={}).status_code == 200
+    try:
+        r = api.post("svc", "/identify", json={"experiment": "compliance", "target": "live"})
+        assert r.status_code == 422 and "rig" in r.json()["detail"]["message"]
+        r = api.post("svc", "/identify", json={"experiment": "friction", "target": "live",
+                                               "from_recording": "x"})  # fmt: skip
+        assert r.status_code == 422
+    finally:
+        api.post("svc", "/control/release", json={})
