@@ -96,7 +96,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         hub.attach(asyncio.get_running_loop())
         app.state.hub = hub
         worker = WorkerClient(
-            worker_config(settings), hub.publish_threadsafe, settings.worker_start_timeout_s
+            worker_config(settings),
+            hub.publish_threadsafe,
+            settings.worker_start_timeout_s,
+            hang_timeout_s=settings.worker_hang_timeout_s,
         )
         await asyncio.get_running_loop().run_in_executor(None, worker.start)
         app.state.worker = worker

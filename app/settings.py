@@ -48,6 +48,12 @@ class Settings(BaseSettings):
     worker_start_timeout_s: float = Field(
         default=180.0, gt=0, description="numba may compile first"
     )
+    worker_hang_timeout_s: float = Field(
+        default=2.0,
+        gt=0,
+        description="a worker silent this long (it sends its state at 50 Hz) is killed and "
+        "restarted, latched in a fault with no motion, s",
+    )
     lag_fault_s: float | None = Field(
         default=None,
         gt=0,

@@ -417,10 +417,18 @@ class WorkerClient:
         wc: WorkerConfig,
         on_state: Callable[[dict[str, Any]], None] | None = None,
         start_timeout_s: float = 180.0,
+        hang_timeout_s: float | None = None,
     ) -> None:
         self.wc = wc
         self.on_state = on_state
         self.start_timeout_s = start_timeout_s
+        #: a worker that sends nothing for this long (it sends its state at 30 Hz or more)
+        #: is hung: killed, and restarted like a crashed one (latched, no motion)
+        self.hang_timeout_s = hang_timeout_s
+        #: one entry per hang the watchdog ended: silence, s, and when (monotonic s)
+        self.hangs: list[dict[str, Any]] = []
+        self._last_msg = time.monotonic()
+        self._hung: float | None = None
         self.state: dict[str, Any] | None = None
         self.info: dict[str, Any] = {}
         self.restarts = 0
@@ -450,6 +458,30 @@ class WorkerClient:
             target=self._read_loop, name="mns-worker-reader", daemon=True
         )
         self._reader.start()
+        if self.hang_timeout_s is not None:
+            threading.Thread(target=self._watchdog, name="mns-worker-watchdog", daemon=True).start()
+
+    def _watchdog(self) -> None:
+        assert self.hang_timeout_s is not None
+        period = min(0.25, self.hang_timeout_s / 4)
+        while not self._closing:
+            time.sleep(period)
+            proc = self._proc
+            silent = time.monotonic() - self._last_msg
+            if (
+                self._conn is None
+                or proc is None
+                or self._hung is not None
+                or silent <= self.hang_timeout_s
+            ):
+                continue
+            log.error("the live-loop worker sent nothing for %.1f s: killing it", silent)
+            self._hung = silent
+            self.hangs.append({"silent_s": silent, "detected_monotonic_s": time.monotonic()})
+            try:
+                proc.kill()  # the reader then sees the pipe's end and restarts it
+            except (OSError, ValueError):
+                pass
 
     def _spawn(self, wc: WorkerConfig | None = None) -> None:
         parent, child = self._ctx.Pipe(duplex=True)
@@ -471,6 +503,7 @@ class WorkerClient:
         if msg[0] != "ready":
             raise RuntimeError(f"unexpected first message from the worker: {msg[0]!r}")
         self.info = msg[1]
+        self._last_msg = time.monotonic()
         self._proc, self._conn = proc, parent
 
     def _read_loop(self) -> None:
@@ -482,6 +515,7 @@ class WorkerClient:
             except (EOFError, OSError, AssertionError):
                 self._on_death()
                 continue
+            self._last_msg = time.monotonic()
             if msg[0] == "state":
                 self._fresh = True
                 self.state = msg[1]
@@ -507,7 +541,11 @@ class WorkerClient:
             return
         code = self._proc.exitcode if self._proc is not None else None
         log.error("the live-loop worker ended (exit %s); starting a new one", code)
-        words = f"the live loop crashed (exit {code}) and was restarted"
+        hung, self._hung = self._hung, None
+        if hung is not None:
+            words = f"the live loop stopped answering for {hung:.1f} s; it was ended and restarted"
+        else:
+            words = f"the live loop crashed (exit {code}) and was restarted"
         self.crashes.append({"exit": code, "detected_monotonic_s": t_detect})
         last = self.state
         if last is not None and self._fresh:

@@ -59,6 +59,8 @@ def make_settings(data_dir: Path, **kw) -> Settings:
         # this machine is shared (load ~8 on 2 cores): a 100 ms scheduling gap would fault
         # the loop; the lag fault itself is tested at unit level (test_supervisor.py)
         "lag_fault_s": 5.0,
+        # the same: a worker starved for 2 s is not hung here (tested with 1 s where asked)
+        "worker_hang_timeout_s": 20.0,
     }
     return Settings(**{**base, **kw})
 

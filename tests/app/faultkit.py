@@ -63,7 +63,10 @@ class Client:
                 return r.json()
             if time.monotonic() > t_end:
                 s = r.json() if r.status_code == 200 else r.text
-                raise AssertionError(f"timed out waiting; last state: {str(s)[:800]}")
+                if isinstance(s, dict):  # what explains a wait first, then the rest
+                    keys = ("time_s", "mode", "alarms", "last_stop", "live_loop", "loop")
+                    s = {**{k: s.get(k) for k in keys}, "rest": str(s)[:800]}
+                raise AssertionError(f"timed out waiting; last state: {str(s)[:3000]}")
             time.sleep(poll_s)
 
     def audit(self, **params) -> list[dict]:

@@ -47,16 +47,20 @@ def report(fault: str, **figures) -> None:
             f.write(json.dumps(line) + "\n")
 
 
-def _server(tmp_path_factory, name: str, lag_fault_s: str):
+def _server(tmp_path_factory, name: str, lag_fault_s: str, hang_timeout_s: float = 20.0):
     d = tmp_path_factory.mktemp(name) / "data"
     seed_users(make_settings(d))
-    env = {"MNS_FAULT_INJECTION": "1", "MNS_LAG_FAULT_S": lag_fault_s, "MNS_SCENE": "0"}
+    env = {"MNS_FAULT_INJECTION": "1", "MNS_LAG_FAULT_S": lag_fault_s, "MNS_SCENE": "0",
+           "MNS_WORKER_HANG_TIMEOUT_S": str(hang_timeout_s)}  # fmt: skip
     return Server(d, REAL, extra_env=env).start(timeout_s=240)
+
+
+HANG_TIMEOUT_S = 1.5  # MNS_WORKER_HANG_TIMEOUT_S of this module's server (default 2 s)
 
 
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory):
-    s = _server(tmp_path_factory, "faults", "5.0")
+    s = _server(tmp_path_factory, "faults", "5.0", hang_timeout_s=HANG_TIMEOUT_S)
     yield s
     s.stop()
 
@@ -491,6 +495,63 @@ def test_worker_crash_is_detected_and_comes_back_stopped(c: Client, srv) -> None
         )
     finally:
         hb.stop()
+
+
+def test_hung_worker_is_ended_and_comes_back_stopped(c: Client, srv) -> None:
+    """A worker that stops answering without dying (SIGSTOP: a deadlock, a stuck driver
+    call): the web side's watchdog hears nothing for MNS_WORKER_HANG_TIMEOUT_S, ends it and
+    starts a new one, latched in a fault at the last reported pose, with no motion."""
+    hb = Heartbeats(c, "cli").start()
+    try:
+        _start_move(c, hb, 1.0)
+        pid = find_worker(srv.proc.pid)
+        os.kill(pid, signal.SIGSTOP)
+        t_stop = time.monotonic()
+        last = c.state()["joints"]
+        s = c.wait(lambda s: s["mode"] == "fault", 10, 0.005)
+        detect = time.monotonic() - t_stop
+        assert any("stopped answering" in a for a in s["alarms"]), s["alarms"]
+        assert HANG_TIMEOUT_S <= detect <= HANG_TIMEOUT_S + 1.0, detect
+        s2 = c.wait(lambda s: (s.get("live_loop") or {}).get("alive") is True, 120, 0.05)
+        restart = time.monotonic() - t_stop
+        assert s2["mode"] == "fault" and s2["stop_latched"] and s2["lease"] is None
+        assert s2["target"] is None
+        jump = max(
+            abs(s2["joints"][m][j]["position"] - last[m][j]["position"])
+            for m in last
+            for j in last[m]
+        )
+        assert jump <= DEV_RAD, jump  # a stopped worker simulated nothing: the pose held
+        assert not os.path.exists(f"/proc/{pid}") or _zombie(pid), "the hung worker lives on"
+        row = next(r for r in c.audit(who="supervisor") if r["action"] == "worker_restart")
+        assert "stopped answering" in row["result"]
+        hb.stop()
+        time.sleep(1.0)  # the new twin's servo takes up the load at rest, then a reset
+        assert c.post("cli", "/control/acquire", {}).status_code == 200
+        r = c.post("cli", "/reset")
+        assert r.status_code == 200, (r.text, c.state())
+        assert c.state()["mode"] == "ready"
+        report(
+            "worker hang (SIGSTOP)",
+            hang_timeout_s=HANG_TIMEOUT_S,
+            detected_wall_s=round(detect, 3),
+            restarted_wall_s=round(restart, 2),
+            pose_jump_rad=jump,
+        )
+    finally:
+        hb.stop()
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except (ProcessLookupError, UnboundLocalError):
+            pass
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] == "Z"
+    except OSError:
+        return True
 
 
 def test_fault_injection_is_off_by_default(server_factory) -> None:
