@@ -691,9 +691,9 @@ class LiveTwin:
             )
             r, rd, rdd = prof[:, 0], prof[:, 1], prof[:, 2]
             params = {"amplitude": A, "period_s": period, "cycles": n_cyc}
-        for k in np.linspace(0, r.size - 1, 41).astype(int):
+        for x in np.linspace(float(r.min()), float(r.max()), 101):  # the whole swept range
             g = hold.copy()
-            g[i] = r[k]
+            g[i] = x
             self._check_goal(g)
         if not np.all(np.abs(rd) <= lim.velocity_max + 1e-9):
             raise ValueError(f"the {kind} reference exceeds {joint}'s velocity limit")
