@@ -96,7 +96,7 @@ def test_login_and_the_scene_renders(login) -> None:  # type: ignore[no-untyped-
     shot(page, "console")
 
 
-def test_preset_preview_go_moves_the_field_and_stop_stops(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+def test_preset_preview_go_moves_the_field_and_stop_stops(server: Server, login, suite_cfg) -> None:  # type: ignore[no-untyped-def]
     _ready(server, "clinician")
     page = login("clinician", "/")
     _twin_ready(page)
@@ -148,8 +148,14 @@ def test_preset_preview_go_moves_the_field_and_stop_stops(server: Server, login)
         5,
         "standstill after STOP",
     )
-    v = max(abs(s["joints"][m_][j]["velocity"]) for m_ in s["joints"] for j in s["joints"][m_])
-    assert v < 1e-3, (s["joints"], s["last_stop"], s["alarms"], s["time_s"])
+    # at rest as the product defines it (configs/suite.toml safety.standstill_velocity),
+    # and still so: the test may read the state a while after the transition
+    rest = dict(zip(("zeta", "theta", "phi"), suite_cfg.safety.standstill_velocity, strict=True))
+    speeds = {f"{m_}.{j}": s["joints"][m_][j]["velocity"] for m_ in s["joints"] for j in rest}
+    moving = {k: v for k, v in speeds.items() if not abs(v) < rest[k.split(".")[1]]}
+    assert not moving, json.dumps(
+        {"speeds": speeds, "last_stop": s["last_stop"], "alarms": s["alarms"], "t": s["time_s"]}
+    )
     _wait(lambda: page.locator("#latched-banner").is_visible(), 5, "the latched banner")
     assert page.locator("#stop").is_enabled()
     page.click("#reset")
