@@ -294,6 +294,27 @@ class Supervisor:
         return self._snap
 
     def _check(self) -> None:
+        self._check_faults()
+        if self.lease.stale(self.now):
+            lease = self.lease.lease
+            assert lease is not None
+            self.lease.lease = None
+            words = f"lease of {lease.holder} lost: no heartbeat for {self.lease.timeout_s:.2f} s"
+            if self._mode() in MOVING and not self.latched:
+                self._begin_stop(words + "; controlled stop", category=2)
+                words += "; controlled stop"
+            self.alarms.append(words)
+            self._event("lease_lost", {"holder": lease.holder}, words)
+        if self.last_stop is not None:
+            self._mark_standstill()
+        rec = self.recorder
+        if rec is not None and rec.active and self.lease.lease is None:
+            if self._mode() not in MOVING:
+                self._rec_stop()
+
+    def _check_faults(self) -> None:
+        """Faults; what follows in :meth:`_check` runs whatever they found (a fault that
+        persists must not keep a lease alive, a stop unmarked or a recording open)."""
         snap = self._snap
         if snap.get("mode") == "fault" and self.fault_reason is None:
             why = getattr(self.twin, "fault_reason", None) or (snap.get("alarms") or ["?"])[-1]
@@ -318,22 +339,6 @@ class Supervisor:
                 if not lo <= js.get("position", 0.0) <= hi:
                     self._fault(f"{m}.{j} at {js['position']:.4g} beyond its hard limit")
                     return
-        if self.lease.stale(self.now):
-            lease = self.lease.lease
-            assert lease is not None
-            self.lease.lease = None
-            words = f"lease of {lease.holder} lost: no heartbeat for {self.lease.timeout_s:.2f} s"
-            if self._mode() in MOVING and not self.latched:
-                self._begin_stop(words + "; controlled stop", category=2)
-                words += "; controlled stop"
-            self.alarms.append(words)
-            self._event("lease_lost", {"holder": lease.holder}, words)
-        if self.last_stop is not None:
-            self._mark_standstill()
-        rec = self.recorder
-        if rec is not None and rec.active and self.lease.lease is None:
-            if self._mode() not in MOVING:
-                self._rec_stop()
 
     #: upper edges of the lag histogram's bins, s (the last bin is open)
     LAG_BINS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1)
