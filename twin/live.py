@@ -587,17 +587,28 @@ class LiveTwin:
             r = np.concatenate([r, r[-1] + rd[-1] * ts + 0.5 * a * ts**2])
             rdd = np.concatenate([rdd, np.full(ts.size, a)])
             rd = np.concatenate([rd, rd[-1] + a * ts])
+        return self._start_scripted(
+            i, r, rd, rdd, hold, kind=kind, manipulator=manipulator, joint=joint,
+            commanded=commanded, frequency=frequency, amplitude=amplitude, move_time=move_time,
+        )  # fmt: skip
+
+    def _start_scripted(self, i, r, rd, rdd, hold, **experiment: Any) -> float:
+        """Run a precomputed reference on joint ``i`` (the others hold ``hold``) and log
+        its joint's signals for :meth:`experiment_result`; returns its duration, s."""
         t0 = self.time_s
-        self.motion = Scripted(t0, Ts, i, r, rd, rdd, hold)
+        self.motion = Scripted(t0, self.period_s, i, r, rd, rdd, hold)
         self.ref_v[:] = 0.0
-        self.eta_end = t0 + r.size * Ts
+        self.eta_end = t0 + r.size * self.period_s
         self._experiment = {
-            "kind": kind, "manipulator": manipulator, "joint": joint, "index": i, "t0": t0,
-            "commanded": commanded, "planned": r, "frequency": frequency, "amplitude": amplitude,
-            "move_time": move_time, "chunks": [], "done": False,
-        }  # fmt: skip
+            "planned": r,
+            **experiment,
+            "index": i,
+            "t0": t0,
+            "chunks": [],
+            "done": False,
+        }
         self._set_mode("moving")
-        return r.size * Ts
+        return r.size * self.period_s
 
     #: the Sec. III experiments the live machine runs (the others need a rig: an inertia
     #: disk on the motor for the gain, the load locked for the compliance)
@@ -620,10 +631,12 @@ class LiveTwin:
 
         ``friction``: the large sines of ``servo.id_experiments.run_friction``
         (``-A cos(2 pi f t)`` per frequency, whole cycles, so each starts and ends at rest),
-        laid from the present position toward the side with room.  ``stiction``: the small
-        slow triangles of ``run_stiction`` about the present position.  The estimate comes
-        from the loop's own signals (:meth:`experiment_result`); the session's recording
-        holds the same rows, which ``mns identify --from-csv --window`` reads.
+        centred on the present position, with a smooth move out to -A before and back
+        after.  ``stiction``: the small slow triangles of ``run_stiction`` about the
+        present position.  :meth:`experiment_result` says what ran and its window; the
+        estimate is not the loop's work: ``mns identify --from-recording --window`` runs it
+        on the session's recording, which holds the same rows (:meth:`identification_log`
+        gives them as the loop saw them).
         """
         from servo import id_experiments as X  # noqa: PLC0415
 
@@ -697,17 +710,10 @@ class LiveTwin:
             self._check_goal(g)
         if not np.all(np.abs(rd) <= lim.velocity_max + 1e-9):
             raise ValueError(f"the {kind} reference exceeds {joint}'s velocity limit")
-        t0 = self.time_s
-        self.motion = Scripted(t0, Ts, i, r, rd, rdd, hold)
-        self.ref_v[:] = 0.0
-        self.eta_end = t0 + r.size * Ts
-        self._experiment = {
-            "kind": kind, "identify": True, "manipulator": manipulator, "joint": joint,
-            "index": i, "t0": t0, "commanded": r, "planned": r, "params": params,
-            "chunks": [], "done": False,
-        }  # fmt: skip
-        self._set_mode("moving")
-        return r.size * Ts
+        return self._start_scripted(
+            i, r, rd, rdd, hold, kind=kind, identify=True, manipulator=manipulator,
+            joint=joint, commanded=r, params=params,
+        )  # fmt: skip
 
     def _identification_result(self, ex: dict, data: np.ndarray) -> dict:
         """What a live identification ran, and where its rows are: the estimate itself is
