@@ -8,7 +8,9 @@ import json
 import math
 import os
 import signal
+import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -209,7 +211,10 @@ def test_stale_telemetry_disables_motion_but_not_stop(server: Server, login) -> 
     pid = server.worker_pid()
     os.kill(pid, signal.SIGSTOP)
     try:
-        page.locator("#stale-banner").wait_for(state="visible", timeout=10_000)
+        try:
+            page.locator("#stale-banner").wait_for(state="visible", timeout=10_000)
+        except Exception as exc:
+            raise AssertionError(f"no stale banner: {_stale_diagnosis(page, server, pid)}") from exc
         assert page.locator("#preview").is_disabled()
         assert page.locator("#go").is_disabled()
         assert page.locator("#stop").is_enabled()
@@ -217,6 +222,36 @@ def test_stale_telemetry_disables_motion_but_not_stop(server: Server, login) -> 
     finally:
         os.kill(pid, signal.SIGCONT)
     page.locator("#stale-banner").wait_for(state="hidden", timeout=10_000)
+
+
+def _stale_diagnosis(page, server: Server, pid: int) -> str:  # type: ignore[no-untyped-def]
+    """What the page and the server saw, for a failure of the stale-banner test."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text().splitlines()
+        proc = next((ln for ln in status if ln.startswith("State:")), "?")
+    except OSError as exc:
+        proc = f"gone ({exc})"
+    try:
+        pg = page.evaluate(
+            "() => ({stale: window.__mns.stale, age_ms: window.__mns.fresh.ageMs(),"
+            " time_s: window.__mns.state && window.__mns.state.time_s,"
+            " mode: window.__mns.state && window.__mns.state.mode,"
+            " published: window.__mns.state && window.__mns.state.published_unix_s,"
+            " now_s: Date.now() / 1000})"
+        )
+    except Exception as exc:  # noqa: BLE001 - a diagnosis, not a check
+        pg = f"page did not answer: {exc}"
+    try:
+        st = server.state()
+        srv = {k: st.get(k) for k in ("time_s", "mode", "alarms", "live_loop")}
+    except Exception as exc:  # noqa: BLE001
+        srv = f"no state: {exc}"
+    children = subprocess.run(
+        ["ps", "-o", "pid=,stat=,args=", "--ppid", str(server.proc.pid)],
+        capture_output=True, text=True, check=False,
+    ).stdout  # fmt: skip
+    log = (server.data_dir / "server.log").read_text()[-1500:]
+    return f"worker {pid} {proc}; page {pg}; server {srv}; children:\n{children}\nlog:\n{log}"
 
 
 def test_freshness_counts_the_data_age_not_the_arrival(login) -> None:  # type: ignore[no-untyped-def]
