@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import os
 import time
 from collections.abc import Callable
 from typing import Any, Protocol
@@ -595,7 +596,7 @@ class Supervisor:
             "injected_stall": self.injected_stall,
         }
         s["recording"] = getattr(self.recorder, "current_id", None)
-        s["live_loop"] = {"alive": True, "crash": self.crash_words or None}
+        s["live_loop"] = {"alive": True, "crash": self.crash_words or None, "pid": os.getpid()}
         # when this state left the live loop (Unix time, s): telemetry age at a client
         s["published_unix_s"] = time.time()
         return s

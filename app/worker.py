@@ -537,6 +537,12 @@ class WorkerClient:
                 fut.set_exception(WorkerUnavailable("the live loop stopped"))
         if self._proc is not None:
             self._proc.join(5)
+            if self._proc.is_alive():
+                # its pipe broke but it runs on: never two live loops (the old one would
+                # go on stepping a twin, and a real drive, nobody listens to)
+                log.error("the live-loop worker %s outlived its pipe: killing it", self._proc.pid)
+                self._proc.kill()
+                self._proc.join(5)
         if self._closing:
             return
         code = self._proc.exitcode if self._proc is not None else None

@@ -3,7 +3,7 @@
 Each joint follows its goal with the configured velocity and acceleration limits
 (bang-bang, no plant); a stop decelerates every joint at its ``acceleration_max``, so
 the stopping time is max(|v| / a_max) exactly.  ``plan_field`` maps a direction to
-joints with a made-up rule and refuses directions pointing down (y < -0.9).  Tests use
+joints with a made-up rule (within the soft limits) and refuses directions pointing down (y < -0.9).  Tests use
 it to exercise the web layer and the supervisor without the physics.
 
 Hooks for tests: ``inject_nan`` (a NaN appears in the next snapshot) and
@@ -67,7 +67,9 @@ class FakeTwin:
         if d[1] < -0.9:
             raise Unreachable("the magnets cannot point the field straight down", [0.0, -0.8, 0.6])
         theta = 0.5 * math.atan2(d[0], d[2])
-        phi = 0.8 * math.asin(max(-1.0, min(1.0, d[1])))
+        # inside the soft limits (+-62 deg) for every direction, as the real IK is: a rule
+        # that reached 72 deg for [0, 1, 0] drove the stand-in beyond its hard limit
+        phi = 0.6 * math.asin(max(-1.0, min(1.0, d[1])))
         zeta = 0.1 * abs(float(d[0]))  # slow (0.1 m/s): moves last about a second
         goal = [zeta, theta, phi, zeta, -theta, phi]
         dq = np.abs(np.asarray(goal) - self.q)

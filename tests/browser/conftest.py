@@ -6,6 +6,7 @@ Screenshots go to ``artifacts/browser/`` (kept as test artifacts).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import secrets
 import signal
@@ -59,10 +60,12 @@ class Server:
             return c.get("/state").json()
 
     def worker_pid(self) -> int:
-        """The live-loop worker: from /health if it says, else the server's spawned child."""
-        h = httpx.get(self.base + "/api/v1/health").json()
-        if h.get("worker_pid"):
-            return int(h["worker_pid"])
+        """The live-loop worker: the pid the live loop reports in its state (the one whose
+        states reach the pages), else the server's spawned child."""
+        with contextlib.suppress(httpx.HTTPError, KeyError, TypeError, ValueError):
+            pid = self.state()["live_loop"].get("pid")
+            if pid:
+                return int(pid)
         out = subprocess.run(
             ["ps", "-o", "pid=,args=", "--ppid", str(self.proc.pid)],
             capture_output=True,
