@@ -150,12 +150,15 @@ export const angleBetween = (a, b) => {
 // is the offset (plus the best latency), so a state's age at arrival is its excess over
 // that minimum.  States that queue up behind a busy page (a long render) arrive old and
 // count as old; a state whose simulated time did not advance (a paused loop re-sending its
-// last state) does not count as fresh at all.
+// last state) does not count as fresh at all.  A second clock needs no offset: the time the
+// telemetry Web Worker took the state off the socket (`receivedUnixMs`, this browser's
+// Date.now()); the worker's thread is not held up by the page's, so a queue behind a long
+// render is measured exactly, however steady it is.  The state's age is the larger of the two.
 export function freshness(windowMs = 20000) {
   const skews = []; // [arrival, performance.now() ms; skew, ms]
   let lastTimeS = null, freshAt = 0;
   return {
-    update(st) {
+    update(st, receivedUnixMs) {
       const now = performance.now();
       const advancing = st.time_s === undefined || st.time_s !== lastTimeS;
       lastTimeS = st.time_s;
@@ -169,6 +172,8 @@ export function freshness(windowMs = 20000) {
         for (const s of skews) if (s[1] < min) min = s[1];
         publishedAt = now - (skew - min);
       }
+      const rx = Number(receivedUnixMs);
+      if (isFinite(rx) && rx > 0) publishedAt = Math.min(publishedAt, now - Math.max(0, Date.now() - rx));
       if (advancing && publishedAt > freshAt) freshAt = publishedAt;
     },
     ageMs() { return freshAt ? performance.now() - freshAt : Infinity; },

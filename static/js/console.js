@@ -150,9 +150,9 @@ async function releaseLease() {
 }
 
 // ---------------------------------------------------------------------------- telemetry
-function onState(st) {
+function onState(st, receivedUnixMs) {
   const now = performance.now();
-  S.fresh.update(st);
+  S.fresh.update(st, receivedUnixMs);
   const prev = S.state;
   S.state = st;
   // The first motion after a Go: joints changing or mode "moving".
@@ -328,7 +328,7 @@ async function main() {
   S.worker = new Worker("/static/js/telemetry-worker.js");
   S.worker.onmessage = (ev) => {
     const m = ev.data;
-    if (m.type === "state") onState(m.state);
+    if (m.type === "state") onState(m.state, m.t);
     else if (m.type === "heartbeat" && !m.ok && m.status && m.status !== 200) say($("lease-msg"), `Heartbeat refused (HTTP ${m.status}).`, "err");
   };
   S.worker.postMessage({ cmd: "start", wsUrl: `${proto}//${location.host}${EP.telemetry}`, heartbeatUrl: EP.heartbeat,

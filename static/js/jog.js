@@ -83,9 +83,9 @@ async function stepJog(sign) {
 }
 
 // ------------------------------------------------------------------------- telemetry
-function onState(st) {
+function onState(st, receivedUnixMs) {
   const now = performance.now();
-  S.fresh.update(st);
+  S.fresh.update(st, receivedUnixMs);
   S.state = st;
   const { m, j } = sel();
   const k = scale(j);
@@ -276,7 +276,7 @@ async function main() {
   onJointChange();
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   S.worker = new Worker("/static/js/telemetry-worker.js");
-  S.worker.onmessage = (ev) => { if (ev.data.type === "state") onState(ev.data.state); };
+  S.worker.onmessage = (ev) => { if (ev.data.type === "state") onState(ev.data.state, ev.data.t); };
   S.worker.postMessage({ cmd: "start", wsUrl: `${proto}//${location.host}${EP.telemetry}`, heartbeatUrl: EP.heartbeat,
     csrf: csrfToken(), hiddenLimitS: S.cfg ? S.cfg.hidden_heartbeat_limit_s : 60 });
   setInterval(staleTick, 50);

@@ -256,7 +256,8 @@ def _stale_diagnosis(page, server: Server, pid: int) -> str:  # type: ignore[no-
 
 def test_freshness_counts_the_data_age_not_the_arrival(login) -> None:  # type: ignore[no-untyped-def]
     """Telemetry that queued behind a busy page, or a loop re-sending its last state, is not
-    fresh: the age comes from the server's publish stamp (clock offset removed)."""
+    fresh: the age comes from the server's publish stamp (clock offset removed) and from the
+    Web Worker's receive time, whichever is older."""
     page = login("observer", "/")
     r = page.evaluate(
         """async () => {
@@ -276,6 +277,13 @@ def test_freshness_counts_the_data_age_not_the_arrival(login) -> None:  # type: 
         out.repeated = f.ageMs();
         f.update({ time_s: 1.6, published_unix_s: pub(0) });     // fresh again
         out.fresh = f.ageMs();
+        // a steady queue behind the page: stamped fresh (the offset window has only such
+        // states), but the Web Worker took it off the socket 400 ms ago
+        const g = freshness();
+        g.update({ time_s: 2.0, published_unix_s: pub(0) }, Date.now() - 400);
+        out.queued = g.ageMs();
+        g.update({ time_s: 2.1, published_unix_s: pub(0) }, Date.now());
+        out.unqueued = g.ageMs();
         return out;
     }"""
     )
@@ -284,3 +292,5 @@ def test_freshness_counts_the_data_age_not_the_arrival(login) -> None:  # type: 
     assert r["backlog"] > 250, r  # the backlog did not make it fresh
     assert r["repeated"] > 250, r  # nor did a state whose simulated time stood still
     assert r["fresh"] < 50, r
+    assert 400 <= r["queued"] < 450, r  # measured on the browser's own clock, no offset
+    assert r["unqueued"] < 50, r
