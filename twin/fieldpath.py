@@ -34,14 +34,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from servo.pvt import ZetaPhiConstraint
 from twin.config import SuiteConfig
-from twin.ik import IKResult, solve
+from twin.ik import FEASIBILITY_TOL, IKResult, solve
 from twin.kinematics import JOINTS, as_joints
 from twin.magnetics import field_at
 
 ANTIPODAL_RAD = 1e-3  # ends closer than this to opposite: the circle is a free choice
 ANTIPODAL_TURNS = 8
 DIRECT_WAYPOINTS = 41  # circles tried about the start direction for a half turn
+BOUND_PASSES = 12  # rounds of lowering waypoints' zeta until the cubic keeps the bound
 
 
 @dataclass(frozen=True)
@@ -177,6 +179,51 @@ def time_parametrize(
     return t, V.reshape(n, 2, 3)
 
 
+def time_within_bound(
+    cfg: SuiteConfig, joints: np.ndarray, servo_dt: float | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """:func:`time_parametrize`, with the interpolated reference kept under the zeta-phi
+    bound (requirement (vi)) between the waypoints as well as at them.
+
+    The waypoints solve the IK, so each is within the bound, and the IK puts zeta on it
+    when it needs the field; the cubic between two waypoints on the bound can bulge past
+    it (measured: up to 26 um, in 10 of 26 random plans).  Each pass samples the cubic at
+    the servo rate, lowers zeta at both ends of every segment that crosses (by twice the
+    crossing; lowering zeta takes the magnet away from the patient and the other magnet)
+    and times the path again.  The start (the machine's pose) and the goal (the IK's
+    answer) do not move.
+
+    Returns
+    -------
+    t : ndarray (N,), V : ndarray (N, 2, 3), joints : ndarray (N, 2, 3)
+        Times, velocities and the (adjusted) waypoints.
+    excess_m : float
+        The largest zeta - zeta_max(phi) left on the sampled reference; the path keeps the
+        bound if it is at most ``twin.ik.FEASIBILITY_TOL``, the waypoints' own tolerance.
+    """
+    Q = np.array(joints, dtype=float).reshape(len(joints), 2, 3)
+    n = len(Q)
+    zp = ZetaPhiConstraint(cfg.manipulator.zeta_phi_bound, i_zeta=0, i_phi=2)
+    dt = cfg.servo.period_s if servo_dt is None else servo_dt
+    excess = math.inf
+    for _ in range(BOUND_PASSES):
+        t, V = time_parametrize(cfg, Q, servo_dt)
+        ts, qs, _, _ = sample(t, Q, V, dt)
+        ex = zp.excess(qs)  # (M, 2)
+        excess = float(np.max(ex))
+        if excess <= 1e-9:  # 1 nm: the goal itself sits on the bound to rounding
+            break
+        seg = np.clip(np.searchsorted(t, ts, side="right") - 1, 0, n - 2)
+        per_seg = np.zeros((n - 1, 2))
+        np.maximum.at(per_seg, seg, ex)
+        lower = np.zeros((n, 2))
+        lower[:-1] = np.maximum(lower[:-1], per_seg)
+        lower[1:] = np.maximum(lower[1:], per_seg)
+        lower[0] = lower[-1] = 0.0
+        Q[:, :, 0] -= np.where(lower > 0.0, 2.0 * lower + 1e-7, 0.0)
+    return t, V, Q, excess
+
+
 def sample(
     times_s: np.ndarray, joints: np.ndarray, velocities: np.ndarray, dt: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -251,12 +298,13 @@ def plan_rotation(
     if m0 < bmin:
         # a straight joint-space line, in enough waypoints for the timing to accelerate
         u = np.linspace(0.0, 1.0, DIRECT_WAYPOINTS)[:, None, None]
-        q = (1 - u) * q_cur + u * goal_direct.joints
-        t, V = time_parametrize(cfg, q)
+        t, V, q, excess = time_within_bound(cfg, (1 - u) * q_cur + u * goal_direct.joints)
+        ok, reason = goal_direct.success, "ok" if goal_direct.success else goal_direct.reason
+        if ok and excess > FEASIBILITY_TOL:
+            ok, reason = False, _bound_words(excess)
         return FieldPath(
-            goal_direct.success,
-            ("ok" if goal_direct.success else goal_direct.reason)
-            + f"; start field {m0 * 1e3:.1f} mT is below {bmin * 1e3:.0f} mT: direct move",
+            ok,
+            reason + f"; start field {m0 * 1e3:.1f} mT is below {bmin * 1e3:.0f} mT: direct move",
             False, t, q, V, np.array([field_at(cfg, qi, x) for qi in q]), float(t[-1]), goal_direct,
         )  # fmt: skip
     b0 = B0 / m0
@@ -289,8 +337,19 @@ def plan_rotation(
         # a failed path is reported, not timed (it may hold fewer than three waypoints)
         z = np.zeros(len(qs))
         return FieldPath(False, reason, True, z, q, np.zeros_like(q), np.stack(fields), 0.0, res)
-    t, V = time_parametrize(cfg, q)
-    return FieldPath(ok, reason, True, t, q, V, np.stack(fields), float(t[-1]), res)
+    t, V, q_kept, excess = time_within_bound(cfg, q)
+    if excess > FEASIBILITY_TOL:
+        return FieldPath(False, _bound_words(excess), True, t, q_kept, V, np.stack(fields),
+                         float(t[-1]), res)  # fmt: skip
+    moved = np.flatnonzero(np.any(q_kept != q, axis=(1, 2)))
+    fields_T = np.stack(fields)
+    for i in moved:  # the lowered waypoints' field (a few micrometres of zeta)
+        fields_T[i] = field_at(cfg, q_kept[i], x)
+    return FieldPath(ok, reason, True, t, q_kept, V, fields_T, float(t[-1]), res)
+
+
+def _bound_words(excess_m: float) -> str:
+    return f"the interpolated path would cross the zeta-phi bound by {excess_m * 1e6:.1f} um"
 
 
 @dataclass(frozen=True)
@@ -308,6 +367,11 @@ class PathCheck:
         its ends.
     max_velocity_ratio, max_acceleration_ratio : float
         Largest |qd| / v_max and |qdd| / a_max over joints and samples.
+    zeta_bound_excess_m : float
+        Largest zeta - zeta_max(phi) over both manipulators and the samples (<= 0: the
+        zeta-phi bound of requirement (vi) holds mid-move).
+    soft_limit_excess : float
+        Largest distance past a soft limit over joints and samples (m or rad; <= 0: within).
     """
 
     t_s: np.ndarray
@@ -316,6 +380,8 @@ class PathCheck:
     max_off_arc_rad: float
     max_velocity_ratio: float
     max_acceleration_ratio: float
+    zeta_bound_excess_m: float
+    soft_limit_excess: float
 
 
 def check_path(cfg: SuiteConfig, path: FieldPath, dt: float | None = None) -> PathCheck:
@@ -342,6 +408,8 @@ def check_path(cfg: SuiteConfig, path: FieldPath, dt: float | None = None) -> Pa
         beyond = np.maximum(0.0, np.maximum(a0, a1) - om)  # outside the arc's ends
         off = float(np.max(np.maximum(out_of_plane, beyond)))
     vmax, amax = _limits(cfg)
+    zp = ZetaPhiConstraint(cfg.manipulator.zeta_phi_bound, i_zeta=0, i_phi=2)
+    soft = np.array([cfg.manipulator.joints[j].limits.soft for j in JOINTS])  # (3, 2)
     return PathCheck(
         t,
         B,
@@ -349,4 +417,6 @@ def check_path(cfg: SuiteConfig, path: FieldPath, dt: float | None = None) -> Pa
         off,
         float(np.max(np.abs(qd.reshape(-1, 6)) / vmax)),
         float(np.max(np.abs(qdd.reshape(-1, 6)) / amax)),
+        float(np.max(zp.excess(q))),
+        float(np.max(np.maximum(soft[:, 0] - q, q - soft[:, 1]))),
     )

@@ -195,6 +195,8 @@ def packed(cfg: SuiteConfig) -> Packed:
 
 # --- the SQP kernel ---------------------------------------------------------------------
 MAX_ROWS = 3 + 12 + 2 + 16
+#: how far (m, rad) a solved pose may be past a limit or clearance and still count as within
+FEASIBILITY_TOL = 1e-6
 
 
 @njit(cache=True)
@@ -523,7 +525,7 @@ class Clearance:
     zeta_phi_margin_m: np.ndarray
     limit_margin: np.ndarray
 
-    def ok(self, cfg: SuiteConfig, tol: float = 1e-6) -> tuple[bool, str]:
+    def ok(self, cfg: SuiteConfig, tol: float = FEASIBILITY_TOL) -> tuple[bool, str]:
         """Whether every limit and clearance holds (within ``tol``), and what failed."""
         c = cfg.envelope.magnet_clearance_m
         for k, m in enumerate(("left", "right")):

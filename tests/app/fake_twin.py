@@ -3,8 +3,8 @@
 Each joint follows its goal with the configured velocity and acceleration limits
 (bang-bang, no plant); a stop decelerates every joint at its ``acceleration_max``, so
 the stopping time is max(|v| / a_max) exactly.  ``plan_field`` maps a direction to
-joints with a made-up rule (within the soft limits) and refuses directions pointing down (y < -0.9).  Tests use
-it to exercise the web layer and the supervisor without the physics.
+joints with a made-up rule (within the soft limits) and refuses directions pointing down
+(y < -0.9).  Tests use it to exercise the web layer and the supervisor without the physics.
 
 Hooks for tests: ``inject_nan`` (a NaN appears in the next snapshot) and
 ``following_error`` (added to every joint's following error).

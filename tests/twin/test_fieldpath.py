@@ -65,3 +65,25 @@ def test_half_turn_and_direct_move(cfg):
     # from home the two magnets cancel at the target: no direction to turn from
     h = plan_rotation(cfg, np.zeros((2, 3)), [1, 0, 0])
     assert not h.arc and "direct move" in h.reason and h.duration_s > 0
+
+
+def test_random_plans_keep_the_zeta_phi_bound_and_soft_limits_mid_move(cfg):
+    """Requirement (vi) between the waypoints too: the IK puts zeta on the bound when the
+    field needs it, and the cubic between two such waypoints bulged past it (up to 26 um
+    in 10 of 26 plans of this chain before the path lowered them)."""
+    rng = np.random.default_rng(1)
+    q = np.zeros((2, 3))
+    checked = 0
+    for _ in range(12):
+        d = rng.normal(size=3)
+        p = plan_rotation(cfg, q, d / np.linalg.norm(d))
+        if not p.success:
+            continue
+        c = check_path(cfg, p)
+        assert c.zeta_bound_excess_m <= 1e-9, (d, c.zeta_bound_excess_m)
+        assert c.soft_limit_excess <= 1e-9, (d, c.soft_limit_excess)
+        assert c.max_velocity_ratio <= 1.0 + 1e-9 and c.max_acceleration_ratio <= 1.0 + 1e-9
+        np.testing.assert_allclose(p.joints[-1], p.goal.joints)  # the goal is the IK's
+        q = p.joints[-1]
+        checked += 1
+    assert checked >= 6
