@@ -357,12 +357,26 @@ class LiveTwin:
         from twin.fieldpath import plan_rotation  # noqa: PLC0415 - heavy, on demand
         from twin.ik import result_json  # noqa: PLC0415
 
-        start = self._last["position"].reshape(2, 3)
+        stop = self._seam_stop()
+        start = self._last["position"].reshape(2, 3) if stop is None else stop[1].reshape(2, 3)
         path = plan_rotation(self.cfg, start, direction, magnitude_T=magnitude_T, point_m=point_m)
         goal = result_json(self.cfg, path.goal)
         if not path.success:
             raise Unreachable(path.reason, goal.get("nearest_feasible_direction"))
         n = path.times_s.size
+        times = path.times_s
+        joints = path.joints.reshape(n, 6)
+        velocities = path.velocities.reshape(n, 6)
+        fields = path.fields_T
+        stop_s = 0.0
+        if stop is not None:
+            # the first PVT segment is the stop itself: (r, v) to (rest point, 0) in T is a
+            # constant deceleration, which the cubic reproduces exactly
+            stop_s = stop[0]
+            times = np.concatenate([[0.0], stop_s + times])
+            joints = np.vstack([self.ref_r, joints])
+            velocities = np.vstack([self.ref_v, velocities])
+            fields = np.vstack([self.field_T, fields])
         return {
             "direction": goal["direction"],
             "magnitude_T": goal["magnitude_target_T"],
@@ -370,15 +384,43 @@ class LiveTwin:
             "goal": goal["joints"],
             "field_T": goal["field_T"],
             "direction_error_rad": goal["direction_error_rad"],
-            "duration_s": float(path.duration_s),
+            "duration_s": float(stop_s + path.duration_s),
             "arc": bool(path.arc),
-            "times_s": path.times_s.tolist(),
-            "joints": path.joints.reshape(n, 6).tolist(),
-            "velocities": path.velocities.reshape(n, 6).tolist(),
-            "field_path_T": path.fields_T.tolist(),
-            "start_joints": joints_dict(start),
+            "times_s": times.tolist(),
+            "joints": joints.tolist(),
+            "velocities": velocities.tolist(),
+            "field_path_T": fields.tolist(),
+            "start_joints": joints_dict(joints[0].reshape(2, 3)),
+            "stop_first_s": stop_s,
             "planned_at_s": self.time_s,
         }
+
+    def _seam_stop(self) -> tuple[float, np.ndarray] | None:
+        """A new path while the reference moves: where it can come to rest first.
+
+        Joining the new path's first waypoint with the current velocity bent the seam
+        by up to 3x the acceleration limits (measured).  So a new target while moving is
+        planned from the point where a controlled stop of the current reference, along its
+        tangent within ``acceleration_max``, comes to rest, and that stop is the new plan's
+        first segment.  Returns (duration, rest point (6,)), or None at rest; raises
+        :class:`Unreachable` if that stop would leave the soft limits or the zeta-phi bound.
+        """
+        stop = Stop.plan(self.time_s, self.ref_r, self.ref_v, self.a_max)
+        if stop.duration < self.period_s:
+            return None
+        rest = self.ref_r + 0.5 * self.ref_v * stop.duration
+        t = self.time_s + np.linspace(0.0, stop.duration, 33)
+        r, _, _ = stop.sample(t)
+        zb = self.cfg.manipulator.zeta_phi_bound
+        over_bound = any(
+            r[k, 3 * m] > zb.zeta_max(r[k, 3 * m + 2]) + 1e-9 for k in range(len(t)) for m in (0, 1)
+        )
+        if over_bound or np.any(r < self.soft_lo - 1e-9) or np.any(r > self.soft_hi + 1e-9):
+            raise Unreachable(
+                "a new target now would need a stop that leaves the limits on the way: "
+                "stop, then choose the target again"
+            )
+        return stop.duration, rest
 
     def start_plan(self, plan: dict) -> None:
         """Start a planned move (from :meth:`plan_field`), replacing any motion with

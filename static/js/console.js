@@ -88,7 +88,8 @@ async function preview() {
     S.plan = plan; S.planFor = body;
     const eta = plan.duration_s ?? plan.eta_s;
     $("eta").textContent = fmt(eta, 1);
-    say($("plan-msg"), `Planned: ${fmt(eta, 1)} s to ${fmt(magnitude() * 1000, 0)} mT. Check the pale blue ghost, then Go.`, "ok");
+    const rest = plan.stop_first_s > 0 ? ` The magnets come to rest first (${fmt(plan.stop_first_s, 2)} s), then turn.` : "";
+    say($("plan-msg"), `Planned: ${fmt(eta, 1)} s to ${fmt(magnitude() * 1000, 0)} mT.${rest} Check the pale blue ghost, then Go.`, "ok");
     api(EP.scenePlan, { method: "POST", body: { plan } }).catch(() => {});
   } catch (e) {
     S.plan = null;

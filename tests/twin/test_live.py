@@ -37,6 +37,34 @@ def test_field_plan_reaches_the_direction(twin, suite_cfg):
     assert np.linalg.norm(b) == pytest.approx(suite_cfg.target.field_magnitude_T, rel=0.05)
 
 
+@pytest.mark.parametrize(("first", "second", "after_s"), [([1, 0, 0], [0, 0, 1], 0.5),
+                                                         ([1, 0, 0], [-1, 0, 0], 0.6)])  # fmt: skip
+def test_new_target_while_moving_keeps_the_limits_at_the_seam(twin, first, second, after_s):
+    """Requirement (v) and (vi) across a replacement: the new path starts with a stop of
+    the current reference (joining its first waypoint at speed bent the seam to 3x the
+    acceleration limits), position and velocity continuous."""
+    twin.start_plan(twin.plan_field(first))
+    _seconds(twin, after_s)
+    r_seam, v_seam, t_seam = twin.ref_r.copy(), twin.ref_v.copy(), twin.time_s
+    assert np.max(np.abs(v_seam) / twin.v_max) > 0.3  # well under way
+    plan = twin.plan_field(second)
+    twin.start_plan(plan)
+    assert plan["stop_first_s"] > 0 and plan["duration_s"] > plan["stop_first_s"]
+    t = np.arange(t_seam, twin.eta_end + 1e-9, twin.period_s)
+    r, rd, rdd = twin.motion.sample(t)
+    np.testing.assert_allclose(r[0], r_seam, atol=1e-12)
+    np.testing.assert_allclose(rd[0], v_seam, atol=1e-12)
+    assert np.max(np.abs(rd) / twin.v_max) <= 1 + 1e-9
+    assert np.max(np.abs(rdd) / twin.a_max) <= 1 + 1e-9
+    zb = twin.cfg.manipulator.zeta_phi_bound
+    for m in (0, 1):
+        excess = r[:, 3 * m] - np.array([zb.zeta_max(x) for x in r[:, 3 * m + 2]])
+        assert excess.max() <= 1e-9
+    assert np.all(r >= twin.soft_lo - 1e-9) and np.all(r <= twin.soft_hi + 1e-9)
+    _seconds(twin, plan["duration_s"] + 0.3)
+    assert twin.mode == "ready"
+
+
 def test_unreachable_plan_raises_with_nearest(twin):
     with pytest.raises(Unreachable) as exc:
         twin.plan_field([0.0, 1.0, 0.0], magnitude_T=0.1)  # 100 mT along y: > 83.7 mT reachable
