@@ -343,8 +343,8 @@ def plan_rotation(
                          float(t[-1]), res)  # fmt: skip
     moved = np.flatnonzero(np.any(q_kept != q, axis=(1, 2)))
     fields_T = np.stack(fields)
-    for i in moved:  # the lowered waypoints' field (a few micrometres of zeta)
-        fields_T[i] = field_at(cfg, q_kept[i], x)
+    for w in moved.tolist():  # the lowered waypoints' field (a few micrometres of zeta)
+        fields_T[w] = field_at(cfg, q_kept[w], x)
     return FieldPath(ok, reason, True, t, q_kept, V, fields_T, float(t[-1]), res)
 
 
