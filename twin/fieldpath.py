@@ -196,22 +196,26 @@ def time_within_bound(
     Returns
     -------
     t : ndarray (N,), V : ndarray (N, 2, 3), joints : ndarray (N, 2, 3)
-        Times, velocities and the (adjusted) waypoints.
+        Times, velocities and the (adjusted) waypoints, timed together.
     excess_m : float
-        The largest zeta - zeta_max(phi) left on the sampled reference; the path keeps the
-        bound if it is at most ``twin.ik.FEASIBILITY_TOL``, the waypoints' own tolerance.
+        The largest zeta - zeta_max(phi) the sampled reference adds to what its fixed ends
+        already have (a pose settled a little past the bound, a goal on it to the IK's
+        tolerance); the path keeps the bound if it is at most ``twin.ik.FEASIBILITY_TOL``,
+        the waypoints' own tolerance.
     """
     Q = np.array(joints, dtype=float).reshape(len(joints), 2, 3)
     n = len(Q)
     zp = ZetaPhiConstraint(cfg.manipulator.zeta_phi_bound, i_zeta=0, i_phi=2)
     dt = cfg.servo.period_s if servo_dt is None else servo_dt
-    excess = math.inf
-    for _ in range(BOUND_PASSES):
+    floor = max(0.0, float(np.max(zp.excess(Q[[0, -1]]))))
+    for k in range(BOUND_PASSES + 1):
         t, V = time_parametrize(cfg, Q, servo_dt)
         ts, qs, _, _ = sample(t, Q, V, dt)
-        ex = zp.excess(qs)  # (M, 2)
+        ex = zp.excess(qs) - floor  # (M, 2)
         excess = float(np.max(ex))
-        if excess <= 1e-9:  # 1 nm: the goal itself sits on the bound to rounding
+        # 1 nm (a thousandth of the IK's tolerance) is rounding; the last pass is timed
+        # and measured like the others, and returned as it is
+        if excess <= 1e-9 or k == BOUND_PASSES:
             break
         seg = np.clip(np.searchsorted(t, ts, side="right") - 1, 0, n - 2)
         per_seg = np.zeros((n - 1, 2))
@@ -220,7 +224,7 @@ def time_within_bound(
         lower[:-1] = np.maximum(lower[:-1], per_seg)
         lower[1:] = np.maximum(lower[1:], per_seg)
         lower[0] = lower[-1] = 0.0
-        Q[:, :, 0] -= np.where(lower > 0.0, 2.0 * lower + 1e-7, 0.0)
+        Q[:, :, 0] -= np.where(lower > 1e-9, 2.0 * lower + 1e-7, 0.0)
     return t, V, Q, excess
 
 

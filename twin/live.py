@@ -27,6 +27,7 @@ from twin.kinematics import JOINTS, as_joints, geometry, joints_dict, pose_kerne
 from twin.magnetics import (
     SURROGATE_STEPS,
     _surrogate_kernel,
+    field_at,
     field_points_kernel,
     gauss_legendre,
     joint_torques_kernel,
@@ -357,8 +358,11 @@ class LiveTwin:
         from twin.fieldpath import plan_rotation  # noqa: PLC0415 - heavy, on demand
         from twin.ik import result_json  # noqa: PLC0415
 
+        # from the reference, not the encoders: at rest they differ by the servo's last
+        # following error (up to 0.1 mm past the zeta-phi bound after a goal on it), and
+        # the path is joined to the reference in any case
         stop = self._seam_stop()
-        start = self._last["position"].reshape(2, 3) if stop is None else stop[1].reshape(2, 3)
+        start = (self.ref_r if stop is None else stop[1]).reshape(2, 3)
         path = plan_rotation(self.cfg, start, direction, magnitude_T=magnitude_T, point_m=point_m)
         goal = result_json(self.cfg, path.goal)
         if not path.success:
@@ -369,14 +373,19 @@ class LiveTwin:
         velocities = path.velocities.reshape(n, 6)
         fields = path.fields_T
         stop_s = 0.0
-        if stop is not None:
+        if stop is None:
+            # at rest, or slower than one tick of deceleration: joined where it is
+            velocities = velocities.copy()
+            velocities[0] = self.ref_v
+        else:
             # the first PVT segment is the stop itself: (r, v) to (rest point, 0) in T is a
             # constant deceleration, which the cubic reproduces exactly
             stop_s = stop[0]
             times = np.concatenate([[0.0], stop_s + times])
             joints = np.vstack([self.ref_r, joints])
             velocities = np.vstack([self.ref_v, velocities])
-            fields = np.vstack([self.field_T, fields])
+            fields = np.vstack([field_at(self.cfg, self.ref_r.reshape(2, 3), path.goal.point_m),
+                                fields])  # fmt: skip
         return {
             "direction": goal["direction"],
             "magnitude_T": goal["magnitude_target_T"],
@@ -409,7 +418,7 @@ class LiveTwin:
         if stop.duration < self.period_s:
             return None
         rest = self.ref_r + 0.5 * self.ref_v * stop.duration
-        t = self.time_s + np.linspace(0.0, stop.duration, 33)
+        t = self.time_s + np.linspace(0.0, stop.duration, 129)
         r, _, _ = stop.sample(t)
         zb = self.cfg.manipulator.zeta_phi_bound
         over_bound = any(
@@ -424,19 +433,20 @@ class LiveTwin:
 
     def start_plan(self, plan: dict) -> None:
         """Start a planned move (from :meth:`plan_field`), replacing any motion with
-        position and velocity continuous."""
+        position and velocity continuous.
+
+        The plan starts at the reference it was made from (and, while moving, with the
+        stop of it): one made for another reference state is refused (``ValueError``),
+        since its first segment would need other accelerations than it was timed for.
+        """
         times = np.asarray(plan["times_s"], float)
         pos = np.asarray(plan["joints"], float).reshape(len(times), 6)
         vel = np.asarray(plan["velocities"], float).reshape(len(times), 6)
-        start = self.ref_r.copy()
-        # the plan was made from the pose at planning time: join from the current
-        # reference with a short blend if the machine has moved since
+        moved = max(np.max(np.abs(pos[0] - self.ref_r)), np.max(np.abs(vel[0] - self.ref_v)))
+        if moved > 1e-9:
+            raise ValueError("the plan was made for another pose or speed of the machine; replan")
         t0 = self.time_s
         times = t0 + (times - times[0])
-        pos = pos.copy()
-        vel = vel.copy()
-        pos[0] = start
-        vel[0] = self.ref_v
         self.motion = PVTPath(times, pos, vel)
         self.plan = plan
         self.target = {

@@ -65,6 +65,35 @@ def test_new_target_while_moving_keeps_the_limits_at_the_seam(twin, first, secon
     assert twin.mode == "ready"
 
 
+def test_a_pose_settled_past_the_zeta_bound_does_not_block_the_next_plan(twin):
+    """A goal on the zeta-phi bound: the servo settles a little past it (its steady-state
+    error), and the next plan starts from the reference (on the bound), not the encoders;
+    a path adds nothing to what its fixed ends already exceed (review: such plans were
+    refused as crossing the bound by 104 um)."""
+    from servo.pvt import ZetaPhiConstraint
+
+    zp = ZetaPhiConstraint(twin.cfg.manipulator.zeta_phi_bound, i_zeta=0, i_phi=2)
+    plan = twin.plan_field([-0.9748, -0.0878, 0.205], magnitude_T=0.1)
+    twin.start_plan(plan)
+    _seconds(twin, plan["duration_s"] + 0.5)
+    settled = zp.excess(np.asarray(twin._last["position"]).reshape(2, 3))
+    assert settled.max() > 0  # the case: the encoders past the bound (measured 104 um)
+    assert settled.max() < 0.375e-3  # within zeta's steady-state error spec
+    assert zp.excess(twin.ref_r.reshape(2, 3)).max() <= 1e-6
+    rng = np.random.default_rng(0)
+    for _ in range(2):  # the first two of this seed are reachable
+        d = rng.normal(size=3)
+        twin.plan_field(d / np.linalg.norm(d))
+
+
+def test_a_plan_for_another_state_is_refused(twin):
+    plan = twin.plan_field([1, 0, 0])
+    twin.start_plan(plan)
+    _seconds(twin, 0.3)
+    with pytest.raises(ValueError, match="another pose or speed"):
+        twin.start_plan(plan)  # made at rest, the machine now moves
+
+
 def test_unreachable_plan_raises_with_nearest(twin):
     with pytest.raises(Unreachable) as exc:
         twin.plan_field([0.0, 1.0, 0.0], magnitude_T=0.1)  # 100 mT along y: > 83.7 mT reachable
