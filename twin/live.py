@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from servo import kernel as K
+from servo.config import ZetaPhiBound
 from servo.sim import Simulator, simulator_for
 from twin.config import MANIPULATORS, SuiteConfig
 from twin.kinematics import JOINTS, as_joints, geometry, joints_dict, pose_kernel
@@ -175,34 +176,111 @@ class PVTPath:
 
 @dataclass
 class Stop:
-    """Controlled stop (IEC 60204-1 category 2) from reference state (r0, v0): every
-    joint decelerates along the current path tangent, synchronized so all reach
-    standstill together at ``t0 + duration``, no joint beyond its acceleration limit."""
+    """Controlled stop (IEC 60204-1 category 2) from reference state (r0, v0): every joint
+    decelerates at a constant rate to standstill, none beyond its acceleration limit.
+
+    By default the joints are synchronized along the current path tangent (all reach
+    standstill together at ``t0 + duration``).  :meth:`plan` given the zeta-phi bound
+    keeps it: where the tangent would leave the bound (it did, by up to 41 um, as a path
+    along the bound curves away from its tangent), that manipulator's zeta and phi
+    decelerate harder, within their limits, so they stop sooner and short of it.
+    """
 
     t0: float
     r0: np.ndarray
     v0: np.ndarray
     duration: float
+    #: per joint |deceleration| (6,); None: synchronized, |v0| / duration
+    decel: np.ndarray | None = None
+
+    #: how many times the synchronized rate zeta's and phi's deceleration may be tried
+    BOUND_FACTORS = (1.0, 1.25, 1.5, 2.0, 3.0, 5.0, 10.0)
 
     @staticmethod
-    def plan(t0: float, r0: np.ndarray, v0: np.ndarray, a_max: np.ndarray) -> Stop:
+    def plan(
+        t0: float,
+        r0: np.ndarray,
+        v0: np.ndarray,
+        a_max: np.ndarray,
+        bound: ZetaPhiBound | None = None,
+    ) -> Stop:
         T = float(np.max(np.abs(v0) / a_max))
-        return Stop(t0, r0.copy(), v0.copy(), T)
+        st = Stop(t0, r0.copy(), v0.copy(), T)
+        if bound is None or T <= 0.0:
+            return st
+        base = np.abs(v0) / T
+        decel = base.copy()
+        for m in (0, 1):
+            iz, ip = 3 * m, 3 * m + 2
+            floor = max(0.0, st._bound_excess(bound, m, decel))
+            if st._bound_excess(bound, m, decel, at_start=False) <= floor + 1e-12:
+                continue
+            # the smallest change first: the larger factor, then the sum
+            tries = sorted(
+                ((fz, fp) for fz in Stop.BOUND_FACTORS for fp in Stop.BOUND_FACTORS),
+                key=lambda f: (max(f), f[0] + f[1]),
+            )
+            for fz, fp in tries[1:]:
+                d = decel.copy()
+                d[iz] = min(base[iz] * fz, a_max[iz])
+                d[ip] = min(base[ip] * fp, a_max[ip])
+                if st._bound_excess(bound, m, d, at_start=False) <= floor + 1e-12:
+                    decel = d
+                    break
+        if np.array_equal(decel, base):
+            return st
+        t_stop = np.divide(np.abs(v0), decel, out=np.zeros(6), where=decel > 0)
+        return Stop(t0, r0.copy(), v0.copy(), float(np.max(t_stop)), decel)
+
+    def _rates(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per joint |deceleration| and time to standstill."""
+        a = np.abs(self.v0) / self.duration if self.decel is None else self.decel
+        t_stop = np.divide(np.abs(self.v0), a, out=np.zeros(6), where=a > 0)
+        return a, t_stop
+
+    def _bound_excess(
+        self, bound: ZetaPhiBound, m: int, decel: np.ndarray, at_start: bool = True
+    ) -> float:
+        """zeta - zeta_max(phi) of manipulator ``m``: at the start, or the largest over
+        the stop with decelerations ``decel``."""
+        iz, ip = 3 * m, 3 * m + 2
+        if at_start:
+            return float(self.r0[iz] - bound.zeta_max(float(self.r0[ip])))
+        tau = np.linspace(0.0, self.duration, 129)
+        z = _decelerate(self.r0[iz], self.v0[iz], decel[iz], tau)
+        p = _decelerate(self.r0[ip], self.v0[ip], decel[ip], tau)
+        c = bound.drop / (1.0 - math.cos(bound.phi_ref))
+        return float(np.max(z - (bound.zeta_max_at_phi0 - c * (1.0 - np.cos(p)))))
+
+    @property
+    def rest(self) -> np.ndarray:
+        """Where the joints come to rest (6,)."""
+        a, t_stop = self._rates()
+        return self.r0 + 0.5 * self.v0 * t_stop
 
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        T = self.duration
-        if T <= 0:
+        if self.duration <= 0:
             n = t.size
             return np.tile(self.r0, (n, 1)), np.zeros((n, 6)), np.zeros((n, 6))
-        tau = np.clip(t - self.t0, 0.0, T)[:, None]
-        a = -self.v0 / T
-        r = self.r0 + self.v0 * tau + 0.5 * a * tau**2
-        rd = self.v0 + a * tau
-        rdd = np.where(tau < T, a, 0.0) * np.ones_like(r)
+        a, t_stop = self._rates()
+        tau = np.maximum(t - self.t0, 0.0)[:, None]
+        tj = np.minimum(tau, t_stop)
+        acc = -np.sign(self.v0) * a
+        r = self.r0 + self.v0 * tj + 0.5 * acc * tj**2
+        rd = self.v0 + acc * tj
+        rdd = np.where(tau < t_stop, acc, 0.0)
         return r, rd, rdd
 
     def finished(self, t: float) -> bool:
         return t >= self.t0 + self.duration
+
+
+def _decelerate(x0: float, v0: float, a: float, tau: np.ndarray) -> np.ndarray:
+    """Position under constant deceleration ``a`` (>= 0) from (x0, v0), resting after."""
+    if v0 == 0.0 or a <= 0.0:
+        return np.full_like(tau, x0)
+    tj = np.minimum(tau, abs(v0) / a)
+    return x0 + v0 * tj - 0.5 * math.copysign(a, v0) * tj**2
 
 
 @dataclass
@@ -417,7 +495,7 @@ class LiveTwin:
         stop = Stop.plan(self.time_s, self.ref_r, self.ref_v, self.a_max)
         if stop.duration < self.period_s:
             return None
-        rest = self.ref_r + 0.5 * self.ref_v * stop.duration
+        rest = stop.rest
         t = self.time_s + np.linspace(0.0, stop.duration, 129)
         r, _, _ = stop.sample(t)
         zb = self.cfg.manipulator.zeta_phi_bound
@@ -835,7 +913,9 @@ class LiveTwin:
         time, s (from now)."""
         if self.mode == "fault" and category == 2:
             return 0.0
-        st = Stop.plan(self.time_s, self.ref_r, self.ref_v, self.a_max)
+        st = Stop.plan(
+            self.time_s, self.ref_r, self.ref_v, self.a_max, self.cfg.manipulator.zeta_phi_bound
+        )
         self.motion = st
         self._brake_after_stop = category == 1
         self.eta_end = None

@@ -1,10 +1,11 @@
 """Soak: simulated random navigation on the live twin, faster than real time.
 
 A clinician's session compressed: random field targets (80 or 100 mT), each planned and
-executed, a dwell, now and then a velocity jog, a controlled STOP mid-move and a reset.
-Checked throughout: no non-finite value in the state, no joint beyond its hard limits
-(and none beyond its soft limits or the zeta-phi bound by more than the servo's
-following error), no fault, and the process's memory flat.
+executed, a dwell, now and then a velocity jog, a controlled STOP mid-move and a reset, or
+a new target mid-move that replaces the one under way.  Checked throughout: no non-finite
+value in the state, no joint beyond its hard limits (and none beyond its soft limits or
+the zeta-phi bound by more than the servo's following error; the reference's own excess
+over them is reported apart), no fault, and the process's memory flat.
 
 ``python -m twin.soak --minutes 60`` is the hour of issue #8 (``make soak``); the tests
 run a few simulated minutes.
@@ -41,12 +42,15 @@ class SoakReport:
     targets: int = 0
     unreachable: int = 0
     stops: int = 0
+    replacements: int = 0
     jogs: int = 0
     nonfinite: int = 0
     hard_limit_crossings: int = 0
     soft_limit_excess_max: float = 0.0
     soft_limit_excess_where: str = ""
     bound_excess_max_m: float = 0.0
+    reference_soft_limit_excess_max: float = 0.0
+    reference_bound_excess_max_m: float = 0.0
     faults: list[str] = field(default_factory=list)
     field_min_during_moves_T: float = math.inf
     rss_start_bytes: int = 0
@@ -68,9 +72,12 @@ def run(
     seed: int = 1,
     dwell_s: tuple = (1.0, 6.0),
     progress=None,
+    stop_share: float = 0.1,
+    replace_share: float = 0.1,
 ) -> SoakReport:
     """Run ``minutes`` of simulated navigation; returns the report (never raises on a
-    safety finding: it counts it)."""
+    safety finding: it counts it).  ``stop_share`` of the targets are interrupted by a
+    STOP, ``replace_share`` by a new target, mid-move."""
     rng = np.random.default_rng(seed)
     twin = LiveTwin(cfg)
     rep = SoakReport()
@@ -84,6 +91,7 @@ def run(
     twin.hold()
     next_event = 0.0
     stop_pending = None
+    replace_pending = None
     on_arc = False
     for b in range(total_blocks):
         t = twin.time_s
@@ -94,6 +102,19 @@ def run(
             twin.stop()
             rep.stops += 1
             stop_pending = None
+        if replace_pending is not None and t >= replace_pending:
+            replace_pending = None
+            if twin.mode == "moving":
+                mag = float(rng.choice(cfg.target.field_magnitude_choices_T))
+                try:
+                    plan = twin.plan_field(_random_direction(rng), magnitude_T=mag)
+                except Unreachable:
+                    rep.unreachable += 1
+                else:
+                    twin.start_plan(plan)
+                    on_arc = bool(plan["arc"])
+                    rep.replacements += 1
+                    next_event = t + plan["duration_s"] + rng.uniform(*dwell_s)
         if t >= next_event and twin.mode in ("ready", "stopped"):
             if twin.mode == "stopped":
                 twin.hold()
@@ -118,8 +139,11 @@ def run(
                     twin.start_plan(plan)
                     on_arc = bool(plan["arc"])
                     rep.targets += 1
-                    if rng.random() < 0.1:
+                    u = rng.random()
+                    if u < stop_share:
                         stop_pending = t + rng.uniform(0.1, 0.9) * plan["duration_s"]
+                    elif u < stop_share + replace_share:
+                        replace_pending = t + rng.uniform(0.2, 0.8) * plan["duration_s"]
                     next_event = t + plan["duration_s"] + rng.uniform(*dwell_s)
         twin.advance(block)
         snap = twin.snapshot()
@@ -136,9 +160,16 @@ def run(
                 f"{('zeta', 'theta', 'phi')[int(np.argmax(ex6)) % 3]} "
                 f"at {t:.2f} s in {type(twin.motion).__name__}"
             )
+        r = twin.ref_r
+        rep.reference_soft_limit_excess_max = max(
+            rep.reference_soft_limit_excess_max,
+            float(np.max(np.maximum(r - twin.soft_hi, twin.soft_lo - r))),
+        )
         for side in range(2):
             ex = q[3 * side] - zb.zeta_max(float(q[3 * side + 2]))
             rep.bound_excess_max_m = max(rep.bound_excess_max_m, float(ex))
+            ex = r[3 * side] - zb.zeta_max(float(r[3 * side + 2]))
+            rep.reference_bound_excess_max_m = max(rep.reference_bound_excess_max_m, float(ex))
         if twin.mode == "moving" and on_arc:
             rep.field_min_during_moves_T = min(
                 rep.field_min_during_moves_T, snap["field_magnitude_T"]

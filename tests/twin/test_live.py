@@ -94,6 +94,47 @@ def test_a_plan_for_another_state_is_refused(twin):
         twin.start_plan(plan)  # made at rest, the machine now moves
 
 
+def test_stop_mid_move_keeps_the_zeta_phi_bound(twin):
+    """A STOP along the path's tangent left the bound by up to 49 um where the path curved
+    along it; the stop now decelerates that manipulator's zeta and phi harder (within their
+    limits) instead, no longer than the synchronized stop.  Seeded random moves, each
+    stopped at a random point of its second half."""
+    from servo.pvt import ZetaPhiConstraint
+    from twin.live import Stop
+
+    zp = ZetaPhiConstraint(twin.cfg.manipulator.zeta_phi_bound, i_zeta=0, i_phi=2)
+    rng = np.random.default_rng(3)
+    kept = stops = 0
+    for _ in range(9):
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        try:
+            plan = twin.plan_field(d)
+        except Unreachable:
+            continue
+        twin.start_plan(plan)
+        _seconds(twin, rng.uniform(0.5, 0.97) * plan["duration_s"])
+        tangent = Stop.plan(twin.time_s, twin.ref_r, twin.ref_v, twin.a_max)
+        planned = twin.stop()
+        st = twin.motion
+        assert planned == st.duration <= tangent.duration + 1e-12
+        t = np.linspace(st.t0, st.t0 + tangent.duration, 400)
+        r, rd, rdd = st.sample(t)
+        excess = max(zp.excess(r[:, 3 * m : 3 * m + 3]).max() for m in (0, 1))
+        assert excess <= 1e-9
+        assert np.all(np.abs(rdd) <= twin.a_max + 1e-9) and np.all(np.abs(rd[-1]) < 1e-12)
+        assert np.all(r >= twin.soft_lo - 1e-9) and np.all(r <= twin.soft_hi + 1e-9)
+        r_t = tangent.sample(t)[0]
+        kept += max(zp.excess(r_t[:, 3 * m : 3 * m + 3]).max() for m in (0, 1)) > 1e-6
+        stops += 1
+        _seconds(twin, 1.0)
+        twin.hold()
+        plan = twin.plan_field(d)
+        twin.start_plan(plan)
+        _seconds(twin, plan["duration_s"] + 0.3)
+    assert stops >= 5 and kept >= 1  # the tangent stop would have left the bound
+
+
 def test_unreachable_plan_raises_with_nearest(twin):
     with pytest.raises(Unreachable) as exc:
         twin.plan_field([0.0, 1.0, 0.0], magnitude_T=0.1)  # 100 mT along y: > 83.7 mT reachable

@@ -9,8 +9,13 @@ from twin.soak import run
 
 
 def test_soak_two_minutes(suite_cfg):
-    rep = run(suite_cfg, minutes=2.0, seed=3)
+    # more STOPs and mid-move replacements than the hour's one in ten each, to meet them
+    rep = run(suite_cfg, minutes=2.0, seed=3, stop_share=0.2, replace_share=0.5)
     assert rep.targets >= 10, rep  # it really navigated
+    assert rep.stops >= 1 and rep.replacements >= 1, rep
+    # the reference itself (plans, seams, stops) never leaves the soft limits or the bound
+    assert rep.reference_soft_limit_excess_max <= 1e-9, rep
+    assert rep.reference_bound_excess_max_m <= 1e-9, rep
     assert rep.nonfinite == 0, rep
     assert rep.hard_limit_crossings == 0, rep
     assert rep.faults == [], rep
