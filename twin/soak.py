@@ -50,7 +50,9 @@ class SoakReport:
     soft_limit_excess_where: str = ""
     bound_excess_max_m: float = 0.0
     reference_soft_limit_excess_max: float = 0.0
+    reference_soft_limit_excess_where: str = ""
     reference_bound_excess_max_m: float = 0.0
+    reference_bound_excess_where: str = ""
     faults: list[str] = field(default_factory=list)
     field_min_during_moves_T: float = math.inf
     rss_start_bytes: int = 0
@@ -59,6 +61,10 @@ class SoakReport:
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=1)
+
+
+def _joint(i: int) -> str:
+    return f"{('left', 'right')[i // 3]}.{('zeta', 'theta', 'phi')[i % 3]}"
 
 
 def _random_direction(rng: np.random.Generator) -> np.ndarray:
@@ -152,24 +158,27 @@ def run(
             rep.nonfinite += 1
         if np.any(q < twin.hard_lo) or np.any(q > twin.hard_hi):
             rep.hard_limit_crossings += 1
+        motion = type(twin.motion).__name__
         ex6 = np.maximum(q - twin.soft_hi, twin.soft_lo - q)
         if ex6.max() > rep.soft_limit_excess_max:
             rep.soft_limit_excess_max = float(ex6.max())
-            rep.soft_limit_excess_where = (
-                f"{('left', 'right')[int(np.argmax(ex6)) // 3]}."
-                f"{('zeta', 'theta', 'phi')[int(np.argmax(ex6)) % 3]} "
-                f"at {t:.2f} s in {type(twin.motion).__name__}"
-            )
+            rep.soft_limit_excess_where = f"{_joint(int(np.argmax(ex6)))} at {t:.2f} s in {motion}"
         r = twin.ref_r
-        rep.reference_soft_limit_excess_max = max(
-            rep.reference_soft_limit_excess_max,
-            float(np.max(np.maximum(r - twin.soft_hi, twin.soft_lo - r))),
-        )
+        rx6 = np.maximum(r - twin.soft_hi, twin.soft_lo - r)
+        if rx6.max() > rep.reference_soft_limit_excess_max:
+            rep.reference_soft_limit_excess_max = float(rx6.max())
+            rep.reference_soft_limit_excess_where = (
+                f"{_joint(int(np.argmax(rx6)))} at {t:.2f} s in {motion}"
+            )
         for side in range(2):
             ex = q[3 * side] - zb.zeta_max(float(q[3 * side + 2]))
             rep.bound_excess_max_m = max(rep.bound_excess_max_m, float(ex))
             ex = r[3 * side] - zb.zeta_max(float(r[3 * side + 2]))
-            rep.reference_bound_excess_max_m = max(rep.reference_bound_excess_max_m, float(ex))
+            if ex > rep.reference_bound_excess_max_m:
+                rep.reference_bound_excess_max_m = float(ex)
+                rep.reference_bound_excess_where = (
+                    f"{('left', 'right')[side]} at {t:.2f} s in {motion}"
+                )
         if twin.mode == "moving" and on_arc:
             rep.field_min_during_moves_T = min(
                 rep.field_min_during_moves_T, snap["field_magnitude_T"]
