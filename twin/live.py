@@ -22,6 +22,7 @@ import numpy as np
 
 from servo import kernel as K
 from servo.config import ZetaPhiBound
+from servo.pvt import ZetaPhiConstraint
 from servo.sim import Simulator, simulator_for
 from twin.config import MANIPULATORS, SuiteConfig
 from twin.kinematics import JOINTS, as_joints, geometry, joints_dict, pose_kernel
@@ -249,8 +250,7 @@ class Stop:
         tau = np.linspace(0.0, self.duration, 129)
         z = _decelerate(self.r0[iz], self.v0[iz], decel[iz], tau)
         p = _decelerate(self.r0[ip], self.v0[ip], decel[ip], tau)
-        c = bound.drop / (1.0 - math.cos(bound.phi_ref))
-        return float(np.max(z - (bound.zeta_max_at_phi0 - c * (1.0 - np.cos(p)))))
+        return float(np.max(z - ZetaPhiConstraint(bound, 0, 2).zeta_max(p)))
 
     @property
     def rest(self) -> np.ndarray:
@@ -498,10 +498,8 @@ class LiveTwin:
         rest = stop.rest
         t = self.time_s + np.linspace(0.0, stop.duration, 129)
         r, _, _ = stop.sample(t)
-        zb = self.cfg.manipulator.zeta_phi_bound
-        over_bound = any(
-            r[k, 3 * m] > zb.zeta_max(r[k, 3 * m + 2]) + 1e-9 for k in range(len(t)) for m in (0, 1)
-        )
+        zp = ZetaPhiConstraint(self.cfg.manipulator.zeta_phi_bound, 0, 2)
+        over_bound = float(np.max(zp.excess(r.reshape(-1, 2, 3)))) > 1e-9
         if over_bound or np.any(r < self.soft_lo - 1e-9) or np.any(r > self.soft_hi + 1e-9):
             raise Unreachable(
                 "a new target now would need a stop that leaves the limits on the way: "
