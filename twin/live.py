@@ -182,9 +182,10 @@ class Stop:
 
     By default the joints are synchronized along the current path tangent (all reach
     standstill together at ``t0 + duration``).  :meth:`plan` given the zeta-phi bound
-    keeps it: where the tangent would leave the bound (it did, by up to 41 um, as a path
+    keeps it: where the tangent would leave the bound (it did, by up to 49 um, as a path
     along the bound curves away from its tangent), that manipulator's zeta and phi
-    decelerate harder, within their limits, so they stop sooner and short of it.
+    decelerate harder, within their limits, so they stop sooner and short of it.  If no
+    tried pair of rates keeps it, the synchronized stop stands.
     """
 
     t0: float
@@ -194,8 +195,13 @@ class Stop:
     #: per joint |deceleration| (6,); None: synchronized, |v0| / duration
     decel: np.ndarray | None = None
 
-    #: how many times the synchronized rate zeta's and phi's deceleration may be tried
-    BOUND_FACTORS = (1.0, 1.25, 1.5, 2.0, 3.0, 5.0, 10.0)
+    #: (zeta, phi) deceleration as multiples of the synchronized rate, tried in order: the
+    #: smallest change first (the larger factor, then the sum)
+    BOUND_TRIES = sorted(
+        ((fz, fp) for fz in (1.0, 1.25, 1.5, 2.0, 3.0, 5.0, 10.0)
+         for fp in (1.0, 1.25, 1.5, 2.0, 3.0, 5.0, 10.0)),
+        key=lambda f: (max(f), f[0] + f[1]),
+    )[1:]  # fmt: skip
 
     @staticmethod
     def plan(
@@ -216,12 +222,7 @@ class Stop:
             floor = max(0.0, st._bound_excess(bound, m, decel))
             if st._bound_excess(bound, m, decel, at_start=False) <= floor + 1e-12:
                 continue
-            # the smallest change first: the larger factor, then the sum
-            tries = sorted(
-                ((fz, fp) for fz in Stop.BOUND_FACTORS for fp in Stop.BOUND_FACTORS),
-                key=lambda f: (max(f), f[0] + f[1]),
-            )
-            for fz, fp in tries[1:]:
+            for fz, fp in Stop.BOUND_TRIES:
                 d = decel.copy()
                 d[iz] = min(base[iz] * fz, a_max[iz])
                 d[ip] = min(base[ip] * fp, a_max[ip])
@@ -248,14 +249,13 @@ class Stop:
         if at_start:
             return float(self.r0[iz] - bound.zeta_max(float(self.r0[ip])))
         tau = np.linspace(0.0, self.duration, 129)
-        z = _decelerate(self.r0[iz], self.v0[iz], decel[iz], tau)
-        p = _decelerate(self.r0[ip], self.v0[ip], decel[ip], tau)
-        return float(np.max(z - ZetaPhiConstraint(bound, 0, 2).zeta_max(p)))
+        r, _, _ = Stop(0.0, self.r0, self.v0, self.duration, decel).sample(tau)
+        return float(np.max(r[:, iz] - ZetaPhiConstraint(bound, 0, 2).zeta_max(r[:, ip])))
 
     @property
     def rest(self) -> np.ndarray:
         """Where the joints come to rest (6,)."""
-        a, t_stop = self._rates()
+        _, t_stop = self._rates()
         return self.r0 + 0.5 * self.v0 * t_stop
 
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -273,14 +273,6 @@ class Stop:
 
     def finished(self, t: float) -> bool:
         return t >= self.t0 + self.duration
-
-
-def _decelerate(x0: float, v0: float, a: float, tau: np.ndarray) -> np.ndarray:
-    """Position under constant deceleration ``a`` (>= 0) from (x0, v0), resting after."""
-    if v0 == 0.0 or a <= 0.0:
-        return np.full_like(tau, x0)
-    tj = np.minimum(tau, abs(v0) / a)
-    return x0 + v0 * tj - 0.5 * math.copysign(a, v0) * tj**2
 
 
 @dataclass
