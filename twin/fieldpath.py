@@ -207,7 +207,8 @@ def time_within_bound(
     n = len(Q)
     zp = ZetaPhiConstraint(cfg.manipulator.zeta_phi_bound, i_zeta=0, i_phi=2)
     dt = cfg.servo.period_s if servo_dt is None else servo_dt
-    floor = max(0.0, float(np.max(zp.excess(Q[[0, -1]]))))
+    # per manipulator: one standing past the bound does not license the other to cross it
+    floor = np.maximum(0.0, np.max(zp.excess(Q[[0, -1]]), axis=0))  # (2,)
     for k in range(BOUND_PASSES + 1):
         t, V = time_parametrize(cfg, Q, servo_dt)
         ts, qs, _, _ = sample(t, Q, V, dt)

@@ -219,14 +219,15 @@ class Stop:
         decel = base.copy()
         for m in (0, 1):
             iz, ip = 3 * m, 3 * m + 2
-            floor = max(0.0, st._bound_excess(bound, m, decel))
-            if st._bound_excess(bound, m, decel, at_start=False) <= floor + 1e-12:
+            # what the start already exceeds (a reset held a pose past it) is the floor
+            floor = max(0.0, float(r0[iz] - bound.zeta_max(float(r0[ip]))))
+            if st._bound_excess(bound, m, decel) <= floor + 1e-12:
                 continue
             for fz, fp in Stop.BOUND_TRIES:
                 d = decel.copy()
                 d[iz] = min(base[iz] * fz, a_max[iz])
                 d[ip] = min(base[ip] * fp, a_max[ip])
-                if st._bound_excess(bound, m, d, at_start=False) <= floor + 1e-12:
+                if st._bound_excess(bound, m, d) <= floor + 1e-12:
                     decel = d
                     break
         if np.array_equal(decel, base):
@@ -240,14 +241,10 @@ class Stop:
         t_stop = np.divide(np.abs(self.v0), a, out=np.zeros(6), where=a > 0)
         return a, t_stop
 
-    def _bound_excess(
-        self, bound: ZetaPhiBound, m: int, decel: np.ndarray, at_start: bool = True
-    ) -> float:
-        """zeta - zeta_max(phi) of manipulator ``m``: at the start, or the largest over
-        the stop with decelerations ``decel``."""
+    def _bound_excess(self, bound: ZetaPhiBound, m: int, decel: np.ndarray) -> float:
+        """The largest zeta - zeta_max(phi) of manipulator ``m`` over the stop with
+        decelerations ``decel``."""
         iz, ip = 3 * m, 3 * m + 2
-        if at_start:
-            return float(self.r0[iz] - bound.zeta_max(float(self.r0[ip])))
         tau = np.linspace(0.0, self.duration, 129)
         r, _, _ = Stop(0.0, self.r0, self.v0, self.duration, decel).sample(tau)
         return float(np.max(r[:, iz] - ZetaPhiConstraint(bound, 0, 2).zeta_max(r[:, ip])))
