@@ -209,6 +209,9 @@ def time_within_bound(
     dt = cfg.servo.period_s if servo_dt is None else servo_dt
     # per manipulator: one standing past the bound does not license the other to cross it
     floor = np.maximum(0.0, np.max(zp.excess(Q[[0, -1]]), axis=0))  # (2,)
+    # a waypoint lowered again doubles its next lowering: beside a fixed end on the bound
+    # the bulge shrinks only in proportion (seen: 0.11 um left after 12 plain passes)
+    gain = np.ones((n, 2))
     for k in range(BOUND_PASSES + 1):
         t, V = time_parametrize(cfg, Q, servo_dt)
         ts, qs, _, _ = sample(t, Q, V, dt)
@@ -225,7 +228,9 @@ def time_within_bound(
         lower[:-1] = np.maximum(lower[:-1], per_seg)
         lower[1:] = np.maximum(lower[1:], per_seg)
         lower[0] = lower[-1] = 0.0
-        Q[:, :, 0] -= np.where(lower > 1e-9, 2.0 * lower + 1e-7, 0.0)
+        hit = lower > 1e-9
+        Q[:, :, 0] -= np.where(hit, gain * 2.0 * lower + 1e-7, 0.0)
+        gain = np.where(hit, 2.0 * gain, gain)
     return t, V, Q, excess
 
 

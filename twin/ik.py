@@ -632,6 +632,28 @@ def _run(pk: Packed, q0: np.ndarray, qs: np.ndarray, bt: np.ndarray, x: np.ndarr
     return qout.reshape(2, 3), int(it)
 
 
+def onto_limits(cfg: SuiteConfig, q: np.ndarray, tol: float = FEASIBILITY_TOL) -> np.ndarray:
+    """``q`` (2, 3) with what the solver's last Gauss-Newton polish left past the soft
+    limits or the zeta-phi bound, by at most ``tol``, put back on them.
+
+    The polish solves the field equations without the inequalities, so a solution on the
+    bound can end a few tens of nanometres past it (seen: 24 nm of zeta); moving it back
+    changes the field by about 1e-7 of itself.  Anything farther out stays, and is
+    judged infeasible by :meth:`Clearance.ok`."""
+    out = np.array(q, dtype=float, copy=True)
+    for j, name in enumerate(JOINTS):
+        lo, hi = cfg.manipulator.joints[name].limits.soft
+        col = out[:, j]
+        near = ((col < lo) & (col >= lo - tol)) | ((col > hi) & (col <= hi + tol))
+        out[near, j] = np.clip(col[near], lo, hi)
+    zb = cfg.manipulator.zeta_phi_bound
+    for k in range(out.shape[0]):
+        zmax = zb.zeta_max(float(out[k, 2]))
+        if zmax < out[k, 0] <= zmax + tol:
+            out[k, 0] = zmax
+    return out
+
+
 def _evaluate(cfg: SuiteConfig, q: np.ndarray, b: np.ndarray, mag: float, x: np.ndarray):
     B = field_at(cfg, q, x)
     nB = float(np.linalg.norm(B))
@@ -696,10 +718,12 @@ def solve(
     bt = mag * b
     q0 = qc.reshape(6).copy()
     q, iters = _run(pk, q0, q0, bt, x, max_iter)
+    q = onto_limits(cfg, q)
     B, nB, err, ok, reason = _evaluate(cfg, q, b, mag, x)
     if not ok and restarts:
         for qs in _starts(cfg, bt, x):
             q2, it2 = _run(pk, q0, qs.reshape(6), bt, x, max_iter)
+            q2 = onto_limits(cfg, q2)
             iters += it2
             r2 = _evaluate(cfg, q2, b, mag, x)
             if r2[3] or (not r2[3] and r2[2] < err and clearance(cfg, q2).ok(cfg)[0]):
