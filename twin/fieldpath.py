@@ -44,6 +44,8 @@ ANTIPODAL_RAD = 1e-3  # ends closer than this to opposite: the circle is a free 
 ANTIPODAL_TURNS = 8
 DIRECT_WAYPOINTS = 41  # circles tried about the start direction for a half turn
 BOUND_PASSES = 12  # rounds of lowering waypoints' zeta until the cubic keeps the bound
+OFFER_FRACTIONS = (1.0, 0.9, 0.7, 0.4)  # of a dead-ended arc, tried as shorter goals in turn
+AT_LIMIT = (1e-3, math.radians(0.5), math.radians(0.5))  # "at a limit": m, rad, rad
 
 
 @dataclass(frozen=True)
@@ -71,6 +73,10 @@ class FieldPath:
         The ETA: time of the last waypoint.
     goal : IKResult
         The solve of the last waypoint (the requested field).
+    reachable_direction : ndarray, shape (3,) or None
+        When the arc dead-ends part way (the goal itself reachable, but not continuously
+        from here): the furthest direction along the same arc that a plan from the same
+        joints reaches, checked by planning it; None otherwise.
     """
 
     success: bool
@@ -82,6 +88,7 @@ class FieldPath:
     fields_T: np.ndarray
     duration_s: float
     goal: IKResult
+    reachable_direction: np.ndarray | None = None
 
 
 def _slerp(b0: np.ndarray, b1: np.ndarray, n: int, turn: float = 0.0) -> np.ndarray:
@@ -279,6 +286,8 @@ def plan_rotation(
     magnitude_T: float | None = None,
     point_m=None,
     step_rad: float = math.radians(1.0),
+    *,
+    offer: bool = True,
 ) -> FieldPath:
     """Plan the field rotation from the field at ``current`` joints to ``direction``.
 
@@ -294,13 +303,18 @@ def plan_rotation(
         Where (default the target).
     step_rad : float
         Largest angle between consecutive waypoint fields.
+    offer : bool
+        If the arc dead-ends part way, look for the furthest direction along it that can
+        be planned from ``current`` (``reachable_direction``): the shares
+        :data:`OFFER_FRACTIONS` of the way it went, each checked by a shorter plan.
 
     Returns
     -------
     FieldPath
     """
     q_cur = as_joints(current)
-    goal_direct = solve(cfg, direction, magnitude_T, point_m, current=q_cur)
+    goal_direct = solve(cfg, direction, magnitude_T, point_m, current=q_cur,
+                        nearest_direction=offer)  # fmt: skip
     b1, mag1, x = goal_direct.direction, goal_direct.magnitude_target_T, goal_direct.point_m
     B0 = field_at(cfg, q_cur, x)
     m0 = float(np.linalg.norm(B0))
@@ -324,6 +338,7 @@ def plan_rotation(
     turns = [0.0]
     if math.pi - om < ANTIPODAL_RAD:
         turns = [2 * math.pi * k / ANTIPODAL_TURNS for k in range(ANTIPODAL_TURNS)]
+    furthest: tuple[int, np.ndarray, np.ndarray, str] | None = None  # waypoint, dirs, q, why
     for turn in turns:
         dirs = _slerp(b0, b1, n, turn)
         qs = [q_cur]
@@ -335,6 +350,8 @@ def plan_rotation(
                         nearest_direction=False)  # fmt: skip
             if not res.success:
                 ok, reason = False, f"waypoint {i} of {n}: {res.reason}"
+                if furthest is None or i - 1 > furthest[0]:
+                    furthest = (i - 1, dirs, qs[-1], res.reason)
                 break
             qs.append(res.joints)
             fields.append(res.field_T)
@@ -346,7 +363,14 @@ def plan_rotation(
     if not ok:
         # a failed path is reported, not timed (it may hold fewer than three waypoints)
         z = np.zeros(len(qs))
-        return FieldPath(False, reason, True, z, q, np.zeros_like(q), np.stack(fields), 0.0, res)
+        reachable = None
+        if goal_direct.success and furthest is not None:
+            k, dirs_k, q_k, why = furthest
+            reason = _dead_end_words(cfg, om, k, n, q_k, why)
+            if offer:
+                reachable = _furthest_plannable(cfg, q_cur, dirs_k, k, mag1, x, step_rad)
+        return FieldPath(False, reason, True, z, q, np.zeros_like(q), np.stack(fields), 0.0, res,
+                         reachable)  # fmt: skip
     t, V, q_kept, excess = time_within_bound(cfg, q)
     if excess > FEASIBILITY_TOL:
         return FieldPath(False, _bound_words(excess), True, t, q_kept, V, np.stack(fields),
@@ -356,6 +380,45 @@ def plan_rotation(
     for w in moved.tolist():  # the lowered waypoints' field (a few micrometres of zeta)
         fields_T[w] = field_at(cfg, q_kept[w], x)
     return FieldPath(ok, reason, True, t, q_kept, V, fields_T, float(t[-1]), res)
+
+
+def _dead_end_words(cfg: SuiteConfig, om: float, k: int, n: int, q: np.ndarray, why: str) -> str:
+    """Why an arc stopped after ``k`` of its ``n`` steps, for the person who asked: how far
+    the field turns continuously, what failed next, and which joints stand at a limit."""
+    at = []
+    zb = cfg.manipulator.zeta_phi_bound
+    for m, name in enumerate(("left", "right")):
+        for j, jn in enumerate(JOINTS):
+            lo, hi = cfg.manipulator.joints[jn].limits.soft
+            if min(q[m, j] - lo, hi - q[m, j]) < AT_LIMIT[j]:
+                at.append(f"{name} {jn} at its soft limit")
+        if zb.zeta_max(float(q[m, 2])) - q[m, 0] < AT_LIMIT[0]:
+            at.append(f"{name} zeta on the zeta-phi bound")
+    where = f"; {', '.join(at)}" if at else ""
+    return (
+        f"the field turns continuously only {math.degrees(om * k / n):.0f} of "
+        f"{math.degrees(om):.0f} deg toward it from here (then {why}{where})"
+    )
+
+
+def _furthest_plannable(
+    cfg: SuiteConfig,
+    q: np.ndarray,
+    dirs: np.ndarray,
+    k: int,
+    mag: float,
+    x: np.ndarray,
+    step_rad: float,
+) -> np.ndarray | None:
+    """The furthest of a few directions short of waypoint ``k`` of ``dirs`` that a plan
+    from ``q`` at ``mag`` reaches (a direction offered must be one the user can ask for)."""
+    for frac in OFFER_FRACTIONS:
+        j = int(k * frac)
+        if j < 1:
+            break
+        if plan_rotation(cfg, q, dirs[j], mag, x, step_rad, offer=False).success:
+            return dirs[j]
+    return None
 
 
 def _bound_words(excess_m: float) -> str:

@@ -433,7 +433,12 @@ class LiveTwin:
         path = plan_rotation(self.cfg, start, direction, magnitude_T=magnitude_T, point_m=point_m)
         goal = result_json(self.cfg, path.goal)
         if not path.success:
-            raise Unreachable(path.reason, goal.get("nearest_feasible_direction"))
+            # the goal unreachable: its nearest feasible direction; reachable but not
+            # continuously from here: the furthest direction along the arc that is
+            nearest = goal.get("nearest_feasible_direction")
+            if nearest is None and path.reachable_direction is not None:
+                nearest = [float(v) for v in path.reachable_direction]
+            raise Unreachable(path.reason, nearest)
         n = path.times_s.size
         times = path.times_s
         joints = path.joints.reshape(n, 6)

@@ -70,12 +70,19 @@ function refreshControls() {
 
 function showError(el, e) {
   let t = e instanceof ApiError ? `${e.message} (${e.code})` : String(e.message || e);
-  if (e instanceof ApiError && e.detail && e.detail.nearest_feasible_direction) {
-    const n = e.detail.nearest_feasible_direction;
+  const n = e instanceof ApiError && e.detail && e.detail.nearest_feasible_direction;
+  if (n) {
     const [az, el2] = toAngles(n);
     t += ` Nearest reachable: az ${fmt(az, 0)}°, el ${fmt(el2, 0)}°.`;
   }
   say(el, t, "err");
+  if (n && el.id === "plan-msg") {
+    // one click to adopt it; the clinician still previews it (its ghost and ETA) before Go
+    const b = document.createElement("button");
+    b.id = "aim-nearest"; b.type = "button"; b.textContent = "Aim there";
+    b.addEventListener("click", () => choose(n, { source: "the nearest reachable direction" }));
+    el.append(" ", b);
+  }
 }
 
 async function preview() {
