@@ -809,18 +809,31 @@ def _circle_segments(r: float, n: int, *, plane: str) -> np.ndarray:
     return _arc_segments(r, (0.0, 2 * math.pi), plane=plane, z=0.0, n=n)
 
 
+#: Radial growth of a limit arc per turn, m: a range of more than a turn (Theta's +-270
+#: deg) is drawn as a spiral, so its ends stay apart and the overlap shows (the hard arc
+#: is drawn 0.02 m out, clear of the soft one's +-0.009 m).
+SPIRAL_PITCH_M = 0.012
+
+
 def _arc_segments(
     r: float, rng: Sequence[float], *, plane: str, z: float, n: int = 48
 ) -> np.ndarray:
     """Line segments (shape (n, 2, 3)) of an arc of radius r over angles rng (rad).
 
-    plane "xy": angle about +z from +x (theta); "zx": angle about +y from +z (phi).
+    plane "xy": angle about +z from +x (theta); "zx": angle about +y from +z (phi).  A
+    range wider than a turn spirals outward by :data:`SPIRAL_PITCH_M` per turn, about r.
     """
-    a = np.linspace(float(rng[0]), float(rng[1]), n + 1)
+    a0, a1 = float(rng[0]), float(rng[1])
+    turns = (a1 - a0) / (2 * math.pi)
+    n = max(n, int(math.ceil(48 * turns)))
+    a = np.linspace(a0, a1, n + 1)
+    rr = np.full_like(a, r)
+    if turns > 1.0:
+        rr = r + SPIRAL_PITCH_M * ((a - a0) / (2 * math.pi) - turns / 2)
     if plane == "xy":
-        pts = np.stack([r * np.cos(a), r * np.sin(a), np.full_like(a, z)], axis=1)
+        pts = np.stack([rr * np.cos(a), rr * np.sin(a), np.full_like(a, z)], axis=1)
     else:
-        pts = np.stack([r * np.sin(a), np.zeros_like(a), r * np.cos(a) + z], axis=1)
+        pts = np.stack([rr * np.sin(a), np.zeros_like(a), rr * np.cos(a) + z], axis=1)
     return np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32)
 
 

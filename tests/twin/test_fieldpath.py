@@ -12,6 +12,7 @@ from twin.config import DEFAULT_SUITE, load_suite
 from twin.fieldpath import check_path, plan_rotation, sample
 from twin.ik import solve
 from twin.magnetics import magnets, to_magpylib
+from twin.survey import preset_pairs
 
 
 @pytest.fixture(scope="module")
@@ -87,3 +88,36 @@ def test_random_plans_keep_the_zeta_phi_bound_and_soft_limits_mid_move(cfg):
         q = p.joints[-1]
         checked += 1
     assert checked >= 6
+
+
+def test_every_preset_to_preset_turn_is_planned(cfg):
+    """The console's presets, each reached from home, then every other from there: no
+    turn refused.  With Theta's soft limits at +-180 deg 6 of the 90 were (head to
+    posterior among them): the right magnet stands half a turn from the left when the
+    field is near head or feet, and a turn about the magnets' axis crossed its wrap."""
+    r = preset_pairs(cfg)
+    assert r["turns"] == 90 and r["refused"] == 0, r["which"]
+
+
+# from home to A, then toward B: the arc dead-ends after 95 of its 110 deg (seeded search
+# of 100 random pairs, 2 such with +-270 deg Theta)
+DEAD_END = ([0.8315, -0.1058, 0.5453], [0.0229, 0.878, -0.478])
+
+
+def test_a_dead_ended_arc_says_how_far_and_offers_what_it_reaches(cfg):
+    a, b = DEAD_END
+    start = plan_rotation(cfg, np.zeros((2, 3)), a).joints[-1]
+    p = plan_rotation(cfg, start, b)
+    assert not p.success and solve(cfg, b, current=start).success  # reachable, not from here
+    assert p.reason.startswith("the field turns continuously only ")
+    assert "at its soft limit" in p.reason or "on the zeta-phi bound" in p.reason, p.reason
+    r = p.reachable_direction
+    assert r is not None and np.linalg.norm(r) == pytest.approx(1.0)
+    # on the same arc, short of the goal, and a plan from the same joints reaches it
+    b1 = np.asarray(b) / np.linalg.norm(b)
+    b0 = p.fields_T[0] / np.linalg.norm(p.fields_T[0])
+    assert abs(np.linalg.det(np.stack([b0, b1, r]))) < 1e-9
+    assert r @ b1 < 1.0 - 1e-6
+    offered = plan_rotation(cfg, start, r)
+    assert offered.success, offered.reason
+    assert plan_rotation(cfg, start, b, offer=False).reachable_direction is None

@@ -218,4 +218,20 @@ def test_experiment_refuses_what_the_limits_forbid(twin):
     with pytest.raises(ValueError, match="limit"):
         twin.start_experiment("sine", "left", "phi", 80 * DEG, frequency=0.5)
     with pytest.raises(ValueError, match="soft limits"):
-        twin.start_experiment("step", "left", "theta", 4.0)
+        twin.start_experiment("step", "left", "theta", 5.0)  # soft limits +-4.71 rad
+
+
+def test_a_dead_ended_arc_is_refused_with_the_direction_it_reaches(twin):
+    """The goal is reachable, but not continuously from where the magnets stand: the
+    refusal carries the furthest direction along the arc, which then plans."""
+    a, b = [0.8315, -0.1058, 0.5453], [0.0229, 0.878, -0.478]  # test_fieldpath.DEAD_END
+    plan = twin.plan_field(a)
+    twin.start_plan(plan)
+    _seconds(twin, plan["duration_s"] + 0.3)
+    twin.hold()
+    with pytest.raises(Unreachable) as exc:
+        twin.plan_field(b)
+    assert "turns continuously only" in exc.value.reason
+    assert exc.value.nearest is not None
+    twin.start_plan(twin.plan_field(exc.value.nearest))
+    assert twin.mode == "moving"
