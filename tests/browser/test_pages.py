@@ -294,3 +294,36 @@ def test_freshness_counts_the_data_age_not_the_arrival(login) -> None:  # type: 
     assert r["fresh"] < 50, r
     assert 400 <= r["queued"] < 450, r  # measured on the browser's own clock, no offset
     assert r["unqueued"] < 50, r
+
+
+def test_a_dead_ended_turn_offers_a_direction_to_aim_at(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """From A (tests/twin/test_fieldpath.py's DEAD_END), a turn toward az -1, el -29 deg
+    dead-ends after 95 of its 110 deg: the console says so, offers the direction it
+    reaches, and one click on "Aim there" makes it the target, which then plans."""
+    _ready(server, "clinician")
+    with server.api("clinician") as c:
+        c.post("/control/acquire", json={}).raise_for_status()
+        r = c.post("/field/target", json={"direction": [0.8315, -0.1058, 0.5453]})
+        assert r.status_code == 200, r.text
+
+        def arrived() -> bool:
+            c.post("/control/heartbeat", json={})  # the lease lapses without them
+            return server.state().get("mode") == "ready"
+
+        _wait(arrived, 30, "the first target", period=0.1)
+        c.post("/control/release", json={})
+    page = login("clinician", "/")
+    _wait(lambda: page.evaluate("window.__mns.stale === false"), 30, "fresh telemetry")
+    page.fill("#azimuth", "-1")
+    page.fill("#elevation", "-29")
+    page.dispatch_event("#elevation", "change")
+    page.click("#preview")
+    msg = page.locator("#plan-msg")
+    _wait(lambda: "Nearest reachable" in msg.inner_text(), 30, "the refusal with an offer")
+    assert "turns continuously only" in msg.inner_text()
+    assert page.locator("#go").is_disabled()
+    shot(page, "console_dead_end")
+    page.click("#aim-nearest")
+    page.click("#preview")
+    _wait(lambda: page.locator("#eta").inner_text() not in ("–", ""), 30, "the offer's plan")
+    assert page.locator("#go").is_enabled()
