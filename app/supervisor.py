@@ -406,7 +406,11 @@ class Supervisor:
             nearest = getattr(exc, "nearest", args[1] if len(args) > 1 else None)
             if nearest is not None:
                 nearest = [float(x) for x in nearest]
-            raise Refused(422, "unreachable", reason, nearest_feasible_direction=nearest) from exc
+            extra: dict[str, Any] = {"nearest_feasible_direction": nearest}
+            weaker = getattr(exc, "magnitude_T", None)
+            if weaker is not None:
+                extra["reachable_magnitude_T"] = float(weaker)
+            raise Refused(422, "unreachable", reason, **extra) from exc
 
     def cmd_target(
         self, user: str, direction, magnitude_T=None, point_m=None, seq: int | None = None

@@ -77,6 +77,9 @@ class FieldPath:
         When the arc dead-ends part way (the goal itself reachable, but not continuously
         from here): the furthest direction along the same arc that a plan from the same
         joints reaches, checked by planning it; None otherwise.
+    reachable_magnitude_T : float or None
+        When the goal's direction is out of reach at the requested magnitude but one of
+        ``cfg.target.field_magnitude_choices_T`` below it reaches it: the largest such.
     """
 
     success: bool
@@ -89,6 +92,7 @@ class FieldPath:
     duration_s: float
     goal: IKResult
     reachable_direction: np.ndarray | None = None
+    reachable_magnitude_T: float | None = None
 
 
 def _slerp(b0: np.ndarray, b1: np.ndarray, n: int, turn: float = 0.0) -> np.ndarray:
@@ -306,7 +310,10 @@ def plan_rotation(
     offer : bool
         If the arc dead-ends part way, look for the furthest direction along it that can
         be planned from ``current`` (``reachable_direction``): the shares
-        :data:`OFFER_FRACTIONS` of the way it went, each checked by a shorter plan.
+        :data:`OFFER_FRACTIONS` of the way it went, each checked by a shorter plan.  If
+        the goal itself is out of reach, first a weaker field of the configured choices
+        in the same direction (``reachable_magnitude_T``; the direction is what steers
+        the catheter), and only if none reaches it the IK's nearest feasible direction.
 
     Returns
     -------
@@ -314,7 +321,15 @@ def plan_rotation(
     """
     q_cur = as_joints(current)
     goal_direct = solve(cfg, direction, magnitude_T, point_m, current=q_cur,
-                        nearest_direction=offer)  # fmt: skip
+                        nearest_direction=False)  # fmt: skip
+    if not goal_direct.success and offer:
+        weaker = _weaker_choice(cfg, goal_direct, q_cur)
+        if weaker is not None:
+            z = np.zeros(1)
+            return FieldPath(False, goal_direct.reason, True, z, q_cur[None], np.zeros((1, 2, 3)),
+                             goal_direct.field_T[None], 0.0, goal_direct, None, weaker)  # fmt: skip
+        # the nearest direction at this magnitude (the IK's search, 0.1-0.5 s)
+        goal_direct = solve(cfg, direction, magnitude_T, point_m, current=q_cur)
     b1, mag1, x = goal_direct.direction, goal_direct.magnitude_target_T, goal_direct.point_m
     B0 = field_at(cfg, q_cur, x)
     m0 = float(np.linalg.norm(B0))
@@ -399,6 +414,17 @@ def _dead_end_words(cfg: SuiteConfig, om: float, k: int, n: int, q: np.ndarray, 
         f"the field turns continuously only {math.degrees(om * k / n):.0f} of "
         f"{math.degrees(om):.0f} deg toward it from here (then {why}{where})"
     )
+
+
+def _weaker_choice(cfg: SuiteConfig, goal: IKResult, q: np.ndarray) -> float | None:
+    """The largest of the configured field magnitudes below the goal's that reaches the
+    goal's direction at its point from ``q``, or None."""
+    for m in sorted(cfg.target.field_magnitude_choices_T, reverse=True):
+        if m < goal.magnitude_target_T * (1.0 - 1e-9):
+            r = solve(cfg, goal.direction, m, goal.point_m, current=q, nearest_direction=False)
+            if r.success:
+                return float(m)
+    return None
 
 
 def _furthest_plannable(

@@ -43,10 +43,13 @@ class Unreachable(ValueError):
     """A field target the suite cannot produce; ``nearest`` is the nearest feasible
     direction (unit vector) or None."""
 
-    def __init__(self, reason: str, nearest: list[float] | None = None) -> None:
+    def __init__(
+        self, reason: str, nearest: list[float] | None = None, magnitude_T: float | None = None
+    ) -> None:
         super().__init__(reason)
         self.reason = reason
         self.nearest = nearest
+        self.magnitude_T = magnitude_T  # a weaker field that reaches the direction, T
 
 
 class MagneticCoupling:
@@ -438,7 +441,11 @@ class LiveTwin:
             nearest = goal.get("nearest_feasible_direction")
             if nearest is None and path.reachable_direction is not None:
                 nearest = [float(v) for v in path.reachable_direction]
-            raise Unreachable(path.reason, nearest)
+            weaker = path.reachable_magnitude_T
+            reason = path.reason
+            if weaker is not None:
+                reason += f"; {weaker * 1e3:.0f} mT reaches this direction"
+            raise Unreachable(reason, nearest, weaker)
         n = path.times_s.size
         times = path.times_s
         joints = path.joints.reshape(n, 6)

@@ -75,12 +75,22 @@ function showError(el, e) {
     const [az, el2] = toAngles(n);
     t += ` Nearest reachable: az ${fmt(az, 0)}°, el ${fmt(el2, 0)}°.`;
   }
+  const weaker = e instanceof ApiError && e.detail && e.detail.reachable_magnitude_T;
   say(el, t, "err");
-  if (n && el.id === "plan-msg") {
-    // one click to adopt it; the clinician still previews it (its ghost and ETA) before Go
+  if (el.id !== "plan-msg") return;
+  // one click to adopt the offer; the clinician still previews it (ghost and ETA) before Go
+  if (n) {
     const b = document.createElement("button");
     b.id = "aim-nearest"; b.type = "button"; b.textContent = "Aim there";
     b.addEventListener("click", () => choose(n, { source: "the nearest reachable direction" }));
+    el.append(" ", b);
+  }
+  const radio = weaker && [...document.querySelectorAll("input[name=magnitude]")]
+    .find((r) => Math.abs(Number(r.value) - weaker) < 1e-6);
+  if (radio) {
+    const b = document.createElement("button");
+    b.id = "use-weaker"; b.type = "button"; b.textContent = `Use ${fmt(weaker * 1000, 0)} mT`;
+    b.addEventListener("click", () => { radio.checked = true; invalidatePlan(`Strength ${fmt(weaker * 1000, 0)} mT; preview again.`); });
     el.append(" ", b);
   }
 }

@@ -327,3 +327,20 @@ def test_a_dead_ended_turn_offers_a_direction_to_aim_at(server: Server, login) -
     page.click("#preview")
     _wait(lambda: page.locator("#eta").inner_text() not in ("–", ""), 30, "the offer's plan")
     assert page.locator("#go").is_enabled()
+
+
+def test_a_field_too_strong_for_its_direction_offers_the_weaker_one(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """Anterior at 100 mT is out of reach (two magnets give at most 83.7 mT across their
+    axis): the console says 80 mT reaches it and "Use 80 mT" sets the strength."""
+    _ready(server, "clinician")
+    page = login("clinician", "/")
+    _wait(lambda: page.evaluate("window.__mns.stale === false"), 30, "fresh telemetry")
+    page.click("#preset-anterior")
+    page.check("input[name=magnitude][value='0.1']")
+    page.click("#preview")
+    msg = page.locator("#plan-msg")
+    _wait(lambda: "80 mT reaches this direction" in msg.inner_text(), 30, "the weaker offer")
+    page.click("#use-weaker")
+    assert page.locator("input[name=magnitude][value='0.08']").is_checked()
+    page.click("#preview")
+    _wait(lambda: page.locator("#eta").inner_text() not in ("–", ""), 30, "the 80 mT plan")

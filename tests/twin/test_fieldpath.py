@@ -121,3 +121,15 @@ def test_a_dead_ended_arc_says_how_far_and_offers_what_it_reaches(cfg):
     offered = plan_rotation(cfg, start, r)
     assert offered.success, offered.reason
     assert plan_rotation(cfg, start, b, offer=False).reachable_direction is None
+
+
+def test_a_goal_out_of_reach_at_its_magnitude_offers_the_weaker_choice(cfg):
+    start = solve(cfg, [1, 0, 0]).joints
+    p = plan_rotation(cfg, start, [0, 1, 0], magnitude_T=0.1)  # at most 83.7 mT along y
+    assert not p.success and p.reachable_magnitude_T == pytest.approx(0.08)
+    assert p.goal.nearest_feasible_direction is None  # no direction search: it reaches
+    assert plan_rotation(cfg, start, [0, 1, 0], magnitude_T=p.reachable_magnitude_T).success
+    assert (
+        plan_rotation(cfg, start, [0, 1, 0], magnitude_T=0.1, offer=False).reachable_magnitude_T
+        is None
+    )

@@ -135,10 +135,13 @@ def test_stop_mid_move_keeps_the_zeta_phi_bound(twin):
     assert stops >= 5 and kept >= 1  # the tangent stop would have left the bound
 
 
-def test_unreachable_plan_raises_with_nearest(twin):
+def test_unreachable_plan_raises_with_what_reaches(twin):
     with pytest.raises(Unreachable) as exc:
         twin.plan_field([0.0, 1.0, 0.0], magnitude_T=0.1)  # 100 mT along y: > 83.7 mT reachable
-    assert exc.value.reason
+    # the direction is what steers: the weaker choice that reaches it, not another direction
+    assert exc.value.magnitude_T == pytest.approx(0.08) and exc.value.nearest is None
+    assert "best 83.7 mT" in exc.value.reason and "80 mT reaches this direction" in exc.value.reason
+    twin.start_plan(twin.plan_field([0.0, 1.0, 0.0], magnitude_T=exc.value.magnitude_T))
 
 
 def test_velocity_jog_lasts_200_ms_unless_repeated(twin):
