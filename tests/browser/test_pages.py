@@ -297,9 +297,12 @@ def test_freshness_counts_the_data_age_not_the_arrival(login) -> None:  # type: 
 
 
 def test_a_dead_ended_turn_offers_a_direction_to_aim_at(server: Server, login) -> None:  # type: ignore[no-untyped-def]
-    """From A (tests/twin/test_fieldpath.py's DEAD_END), a turn toward az -1, el -29 deg
-    dead-ends after 95 of its 110 deg: the console says so, offers the direction it
-    reaches, and one click on "Aim there" makes it the target, which then plans."""
+    """A turn that dead-ends part way: the console says so, offers the direction it
+    reaches, and one click on "Aim there" makes it the target, which then plans.  The
+    server's twin stands wherever the earlier tests left it, so the test first moves the
+    field to A (tests/twin/test_fieldpath.py's DEAD_END start) and then asks the server
+    for plans toward seeded random directions (whole degrees, as the page's fields take
+    them) until one dead-ends (about one turn in nine from a field pose)."""
     _ready(server, "clinician")
     with server.api("clinician") as c:
         c.post("/control/acquire", json={}).raise_for_status()
@@ -312,10 +315,23 @@ def test_a_dead_ended_turn_offers_a_direction_to_aim_at(server: Server, login) -
 
         _wait(arrived, 30, "the first target", period=0.1)
         c.post("/control/release", json={})
+        rng = np.random.default_rng(5)
+        for _ in range(80):
+            az, el = int(rng.integers(-180, 180)), int(rng.integers(-89, 90))
+            d = [-math.cos(el * DEG) * math.sin(az * DEG), math.cos(el * DEG) * math.cos(az * DEG),
+                 math.sin(el * DEG)]  # fmt: skip
+            r = c.post("/field/plan", json={"direction": d})
+            det = r.json().get("detail", {}) if r.status_code == 422 else {}
+            if "turns continuously only" in str(det.get("message")) and det.get(
+                "nearest_feasible_direction"
+            ):
+                break
+        else:
+            raise AssertionError("no dead-ended turn among 80 seeded directions")
     page = login("clinician", "/")
     _wait(lambda: page.evaluate("window.__mns.stale === false"), 30, "fresh telemetry")
-    page.fill("#azimuth", "-1")
-    page.fill("#elevation", "-29")
+    page.fill("#azimuth", str(az))
+    page.fill("#elevation", str(el))
     page.dispatch_event("#elevation", "change")
     page.click("#preview")
     msg = page.locator("#plan-msg")
@@ -343,4 +359,14 @@ def test_a_field_too_strong_for_its_direction_offers_the_weaker_one(server: Serv
     page.click("#use-weaker")
     assert page.locator("input[name=magnitude][value='0.08']").is_checked()
     page.click("#preview")
-    _wait(lambda: page.locator("#eta").inner_text() not in ("–", ""), 30, "the 80 mT plan")
+
+    def answered() -> str | None:
+        if page.locator("#eta").inner_text() not in ("–", ""):
+            return "planned"
+        t = msg.inner_text()
+        # from where the earlier tests left the twin the 80 mT turn may dead-end: refused,
+        # but for the path, no longer for the strength
+        return "dead end" if "turns continuously only" in t else None
+
+    _wait(answered, 30, "the 80 mT plan")
+    assert "reaches this direction" not in msg.inner_text()
