@@ -36,7 +36,7 @@ import numpy as np
 
 from servo.pvt import ZetaPhiConstraint
 from twin.config import SuiteConfig
-from twin.ik import FEASIBILITY_TOL, IKResult, solve
+from twin.ik import FEASIBILITY_TOL, IKResult, clearance, solve
 from twin.kinematics import JOINTS, as_joints
 from twin.magnetics import field_at
 
@@ -44,7 +44,8 @@ ANTIPODAL_RAD = 1e-3  # ends closer than this to opposite: the circle is a free 
 ANTIPODAL_TURNS = 8
 DIRECT_WAYPOINTS = 41  # circles tried about the start direction for a half turn
 BOUND_PASSES = 12  # rounds of lowering waypoints' zeta until the cubic keeps the bound
-OFFER_FRACTIONS = (1.0, 0.9, 0.7, 0.4)  # of a dead-ended arc, tried as shorter goals in turn
+OFFER_FRACTIONS = (0.95, 0.8, 0.6, 0.4)  # of a dead-ended arc, tried as shorter goals in turn
+# (not the last waypoint itself: it stands at the limit that stopped the turn)
 AT_LIMIT = (1e-3, math.radians(0.5), math.radians(0.5))  # "at a limit": m, rad, rad
 
 
@@ -200,8 +201,9 @@ def time_within_bound(
     when it needs the field; the cubic between two waypoints on the bound can bulge past
     it (measured: up to 26 um, in 10 of 26 random plans).  Each pass samples the cubic at
     the servo rate, lowers zeta at both ends of every segment that crosses (by twice the
-    crossing; lowering zeta takes the magnet away from the patient and the other magnet)
-    and times the path again.  The start (the machine's pose) and the goal (the IK's
+    crossing, doubled again each time the same waypoint is lowered again; lowering zeta
+    takes the magnet away from the patient and the other magnet) and times the path
+    again.  The start (the machine's pose) and the goal (the IK's
     answer) do not move.
 
     Returns
@@ -322,18 +324,19 @@ def plan_rotation(
     q_cur = as_joints(current)
     goal_direct = solve(cfg, direction, magnitude_T, point_m, current=q_cur,
                         nearest_direction=False)  # fmt: skip
-    if not goal_direct.success and offer:
-        weaker = _weaker_choice(cfg, goal_direct, q_cur)
-        if weaker is not None:
-            z = np.zeros(1)
-            return FieldPath(False, goal_direct.reason, True, z, q_cur[None], np.zeros((1, 2, 3)),
-                             goal_direct.field_T[None], 0.0, goal_direct, None, weaker)  # fmt: skip
-        # the nearest direction at this magnitude (the IK's search, 0.1-0.5 s)
-        goal_direct = solve(cfg, direction, magnitude_T, point_m, current=q_cur)
     b1, mag1, x = goal_direct.direction, goal_direct.magnitude_target_T, goal_direct.point_m
     B0 = field_at(cfg, q_cur, x)
     m0 = float(np.linalg.norm(B0))
     bmin = cfg.target.min_field_during_rotation_T
+    if not goal_direct.success and offer:
+        weaker = _weaker_choice(cfg, goal_direct, q_cur, step_rad)
+        if weaker is not None:  # refused, nothing planned: the start alone
+            return FieldPath(False, goal_direct.reason, m0 >= bmin, np.zeros(1), q_cur[None],
+                             np.zeros((1, 2, 3)), B0[None], 0.0, goal_direct, None,
+                             weaker)  # fmt: skip
+        # the nearest direction at this magnitude (the IK's search, 0.1-0.5 s; the solve
+        # itself, 2-20 ms, runs again within it)
+        goal_direct = solve(cfg, direction, magnitude_T, point_m, current=q_cur)
     if m0 < bmin:
         # a straight joint-space line, in enough waypoints for the timing to accelerate
         u = np.linspace(0.0, 1.0, DIRECT_WAYPOINTS)[:, None, None]
@@ -353,7 +356,8 @@ def plan_rotation(
     turns = [0.0]
     if math.pi - om < ANTIPODAL_RAD:
         turns = [2 * math.pi * k / ANTIPODAL_TURNS for k in range(ANTIPODAL_TURNS)]
-    furthest: tuple[int, np.ndarray, np.ndarray, str] | None = None  # waypoint, dirs, q, why
+    # the turn that went furthest: waypoint, its slerp, joints and fields so far, why
+    furthest: tuple[int, np.ndarray, list, list, str] | None = None
     for turn in turns:
         dirs = _slerp(b0, b1, n, turn)
         qs = [q_cur]
@@ -366,7 +370,7 @@ def plan_rotation(
             if not res.success:
                 ok, reason = False, f"waypoint {i} of {n}: {res.reason}"
                 if furthest is None or i - 1 > furthest[0]:
-                    furthest = (i - 1, dirs, qs[-1], res.reason)
+                    furthest = (i - 1, dirs, list(qs), list(fields), res.reason)
                 break
             qs.append(res.joints)
             fields.append(res.field_T)
@@ -380,8 +384,9 @@ def plan_rotation(
         z = np.zeros(len(qs))
         reachable = None
         if goal_direct.success and furthest is not None:
-            k, dirs_k, q_k, why = furthest
-            reason = _dead_end_words(cfg, om, k, n, q_k, why)
+            k, dirs_k, qs, fields, why = furthest  # report the turn that went furthest
+            q, z = np.stack(qs), np.zeros(len(qs))
+            reason = _dead_end_words(cfg, om, k, n, qs[-1], why)
             if offer:
                 reachable = _furthest_plannable(cfg, q_cur, dirs_k, k, mag1, x, step_rad)
         return FieldPath(False, reason, True, z, q, np.zeros_like(q), np.stack(fields), 0.0, res,
@@ -401,13 +406,12 @@ def _dead_end_words(cfg: SuiteConfig, om: float, k: int, n: int, q: np.ndarray, 
     """Why an arc stopped after ``k`` of its ``n`` steps, for the person who asked: how far
     the field turns continuously, what failed next, and which joints stand at a limit."""
     at = []
-    zb = cfg.manipulator.zeta_phi_bound
+    c = clearance(cfg, q)
     for m, name in enumerate(("left", "right")):
         for j, jn in enumerate(JOINTS):
-            lo, hi = cfg.manipulator.joints[jn].limits.soft
-            if min(q[m, j] - lo, hi - q[m, j]) < AT_LIMIT[j]:
+            if c.limit_margin[m, j] < AT_LIMIT[j]:
                 at.append(f"{name} {jn} at its soft limit")
-        if zb.zeta_max(float(q[m, 2])) - q[m, 0] < AT_LIMIT[0]:
+        if c.zeta_phi_margin_m[m] < AT_LIMIT[0]:
             at.append(f"{name} zeta on the zeta-phi bound")
     where = f"; {', '.join(at)}" if at else ""
     return (
@@ -416,13 +420,16 @@ def _dead_end_words(cfg: SuiteConfig, om: float, k: int, n: int, q: np.ndarray, 
     )
 
 
-def _weaker_choice(cfg: SuiteConfig, goal: IKResult, q: np.ndarray) -> float | None:
-    """The largest of the configured field magnitudes below the goal's that reaches the
-    goal's direction at its point from ``q``, or None."""
+def _weaker_choice(
+    cfg: SuiteConfig, goal: IKResult, q: np.ndarray, step_rad: float
+) -> float | None:
+    """The largest of the configured field magnitudes below the goal's whose turn to the
+    goal's direction plans from ``q`` (checked by planning it: an offer must be one the
+    user can then ask for), or None."""
     for m in sorted(cfg.target.field_magnitude_choices_T, reverse=True):
         if m < goal.magnitude_target_T * (1.0 - 1e-9):
-            r = solve(cfg, goal.direction, m, goal.point_m, current=q, nearest_direction=False)
-            if r.success:
+            p = plan_rotation(cfg, q, goal.direction, m, goal.point_m, step_rad, offer=False)
+            if p.success:
                 return float(m)
     return None
 

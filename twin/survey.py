@@ -30,7 +30,8 @@ from twin.config import DEFAULT_SUITE, SuiteConfig, load_suite
 from twin.fieldpath import check_path, plan_rotation
 from twin.ik import random_directions, solve
 
-#: The console's presets (static/js/console.js), world frame of CONTRACT.md.
+#: The console's presets (static/js/console.js's AXIAL, head and feet; a test keeps the
+#: two the same), world frame of CONTRACT.md.
 PRESETS: dict[str, tuple[float, float, float]] = {
     "anterior": (0, 1, 0), "posterior": (0, -1, 0), "left": (-1, 0, 0), "right": (1, 0, 0),
     "head": (0, 0, 1), "feet": (0, 0, -1), "anterior-left": (-1, 1, 0),
@@ -95,7 +96,7 @@ def random_turns(
         else:
             dead_ends.append({"reason": p.reason, "offered": p.reachable_direction is not None})
     return {
-        "turns": n,
+        "turns": planned + len(dead_ends),  # chain poses the IK could not solve are skipped
         "planned": planned,
         "eta_s": {"median": float(np.median(etas)), "max": float(np.max(etas))} if etas else None,
         "min_field_T": min_field,
@@ -180,20 +181,24 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("what", choices=("ik", "turns"))
     ap.add_argument("--config", default=str(DEFAULT_SUITE))
-    ap.add_argument("--n", type=int, default=100, help="turns: how many random turns")
-    ap.add_argument("--seed", type=int, default=7, help="turns: the random chain's seed")
+    ap.add_argument("--n", type=int, default=None, help="directions (ik: 1000) or turns (100)")
+    ap.add_argument("--seed", type=int, default=None, help="the seed (ik 2024, turns 7)")
     ap.add_argument("--angle-deg", type=float, default=None, help="turns: a fixed turn angle")
     args = ap.parse_args(argv)
-    if args.n < 1:
+    if args.n is not None and args.n < 1:
         ap.error(f"--n must be >= 1; got {args.n}")
+    if args.angle_deg is not None and not (0.0 < args.angle_deg <= 180.0):
+        ap.error(f"--angle-deg must be in (0, 180]; got {args.angle_deg}")
     cfg = load_suite(args.config)
     if args.what == "ik":
-        out = {"directions": ik_directions(cfg), "continuity": ik_continuity(cfg)}
+        n, seed = args.n or 1000, 2024 if args.seed is None else args.seed
+        out = {"directions": ik_directions(cfg, n, seed), "continuity": ik_continuity(cfg)}
     else:
+        n, seed = args.n or 100, 7 if args.seed is None else args.seed
         angle = None if args.angle_deg is None else math.radians(args.angle_deg)
         out = {
             "presets": preset_pairs(cfg),
-            "random": random_turns(cfg, args.n, args.seed, angle),
+            "random": random_turns(cfg, n, seed, angle),
         }
     json.dump(out, sys.stdout, indent=1)
     sys.stdout.write("\n")

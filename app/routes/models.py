@@ -31,6 +31,17 @@ class Strict(BaseModel):
 class Detail(BaseModel):
     code: str = Field(description="stable error code, e.g. lease_required, stop_latched")
     message: str = Field(description="what went wrong, for a person")
+    nearest_feasible_direction: list[float] | None = Field(
+        default=None,
+        description="unreachable field targets: a unit direction that plans from the present "
+        "pose: the nearest reachable at the requested magnitude, or, when the goal is "
+        "reachable but its turn dead-ends, the furthest along the same arc",
+    )
+    reachable_magnitude_T: float | None = Field(
+        default=None,
+        description="unreachable field targets: the largest configured field magnitude below "
+        "the request whose turn to the same direction plans from the present pose, T",
+    )
 
 
 class ErrorOut(BaseModel):

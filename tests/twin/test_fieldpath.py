@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from twin.config import DEFAULT_SUITE, load_suite
-from twin.fieldpath import check_path, plan_rotation, sample
+from twin.fieldpath import check_path, plan_rotation, sample, time_within_bound
 from twin.ik import solve
 from twin.magnetics import magnets, to_magpylib
 from twin.survey import preset_pairs
@@ -133,3 +133,37 @@ def test_a_goal_out_of_reach_at_its_magnitude_offers_the_weaker_choice(cfg):
         plan_rotation(cfg, start, [0, 1, 0], magnitude_T=0.1, offer=False).reachable_magnitude_T
         is None
     )
+
+
+def test_lowering_converges_beside_an_end_on_the_bound(cfg):
+    """Left zeta on the zeta-phi bound at every waypoint, from a start that is on it too
+    (and fixed): the first segment's bulge shrank only in proportion to each lowering,
+    and 12 plain passes left 13 nm (measured); doubling a repeated lowering ends within
+    the 1 nm the function counts as rounding."""
+    zb = cfg.manipulator.zeta_phi_bound
+    ph = np.linspace(0.5, 0.9, 20)
+    Q = np.zeros((20, 2, 3))
+    Q[:, 0, 2] = ph
+    Q[:, 0, 0] = [zb.zeta_max(float(p)) for p in ph]
+    Q[:, 0, 1] = np.linspace(0.0, 0.5, 20)
+    Q[:, 1] = [0.1, 0.2, 0.1]
+    t, V, q, excess = time_within_bound(cfg, Q)
+    assert excess <= 1e-9
+    np.testing.assert_array_equal(q[[0, -1]], Q[[0, -1]])  # the ends stay
+    assert np.all(q[:, :, 0] <= Q[:, :, 0])  # zeta only lowered
+
+
+def test_the_surveyed_presets_are_the_consoles(repo_root):
+    """twin.survey's presets (the preset-to-preset figure) are the console's buttons."""
+    import re
+
+    from twin.survey import PRESETS
+
+    js = (repo_root / "static" / "js" / "console.js").read_text()
+    axial = re.search(r"const AXIAL = \{(.*?)\};", js, re.S)
+    assert axial is not None
+    pairs = re.findall(r'"?([a-z-]+)"?: \[(-?\d), (-?\d), (-?\d)\]', axial.group(1))
+    got = {k: tuple(int(v) for v in xyz) for k, *xyz in pairs}
+    assert 'if (name === "head") return [0, 0, 1]' in js
+    assert 'if (name === "feet") return [0, 0, -1]' in js
+    assert got | {"head": (0, 0, 1), "feet": (0, 0, -1)} == PRESETS

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from twin.config import DEFAULT_SUITE, load_suite
-from twin.ik import random_directions, solve
+from twin.ik import FEASIBILITY_TOL, clearance, onto_limits, random_directions, solve
 from twin.magnetics import magnets, to_magpylib
 
 
@@ -126,7 +126,7 @@ def test_small_target_change_gives_small_motion(cfg):
             assert r.success, (axis, k, r.reason)
             if q is not None:
                 step = np.abs(r.joints - q).max(axis=0)
-                # per 1 deg of field: at most 1 cm, 8 deg, 4 deg (measured 3.6 mm, 5.9, 1.9)
+                # per 1 deg of field: at most 1 cm, 8 deg, 4 deg (measured 3.4 mm, 5.7, 1.4)
                 assert step[0] <= 0.01 and step[1] <= math.radians(8) and step[2] <= math.radians(4)
             q = r.joints
     for _ in range(5):  # random 90 deg arcs
@@ -145,3 +145,20 @@ def test_small_target_change_gives_small_motion(cfg):
             step = np.abs(r.joints - q).max(axis=0)
             assert step[0] <= 0.01 and step[1] <= math.radians(8) and step[2] <= math.radians(4)
             q = r.joints
+
+
+def test_onto_limits_moves_only_what_the_tolerance_covers(cfg):
+    """A pose a few hundred nanometres past the zeta-phi bound and a soft limit is put on
+    them; one farther out (beyond FEASIBILITY_TOL) is left for the checks to refuse."""
+    zb = cfg.manipulator.zeta_phi_bound
+    lo, hi = cfg.manipulator.joints.theta.limits.soft
+    q = np.array([[0.0, 0.3, 0.8], [0.1, hi + 4e-7, 0.2]])
+    q[0, 0] = zb.zeta_max(0.8) + 3e-7
+    p = onto_limits(cfg, q)
+    assert p[0, 0] == zb.zeta_max(0.8) and p[1, 1] == hi
+    np.testing.assert_array_equal(np.delete(p.ravel(), [0, 4]), np.delete(q.ravel(), [0, 4]))
+    far = q.copy()
+    far[0, 0] = zb.zeta_max(0.8) + 3 * FEASIBILITY_TOL
+    far[1, 1] = hi + 3 * FEASIBILITY_TOL
+    np.testing.assert_array_equal(onto_limits(cfg, far), far)
+    assert not clearance(cfg, far).ok(cfg)[0]
