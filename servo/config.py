@@ -243,10 +243,35 @@ class HinfWeights(Model):
     plant_pole_shift_rad_s: Pos
 
 
+class LoadEstimate(Model):
+    """A measured table of the position-dependent load on Phi (the fixture's air piston),
+    N·m at the joint over phi in rad, that the computed-torque loop uses as its T_m-hat in
+    place of the emulated ``(1 - magnetic_estimate_error)`` x the true torque.  Empty
+    ``torque_Nm``: none measured (``mns identify load`` writes one in a fragment)."""
+
+    phi_rad: list[Real]
+    torque_Nm: list[Real]
+
+    @model_validator(mode="after")
+    def _check(self) -> LoadEstimate:
+        if not self.torque_Nm:
+            return self
+        if len(self.phi_rad) != len(self.torque_Nm) or len(self.phi_rad) < 2:
+            raise ValueError("phi_rad and torque_Nm must have the same length >= 2")
+        if any(b <= a for a, b in zip(self.phi_rad, self.phi_rad[1:], strict=False)):
+            raise ValueError("phi_rad must be strictly increasing")
+        return self
+
+    @property
+    def measured(self) -> bool:
+        return bool(self.torque_Nm)
+
+
 class ControllerConfig(Model):
     ctc: CTCConfig
     pid: PIDConfig
     hinf: HinfWeights
+    load_estimate: LoadEstimate | None = None
 
 
 class ServoTiming(Model):

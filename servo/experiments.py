@@ -669,7 +669,7 @@ def _tick_map(
         joints_from_motors(ang, sim.mech[m], out)
         qm[m] = out
     u = np.zeros((n, 3))
-    ext_est = sim.external_torques(qm.reshape(-1))
+    ext_est = sim.external_torques(qm.reshape(-1), estimate=True)
     for m in range(n):
         p = sim.mech[m]
         c = sim.ctrl[m]

@@ -193,6 +193,31 @@ def move_profile(q0: float, q1: float, v_max: float, a_max: float, dt: float) ->
     return np.column_stack([q0 + d * s, d * sd, d * sdd])
 
 
+def cruise_profile(q0: float, q1: float, v: float, a_max: float, dt: float) -> np.ndarray:
+    """A trapezoidal move (position, velocity, acceleration), shape (n, 3): accelerate at
+    ``a_max``, cruise at ``v``, decelerate; the cruise covers all but ``v^2 / a_max``."""
+    d = q1 - q0
+    sgn = math.copysign(1.0, d)
+    v = min(v, math.sqrt(abs(d) * a_max))
+    ta = v / a_max
+    tc = abs(d) / v - ta
+    T = 2 * ta + tc
+    t = dt * np.arange(1, int(math.ceil(T / dt)) + 1)
+    t = np.minimum(t, T)
+    acc = np.where(t < ta, a_max, np.where(t < ta + tc, 0.0, -a_max))
+    vel = np.where(t < ta, a_max * t, np.where(t < ta + tc, v, v - a_max * (t - ta - tc)))
+    pos = np.where(
+        t < ta,
+        0.5 * a_max * t**2,
+        np.where(
+            t < ta + tc,
+            0.5 * v * ta + v * (t - ta),
+            abs(d) - 0.5 * a_max * (T - t) ** 2,
+        ),
+    )
+    return np.column_stack([q0 + sgn * pos, sgn * vel, sgn * acc])
+
+
 def _ref_for(sim: Simulator, j: int, prof: np.ndarray) -> np.ndarray:
     ref = sim.hold_reference(prof.shape[0])
     ref[:, 0, j, :] = prof
@@ -817,6 +842,61 @@ def run_friction(
         res,
         {"amplitude": A, "vented": vent, "frequencies_hz": list(freqs_hz)},
     )
+
+
+#: The load run (``run_load``): Phi swept at constant speed across the range, load on.
+LOAD_AMPLITUDE_RAD = math.radians(61.0)  # the 60 deg sine of req. (iv), within +-62 soft
+LOAD_SPEED_RAD_S = math.radians(20.0)  # joint; 10.5 rad/s at Phi's motor, above 2 % rated
+LOAD_ACCELERATION_RAD_S2 = 2.0
+
+
+def run_load(
+    cfg: FixtureConfig,
+    joint: str = "phi",
+    friction: ident.FrictionResult | None = None,
+    amplitude: float = LOAD_AMPLITUDE_RAD,
+    speed: float = LOAD_SPEED_RAD_S,
+    cycles: int = 2,
+    noise_counts: float = 1.0,
+    seed: int = 0,
+    progress: Progress = _quiet,
+) -> IdRun:
+    """The fixture's load on Phi (the air piston at its pressure) as a table over phi.
+
+    Constant-speed sweeps from -A to +A and back (``cycles`` times) with the piston on,
+    under the computed-torque servo; the friction comes from ``friction`` (the vented
+    large-sine run, :func:`run_friction`, which this runs first if not given), and the
+    load is what the motor torque carries beyond inertia and friction
+    (:func:`servo.identification.estimate_load`).
+    """
+    j = _joint_index(joint)
+    ds = datasheet(cfg, joint)
+    if friction is None:
+        friction = run_friction(cfg, joint, noise_counts=noise_counts, seed=seed,
+                                progress=progress).result  # fmt: skip
+    q0 = np.zeros((1, 3))
+    q0[0, j] = -amplitude
+    sim = _sim(cfg, "ctc", q0, noise_counts, seed)
+    dt = sim.period_s
+    a_max = LOAD_ACCELERATION_RAD_S2
+    one = np.vstack([cruise_profile(-amplitude, amplitude, speed, a_max, dt),
+                     cruise_profile(amplitude, -amplitude, speed, a_max, dt)])  # fmt: skip
+    parts = []
+    for k in range(cycles):
+        progress(f"load: sweep {k + 1} of {cycles}, +-{math.degrees(amplitude):.0f} deg on {joint}")
+        parts.append(JointLog.from_sim(sim.run(_ref_for(sim, j, one)), j))
+    jl = JointLog.concat(parts)
+    res = load_from_logs(parts, ds, friction)
+    return IdRun("load", joint, jl, res, {"amplitude": amplitude, "speed": speed})
+
+
+def load_from_logs(
+    parts: Sequence[JointLog], ds: DataSheet, friction: ident.FrictionResult
+) -> ident.LoadResult:
+    """The load table of one or more sweep logs, given the joint's friction."""
+    segs = [(p.t_s, p.position_motor, p.torque_motor_Nm) for p in parts]
+    return ident.estimate_load(segs, ds.gear_ratio, friction, ds.rated_torque_Nm,
+                               ds.rated_speed_rad_s)  # fmt: skip
 
 
 def friction_from_logs(

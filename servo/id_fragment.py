@@ -104,6 +104,7 @@ def fragment_from_results(
     gain: ident.GainResult | None = None,
     compliance: ident.ComplianceResult | None = None,
     drive: tuple[float, float] | None = None,
+    load: ident.LoadResult | None = None,
     date: _dt.date | None = None,
 ) -> Fragment:
     """A fragment from the identified results of one joint.
@@ -114,6 +115,9 @@ def fragment_from_results(
     config_name : str
         Named in the sources (which machine / config was identified).
     friction, stiction, gain, compliance : results, optional
+    load : LoadResult, optional
+        Phi's measured load (``mns identify load``): the controller's T_m-hat table
+        ``controller.load_estimate``.
     drive : (N_P, r_alpha), optional
         Phi's reducer ratio and drum radius (data sheet / drawing), to turn a compliance
         into the cable stiffness ``k = N_P^2 / (C r_alpha^2)`` (C in rad/N·m).
@@ -152,6 +156,13 @@ def fragment_from_results(
             f"k = N_P^2 / (C r_alpha^2) from C = {compliance.compliance_deg_per_Nm:.4f} deg/N m",
         )
         e["manipulator.mechanism.k"] = (n_p**2 / (c_rad * r_a**2), src)
+    if load is not None and load.ok:
+        if joint != "phi":
+            raise ValueError(f"a load table is Phi's (the air piston); got joint {joint!r}")
+        src = source_text("load", joint, config_name, date,
+                          f"fit residual {load.residual_rms_Nm:.3g} N m at the motor")  # fmt: skip
+        e["controller.load_estimate.phi_rad"] = (list(load.position), src)
+        e["controller.load_estimate.torque_Nm"] = (list(load.torque_joint_Nm), src)
     return Fragment(e)
 
 
@@ -192,8 +203,23 @@ def apply_to_controller(sim: Simulator, identified: FixtureConfig, manipulator: 
     """Give a running twin's controller the identified values, leaving its plant alone.
 
     Writes the friction compensation (Coulomb and viscous per direction) and the amplifier
-    inverse table of every joint of ``identified`` into ``sim``'s controller rows.
+    inverse table of every joint of ``identified`` into ``sim``'s controller rows, and a
+    measured load estimate (``controller.load_estimate``) as that controller's T_m-hat
+    table, which the emulated ``magnetic_estimate_error`` then no longer scales.
     """
+    le = identified.controller.load_estimate
+    if le is not None and le.measured:
+        n = sim.n
+        tables = [
+            (
+                tuple(sim.piston_phi[r, : sim.piston_n[r]]),
+                tuple(sim.piston_tau[r, : sim.piston_n[r]]),
+            )
+            for r in range(2 * n)
+        ]
+        tables[n + manipulator] = (tuple(le.phi_rad), tuple(le.torque_Nm))
+        sim.set_piston_tables(tables)
+        sim.ctrl[manipulator, :, K.C_TMEST] = 0.0
     for j, name in enumerate(JOINTS):
         jt = identified.manipulator.joints[name]
         row = ctrl_row(sim.controller, name, jt, sim.period_s)

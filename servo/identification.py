@@ -859,6 +859,108 @@ def estimate_friction(
     )
 
 
+@dataclass(frozen=True)
+class LoadResult:
+    """A position-dependent load on a joint (the fixture's air piston on Phi), measured.
+
+    ``position`` (joint rad) and ``torque_joint_Nm``: a table of the external torque on the
+    joint (positive pushes the joint positive), what a computed-torque loop's T_m-hat
+    takes; ``residual_rms_Nm`` the fit's residual at the motor shaft.
+    """
+
+    position: tuple[float, ...]
+    torque_joint_Nm: tuple[float, ...]
+    residual_rms_Nm: float
+    samples: int
+    ok: bool = True
+    reason: str = ""
+
+
+def estimate_load(
+    segments: Sequence[tuple[ArrayLike, ArrayLike, ArrayLike]],
+    gear_ratio: float,
+    friction: FrictionResult,
+    rated_torque_Nm: float,
+    rated_speed_rad_s: float,
+    degree: int = 6,
+    points: int = 13,
+    min_speed_rad_s: float | None = None,
+    window_s: float = 0.02,
+) -> LoadResult:
+    """The load torque as a function of position, from slow runs across the range with the
+    load on, given the joint's friction identified with the load removed.
+
+    Per sample (motor shaft): ``T - F(v, regime) = J a - L(x) / N`` with the friction
+    model ``F`` of :func:`estimate_friction` in the sample's regime (direction of motion
+    and of power flow, from the measured torque) and ``N`` the gear ratio; the inertia
+    ``J`` and ``L``, a Legendre series of ``degree`` in position (constant included: the
+    vented run fixed the friction's asymmetry), are fitted together by least squares over
+    the samples faster than ``min_speed_rad_s`` (default 2 % of rated speed), and ``L`` is
+    tabulated at ``points`` positions evenly over the measured range.  Reads only the
+    signals, the data-sheet constants and ``friction`` (so a friction fragment serves as
+    well as the vented run's result: its inertia is not used).
+    """
+    if not friction.ok:
+        return LoadResult((), (), math.nan, 0, ok=False, reason=f"no friction: {friction.reason}")
+    vmin = 0.02 * rated_speed_rad_s if min_speed_rad_s is None else min_speed_rad_s
+    X, R, Acc = [], [], []
+    for tt, xx, tq in segments:
+        t = np.asarray(tt, float)
+        xj = np.asarray(xx, float)
+        T = np.asarray(tq, float)
+        v, a = _motion(t, xj * gear_ratio, window_s)
+        ok = np.isfinite(v) & np.isfinite(a) & (np.abs(v) > vmin)
+        back = T * v < 0
+        sgn = np.sign(v)
+        reg = np.where(sgn > 0, np.where(back, 2, 0), np.where(back, 3, 1))
+        F = friction_model(v, reg, friction, rated_torque_Nm, rated_speed_rad_s)
+        X.append(xj[ok])
+        R.append((T - F)[ok])
+        Acc.append(a[ok])
+    x = np.concatenate(X)
+    r = np.concatenate(R)
+    acc = np.concatenate(Acc)
+    if x.size < 10 * (degree + 1):
+        return LoadResult((), (), math.nan, int(x.size), ok=False,
+                          reason="too few samples above the minimum speed")  # fmt: skip
+    lo, hi = float(x.min()), float(x.max())
+    s = (x - 0.5 * (lo + hi)) / max(0.5 * (hi - lo), 1e-12)
+    basis = np.polynomial.legendre.legvander(s, degree)
+    coef, *_ = np.linalg.lstsq(np.column_stack([acc, basis]), r, rcond=None)
+    c = coef[1:]
+    resid = r - np.column_stack([acc, basis]) @ coef
+    grid = np.linspace(lo, hi, points)
+    sg = (grid - 0.5 * (lo + hi)) / max(0.5 * (hi - lo), 1e-12)
+    tab = -gear_ratio * np.polynomial.legendre.legval(sg, c)
+    return LoadResult(
+        position=tuple(grid.tolist()),
+        torque_joint_Nm=tuple(tab.tolist()),
+        residual_rms_Nm=float(np.sqrt(np.mean(resid**2))),
+        samples=int(x.size),
+    )
+
+
+def friction_from_values(
+    coulomb_pct: Sequence[float], viscous_pct: Sequence[float], backdrive_factor: float
+) -> FrictionResult:
+    """A friction model from identified values as a fragment holds them (Coulomb and
+    viscous per direction of motion, % of rated; the back-driven regimes those times
+    ``backdrive_factor``), for :func:`estimate_load` on a log."""
+    cp, cn = (float(x) for x in coulomb_pct)
+    vp, vn = (float(x) for x in viscous_pct)
+    bd = float(backdrive_factor)
+    return FrictionResult(
+        coulomb_pct={"positive": cp, "negative": cn, "positive_backdriven": bd * cp,
+                     "negative_backdriven": bd * cn},
+        viscous_pct_at_rated_speed={"positive": vp, "negative": vn,
+                                    "positive_backdriven": bd * vp,
+                                    "negative_backdriven": bd * vn},
+        inertia_kg_m2=math.nan,
+        backdrive_factor=bd,
+        residual_rms_Nm=math.nan,
+    )  # fmt: skip
+
+
 def friction_model(
     v: ArrayLike,
     regime: ArrayLike,

@@ -150,25 +150,27 @@ def _smooth_sign(v, eps):
 
 
 @njit(cache=True)
-def _external(m, q_all, tm0, q_lin, jac, n_man, piston_phi, piston_tau, piston_n, out):
-    """Magnetic (and air-piston) generalized forces on manipulator m, shape (3,)."""
+def _external(m, pm, q_all, tm0, q_lin, jac, n_man, piston_phi, piston_tau, piston_n, out):
+    """Magnetic (and air-piston) generalized forces on manipulator m, shape (3,); the
+    piston's from table row ``pm`` (m: the plant's, n_man + m: its controller's estimate)."""
     for i in range(3):
         acc = tm0[m, i]
         for k in range(3 * n_man):
             acc += jac[m, i, k] * (q_all[k] - q_lin[k])
         out[i] = acc
-    n = piston_n[m]
+    n = piston_n[pm]
     if n >= 2:
         phi = q_all[3 * m + 2]
-        if phi <= piston_phi[m, 0]:
-            out[2] += piston_tau[m, 0]
-        elif phi >= piston_phi[m, n - 1]:
-            out[2] += piston_tau[m, n - 1]
+        if phi <= piston_phi[pm, 0]:
+            out[2] += piston_tau[pm, 0]
+        elif phi >= piston_phi[pm, n - 1]:
+            out[2] += piston_tau[pm, n - 1]
         else:
             for i in range(1, n):
-                if phi <= piston_phi[m, i]:
-                    f = (phi - piston_phi[m, i - 1]) / (piston_phi[m, i] - piston_phi[m, i - 1])
-                    out[2] += piston_tau[m, i - 1] + f * (piston_tau[m, i] - piston_tau[m, i - 1])
+                if phi <= piston_phi[pm, i]:
+                    ph0, ph1 = piston_phi[pm, i - 1], piston_phi[pm, i]
+                    t0, t1 = piston_tau[pm, i - 1], piston_tau[pm, i]
+                    out[2] += t0 + (phi - ph0) / (ph1 - ph0) * (t1 - t0)
                     break
 
 
@@ -267,8 +269,9 @@ def run(
     friction_on : int
     tm0, q_lin, jac : ndarray, shapes (n, 3), (3 n,), (n, 3, 3 n)
         Magnetic surrogate: generalized forces T0 + J (q_all - q_lin).
-    piston_phi, piston_tau : ndarray, shape (n, K); piston_n : ndarray of int64, shape (n,)
-        The air-piston torque table on Phi (fixture), empty when piston_n < 2.
+    piston_phi, piston_tau : ndarray, shape (2 n, K); piston_n : ndarray of int64, (2 n,)
+        The air-piston torque tables on Phi (fixture), empty when piston_n < 2: row m the
+        plant's, row n + m the controller's estimate (scaled by 1 - C_TMEST).
     fault : ndarray, shape (n, 3, 2)
         Fault code and value per joint (FAULT_*).
     noise_counts : float
@@ -377,8 +380,9 @@ def run(
                 mass_reduced(qm, p, M3)
                 bias_reduced(qm, v3, p, b3)
                 _external(
-                    m, q_meas_all, tm0, q_lin, jac, n, piston_phi, piston_tau, piston_n, ext_est
-                )
+                    m, n + m, q_meas_all, tm0, q_lin, jac, n, piston_phi, piston_tau, piston_n,
+                    ext_est,
+                )  # fmt: skip
                 # friction compensation at the motor shafts from desired velocities
                 cv[0] = p[NZP] * v3[0]
                 cv[1] = p[NT] * v3[1]
@@ -469,7 +473,7 @@ def run(
             p = mech[m]
             braking = mode[m] == BRAKE
             for _ in range(substeps):
-                _external(m, q_all, tm0, q_lin, jac, n, piston_phi, piston_tau, piston_n, ext)
+                _external(m, m, q_all, tm0, q_lin, jac, n, piston_phi, piston_tau, piston_n, ext)
                 # friction at the contacts (velocities referred to the motor shafts)
                 if friction_on != 0 or braking:
                     cv[0] = p[NZP] * qd[m, 0]

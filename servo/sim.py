@@ -134,7 +134,9 @@ def ctrl_row(cfg: ControllerConfig, joint_name: str, joint: Joint, period: float
     row[K.C_FC_POS], row[K.C_FC_NEG] = fr[K.F_FC_POS], fr[K.F_FC_NEG]
     row[K.C_FV_POS], row[K.C_FV_NEG] = fr[K.F_FV_POS], fr[K.F_FV_NEG]
     row[K.C_FCOMP] = cfg.ctc.friction_compensation
-    row[K.C_TMEST] = cfg.ctc.magnetic_estimate_error
+    # a measured load table is the estimate itself: the emulated error does not apply
+    measured = cfg.load_estimate is not None and cfg.load_estimate.measured
+    row[K.C_TMEST] = 0.0 if measured else cfg.ctc.magnetic_estimate_error
     row[K.C_VEPS] = cfg.ctc.friction_smoothing_velocity_rad_s
     return row
 
@@ -186,16 +188,13 @@ class Simulator:
         for m, s in enumerate(self.plants):
             if not s.zeta_enabled:
                 self.locked[m, 0] = 1
-        kmax = max([2] + [len(s.piston_phi_rad) for s in self.plants])
-        self.piston_phi = np.zeros((n, kmax))
-        self.piston_tau = np.zeros((n, kmax))
-        self.piston_n = np.zeros(n, dtype=np.int64)
-        for m, s in enumerate(self.plants):
-            kk = len(s.piston_phi_rad)
-            if kk >= 2:
-                self.piston_phi[m, :kk] = s.piston_phi_rad
-                self.piston_tau[m, :kk] = s.piston_torque_Nm
-                self.piston_n[m] = kk
+        # rows 0..n-1: the plants' air-piston tables; rows n..2n-1: the controllers' own
+        # (a measured load estimate, else the same table, scaled by 1 - C_TMEST)
+        le = self.controller.load_estimate
+        est = le if le is not None and le.measured else None
+        tables = [(s.piston_phi_rad, s.piston_torque_Nm) for s in self.plants]
+        tables += [(tuple(est.phi_rad), tuple(est.torque_Nm)) if est else t for t in tables]
+        self.set_piston_tables(tables)
         self.tm0 = np.zeros((n, 3))
         self.q_lin = np.zeros(3 * n)
         self.jac = np.zeros((n, 3, 3 * n))
@@ -267,14 +266,30 @@ class Simulator:
             * (math.sin(ph) * math.sin(p[GAMMA]) + math.sin(th) * math.cos(ph) * math.cos(p[GAMMA]))
         )
 
-    def external_torques(self, q_all: np.ndarray) -> np.ndarray:
-        """Magnetic + piston generalized forces at joints ``q_all`` (3 n,), shape (n, 3)."""
+    def set_piston_tables(self, tables: Sequence[tuple[Sequence[float], Sequence[float]]]) -> None:
+        """The 2 n air-piston tables (phi rad, torque N·m): the plants', then the
+        controllers' estimates (empty: none)."""
+        kmax = max([2] + [len(p) for p, _ in tables])
+        self.piston_phi = np.zeros((len(tables), kmax))
+        self.piston_tau = np.zeros((len(tables), kmax))
+        self.piston_n = np.zeros(len(tables), dtype=np.int64)
+        for m, (ph, tq) in enumerate(tables):
+            if len(ph) >= 2:
+                self.piston_phi[m, : len(ph)] = ph
+                self.piston_tau[m, : len(ph)] = tq
+                self.piston_n[m] = len(ph)
+
+    def external_torques(self, q_all: np.ndarray, estimate: bool = False) -> np.ndarray:
+        """Magnetic + piston generalized forces at joints ``q_all`` (3 n,), shape (n, 3):
+        the plants' (default), or with ``estimate`` the controllers' piston tables (not
+        yet scaled by 1 - C_TMEST)."""
         out = np.zeros((self.n, 3))
         buf = np.empty(3)
         qa = np.ascontiguousarray(q_all, dtype=float)
         for m in range(self.n):
             K._external(
                 m,
+                self.n + m if estimate else m,
                 qa,
                 self.tm0,
                 self.q_lin,

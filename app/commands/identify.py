@@ -1,4 +1,5 @@
-"""``mns identify {gain,compliance,frequency-response,stiction,friction}`` (CONTRACT.md).
+"""``mns identify {gain,compliance,frequency-response,stiction,friction,load}`` (CONTRACT.md;
+``load`` is an addition: the fixture's air-piston torque on Phi as the controller's T_m-hat).
 
 Runs the paper's Sec. III experiment on a simulated twin of the configuration (or reads a
 log in the recordings' CSV layout with ``--from-csv``) and prints what it identified.  With
@@ -19,7 +20,7 @@ import numpy as np
 
 from servo.sources import ConfigError
 
-KINDS = ("gain", "compliance", "frequency-response", "stiction", "friction")
+KINDS = ("gain", "compliance", "frequency-response", "stiction", "friction", "load")
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "fixture.toml"
 
 
@@ -28,7 +29,8 @@ def register(subparsers: Any) -> None:
         "identify",
         help="run a Sec. III identification experiment on the twin or a recorded log",
         description="Identify gain, compliance, frequency response, stiction or friction "
-        "(paper Sec. III) on a simulated twin of --config, or from a recorded CSV log. "
+        "(paper Sec. III), or Phi's position-dependent load (the air piston, for the "
+        "controller's T_m-hat), on a simulated twin of --config, or from a recorded CSV log. "
         "Percentages are of the motor's rated torque.",
     )
     p.add_argument("kind", choices=KINDS)
@@ -69,6 +71,14 @@ def register(subparsers: Any) -> None:
         default=-1,
         help="friction: a polynomial load in position of this degree is fitted beside the "
         "friction (-1: none, the load removed; a live suite's gravity and magnetics need one)",
+    )
+    p.add_argument(
+        "--friction-fragment",
+        type=Path,
+        default=None,
+        metavar="TOML",
+        help="load from a log: the joint's friction, as mns identify friction --fragment "
+        "wrote it (vented); the twin run identifies it first itself",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", type=Path, default=None, metavar="PNG")
@@ -124,6 +134,16 @@ def run(args: argparse.Namespace) -> int:
         return _fail(f"--window needs finite T0 < T1; got {args.window}")
     if not -1 <= args.load_degree <= 8 or args.load_degree == 0:
         return _fail(f"--load-degree must be -1 or 1..8; got {args.load_degree}")
+    if args.kind == "load" and args.joint != "phi":
+        return _fail("load: the air piston acts on Phi; use --joint phi")
+    if args.friction_fragment is not None and args.kind != "load":
+        return _fail("--friction-fragment applies to load only")
+    if (
+        args.kind == "load"
+        and (args.from_csv is not None or args.from_recording is not None)
+        and args.friction_fragment is None
+    ):
+        return _fail("load from a log needs --friction-fragment TOML (the vented friction run's)")
     try:
         # a recording's data sheet may come from the suite's configuration; the twin runs
         # of Sec. III are the fixture's
@@ -291,6 +311,26 @@ def run(args: argparse.Namespace) -> int:
         ok, reason = st.ok, st.reason
         frag_kw["stiction"] = st
         plot = ("stiction", st)
+    elif kind == "load":
+        if jl is None:
+            r = X.run_load(cfg, args.joint, **common)
+            jl, lres = r.log, r.result
+            log_for_csv = jl
+        else:
+            try:
+                fr_used = _friction_of_fragment(args.friction_fragment, args.joint)
+            except (OSError, ConfigError, KeyError, TypeError, ValueError) as exc:
+                return _fail(f"--friction-fragment: {exc}")
+            lres = X.load_from_logs(X.split_runs(jl), ds, fr_used)
+        ok, reason = lres.ok, lres.reason
+        out.update(
+            position_rad=list(lres.position),
+            torque_joint_Nm=list(lres.torque_joint_Nm),
+            residual_rms_Nm=X.json_number(lres.residual_rms_Nm),
+            samples=lres.samples,
+        )
+        frag_kw["load"] = lres
+        plot = ("load", lres)
     else:
         if jl is None:
             r = X.run_friction(cfg, args.joint, **common)
@@ -320,6 +360,17 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _friction_of_fragment(path: Path, joint: str) -> Any:
+    """The friction model of a fragment written by ``mns identify friction --fragment``."""
+    from servo import identification as ident
+    from servo.sources import load_toml_with_sources
+
+    f = load_toml_with_sources(path).data["manipulator"]["joints"][joint]["friction"]
+    return ident.friction_from_values(
+        f["coulomb_pct"], f["viscous_pct_at_rated_speed"], f.get("backdrive_factor", 1.0)
+    )
+
+
 def _print_human(out: dict[str, Any]) -> None:
     k = out["kind"]
     j = out["joint"]
@@ -345,6 +396,12 @@ def _print_human(out: dict[str, Any]) -> None:
             f"frequency response {j}: bandwidth {out['bandwidth_hz']} Hz, "
             f"resonance {out['resonance_hz']} Hz"
         )
+    elif k == "load":
+        pairs = ", ".join(
+            f"{math.degrees(p):.0f} deg: {t:.1f} N m"
+            for p, t in zip(out["position_rad"], out["torque_joint_Nm"], strict=False)
+        )
+        print(f"load on {j} (joint N m): {pairs} (fit residual {out['residual_rms_Nm']} N m)")
     elif k == "stiction":
         b = out["breakaway_pct"]
         print(
@@ -436,6 +493,14 @@ def _plot(plot: Any, path: Path, joint: str) -> None:
         )
         ax.set_xlabel("motor torque, N m")
         ax.set_ylabel("motor shaft angle, deg")
+        ax.grid(True, lw=0.3)
+        ax.legend()
+    elif kind == "load":
+        fig, ax = plt.subplots(figsize=(6.4, 4))
+        ax.plot(np.degrees(res.position), res.torque_joint_Nm, "o-", label="identified table")
+        ax.set_xlabel(f"{joint}, deg")
+        ax.set_ylabel("load torque on the joint, N m")
+        ax.set_title(f"fit residual {res.residual_rms_Nm:.3g} N m at the motor", fontsize=9)
         ax.grid(True, lw=0.3)
         ax.legend()
     else:

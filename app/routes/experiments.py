@@ -100,7 +100,7 @@ class ExperimentIn(Strict):
 
 
 class IdentifyIn(Strict):
-    experiment: Literal["gain", "compliance", "frequency-response", "stiction", "friction"]
+    experiment: Literal["gain", "compliance", "frequency-response", "stiction", "friction", "load"]
     joint: JointName | None = None
     manipulator: Manipulator | None = None
     config: ConfigName = Field(default="suite", description="the server's suite or the fixture")

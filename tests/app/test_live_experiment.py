@@ -148,3 +148,16 @@ def test_live_identification_refuses_what_needs_a_rig(live_api):
         assert r.status_code == 422
     finally:
         api.post("svc", "/control/release", json={})
+
+
+def test_load_identification_on_the_fixture_twin(live_api):
+    """POST /identify {"experiment": "load"} (an addition to CONTRACT's kinds) runs on a
+    separate fixture twin and answers the table the controller's T_m-hat takes."""
+    api = live_api
+    r = api.post("svc", "/identify", json={"experiment": "load", "config": "fixture"})
+    assert r.status_code == 202, r.text
+    job = _job(api, "svc", r.json()["id"], 120)
+    assert job["status"] == "done", job
+    res = job["result"]
+    assert len(res["position_rad"]) == len(res["torque_joint_Nm"]) >= 2
+    assert max(res["torque_joint_Nm"]) == pytest.approx(248.6, rel=0.015)  # the 36 psi piston

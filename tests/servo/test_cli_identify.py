@@ -71,6 +71,9 @@ def test_gain_json(capsys):
         (["friction", "--from-csv", "/nonexistent.csv"], "does not exist"),
         (["friction", "--config", "/nonexistent.toml"], "does not exist"),
         (["nothing"], "invalid choice"),
+        (["load", "--joint", "theta"], "Phi"),
+        (["load", "--from-csv", "/nonexistent.csv"], "--friction-fragment"),
+        (["friction", "--friction-fragment", "/x.toml"], "load only"),
     ],
 )
 def test_bad_input_exit_2_one_line(capsys, argv, needle):
@@ -80,3 +83,25 @@ def test_bad_input_exit_2_one_line(capsys, argv, needle):
     assert ei.value.code == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle in err
+
+
+def test_load_from_the_twin_and_from_its_csv_agree(capsys, tmp_path):
+    """The load table from the twin run, and from that run's CSV with the friction
+    fragment of a vented friction run: the same table, and a fragment for the controller."""
+    frag, csvp, fr = tmp_path / "load.toml", tmp_path / "load.csv", tmp_path / "fr.toml"
+    rc, out, err = run_cli(
+        capsys, "load", "--json", "--fragment", str(frag), "--save-csv", str(csvp)
+    )
+    assert rc == 0, err
+    twin = json.loads(out)
+    assert len(twin["position_rad"]) == len(twin["torque_joint_Nm"]) >= 2
+    assert "[controller.load_estimate]" in frag.read_text()
+    rc, _, err = run_cli(capsys, "friction", "--json", "--fragment", str(fr))
+    assert rc == 0, err
+    rc, out, err = run_cli(capsys, "load", "--json", "--from-csv", str(csvp),
+                           "--friction-fragment", str(fr))  # fmt: skip
+    assert rc == 0, err
+    log = json.loads(out)
+    assert log["source"] == "csv"
+    d = [abs(a - b) for a, b in zip(log["torque_joint_Nm"], twin["torque_joint_Nm"], strict=True)]
+    assert max(d) < 0.01 * max(twin["torque_joint_Nm"]), d

@@ -178,7 +178,10 @@ def _round_trip(fixture_cfg, fixture_path, tmp_path, seed):
     fr = X.run_friction(twin, "phi").result
     st = X.run_stiction(twin, "phi").result
     g = X.run_gain(twin, "phi").result
-    frag = F.fragment_from_results("phi", "perturbed twin", friction=fr, stiction=st, gain=g)
+    ld = X.run_load(twin, "phi", friction=fr).result
+    frag = F.fragment_from_results(
+        "phi", "perturbed twin", friction=fr, stiction=st, gain=g, load=ld
+    )
     path = tmp_path / "phi.toml"
     frag.write(path)
     text = path.read_text()
@@ -200,28 +203,34 @@ def test_fragment_round_trip_as_good_as_truth(fixture_cfg, fixture_path, tmp_pat
     assert e_ident <= e_truth * 1.03
 
 
-@pytest.mark.parametrize(
-    "seed",
-    [
-        0,
-        pytest.param(
-            11,
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason=(
-                    "measured: twin with 26 % less Phi Coulomb than nominal; max error "
-                    "4.27 mrad with the nominal (over-compensating) beliefs, 4.51 mrad with "
-                    "the identified ones and 4.51 mrad with the twin's exact values: the "
-                    "max-error metric favours over-compensation at reversals "
-                    "(docs/identification.md)"
-                ),
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("seed", [0, 11])
 def test_fragment_round_trip_no_worse_than_nominal(fixture_cfg, fixture_path, tmp_path, seed):
+    # with the piston's load measured (the fragment's controller.load_estimate) in place of
+    # the 20 % estimate error; friction and gain alone: seed 11 4.51 against 4.27 mrad
+    # nominal (the 60 % share rewards the nominal over-compensation; docs/identification.md)
     e_nominal, e_ident, e_truth = _round_trip(fixture_cfg, fixture_path, tmp_path, seed)
     assert e_ident <= e_nominal * 1.001
+
+
+def _with_piston_scaled(cfg, k: float):
+    ap = cfg.air_piston
+    return cfg.model_copy(
+        update={"air_piston": ap.model_copy(update={"torque_Nm": [k * t for t in ap.torque_Nm]})}
+    )
+
+
+@pytest.mark.parametrize(("seed", "scale"), [(0, 0.7), (11, 1.25)])
+def test_load_recovered_on_perturbed_twins(fixture_cfg, seed, scale):
+    """The piston's torque table (scaled here: the estimator cannot have read it) within
+    1.5 % of its peak over the 60 deg sine's range (measured 0.4-0.7 %)."""
+    twin = _with_piston_scaled(perturb(fixture_cfg, seed), scale)
+    res = X.run_load(twin, "phi").result
+    assert res.ok, res.reason
+    pos = np.array(res.position)
+    assert pos[0] <= -math.radians(60) and pos[-1] >= math.radians(60)
+    truth = np.interp(pos, twin.air_piston.phi_rad, twin.air_piston.torque_Nm)
+    err = np.abs(np.array(res.torque_joint_Nm) - truth)
+    assert err.max() <= 0.015 * truth.max(), (err.max(), truth.max())
 
 
 def test_fragment_unknown_key_refused(fixture_path, tmp_path):
