@@ -254,7 +254,7 @@ class LoadEstimate(Model):
 
     @model_validator(mode="after")
     def _check(self) -> LoadEstimate:
-        if not self.torque_Nm:
+        if not self.torque_Nm and not self.phi_rad:
             return self
         if len(self.phi_rad) != len(self.torque_Nm) or len(self.phi_rad) < 2:
             raise ValueError("phi_rad and torque_Nm must have the same length >= 2")

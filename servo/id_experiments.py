@@ -197,6 +197,10 @@ def cruise_profile(q0: float, q1: float, v: float, a_max: float, dt: float) -> n
     """A trapezoidal move (position, velocity, acceleration), shape (n, 3): accelerate at
     ``a_max``, cruise at ``v``, decelerate; the cruise covers all but ``v^2 / a_max``."""
     d = q1 - q0
+    if d == 0 or not (v > 0 and a_max > 0):
+        raise ValueError(
+            f"cruise_profile needs q1 != q0, v > 0, a_max > 0; got {q0}, {q1}, {v}, {a_max}"
+        )
     sgn = math.copysign(1.0, d)
     v = min(v, math.sqrt(abs(d) * a_max))
     ta = v / a_max

@@ -914,6 +914,10 @@ def estimate_load(
         sgn = np.sign(v)
         reg = np.where(sgn > 0, np.where(back, 2, 0), np.where(back, 3, 1))
         F = friction_model(v, reg, friction, rated_torque_Nm, rated_speed_rad_s)
+        if np.any(ok & ~np.isfinite(F)):
+            return LoadResult((), (), math.nan, 0, ok=False,
+                              reason="the friction has no values for a regime the sweeps "
+                              "pass through (identify friction with more cycles)")  # fmt: skip
         X.append(xj[ok])
         R.append((T - F)[ok])
         Acc.append(a[ok])

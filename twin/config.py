@@ -131,6 +131,14 @@ class SuiteConfig(Model):
                 "the suite's manipulators have a Zeta joint: "
                 "manipulator.joints.zeta.enabled must be true"
             )
+        le = self.controller.load_estimate
+        if le is not None and le.measured:
+            # the table is the fixture's air piston; a measured one also ends the emulated
+            # error of the whole T_m-hat, the magnetic torques included
+            raise ValueError(
+                "controller.load_estimate is the fixture's air-piston table; the suite has "
+                "no piston (its T_m-hat is the magnetic model's)"
+            )
         return self
 
     @property

@@ -77,8 +77,8 @@ def register(subparsers: Any) -> None:
         type=Path,
         default=None,
         metavar="TOML",
-        help="load from a log: the joint's friction, as mns identify friction --fragment "
-        "wrote it (vented); the twin run identifies it first itself",
+        help="load: the joint's friction, as mns identify friction --fragment wrote it "
+        "(vented); needed from a log, optional on the twin (which otherwise identifies it)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", type=Path, default=None, metavar="PNG")
@@ -312,16 +312,20 @@ def run(args: argparse.Namespace) -> int:
         frag_kw["stiction"] = st
         plot = ("stiction", st)
     elif kind == "load":
+        fr_given = None
+        if args.friction_fragment is not None:
+            try:
+                fr_given = _friction_of_fragment(args.friction_fragment, args.joint)
+            except (OSError, ConfigError, KeyError, TypeError, ValueError) as exc:
+                return _fail(f"--friction-fragment: {exc}")
         if jl is None:
-            r = X.run_load(cfg, args.joint, **common)
+            # the twin identifies its vented friction first, unless a fragment gives it
+            r = X.run_load(cfg, args.joint, friction=fr_given, **common)
             jl, lres = r.log, r.result
             log_for_csv = jl
         else:
-            try:
-                fr_used = _friction_of_fragment(args.friction_fragment, args.joint)
-            except (OSError, ConfigError, KeyError, TypeError, ValueError) as exc:
-                return _fail(f"--friction-fragment: {exc}")
-            lres = X.load_from_logs(X.split_runs(jl), ds, fr_used)
+            assert fr_given is not None  # checked above: a log needs the fragment
+            lres = X.load_from_logs(X.split_runs(jl), ds, fr_given)
         ok, reason = lres.ok, lres.reason
         out.update(
             position_rad=list(lres.position),

@@ -142,6 +142,11 @@ class IdentifyIn(Strict):
             raise ValueError('"target": "live" runs an experiment; from_recording reads one')
         if self.target != "live" and (self.frequencies_hz is not None or self.cycles is not None):
             raise ValueError('frequencies_hz and cycles apply to "target": "live"')
+        if self.experiment == "load" and (self.from_recording is not None or self.joint == "theta"):
+            raise ValueError(
+                "load runs on a fixture twin's Phi: from a recording it needs the vented "
+                "friction as a fragment (mns identify load --friction-fragment)"
+            )
         return self
 
     def argv(self, config_path: str) -> list[str]:

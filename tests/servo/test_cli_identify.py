@@ -104,4 +104,4 @@ def test_load_from_the_twin_and_from_its_csv_agree(capsys, tmp_path):
     log = json.loads(out)
     assert log["source"] == "csv"
     d = [abs(a - b) for a, b in zip(log["torque_joint_Nm"], twin["torque_joint_Nm"], strict=True)]
-    assert max(d) < 0.01 * max(twin["torque_joint_Nm"]), d
+    assert max(d) < 0.5, d  # N m of about 250 (measured 0.2)

@@ -16,6 +16,7 @@ import pytest
 from servo import id_experiments as X
 from servo import id_fragment as F
 from servo import identification as ident
+from servo.config import LoadEstimate
 from servo.sources import ConfigError
 
 
@@ -193,7 +194,12 @@ def _round_trip(fixture_cfg, fixture_path, tmp_path, seed):
     # controller believing the nominal config, the identified one, and the twin's truth
     e_nominal = X.sine_tracking_error(twin, controller_from=fixture_cfg)
     e_ident = X.sine_tracking_error(twin, controller_from=merged)
-    e_truth = X.sine_tracking_error(twin)
+    # the truth: the twin's own values, its piston table as the measured load included
+    ap = twin.air_piston
+    table = LoadEstimate(phi_rad=list(ap.phi_rad), torque_Nm=list(ap.torque_Nm))
+    ctl = twin.controller.model_copy(update={"load_estimate": table})
+    exact = twin.model_copy(update={"controller": ctl})
+    e_truth = X.sine_tracking_error(twin, controller_from=exact)
     return e_nominal, e_ident, e_truth
 
 
@@ -241,3 +247,20 @@ def test_fragment_unknown_key_refused(fixture_path, tmp_path):
     )
     with pytest.raises(ConfigError, match="coulomb"):
         F.merge_fragments(fixture_path, [p])
+
+
+def test_load_estimate_tables_are_validated(suite_cfg):
+    from pydantic import ValidationError
+
+    from app.routes.experiments import IdentifyIn
+
+    assert not LoadEstimate(phi_rad=[], torque_Nm=[]).measured
+    for phi, tq in (([0.0, 1.0, 2.0], []), ([0.0, 1.0], [1.0, 2.0, 3.0]), ([0.0, 0.0], [1.0, 2.0])):
+        with pytest.raises(ValidationError):
+            LoadEstimate(phi_rad=phi, torque_Nm=tq)
+    table = LoadEstimate(phi_rad=[-1.0, 1.0], torque_Nm=[100.0, 100.0])
+    ctl = suite_cfg.controller.model_copy(update={"load_estimate": table})
+    with pytest.raises(ValidationError, match="no piston"):
+        type(suite_cfg).model_validate({**suite_cfg.model_dump(), "controller": ctl.model_dump()})
+    with pytest.raises(ValidationError, match="friction as a fragment"):
+        IdentifyIn(experiment="load", from_recording="abc")
