@@ -25,6 +25,7 @@ import math
 import numpy as np
 from numba import njit
 
+from servo import dynamics as _dynamics_module
 from servo.dynamics import (
     CDAMP,
     NP,
@@ -42,6 +43,7 @@ from servo.dynamics import (
     motor_from_gen_force_reduced,
     spring_torque,
 )
+from servo.numba_cache import invalidate_on_change
 
 # controller modes
 CTC, PID, TORQUE, BRAKE = 0, 1, 2, 3
@@ -595,3 +597,7 @@ def run(
                     lg[L_STATUS] = status[m, j]
             n_logged += 1
     return n_logged
+
+
+# numba's cache tracks this file only; the dynamics are compiled into the kernel
+invalidate_on_change(__name__, [_dynamics_module.__file__])

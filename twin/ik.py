@@ -41,7 +41,10 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from servo.numba_cache import invalidate_on_change
 from servo.sources import ConfigError
+from twin import kinematics as _kinematics
+from twin import magnetics as _magnetics
 from twin.config import SuiteConfig
 from twin.kinematics import (
     JOINTS,
@@ -932,3 +935,7 @@ def bench_ik(cfg: SuiteConfig | None = None, n: int = 200, n_peer: int = 20, see
         "ratio_cold_median": float(np.median(pc) / np.median(c)),
         "targets": {"warm_median_s": 0.002, "warm_p99_s": 0.005, "cold_p99_s": 0.05},
     }
+
+
+# numba's cache tracks this file only; kinematics and field are compiled into the SQP
+invalidate_on_change(__name__, [_kinematics.__file__, _magnetics.__file__])

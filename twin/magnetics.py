@@ -26,7 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from servo.numba_cache import invalidate_on_change
 from servo.sources import ConfigError
+from twin import kinematics as _kinematics
 from twin.config import MANIPULATORS, SuiteConfig
 from twin.kinematics import as_joints, geometry, pose_jacobian_kernel, pose_kernel
 
@@ -629,3 +631,7 @@ def field_contour(
             far = max(far, float(np.max(np.linalg.norm(p3 - c0, axis=1))))
         planes[name] = lines
     return FieldContour(level, planes, far)
+
+
+# numba's cache tracks this file only; the kinematics are compiled into the field kernels
+invalidate_on_change(__name__, [_kinematics.__file__])
