@@ -209,17 +209,7 @@ def apply_to_controller(sim: Simulator, identified: FixtureConfig, manipulator: 
     """
     le = identified.controller.load_estimate
     if le is not None and le.measured:
-        n = sim.n
-        tables = [
-            (
-                tuple(sim.piston_phi[r, : sim.piston_n[r]]),
-                tuple(sim.piston_tau[r, : sim.piston_n[r]]),
-            )
-            for r in range(2 * n)
-        ]
-        tables[n + manipulator] = (tuple(le.phi_rad), tuple(le.torque_Nm))
-        sim.set_piston_tables(tables)
-        sim.ctrl[manipulator, :, K.C_TMEST] = 0.0
+        sim.set_load_estimate(manipulator, le.phi_rad, le.torque_Nm)
     for j, name in enumerate(JOINTS):
         jt = identified.manipulator.joints[name]
         row = ctrl_row(sim.controller, name, jt, sim.period_s)

@@ -728,6 +728,14 @@ class FrictionResult:
     reason: str = ""
 
 
+def regimes(v: ArrayLike, torque: ArrayLike) -> np.ndarray:
+    """Index into :data:`REGIMES` per sample: the direction of motion, and back-driven
+    where the motor torque opposes the motion (``T v < 0``, as the plant's friction has it)."""
+    v = np.asarray(v, float)
+    back = np.asarray(torque, float) * v < 0
+    return np.where(v > 0, np.where(back, 2, 0), np.where(back, 3, 1))
+
+
 def _motion(t: FloatArray, x: FloatArray, window_s: float) -> tuple[FloatArray, FloatArray]:
     dt = float(np.median(np.diff(t)))
     v = algebraic_derivative(x, dt, 1, window_s)
@@ -807,8 +815,7 @@ def estimate_friction(
             reason="too few samples above the minimum speed",
         )
     sgn = np.sign(v)
-    back = tq * v < 0
-    reg = np.where(sgn > 0, np.where(back, 2, 0), np.where(back, 3, 1))
+    reg = regimes(v, tq)
     cols = [a]
     for r in range(4):
         m = (reg == r).astype(float)
@@ -910,10 +917,7 @@ def estimate_load(
         T = np.asarray(tq, float)
         v, a = _motion(t, xj * gear_ratio, window_s)
         ok = np.isfinite(v) & np.isfinite(a) & (np.abs(v) > vmin)
-        back = T * v < 0
-        sgn = np.sign(v)
-        reg = np.where(sgn > 0, np.where(back, 2, 0), np.where(back, 3, 1))
-        F = friction_model(v, reg, friction, rated_torque_Nm, rated_speed_rad_s)
+        F = friction_model(v, regimes(v, T), friction, rated_torque_Nm, rated_speed_rad_s)
         if np.any(ok & ~np.isfinite(F)):
             return LoadResult((), (), math.nan, 0, ok=False,
                               reason="the friction has no values for a regime the sweeps "

@@ -279,6 +279,19 @@ class Simulator:
                 self.piston_tau[m, : len(ph)] = tq
                 self.piston_n[m] = len(ph)
 
+    def set_load_estimate(
+        self, m: int, phi_rad: Sequence[float], torque_Nm: Sequence[float]
+    ) -> None:
+        """A measured load table as manipulator ``m``'s controller estimate (its T_m-hat),
+        which the emulated ``magnetic_estimate_error`` then no longer scales."""
+        tables: list[tuple[Sequence[float], Sequence[float]]] = [
+            (self.piston_phi[r, :k].tolist(), self.piston_tau[r, :k].tolist())
+            for r, k in enumerate(self.piston_n)
+        ]
+        tables[self.n + m] = (phi_rad, torque_Nm)
+        self.set_piston_tables(tables)
+        self.ctrl[m, :, K.C_TMEST] = 0.0
+
     def external_torques(self, q_all: np.ndarray, estimate: bool = False) -> np.ndarray:
         """Magnetic + piston generalized forces at joints ``q_all`` (3 n,), shape (n, 3):
         the plants' (default), or with ``estimate`` the controllers' piston tables (not

@@ -36,7 +36,7 @@ import numpy as np
 
 from servo.pvt import ZetaPhiConstraint
 from twin.config import SuiteConfig
-from twin.ik import FEASIBILITY_TOL, IKResult, clearance, solve
+from twin.ik import FEASIBILITY_TOL, IKResult, clearance, solve, with_nearest_direction
 from twin.kinematics import JOINTS, as_joints
 from twin.magnetics import field_at
 
@@ -334,9 +334,8 @@ def plan_rotation(
             return FieldPath(False, goal_direct.reason, m0 >= bmin, np.zeros(1), q_cur[None],
                              np.zeros((1, 2, 3)), B0[None], 0.0, goal_direct, None,
                              weaker)  # fmt: skip
-        # the nearest direction at this magnitude (the IK's search, 0.1-0.5 s; the solve
-        # itself, 2-20 ms, runs again within it)
-        goal_direct = solve(cfg, direction, magnitude_T, point_m, current=q_cur)
+        # the nearest direction at this magnitude (the IK's search, 0.1-0.5 s)
+        goal_direct = with_nearest_direction(cfg, goal_direct, q_cur)
     if m0 < bmin:
         # a straight joint-space line, in enough waypoints for the timing to accelerate
         u = np.linspace(0.0, 1.0, DIRECT_WAYPOINTS)[:, None, None]

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit
@@ -733,23 +733,46 @@ def solve(
                 q, (B, nB, err, ok, reason) = q2, r2
             if ok:
                 break
-    nfd = None
-    if not ok and nearest_direction:
-        nfd, extra = _nearest_direction(cfg, pk, q0, q, b, mag, x, max_iter)
-        iters += extra
-    return IKResult(
+    res = IKResult(
         joints=q,
         success=bool(ok),
         reason=reason,
         field_T=B,
         direction_error_rad=float(err),
         magnitude_T=nB,
-        nearest_feasible_direction=nfd,
+        nearest_feasible_direction=None,
         iterations=iters,
         solve_time_s=time.perf_counter() - t0,
         direction=b,
         point_m=x,
         magnitude_target_T=mag,
+    )
+    if not ok and nearest_direction:
+        res = with_nearest_direction(cfg, res, qc, max_iter, t0)
+    return res
+
+
+def with_nearest_direction(
+    cfg: SuiteConfig,
+    res: IKResult,
+    current: np.ndarray | dict | None = None,
+    max_iter: int = 60,
+    t0: float | None = None,
+) -> IKResult:
+    """``res`` (a failed :func:`solve` from ``current``) with its nearest feasible
+    direction searched (what ``solve(..., nearest_direction=True)`` does), without solving
+    the request again."""
+    if res.success:
+        return res
+    t0 = time.perf_counter() - res.solve_time_s if t0 is None else t0
+    q0 = (np.zeros((2, 3)) if current is None else as_joints(current)).reshape(6).copy()
+    b, mag, x = res.direction, res.magnitude_target_T, res.point_m
+    nfd, extra = _nearest_direction(cfg, packed(cfg), q0, res.joints, b, mag, x, max_iter)
+    return replace(
+        res,
+        nearest_feasible_direction=nfd,
+        iterations=res.iterations + extra,
+        solve_time_s=time.perf_counter() - t0,
     )
 
 
