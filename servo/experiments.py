@@ -12,8 +12,8 @@ The metrics are plain functions over arrays (:func:`step_metrics`, :func:`sine_m
 Timing
 ------
 Before t = 0 the servo holds the start pose for ``settle_s`` (not reported), so the run
-starts settled (the PID's integrator is preloaded with the static holding torque, as a
-servo does on a bumpless enable).  The reported samples are at t = k Ts, k = 0..N, all
+starts settled (a PID's integrator, where ki > 0, is preloaded with the static holding
+torque, as a servo does on a bumpless enable; a PD has none and holds on its error).  The reported samples are at t = k Ts, k = 0..N, all
 taken at the same instant: the load position, the motor encoder reading and the torque
 the controller computes from it (as the kernel logs them).
 """
@@ -495,8 +495,12 @@ def run_experiment(
         refresh_surrogate()
         sim.place(q0)
     if controller == "pid":
+        # bumpless enable: where there is integral action, the integrator starts at the
+        # holding torque a long hold converges to.  A PD (ki = 0) has no integrator, so
+        # no such bias: it holds the load on its error alone, as a real PD does.
         for mm in range(sim.n):
-            sim.cstate[mm, :, K.S_INT] = _static_motor_torques(sim, mm)
+            has_i = sim.ctrl[mm, :, K.C_KI] != 0.0
+            sim.cstate[mm, :, K.S_INT] = np.where(has_i, _static_motor_torques(sim, mm), 0.0)
 
     # settle: hold the start pose
     n_settle = max(1, int(round(settle_s / Ts)))

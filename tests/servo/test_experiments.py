@@ -154,6 +154,28 @@ def test_default_pid_is_a_grid_point_that_meets_the_spec(fixture_cfg):
     assert c.stable and c.meets_sine and c.meets_step
 
 
+def test_a_pd_holds_the_piston_on_its_error_alone(fixture_cfg):
+    """A PD (ki = 0) has no integrator to preload: after the 3 deg step it holds the
+    piston's torque by its error, e_motor = u_hold / kp (the static holding torque of the
+    rigid model, independent of the run), not with a hidden bias at the start pose."""
+    from servo import experiments as ex
+    from servo import pid_search as ps
+    from servo.sim import simulator_for
+
+    kp = 1600.0
+    c = ps.with_pid(fixture_cfg, "phi", kp, 0.0, 10.0)
+    res = run_experiment(c, kind="step", joint="phi", amplitude=3 * DEG, controller="pid")
+    q = np.zeros((1, 3))
+    q[0, 2] = 3 * DEG
+    sim = simulator_for(c, mode="pid", joints=q)
+    u_hold = ex._static_motor_torques(sim, 0)[2]
+    e_motor = res.reference[-200:] - res.position_motor[-200:]
+    assert abs(u_hold) > 5.0  # the piston at 36 psi: most of the rated 9.55 N m
+    # friction holds part of it once the motor sticks: within the stiction band
+    stiction = 0.15 * fixture_cfg.manipulator.joints["phi"].motor.rated_torque_Nm
+    assert abs(np.mean(e_motor) * kp - u_hold) <= stiction
+
+
 @pytest.mark.xfail(
     strict=True,
     reason="twin: the best PID's torque_hf_rms is 0.42x the CTC's, not >= 5x: 91 % of the "
