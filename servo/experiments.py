@@ -13,9 +13,10 @@ Timing
 ------
 Before t = 0 the servo holds the start pose for ``settle_s`` (not reported), so the run
 starts settled (a PID's integrator, where ki > 0, is preloaded with the static holding
-torque, as a servo does on a bumpless enable; a PD has none and holds on its error).  The reported samples are at t = k Ts, k = 0..N, all
-taken at the same instant: the load position, the motor encoder reading and the torque
-the controller computes from it (as the kernel logs them).
+torque, as a servo does on a bumpless enable; a PD has none and holds on its error).
+The reported samples are at t = k Ts, k = 0..N, all taken at the same instant: the load
+position, the motor encoder reading and the torque the controller computes from it (as
+the kernel logs them).
 """
 
 from __future__ import annotations
