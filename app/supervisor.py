@@ -15,7 +15,11 @@ Everything here runs in simulated time, between servo ticks:
 - reordered commands: a motion command may carry ``seq`` (``X-Command-Seq``); one not
   above the highest accepted in the current lease is refused ``stale_command`` (409);
 - the end of each stop is timed (``last_stop``: commanded, planned and actual
-  standstill times) so the stopping time can be checked in simulated time.
+  standstill times) so the stopping time can be checked in simulated time;
+- field plans off the loop (:class:`PlanJob`): ``plan`` and ``target`` are prepared here
+  (lease, latch and ``seq`` judged at once), computed on another thread from where the
+  reference will be (:meth:`LiveTwin.planning_start`) while the loop runs on, STOP and
+  heartbeats included, and committed here at that servo tick, judged again.
 
 No clocks, processes or files here: :mod:`app.worker` drives it, tests drive it
 directly with a fake twin.
@@ -28,6 +32,7 @@ import math
 import os
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from app.lease import LeaseBook, Refused
@@ -55,6 +60,48 @@ class Twin(Protocol):
     def fault(self, reason: str) -> None: ...
     def recording_chunk(self) -> dict: ...
     def joints(self) -> dict: ...
+
+
+@dataclass
+class PlanJob:
+    """A field plan computed off the loop: ``plan`` (a preview) or ``target`` (a move).
+
+    Made by :meth:`Supervisor.plan_job` in the loop, computed by :meth:`compute` on the
+    planning thread (it reads only the configuration and ``start``), committed by
+    :meth:`Supervisor.finish_plan_job` in the loop.
+    """
+
+    kind: str
+    args: dict[str, Any]
+    start: Any
+    twin: Any
+    attempt: int = 1
+    wall_s: float = field(default=0.0, compare=False)
+
+    @property
+    def join_s(self) -> float:
+        """Simulated time at which a move starts (its plan joins the reference there)."""
+        return float(self.start.time_s)
+
+    def compute(self) -> dict:
+        t0 = time.monotonic()
+        try:
+            return self.twin.plan_field(
+                self.args["direction"],
+                magnitude_T=self.args.get("magnitude_T"),
+                point_m=self.args.get("point_m"),
+                start=self.start,
+            )
+        finally:
+            self.wall_s = time.monotonic() - t0
+
+
+class Replan(Exception):
+    """The plan came too late for its start tick (or the motion changed): plan again."""
+
+    def __init__(self, job: PlanJob) -> None:
+        super().__init__(f"replan {job.kind} (attempt {job.attempt})")
+        self.job = job
 
 
 class RecorderLike(Protocol):
@@ -117,6 +164,10 @@ class Supervisor:
         self.scheduling = "normal"
         self.lag_warnings = 0
         self.paused_s = 0.0
+        #: wall time the planning thread took for the last plans (EWMA), s: how far ahead
+        #: of a moving reference a move is planned to join it
+        self.plan_wall_s = self.PLAN_WALL_GUESS_S
+        self.plans_replanned = 0
         #: the last injected stall (fault injection only): its length and how far behind
         #: wall time the loop found itself after it, s
         self.injected_stall: dict[str, float] | None = None
@@ -397,30 +448,99 @@ class Supervisor:
         self.lease.heartbeat(user, self.now)
         return {"lease": self.lease.as_dict(self.now)}
 
+    def _unreachable(self, exc: BaseException) -> Refused:
+        args = list(getattr(exc, "args", ()))
+        reason = str(getattr(exc, "reason", None) or (args[0] if args else "unreachable"))
+        nearest = getattr(exc, "nearest", args[1] if len(args) > 1 else None)
+        if nearest is not None:
+            nearest = [float(x) for x in nearest]
+        extra: dict[str, Any] = {"nearest_feasible_direction": nearest}
+        weaker = getattr(exc, "magnitude_T", None)
+        if weaker is not None:
+            extra["reachable_magnitude_T"] = float(weaker)
+        return Refused(422, "unreachable", reason, **extra)
+
     def cmd_plan(self, direction, magnitude_T=None, point_m=None) -> dict[str, Any]:
         try:
             return self.twin.plan_field(direction, magnitude_T=magnitude_T, point_m=point_m)
         except self.unreachable as exc:
-            args = list(getattr(exc, "args", ()))
-            reason = str(getattr(exc, "reason", None) or (args[0] if args else "unreachable"))
-            nearest = getattr(exc, "nearest", args[1] if len(args) > 1 else None)
-            if nearest is not None:
-                nearest = [float(x) for x in nearest]
-            extra: dict[str, Any] = {"nearest_feasible_direction": nearest}
-            weaker = getattr(exc, "magnitude_T", None)
-            if weaker is not None:
-                extra["reachable_magnitude_T"] = float(weaker)
-            raise Refused(422, "unreachable", reason, **extra) from exc
+            raise self._unreachable(exc) from exc
 
     def cmd_target(
         self, user: str, direction, magnitude_T=None, point_m=None, seq: int | None = None
     ) -> dict[str, Any]:
         self._require_motion(user, seq)
         plan = self.cmd_plan(direction, magnitude_T, point_m)
+        return self._start(plan, seq)
+
+    def _start(self, plan: dict[str, Any], seq: int | None) -> dict[str, Any]:
         try:
             self.twin.start_plan(plan)
         except ValueError as exc:
             raise Refused(422, "limit", str(exc)) from exc
+        self._accept_seq(seq)
+        self._snap = self.twin.snapshot()
+        return plan
+
+    # ---- field plans off the loop ---------------------------------------------------
+    #: first guess of a plan's wall time before any was measured, s (issue #4's plans:
+    #: 50-180 ms on the reference machine)
+    PLAN_WALL_GUESS_S = 0.2
+    #: a moving reference is joined this much later than the plans' recent wall time
+    #: (x 1.5, plus a margin), within these bounds, s
+    PLAN_LEAD_MIN_S, PLAN_LEAD_MAX_S, PLAN_LEAD_MARGIN_S = 0.05, 1.0, 0.03
+    #: plans tried before a move is refused as the planner not keeping up
+    PLAN_ATTEMPTS = 3
+
+    def plan_lead_s(self, attempt: int = 1) -> float:
+        lead = 1.5 * self.plan_wall_s * 2 ** (attempt - 1) + self.PLAN_LEAD_MARGIN_S
+        return min(self.PLAN_LEAD_MAX_S, max(self.PLAN_LEAD_MIN_S, lead))
+
+    def plan_job(self, kind: str, p: dict[str, Any]) -> PlanJob | None:
+        """A ``plan`` or ``target`` command to compute off the loop, or None (any other
+        command, or a twin that cannot say where a plan joins it: handle it in line).
+        A target is judged now (lease, latch, seq) so a refusal answers at once."""
+        if kind not in ("plan", "target") or not hasattr(self.twin, "planning_start"):
+            return None
+        args = dict(p)
+        if kind == "target":
+            self._require_motion(args.get("user", ""), args.get("seq"))
+        return self._job(kind, args, attempt=1)
+
+    def _job(self, kind: str, args: dict[str, Any], attempt: int) -> PlanJob:
+        lead = self.plan_lead_s(attempt) if kind == "target" else 0.0
+        start = self.twin.planning_start(lead)  # type: ignore[attr-defined]
+        return PlanJob(kind, args, start, self.twin, attempt)
+
+    def finish_plan_job(self, job: PlanJob, outcome: Callable[[], dict[str, Any]]) -> Any:
+        """Commit a computed plan at its start tick (the loop calls this there, or later
+        if the plan came late).  ``outcome`` returns the plan or raises what computing it
+        raised.  Raises :class:`Refused`, or :class:`Replan` with the next try."""
+        if job.wall_s > 0.0:
+            self.plan_wall_s = 0.7 * self.plan_wall_s + 0.3 * job.wall_s
+        try:
+            plan = outcome()
+        except self.unreachable as exc:
+            raise self._unreachable(exc) from exc
+        if job.kind == "plan":
+            return plan
+        args = job.args
+        seq = args.get("seq")
+        self._require_motion(args.get("user", ""), seq)  # again: STOP or lease meanwhile
+        try:
+            self.twin.start_plan(plan)
+        except ValueError as exc:
+            # made for another state: late for its tick, or the motion changed meanwhile
+            if job.attempt >= self.PLAN_ATTEMPTS:
+                raise Refused(
+                    503,
+                    "unavailable",
+                    f"the field plan could not keep up with the moving machine "
+                    f"({job.attempt} tries, the last {job.wall_s * 1e3:.0f} ms); "
+                    "nothing was started: send the target again",
+                ) from exc
+            self.plans_replanned += 1
+            raise Replan(self._job("target", args, job.attempt + 1)) from exc
         self._accept_seq(seq)
         self._snap = self.twin.snapshot()
         return plan
@@ -594,6 +714,8 @@ class Supervisor:
             "lag_warn_s": self.safety.lag_warn_s,
             "lag_fault_s": self.lag_fault_s,
             "paused_s": self.paused_s,
+            "plan_wall_s": self.plan_wall_s,
+            "plans_replanned": self.plans_replanned,
             "lag_histogram_bins_s": list(self.LAG_BINS_S),
             "lag_histogram": list(self.lag_histogram),
             "scheduling": self.scheduling,

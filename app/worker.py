@@ -5,11 +5,15 @@ the :class:`~app.supervisor.Supervisor`.  Simulated time is locked to wall time:
 pass advances the twin by the servo ticks that wall time has made due, in chunks that
 end on every telemetry instant and on the lease's heartbeat deadline, so the
 supervisor's checks happen on time in simulated time.  Commands are applied between
-chunks, that is at servo ticks.  While a command is handled (a field plan may take a
-while) simulated time pauses; the pause is reported as ``loop.paused_s`` and not as
-lag.  Lag (simulated time behind wall time after a chunk) is what the supervisor judges;
-a pass that starts further behind than the lag fault is judged before its chunk runs,
-so a stalled loop stops the machine at the stalled instant, not one chunk later.
+chunks, that is at servo ticks.  Field plans (``plan``, ``target``: 50-200 ms of IK) are
+computed on a planning thread while the loop runs on, STOP and heartbeats included: a
+move is planned to join a moving reference far enough ahead for its plan to be ready,
+and is started at exactly that tick (``app.supervisor.PlanJob``).  While any other
+command is handled in line, simulated time pauses; the pause is reported as
+``loop.paused_s`` and not as lag.  Lag (simulated time behind wall time after a chunk)
+is what the supervisor judges; a pass that starts further behind than the lag fault is
+judged before its chunk runs, so a stalled loop stops the machine at the stalled
+instant, not one chunk later.
 
 The channel is one duplex pipe of tuples:
 
@@ -37,6 +41,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import dataclasses
+import gc
 import importlib
 import itertools
 import json
@@ -45,11 +50,12 @@ import math
 import multiprocessing as mp
 import os
 import signal
+import sys
 import threading
 import time
 import traceback
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -66,6 +72,8 @@ RECORD_CHUNK_S = 0.25
 #: how long the loop waits for a command when no tick is due, s (bounds command latency)
 IDLE_POLL_S = 0.003
 FAULT_INJECTION_ENV = "MNS_FAULT_INJECTION"
+#: the worker's GIL switch interval, s (CPython's default is 5 ms)
+PLAN_GIL_SWITCH_S = 0.001
 #: the longest stall a fault injection may ask for, s
 MAX_STALL_S = 5.0
 
@@ -220,8 +228,12 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     from app import audit
     from app.db import Database
     from app.recordings import Recorder
-    from app.supervisor import Supervisor
+    from app.supervisor import PlanJob, Replan, Supervisor
     from twin.config import load_suite
+
+    # the planning thread holds the GIL in long stretches; the loop's thread gets it
+    # back within a millisecond instead of CPython's default 5 ms
+    sys.setswitchinterval(PLAN_GIL_SWITCH_S)
 
     scheduling = realtime_scheduling()
     log.info("live loop scheduling: %s", scheduling)
@@ -286,6 +298,11 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     twin.advance(1)
     twin.recording_chunk()
     sup.advance(0)
+    # what start-up made (numba, scipy, magpylib: most of the heap) is never garbage:
+    # out of the collector's sight, a full collection no longer stalls the loop (measured
+    # up to 137 ms, on either thread, once plans ran beside the loop)
+    gc.collect()
+    gc.freeze()
     if wc.crash:
         on_event("worker_restart", {"restored": bool(restored)}, sup.crash_words, sup.now)
     period = float(twin.period_s)
@@ -314,6 +331,35 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     def persist() -> None:
         writer.submit(_write, twin.joints(), float(twin.time_s))
 
+    # field plans are computed here, off the loop: STOP, heartbeats and the servo go on
+    planner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mns-plan")
+    pending: list[tuple[int, PlanJob, Future]] = []
+
+    def answer(cmd_id: int, kind: str, fn: Callable[[], Any]) -> tuple | None:
+        """The ack of a command, or None if it went to the planner."""
+        try:
+            value = fn()
+            if isinstance(value, PlanJob):
+                pending.append((cmd_id, value, planner.submit(value.compute)))
+                return None
+            return ("ack", cmd_id, True, plain(value))
+        except Replan as again:
+            pending.append((cmd_id, again.job, planner.submit(again.job.compute)))
+            return None
+        except Refused as exc:
+            err = {"status": exc.status, "code": exc.code, "message": exc.message}
+            return ("ack", cmd_id, False, plain({**err, "extra": exc.extra}))
+        except Exception as exc:  # noqa: BLE001 - answer, never die on a command
+            log.error("command %s failed:\n%s", kind, traceback.format_exc())
+            err = {"status": 500, "code": "internal", "message": f"{kind}: {exc}"}
+            return ("ack", cmd_id, False, {**err, "extra": {}})
+
+    def command(kind: str, payload: dict) -> Any:
+        if kind == "inject":
+            return inject(**payload)
+        job = sup.plan_job(kind, payload)
+        return job if job is not None else sup.handle(kind, payload)
+
     try:
         while True:
             published = False
@@ -323,23 +369,23 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                     return
                 _, cmd_id, kind, payload = msg
                 t0 = time.monotonic()
-                try:
-                    if kind == "inject":
-                        reply = ("ack", cmd_id, True, plain(inject(**payload)))
-                    else:
-                        reply = ("ack", cmd_id, True, plain(sup.handle(kind, payload)))
-                except Refused as exc:
-                    err = {"status": exc.status, "code": exc.code, "message": exc.message}
-                    reply = ("ack", cmd_id, False, plain({**err, "extra": exc.extra}))
-                except Exception as exc:  # noqa: BLE001 - answer, never die on a command
-                    log.error("command %s failed:\n%s", kind, traceback.format_exc())
-                    err = {"status": 500, "code": "internal", "message": f"{kind}: {exc}"}
-                    reply = ("ack", cmd_id, False, {**err, "extra": {}})
+                reply = answer(cmd_id, kind, lambda: command(kind, payload))  # noqa: B023
                 dt = time.monotonic() - t0
-                wall0 += dt  # simulated time pauses while a command is handled
+                wall0 += dt  # simulated time pauses while a command is handled in line
                 sup.paused_s += dt
-                outbox.reply(("state", plain(sup.state())), reply)
-                published = True
+                if reply is not None:
+                    outbox.reply(("state", plain(sup.state())), reply)
+                    published = True
+            # a computed plan is committed at its start tick (a move), or when it is ready
+            for item in list(pending):
+                cmd_id, job, fut = item
+                if not fut.done() or (job.kind == "target" and twin.time_s < job.join_s - 1e-9):
+                    continue
+                pending.remove(item)
+                reply = answer(cmd_id, job.kind, lambda: sup.finish_plan_job(job, fut.result))  # noqa: B023
+                if reply is not None:
+                    outbox.reply(("state", plain(sup.state())), reply)
+                    published = True
             stalled = 0.0
             if stall_s > 0.0:  # an injected stall: the loop does not run, time goes on
                 time.sleep(stall_s)
@@ -359,6 +405,9 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 hb = sup.ticks_until_deadline()
                 if hb is not None:
                     n = min(n, hb)
+                for _, job, _ in pending:  # stop on a waiting move's start tick
+                    if job.kind == "target" and job.join_s > twin.time_s + 1e-9:
+                        n = min(n, max(1, round((job.join_s - twin.time_s) / period)))
                 try:
                     sup.advance(n)
                 except Exception as exc:  # noqa: BLE001 - a broken twin is a fault
@@ -389,6 +438,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     except (EOFError, BrokenPipeError, ConnectionResetError):
         return
     finally:
+        planner.shutdown(wait=False, cancel_futures=True)
         persist()
         writer.shutdown(wait=True)
         outbox.close()

@@ -104,7 +104,7 @@ def derive(p: np.ndarray) -> None:
 
 
 # --- full model ------------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def mass_full(q, p, out):
     """Mass matrix of eqs. (4)-(7); ``out`` shape (4, 4), filled in place.
 
@@ -129,13 +129,13 @@ def mass_full(q, p, out):
     out[3, 3] = p[JA]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def spring_torque(q, p):
     """Cable torque at the drum, k r_alpha (phi r_phi + r_alpha (theta - alpha)), N·m."""
     return p[KC] * p[RALPHA] * (q[2] * p[RPHI] + p[RALPHA] * (q[1] - q[3]))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def bias_full(q, qd, p, out):
     """Coriolis, centrifugal, gravity and cable terms of eqs. (4)-(7) (left-hand side
     without M qdd), shape (4,)."""
@@ -154,7 +154,7 @@ def bias_full(q, qd, p, out):
     out[3] = -ks
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def solve_full(M, rhs, out):
     """Solve M x = rhs for the block structure of :func:`mass_full` (two 2x2 blocks)."""
     det_a = M[0, 0] * M[2, 2] - M[0, 2] * M[2, 0]
@@ -165,7 +165,7 @@ def solve_full(M, rhs, out):
     out[3] = (M[1, 1] * rhs[3] - M[3, 1] * rhs[1]) / det_b
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def energy_full(q, qd, p):
     """Kinetic, gravitational and cable energy (T, U_g, U_s) of eqs. (1)-(3), J."""
     M = np.empty((4, 4))
@@ -188,7 +188,7 @@ def energy_full(q, qd, p):
     return T, ug, us
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def accel_full(q, qd, gen_force, p):
     """qdd of the full model for generalized forces ``gen_force`` (shape (4,))."""
     M = np.empty((4, 4))
@@ -202,7 +202,7 @@ def accel_full(q, qd, gen_force, p):
 
 
 # --- reduced model ---------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def mass_reduced(q, p, out):
     """M(q) of eq. (9), shape (3, 3): the full model with alpha = theta + rho phi."""
     s = math.sin(q[2])
@@ -227,7 +227,7 @@ def mass_reduced(q, p, out):
     out[2, 2] = p[MM] * p[D3] ** 2 + p[IY] + rho * rho * p[JA]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def bias_reduced(q, qd, p, out):
     """C(q, qd) qd + k(q) of eq. (9) (gravity; the cable term vanishes), shape (3,)."""
     s = math.sin(q[2])
@@ -241,7 +241,7 @@ def bias_reduced(q, qd, p, out):
     out[2] = -c * s * mdd * qd[1] ** 2 - p[MM] * g * p[D3] * (s * sg + math.sin(q[1]) * c * cg)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def solve3(A, b, out):
     """Solve a 3x3 system by Cramer's rule (A nonsingular)."""
     a00, a01, a02 = A[0, 0], A[0, 1], A[0, 2]
@@ -256,7 +256,7 @@ def solve3(A, b, out):
     out[2] = (a00 * (a11 * b[2] - b[1] * a21) + a01 * (b[1] * a20 - a10 * b[2]) + b[0] * c02) / det
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def motor_gen_force_reduced(u, p, out):
     """B u of eq. (9): reduced generalized forces of motor torques u = [T_Z, T_T, T_P].
 
@@ -267,7 +267,7 @@ def motor_gen_force_reduced(u, p, out):
     out[2] = p[RHO] * p[NP] * u[2]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def motor_from_gen_force_reduced(f, p, out):
     """B^-1 f: motor torques that produce reduced generalized forces f."""
     out[2] = f[2] / (p[RHO] * p[NP])
@@ -280,7 +280,7 @@ def b_matrix(p: np.ndarray) -> np.ndarray:
     return np.array([[p[NZP], 0.0, 0.0], [0.0, p[NT], 1.0], [0.0, 0.0, p[RHO] * p[NP]]])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def accel_reduced(q, qd, gen_force, p):
     """qdd of the reduced model for reduced generalized forces ``gen_force`` (shape (3,))."""
     M = np.empty((3, 3))
@@ -293,7 +293,7 @@ def accel_reduced(q, qd, gen_force, p):
 
 
 # --- motor coordinates -----------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def motor_angles(q, p, out):
     """Motor shaft angles (rad) from the full coordinates: zeta N_Z P, theta N_T1 N_T2,
     Phi alpha_1 = N_P alpha + (1 - N_P) theta."""
@@ -302,7 +302,7 @@ def motor_angles(q, p, out):
     out[2] = p[NP] * q[3] + (1.0 - p[NP]) * q[1]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def joints_from_motors(m, p, out):
     """Joint positions from motor angles under the stiff assumption (Sec. IV)."""
     out[0] = m[0] / p[NZP]
@@ -310,7 +310,7 @@ def joints_from_motors(m, p, out):
     out[2] = (m[2] - out[1]) / (p[NP] * p[RHO])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def friction_velocities(qd, p, out):
     """Velocities of the friction contacts, referred to each motor shaft (rad/s).
 

@@ -130,7 +130,7 @@ ST_ENC_STALE, ST_ENC_INVALID, ST_AMP_FAULT, ST_AMP_SATURATED, ST_ENC_JUMP = 1, 2
 ST_DRIVE_TRIP = ST_ENC_STALE | ST_ENC_INVALID | ST_AMP_FAULT | ST_ENC_JUMP
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _table(x, motor, j, col):
     """Piecewise-linear gain-table lookup at |commanded torque| x."""
     n = int(motor[j, M_NTAB])
@@ -146,12 +146,12 @@ def _table(x, motor, j, col):
     return motor[j, col + n - 1]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _smooth_sign(v, eps):
     return math.tanh(v / eps)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _external(m, pm, q_all, tm0, q_lin, jac, n_man, piston_phi, piston_tau, piston_n, out):
     """Magnetic (and air-piston) generalized forces on manipulator m, shape (3,); the
     piston's from table row ``pm`` (m: the plant's, n_man + m: its controller's estimate)."""
@@ -176,7 +176,7 @@ def _external(m, pm, q_all, tm0, q_lin, jac, n_man, piston_phi, piston_tau, pist
                     break
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _accel(q, qd, Q, p, locked, M, b, rhs, out):
     """qdd of the full model with locked coordinates held (qdd = 0)."""
     mass_full(q, p, M)
@@ -204,7 +204,7 @@ def _accel(q, qd, Q, p, locked, M, b, rhs, out):
             out[i1] = (M[i0, i0] * rhs[i1] - M[i1, i0] * rhs[i0]) / det
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def run(
     n_ticks,
     period,

@@ -202,7 +202,7 @@ MAX_ROWS = 3 + 12 + 2 + 16
 FEASIBILITY_TOL = 1e-6
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _constraints(q, base_pos, base_rot, d3, L1, lb, ub, zp, env_n, env_r, corners, A, g):
     """All inequality constraints ``g(q) >= 0`` and their gradients ``A`` (30, 6):
     12 box, 2 zeta-phi, 16 envelope corners."""
@@ -252,7 +252,7 @@ def _constraints(q, base_pos, base_rot, d3, L1, lb, ub, zp, env_n, env_r, corner
             n += 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _qp_step(JB, r, grad, w2, A, g, dq, act_tol, max_add, mu):
     """Equality-constrained QP step with greedy activation of violated inequalities.
 
@@ -324,7 +324,7 @@ def _qp_step(JB, r, grad, w2, A, g, dq, act_tol, max_add, mu):
     return lam_norm
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _residual(q, obs, bt, base_pos, base_rot, d3, L1, dim, pol, B, JB, P, RR, r):
     field_and_jacobian_kernel(q.reshape(2, 3), obs, base_pos, base_rot, d3, L1, dim, pol,
                               B, JB, P, RR, 1e-5)  # fmt: skip
@@ -335,7 +335,7 @@ def _residual(q, obs, bt, base_pos, base_rot, d3, L1, dim, pol, B, JB, P, RR, r)
     return math.sqrt(s)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _violation(g):
     v = 0.0
     for i in range(g.shape[0]):
@@ -344,7 +344,7 @@ def _violation(g):
     return v
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def sqp_kernel(
     q0, qs, bt, obs, base_pos, base_rot, d3, L1, dim, pol, lb, ub, w2, zp, env_n, env_r,
     corners, max_iter, tol_r, tol_step, qout,

@@ -86,7 +86,7 @@ def geometry(cfg: SuiteConfig) -> Geometry:
     return Geometry(pos, rot, float(mech.d3), float(mech.L1))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pose_kernel(q, base_pos, base_rot, d3, L1, p_out, R_out):
     """Magnet centre ``p_out`` (3,) and rotation ``R_out`` (3, 3) of one manipulator.
 
@@ -110,7 +110,7 @@ def pose_kernel(q, base_pos, base_rot, d3, L1, p_out, R_out):
         R_out[i, 2] = b0 * l02 + b1 * l12 + b2 * l22
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def pose_jacobian_kernel(q, base_rot, d3, Jv, Jw):
     """Linear ``Jv`` (3, 3) and angular ``Jw`` (3, 3) velocity Jacobians of the magnet centre.
 
@@ -137,7 +137,7 @@ def pose_jacobian_kernel(q, base_rot, d3, Jv, Jw):
         Jw[i, 2] = b0 * wph[0] + b1 * wph[1] + b2 * wph[2]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def poses_batch_kernel(q, base_pos, base_rot, d3, L1, p_out, R_out):
     """Batched :func:`pose_kernel`: ``q`` (N, 2, 3) -> ``p_out`` (N, 2, 3), ``R_out``
     (N, 2, 3, 3)."""

@@ -13,6 +13,7 @@ phi (rad).  The six joints flattened are indexed ``3 * manipulator + joint``.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -123,6 +124,18 @@ class MagneticCoupling:
         field_points_kernel(self._P, self._R, dim, pol, self.point.reshape(1, 3), self._B)
         self.field_T = self._B[0].copy()
         return done
+
+
+# --- where a plan joins the reference ------------------------------------------------------
+@dataclass(frozen=True)
+class PlanningStart:
+    """Where a plan joins the reference: at simulated time ``time_s`` (a servo tick), with
+    the reference at position ``r`` (6,) and velocity ``v`` (6,), as the current motion
+    brings it there if nothing else changes it (:meth:`LiveTwin.planning_start`)."""
+
+    time_s: float
+    r: np.ndarray
+    v: np.ndarray
 
 
 # --- motions: reference generators over the six joints -------------------------------------
@@ -418,12 +431,47 @@ class LiveTwin:
         return joints_dict(self._last["position"].reshape(2, 3))
 
     # ---- planning --------------------------------------------------------------------------
-    def plan_field(self, direction, magnitude_T: float | None = None, point_m=None) -> dict:
+    def planning_start(self, lead_s: float = 0.0) -> PlanningStart:
+        """Where a plan computed while the loop runs on joins the reference.
+
+        At rest (the reference held still) that is here and now, whenever the plan is
+        ready.  While the reference moves, it is ``lead_s`` ahead (rounded up to a servo
+        tick), where the current motion will have brought it: the plan is computed off the
+        loop meanwhile and started at that tick (:meth:`start_plan` refuses it if anything
+        changed the motion in between).  Reads the motion without changing it.
+        """
+        r, v = self.ref_r.copy(), self.ref_v.copy()
+        still = isinstance(self.motion, Hold) and not np.any(v)
+        if still or lead_s <= 0.0:
+            return PlanningStart(self.time_s, r, v)
+        n = max(1, math.ceil(lead_s / self.period_s - 1e-9))
+        t = self.time_s + self.period_s * np.arange(1, n + 1)
+        motion = self.motion
+        if isinstance(motion, Jog):  # stateful: stepped on a copy
+            motion = copy.deepcopy(motion)
+            rr, rd, _ = motion.sample_with(t, self)
+        else:
+            rr, rd, _ = motion.sample(t[-1:])
+        if motion.finished(float(t[-1])):
+            rd = np.zeros_like(rd)  # as _progress leaves it: held where the motion ended
+        return PlanningStart(float(t[-1]), rr[-1].copy(), rd[-1].copy())
+
+    def plan_field(
+        self,
+        direction,
+        magnitude_T: float | None = None,
+        point_m=None,
+        *,
+        start: PlanningStart | None = None,
+    ) -> dict:
         """Plan a field rotation to ``direction`` without moving; raises :class:`Unreachable`.
 
         Returns the plan as JSON-able values (SI): the goal joints of both manipulators,
         the duration (ETA), the PVT waypoints of the six joints and the planned field
-        at each, which :meth:`start_plan` executes.
+        at each, which :meth:`start_plan` executes.  ``start`` (default: here and now) is
+        where it joins the reference (:meth:`planning_start`).  Given one, this reads only
+        the configuration, never the running state, so it may run on another thread
+        while the loop advances.
         """
         from twin.fieldpath import plan_rotation  # noqa: PLC0415 - heavy, on demand
         from twin.ik import result_json  # noqa: PLC0415
@@ -431,9 +479,11 @@ class LiveTwin:
         # from the reference, not the encoders: at rest they differ by the servo's last
         # following error (up to 0.1 mm past the zeta-phi bound after a goal on it), and
         # the path is joined to the reference in any case
-        stop = self._seam_stop()
-        start = (self.ref_r if stop is None else stop[1]).reshape(2, 3)
-        path = plan_rotation(self.cfg, start, direction, magnitude_T=magnitude_T, point_m=point_m)
+        if start is None:
+            start = self.planning_start()
+        stop = self._seam_stop(start)
+        start_q = (start.r if stop is None else stop[1]).reshape(2, 3)
+        path = plan_rotation(self.cfg, start_q, direction, magnitude_T=magnitude_T, point_m=point_m)
         goal = result_json(self.cfg, path.goal)
         if not path.success:
             # the goal unreachable: its nearest feasible direction; reachable but not
@@ -455,15 +505,15 @@ class LiveTwin:
         if stop is None:
             # at rest, or slower than one tick of deceleration: joined where it is
             velocities = velocities.copy()
-            velocities[0] = self.ref_v
+            velocities[0] = start.v
         else:
             # the first PVT segment is the stop itself: (r, v) to (rest point, 0) in T is a
             # constant deceleration, which the cubic reproduces exactly
             stop_s = stop[0]
             times = np.concatenate([[0.0], stop_s + times])
-            joints = np.vstack([self.ref_r, joints])
-            velocities = np.vstack([self.ref_v, velocities])
-            fields = np.vstack([field_at(self.cfg, self.ref_r.reshape(2, 3), path.goal.point_m),
+            joints = np.vstack([start.r, joints])
+            velocities = np.vstack([start.v, velocities])
+            fields = np.vstack([field_at(self.cfg, start.r.reshape(2, 3), path.goal.point_m),
                                 fields])  # fmt: skip
         return {
             "direction": goal["direction"],
@@ -480,10 +530,10 @@ class LiveTwin:
             "field_path_T": fields.tolist(),
             "start_joints": joints_dict(joints[0].reshape(2, 3)),
             "stop_first_s": stop_s,
-            "planned_at_s": self.time_s,
+            "planned_at_s": start.time_s,
         }
 
-    def _seam_stop(self) -> tuple[float, np.ndarray] | None:
+    def _seam_stop(self, start: PlanningStart) -> tuple[float, np.ndarray] | None:
         """A new path while the reference moves: where it can come to rest first.
 
         Joining the new path's first waypoint with the current velocity bent the seam
@@ -493,11 +543,11 @@ class LiveTwin:
         first segment.  Returns (duration, rest point (6,)), or None at rest; raises
         :class:`Unreachable` if that stop would leave the soft limits or the zeta-phi bound.
         """
-        stop = Stop.plan(self.time_s, self.ref_r, self.ref_v, self.a_max)
+        stop = Stop.plan(start.time_s, start.r, start.v, self.a_max)
         if stop.duration < self.period_s:
             return None
         rest = stop.rest
-        t = self.time_s + np.linspace(0.0, stop.duration, 129)
+        t = start.time_s + np.linspace(0.0, stop.duration, 129)
         r, _, _ = stop.sample(t)
         zp = ZetaPhiConstraint(self.cfg.manipulator.zeta_phi_bound, 0, 2)
         over_bound = float(np.max(zp.excess(r.reshape(-1, 2, 3)))) > 1e-9

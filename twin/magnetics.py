@@ -44,12 +44,12 @@ def _check_cuboid(cfg: SuiteConfig) -> None:
 
 
 # --- raw kernels ------------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _at2(y, x):
     return math.atan2(y, x)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def cuboid_b_kernel(x0, y0, z0, a2, b2, c2, jx, jy, jz):
     """B (T) at local point (x0, y0, z0) of a cuboid with sides (a2, b2, c2) centred at
     the origin, axes along the sides, polarization (jx, jy, jz) T.
@@ -130,7 +130,7 @@ def cuboid_b_kernel(x0, y0, z0, a2, b2, c2, jx, jy, jz):
     return bx / FOUR_PI, by / FOUR_PI, bz / FOUR_PI
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def magnet_b_kernel(obs, p, R, dim, pol, out):
     """Add to ``out`` (3,) the world field (T) at ``obs`` (3,) of one cuboid at centre
     ``p`` (3,) with rotation ``R`` (3, 3) (magnet frame to world)."""
@@ -143,7 +143,7 @@ def magnet_b_kernel(obs, p, R, dim, pol, out):
         out[i] += R[i, 0] * bx + R[i, 1] * by + R[i, 2] * bz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def magnet_b_grad_kernel(obs, p, R, dim, pol, B, G, h):
     """World field ``B`` (3,) and gradient ``G`` (3, 3), ``G[i, j] = dB_i/dx_j`` (T/m),
     of one cuboid at ``obs``; the gradient by central differences of step ``h`` (m),
@@ -167,7 +167,7 @@ def magnet_b_grad_kernel(obs, p, R, dim, pol, B, G, h):
             G[i, j] = (bp[i] - bm[i]) / (2.0 * h)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def field_and_jacobian_kernel(q, obs, base_pos, base_rot, d3, L1, dim, pol, B, JB, P, RR, h):
     """Field of both magnets at ``obs`` and its Jacobian over the six joints.
 
@@ -216,7 +216,7 @@ def field_and_jacobian_kernel(q, obs, base_pos, base_rot, d3, L1, dim, pol, B, J
             JB[2, 3 * k + j] = c2 - (G[2, 0] * ux + G[2, 1] * uy + G[2, 2] * uz)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def field_points_kernel(P, RR, dim, pol, pts, out):
     """Field (T) of both magnets (centres ``P`` (2, 3), rotations ``RR`` (2, 3, 3)) at
     ``pts`` (N, 3) into ``out`` (N, 3)."""
@@ -233,7 +233,7 @@ def gauss_legendre(n: int) -> tuple[np.ndarray, np.ndarray]:
     return x, w
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def force_torque_kernel(pT, RT, pS, RS, dim, pol, gx, gw, F, T):
     """Force ``F`` (N) and torque ``T`` (N·m, about the target's centre) on the target
     cuboid (``pT``, ``RT``) in the field of the source cuboid (``pS``, ``RS``).
@@ -292,7 +292,7 @@ def force_torque_kernel(pT, RT, pS, RS, dim, pol, gx, gw, F, T):
                     T[2] += rx * fy - ry * fx
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def joint_torques_kernel(q, base_pos, base_rot, d3, L1, dim, pol, gx, gw, out):
     """Generalized magnetic forces ``out`` (2, 3) on (zeta N, theta N·m, phi N·m) of both
     manipulators at joints ``q`` (2, 3), by virtual work: ``T_j = F . dp/dq_j + tau . w_j``
@@ -505,7 +505,7 @@ def joint_torques(
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _surrogate_kernel(q, base_pos, base_rot, d3, L1, dim, pol, gx, gw, steps, T0, J):
     joint_torques_kernel(q, base_pos, base_rot, d3, L1, dim, pol, gx, gw, T0)
     qp = q.copy()

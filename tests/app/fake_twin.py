@@ -13,6 +13,9 @@ Hooks for tests: ``inject_nan`` (a NaN appears in the next snapshot) and
 from __future__ import annotations
 
 import math
+import os
+import time
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -61,7 +64,19 @@ class FakeTwin:
             for a, m in enumerate(MANIPULATORS)
         }
 
-    def plan_field(self, direction, magnitude_T=None, point_m=None) -> dict:
+    #: wall seconds each plan takes: a slow planner, for the tests of planning off the loop
+    plan_delay_s = float(os.environ.get("MNS_FAKE_PLAN_DELAY_S") or 0.0)
+
+    def planning_start(self, lead_s: float = 0.0) -> SimpleNamespace:
+        """Where a plan joins (the real twin predicts the reference; this one's plans
+        are goals, so only the join tick matters)."""
+        n = math.ceil(lead_s / self.period_s) if lead_s > 0 and np.any(self.v) else 0
+        return SimpleNamespace(time_s=(self._k + n) * self.period_s, r=self.q.copy())
+
+    def plan_field(self, direction, magnitude_T=None, point_m=None, start=None) -> dict:
+        if self.plan_delay_s:
+            time.sleep(self.plan_delay_s)
+        q = self.q if start is None else start.r
         d = np.asarray(direction, float)
         d = d / np.linalg.norm(d)
         if d[1] < -0.9:
@@ -72,7 +87,7 @@ class FakeTwin:
         phi = 0.6 * math.asin(max(-1.0, min(1.0, d[1])))
         zeta = 0.1 * abs(float(d[0]))  # slow (0.1 m/s): moves last about a second
         goal = [zeta, theta, phi, zeta, -theta, phi]
-        dq = np.abs(np.asarray(goal) - self.q)
+        dq = np.abs(np.asarray(goal) - q)
         dur = float(np.max(dq / self.v_max + self.v_max / self.a_max))
         return {
             "goal": {

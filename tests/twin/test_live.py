@@ -94,6 +94,65 @@ def test_a_plan_for_another_state_is_refused(twin):
         twin.start_plan(plan)  # made at rest, the machine now moves
 
 
+@pytest.mark.parametrize("motion", ["path", "jog", "path ends first"])
+def test_a_plan_made_ahead_joins_the_reference_where_the_motion_brings_it(twin, motion):
+    """The worker plans off the loop while the reference moves on: ``planning_start``
+    predicts the reference at a tick ahead without changing the motion, a plan made from
+    it starts at that tick, and one started a tick late is refused."""
+    from twin.live import PlanningStart
+
+    if motion == "jog":
+        twin.jog("left", "theta", velocity=0.2)
+        _seconds(twin, 0.05)
+        lead = 0.1  # within the jog's 200 ms: it is still accelerating, then cruising
+    else:
+        plan = twin.plan_field([1, 0, 0])
+        twin.start_plan(plan)
+        _seconds(twin, 0.3)
+        lead = plan["duration_s"] + 0.1 if motion == "path ends first" else 0.15
+    motion_before = twin.motion
+    ahead = twin.planning_start(lead)
+    assert isinstance(ahead, PlanningStart) and twin.motion is motion_before
+    assert ahead.time_s == pytest.approx(twin.time_s + lead, abs=twin.period_s)
+    plan2 = twin.plan_field([0, 0, 1], start=ahead)
+    assert plan2["planned_at_s"] == ahead.time_s
+    _seconds(twin, ahead.time_s - twin.time_s)
+    assert twin.time_s == pytest.approx(ahead.time_s, abs=1e-12)
+    np.testing.assert_allclose(twin.ref_r, ahead.r, atol=1e-12)
+    np.testing.assert_allclose(twin.ref_v, ahead.v, atol=1e-12)
+    if motion == "path ends first":
+        assert not np.any(ahead.v) and twin.mode == "ready"
+    else:
+        assert np.max(np.abs(ahead.v)) > 0.05  # joined at speed: the stop comes first
+        assert plan2["stop_first_s"] > 0
+    twin.start_plan(plan2)
+    assert twin.mode == "moving"
+    # a plan made ahead but started a tick after its start is for another state
+    again = twin.planning_start(0.1)
+    plan3 = twin.plan_field([0, 1, 1], start=again)
+    twin.advance(int(round((again.time_s - twin.time_s) / twin.period_s)) + 1)
+    with pytest.raises(ValueError, match="another pose or speed"):
+        twin.start_plan(plan3)
+
+
+def test_the_compiled_code_releases_the_gil():
+    """The worker plans on a thread beside the loop: the compiled code of both (the
+    servo kernel, the plants, the field, the IK) runs without the GIL, so neither holds
+    up the other.  Holding it, the loop lagged 30-48 ms behind wall time during plans
+    (docs/benchmarks.md); without, at most 13 ms."""
+    import importlib
+
+    from numba.core.registry import CPUDispatcher
+
+    for name in ("servo.kernel", "servo.dynamics", "twin.kinematics", "twin.magnetics", "twin.ik"):
+        mod = importlib.import_module(name)
+        jitted = [f for f in vars(mod).values() if isinstance(f, CPUDispatcher)]
+        jitted = [f for f in jitted if f.__module__ == name]
+        assert jitted, name
+        held = [f.__name__ for f in jitted if not f.targetoptions.get("nogil")]
+        assert not held, f"{name}: {held} hold the GIL"
+
+
 def test_stop_mid_move_keeps_the_zeta_phi_bound(twin):
     """A STOP along the path's tangent left the bound by up to 49 um where the path curved
     along it; the stop now decelerates that manipulator's zeta and phi harder (within their
