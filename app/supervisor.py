@@ -76,6 +76,8 @@ class PlanJob:
     start: Any
     twin: Any
     attempt: int = 1
+    #: the supervisor's motion epoch when the command was accepted
+    epoch: int = 0
     wall_s: float = field(default=0.0, compare=False)
 
     @property
@@ -168,6 +170,12 @@ class Supervisor:
         #: of a moving reference a move is planned to join it
         self.plan_wall_s = self.PLAN_WALL_GUESS_S
         self.plans_replanned = 0
+        #: plans on the planning thread or waiting for their tick (targets, previews)
+        self.plans_queued = {"target": 0, "plan": 0}
+        #: bumped by everything that changes what the machine is told to do (an accepted
+        #: motion command, a stop, a reset, the lease changing hands): a target planned
+        #: off the loop starts only if nothing did in between
+        self.motion_epoch = 0
         #: the last injected stall (fault injection only): its length and how far behind
         #: wall time the loop found itself after it, s
         self.injected_stall: dict[str, float] | None = None
@@ -219,8 +227,11 @@ class Supervisor:
             )
 
     def _accept_seq(self, seq: int | None) -> None:
+        """A motion command accepted: its ``seq`` is the lease's newest, and what it
+        started supersedes any target still being planned."""
         if seq is not None:
             self._last_seq = int(seq)
+        self.motion_epoch += 1
 
     def alarm(self, text: str) -> None:
         """An alarm in words from outside the supervisor (the worker, the web process)."""
@@ -229,6 +240,7 @@ class Supervisor:
             del self.alarms[:-50]
 
     def _begin_stop(self, reason: str, category: int, latch: bool = True) -> float:
+        self.motion_epoch += 1
         if category == 1:
             self.twin.fault(reason)
             planned = self._stopping_bound()
@@ -351,6 +363,7 @@ class Supervisor:
             lease = self.lease.lease
             assert lease is not None
             self.lease.lease = None
+            self.motion_epoch += 1
             words = f"lease of {lease.holder} lost: no heartbeat for {self.lease.timeout_s:.2f} s"
             if self._mode() in MOVING and not self.latched:
                 self._begin_stop(words + "; controlled stop", category=2)
@@ -424,6 +437,7 @@ class Supervisor:
         previous = self.lease.acquire(user, role, takeover, self.now)
         if before != user:
             self._last_seq = None  # a new lease numbers its commands afresh
+            self.motion_epoch += 1
         if previous is not None:
             words = f"{user} ({role}) took over control from {previous}"
             if self._mode() in MOVING:
@@ -440,6 +454,7 @@ class Supervisor:
 
     def cmd_release(self, user: str) -> dict[str, Any]:
         self.lease.release(user)
+        self.motion_epoch += 1
         if self._mode() in MOVING and not self.latched:
             self._begin_stop(f"{user} released control; controlled stop", 2, latch=False)
         return {"lease": None}
@@ -477,6 +492,8 @@ class Supervisor:
         try:
             self.twin.start_plan(plan)
         except ValueError as exc:
+            if getattr(exc, "stale", False):  # twin.live.StalePlan: made for another state
+                raise
             raise Refused(422, "limit", str(exc)) from exc
         self._accept_seq(seq)
         self._snap = self.twin.snapshot()
@@ -491,31 +508,45 @@ class Supervisor:
     PLAN_LEAD_MIN_S, PLAN_LEAD_MAX_S, PLAN_LEAD_MARGIN_S = 0.05, 1.0, 0.03
     #: plans tried before a move is refused as the planner not keeping up
     PLAN_ATTEMPTS = 3
+    #: previews (``plan``) queued at once; more are refused 429 ``busy``
+    PREVIEWS_QUEUED_MAX = 2
 
     def plan_lead_s(self, attempt: int = 1) -> float:
-        lead = 1.5 * self.plan_wall_s * 2 ** (attempt - 1) + self.PLAN_LEAD_MARGIN_S
+        """How far ahead of a moving reference a target is joined, s: the recent plans'
+        wall time x 1.5 for each plan queued before it and itself, doubled per try."""
+        ahead = 1 + self.plans_queued["target"] + self.plans_queued["plan"]
+        lead = 1.5 * self.plan_wall_s * ahead * 2 ** (attempt - 1) + self.PLAN_LEAD_MARGIN_S
         return min(self.PLAN_LEAD_MAX_S, max(self.PLAN_LEAD_MIN_S, lead))
 
     def plan_job(self, kind: str, p: dict[str, Any]) -> PlanJob | None:
         """A ``plan`` or ``target`` command to compute off the loop, or None (any other
         command, or a twin that cannot say where a plan joins it: handle it in line).
-        A target is judged now (lease, latch, seq) so a refusal answers at once."""
+        A target is judged now (lease, latch, seq) so a refusal answers at once, and it
+        supersedes any target still being planned."""
         if kind not in ("plan", "target") or not hasattr(self.twin, "planning_start"):
             return None
         args = dict(p)
         if kind == "target":
             self._require_motion(args.get("user", ""), args.get("seq"))
-        return self._job(kind, args, attempt=1)
+            self.motion_epoch += 1
+        elif self.plans_queued["plan"] >= self.PREVIEWS_QUEUED_MAX:
+            raise Refused(
+                429, "busy", f"{self.PREVIEWS_QUEUED_MAX} previews are being planned; try again"
+            )
+        job = self._job(kind, args, attempt=1)
+        self.plans_queued[kind] += 1
+        return job
 
     def _job(self, kind: str, args: dict[str, Any], attempt: int) -> PlanJob:
         lead = self.plan_lead_s(attempt) if kind == "target" else 0.0
         start = self.twin.planning_start(lead)  # type: ignore[attr-defined]
-        return PlanJob(kind, args, start, self.twin, attempt)
+        return PlanJob(kind, args, start, self.twin, attempt, self.motion_epoch)
 
     def finish_plan_job(self, job: PlanJob, outcome: Callable[[], dict[str, Any]]) -> Any:
         """Commit a computed plan at its start tick (the loop calls this there, or later
         if the plan came late).  ``outcome`` returns the plan or raises what computing it
         raised.  Raises :class:`Refused`, or :class:`Replan` with the next try."""
+        self.plans_queued[job.kind] -= 1
         if job.wall_s > 0.0:
             self.plan_wall_s = 0.7 * self.plan_wall_s + 0.3 * job.wall_s
         try:
@@ -527,10 +558,17 @@ class Supervisor:
         args = job.args
         seq = args.get("seq")
         self._require_motion(args.get("user", ""), seq)  # again: STOP or lease meanwhile
+        if job.epoch != self.motion_epoch:
+            raise Refused(
+                409,
+                "conflict",
+                "superseded: a newer motion command, a stop, a reset or a change of the "
+                "lease came while this target was being planned; nothing was started",
+            )
         try:
-            self.twin.start_plan(plan)
+            return self._start(plan, seq)
         except ValueError as exc:
-            # made for another state: late for its tick, or the motion changed meanwhile
+            # came late for its tick (nothing else changed the motion: the epoch holds)
             if job.attempt >= self.PLAN_ATTEMPTS:
                 raise Refused(
                     503,
@@ -540,10 +578,14 @@ class Supervisor:
                     "nothing was started: send the target again",
                 ) from exc
             self.plans_replanned += 1
-            raise Replan(self._job("target", args, job.attempt + 1)) from exc
-        self._accept_seq(seq)
-        self._snap = self.twin.snapshot()
-        return plan
+            again = self._job("target", args, job.attempt + 1)
+            again.epoch = job.epoch
+            self.plans_queued["target"] += 1
+            raise Replan(again) from exc
+
+    def abandon_plan_job(self, job: PlanJob) -> None:
+        """A queued plan that will not be committed (the twin failed)."""
+        self.plans_queued[job.kind] -= 1
 
     def cmd_jog(
         self,
@@ -612,6 +654,7 @@ class Supervisor:
         self.fault_reason = None
         self.alarms.clear()
         self.twin.hold()
+        self.motion_epoch += 1
         clear = getattr(self.twin, "clear_alarms", None)
         if clear is not None:
             clear()
@@ -645,6 +688,7 @@ class Supervisor:
             )  # fmt: skip
         except ValueError as exc:
             raise Refused(422, "limit", str(exc)) from exc
+        self._accept_seq(None)
         self._snap = self.twin.snapshot()
         return {"started": True, "duration_s": float(duration), "time_s": self.now}
 
@@ -668,6 +712,7 @@ class Supervisor:
             )  # fmt: skip
         except ValueError as exc:
             raise Refused(422, "limit", str(exc)) from exc
+        self._accept_seq(None)
         self._snap = self.twin.snapshot()
         return {
             "started": True,
@@ -716,6 +761,7 @@ class Supervisor:
             "paused_s": self.paused_s,
             "plan_wall_s": self.plan_wall_s,
             "plans_replanned": self.plans_replanned,
+            "plans_queued": dict(self.plans_queued),
             "lag_histogram_bins_s": list(self.LAG_BINS_S),
             "lag_histogram": list(self.lag_histogram),
             "scheduling": self.scheduling,

@@ -298,6 +298,9 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     twin.advance(1)
     twin.recording_chunk()
     sup.advance(0)
+    warm = getattr(twin, "warm_up", None)
+    if warm is not None:  # the planner's compiled code too (LiveTwin.warm_up)
+        warm()
     # what start-up made (numba, scipy, magpylib: most of the heap) is never garbage:
     # out of the collector's sight, a full collection no longer stalls the loop (measured
     # up to 137 ms, on either thread, once plans ran beside the loop)
@@ -379,6 +382,14 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
             # a computed plan is committed at its start tick (a move), or when it is ready
             for item in list(pending):
                 cmd_id, job, fut = item
+                if broken:  # simulated time stands: no tick will come
+                    pending.remove(item)
+                    sup.abandon_plan_job(job)
+                    err = {"status": 503, "code": "unavailable", "extra": {},
+                           "message": f"nothing was started: {sup.fault_reason}"}  # fmt: skip
+                    outbox.reply(("state", plain(sup.state())), ("ack", cmd_id, False, err))
+                    published = True
+                    continue
                 if not fut.done() or (job.kind == "target" and twin.time_s < job.join_s - 1e-9):
                     continue
                 pending.remove(item)

@@ -53,6 +53,13 @@ class Unreachable(ValueError):
         self.magnitude_T = magnitude_T  # a weaker field that reaches the direction, T
 
 
+class StalePlan(ValueError):
+    """A plan made for another reference state than the machine's now (it came late for
+    its start tick, or the motion changed): plan again from where the reference is."""
+
+    stale = True
+
+
 class MagneticCoupling:
     """The magnetic interaction as the compiled loop reads it: a first-order surrogate
     ``T0 + J (q_all - q_lin)`` of the joint torques, and the field at the target.
@@ -94,6 +101,14 @@ class MagneticCoupling:
         self.q_jac: np.ndarray | None = None
         self.time_s = -math.inf
         self.field_T = np.zeros(3)
+
+    def warm_up(self) -> None:
+        """Load both refresh depths' compiled code (numba loads from its cache under a
+        process-wide lock: the loop must not meet that lock mid-run)."""
+        q = self.sim.joint_positions
+        T0, J = np.empty((2, 3)), np.zeros((2, 3, 6))
+        _surrogate_kernel(q, *self._args, SURROGATE_STEPS, T0, J)
+        joint_torques_kernel(q, *self._args, T0)
 
     def refresh(self, force: bool = False) -> int:
         """Refresh what is stale; returns 2 (value and Jacobian), 1 (value) or 0."""
@@ -431,6 +446,23 @@ class LiveTwin:
         return joints_dict(self._last["position"].reshape(2, 3))
 
     # ---- planning --------------------------------------------------------------------------
+    def warm_up(self) -> None:
+        """Run once what the loop and the planner call, before the clock starts: the
+        magnetics at both depths and a field plan (30 deg from the field here; refused or
+        not, it loads the IK and the path planner).  Numba loads compiled code from its
+        cache under a process-wide lock, so a first plan on the planning thread would
+        otherwise hold up the loop's own first call of anything (measured: 141 ms of lag,
+        past the 100 ms fault bound).  Changes nothing."""
+        self.coupling.warm_up()
+        b = field_at(self.cfg, self.ref_r.reshape(2, 3), np.asarray(self.cfg.target.point_m))
+        d = b / max(float(np.linalg.norm(b)), 1e-12)
+        c, s_ = math.cos(math.radians(30.0)), math.sin(math.radians(30.0))
+        turned = np.array([c * d[0] + s_ * d[2], d[1], -s_ * d[0] + c * d[2]])
+        try:
+            self.plan_field(turned)
+        except Unreachable:
+            pass
+
     def planning_start(self, lead_s: float = 0.0) -> PlanningStart:
         """Where a plan computed while the loop runs on joins the reference.
 
@@ -571,7 +603,7 @@ class LiveTwin:
         vel = np.asarray(plan["velocities"], float).reshape(len(times), 6)
         moved = max(np.max(np.abs(pos[0] - self.ref_r)), np.max(np.abs(vel[0] - self.ref_v)))
         if moved > 1e-9:
-            raise ValueError("the plan was made for another pose or speed of the machine; replan")
+            raise StalePlan("the plan was made for another pose or speed of the machine; replan")
         t0 = self.time_s
         times = t0 + (times - times[0])
         self.motion = PVTPath(times, pos, vel)

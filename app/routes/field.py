@@ -51,7 +51,7 @@ def _payload(body: FieldIn, cfg: Any) -> dict[str, Any]:
     }
 
 
-@router.post("/plan", responses=errors(401, 403, 422, 503))
+@router.post("/plan", responses=errors(401, 403, 422, 429, 503))
 async def plan(body: FieldIn, user: Clinician, worker: Live, cfg: Cfg) -> dict[str, Any]:
     """The plan (goal joints of both manipulators, duration, field path); moves nothing."""
     return await call_worker(worker, "plan", _payload(body, cfg))

@@ -64,8 +64,9 @@ class FakeTwin:
             for a, m in enumerate(MANIPULATORS)
         }
 
-    #: wall seconds each plan takes: a slow planner, for the tests of planning off the loop
-    plan_delay_s = float(os.environ.get("MNS_FAKE_PLAN_DELAY_S") or 0.0)
+    #: a slow planner, for the tests of planning off the loop: each plan waits until this
+    #: file exists (the test opens the gate), at most 30 s
+    plan_gate = os.environ.get("MNS_FAKE_PLAN_GATE")
 
     def planning_start(self, lead_s: float = 0.0) -> SimpleNamespace:
         """Where a plan joins (the real twin predicts the reference; this one's plans
@@ -74,8 +75,9 @@ class FakeTwin:
         return SimpleNamespace(time_s=(self._k + n) * self.period_s, r=self.q.copy())
 
     def plan_field(self, direction, magnitude_T=None, point_m=None, start=None) -> dict:
-        if self.plan_delay_s:
-            time.sleep(self.plan_delay_s)
+        t_end = time.monotonic() + 30.0
+        while self.plan_gate and not os.path.exists(self.plan_gate) and time.monotonic() < t_end:
+            time.sleep(0.01)
         q = self.q if start is None else start.r
         d = np.asarray(direction, float)
         d = d / np.linalg.norm(d)

@@ -12,7 +12,7 @@ import pytest
 from fake_twin import FakeTwin
 
 from app.lease import Refused
-from app.supervisor import Supervisor
+from app.supervisor import Replan, Supervisor
 
 
 @pytest.fixture
@@ -132,3 +132,123 @@ def test_real_twin_heartbeat_loss_to_standstill(suite_cfg) -> None:
     ls = sup.state()["last_stop"]
     assert ls["stopping_time_s"] <= _worst_stop_s(suite_cfg), ls
     assert sup.state()["stop_latched"]
+
+
+# ---- field plans off the loop (PlanJob), on the real twin --------------------------------
+def _planning(cfg):
+    from twin.live import Unreachable
+
+    twin = _real(cfg)
+    twin.advance(twin.planner_ticks)
+    twin.hold()
+    sup = Supervisor(twin, cfg, unreachable=(Unreachable,))
+    sup.handle("acquire", {"user": "a", "role": "clinician"})
+    return twin, sup
+
+
+def _run(sup: Supervisor, seconds: float) -> None:
+    """Advance ``seconds`` in 20 ms chunks, the lease holder's heartbeats between."""
+    for _ in range(round(seconds / 0.02)):
+        sup.handle("heartbeat", {"user": "a"})
+        sup.advance(40)
+
+
+def _to(sup: Supervisor, t: float) -> None:
+    """Advance to simulated time ``t`` (a tick), heartbeats every 20 ms."""
+    n = round((t - sup.now) / sup.twin.period_s)
+    while n > 0:
+        sup.handle("heartbeat", {"user": "a"})
+        sup.advance(min(n, 40))
+        n -= min(n, 40)
+
+
+def _moving(sup: Supervisor) -> None:
+    sup.handle("target", {"user": "a", "direction": [1.0, 0.0, 0.0]})
+    _run(sup, 0.3)
+    assert sup.state()["mode"] == "moving"
+
+
+def test_real_twin_a_target_planned_ahead_starts_at_its_tick(suite_cfg) -> None:
+    twin, sup = _planning(suite_cfg)
+    _moving(sup)
+    job = sup.plan_job("target", {"user": "a", "direction": [0.0, 0.0, 1.0], "seq": 7})
+    assert job is not None and job.join_s > sup.now  # ahead of a moving reference
+    assert sup.state()["loop"]["plans_queued"]["target"] == 1
+    plan = job.compute()
+    _to(sup, job.join_s)
+    assert sup.now == pytest.approx(job.join_s, abs=1e-12)
+    res = sup.finish_plan_job(job, lambda: plan)
+    assert res["stop_first_s"] > 0 and twin.mode == "moving"
+    assert twin.target["direction"] == pytest.approx([0.0, 0.0, 1.0], abs=1e-9)
+    assert sup._last_seq == 7 and sup.state()["loop"]["plans_queued"]["target"] == 0
+
+
+def test_real_twin_a_late_plan_is_planned_again_then_refused(suite_cfg) -> None:
+    twin, sup = _planning(suite_cfg)
+    _moving(sup)
+    sup.plan_wall_s = 0.02  # short leads: the three tries all join the first move
+    job = sup.plan_job("target", {"user": "a", "direction": [0.0, 0.0, 1.0]})
+    leads = []
+    for attempt in (1, 2, 3):
+        assert job.attempt == attempt
+        leads.append(job.join_s - sup.now)
+        plan = job.compute()
+        _to(sup, job.join_s + sup.twin.period_s)  # one tick late
+        if attempt < 3:
+            with pytest.raises(Replan) as again:
+                sup.finish_plan_job(job, lambda: plan)  # noqa: B023
+            job = again.value.job
+        else:
+            with pytest.raises(Refused) as e:
+                sup.finish_plan_job(job, lambda: plan)  # noqa: B023
+            assert e.value.status == 503 and "nothing was started" in e.value.message
+    assert leads[0] < leads[1] < leads[2]  # each try joins further ahead
+    assert twin.target["direction"] == pytest.approx([1.0, 0.0, 0.0], abs=1e-9)  # unchanged
+    loop = sup.state()["loop"]
+    assert loop["plans_replanned"] == 2 and loop["plans_queued"]["target"] == 0
+
+
+@pytest.mark.parametrize("meanwhile", ["stop and reset", "jog", "newer target", "new lease"])
+def test_real_twin_what_comes_while_a_target_is_planned_supersedes_it(suite_cfg, meanwhile) -> None:
+    """A target planned off the loop starts only if nothing changed what the machine was
+    told meanwhile (review: a STOP and a reset within the plan's 50-200 ms let it start)."""
+    twin, sup = _planning(suite_cfg)
+    job = sup.plan_job("target", {"user": "a", "direction": [0.0, 0.0, 1.0]})
+    newer = None
+    if meanwhile == "stop and reset":
+        sup.handle("stop", {"user": "a"})
+        for _ in range(100):
+            _run(sup, 0.02)
+            if sup.handle("reset", {"user": "a"})["reset"]:
+                break
+        assert not sup.latched
+    elif meanwhile == "jog":
+        sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "theta", "velocity": 0.05})
+    elif meanwhile == "newer target":
+        newer = sup.plan_job("target", {"user": "a", "direction": [0.0, 1.0, 1.0]})
+    else:
+        sup.handle("release", {"user": "a"})
+        sup.handle("acquire", {"user": "a", "role": "clinician"})
+    plan = job.compute()
+    with pytest.raises(Refused) as e:
+        sup.finish_plan_job(job, lambda: plan)
+    assert e.value.status == 409 and e.value.code == "conflict", e.value.message
+    assert twin.target is None or twin.target["direction"] != [0.0, 0.0, 1.0]
+    if newer is not None:  # the newest one wins
+        later = newer.compute()
+        sup.finish_plan_job(newer, lambda: later)
+        assert twin.mode == "moving"
+
+
+def test_previews_queue_at_most_two_and_targets_plan_further_ahead_behind_them(sup) -> None:
+    sup.handle("acquire", {"user": "a", "role": "clinician"})
+    alone = sup.plan_lead_s()
+    jobs = [sup.plan_job("plan", {"direction": [1.0, 0.0, 0.0]}) for _ in range(2)]
+    with pytest.raises(Refused) as e:
+        sup.plan_job("plan", {"direction": [1.0, 0.0, 0.0]})
+    assert e.value.status == 429 and e.value.code == "busy"
+    assert sup.plan_lead_s() > 2 * alone  # behind two queued plans
+    for j in jobs:
+        sup.finish_plan_job(j, j.compute)
+    assert sup.plans_queued == {"target": 0, "plan": 0}
+    assert sup.plan_job("plan", {"direction": [1.0, 0.0, 0.0]}) is not None
