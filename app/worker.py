@@ -220,6 +220,17 @@ def realtime_scheduling(priority: int = 10) -> str:
         return "normal (no permission for real-time scheduling)"
 
 
+def background_scheduling() -> None:
+    """The calling thread back to ordinary scheduling: the planning thread computes in
+    the background, and under SCHED_FIFO (inherited from the live loop's process) it
+    would not share its core by time slices with the loop's other threads or the web
+    process (equal-priority FIFO threads run until they block)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # 0: this thread
+    except (AttributeError, OSError):
+        pass
+
+
 # ---- the worker process ---------------------------------------------------------------
 def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     """Entry point of the worker process."""
@@ -335,7 +346,9 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         writer.submit(_write, twin.joints(), float(twin.time_s))
 
     # field plans are computed here, off the loop: STOP, heartbeats and the servo go on
-    planner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mns-plan")
+    planner = ThreadPoolExecutor(
+        max_workers=1, thread_name_prefix="mns-plan", initializer=background_scheduling
+    )
     pending: list[tuple[int, PlanJob, Future]] = []
 
     def answer(cmd_id: int, kind: str, fn: Callable[[], Any]) -> tuple | None:
