@@ -220,13 +220,21 @@ def realtime_scheduling(priority: int = 10) -> str:
         return "normal (no permission for real-time scheduling)"
 
 
-def background_scheduling() -> None:
-    """The calling thread back to ordinary scheduling: the planning thread computes in
-    the background, and under SCHED_FIFO (inherited from the live loop's process) it
-    would not share its core by time slices with the loop's other threads or the web
-    process (equal-priority FIFO threads run until they block)."""
+def planning_scheduling() -> None:
+    """The planning thread's scheduling, below the live loop's and above everything else.
+
+    Under the loop's SCHED_FIFO the planner would not share a core by time slices with
+    the loop's other threads (equal-priority FIFO threads run until they block): 3 lags
+    over the 100 ms fault in 5 minutes under load.  At SCHED_OTHER it was preempted by the
+    web process and the load while holding the GIL the loop then waited for: 1 lag over
+    100 ms in 10 minutes.  SCHED_FIFO a few steps below the loop does neither: the loop
+    preempts it at once, nothing else preempts it while it holds the GIL.  Where the
+    process has no real-time scheduling this leaves the thread as it is."""
     try:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # 0: this thread
+        if os.sched_getscheduler(0) != os.SCHED_FIFO:
+            return
+        prio = os.sched_getparam(0).sched_priority
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, prio - 5)))
     except (AttributeError, OSError):
         pass
 
@@ -347,7 +355,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
 
     # field plans are computed here, off the loop: STOP, heartbeats and the servo go on
     planner = ThreadPoolExecutor(
-        max_workers=1, thread_name_prefix="mns-plan", initializer=background_scheduling
+        max_workers=1, thread_name_prefix="mns-plan", initializer=planning_scheduling
     )
     pending: list[tuple[int, PlanJob, Future]] = []
 
