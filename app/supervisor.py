@@ -99,7 +99,8 @@ class PlanJob:
 
 
 class Replan(Exception):
-    """The plan came too late for its start tick (or the motion changed): plan again."""
+    """The plan came too late for its start tick, nothing else having changed the motion
+    (the epoch held): plan again from further ahead."""
 
     def __init__(self, job: PlanJob) -> None:
         super().__init__(f"replan {job.kind} (attempt {job.attempt})")
@@ -226,11 +227,15 @@ class Supervisor:
                 last_seq=self._last_seq,
             )
 
-    def _accept_seq(self, seq: int | None) -> None:
+    def _accepted(self, seq: int | None) -> None:
         """A motion command accepted: its ``seq`` is the lease's newest, and what it
         started supersedes any target still being planned."""
         if seq is not None:
             self._last_seq = int(seq)
+        self._supersede()
+
+    def _supersede(self) -> None:
+        """What the machine is told changed: a target still being planned won't start."""
         self.motion_epoch += 1
 
     def alarm(self, text: str) -> None:
@@ -240,7 +245,7 @@ class Supervisor:
             del self.alarms[:-50]
 
     def _begin_stop(self, reason: str, category: int, latch: bool = True) -> float:
-        self.motion_epoch += 1
+        self._supersede()
         if category == 1:
             self.twin.fault(reason)
             planned = self._stopping_bound()
@@ -363,7 +368,7 @@ class Supervisor:
             lease = self.lease.lease
             assert lease is not None
             self.lease.lease = None
-            self.motion_epoch += 1
+            self._supersede()
             words = f"lease of {lease.holder} lost: no heartbeat for {self.lease.timeout_s:.2f} s"
             if self._mode() in MOVING and not self.latched:
                 self._begin_stop(words + "; controlled stop", category=2)
@@ -437,7 +442,7 @@ class Supervisor:
         previous = self.lease.acquire(user, role, takeover, self.now)
         if before != user:
             self._last_seq = None  # a new lease numbers its commands afresh
-            self.motion_epoch += 1
+            self._supersede()
         if previous is not None:
             words = f"{user} ({role}) took over control from {previous}"
             if self._mode() in MOVING:
@@ -454,7 +459,7 @@ class Supervisor:
 
     def cmd_release(self, user: str) -> dict[str, Any]:
         self.lease.release(user)
-        self.motion_epoch += 1
+        self._supersede()
         if self._mode() in MOVING and not self.latched:
             self._begin_stop(f"{user} released control; controlled stop", 2, latch=False)
         return {"lease": None}
@@ -495,7 +500,7 @@ class Supervisor:
             if getattr(exc, "stale", False):  # twin.live.StalePlan: made for another state
                 raise
             raise Refused(422, "limit", str(exc)) from exc
-        self._accept_seq(seq)
+        self._accepted(seq)
         self._snap = self.twin.snapshot()
         return plan
 
@@ -528,7 +533,7 @@ class Supervisor:
         args = dict(p)
         if kind == "target":
             self._require_motion(args.get("user", ""), args.get("seq"))
-            self.motion_epoch += 1
+            self._supersede()
         elif self.plans_queued["plan"] >= self.PREVIEWS_QUEUED_MAX:
             raise Refused(
                 429, "busy", f"{self.PREVIEWS_QUEUED_MAX} previews are being planned; try again"
@@ -578,8 +583,7 @@ class Supervisor:
                     "nothing was started: send the target again",
                 ) from exc
             self.plans_replanned += 1
-            again = self._job("target", args, job.attempt + 1)
-            again.epoch = job.epoch
+            again = self._job("target", args, job.attempt + 1)  # the same epoch
             self.plans_queued["target"] += 1
             raise Replan(again) from exc
 
@@ -619,7 +623,7 @@ class Supervisor:
             self.twin.jog(manipulator, joint, velocity, delta)
         except ValueError as exc:
             raise Refused(422, "limit", str(exc)) from exc
-        self._accept_seq(seq)
+        self._accepted(seq)
         self._snap = self.twin.snapshot()
         return {"accepted": True, "time_s": self.now}
 
@@ -654,7 +658,7 @@ class Supervisor:
         self.fault_reason = None
         self.alarms.clear()
         self.twin.hold()
-        self.motion_epoch += 1
+        self._supersede()
         clear = getattr(self.twin, "clear_alarms", None)
         if clear is not None:
             clear()
@@ -688,7 +692,7 @@ class Supervisor:
             )  # fmt: skip
         except ValueError as exc:
             raise Refused(422, "limit", str(exc)) from exc
-        self._accept_seq(None)
+        self._accepted(None)
         self._snap = self.twin.snapshot()
         return {"started": True, "duration_s": float(duration), "time_s": self.now}
 
@@ -712,7 +716,7 @@ class Supervisor:
             )  # fmt: skip
         except ValueError as exc:
             raise Refused(422, "limit", str(exc)) from exc
-        self._accept_seq(None)
+        self._accepted(None)
         self._snap = self.twin.snapshot()
         return {
             "started": True,

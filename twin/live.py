@@ -451,8 +451,9 @@ class LiveTwin:
         magnetics at both depths and a field plan (30 deg from the field here; refused or
         not, it loads the IK and the path planner).  Numba loads compiled code from its
         cache under a process-wide lock, so a first plan on the planning thread would
-        otherwise hold up the loop's own first call of anything (measured: 141 ms of lag,
-        past the 100 ms fault bound).  Changes nothing."""
+        otherwise hold up the loop's own first call of anything (the likely cause of a
+        141 ms lag, past the 100 ms fault bound, in the first run without it).  Changes
+        nothing."""
         self.coupling.warm_up()
         b = field_at(self.cfg, self.ref_r.reshape(2, 3), np.asarray(self.cfg.target.point_m))
         d = b / max(float(np.linalg.norm(b)), 1e-12)
