@@ -67,14 +67,15 @@ class PlanJob:
     """A field plan computed off the loop: ``plan`` (a preview) or ``target`` (a move).
 
     Made by :meth:`Supervisor.plan_job` in the loop, computed by :meth:`compute` on the
-    planning thread (it reads only the configuration and ``start``), committed by
-    :meth:`Supervisor.finish_plan_job` in the loop.
+    planning thread, committed by :meth:`Supervisor.finish_plan_job` in the loop.  It
+    carries the twin's ``planner`` (:class:`twin.live.FieldPlanner`: the configuration
+    only), not the twin, so the planning thread cannot read the state the loop changes.
     """
 
     kind: str
     args: dict[str, Any]
     start: Any
-    twin: Any
+    planner: Any
     attempt: int = 1
     #: the supervisor's motion epoch when the command was accepted
     epoch: int = 0
@@ -88,7 +89,7 @@ class PlanJob:
     def compute(self) -> dict:
         t0 = time.monotonic()
         try:
-            return self.twin.plan_field(
+            return self.planner.plan(
                 self.args["direction"],
                 magnitude_T=self.args.get("magnitude_T"),
                 point_m=self.args.get("point_m"),
@@ -528,7 +529,7 @@ class Supervisor:
         command, or a twin that cannot say where a plan joins it: handle it in line).
         A target is judged now (lease, latch, seq) so a refusal answers at once, and it
         supersedes any target still being planned."""
-        if kind not in ("plan", "target") or not hasattr(self.twin, "planning_start"):
+        if kind not in ("plan", "target") or not hasattr(self.twin, "planner"):
             return None
         args = dict(p)
         if kind == "target":
@@ -545,7 +546,8 @@ class Supervisor:
     def _job(self, kind: str, args: dict[str, Any], attempt: int) -> PlanJob:
         lead = self.plan_lead_s(attempt) if kind == "target" else 0.0
         start = self.twin.planning_start(lead)  # type: ignore[attr-defined]
-        return PlanJob(kind, args, start, self.twin, attempt, self.motion_epoch)
+        planner = self.twin.planner  # type: ignore[attr-defined]
+        return PlanJob(kind, args, start, planner, attempt, self.motion_epoch)
 
     def finish_plan_job(self, job: PlanJob, outcome: Callable[[], dict[str, Any]]) -> Any:
         """Commit a computed plan at its start tick (the loop calls this there, or later

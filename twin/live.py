@@ -380,6 +380,127 @@ class Scripted:
         return t >= self.t0 + self.r.size * self.period
 
 
+# --- planning: configuration only -----------------------------------------------------------
+class FieldPlanner:
+    """Plans field rotations for the suite from a :class:`PlanningStart`.
+
+    It holds the configuration and the limits derived from it (read-only arrays), never
+    the running state of a twin: the worker's planning thread computes with it while the
+    loop advances, and by construction it cannot read what the loop is changing.
+    """
+
+    def __init__(self, cfg: SuiteConfig) -> None:
+        self.cfg = cfg
+        jl = [cfg.manipulator.joints[j].limits for j in JOINTS]
+        self.period_s = cfg.servo.period_s
+        self.soft_lo = _frozen([jl[j].soft[0] for j in range(3)] * 2)
+        self.soft_hi = _frozen([jl[j].soft[1] for j in range(3)] * 2)
+        self.a_max = _frozen([jl[j].acceleration_max for j in range(3)] * 2)
+
+    def plan(
+        self,
+        direction,
+        magnitude_T: float | None = None,
+        point_m=None,
+        *,
+        start: PlanningStart,
+    ) -> dict:
+        """Plan a field rotation to ``direction`` from ``start``; raises :class:`Unreachable`.
+
+        Returns the plan as JSON-able values (SI): the goal joints of both manipulators,
+        the duration (ETA), the PVT waypoints of the six joints and the planned field
+        at each, which :meth:`LiveTwin.start_plan` executes from ``start``.
+        """
+        from twin.fieldpath import plan_rotation  # noqa: PLC0415 - heavy, on demand
+        from twin.ik import result_json  # noqa: PLC0415
+
+        # from the reference, not the encoders: at rest they differ by the servo's last
+        # following error (up to 0.1 mm past the zeta-phi bound after a goal on it), and
+        # the path is joined to the reference in any case
+        stop = self.seam_stop(start)
+        start_q = (start.r if stop is None else stop[1]).reshape(2, 3)
+        path = plan_rotation(self.cfg, start_q, direction, magnitude_T=magnitude_T, point_m=point_m)
+        goal = result_json(self.cfg, path.goal)
+        if not path.success:
+            # the goal unreachable: its nearest feasible direction; reachable but not
+            # continuously from here: the furthest direction along the arc that is
+            nearest = goal.get("nearest_feasible_direction")
+            if nearest is None and path.reachable_direction is not None:
+                nearest = [float(v) for v in path.reachable_direction]
+            weaker = path.reachable_magnitude_T
+            reason = path.reason
+            if weaker is not None:
+                reason += f"; {weaker * 1e3:.0f} mT reaches this direction"
+            raise Unreachable(reason, nearest, weaker)
+        n = path.times_s.size
+        times = path.times_s
+        joints = path.joints.reshape(n, 6)
+        velocities = path.velocities.reshape(n, 6)
+        fields = path.fields_T
+        stop_s = 0.0
+        if stop is None:
+            # at rest, or slower than one tick of deceleration: joined where it is
+            velocities = velocities.copy()
+            velocities[0] = start.v
+        else:
+            # the first PVT segment is the stop itself: (r, v) to (rest point, 0) in T is a
+            # constant deceleration, which the cubic reproduces exactly
+            stop_s = stop[0]
+            times = np.concatenate([[0.0], stop_s + times])
+            joints = np.vstack([start.r, joints])
+            velocities = np.vstack([start.v, velocities])
+            fields = np.vstack([field_at(self.cfg, start.r.reshape(2, 3), path.goal.point_m),
+                                fields])  # fmt: skip
+        return {
+            "direction": goal["direction"],
+            "magnitude_T": goal["magnitude_target_T"],
+            "point_m": goal["point_m"],
+            "goal": goal["joints"],
+            "field_T": goal["field_T"],
+            "direction_error_rad": goal["direction_error_rad"],
+            "duration_s": float(stop_s + path.duration_s),
+            "arc": bool(path.arc),
+            "times_s": times.tolist(),
+            "joints": joints.tolist(),
+            "velocities": velocities.tolist(),
+            "field_path_T": fields.tolist(),
+            "start_joints": joints_dict(joints[0].reshape(2, 3)),
+            "stop_first_s": stop_s,
+            "planned_at_s": start.time_s,
+        }
+
+    def seam_stop(self, start: PlanningStart) -> tuple[float, np.ndarray] | None:
+        """A new path while the reference moves: where it can come to rest first.
+
+        Joining the new path's first waypoint with the current velocity bent the seam
+        by up to 3x the acceleration limits (measured).  So a new target while moving is
+        planned from the point where a controlled stop of the current reference, along its
+        tangent within ``acceleration_max``, comes to rest, and that stop is the new plan's
+        first segment.  Returns (duration, rest point (6,)), or None at rest; raises
+        :class:`Unreachable` if that stop would leave the soft limits or the zeta-phi bound.
+        """
+        stop = Stop.plan(start.time_s, start.r, start.v, self.a_max)
+        if stop.duration < self.period_s:
+            return None
+        rest = stop.rest
+        t = start.time_s + np.linspace(0.0, stop.duration, 129)
+        r, _, _ = stop.sample(t)
+        zp = ZetaPhiConstraint(self.cfg.manipulator.zeta_phi_bound, 0, 2)
+        over_bound = float(np.max(zp.excess(r.reshape(-1, 2, 3)))) > 1e-9
+        if over_bound or np.any(r < self.soft_lo - 1e-9) or np.any(r > self.soft_hi + 1e-9):
+            raise Unreachable(
+                "a new target now would need a stop that leaves the limits on the way: "
+                "stop, then choose the target again"
+            )
+        return stop.duration, rest
+
+
+def _frozen(values: list[float]) -> np.ndarray:
+    a = np.array(values, dtype=float)
+    a.flags.writeable = False
+    return a
+
+
 class LiveTwin:
     """Both manipulators of the suite with their servos, for the console's worker.
 
@@ -396,6 +517,8 @@ class LiveTwin:
         if not np.all(np.isfinite(q0)):
             raise ValueError("initial joints must be finite")
         self.sim: Simulator = simulator_for(cfg, mode="ctc", joints=q0)
+        #: plans field rotations; holds no running state (safe off the loop)
+        self.planner = FieldPlanner(cfg)
         self.period_s = cfg.servo.period_s
         self.planner_ticks = max(1, int(round(cfg.servo.planner_period_s / self.period_s)))
         jl = [cfg.manipulator.joints[j].limits for j in JOINTS]
@@ -499,97 +622,14 @@ class LiveTwin:
     ) -> dict:
         """Plan a field rotation to ``direction`` without moving; raises :class:`Unreachable`.
 
-        Returns the plan as JSON-able values (SI): the goal joints of both manipulators,
-        the duration (ETA), the PVT waypoints of the six joints and the planned field
-        at each, which :meth:`start_plan` executes.  ``start`` (default: here and now) is
-        where it joins the reference (:meth:`planning_start`).  Given one, this reads only
-        the configuration, never the running state, so it may run on another thread
-        while the loop advances.
+        ``start`` (default: here and now) is where it joins the reference
+        (:meth:`planning_start`); the plan itself is :meth:`FieldPlanner.plan`'s.  Off the
+        loop, call ``self.planner.plan`` with a start taken in the loop: it cannot read
+        the running state.
         """
-        from twin.fieldpath import plan_rotation  # noqa: PLC0415 - heavy, on demand
-        from twin.ik import result_json  # noqa: PLC0415
-
-        # from the reference, not the encoders: at rest they differ by the servo's last
-        # following error (up to 0.1 mm past the zeta-phi bound after a goal on it), and
-        # the path is joined to the reference in any case
         if start is None:
             start = self.planning_start()
-        stop = self._seam_stop(start)
-        start_q = (start.r if stop is None else stop[1]).reshape(2, 3)
-        path = plan_rotation(self.cfg, start_q, direction, magnitude_T=magnitude_T, point_m=point_m)
-        goal = result_json(self.cfg, path.goal)
-        if not path.success:
-            # the goal unreachable: its nearest feasible direction; reachable but not
-            # continuously from here: the furthest direction along the arc that is
-            nearest = goal.get("nearest_feasible_direction")
-            if nearest is None and path.reachable_direction is not None:
-                nearest = [float(v) for v in path.reachable_direction]
-            weaker = path.reachable_magnitude_T
-            reason = path.reason
-            if weaker is not None:
-                reason += f"; {weaker * 1e3:.0f} mT reaches this direction"
-            raise Unreachable(reason, nearest, weaker)
-        n = path.times_s.size
-        times = path.times_s
-        joints = path.joints.reshape(n, 6)
-        velocities = path.velocities.reshape(n, 6)
-        fields = path.fields_T
-        stop_s = 0.0
-        if stop is None:
-            # at rest, or slower than one tick of deceleration: joined where it is
-            velocities = velocities.copy()
-            velocities[0] = start.v
-        else:
-            # the first PVT segment is the stop itself: (r, v) to (rest point, 0) in T is a
-            # constant deceleration, which the cubic reproduces exactly
-            stop_s = stop[0]
-            times = np.concatenate([[0.0], stop_s + times])
-            joints = np.vstack([start.r, joints])
-            velocities = np.vstack([start.v, velocities])
-            fields = np.vstack([field_at(self.cfg, start.r.reshape(2, 3), path.goal.point_m),
-                                fields])  # fmt: skip
-        return {
-            "direction": goal["direction"],
-            "magnitude_T": goal["magnitude_target_T"],
-            "point_m": goal["point_m"],
-            "goal": goal["joints"],
-            "field_T": goal["field_T"],
-            "direction_error_rad": goal["direction_error_rad"],
-            "duration_s": float(stop_s + path.duration_s),
-            "arc": bool(path.arc),
-            "times_s": times.tolist(),
-            "joints": joints.tolist(),
-            "velocities": velocities.tolist(),
-            "field_path_T": fields.tolist(),
-            "start_joints": joints_dict(joints[0].reshape(2, 3)),
-            "stop_first_s": stop_s,
-            "planned_at_s": start.time_s,
-        }
-
-    def _seam_stop(self, start: PlanningStart) -> tuple[float, np.ndarray] | None:
-        """A new path while the reference moves: where it can come to rest first.
-
-        Joining the new path's first waypoint with the current velocity bent the seam
-        by up to 3x the acceleration limits (measured).  So a new target while moving is
-        planned from the point where a controlled stop of the current reference, along its
-        tangent within ``acceleration_max``, comes to rest, and that stop is the new plan's
-        first segment.  Returns (duration, rest point (6,)), or None at rest; raises
-        :class:`Unreachable` if that stop would leave the soft limits or the zeta-phi bound.
-        """
-        stop = Stop.plan(start.time_s, start.r, start.v, self.a_max)
-        if stop.duration < self.period_s:
-            return None
-        rest = stop.rest
-        t = start.time_s + np.linspace(0.0, stop.duration, 129)
-        r, _, _ = stop.sample(t)
-        zp = ZetaPhiConstraint(self.cfg.manipulator.zeta_phi_bound, 0, 2)
-        over_bound = float(np.max(zp.excess(r.reshape(-1, 2, 3)))) > 1e-9
-        if over_bound or np.any(r < self.soft_lo - 1e-9) or np.any(r > self.soft_hi + 1e-9):
-            raise Unreachable(
-                "a new target now would need a stop that leaves the limits on the way: "
-                "stop, then choose the target again"
-            )
-        return stop.duration, rest
+        return self.planner.plan(direction, magnitude_T, point_m, start=start)
 
     def start_plan(self, plan: dict) -> None:
         """Start a planned move (from :meth:`plan_field`), replacing any motion with

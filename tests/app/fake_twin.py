@@ -74,6 +74,15 @@ class FakeTwin:
         n = math.ceil(lead_s / self.period_s) if lead_s > 0 and np.any(self.v) else 0
         return SimpleNamespace(time_s=(self._k + n) * self.period_s, r=self.q.copy())
 
+    @property
+    def planner(self) -> SimpleNamespace:
+        """What the supervisor plans with off the loop (the real twin's FieldPlanner)."""
+
+        def plan(direction, magnitude_T=None, point_m=None, *, start) -> dict:
+            return self.plan_field(direction, magnitude_T, point_m, start=start)
+
+        return SimpleNamespace(plan=plan)
+
     def plan_field(self, direction, magnitude_T=None, point_m=None, start=None) -> dict:
         t_end = time.monotonic() + 30.0
         while self.plan_gate and not os.path.exists(self.plan_gate) and time.monotonic() < t_end:

@@ -135,6 +135,24 @@ def test_a_plan_made_ahead_joins_the_reference_where_the_motion_brings_it(twin, 
         twin.start_plan(plan3)
 
 
+def test_the_planner_depends_on_the_configuration_and_the_start_only(twin, suite_cfg):
+    """The planning thread plans with ``twin.planner``, never the twin: a planner of a
+    fresh twin gives the same plan from the same start as the moving twin's, and its
+    limits cannot be written."""
+    from twin.live import FieldPlanner, LiveTwin
+
+    twin.start_plan(twin.plan_field([1, 0, 0]))
+    _seconds(twin, 0.3)
+    ahead = twin.planning_start(0.15)
+    mine = twin.plan_field([0, 0, 1], start=ahead)
+    other = LiveTwin(suite_cfg).planner.plan([0, 0, 1], start=ahead)
+    assert mine == other and mine["stop_first_s"] > 0
+    assert isinstance(twin.planner, FieldPlanner)
+    assert set(vars(twin.planner)) == {"cfg", "period_s", "soft_lo", "soft_hi", "a_max"}
+    with pytest.raises(ValueError, match="read-only"):
+        twin.planner.a_max[0] = 1.0
+
+
 def test_the_compiled_code_releases_the_gil():
     """The worker plans on a thread beside the loop: the compiled code of both (the
     servo kernel, the plants, the field, the IK) runs without the GIL, so neither holds
