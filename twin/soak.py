@@ -7,6 +7,9 @@ value in the state, no joint beyond its hard limits (and none beyond its soft li
 the zeta-phi bound by more than the servo's following error; the reference's own excess
 over them is reported apart), no fault, and the process's memory flat.
 
+Each target is planned the way the console's worker plans it, ahead of the reference
+while the loop runs on, and joined at its tick (:func:`run`).
+
 ``python -m twin.soak --minutes 60`` is the hour of issue #8 (``make soak``); the tests
 run a few simulated minutes.
 """
@@ -23,7 +26,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from twin.config import SuiteConfig
-from twin.live import LiveTwin, Unreachable
+from twin.live import LiveTwin, StalePlan, Unreachable
 
 
 def rss_bytes() -> int:
@@ -44,6 +47,9 @@ class SoakReport:
     stops: int = 0
     replacements: int = 0
     jogs: int = 0
+    joined_moving: int = 0  # plans made ahead of a moving reference, joined at their tick
+    superseded: int = 0  # plans dropped by a STOP while they waited for their tick
+    stale_plans: int = 0  # plans refused at their tick although nothing changed the motion
     nonfinite: int = 0
     hard_limit_crossings: int = 0
     soft_limit_excess_max: float = 0.0
@@ -72,6 +78,11 @@ def _random_direction(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+# the range of the console's planning lead (app.supervisor.Supervisor.plan_lead_s clamps
+# to it): how far ahead of a moving reference the worker joins a plan computed off the loop
+LEAD_RANGE_S = (0.05, 1.0)
+
+
 def run(
     cfg: SuiteConfig,
     minutes: float = 60.0,
@@ -83,45 +94,92 @@ def run(
 ) -> SoakReport:
     """Run ``minutes`` of simulated navigation; returns the report (never raises on a
     safety finding: it counts it).  ``stop_share`` of the targets are interrupted by a
-    STOP, ``replace_share`` by a new target, mid-move."""
+    STOP, ``replace_share`` by a new target, mid-move.
+
+    Targets go the way the console's worker takes them (app/worker.py): planned from
+    :meth:`LiveTwin.planning_start` with a lead drawn from :data:`LEAD_RANGE_S`, while the
+    loop runs on for that lead, and started on the tick the plan joins.  A STOP in between
+    supersedes the waiting plan, as the supervisor's motion epoch does; a plan refused at
+    its tick although nothing changed the motion is counted (``stale_plans``: a finding)."""
     rng = np.random.default_rng(seed)
     twin = LiveTwin(cfg)
     rep = SoakReport()
     block = twin.planner_ticks
-    total_blocks = int(minutes * 60.0 / (block * twin.period_s))
+    period = twin.period_s
     zb = cfg.manipulator.zeta_phi_bound
     rss_t, rss_v = [], []
     rep.rss_start_bytes = rss_bytes()
     t_wall = time.perf_counter()
     twin.advance(block)
     twin.hold()
+    t_end = twin.time_s + minutes * 60.0
     next_event = 0.0
     stop_pending = None
     replace_pending = None
     on_arc = False
-    for b in range(total_blocks):
+    # a plan made ahead, waiting for its tick: (plan, join time, mid-move replacement?)
+    waiting: tuple[dict, float, bool] | None = None
+
+    def plan_ahead(replacing: bool) -> bool:
+        nonlocal waiting
+        mag = float(rng.choice(cfg.target.field_magnitude_choices_T))
+        lead = float(rng.uniform(*LEAD_RANGE_S))
+        ps = twin.planning_start(lead)
+        try:
+            plan = twin.plan_field(_random_direction(rng), magnitude_T=mag, start=ps)
+        except Unreachable:
+            rep.unreachable += 1
+            return False
+        # at rest a plan joins whenever it is ready: the loop runs on for its planning time
+        join_s = ps.time_s if ps.time_s > twin.time_s else twin.time_s + lead
+        waiting = (plan, join_s, replacing)
+        return True
+
+    def join(plan: dict, replacing: bool) -> None:
+        nonlocal on_arc, next_event, stop_pending, replace_pending
+        t = twin.time_s
+        try:
+            twin.start_plan(plan)
+        except StalePlan:
+            rep.stale_plans += 1
+            return
+        if plan["stop_first_s"] > 0.0:
+            rep.joined_moving += 1
+        on_arc = bool(plan["arc"])
+        if replacing:
+            rep.replacements += 1
+        else:
+            rep.targets += 1
+            u = rng.random()
+            if u < stop_share:
+                stop_pending = t + rng.uniform(0.1, 0.9) * plan["duration_s"]
+            elif u < stop_share + replace_share:
+                replace_pending = t + rng.uniform(0.2, 0.8) * plan["duration_s"]
+        next_event = t + plan["duration_s"] + rng.uniform(*dwell_s)
+
+    b = 0
+    while twin.time_s < t_end - 1e-9:
         t = twin.time_s
         if twin.mode == "fault":
             rep.faults.append(f"{t:.2f} s: {twin.fault_reason}")
             twin.hold()
+            waiting = None
         if stop_pending is not None and t >= stop_pending:
             twin.stop()
             rep.stops += 1
             stop_pending = None
-        if replace_pending is not None and t >= replace_pending:
+            if waiting is not None:  # superseded, as the supervisor's epoch does
+                waiting = None
+                rep.superseded += 1
+        if waiting is not None and t >= waiting[1] - 1e-9:
+            plan, _, replacing = waiting
+            waiting = None
+            join(plan, replacing)
+        if replace_pending is not None and t >= replace_pending and waiting is None:
             replace_pending = None
             if twin.mode == "moving":
-                mag = float(rng.choice(cfg.target.field_magnitude_choices_T))
-                try:
-                    plan = twin.plan_field(_random_direction(rng), magnitude_T=mag)
-                except Unreachable:
-                    rep.unreachable += 1
-                else:
-                    twin.start_plan(plan)
-                    on_arc = bool(plan["arc"])
-                    rep.replacements += 1
-                    next_event = t + plan["duration_s"] + rng.uniform(*dwell_s)
-        if t >= next_event and twin.mode in ("ready", "stopped"):
+                plan_ahead(replacing=True)
+        if t >= next_event and twin.mode in ("ready", "stopped") and waiting is None:
             if twin.mode == "stopped":
                 twin.hold()
             u = rng.random()
@@ -134,25 +192,14 @@ def run(
                 on_arc = False
                 rep.jogs += 1
                 next_event = t + 0.25
-            else:
-                mag = float(rng.choice(cfg.target.field_magnitude_choices_T))
-                try:
-                    plan = twin.plan_field(_random_direction(rng), magnitude_T=mag)
-                except Unreachable:
-                    rep.unreachable += 1
-                    next_event = t + 0.1
-                else:
-                    twin.start_plan(plan)
-                    on_arc = bool(plan["arc"])
-                    rep.targets += 1
-                    u = rng.random()
-                    if u < stop_share:
-                        stop_pending = t + rng.uniform(0.1, 0.9) * plan["duration_s"]
-                    elif u < stop_share + replace_share:
-                        replace_pending = t + rng.uniform(0.2, 0.8) * plan["duration_s"]
-                    next_event = t + plan["duration_s"] + rng.uniform(*dwell_s)
-        twin.advance(block)
+            elif not plan_ahead(replacing=False):
+                next_event = t + 0.1
+        n = block
+        if waiting is not None:  # stop on the waiting plan's tick, as the worker does
+            n = min(n, max(1, round((waiting[1] - twin.time_s) / period)))
+        twin.advance(n)
         snap = twin.snapshot()
+        t = twin.time_s
         q = twin.sim.joint_positions.reshape(6)
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(snap["field_T"]))):
             rep.nonfinite += 1
@@ -188,7 +235,8 @@ def run(
             rss_t.append(twin.time_s)
             rss_v.append(rss_bytes())
             if progress is not None:
-                progress(b / total_blocks)
+                progress(1.0 - (t_end - t) / (minutes * 60.0))
+        b += 1
     rep.simulated_s = twin.time_s
     rep.wall_s = time.perf_counter() - t_wall
     rep.rss_end_bytes = rss_bytes()
@@ -214,7 +262,12 @@ def main(argv: list[str] | None = None) -> int:
         progress=lambda f: print(f"soak {100 * f:5.1f} %", file=sys.stderr),
     )
     print(rep.to_json())
-    ok = rep.nonfinite == 0 and rep.hard_limit_crossings == 0 and not rep.faults
+    ok = (
+        rep.nonfinite == 0
+        and rep.hard_limit_crossings == 0
+        and not rep.faults
+        and rep.stale_plans == 0
+    )
     return 0 if ok else 1
 
 

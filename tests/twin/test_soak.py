@@ -13,6 +13,10 @@ def test_soak_two_minutes(suite_cfg):
     rep = run(suite_cfg, minutes=2.0, seed=3, stop_share=0.2, replace_share=0.5)
     assert rep.targets >= 10, rep  # it really navigated
     assert rep.stops >= 1 and rep.replacements >= 1, rep
+    # targets planned ahead as the worker plans them: some joined a moving reference at
+    # their tick, and none was refused there (planning_start predicted the reference)
+    assert rep.joined_moving >= 1, rep
+    assert rep.stale_plans == 0, rep
     # the reference itself (plans, seams, stops) never leaves the soft limits or the bound
     assert rep.reference_soft_limit_excess_max <= 1e-9, rep
     assert rep.reference_bound_excess_max_m <= 1e-9, rep
