@@ -7,8 +7,12 @@ then for ``seconds`` of wall time:
   (receive time minus the state's ``published_unix_s``; same machine, same clock);
 - a REST load of ``rps`` requests per second (GET /state and POST /control/heartbeat from
   the lease holder, half each) measures latency;
-- the lease holder sends field targets every few seconds and measures the time from
-  the command to the first motion reported by telemetry;
+- the lease holder sends a field target every 4 s, on its own task beside the REST load
+  (a target's answer comes when its plan has started, 0.1-0.5 s), and measures the time
+  from the command to the first motion reported by telemetry; every answer that is not a
+  success (a refused target, a heartbeat refused because the lease was lost) is counted
+  by request and status with its first reason, and an accepted target after which
+  nothing moves within 10 s is counted too;
 
 and reads the live loop's own statistics at the end (lag histogram, lag warnings, the
 largest lag).  Only loopback addresses are used; every loop is bounded in time.
@@ -77,6 +81,13 @@ async def _telemetry_client(url: str, token: str, stop: float, out: dict) -> Non
     out["ages"] = ages
 
 
+def _refusal(counts: dict[str, int], first: dict[str, str], what: str, r: httpx.Response) -> None:
+    key = f"{what} {r.status_code}"
+    counts[key] = counts.get(key, 0) + 1
+    if key not in first:
+        first[key] = r.text[:300]
+
+
 def _moving(s: dict) -> bool:
     for m in s.get("joints", {}).values():
         for j in m.values():
@@ -93,40 +104,71 @@ async def _run_load(base: str, ws_url: str, token: str, seconds: float, clients:
     lat: list[float] = []
     errors = 0
     motion_latency: list[float] = []
+    target_answer: list[float] = []
+    # every answer that was not a success, by request and status, with the first reason:
+    # a lost lease or a refused target must show in the figures, not only in fewer targets
+    refused: dict[str, int] = {}
+    first_refusal: dict[str, str] = {}
+    targets_sent = 0
+    no_motion = 0
+    # the longest wall time between two heartbeats sent (the client's own starvation)
+    hb_gap_max = 0.0
     headers = {"Authorization": f"Bearer {token}"}
-    async with httpx.AsyncClient(base_url=base, headers=headers, timeout=10.0) as c:
-        (await c.post("/control/acquire", json={})).raise_for_status()
+
+    async def rest_load(c: httpx.AsyncClient) -> None:
+        """GET /state and the lease holder's heartbeat, half each, at ``rps``."""
+        nonlocal errors, hb_gap_max
         k = 0
+        hb_last: float | None = None
         t_next = time.time()
-        next_target = time.time() + 2.0
-        directions = [[0, 1, 0], [1, 0, 1], [0, 1, 1], [-1, 1, 0], [0, 0, 1], [1, 1, 0]]
-        pending: tuple[float, int] | None = None
         while time.time() < stop:
-            # the lease holder's heartbeat never waits behind the load
-            if k % 2 == 0:
-                path, method = "/state", "GET"
-            else:
-                path, method = "/control/heartbeat", "POST"
+            path, method = ("/state", "GET") if k % 2 == 0 else ("/control/heartbeat", "POST")
             t0 = time.perf_counter()
+            if method == "POST":
+                if hb_last is not None:
+                    hb_gap_max = max(hb_gap_max, t0 - hb_last)
+                hb_last = t0
             r = await (c.get(path) if method == "GET" else c.post(path, json={}))
             lat.append(time.perf_counter() - t0)
             errors += r.status_code >= 500
+            if r.status_code >= 400:
+                _refusal(refused, first_refusal, f"{method} {path}", r)
             k += 1
-            if time.time() >= next_target and pending is None:
-                d = directions[len(motion_latency) % len(directions)]
-                t_cmd = time.time()
-                r = await c.post("/field/target", json={"direction": d})
-                if r.status_code == 200:
-                    pending = (t_cmd, len(outs[0].get("motion_events", [])))
-                next_target = time.time() + 4.0
-            if pending is not None:
-                ev = outs[0].get("motion_events", [])
-                hit = next((t for t, mv in ev[pending[1] :] if mv and t >= pending[0]), None)
-                if hit is not None:
-                    motion_latency.append(hit - pending[0])
-                    pending = None
             t_next += 1.0 / rps
             await asyncio.sleep(max(0.0, t_next - time.time()))
+
+    async def targets(c: httpx.AsyncClient) -> None:
+        """A field target every 4 s, beside the load (as the console's heartbeats come
+        from a Web Worker, not from behind a target request): the time from the command
+        to the first motion in telemetry."""
+        nonlocal errors, targets_sent, no_motion
+        directions = [[0, 1, 0], [1, 0, 1], [0, 1, 1], [-1, 1, 0], [0, 0, 1], [1, 1, 0]]
+        await asyncio.sleep(2.0)
+        while time.time() < stop - 1.0:
+            d = directions[targets_sent % len(directions)]
+            t_cmd = time.time()
+            mark = len(outs[0].get("motion_events", []))
+            r = await c.post("/field/target", json={"direction": d})
+            target_answer.append(time.time() - t_cmd)
+            targets_sent += 1
+            errors += r.status_code >= 500
+            if r.status_code == 200:
+                while time.time() < min(stop, t_cmd + 10.0):
+                    ev = outs[0].get("motion_events", [])
+                    hit = next((t for t, mv in ev[mark:] if mv and t >= t_cmd), None)
+                    if hit is not None:
+                        motion_latency.append(hit - t_cmd)
+                        break
+                    await asyncio.sleep(0.01)
+                else:
+                    no_motion += time.time() < stop  # accepted, but nothing moved in 10 s
+            else:
+                _refusal(refused, first_refusal, "POST /field/target", r)
+            await asyncio.sleep(max(0.0, t_cmd + 4.0 - time.time()))
+
+    async with httpx.AsyncClient(base_url=base, headers=headers, timeout=10.0) as c:
+        (await c.post("/control/acquire", json={})).raise_for_status()
+        await asyncio.gather(rest_load(c), targets(c))
         loop_stats = (await c.get("/state")).json().get("loop", {})
         with contextlib.suppress(httpx.HTTPError):
             await c.post("/stop", json={})
@@ -142,6 +184,13 @@ async def _run_load(base: str, ws_url: str, token: str, seconds: float, clients:
         "telemetry_rate_hz_min": float(min(rates)) if rates else None,
         "telemetry_age_p50_ms": 1e3 * (_pct(ages, 50) or 0.0),
         "telemetry_age_p99_ms": 1e3 * (_pct(ages, 99) or 0.0),
+        "heartbeat_gap_max_ms": 1e3 * hb_gap_max,
+        "targets_sent": targets_sent,
+        "targets_without_motion": no_motion,
+        "target_answer_ms_p50": 1e3 * (_pct(target_answer, 50) or 0.0),
+        "target_answer_ms_max": 1e3 * max(target_answer, default=0.0),
+        "refused": refused,
+        "first_refusal": first_refusal,
         "command_to_first_motion_ms": [1e3 * x for x in motion_latency],
         "loop": loop_stats,
     }
