@@ -212,11 +212,15 @@ class Stop:
     decelerates at a constant rate to standstill, none beyond its acceleration limit.
 
     By default the joints are synchronized along the current path tangent (all reach
-    standstill together at ``t0 + duration``).  :meth:`plan` given the zeta-phi bound
-    keeps it: where the tangent would leave the bound (it did, by up to 49 um, as a path
-    along the bound curves away from its tangent), that manipulator's zeta and phi
-    decelerate harder, within their limits, so they stop sooner and short of it.  If no
-    tried pair of rates keeps it, the synchronized stop stands.
+    standstill together at ``t0 + duration``).  :meth:`plan` given the soft limits keeps
+    them: a joint whose synchronized stop would pass its limit (a path turning near a
+    limit while another joint's deceleration sets the stop's length: 8.7 mrad past Phi's
+    in an hour's soak) decelerates harder, within its acceleration limit, and stops short
+    of it.  Given the zeta-phi bound it keeps that too: where the tangent would leave the
+    bound (it did, by up to 49 um, as a path along the bound curves away from its
+    tangent), that manipulator's zeta and phi decelerate harder, within their limits, so
+    they stop sooner and short of it.  If no tried pair of rates keeps it, the stop
+    without that change stands.  No joint stops later than in the synchronized stop.
     """
 
     t0: float
@@ -241,26 +245,35 @@ class Stop:
         v0: np.ndarray,
         a_max: np.ndarray,
         bound: ZetaPhiBound | None = None,
+        limits: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> Stop:
         T = float(np.max(np.abs(v0) / a_max))
         st = Stop(t0, r0.copy(), v0.copy(), T)
-        if bound is None or T <= 0.0:
+        if (bound is None and limits is None) or T <= 0.0:
             return st
         base = np.abs(v0) / T
         decel = base.copy()
-        for m in (0, 1):
-            iz, ip = 3 * m, 3 * m + 2
-            # what the start already exceeds (a reset held a pose past it) is the floor
-            floor = max(0.0, float(r0[iz] - bound.zeta_max(float(r0[ip]))))
-            if st._bound_excess(bound, m, decel) <= floor + 1e-12:
-                continue
-            for fz, fp in Stop.BOUND_TRIES:
-                d = decel.copy()
-                d[iz] = min(base[iz] * fz, a_max[iz])
-                d[ip] = min(base[ip] * fp, a_max[ip])
-                if st._bound_excess(bound, m, d) <= floor + 1e-12:
-                    decel = d
-                    break
+        if limits is not None:
+            # the room ahead of each joint's motion to its soft limit; a joint already
+            # past it (a reset held a pose there) stops at once within its limit
+            lo, hi = limits
+            room = np.where(v0 > 0.0, hi - r0, r0 - lo)
+            need = np.divide(v0 * v0, 2.0 * room, out=np.full(6, np.inf), where=room > 0.0)
+            decel = np.where(v0 != 0.0, np.minimum(np.maximum(decel, need), a_max), decel)
+        if bound is not None:
+            for m in (0, 1):
+                iz, ip = 3 * m, 3 * m + 2
+                # what the start already exceeds (a reset held a pose past it) is the floor
+                floor = max(0.0, float(r0[iz] - bound.zeta_max(float(r0[ip]))))
+                if st._bound_excess(bound, m, decel) <= floor + 1e-12:
+                    continue
+                for fz, fp in Stop.BOUND_TRIES:
+                    d = decel.copy()
+                    d[iz] = min(max(decel[iz], base[iz] * fz), a_max[iz])
+                    d[ip] = min(max(decel[ip], base[ip] * fp), a_max[ip])
+                    if st._bound_excess(bound, m, d) <= floor + 1e-12:
+                        decel = d
+                        break
         if np.array_equal(decel, base):
             return st
         t_stop = np.divide(np.abs(v0), decel, out=np.zeros(6), where=decel > 0)
@@ -1036,7 +1049,12 @@ class LiveTwin:
         if self.mode == "fault" and category == 2:
             return 0.0
         st = Stop.plan(
-            self.time_s, self.ref_r, self.ref_v, self.a_max, self.cfg.manipulator.zeta_phi_bound
+            self.time_s,
+            self.ref_r,
+            self.ref_v,
+            self.a_max,
+            self.cfg.manipulator.zeta_phi_bound,
+            limits=(self.soft_lo, self.soft_hi),
         )
         self.motion = st
         self._brake_after_stop = category == 1

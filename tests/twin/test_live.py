@@ -212,6 +212,44 @@ def test_stop_mid_move_keeps_the_zeta_phi_bound(twin):
     assert stops >= 5 and kept >= 1  # the tangent stop would have left the bound
 
 
+def test_stop_keeps_the_soft_limits_where_the_tangent_would_pass_them(twin):
+    """The hour's soak stopped a field rotation with right.theta at 3.48 rad/s (its
+    deceleration sets the synchronized stop's 174 ms) and right.phi 6.8 mrad from its
+    soft limit, heading for it at 0.174 rad/s while the path turned: along the tangent
+    phi ran 15 mrad, 8.4 past the limit.  Phi now decelerates harder, within its limit."""
+    from twin.live import Stop
+
+    r0 = np.array([0.1674, -1.9856, 0.7591, 0.0992, 0.7978, -1.0753])
+    v0 = np.array([-0.0225, -0.6805, 0.4586, 0.022, 3.4844, -0.1743])
+    tangent = Stop.plan(0.0, r0, v0, twin.a_max)
+    assert tangent.rest[5] < twin.soft_lo[5] - 8e-3  # the old stop: 8.4 mrad past
+    twin.ref_r, twin.ref_v = r0.copy(), v0.copy()
+    planned = twin.stop()
+    st = twin.motion
+    assert planned == st.duration <= tangent.duration + 1e-12
+    t = np.linspace(0.0, tangent.duration, 400) + st.t0
+    r, rd, rdd = st.sample(t)
+    assert np.all(r >= twin.soft_lo - 1e-12) and np.all(r <= twin.soft_hi + 1e-12)
+    assert np.all(np.abs(rdd) <= twin.a_max + 1e-9) and np.all(np.abs(rd[-1]) < 1e-12)
+    np.testing.assert_allclose(st.rest[:5], tangent.rest[:5], atol=1e-12)  # the rest as before
+
+    # seeded states near the limits, each stoppable within them at the joints' rates
+    rng = np.random.default_rng(5)
+    lo, hi = twin.soft_lo, twin.soft_hi
+    for _ in range(300):
+        v = rng.uniform(-1.0, 1.0, 6) * twin.v_max
+        room = rng.uniform(0.0, 3.0, 6) * v * v / (2.0 * twin.a_max)
+        r = np.where(v > 0, hi - room, lo + room)
+        r = np.clip(r, lo, hi)
+        feasible = v * v / (2.0 * twin.a_max) <= np.where(v > 0, hi - r, r - lo) + 1e-12
+        st = Stop.plan(0.0, r, v, twin.a_max, limits=(lo, hi))
+        rest = st.rest
+        ok = (rest >= lo - 1e-12) & (rest <= hi + 1e-12)
+        assert np.all(ok[feasible]), (r, v)
+        a, _ = st._rates()
+        assert np.all(a <= twin.a_max * (1 + 1e-12))
+
+
 def test_unreachable_plan_raises_with_what_reaches(twin):
     with pytest.raises(Unreachable) as exc:
         twin.plan_field([0.0, 1.0, 0.0], magnitude_T=0.1)  # 100 mT along y: > 83.7 mT reachable
