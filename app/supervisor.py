@@ -47,6 +47,11 @@ EventSink = Callable[[str, dict[str, Any], str, float], None]
 
 
 class Twin(Protocol):
+    """What the supervisor drives (twin.live.LiveTwin; tests/app/fake_twin.py).  A twin
+    that also has ``planning_start(lead_s)`` and a ``planner`` (``plan(direction,
+    magnitude_T, point_m, *, start)``, configuration only) has its field plans computed
+    off the loop; one without plans in line, with the clock paused."""
+
     period_s: float
     time_s: float
 
@@ -529,7 +534,8 @@ class Supervisor:
         command, or a twin that cannot say where a plan joins it: handle it in line).
         A target is judged now (lease, latch, seq) so a refusal answers at once, and it
         supersedes any target still being planned."""
-        if kind not in ("plan", "target") or not hasattr(self.twin, "planner"):
+        plans_off_loop = hasattr(self.twin, "planner") and hasattr(self.twin, "planning_start")
+        if kind not in ("plan", "target") or not plans_off_loop:
             return None
         args = dict(p)
         if kind == "target":

@@ -30,6 +30,48 @@ class Unreachable(ValueError):
         self.nearest = nearest
 
 
+class FakePlanner:
+    """The stand-in's plans: a made-up rule from a direction to goal joints."""
+
+    #: a slow planner, for the tests of planning off the loop: each plan waits until this
+    #: file exists (the test opens the gate), at most 30 s
+    plan_gate = os.environ.get("MNS_FAKE_PLAN_GATE")
+
+    def __init__(self, cfg, v_max: np.ndarray, a_max: np.ndarray) -> None:
+        self.cfg = cfg
+        self.v_max = v_max
+        self.a_max = a_max
+
+    def plan(self, direction, magnitude_T=None, point_m=None, *, start) -> dict:
+        t_end = time.monotonic() + 30.0
+        while self.plan_gate and not os.path.exists(self.plan_gate) and time.monotonic() < t_end:
+            time.sleep(0.01)
+        q = start.r
+        d = np.asarray(direction, float)
+        d = d / np.linalg.norm(d)
+        if d[1] < -0.9:
+            raise Unreachable("the magnets cannot point the field straight down", [0.0, -0.8, 0.6])
+        theta = 0.5 * math.atan2(d[0], d[2])
+        # inside the soft limits (+-62 deg) for every direction, as the real IK is: a rule
+        # that reached 72 deg for [0, 1, 0] drove the stand-in beyond its hard limit
+        phi = 0.6 * math.asin(max(-1.0, min(1.0, d[1])))
+        zeta = 0.1 * abs(float(d[0]))  # slow (0.1 m/s): moves last about a second
+        goal = [zeta, theta, phi, zeta, -theta, phi]
+        dq = np.abs(np.asarray(goal) - q)
+        dur = float(np.max(dq / self.v_max + self.v_max / self.a_max))
+        return {
+            "goal": {
+                m: {j: goal[3 * a + i] for i, j in enumerate(JOINTS)}
+                for a, m in enumerate(MANIPULATORS)
+            },
+            "duration_s": dur,
+            "direction": d.tolist(),
+            "magnitude_T": magnitude_T or self.cfg.target.field_magnitude_T,
+            "point_m": point_m or list(self.cfg.target.point_m),
+            "field_path": [d.tolist()],
+        }
+
+
 class FakeTwin:
     def __init__(self, cfg, joints: dict | None = None) -> None:
         self.cfg = cfg
@@ -39,6 +81,9 @@ class FakeTwin:
         self.v_max = np.array([x.velocity_max for x in lim] * 2)
         self.a_max = np.array([x.acceleration_max for x in lim] * 2)
         self.v_jog = np.array([x.jog_velocity_max for x in lim] * 2)
+        #: what the supervisor plans with off the loop (the real twin's FieldPlanner):
+        #: made of the configuration only, so a plan cannot read the running state
+        self.planner = FakePlanner(cfg, self.v_max.copy(), self.a_max.copy())
         self.q = np.zeros(6)
         if joints:
             self.q = np.array([float(joints[m][j]) for m in MANIPULATORS for j in JOINTS])
@@ -64,53 +109,16 @@ class FakeTwin:
             for a, m in enumerate(MANIPULATORS)
         }
 
-    #: a slow planner, for the tests of planning off the loop: each plan waits until this
-    #: file exists (the test opens the gate), at most 30 s
-    plan_gate = os.environ.get("MNS_FAKE_PLAN_GATE")
-
     def planning_start(self, lead_s: float = 0.0) -> SimpleNamespace:
         """Where a plan joins (the real twin predicts the reference; this one's plans
         are goals, so only the join tick matters)."""
         n = math.ceil(lead_s / self.period_s) if lead_s > 0 and np.any(self.v) else 0
         return SimpleNamespace(time_s=(self._k + n) * self.period_s, r=self.q.copy())
 
-    @property
-    def planner(self) -> SimpleNamespace:
-        """What the supervisor plans with off the loop (the real twin's FieldPlanner)."""
-
-        def plan(direction, magnitude_T=None, point_m=None, *, start) -> dict:
-            return self.plan_field(direction, magnitude_T, point_m, start=start)
-
-        return SimpleNamespace(plan=plan)
-
     def plan_field(self, direction, magnitude_T=None, point_m=None, start=None) -> dict:
-        t_end = time.monotonic() + 30.0
-        while self.plan_gate and not os.path.exists(self.plan_gate) and time.monotonic() < t_end:
-            time.sleep(0.01)
-        q = self.q if start is None else start.r
-        d = np.asarray(direction, float)
-        d = d / np.linalg.norm(d)
-        if d[1] < -0.9:
-            raise Unreachable("the magnets cannot point the field straight down", [0.0, -0.8, 0.6])
-        theta = 0.5 * math.atan2(d[0], d[2])
-        # inside the soft limits (+-62 deg) for every direction, as the real IK is: a rule
-        # that reached 72 deg for [0, 1, 0] drove the stand-in beyond its hard limit
-        phi = 0.6 * math.asin(max(-1.0, min(1.0, d[1])))
-        zeta = 0.1 * abs(float(d[0]))  # slow (0.1 m/s): moves last about a second
-        goal = [zeta, theta, phi, zeta, -theta, phi]
-        dq = np.abs(np.asarray(goal) - q)
-        dur = float(np.max(dq / self.v_max + self.v_max / self.a_max))
-        return {
-            "goal": {
-                m: {j: goal[3 * a + i] for i, j in enumerate(JOINTS)}
-                for a, m in enumerate(MANIPULATORS)
-            },
-            "duration_s": dur,
-            "direction": d.tolist(),
-            "magnitude_T": magnitude_T or self.cfg.target.field_magnitude_T,
-            "point_m": point_m or list(self.cfg.target.point_m),
-            "field_path": [d.tolist()],
-        }
+        if start is None:
+            start = SimpleNamespace(time_s=self.time_s, r=self.q.copy())
+        return self.planner.plan(direction, magnitude_T, point_m, start=start)
 
     def start_plan(self, plan: dict) -> None:
         g = plan["goal"]
