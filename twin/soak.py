@@ -48,7 +48,7 @@ class SoakReport:
     replacements: int = 0
     jogs: int = 0
     joined_moving: int = 0  # plans made ahead of a moving reference, joined at their tick
-    superseded: int = 0  # plans dropped by a STOP while they waited for their tick
+    superseded: int = 0  # plans dropped by a STOP (or a fault) while they waited
     stale_plans: int = 0  # plans refused at their tick although nothing changed the motion
     nonfinite: int = 0
     hard_limit_crossings: int = 0
@@ -91,16 +91,21 @@ def run(
     progress=None,
     stop_share: float = 0.1,
     replace_share: float = 0.1,
+    stop_waiting_share: float = 0.05,
 ) -> SoakReport:
     """Run ``minutes`` of simulated navigation; returns the report (never raises on a
     safety finding: it counts it).  ``stop_share`` of the targets are interrupted by a
-    STOP, ``replace_share`` by a new target, mid-move.
+    STOP, ``replace_share`` by a new target, mid-move; ``stop_waiting_share`` of the plans
+    by a STOP while they wait for their tick.
 
     Targets go the way the console's worker takes them (app/worker.py): planned from
     :meth:`LiveTwin.planning_start` with a lead drawn from :data:`LEAD_RANGE_S`, while the
-    loop runs on for that lead, and started on the tick the plan joins.  A STOP in between
-    supersedes the waiting plan, as the supervisor's motion epoch does; a plan refused at
-    its tick although nothing changed the motion is counted (``stale_plans``: a finding)."""
+    loop runs on for that lead, and started on the tick the plan joins.  A STOP or a fault
+    in between supersedes the waiting plan, as the supervisor's motion epoch and latch do;
+    a plan refused at its tick although nothing changed the motion is counted
+    (``stale_plans``: a finding).  Plans are computed in line here, so they are never late
+    for their tick: the worker's replanning of late plans is tested apart
+    (tests/app/test_supervisor.py)."""
     rng = np.random.default_rng(seed)
     twin = LiveTwin(cfg)
     rep = SoakReport()
@@ -121,7 +126,7 @@ def run(
     waiting: tuple[dict, float, bool] | None = None
 
     def plan_ahead(replacing: bool) -> bool:
-        nonlocal waiting
+        nonlocal waiting, stop_pending
         mag = float(rng.choice(cfg.target.field_magnitude_choices_T))
         lead = float(rng.uniform(*LEAD_RANGE_S))
         ps = twin.planning_start(lead)
@@ -133,18 +138,20 @@ def run(
         # at rest a plan joins whenever it is ready: the loop runs on for its planning time
         join_s = ps.time_s if ps.time_s > twin.time_s else twin.time_s + lead
         waiting = (plan, join_s, replacing)
+        if stop_pending is None and rng.random() < stop_waiting_share:
+            stop_pending = float(rng.uniform(twin.time_s, join_s))
         return True
 
     def join(plan: dict, replacing: bool) -> None:
         nonlocal on_arc, next_event, stop_pending, replace_pending
         t = twin.time_s
+        moving = bool(np.any(twin.ref_v))
         try:
             twin.start_plan(plan)
         except StalePlan:
             rep.stale_plans += 1
             return
-        if plan["stop_first_s"] > 0.0:
-            rep.joined_moving += 1
+        rep.joined_moving += moving
         on_arc = bool(plan["arc"])
         if replacing:
             rep.replacements += 1
@@ -163,7 +170,9 @@ def run(
         if twin.mode == "fault":
             rep.faults.append(f"{t:.2f} s: {twin.fault_reason}")
             twin.hold()
-            waiting = None
+            if waiting is not None:  # refused at its tick (latched), as in the worker
+                waiting = None
+                rep.superseded += 1
         if stop_pending is not None and t >= stop_pending:
             twin.stop()
             rep.stops += 1

@@ -10,12 +10,15 @@ from twin.soak import run
 
 def test_soak_two_minutes(suite_cfg):
     # more STOPs and mid-move replacements than the hour's one in ten each, to meet them
-    rep = run(suite_cfg, minutes=2.0, seed=3, stop_share=0.2, replace_share=0.5)
+    rep = run(
+        suite_cfg, minutes=2.0, seed=3, stop_share=0.2, replace_share=0.5, stop_waiting_share=0.15
+    )
     assert rep.targets >= 10, rep  # it really navigated
     assert rep.stops >= 1 and rep.replacements >= 1, rep
     # targets planned ahead as the worker plans them: some joined a moving reference at
     # their tick, and none was refused there (planning_start predicted the reference)
-    assert rep.joined_moving >= 1, rep
+    # and a STOP while one waited for its tick dropped it, nothing started
+    assert rep.joined_moving >= 1 and rep.superseded >= 1, rep
     assert rep.stale_plans == 0, rep
     # the reference itself (plans, seams, stops) never leaves the soft limits or the bound
     assert rep.reference_soft_limit_excess_max <= 1e-9, rep
