@@ -54,7 +54,21 @@ def zpk_to_tf(gain: float, zeros: ArrayLike, poles: ArrayLike) -> tuple[FloatArr
     """
     num = gain * np.poly(np.asarray(zeros, dtype=complex))
     den = np.poly(np.asarray(poles, dtype=complex))
-    return np.real_if_close(num).astype(float), np.real_if_close(den).astype(float)
+    return _real_poly(num, "zeros"), _real_poly(den, "poles")
+
+
+def _real_poly(c: np.ndarray, what: str) -> FloatArray:
+    """The real coefficients of a polynomial of conjugate-paired roots.  Roots computed
+    numerically (a synthesized controller's) pair only to rounding, so np.poly leaves
+    imaginary parts of rounding size relative to the coefficients, not absolutely small
+    (np.real_if_close's test): 1e-9 relative is rounding, more is unpaired roots."""
+    c = np.asarray(c)
+    if np.iscomplexobj(c):
+        scale = max(float(np.max(np.abs(c))), np.finfo(float).tiny)
+        if float(np.max(np.abs(c.imag))) > 1e-9 * scale:
+            raise ValueError(f"complex {what} must come in conjugate pairs")
+        c = c.real
+    return np.asarray(c, dtype=float)
 
 
 def loop_tf(loop: LinearLoop) -> tuple[FloatArray, FloatArray]:

@@ -174,3 +174,17 @@ def test_sampled_loop_step_matches_python_control_discrete_loop(phi_loop):
 def test_matched_c2d_rejects_unstable_pole():
     with pytest.raises(ValueError, match="left half plane"):
         linear.matched_c2d(1.0, [], [-1.0, 0.0, -2.0], TS)
+
+
+def test_zpk_to_tf_takes_roots_paired_only_to_rounding():
+    """A synthesized controller's roots pair only to rounding (slycot's C(s): zeros
+    -6.598 +- 6.261j, gain 3.9e3): np.poly then leaves imaginary parts of 1e-9 on
+    coefficients of 1e7, which np.real_if_close's absolute test kept complex."""
+    a = -6.59788634 + 6.26057808j
+    z = np.array([-300.0, a, np.conj(a) * (1 + 4e-16)])  # paired to rounding, not exactly
+    assert np.max(np.abs(np.real_if_close(3933.36 * np.poly(z)).imag)) > 0  # the old test
+    num, den = linear.zpk_to_tf(3933.36, z, [-3.14159, -110.8 + 84.2j, -110.8 - 84.2j])
+    assert num.dtype == float and den.dtype == float
+    np.testing.assert_allclose(np.sort_complex(np.roots(num)), np.sort_complex(z), rtol=1e-9)
+    with pytest.raises(ValueError, match="conjugate pairs"):
+        linear.zpk_to_tf(1.0, [-1.0 + 1.0j], [-2.0])
