@@ -15,7 +15,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
@@ -40,13 +40,25 @@ class Server:
     passwords: dict[str, str]
     data_dir: Path
 
+    #: bearer tokens by role with the time they expire (monotonic): a login verifies an
+    #: argon2id hash, a deliberately costly CPU job; polling the state with a new login
+    #: every 50 ms starved the server's event loop and the pages' heartbeats of the CPU
+    #: (leases lost under load on a slow day), which no real client does
+    _tokens: dict[str, tuple[str, float]] = field(default_factory=dict)
+
     def token(self, role: str) -> str:
+        cached = self._tokens.get(role)
+        if cached is not None and time.monotonic() < cached[1]:
+            return cached[0]
         r = httpx.post(
             self.base + "/api/v1/auth/token",
             data={"username": role, "password": self.passwords[role]},
         )
         r.raise_for_status()
-        return r.json()["access_token"]
+        body = r.json()
+        # renewed at half its lifetime, well before it expires
+        self._tokens[role] = (body["access_token"], time.monotonic() + 0.5 * body["expires_in"])
+        return body["access_token"]
 
     def api(self, role: str) -> httpx.Client:
         return httpx.Client(

@@ -3,15 +3,19 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
 import os
 import signal
 import subprocess
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 
@@ -37,6 +41,27 @@ def _angle(a, b) -> float:  # type: ignore[no-untyped-def]
     a, b = np.asarray(a, float), np.asarray(b, float)
     c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
     return math.acos(max(-1.0, min(1.0, c)))
+
+
+@contextlib.contextmanager
+def _heartbeats(server: Server, role: str, period_s: float = 0.1) -> Iterator[None]:
+    """``role``'s lease heartbeats on a thread of their own while the block runs."""
+    done = threading.Event()
+
+    def beat() -> None:
+        with server.api(role) as c:
+            while not done.is_set():
+                with contextlib.suppress(httpx.HTTPError):
+                    c.post("/control/heartbeat", json={})
+                done.wait(period_s)
+
+    t = threading.Thread(target=beat, daemon=True)
+    t.start()
+    try:
+        yield
+    finally:
+        done.set()
+        t.join(5)
 
 
 def _ready(server: Server, role: str) -> None:
@@ -305,15 +330,13 @@ def test_a_dead_ended_turn_offers_a_direction_to_aim_at(server: Server, login) -
     them) until one dead-ends (about one turn in nine from a field pose)."""
     _ready(server, "clinician")
     with server.api("clinician") as c:
-        c.post("/control/acquire", json={}).raise_for_status()
-        r = c.post("/field/target", json={"direction": [0.8315, -0.1058, 0.5453]})
-        assert r.status_code == 200, r.text
-
-        def arrived() -> bool:
-            c.post("/control/heartbeat", json={})  # the lease lapses without them
-            return server.state().get("mode") == "ready"
-
-        _wait(arrived, 30, "the first target", period=0.1)
+        with _heartbeats(server, "clinician"):
+            # the lease lapses 0.5 s without heartbeats, and a target answers once its plan
+            # has started (0.1-1 s): they go on beside it, as the console's Web Worker does
+            c.post("/control/acquire", json={}).raise_for_status()
+            r = c.post("/field/target", json={"direction": [0.8315, -0.1058, 0.5453]})
+            assert r.status_code == 200, r.text
+            _wait(lambda: server.state().get("mode") == "ready", 30, "the first target", 0.1)
         c.post("/control/release", json={})
         rng = np.random.default_rng(5)
         for _ in range(80):
