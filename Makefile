@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 export NUMBA_CACHE_DIR := $(CURDIR)/.numba_cache
 export MNS_CHROMIUM ?= /usr/bin/chromium
 
-.PHONY: run test lint typecheck unit browser chromium fuzz soak bench clean venv
+.PHONY: run test lint typecheck warm unit browser chromium fuzz soak bench clean venv
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -37,7 +37,12 @@ unit: $(STAMP)
 browser: $(STAMP) chromium
 	$(BIN)/python -m pytest -q -m browser --timeout=900
 
-test: $(STAMP) chromium lint typecheck
+# numba's cache filled before the tests: a server's planning thread compiling a path its
+# warm-up did not take holds the GIL for seconds (leases lost in a fresh clone's run)
+warm: $(STAMP)
+	$(BIN)/python -m twin.soak --minutes 0.5 --seed 3 >/dev/null 2>&1
+
+test: $(STAMP) chromium lint typecheck warm
 	$(BIN)/python -m pytest -q --timeout=900
 
 fuzz: $(STAMP)
