@@ -535,12 +535,12 @@ class LiveTwin:
         self.period_s = cfg.servo.period_s
         self.planner_ticks = max(1, int(round(cfg.servo.planner_period_s / self.period_s)))
         jl = [cfg.manipulator.joints[j].limits for j in JOINTS]
-        self.soft_lo = np.array([jl[j].soft[0] for j in range(3)] * 2)
-        self.soft_hi = np.array([jl[j].soft[1] for j in range(3)] * 2)
+        self.soft_lo = self.planner.soft_lo.copy()
+        self.soft_hi = self.planner.soft_hi.copy()
         self.hard_lo = np.array([jl[j].hard[0] for j in range(3)] * 2)
         self.hard_hi = np.array([jl[j].hard[1] for j in range(3)] * 2)
         self.v_max = np.array([jl[j].velocity_max for j in range(3)] * 2)
-        self.a_max = np.array([jl[j].acceleration_max for j in range(3)] * 2)
+        self.a_max = self.planner.a_max.copy()
         self.v_jog = np.array([jl[j].jog_velocity_max for j in range(3)] * 2)
         self.slow_zone = np.array(list(cfg.safety.soft_limit_slowdown_zone) * 2)
         self.fe_max = np.array(list(cfg.safety.following_error_max) * 2)
