@@ -85,6 +85,9 @@ class PlanJob:
     #: the supervisor's motion epoch when the command was accepted
     epoch: int = 0
     wall_s: float = field(default=0.0, compare=False)
+    #: CPU time the planning thread spent on it, s (wall_s minus this: waiting for the
+    #: GIL or a core)
+    cpu_s: float = field(default=0.0, compare=False)
 
     @property
     def join_s(self) -> float:
@@ -92,7 +95,7 @@ class PlanJob:
         return float(self.start.time_s)
 
     def compute(self) -> dict:
-        t0 = time.monotonic()
+        t0, c0 = time.monotonic(), time.thread_time()
         try:
             return self.planner.plan(
                 self.args["direction"],
@@ -102,6 +105,7 @@ class PlanJob:
             )
         finally:
             self.wall_s = time.monotonic() - t0
+            self.cpu_s = time.thread_time() - c0
 
 
 class Replan(Exception):
@@ -176,6 +180,8 @@ class Supervisor:
         #: wall time the planning thread took for the last plans (EWMA), s: how far ahead
         #: of a moving reference a move is planned to join it
         self.plan_wall_s = self.PLAN_WALL_GUESS_S
+        #: the planning thread's CPU time for the last plans (EWMA), s
+        self.plan_cpu_s = 0.0
         self.plans_replanned = 0
         #: plans on the planning thread or waiting for their tick (targets, previews)
         self.plans_queued = {"target": 0, "plan": 0}
@@ -562,6 +568,7 @@ class Supervisor:
         self.plans_queued[job.kind] -= 1
         if job.wall_s > 0.0:
             self.plan_wall_s = 0.7 * self.plan_wall_s + 0.3 * job.wall_s
+            self.plan_cpu_s = 0.7 * self.plan_cpu_s + 0.3 * job.cpu_s
         try:
             plan = outcome()
         except self.unreachable as exc:
@@ -772,6 +779,7 @@ class Supervisor:
             "lag_fault_s": self.lag_fault_s,
             "paused_s": self.paused_s,
             "plan_wall_s": self.plan_wall_s,
+            "plan_cpu_s": self.plan_cpu_s,
             "plans_replanned": self.plans_replanned,
             "plans_queued": dict(self.plans_queued),
             "lag_histogram_bins_s": list(self.LAG_BINS_S),

@@ -456,52 +456,90 @@ def sqp_kernel(
 # --- exact checks -----------------------------------------------------------------------
 
 
+@njit(cache=True, nogil=True)
 def _hull_distance(points: np.ndarray) -> float:
     """Signed distance from the origin to the convex hull of 2-D ``points`` (K, 2):
-    positive outside, negative inside."""
-    pts = sorted(map(tuple, points))
-    if len(pts) < 3:
-        return float(np.min(np.linalg.norm(points, axis=1)))
+    positive outside, negative inside (Andrew's monotone chain, then the nearest edge).
 
-    def cross(o, a, b):
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    lower: list = []
-    for p in pts:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 0:
-            lower.pop()
-        lower.append(p)
-    upper: list = []
-    for p in reversed(pts):
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 0:
-            upper.pop()
-        upper.append(p)
-    hull = np.array(lower[:-1] + upper[:-1])
+    Compiled: a plan checks every pose of its path, and this in Python (with the
+    separating-axis test) was three quarters of a plan's time."""
+    k = points.shape[0]
+    if k < 3:
+        best = math.inf
+        for i in range(k):
+            best = min(best, math.hypot(points[i, 0], points[i, 1]))
+        return best
+    # sort by (x, y): insertion sort, K is 8 (a box's corners)
+    order = np.arange(k)
+    for i in range(1, k):
+        j = i
+        while j > 0:
+            a, b = order[j - 1], order[j]
+            if points[a, 0] > points[b, 0] or (
+                points[a, 0] == points[b, 0] and points[a, 1] > points[b, 1]
+            ):
+                order[j - 1], order[j] = b, a
+                j -= 1
+            else:
+                break
+    hull = np.empty((2 * k, 2))
+    n = 0
+    for rev in range(2):  # the lower chain, then the upper
+        base = n
+        for ii in range(k):
+            p = order[ii] if rev == 0 else order[k - 1 - ii]
+            px, py = points[p, 0], points[p, 1]
+            while n - base >= 2:
+                ox, oy = hull[n - 2, 0], hull[n - 2, 1]
+                ax, ay = hull[n - 1, 0], hull[n - 1, 1]
+                if (ax - ox) * (py - oy) - (ay - oy) * (px - ox) <= 0.0:
+                    n -= 1
+                else:
+                    break
+            hull[n, 0], hull[n, 1] = px, py
+            n += 1
+        n -= 1  # each chain's last point is the other's first
     inside = True
     best = math.inf
-    for i in range(len(hull)):
-        a, b = hull[i], hull[(i + 1) % len(hull)]
-        ab = b - a
-        t = float(np.clip(-a @ ab / (ab @ ab), 0.0, 1.0))
-        best = min(best, float(np.linalg.norm(a + t * ab)))
-        if ab[0] * (-a[1]) - ab[1] * (-a[0]) < 0:  # origin right of a counter-clockwise edge
+    for i in range(n):
+        ax, ay = hull[i, 0], hull[i, 1]
+        bx, by = hull[(i + 1) % n, 0], hull[(i + 1) % n, 1]
+        ex, ey = bx - ax, by - ay
+        ee = ex * ex + ey * ey
+        t = 0.0 if ee <= 0.0 else min(1.0, max(0.0, -(ax * ex + ay * ey) / ee))
+        best = min(best, math.hypot(ax + t * ex, ay + t * ey))
+        if ex * (-ay) - ey * (-ax) < 0.0:  # origin right of a counter-clockwise edge
             inside = False
     return -best if inside else best
 
 
+@njit(cache=True, nogil=True)
 def _obb_separated(p1, R1, h1, p2, R2, h2) -> bool:
-    """Separating-axis test of two boxes (centres, rotations, half-sides)."""
-    axes = [R1[:, i] for i in range(3)] + [R2[:, i] for i in range(3)]
-    axes += [np.cross(R1[:, i], R2[:, j]) for i in range(3) for j in range(3)]
-    d = p2 - p1
-    for ax in axes:
-        n = np.linalg.norm(ax)
-        if n < 1e-9:
+    """Separating-axis test of two boxes (centres, rotations, half-sides): the 3 face
+    normals of each and the 9 cross products of their edges (Gottschalk et al. 1996)."""
+    ax = np.empty(3)
+    for m in range(15):
+        if m < 3:
+            for r in range(3):
+                ax[r] = R1[r, m]
+        elif m < 6:
+            for r in range(3):
+                ax[r] = R2[r, m - 3]
+        else:
+            i, j = (m - 6) // 3, (m - 6) % 3
+            ax[0] = R1[1, i] * R2[2, j] - R1[2, i] * R2[1, j]
+            ax[1] = R1[2, i] * R2[0, j] - R1[0, i] * R2[2, j]
+            ax[2] = R1[0, i] * R2[1, j] - R1[1, i] * R2[0, j]
+        nrm = math.sqrt(ax[0] * ax[0] + ax[1] * ax[1] + ax[2] * ax[2])
+        if nrm < 1e-9:
             continue
-        ax = ax / n
-        r1 = np.sum(h1 * np.abs(R1.T @ ax))
-        r2 = np.sum(h2 * np.abs(R2.T @ ax))
-        if abs(d @ ax) > r1 + r2:
+        r1 = 0.0
+        r2 = 0.0
+        for c in range(3):
+            r1 += h1[c] * abs(R1[0, c] * ax[0] + R1[1, c] * ax[1] + R1[2, c] * ax[2])
+            r2 += h2[c] * abs(R2[0, c] * ax[0] + R2[1, c] * ax[1] + R2[2, c] * ax[2])
+        dd = (p2[0] - p1[0]) * ax[0] + (p2[1] - p1[1]) * ax[1] + (p2[2] - p1[2]) * ax[2]
+        if abs(dd) > r1 + r2:  # both sides scale with |ax|: no need to normalize
             return True
     return False
 
@@ -555,9 +593,9 @@ def clearance(cfg: SuiteConfig, joints: np.ndarray | dict) -> Clearance:
     for k in range(2):
         pose_kernel(q[k], pk.base_pos[k], pk.base_rot[k], pk.d3, pk.L1, P[k], RR[k])
         corners = P[k] + pk.corners @ RR[k].T
-        env[k] = _hull_distance(corners[:, :2]) - cfg.envelope.radius_m
+        env[k] = _hull_distance(np.ascontiguousarray(corners[:, :2])) - cfg.envelope.radius_m
     c = cfg.envelope.magnet_clearance_m
-    sep = _obb_separated(P[0], RR[0], half + c / 2, P[1], RR[1], half + c / 2)
+    sep = bool(_obb_separated(P[0], RR[0], half + c / 2, P[1], RR[1], half + c / 2))
     zb = cfg.manipulator.zeta_phi_bound
     zpm = np.array([zb.zeta_max(q[k, 2]) - q[k, 0] for k in range(2)])
     lb = pk.lb.reshape(2, 3)

@@ -162,3 +162,69 @@ def test_onto_limits_moves_only_what_the_tolerance_covers(cfg):
     far[1, 1] = hi + 3 * FEASIBILITY_TOL
     np.testing.assert_array_equal(onto_limits(cfg, far), far)
     assert not clearance(cfg, far).ok(cfg)[0]
+
+
+def _hull_distance_peer(pts):
+    """scipy's Qhull for the hull, then the distance to each of its edges; inside from
+    the hull's facet equations."""
+    from scipy.spatial import ConvexHull  # noqa: PLC0415
+
+    h = ConvexHull(pts)
+    best = math.inf
+    for a, b in h.simplices:
+        pa, ab = pts[a], pts[b] - pts[a]
+        t = min(1.0, max(0.0, -pa @ ab / (ab @ ab)))
+        best = min(best, float(np.linalg.norm(pa + t * ab)))
+    inside = bool(np.all(h.equations[:, 2] <= 0.0))  # n . 0 + c <= 0 for every facet
+    return -best if inside else best
+
+
+def test_the_compiled_hull_distance_matches_qhull():
+    """The envelope check's distance from the axis to a magnet's projected corners, on
+    random rotated boxes around, across and inside the origin, against scipy's Qhull."""
+    from twin.ik import _hull_distance  # noqa: PLC0415
+
+    rng = np.random.default_rng(11)
+    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    for _ in range(400):
+        R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        half = rng.uniform(0.05, 0.4, 3)
+        centre = rng.uniform(-0.8, 0.8, 3)
+        pts = np.ascontiguousarray((centre + (signs * half) @ R.T)[:, :2])
+        got, want = _hull_distance(pts), _hull_distance_peer(pts)
+        assert got == pytest.approx(want, abs=1e-12), (pts, got, want)
+    square = np.array([[1.0, 1.0], [1.0, 2.0], [2.0, 1.0], [2.0, 2.0]] * 2)  # duplicates
+    assert _hull_distance(square) == pytest.approx(math.sqrt(2.0))
+    assert _hull_distance(square - 1.5) == pytest.approx(-0.5)
+
+
+def test_the_compiled_separating_axis_test_matches_a_linear_program():
+    """Two boxes overlap exactly when a point lies in both: a linear program (scipy's
+    HiGHS) finds the largest margin t with |R_k^T (x - p_k)| <= h_k - t for both boxes;
+    t > 0 overlaps, t < 0 is separated.  Random poses, near-touching ones skipped."""
+    from scipy.optimize import linprog  # noqa: PLC0415
+
+    from twin.ik import _obb_separated  # noqa: PLC0415
+
+    rng = np.random.default_rng(5)
+    seen = {True: 0, False: 0}
+    for _ in range(300):
+        R1, R2 = (np.linalg.qr(rng.normal(size=(3, 3)))[0] for _ in range(2))
+        h1, h2 = rng.uniform(0.1, 0.4, 3), rng.uniform(0.1, 0.4, 3)
+        p1, p2 = rng.uniform(-0.3, 0.3, 3), rng.uniform(-0.3, 0.3, 3) + [0.6, 0, 0]
+        # variables (x, t): maximize t;  +-R^T x + t <= h +- R^T p
+        A, b = [], []
+        for R, h, p in ((R1, h1, p1), (R2, h2, p2)):
+            for sgn in (1.0, -1.0):
+                A.append(np.hstack([sgn * R.T, np.ones((3, 1))]))
+                b.append(h + sgn * R.T @ p)
+        res = linprog([0, 0, 0, -1], A_ub=np.vstack(A), b_ub=np.concatenate(b),
+                      bounds=[(None, None)] * 3 + [(None, 1.0)], method="highs")  # fmt: skip
+        assert res.status == 0
+        t = res.x[3]
+        if abs(t) < 1e-6:
+            continue
+        sep = bool(_obb_separated(p1, R1, h1, p2, R2, h2))
+        assert sep == (t < 0), (t, sep)
+        seen[sep] += 1
+    assert min(seen.values()) >= 50, seen  # both outcomes well represented
