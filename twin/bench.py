@@ -230,3 +230,73 @@ def bench(cfg: SuiteConfig, seconds: float = 20.0, peer_seconds: float = 0.2) ->
         "peer_solve_ivp": peer,
         "ratio_twin_to_peer": twin["real_time_factor"] / peer["real_time_factor"],
     }
+
+
+#: the live benchmark's field targets (app.loadbench), in its order
+PLAN_DIRECTIONS = ((0, 1, 0), (1, 0, 1), (0, 1, 1), (-1, 1, 0), (0, 0, 1), (1, 1, 0))
+
+
+def plan_speed(cfg: SuiteConfig, rounds: int = 3, moving_after_s: float = 0.5) -> dict:
+    """Field plans alone, in one thread at rest: how long the console's planning thread
+    needs for the live benchmark's targets (the live figure, beside a loaded loop, adds
+    what the loop and the web server take from it).
+
+    The targets of :data:`PLAN_DIRECTIONS` in turn, ``rounds`` times, each planned twice:
+    from where the previous move came to rest, and ``moving_after_s`` into the previous
+    move, joining it 0.1 s ahead (as the worker plans a target that replaces a move).
+    The first round's first plan is a warm-up and not counted.  Wall and CPU time of
+    :meth:`twin.live.FieldPlanner.plan` only."""
+    from twin.live import LiveTwin, Unreachable  # noqa: PLC0415 - the twin is big
+
+    tw = LiveTwin(cfg)
+    tw.advance(1)
+    tw.warm_up()
+    per = float(tw.period_s)
+    rest: list[float] = []
+    moving: list[float] = []
+    cpu: list[float] = []
+    etas: list[float] = []
+    refused = 0
+
+    def timed(d, start) -> dict | None:
+        nonlocal refused
+        t0, c0 = time.perf_counter(), time.thread_time()
+        try:
+            p = tw.planner.plan(d, None, None, start=start)
+        except Unreachable:
+            p = None
+            refused += 1
+        wall = time.perf_counter() - t0
+        cpu.append(time.thread_time() - c0)
+        (moving if np.any(start.v != 0.0) else rest).append(wall)
+        return p
+
+    for r in range(rounds):
+        for i, d in enumerate(PLAN_DIRECTIONS):
+            p = timed(d, tw.planning_start(0.0))
+            if r == 0 and i == 0:
+                rest.clear()
+                cpu.clear()
+            if p is None:
+                continue
+            etas.append(float(p["duration_s"]))
+            tw.start_plan(p)
+            tw.advance(max(1, round(moving_after_s / per)))
+            nxt = PLAN_DIRECTIONS[(i + 1) % len(PLAN_DIRECTIONS)]
+            start = tw.planning_start(0.1)
+            timed(nxt, start)  # measured, not started: the move goes on to its end
+            tw.advance(max(1, round((float(p["duration_s"]) + 0.2) / per)))
+
+    def stats(x: list[float]) -> dict:
+        a = np.asarray(x) if x else np.zeros(1)
+        return {"n": len(x), "median_s": float(np.median(a)),
+                "p95_s": float(np.percentile(a, 95)), "max_s": float(a.max())}  # fmt: skip
+
+    return {
+        "name": "plan",
+        "from_rest": stats(rest),
+        "while_moving": stats(moving),
+        "cpu_share": float(sum(cpu) / max(sum(rest) + sum(moving), 1e-12)),
+        "eta_median_s": float(np.median(etas)) if etas else None,
+        "refused": refused,
+    }

@@ -5,6 +5,8 @@ Sections (``--only`` picks some):
 - ``twin``: the dual-manipulator twin (full plants, friction, magnetics, both servos at
   2 kHz) as a real-time factor on one core, against a hand-written ``solve_ivp`` loop;
 - ``ik``: warm and cold inverse solves against scipy.optimize + magpylib objects;
+- ``plan``: field plans (the live benchmark's targets) alone, from rest and while
+  moving: what the console's planning thread needs before a move can start;
 - ``live``: a real console server under load (telemetry clients and REST requests):
   loop period histogram, deadline misses, REST latency, command-to-first-motion,
   telemetry age (see :mod:`app.loadbench`).
@@ -17,7 +19,7 @@ import json
 import os
 import sys
 
-SECTIONS = ("twin", "ik", "live")
+SECTIONS = ("twin", "ik", "plan", "live")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -71,6 +73,11 @@ def run(args: argparse.Namespace) -> int:
 
         _say("bench: inverse kinematics (and the scipy + magpylib peer) ...")
         out["ik"] = bench_ik(cfg)
+    if "plan" in only:
+        from twin.bench import plan_speed  # noqa: PLC0415
+
+        _say("bench: field plans alone ...")
+        out["plan"] = plan_speed(cfg)
     if "live" in only:
         from app.loadbench import live_bench  # noqa: PLC0415
 
@@ -97,6 +104,16 @@ def _human(out: dict) -> str:
         )
     if "ik" in out:
         lines.append("ik: " + json.dumps(out["ik"]))
+    if "plan" in out:
+        p = out["plan"]
+        lines.append(
+            "plan: from rest median {:.1f} ms, p95 {:.1f} ms; while moving median {:.1f} ms, "
+            "p95 {:.1f} ms (n = {}, {}; {} refused)".format(
+                1e3 * p["from_rest"]["median_s"], 1e3 * p["from_rest"]["p95_s"],
+                1e3 * p["while_moving"]["median_s"], 1e3 * p["while_moving"]["p95_s"],
+                p["from_rest"]["n"], p["while_moving"]["n"], p["refused"],
+            )
+        )  # fmt: skip
     if "live" in out:
         lines.append("live: " + json.dumps(out["live"]))
     return "\n".join(lines)

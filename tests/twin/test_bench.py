@@ -1,0 +1,30 @@
+"""The plan benchmark runs what the worker runs (issue #8, benchmarks); no timing is
+asserted here: the figures live in docs/benchmarks.md."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from twin.bench import PLAN_DIRECTIONS
+from twin.config import DEFAULT_SUITE, load_suite
+
+
+def test_the_plan_benchmark_plans_every_target_from_rest_and_while_moving():
+    from twin.bench import plan_speed  # noqa: PLC0415
+
+    r = plan_speed(load_suite(DEFAULT_SUITE), rounds=1)
+    n = len(PLAN_DIRECTIONS)
+    assert r["refused"] == 0
+    assert r["from_rest"]["n"] == n - 1  # the first one warms up
+    assert r["while_moving"]["n"] == n
+    assert 0.0 < r["from_rest"]["median_s"] <= r["from_rest"]["max_s"]
+    assert 0.0 < r["cpu_share"] <= 1.0 + 1e-6
+    assert r["eta_median_s"] > 0.0
+
+
+def test_mns_bench_refuses_an_unknown_section_with_exit_2():
+    p = subprocess.run([sys.executable, "-m", "app.cli", "bench", "--only", "plans"],
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert p.returncode == 2 and "invalid choice: 'plans'" in p.stderr
+    assert not p.stdout
