@@ -568,7 +568,10 @@ class Supervisor:
         self.plans_queued[job.kind] -= 1
         if job.wall_s > 0.0:
             self.plan_wall_s = 0.7 * self.plan_wall_s + 0.3 * job.wall_s
-            self.plan_cpu_s = 0.7 * self.plan_cpu_s + 0.3 * job.cpu_s
+            # seeded by the first plan (plan_wall_s starts from a guess the lead needs):
+            # the two compare once a few plans have passed (0.7^10 = 3 % of the guess)
+            cpu = self.plan_cpu_s
+            self.plan_cpu_s = job.cpu_s if cpu == 0.0 else 0.7 * cpu + 0.3 * job.cpu_s
         try:
             plan = outcome()
         except self.unreachable as exc:

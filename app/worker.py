@@ -5,7 +5,7 @@ the :class:`~app.supervisor.Supervisor`.  Simulated time is locked to wall time:
 pass advances the twin by the servo ticks that wall time has made due, in chunks that
 end on every telemetry instant and on the lease's heartbeat deadline, so the
 supervisor's checks happen on time in simulated time.  Commands are applied between
-chunks, that is at servo ticks.  Field plans (``plan``, ``target``: 50-200 ms of IK) are
+chunks, that is at servo ticks.  Field plans (``plan``, ``target``: 40-70 ms of IK) are
 computed on a planning thread while the loop runs on, STOP and heartbeats included: a
 move is planned to join a moving reference far enough ahead for its plan to be ready,
 and is started at exactly that tick (``app.supervisor.PlanJob``).  While any other

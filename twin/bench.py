@@ -257,8 +257,9 @@ def plan_speed(cfg: SuiteConfig, rounds: int = 3, moving_after_s: float = 0.5) -
     cpu: list[float] = []
     etas: list[float] = []
     refused = 0
+    still = 0
 
-    def timed(d, start) -> dict | None:
+    def timed(d, start, is_moving: bool) -> dict | None:
         nonlocal refused
         t0, c0 = time.perf_counter(), time.thread_time()
         try:
@@ -268,12 +269,12 @@ def plan_speed(cfg: SuiteConfig, rounds: int = 3, moving_after_s: float = 0.5) -
             refused += 1
         wall = time.perf_counter() - t0
         cpu.append(time.thread_time() - c0)
-        (moving if np.any(start.v != 0.0) else rest).append(wall)
+        (moving if is_moving else rest).append(wall)
         return p
 
     for r in range(rounds):
         for i, d in enumerate(PLAN_DIRECTIONS):
-            p = timed(d, tw.planning_start(0.0))
+            p = timed(d, tw.planning_start(0.0), False)
             if r == 0 and i == 0:
                 rest.clear()
                 cpu.clear()
@@ -283,8 +284,10 @@ def plan_speed(cfg: SuiteConfig, rounds: int = 3, moving_after_s: float = 0.5) -
             tw.start_plan(p)
             tw.advance(max(1, round(moving_after_s / per)))
             nxt = PLAN_DIRECTIONS[(i + 1) % len(PLAN_DIRECTIONS)]
+            # measured, not started: the move goes on to its end
             start = tw.planning_start(0.1)
-            timed(nxt, start)  # measured, not started: the move goes on to its end
+            still += not np.any(start.v != 0.0)  # the move ended already: say so
+            timed(nxt, start, True)
             tw.advance(max(1, round((float(p["duration_s"]) + 0.2) / per)))
 
     def stats(x: list[float]) -> dict:
@@ -299,4 +302,5 @@ def plan_speed(cfg: SuiteConfig, rounds: int = 3, moving_after_s: float = 0.5) -
         "cpu_share": float(sum(cpu) / max(sum(rest) + sum(moving), 1e-12)),
         "eta_median_s": float(np.median(etas)) if etas else None,
         "refused": refused,
+        "while_moving_but_at_rest": still,
     }

@@ -499,7 +499,7 @@ def _hull_distance(points: np.ndarray) -> float:
             hull[n, 0], hull[n, 1] = px, py
             n += 1
         n -= 1  # each chain's last point is the other's first
-    inside = True
+    inside = n >= 3  # a hull of 1 or 2 vertices (all points on a line) has no inside
     best = math.inf
     for i in range(n):
         ax, ay = hull[i, 0], hull[i, 1]

@@ -1,7 +1,8 @@
 """Field plans are computed off the live loop (fake twin with a gated planner).
 
-A plan takes 50-200 ms of IK on the real twin.  The worker used to compute it with the
-loop's simulated time paused: telemetry stood still and a STOP waited behind the plan.
+A plan takes 40-70 ms of IK on the real twin (50-200 ms before the IK's checks were
+compiled).  The worker used to compute it with the loop's simulated time paused:
+telemetry stood still and a STOP waited behind the plan.
 Now the plan runs on a planning thread while the loop, heartbeats and STOP go on, and a
 move is committed afterwards, judged again (a STOP meanwhile refuses it).  The stand-in
 planner here finishes only when the test opens its gate (a file), so nothing depends on

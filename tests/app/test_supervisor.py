@@ -211,7 +211,7 @@ def test_real_twin_a_late_plan_is_planned_again_then_refused(suite_cfg) -> None:
 @pytest.mark.parametrize("meanwhile", ["stop and reset", "jog", "newer target", "new lease"])
 def test_real_twin_what_comes_while_a_target_is_planned_supersedes_it(suite_cfg, meanwhile) -> None:
     """A target planned off the loop starts only if nothing changed what the machine was
-    told meanwhile (review: a STOP and a reset within the plan's 50-200 ms let it start)."""
+    told meanwhile (review: a STOP and a reset within the plan's time let it start)."""
     twin, sup = _planning(suite_cfg)
     job = sup.plan_job("target", {"user": "a", "direction": [0.0, 0.0, 1.0]})
     newer = None

@@ -17,7 +17,7 @@ def test_the_plan_benchmark_plans_every_target_from_rest_and_while_moving():
     n = len(PLAN_DIRECTIONS)
     assert r["refused"] == 0
     assert r["from_rest"]["n"] == n - 1  # the first one warms up
-    assert r["while_moving"]["n"] == n
+    assert r["while_moving"]["n"] == n and r["while_moving_but_at_rest"] == 0
     assert 0.0 < r["from_rest"]["median_s"] <= r["from_rest"]["max_s"]
     assert 0.0 < r["cpu_share"] <= 1.0 + 1e-6
     assert r["eta_median_s"] > 0.0

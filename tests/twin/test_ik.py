@@ -186,6 +186,7 @@ def test_the_compiled_hull_distance_matches_qhull():
 
     rng = np.random.default_rng(11)
     signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    seen = {True: 0, False: 0}
     for _ in range(400):
         R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
         half = rng.uniform(0.05, 0.4, 3)
@@ -193,9 +194,17 @@ def test_the_compiled_hull_distance_matches_qhull():
         pts = np.ascontiguousarray((centre + (signs * half) @ R.T)[:, :2])
         got, want = _hull_distance(pts), _hull_distance_peer(pts)
         assert got == pytest.approx(want, abs=1e-12), (pts, got, want)
+        seen[want < 0] += 1
+    assert min(seen.values()) >= 50, seen  # inside and outside both well represented
     square = np.array([[1.0, 1.0], [1.0, 2.0], [2.0, 1.0], [2.0, 2.0]] * 2)  # duplicates
     assert _hull_distance(square) == pytest.approx(math.sqrt(2.0))
     assert _hull_distance(square - 1.5) == pytest.approx(-0.5)
+    # degenerate hulls (no box projects so; Qhull refuses them): a line has no inside
+    assert _hull_distance(np.array([[0.3, 0.4]] * 8)) == pytest.approx(0.5)
+    line = np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0]])
+    assert _hull_distance(line) == pytest.approx(1.0)
+    assert _hull_distance(line - [2.0, 0.0]) == 0.0  # the origin on the segment
+    assert _hull_distance(np.array([[1.0, 0.0], [2.0, 0.0]])) == pytest.approx(1.0)
 
 
 def test_the_compiled_separating_axis_test_matches_a_linear_program():
