@@ -8,6 +8,7 @@ run) and the job runner, and stops them in the reverse order.
 from __future__ import annotations
 
 import asyncio
+import gc
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -106,9 +107,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.jobs = jobs.JobManager(settings.job_timeout_s)
         scene = _start_scene(app, settings) if settings.scene else None
         app.state.scene_wired = scene is not None
+        # what start-up made (FastAPI, pydantic, viser, scipy, the scene: about 190 000
+        # objects) is never garbage; out of the collector's sight, a full collection no
+        # longer holds every request, STOP included, for 76-84 ms (measured idle, twice
+        # that on a loaded day), as the worker does for its loop
+        gc.collect()
+        gc.freeze()
         try:
             yield
         finally:
+            gc.unfreeze()  # an app started again in this process freezes its own
             if scene is not None:
                 server, feeder = scene
                 if feeder is not None:

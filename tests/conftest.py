@@ -6,6 +6,7 @@ from here and never override a parameter to reach a number.
 
 from __future__ import annotations
 
+import gc
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,17 @@ from twin.config import SuiteConfig, load_suite
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIGS = REPO / "configs"
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """Collect before each test and freeze what survives: the harness plays the operator
+    (heartbeat threads, in-process servers), and a full collection of this process's
+    heap (up to 300 ms measured, idle) held its heartbeats past the 500 ms lease timeout
+    on a loaded day; the supervisor then rightly stopped the motion and freed the lease.
+    Only what a test itself creates is left for the collector during the test."""
+    gc.collect()
+    gc.freeze()
 
 
 @pytest.fixture(scope="session")
