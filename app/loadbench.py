@@ -36,6 +36,10 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 
+#: the field targets the lease holder sends, in turn (`mns bench --only plan` plans the
+#: same ones alone: twin.bench.plan_speed)
+TARGET_DIRECTIONS = ((0, 1, 0), (1, 0, 1), (0, 1, 1), (-1, 1, 0), (0, 0, 1), (1, 1, 0))
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -142,10 +146,9 @@ async def _run_load(base: str, ws_url: str, token: str, seconds: float, clients:
         from a Web Worker, not from behind a target request): the time from the command
         to the first motion in telemetry."""
         nonlocal errors, targets_sent, no_motion
-        directions = [[0, 1, 0], [1, 0, 1], [0, 1, 1], [-1, 1, 0], [0, 0, 1], [1, 1, 0]]
         await asyncio.sleep(2.0)
         while time.time() < stop - 1.0:
-            d = directions[targets_sent % len(directions)]
+            d = list(TARGET_DIRECTIONS[targets_sent % len(TARGET_DIRECTIONS)])
             t_cmd = time.time()
             mark = len(outs[0].get("motion_events", []))
             r = await c.post("/field/target", json={"direction": d})

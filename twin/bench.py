@@ -232,16 +232,12 @@ def bench(cfg: SuiteConfig, seconds: float = 20.0, peer_seconds: float = 0.2) ->
     }
 
 
-#: the live benchmark's field targets (app.loadbench), in its order
-PLAN_DIRECTIONS = ((0, 1, 0), (1, 0, 1), (0, 1, 1), (-1, 1, 0), (0, 0, 1), (1, 1, 0))
-
-
-def plan_speed(cfg: SuiteConfig, rounds: int = 3, moving_after_s: float = 0.5) -> dict:
+def plan_speed(cfg: SuiteConfig, directions, rounds: int = 3, moving_after_s: float = 0.5) -> dict:
     """Field plans alone, in one thread at rest: how long the console's planning thread
-    needs for the live benchmark's targets (the live figure, beside a loaded loop, adds
-    what the loop and the web server take from it).
+    needs for ``directions`` (the live benchmark's targets, app.loadbench; the live
+    figure, beside a loaded loop, adds what the loop and the web server take from it).
 
-    The targets of :data:`PLAN_DIRECTIONS` in turn, ``rounds`` times, each planned twice:
+    The ``directions`` in turn, ``rounds`` times, each planned twice:
     from where the previous move came to rest, and ``moving_after_s`` into the previous
     move, joining it 0.1 s ahead (as the worker plans a target that replaces a move).
     The first round's first plan is a warm-up and not counted.  Wall and CPU time of
@@ -273,7 +269,7 @@ def plan_speed(cfg: SuiteConfig, rounds: int = 3, moving_after_s: float = 0.5) -
         return p
 
     for r in range(rounds):
-        for i, d in enumerate(PLAN_DIRECTIONS):
+        for i, d in enumerate(directions):
             p = timed(d, tw.planning_start(0.0), False)
             if r == 0 and i == 0:
                 rest.clear()
@@ -283,7 +279,7 @@ def plan_speed(cfg: SuiteConfig, rounds: int = 3, moving_after_s: float = 0.5) -
             etas.append(float(p["duration_s"]))
             tw.start_plan(p)
             tw.advance(max(1, round(moving_after_s / per)))
-            nxt = PLAN_DIRECTIONS[(i + 1) % len(PLAN_DIRECTIONS)]
+            nxt = directions[(i + 1) % len(directions)]
             # measured, not started: the move goes on to its end
             start = tw.planning_start(0.1)
             still += not np.any(start.v != 0.0)  # the move ended already: say so

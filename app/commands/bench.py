@@ -74,10 +74,11 @@ def run(args: argparse.Namespace) -> int:
         _say("bench: inverse kinematics (and the scipy + magpylib peer) ...")
         out["ik"] = bench_ik(cfg)
     if "plan" in only:
+        from app.loadbench import TARGET_DIRECTIONS  # noqa: PLC0415
         from twin.bench import plan_speed  # noqa: PLC0415
 
         _say("bench: field plans alone ...")
-        out["plan"] = plan_speed(cfg)
+        out["plan"] = plan_speed(cfg, TARGET_DIRECTIONS)
     if "live" in only:
         from app.loadbench import live_bench  # noqa: PLC0415
 

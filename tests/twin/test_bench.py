@@ -6,15 +6,15 @@ from __future__ import annotations
 import subprocess
 import sys
 
-from twin.bench import PLAN_DIRECTIONS
+from app.loadbench import TARGET_DIRECTIONS
 from twin.config import DEFAULT_SUITE, load_suite
 
 
 def test_the_plan_benchmark_plans_every_target_from_rest_and_while_moving():
     from twin.bench import plan_speed  # noqa: PLC0415
 
-    r = plan_speed(load_suite(DEFAULT_SUITE), rounds=1)
-    n = len(PLAN_DIRECTIONS)
+    r = plan_speed(load_suite(DEFAULT_SUITE), TARGET_DIRECTIONS, rounds=1)
+    n = len(TARGET_DIRECTIONS)
     assert r["refused"] == 0
     assert r["from_rest"]["n"] == n - 1  # the first one warms up
     assert r["while_moving"]["n"] == n and r["while_moving_but_at_rest"] == 0
