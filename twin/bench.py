@@ -263,8 +263,9 @@ def plan_speed(cfg: SuiteConfig, directions, rounds: int = 3, moving_after_s: fl
         except Unreachable:
             p = None
             refused += 1
+        c1 = time.thread_time()  # inside the wall interval: CPU <= wall
         wall = time.perf_counter() - t0
-        cpu.append(time.thread_time() - c0)
+        cpu.append(c1 - c0)
         (moving if is_moving else rest).append(wall)
         return p
 
@@ -300,3 +301,61 @@ def plan_speed(cfg: SuiteConfig, directions, rounds: int = 3, moving_after_s: fl
         "refused": refused,
         "while_moving_but_at_rest": still,
     }
+
+
+#: the fault catalogue's moves (tests/app/test_fault_catalogue.py): four quarter turns and
+#: more between the axes, each reachable at 80 mT
+RETARGET_DIRECTIONS = ((0.0, 1.0, 0.0), (-1.0, 0.0, 0.3), (0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
+
+
+def retarget_sweep(cfg: SuiteConfig, directions, fractions: int = 10, lead_s: float = 0.1) -> dict:
+    """Mid-move retargets: how many a clinician's change of mind gets refused.
+
+    From home and from the goal of each of ``directions``, each ordered pair (first,
+    second) of ``directions``: the move to ``first`` is started, and at ``fractions``
+    moments spread over it (5 % to 95 % of its duration) ``second`` is planned ``lead_s``
+    ahead, as the worker plans a target that replaces a move.  Counts the plans refused
+    because the stop that joins them would leave the limits (``refused_seam``), refused
+    for the second target itself (``refused_other``), and made."""
+    from twin.live import LiveTwin, Unreachable  # noqa: PLC0415 - the twin is big
+
+    per = float(LiveTwin(cfg).period_s)
+    starts = [np.zeros(6)]
+    for d in directions:
+        tw = LiveTwin(cfg)
+        try:
+            starts.append(np.asarray(tw.plan_field(d)["joints"][-1], float))
+        except Unreachable:
+            continue
+    count = {"tried": 0, "made": 0, "refused_seam": 0, "refused_other": 0}
+    seam_refusals: list[dict] = []
+    for s0 in starts:
+        for i, first in enumerate(directions):
+            for j, second in enumerate(directions):
+                if i == j:
+                    continue
+                tw = LiveTwin(cfg, joints=s0.reshape(2, 3))
+                try:
+                    tw.start_plan(tw.plan_field(first))
+                except Unreachable:
+                    continue
+                t_start = tw.time_s
+                duration = float(tw.eta_end or t_start) - t_start
+                for frac in np.linspace(0.05, 0.95, fractions):
+                    n = int(round((t_start + frac * duration - tw.time_s) / per))
+                    if n > 0:
+                        tw.advance(n)
+                    count["tried"] += 1
+                    try:
+                        tw.planner.plan(second, start=tw.planning_start(lead_s))
+                        count["made"] += 1
+                    except Unreachable as e:
+                        if "stop that leaves the limits" in str(e):
+                            count["refused_seam"] += 1
+                            seam_refusals.append(
+                                {"start": s0.round(4).tolist(), "first": list(first),
+                                 "second": list(second), "fraction": round(float(frac), 3)}
+                            )  # fmt: skip
+                        else:
+                            count["refused_other"] += 1
+    return {"name": "retarget", "starts": len(starts), **count, "seam_refusals": seam_refusals}

@@ -315,6 +315,17 @@ class Stop:
     def finished(self, t: float) -> bool:
         return t >= self.t0 + self.duration
 
+    def breakpoints(self) -> np.ndarray:
+        """Times from ``t0`` at which the motion's pieces meet: 0, each joint's time to
+        standstill (where the stop is not synchronized), and ``duration`` (ascending,
+        distinct by more than 1 us)."""
+        _, t_stop = self._rates()
+        ts = np.unique(np.concatenate([[0.0, self.duration], t_stop[t_stop > 0.0]]))
+        keep = np.concatenate([[True], np.diff(ts) > 1e-6])
+        ts = ts[keep]
+        ts[-1] = self.duration
+        return ts
+
 
 @dataclass
 class Jog:
@@ -431,7 +442,7 @@ class FieldPlanner:
         # following error (up to 0.1 mm past the zeta-phi bound after a goal on it), and
         # the path is joined to the reference in any case
         stop = self.seam_stop(start)
-        start_q = (start.r if stop is None else stop[1]).reshape(2, 3)
+        start_q = (start.r if stop is None else stop.rest).reshape(2, 3)
         path = plan_rotation(self.cfg, start_q, direction, magnitude_T=magnitude_T, point_m=point_m)
         goal = result_json(self.cfg, path.goal)
         if not path.success:
@@ -456,13 +467,18 @@ class FieldPlanner:
             velocities = velocities.copy()
             velocities[0] = start.v
         else:
-            # the first PVT segment is the stop itself: (r, v) to (rest point, 0) in T is a
-            # constant deceleration, which the cubic reproduces exactly
-            stop_s = stop[0]
-            times = np.concatenate([[0.0], stop_s + times])
-            joints = np.vstack([start.r, joints])
-            velocities = np.vstack([start.v, velocities])
-            fields = np.vstack([field_at(self.cfg, start.r.reshape(2, 3), path.goal.point_m),
+            # the first PVT segments are the stop itself: between the times the joints
+            # come to rest each joint decelerates at a constant rate or holds, which the
+            # cubic between (r, v) points reproduces exactly
+            stop_s = stop.duration
+            seam_t = stop.breakpoints()
+            seam_r, seam_v, _ = stop.sample(start.time_s + seam_t)
+            seam_r[-1], seam_v[-1] = stop.rest, 0.0  # the new path's first point
+            times = np.concatenate([seam_t[:-1], stop_s + times])
+            joints = np.vstack([seam_r[:-1], joints])
+            velocities = np.vstack([seam_v[:-1], velocities])
+            q_seam = seam_r[:-1].reshape(-1, 2, 3)
+            fields = np.vstack([[field_at(self.cfg, q, path.goal.point_m) for q in q_seam],
                                 fields])  # fmt: skip
         return {
             "direction": goal["direction"],
@@ -482,30 +498,35 @@ class FieldPlanner:
             "planned_at_s": start.time_s,
         }
 
-    def seam_stop(self, start: PlanningStart) -> tuple[float, np.ndarray] | None:
+    def seam_stop(self, start: PlanningStart) -> Stop | None:
         """A new path while the reference moves: where it can come to rest first.
 
         Joining the new path's first waypoint with the current velocity bent the seam
         by up to 3x the acceleration limits (measured).  So a new target while moving is
-        planned from the point where a controlled stop of the current reference, along its
-        tangent within ``acceleration_max``, comes to rest, and that stop is the new plan's
-        first segment.  Returns (duration, rest point (6,)), or None at rest; raises
-        :class:`Unreachable` if that stop would leave the soft limits or the zeta-phi bound.
+        planned from the point where a controlled stop of the current reference comes to
+        rest, and that stop is the new plan's first segment.  It is the STOP's own stop
+        (:meth:`Stop.plan` given the soft limits and the zeta-phi bound): along the
+        tangent within ``acceleration_max``, a joint decelerating harder where the
+        synchronized stop would pass a limit (the synchronized one alone refused 21 of
+        600 mid-move retargets of the suite, measured).  Returns the stop, or None at
+        rest; raises :class:`Unreachable` if even that stop would leave the soft limits or
+        the zeta-phi bound.
         """
-        stop = Stop.plan(start.time_s, start.r, start.v, self.a_max)
+        bound = self.cfg.manipulator.zeta_phi_bound
+        stop = Stop.plan(start.time_s, start.r, start.v, self.a_max, bound,
+                         limits=(self.soft_lo, self.soft_hi))  # fmt: skip
         if stop.duration < self.period_s:
             return None
-        rest = stop.rest
         t = start.time_s + np.linspace(0.0, stop.duration, 129)
         r, _, _ = stop.sample(t)
-        zp = ZetaPhiConstraint(self.cfg.manipulator.zeta_phi_bound, 0, 2)
+        zp = ZetaPhiConstraint(bound, 0, 2)
         over_bound = float(np.max(zp.excess(r.reshape(-1, 2, 3)))) > 1e-9
         if over_bound or np.any(r < self.soft_lo - 1e-9) or np.any(r > self.soft_hi + 1e-9):
             raise Unreachable(
                 "a new target now would need a stop that leaves the limits on the way: "
                 "stop, then choose the target again"
             )
-        return stop.duration, rest
+        return stop
 
 
 def _frozen(values: list[float]) -> np.ndarray:

@@ -7,6 +7,8 @@ Sections (``--only`` picks some):
 - ``ik``: warm and cold inverse solves against scipy.optimize + magpylib objects;
 - ``plan``: field plans (the live benchmark's targets) alone, from rest and while
   moving: what the console's planning thread needs before a move can start;
+- ``retarget``: new targets while a move runs, from several poses and moments: how
+  many are refused for the stop that would join them (a change of mind mid-move);
 - ``live``: a real console server under load (telemetry clients and REST requests):
   loop period histogram, deadline misses, REST latency, command-to-first-motion,
   telemetry age (see :mod:`app.loadbench`).
@@ -19,7 +21,7 @@ import json
 import os
 import sys
 
-SECTIONS = ("twin", "ik", "plan", "live")
+SECTIONS = ("twin", "ik", "plan", "retarget", "live")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -79,6 +81,11 @@ def run(args: argparse.Namespace) -> int:
 
         _say("bench: field plans alone ...")
         out["plan"] = plan_speed(cfg, TARGET_DIRECTIONS)
+    if "retarget" in only:
+        from twin.bench import RETARGET_DIRECTIONS, retarget_sweep  # noqa: PLC0415
+
+        _say("bench: new targets while moving ...")
+        out["retarget"] = retarget_sweep(cfg, RETARGET_DIRECTIONS)
     if "live" in only:
         from app.loadbench import live_bench  # noqa: PLC0415
 
@@ -115,6 +122,13 @@ def _human(out: dict) -> str:
                 p["from_rest"]["n"], p["while_moving"]["n"], p["refused"],
             )
         )  # fmt: skip
+    if "retarget" in out:
+        r = out["retarget"]
+        lines.append(
+            f"retarget: {r['tried']} new targets while moving: {r['made']} planned, "
+            f"{r['refused_seam']} refused for the joining stop, {r['refused_other']} for "
+            "the target itself"
+        )
     if "live" in out:
         lines.append("live: " + json.dumps(out["live"]))
     return "\n".join(lines)

@@ -28,3 +28,12 @@ def test_mns_bench_refuses_an_unknown_section_with_exit_2():
                        capture_output=True, text=True, timeout=120)  # fmt: skip
     assert p.returncode == 2 and "invalid choice: 'plans'" in p.stderr
     assert not p.stdout
+
+
+def test_the_retarget_sweep_counts_every_new_target_it_tries():
+    from twin.bench import RETARGET_DIRECTIONS, retarget_sweep  # noqa: PLC0415
+
+    r = retarget_sweep(load_suite(DEFAULT_SUITE), RETARGET_DIRECTIONS[:2], fractions=2)
+    assert r["starts"] == 3 and r["tried"] == 3 * 2 * 2
+    assert r["made"] + r["refused_seam"] + r["refused_other"] == r["tried"]
+    assert len(r["seam_refusals"]) == r["refused_seam"]

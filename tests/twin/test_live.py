@@ -250,6 +250,40 @@ def test_stop_keeps_the_soft_limits_where_the_tangent_would_pass_them(twin):
         assert np.all(a <= twin.a_max * (1 + 1e-12))
 
 
+def test_new_target_where_the_tangent_stop_would_pass_a_limit_is_accepted(twin):
+    """A new target mid-move joins through the STOP's own stop: from the soak's state
+    above (the synchronized stop 8.4 mrad past right.phi's soft limit, which the seam
+    once refused as "a stop that leaves the limits"), the plan is made, and its first
+    PVT segments reproduce that limit-keeping stop exactly: right.phi decelerating
+    harder and at rest before the others, every joint within its soft limits and
+    acceleration limit, then the new path from the rest point."""
+    from twin.live import PlanningStart, Stop
+
+    r0 = np.array([0.1674, -1.9856, 0.7591, 0.0992, 0.7978, -1.0753])
+    v0 = np.array([-0.0225, -0.6805, 0.4586, 0.022, 3.4844, -0.1743])
+    lim = (twin.soft_lo, twin.soft_hi)
+    st = Stop.plan(1.0, r0, v0, twin.a_max, twin.cfg.manipulator.zeta_phi_bound, limits=lim)
+    assert st.decel is not None  # not the synchronized stop
+    plan = twin.planner.plan([0, 0, 1], start=PlanningStart(1.0, r0, v0))
+    assert plan["stop_first_s"] == pytest.approx(st.duration, abs=1e-12)
+    n_seam = int(np.searchsorted(plan["times_s"], plan["stop_first_s"] - 1e-9))
+    assert n_seam >= 2  # (r0, v0), phi at rest, ...: one PVT point per piece
+    twin.ref_r, twin.ref_v = r0.copy(), v0.copy()
+    twin.start_plan(plan)
+    t = twin.time_s + np.linspace(0.0, st.duration, 401)
+    r, rd, rdd = twin.motion.sample(t)
+    r_st, rd_st, _ = st.sample(1.0 + (t - twin.time_s))
+    np.testing.assert_allclose(r, r_st, atol=1e-9)
+    np.testing.assert_allclose(rd, rd_st, atol=1e-7)
+    assert np.all(np.abs(rdd) <= twin.a_max * (1 + 1e-9))
+    assert np.all(r >= twin.soft_lo - 1e-12) and np.all(r <= twin.soft_hi + 1e-12)
+    # and on from the rest point within the limits to the goal
+    t = np.arange(twin.time_s, twin.eta_end + 1e-9, twin.period_s)
+    r, rd, rdd = twin.motion.sample(t)
+    assert np.all(r >= twin.soft_lo - 1e-9) and np.all(r <= twin.soft_hi + 1e-9)
+    assert np.max(np.abs(rdd) / twin.a_max) <= 1 + 1e-9
+
+
 def test_unreachable_plan_raises_with_what_reaches(twin):
     with pytest.raises(Unreachable) as exc:
         twin.plan_field([0.0, 1.0, 0.0], magnitude_T=0.1)  # 100 mT along y: > 83.7 mT reachable
