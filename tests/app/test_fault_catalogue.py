@@ -268,11 +268,19 @@ def test_heartbeats_through_a_slow_network(c: Client, srv, a_max, latency_s: flo
     holds (heartbeats arrive every ~0.3 s < 0.5 s), at 600 ms it is lost and the move
     stops."""
     with DelayProxy(srv.port, latency_s, lifetime_s=60) as proxy:
+        # the move is started with heartbeats sent directly (finding a move that gets
+        # under way takes longer than a lease on a slow machine); once it is, they go
+        # through the proxy only
+        direct = Heartbeats(c, "cli").start()
+        try:
+            m = _start_move(c, direct, 0.2)
+        except BaseException:
+            direct.stop()
+            raise
+        direct.stop()  # first, so no direct heartbeat comes after a proxied one leaves
+        t0 = time.monotonic()
         hb = Heartbeats(c, "cli", period_s=0.15, base_url=proxy.url).start()
         try:
-            t0 = time.monotonic()
-            c.post("cli", "/control/heartbeat")  # direct, so the lease starts fresh
-            m = _start_move(c, None, 0.2)
             rec_id = c.state()["recording"]
             if latency_s < HEARTBEAT_TIMEOUT_S / 2:
                 time.sleep(2.5)
@@ -390,6 +398,9 @@ def test_reordered_command_is_refused_as_stale(c: Client) -> None:
         row = c.audit(action="/field/target", who="cli")[0]
         assert row["status"] == 409 and "stale_command" in row["result"]
         assert row["params"]["seq"] == 6
+        # the newer number is taken once seq 7's move is over: mid-move a new target may
+        # be refused for where the stop of that move would go, a matter of timing here
+        c.wait(lambda s: s["mode"] not in ("moving", "stopping"), 30)
         r = c.post("cli", "/field/target", {"direction": [1, 0, 0]}, {"X-Command-Seq": "8"})
         assert r.status_code == 200, r.text
         report("reordered command", stale_answer=409, code="stale_command", target_kept=True)
