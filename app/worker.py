@@ -39,6 +39,7 @@ fail.
 from __future__ import annotations
 
 import asyncio
+import collections
 import concurrent.futures
 import dataclasses
 import gc
@@ -145,48 +146,56 @@ def write_pose(path: str | Path, joints: dict[str, Any], time_s: float) -> None:
     os.replace(tmp, path)
 
 
+#: periodic states kept for a reader that fell behind (the worker's Outbox and the web
+#: process's StateHub): 2 state periods, 40 ms at 50 Hz.  A reader held up for one period
+#: gets the state it missed (skipped, it was a 40 ms gap, past the 30 Hz floor); one
+#: further behind jumps to the latest.  Kept short because a kept state reaches the
+#: client older: with 4 the live benchmark's telemetry age p99 was 44-63 ms against 35
+STATE_BACKLOG = 2
+
+
 class Outbox:
     """The worker's sends to the web process, off the live loop's thread.
 
     A pipe blocks its writer when the reader falls behind; the web process (lower
     priority, busy with telemetry clients) must never stall the loop that way.  A sender
-    thread writes: a command's state and acknowledgement in order, and of the periodic
-    states only the latest (a slow reader gets fresher states, not a backlog).
+    thread writes, in order: a command's state and acknowledgement, and the periodic
+    states, of which it keeps the last :data:`STATE_BACKLOG` not yet sent (a reader held
+    up for a moment gets them all, one held up longer the freshest).
     """
 
     def __init__(self, conn: Connection) -> None:
         self.conn = conn
         self._q: list[Any] = []
-        self._latest: Any = None
+        self._periodic: collections.deque[Any] = collections.deque(maxlen=STATE_BACKLOG)
         self._cv = threading.Condition()
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="mns-outbox", daemon=True)
         self._thread.start()
 
     def reply(self, state: Any, ack: Any) -> None:
-        """A command's answer, with the state it left (the web side reads them in order)."""
+        """A command's answer, with the state it left (the web side reads them in order,
+        after the periodic states before it)."""
         with self._cv:
-            self._latest = None  # older than this state
-            self._q += [state, ack]
+            self._q += [*self._periodic, state, ack]
+            self._periodic.clear()
             self._cv.notify()
 
     def state(self, state: Any) -> None:
-        """A periodic state; replaces one not yet sent."""
+        """A periodic state; the oldest unsent one goes if :data:`STATE_BACKLOG` wait."""
         with self._cv:
-            self._latest = state
+            self._periodic.append(state)
             self._cv.notify()
 
     def _run(self) -> None:
         while True:
             with self._cv:
-                while not self._q and self._latest is None and not self._closed:
+                while not self._q and not self._periodic and not self._closed:
                     self._cv.wait()
-                if self._closed and not self._q and self._latest is None:
+                if self._closed and not self._q and not self._periodic:
                     return
-                batch, self._q = self._q, []
-                if self._latest is not None:
-                    batch.append(self._latest)
-                    self._latest = None
+                batch, self._q = [*self._q, *self._periodic], []
+                self._periodic.clear()
             try:
                 for msg in batch:
                     self.conn.send(msg)
@@ -715,13 +724,24 @@ class WorkerClient:
 
 
 class StateHub:
-    """The latest state for WebSocket clients: the reader thread publishes, tasks await."""
+    """The states for WebSocket clients: the reader thread publishes, tasks await.
+
+    It keeps the last :data:`STATE_BACKLOG` states: a client's sender held up for a
+    moment (the event loop busy with another request) sends the ones it missed in order,
+    so the client skips no state period; one further behind jumps to the latest.
+    """
 
     def __init__(self) -> None:
-        self.latest: dict[str, Any] | None = None
         self.version = 0
+        self._ring: collections.deque[tuple[int, dict[str, Any]]] = collections.deque(
+            maxlen=STATE_BACKLOG
+        )
         self._loop: asyncio.AbstractEventLoop | None = None
         self._event: asyncio.Event | None = None
+
+    @property
+    def latest(self) -> dict[str, Any] | None:
+        return self._ring[-1][1] if self._ring else None
 
     def attach(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop
@@ -737,17 +757,21 @@ class StateHub:
             pass
 
     def _publish(self, snap: dict[str, Any]) -> None:
-        self.latest = snap
         self.version += 1
+        self._ring.append((self.version, snap))
         ev, self._event = self._event, asyncio.Event()
         if ev is not None:
             ev.set()
 
     async def next(self, after: int, timeout_s: float = 5.0) -> tuple[dict[str, Any] | None, int]:
-        """The first state newer than version ``after`` (or the latest after a timeout)."""
+        """The state after version ``after`` if it is still kept, else the latest (a new
+        client, or one more than :data:`STATE_BACKLOG` behind); after ``timeout_s``
+        without a new one, the latest again."""
         if self.version <= after and self._event is not None:
             try:
                 await asyncio.wait_for(self._event.wait(), timeout_s)
             except TimeoutError:
                 pass
-        return self.latest, self.version
+        if self.version <= after or not self._ring or after + 1 < self._ring[0][0]:
+            return self.latest, self.version
+        return self._ring[after + 1 - self._ring[0][0]][1], after + 1

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
+import threading
+import time
+
 import pytest
 from conftest import ORIGIN, Api, password
 from starlette.websockets import WebSocketDisconnect
@@ -54,3 +58,86 @@ def test_scripts_use_a_bearer_token_without_origin(api: Api) -> None:
     with pytest.raises(WebSocketDisconnect):
         with api.c.websocket_connect(WS) as ws:
             ws.receive_json()
+
+
+# ---- the channel's backlog: a reader held up for a moment skips no state ------------------
+class _HeldPipe:
+    """A pipe end whose ``send`` blocks while ``held`` is clear (a reader behind)."""
+
+    def __init__(self) -> None:
+        self.sent: list = []
+        self.held = threading.Event()
+        self.entered = threading.Event()
+
+    def send(self, msg) -> None:
+        self.entered.set()
+        assert self.held.wait(10)
+        self.sent.append(msg)
+
+
+def _drained(pipe: _HeldPipe, n: int) -> list:
+    t_end = time.monotonic() + 10
+    while len(pipe.sent) < n and time.monotonic() < t_end:
+        time.sleep(0.005)
+    return pipe.sent
+
+
+def test_the_outbox_sends_the_states_a_held_up_reader_missed_in_order() -> None:
+    from app.worker import STATE_BACKLOG, Outbox
+
+    pipe = _HeldPipe()
+    box = Outbox(pipe)  # type: ignore[arg-type]
+    try:
+        box.state(("state", 0))
+        assert pipe.entered.wait(5)  # the sender holds state 0, blocked in send
+        for i in range(1, STATE_BACKLOG + 1):
+            box.state(("state", i))
+        box.reply(("state", "reply"), ("ack", 1))
+        box.state(("state", STATE_BACKLOG + 1))
+        pipe.held.set()
+        got = _drained(pipe, STATE_BACKLOG + 4)
+        assert got == [("state", i) for i in range(STATE_BACKLOG + 1)] + [
+            ("state", "reply"), ("ack", 1), ("state", STATE_BACKLOG + 1)]  # fmt: skip
+        # further behind than the backlog: the oldest unsent ones go, the order stays
+        pipe.held.clear()
+        pipe.entered.clear()
+        box.state(("state", "a"))
+        assert pipe.entered.wait(5)
+        for i in range(10):
+            box.state(("state", 100 + i))
+        n0 = len(pipe.sent)
+        pipe.held.set()
+        got = _drained(pipe, n0 + 1 + STATE_BACKLOG)[n0:]
+        assert got == [("state", "a")] + [("state", 110 - STATE_BACKLOG + i)
+                                          for i in range(STATE_BACKLOG)]  # fmt: skip
+    finally:
+        pipe.held.set()
+        box.close()
+
+
+def test_the_state_hub_gives_a_late_sender_the_next_state_or_else_the_latest() -> None:
+    from app.worker import STATE_BACKLOG, StateHub
+
+    async def scenario() -> None:
+        hub = StateHub()
+        hub.attach(asyncio.get_running_loop())
+        for i in range(3):
+            hub._publish({"time_s": i})
+        snap, v = await hub.next(-1)  # a new client: the latest
+        assert snap == {"time_s": 2} and v == 3
+        for i in range(3, 3 + STATE_BACKLOG):
+            hub._publish({"time_s": i})  # the sender held up for STATE_BACKLOG states
+        seen = []
+        for _ in range(STATE_BACKLOG):
+            snap, v = await hub.next(v)
+            seen.append(snap["time_s"])
+        assert seen == list(range(3, 3 + STATE_BACKLOG))  # each in order, none skipped
+        for i in range(10):
+            hub._publish({"time_s": 100 + i})  # further behind: jump to the latest
+        snap, v = await hub.next(v)
+        assert snap == {"time_s": 109} and v == hub.version
+        t0 = time.monotonic()
+        snap, v2 = await hub.next(v, timeout_s=0.05)  # nothing new: the latest again
+        assert snap == {"time_s": 109} and v2 == v and time.monotonic() - t0 >= 0.04
+
+    asyncio.run(scenario())
