@@ -64,6 +64,7 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from servo.config import Limits, Manipulator, ServoTiming, ZetaPhiBound
@@ -217,6 +218,35 @@ def _knots(t_start: float, t_end: float, breaks: FloatArray, period: float) -> F
 # --------------------------------------------------------------------------------------
 # References
 # --------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def hermite_kernel(T, Q, V, t, q, qd, qdd):  # pragma: no cover - compiled
+    """Cubic Hermite interpolation through PVT points: times ``T`` (K,) ascending,
+    positions ``Q`` and velocities ``V`` (K, D), at ascending times ``t`` (M,), into
+    ``q``, ``qd``, ``qdd`` (M, D); times outside [T[0], T[-1]] extend the first or last
+    cubic (callers clip).  Compiled, GIL released: the field planner's checks (in numpy,
+    2.4 ms a call and three or more calls a plan) and the live twin's reference at every
+    block of the loop (:class:`twin.live.PVTPath`) use it."""
+    n = T.shape[0]
+    i = 0
+    for k in range(t.shape[0]):
+        tk = t[k]
+        while i < n - 2 and T[i + 1] <= tk:
+            i += 1
+        h = T[i + 1] - T[i]
+        u = (tk - T[i]) / h
+        u2 = u * u
+        u3 = u2 * u
+        h00, h10, h01, h11 = 2 * u3 - 3 * u2 + 1, u3 - 2 * u2 + u, -2 * u3 + 3 * u2, u3 - u2
+        d00, d10, d01, d11 = 6 * u2 - 6 * u, 3 * u2 - 4 * u + 1, -6 * u2 + 6 * u, 3 * u2 - 2 * u
+        e00, e10, e01, e11 = 12 * u - 6, 6 * u - 4, -12 * u + 6, 6 * u - 2
+        for j in range(Q.shape[1]):
+            p0, p1 = Q[i, j], Q[i + 1, j]
+            v0, v1 = V[i, j] * h, V[i + 1, j] * h
+            q[k, j] = h00 * p0 + h10 * v0 + h01 * p1 + h11 * v1
+            qd[k, j] = (d00 * p0 + d10 * v0 + d01 * p1 + d11 * v1) / h
+            qdd[k, j] = (e00 * p0 + e10 * v0 + e01 * p1 + e11 * v1) / (h * h)
+
+
 class Reference(Protocol):
     """What the servo loop reads: r, r_dot, r_ddot for any times."""
 

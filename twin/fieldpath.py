@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from servo.pvt import ZetaPhiConstraint
+from servo.pvt import ZetaPhiConstraint, hermite_kernel
 from twin.config import SuiteConfig
 from twin.ik import FEASIBILITY_TOL, IKResult, clearance, solve, with_nearest_direction
 from twin.kinematics import JOINTS, as_joints
@@ -258,30 +258,19 @@ def sample(
     q, qd, qdd : ndarray, shape (M, 2, 3)
         Position, velocity and acceleration at ``t``.
     """
-    T = np.asarray(times_s, dtype=float)
-    Q = np.asarray(joints, dtype=float).reshape(len(T), -1)
-    V = np.asarray(velocities, dtype=float).reshape(len(T), -1)
+    T = np.ascontiguousarray(times_s, dtype=float)
+    Q = np.ascontiguousarray(joints, dtype=float).reshape(len(T), -1)
+    V = np.ascontiguousarray(velocities, dtype=float).reshape(len(T), -1)
     t = np.arange(0.0, T[-1] + 0.5 * dt, dt)
     t[-1] = min(t[-1], T[-1])
     if len(T) == 1:
         z = np.zeros((len(t), 2, 3))
         return t, np.repeat(Q.reshape(1, 2, 3), len(t), axis=0), z, z.copy()
-    i = np.clip(np.searchsorted(T, t, side="right") - 1, 0, len(T) - 2)
-    h = (T[i + 1] - T[i])[:, None]
-    u = ((t - T[i])[:, None]) / h
-    p0, p1, v0, v1 = Q[i], Q[i + 1], V[i] * h, V[i + 1] * h
-    h00, h10, h01, h11 = (
-        2 * u**3 - 3 * u**2 + 1,
-        u**3 - 2 * u**2 + u,
-        -2 * u**3 + 3 * u**2,
-        u**3 - u**2,
-    )
-    q = h00 * p0 + h10 * v0 + h01 * p1 + h11 * v1
-    d00, d10, d01, d11 = 6 * u**2 - 6 * u, 3 * u**2 - 4 * u + 1, -6 * u**2 + 6 * u, 3 * u**2 - 2 * u
-    qd = (d00 * p0 + d10 * v0 + d01 * p1 + d11 * v1) / h
-    e00, e10, e01, e11 = 12 * u - 6, 6 * u - 4, -12 * u + 6, 6 * u - 2
-    qdd = (e00 * p0 + e10 * v0 + e01 * p1 + e11 * v1) / h**2
     m = len(t)
+    q = np.empty((m, Q.shape[1]))
+    qd = np.empty_like(q)
+    qdd = np.empty_like(q)
+    hermite_kernel(T, Q, V, t, q, qd, qdd)
     return t, q.reshape(m, 2, 3), qd.reshape(m, 2, 3), qdd.reshape(m, 2, 3)
 
 

@@ -682,11 +682,10 @@ def onto_limits(cfg: SuiteConfig, q: np.ndarray, tol: float = FEASIBILITY_TOL) -
     changes the field by about 1e-7 of itself.  Anything farther out stays, and is
     judged infeasible by :meth:`Clearance.ok`."""
     out = np.array(q, dtype=float, copy=True)
-    for j, name in enumerate(JOINTS):
-        lo, hi = cfg.manipulator.joints[name].limits.soft
-        col = out[:, j]
-        near = ((col < lo) & (col >= lo - tol)) | ((col > hi) & (col <= hi + tol))
-        out[near, j] = np.clip(col[near], lo, hi)
+    pk = packed(cfg)
+    lo, hi = pk.lb.reshape(2, 3)[: out.shape[0]], pk.ub.reshape(2, 3)[: out.shape[0]]
+    near = ((out < lo) & (out >= lo - tol)) | ((out > hi) & (out <= hi + tol))
+    out = np.where(near, np.clip(out, lo, hi), out)
     zb = cfg.manipulator.zeta_phi_bound
     for k in range(out.shape[0]):
         zmax = zb.zeta_max(float(out[k, 2]))

@@ -23,7 +23,7 @@ import numpy as np
 
 from servo import kernel as K
 from servo.config import ZetaPhiBound
-from servo.pvt import ZetaPhiConstraint
+from servo.pvt import ZetaPhiConstraint, hermite_kernel
 from servo.sim import Simulator, simulator_for
 from twin.config import MANIPULATORS, SuiteConfig
 from twin.kinematics import JOINTS, as_joints, geometry, joints_dict, pose_kernel
@@ -172,31 +172,26 @@ class Hold:
 class PVTPath:
     """Cubic Hermite interpolation through PVT points (Sec. IV).
 
-    ``times`` (K,) absolute simulated times, ``pos`` and ``vel`` (K, 6).
+    ``times`` (K,) absolute simulated times, ``pos`` and ``vel`` (K, 6); sampled at
+    ascending times (:func:`servo.pvt.hermite_kernel`, compiled: the loop samples it
+    every block).
     """
 
     times: np.ndarray
     pos: np.ndarray
     vel: np.ndarray
 
+    def __post_init__(self) -> None:
+        self.times = np.ascontiguousarray(self.times, dtype=float)
+        self.pos = np.ascontiguousarray(self.pos, dtype=float)
+        self.vel = np.ascontiguousarray(self.vel, dtype=float)
+
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         tk = self.times
-        tt = np.clip(t, tk[0], tk[-1])
-        i = np.clip(np.searchsorted(tk, tt, side="right") - 1, 0, tk.size - 2)
-        h = (tk[i + 1] - tk[i])[:, None]
-        s = ((tt - tk[i])[:, None]) / h
-        p0, p1 = self.pos[i], self.pos[i + 1]
-        v0, v1 = self.vel[i] * h, self.vel[i + 1] * h
-        s2, s3 = s * s, s * s * s
-        r = (
-            (2 * s3 - 3 * s2 + 1) * p0
-            + (s3 - 2 * s2 + s) * v0
-            + (-2 * s3 + 3 * s2) * p1
-            + (s3 - s2) * v1
-        )
-        rd = ((6 * s2 - 6 * s) * p0 + (3 * s2 - 4 * s + 1) * v0 + (-6 * s2 + 6 * s) * p1
-              + (3 * s2 - 2 * s) * v1) / h  # fmt: skip
-        rdd = ((12 * s - 6) * p0 + (6 * s - 4) * v0 + (-12 * s + 6) * p1 + (6 * s - 2) * v1) / h**2
+        tt = np.clip(np.asarray(t, dtype=float), tk[0], tk[-1])
+        n = tt.size
+        r, rd, rdd = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6))
+        hermite_kernel(tk, self.pos, self.vel, tt, r, rd, rdd)
         after = t >= tk[-1]
         rd[after] = 0.0
         rdd[after] = 0.0
@@ -605,13 +600,16 @@ class LiveTwin:
     # ---- planning --------------------------------------------------------------------------
     def warm_up(self) -> None:
         """Run once what the loop and the planner call, before the clock starts: the
-        magnetics at both depths and a field plan (30 deg from the field here; refused or
-        not, it loads the IK and the path planner).  Numba loads compiled code from its
+        magnetics at both depths, the PVT interpolation and a field plan (30 deg from the
+        field here; refused or not, it loads the IK and the path planner).  Numba loads
+        compiled code from its
         cache under a process-wide lock, so a first plan on the planning thread would
         otherwise hold up the loop's own first call of anything (the likely cause of a
         141 ms lag, past the 100 ms fault bound, in the first run without it).  Changes
         nothing."""
         self.coupling.warm_up()
+        r = self.ref_r.copy()
+        PVTPath(np.array([0.0, 1.0]), np.stack([r, r]), np.zeros((2, 6))).sample(np.array([0.5]))
         b = field_at(self.cfg, self.ref_r.reshape(2, 3), np.asarray(self.cfg.target.point_m))
         d = b / max(float(np.linalg.norm(b)), 1e-12)
         c, s_ = math.cos(math.radians(30.0)), math.sin(math.radians(30.0))

@@ -30,7 +30,7 @@ from servo.numba_cache import invalidate_on_change
 from servo.sources import ConfigError
 from twin import kinematics as _kinematics
 from twin.config import MANIPULATORS, SuiteConfig
-from twin.kinematics import as_joints, geometry, pose_jacobian_kernel, pose_kernel
+from twin.kinematics import Geometry, as_joints, geometry, pose_jacobian_kernel, pose_kernel
 
 MU0 = 4e-7 * math.pi * 1.00000000055  # CODATA 2018 mu_0, as scipy.constants.mu_0
 FOUR_PI = 4.0 * math.pi
@@ -420,6 +420,22 @@ def field_from_primitives(primitives: list[dict], points: np.ndarray) -> np.ndar
     return B
 
 
+#: geometry and magnet arrays per config object (the config held, so its id stays its own)
+_FIELD_ARRAYS: dict[int, tuple[SuiteConfig, Geometry, MagnetArrays]] = {}
+
+
+def _field_arrays(cfg: SuiteConfig) -> tuple[Geometry, MagnetArrays]:
+    """:func:`geometry` and :func:`magnet_arrays` of ``cfg``, made once per config object:
+    rebuilt on every call they were a third of ``field_at``'s time, which a field plan
+    calls about 70 times."""
+    hit = _FIELD_ARRAYS.get(id(cfg))
+    if hit is not None and hit[0] is cfg:
+        return hit[1], hit[2]
+    g, ma = geometry(cfg), magnet_arrays(cfg)
+    _FIELD_ARRAYS[id(cfg)] = (cfg, g, ma)
+    return g, ma
+
+
 def field_at(cfg: SuiteConfig, joints: np.ndarray | dict, points: np.ndarray) -> np.ndarray:
     """Field (T) of both magnets at ``points`` (3,) or (N, 3), same shape out."""
     q = as_joints(joints)
@@ -427,8 +443,7 @@ def field_at(cfg: SuiteConfig, joints: np.ndarray | dict, points: np.ndarray) ->
     flat = np.ascontiguousarray(np.atleast_2d(pts))
     if flat.ndim != 2 or flat.shape[1] != 3:
         raise ValueError(f"points must have shape (3,) or (N, 3); got {pts.shape}")
-    g = geometry(cfg)
-    ma = magnet_arrays(cfg)
+    g, ma = _field_arrays(cfg)
     P = np.empty((2, 3))
     RR = np.empty((2, 3, 3))
     for k in range(2):

@@ -167,3 +167,23 @@ def test_the_surveyed_presets_are_the_consoles(repo_root):
     assert 'if (name === "head") return [0, 0, 1]' in js
     assert 'if (name === "feet") return [0, 0, -1]' in js
     assert got | {"head": (0, 0, 1), "feet": (0, 0, -1)} == PRESETS
+
+
+def test_sample_is_the_cubic_hermite_spline_of_scipy():
+    """The compiled interpolation against scipy.interpolate.CubicHermiteSpline through
+    the same PVT points (uneven times, the last sample clipped to the end)."""
+    from scipy.interpolate import CubicHermiteSpline
+
+    rng = np.random.default_rng(11)
+    T = np.concatenate([[0.0], np.cumsum(rng.uniform(0.003, 0.08, 24))])
+    Q = rng.normal(size=(T.size, 2, 3))
+    V = rng.normal(size=(T.size, 2, 3))
+    dt = 0.0005
+    t, q, qd, qdd = sample(T, Q, V, dt)
+    assert t[0] == 0.0 and t[-1] == T[-1] and np.all(np.diff(t) > 0)
+    ref = CubicHermiteSpline(T, Q.reshape(T.size, 6), V.reshape(T.size, 6))
+    np.testing.assert_allclose(q.reshape(-1, 6), ref(t), atol=1e-12, rtol=1e-12)
+    np.testing.assert_allclose(qd.reshape(-1, 6), ref(t, 1), atol=1e-9, rtol=1e-10)
+    # the second derivative jumps at the knots: compare away from them
+    away = np.min(np.abs(t[:, None] - T[None, :]), axis=1) > 1e-9
+    np.testing.assert_allclose(qdd.reshape(-1, 6)[away], ref(t[away], 2), atol=1e-6, rtol=1e-8)

@@ -387,3 +387,25 @@ def test_a_dead_ended_arc_is_refused_with_the_direction_it_reaches(twin):
     assert exc.value.nearest is not None
     twin.start_plan(twin.plan_field(exc.value.nearest))
     assert twin.mode == "moving"
+
+
+def test_the_pvt_path_is_scipys_cubic_hermite_spline_and_holds_at_its_ends():
+    from scipy.interpolate import CubicHermiteSpline
+
+    from twin.live import PVTPath
+
+    rng = np.random.default_rng(3)
+    T = 2.0 + np.concatenate([[0.0], np.cumsum(rng.uniform(0.005, 0.05, 30))])
+    P, V = rng.normal(size=(T.size, 6)), rng.normal(size=(T.size, 6))
+    V[-1] = 0.0
+    path = PVTPath(T, P, V)
+    t = np.arange(T[0] - 0.01, T[-1] + 0.01, 0.0005)
+    r, rd, rdd = path.sample(t)
+    ref = CubicHermiteSpline(T, P, V)
+    inside = (t >= T[0]) & (t < T[-1])
+    np.testing.assert_allclose(r[inside], ref(t[inside]), atol=1e-12, rtol=1e-12)
+    np.testing.assert_allclose(rd[inside], ref(t[inside], 1), atol=1e-9, rtol=1e-10)
+    before, after = t < T[0], t >= T[-1]
+    np.testing.assert_array_equal(r[before], np.tile(P[0], (before.sum(), 1)))
+    np.testing.assert_allclose(r[after], np.tile(P[-1], (after.sum(), 1)), atol=1e-12)
+    assert not np.any(rd[after]) and not np.any(rdd[after])
