@@ -102,25 +102,48 @@ def _ready(cl: Client) -> Client:
         assert cl.post("adm", "/control/acquire", {"takeover": True}).status_code == 200
         assert cl.post("adm", "/control/release").status_code == 200
     assert cl.post("cli", "/control/acquire", {}).status_code == 200
-    r = cl.post("cli", "/reset")
-    assert r.status_code == 200, r.text
-    assert cl.state()["mode"] in ("ready", "stopped"), cl.state()["alarms"]
+    hb = Heartbeats(cl, "cli").start()  # the reset's audited writes can outlast a lease
+    try:
+        t_end = time.monotonic() + 30
+        while True:  # a fault's braking (mode "fault") may not be at standstill yet
+            r = cl.post("cli", "/reset")
+            if r.status_code != 423 or r.json()["detail"]["code"] != "stopping":
+                break
+            assert time.monotonic() < t_end, r.text
+            time.sleep(0.05)
+        assert r.status_code == 200, r.text
+        assert cl.state()["mode"] in ("ready", "stopped"), cl.state()["alarms"]
+    finally:
+        hb.stop()  # the test starts its own at once
     return cl
 
 
-def _start_move(cl: Client, hb: Heartbeats | None, speed: float = 1.0) -> dict:
+class Faulted(AssertionError):
+    """The loop faulted (or a STOP latched) while a move was being started."""
+
+
+def _start_move(
+    cl: Client, hb: Heartbeats | None, speed: float = 1.0, min_eta_s: float = 0.0
+) -> dict:
     """A field move, waited for until a rotary joint runs faster than ``speed`` rad/s
-    (the next of MOVES if one is already reached or too short to get that fast)."""
+    with at least ``min_eta_s`` of it left (the next of MOVES if one is already reached,
+    or too short to get that fast with that much left).
+    Raises :class:`Faulted` if the loop faults meanwhile (a lag of the machine's own
+    on the stall server: the tests there try again)."""
     for _ in range(2 * len(MOVES)):
         d = MOVES[next(_move) % len(MOVES)]
         r = cl.post("cli", "/field/target", {"direction": d})
         if r.status_code == 422:  # unreachable from here, or already there
             continue
+        if r.status_code == 423:
+            raise Faulted(f"latched before the move: {r.text}; {cl.state()['alarms']}")
         assert r.status_code == 200, r.text
         t_end = time.monotonic() + 20
         while time.monotonic() < t_end:
             s = cl.state()
-            if s["mode"] == "moving" and top_speed(s) > speed:
+            if s["mode"] == "fault":
+                raise Faulted(f"fault while starting a move: {s['alarms']}")
+            if s["mode"] == "moving" and top_speed(s) > speed and (s["eta_s"] or 0.0) >= min_eta_s:
                 return s
             if s["mode"] not in ("moving", "stopping") and s.get("eta_s") in (None, 0.0):
                 break  # over without getting that fast
@@ -157,7 +180,12 @@ def test_short_stalls_are_absorbed_and_logged(cs: Client) -> None:
         for seconds in (0.005, 0.05):
             for attempt in range(3):
                 _ready(cs)
-                _start_move(cs, hb, 0.5)
+                try:
+                    _start_move(cs, hb, 0.5)
+                except Faulted:
+                    if attempt < 2:
+                        continue
+                    raise
                 before = cs.state()["loop"]
                 res = cs.inject(fault="stall", seconds=seconds)
                 time.sleep(0.3)
@@ -190,15 +218,28 @@ def test_short_stalls_are_absorbed_and_logged(cs: Client) -> None:
 
 
 def test_200ms_stall_is_a_fault_stop(cs: Client, a_max) -> None:
+    """A 200 ms stall: a fault stop at the stalled instant.  A lag fault of the
+    machine's own before the stall (see the test above) is retried, at most twice."""
     hb = Heartbeats(cs, "cli").start()
     try:
-        m = _start_move(cs, hb, 1.0)
-        t_wall = time.monotonic()
-        res = cs.inject(fault="stall", seconds=0.2)
-        s = cs.wait(lambda s: s["mode"] == "fault", 10, 0.005)
-        wall_detect = time.monotonic() - t_wall
-        s = _after_stop(cs, m["time_s"])
-        ls = s["last_stop"]
+        for attempt in range(3):
+            if attempt:
+                _ready(cs)
+            try:
+                m = _start_move(cs, hb, 1.0)
+            except Faulted:
+                if attempt < 2:
+                    continue
+                raise
+            t_wall = time.monotonic()
+            res = cs.inject(fault="stall", seconds=0.2)
+            s = cs.wait(lambda s: s["mode"] == "fault", 10, 0.005)
+            wall_detect = time.monotonic() - t_wall
+            s = _after_stop(cs, m["time_s"])
+            ls = s["last_stop"]
+            if ls["time_s"] < res["time_s"] - 1e-9 and attempt < 2:
+                continue  # a fault before the stall: not the stall's
+            break
         assert "loop lag" in ls["reason"] and ls["category"] == 1, ls
         assert any("fault: loop lag" in a and "exceeds 0.100 s" in a for a in s["alarms"])
         # judged before the late chunk runs: the stop starts at the stalled instant
@@ -211,6 +252,7 @@ def test_200ms_stall_is_a_fault_stop(cs: Client, a_max) -> None:
         assert "loop lag" in row["result"]
         report(
             "loop stall 200 ms",
+            attempts=attempt + 1,
             detected_sim_s_after_stall=round(sim_delay, 4),
             detected_wall_s_in_loop=round(cs.state()["loop"]["injected_stall"]["behind_s"], 4),
             seen_by_client_wall_s=round(wall_detect, 3),
@@ -227,7 +269,7 @@ def test_200ms_stall_is_a_fault_stop(cs: Client, a_max) -> None:
 # ---- heartbeat loss ----------------------------------------------------------------------
 def test_heartbeat_loss_stops_the_move(c: Client, a_max) -> None:
     hb = Heartbeats(c, "cli").start()
-    m = _start_move(c, hb, 1.0)
+    m = _start_move(c, hb, 1.0, min_eta_s=1.0)  # still moving when the lease goes
     hb.stop()
     last_hb = hb.last_ok["lease"]["last_heartbeat_s"]
     rec_id = c.state()["recording"]
@@ -273,7 +315,7 @@ def test_heartbeats_through_a_slow_network(c: Client, srv, a_max, latency_s: flo
         # through the proxy only
         direct = Heartbeats(c, "cli").start()
         try:
-            m = _start_move(c, direct, 0.2)
+            m = _start_move(c, direct, 0.2, min_eta_s=1.0)
         except BaseException:
             direct.stop()
             raise
@@ -327,7 +369,7 @@ def test_dropped_telemetry_socket_does_not_stop_the_move(c: Client, srv) -> None
     try:
         ws = connect(ws_url, additional_headers=c.h("obs"), open_timeout=10)
         assert "mode" in json.loads(ws.recv(timeout=5))
-        _start_move(c, hb, 0.5)
+        _start_move(c, hb, 0.5, min_eta_s=0.8)  # moving 0.3 s on
         t_drop = time.monotonic()
         ws.socket.close()  # torn down, no close frame: a cable pulled
         time.sleep(0.3)
@@ -522,7 +564,8 @@ def test_hung_worker_is_ended_and_comes_back_stopped(c: Client, srv) -> None:
         s = c.wait(lambda s: s["mode"] == "fault", 10, 0.005)
         detect = time.monotonic() - t_stop
         assert any("stopped answering" in a for a in s["alarms"]), s["alarms"]
-        assert HANG_TIMEOUT_S <= detect <= HANG_TIMEOUT_S + 1.0, detect
+        # from its last message, up to one state period before the SIGSTOP
+        assert HANG_TIMEOUT_S - STATE_PERIOD_S <= detect <= HANG_TIMEOUT_S + 1.0, detect
         s2 = c.wait(lambda s: (s.get("live_loop") or {}).get("alive") is True, 120, 0.05)
         restart = time.monotonic() - t_stop
         assert s2["mode"] == "fault" and s2["stop_latched"] and s2["lease"] is None

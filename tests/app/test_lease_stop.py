@@ -89,6 +89,8 @@ def test_heartbeat_loss_stops_and_frees_the_lease(api: Api) -> None:
         assert api.post("cli", "/control/heartbeat").status_code == 200
         time.sleep(0.1)
     assert api.state()["lease"]["holder"] == "cli"
+    # one request between heartbeats from here on: the lease outlives a slow machine
+    assert api.post("cli", "/control/heartbeat").status_code == 200
     r = api.post("cli", "/field/target", {"direction": [-1.0, 0.3, 0.2]})
     assert r.status_code == 200, (r.text, api.state())
     hb = api.post("cli", "/control/heartbeat").json()["lease"]["last_heartbeat_s"]

@@ -193,6 +193,7 @@ def test_real_twin_a_late_plan_is_planned_again_then_refused(suite_cfg) -> None:
         assert job.attempt == attempt
         leads.append(job.join_s - sup.now)
         plan = job.compute()
+        job.wall_s = 0.0  # the leads from plan_wall_s only, however long this machine took
         _to(sup, job.join_s + sup.twin.period_s)  # one tick late
         if attempt < 3:
             with pytest.raises(Replan) as again:

@@ -37,6 +37,16 @@ def _wait(pred, timeout: float, what: str, period: float = 0.05):  # type: ignor
     raise AssertionError(f"timed out after {timeout} s waiting for {what}; last: {last!r}")
 
 
+def _state_when(server: Server, pred, what: str, timeout: float = 10.0) -> dict:  # type: ignore[no-untyped-def]
+    """The server's first state (polled) for which ``pred`` holds."""
+
+    def hit() -> dict | None:
+        s = server.state()
+        return s if pred(s) else None
+
+    return _wait(hit, timeout, what)
+
+
 def _angle(a, b) -> float:  # type: ignore[no-untyped-def]
     a, b = np.asarray(a, float), np.asarray(b, float)
     c = float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
@@ -119,7 +129,9 @@ def test_login_and_the_scene_renders(login) -> None:  # type: ignore[no-untyped-
         .first.evaluate("c => !!(c.getContext('webgl2') || c.getContext('webgl'))")
     )
     assert gl, "the scene's canvas has no WebGL context"
-    assert _magnet_mask(_pixels(page.locator("#twin").screenshot())).sum() > 200
+    # the grid and the GUI can paint before the magnets' meshes arrive: wait for them
+    _wait(lambda: int(_magnet_mask(_pixels(page.locator("#twin").screenshot())).sum()) > 200,
+          30, "the magnets drawn (> 200 red or blue pixels)", period=0.5)  # fmt: skip
     shot(page, "console")
 
 
@@ -145,10 +157,14 @@ def test_preset_preview_go_moves_the_field_and_stop_stops(server: Server, login,
 
     s = _wait(arrived, eta + 30, "the field to reach the preset within 1 deg")
     assert _angle(s["field_T"], want) < 1 * DEG
-    page.wait_for_timeout(1500)  # let the scene catch up (30 Hz feed, software WebGL)
-    after = _pixels(page.locator("#twin").screenshot())
-    changed = int((_magnet_mask(before) != _magnet_mask(after)).sum())
-    assert changed > 200, f"only {changed} magnet pixels changed"
+
+    # the scene catches up (30 Hz feed, software WebGL): polled, not a fixed wait
+    def changed() -> int:
+        after = _pixels(page.locator("#twin").screenshot())
+        n = int((_magnet_mask(before) != _magnet_mask(after)).sum())
+        return n if n > 200 else 0
+
+    _wait(changed, 30, "more than 200 magnet pixels changed", period=0.5)
     shot(page, "console_after_go")
 
     # issue 6 item 2: time from the click on a preset to the first motion in telemetry
@@ -203,10 +219,13 @@ def test_hold_to_jog_moves_and_release_stops(server: Server, login) -> None:  # 
     q_held = server.state()["joints"]["left"]["theta"]["position"]
     page.mouse.up()
     assert q_held - q0 > 0.5 * DEG, f"theta moved only {(q_held - q0) / DEG:.3f} deg while held"
-    page.wait_for_timeout(600)  # a jog lasts 200 ms unless repeated, then the joint brakes
-    q1 = server.state()["joints"]["left"]["theta"]["position"]
-    page.wait_for_timeout(800)
-    s = server.state()
+    # a jog lasts 200 ms unless repeated, then the joint brakes: over, and 0.4 s more, in
+    # simulated time (the loop may lag wall time here: software WebGL shares the cores)
+    s = _state_when(server, lambda s: s["mode"] == "ready", "the jog over")
+    t_over = s["time_s"]
+    s = _state_when(server, lambda s: s["time_s"] >= t_over + 0.4, "0.4 s of simulated time")
+    q1, t1 = s["joints"]["left"]["theta"]["position"], s["time_s"]
+    s = _state_when(server, lambda s: s["time_s"] >= t1 + 0.8, "0.8 s of simulated time")
     q2 = s["joints"]["left"]["theta"]["position"]
     assert abs(q2 - q1) < 0.05 * DEG, f"theta drifted {(q2 - q1) / DEG:.3f} deg after release"
     assert abs(s["joints"]["left"]["theta"]["velocity"]) < 1e-3
@@ -216,8 +235,7 @@ def test_hold_to_jog_moves_and_release_stops(server: Server, login) -> None:  # 
 
 def test_clinician_cannot_use_the_jog_controls(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     page = login("clinician", "/jog")
-    page.wait_for_timeout(500)
-    assert page.locator("#role-note").is_visible()
+    page.locator("#role-note").wait_for(state="visible", timeout=10_000)
     for sel in ("#jog-pos", "#jog-neg", "#step-pos", "#exp-run", "#id-run"):
         assert page.locator(sel).is_disabled(), sel
     assert page.locator("#stop").is_enabled()
