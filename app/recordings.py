@@ -101,6 +101,19 @@ def _rows(path: Path) -> int:
     return f.stat().st_size // (8 * len(COLUMNS)) if f.exists() else 0
 
 
+def last_time_s(path: Path) -> float | None:
+    """Simulated time of a recording's last complete row (None: no row yet).  The worker
+    writes unbuffered, so a reader sees each chunk once it is written."""
+    rows = _rows(path)
+    if rows == 0:
+        return None
+    width = 8 * len(COLUMNS)
+    with open(path / DATA_FILE, "rb") as f:
+        f.seek((rows - 1) * width)
+        row = np.frombuffer(f.read(width), dtype=np.float64)
+    return float(row[0]) if row.size == len(COLUMNS) else None
+
+
 def read_recording(path: Path):  # -> servo.identification.Recording
     """A recording's rows at full precision (the float64 the loop wrote), for the
     estimators: the same columns as its CSV."""

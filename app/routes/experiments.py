@@ -24,6 +24,9 @@ from app.routes.jobs import JobOut, Jobs, job_out, run_tool
 from app.routes.models import Finite, JointName, Manipulator, Strict, errors
 
 router = APIRouter(tags=["experiments"])
+#: how long a live identification waits for its window to be on disk, wall s (the
+#: recorder writes every 0.25 s of simulated time; the loop keeps within 0.1 s of wall)
+RECORDING_WAIT_S = 10.0
 
 ConfigName = Literal["suite", "fixture"]
 Target = Literal["sim", "live"]
@@ -200,8 +203,19 @@ async def _follow_live_identify(worker, job, duration_s: float, argv: list[str],
         if path is None:
             err = "the session was not recorded: nothing to identify from"
         else:
-            await asyncio.sleep(0.5)  # the recorder flushes every 0.25 s of simulated time
+            # the recorder writes every 0.25 s of simulated time: wait until the run's
+            # window is on disk (a fixed wall-time wait cut it short when the loop lagged)
             t0, t1 = live["window_s"]
+            deadline = time.monotonic() + RECORDING_WAIT_S
+            while time.monotonic() < deadline:
+                last = recordings.last_time_s(path)
+                if last is not None and last >= t1 - 1e-9:
+                    break
+                await asyncio.sleep(0.05)
+            else:
+                err = (f"the recording does not reach the run's end ({t1:.3f} s of simulated "
+                       f"time) after {RECORDING_WAIT_S:g} s: nothing identified")  # fmt: skip
+        if err is None:
             more = ["--from-recording", str(path), "--window", repr(t0), repr(t1)]
             if "load_degree" in live:
                 more += ["--load-degree", str(live["load_degree"])]

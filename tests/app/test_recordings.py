@@ -51,3 +51,22 @@ def test_a_session_is_recorded_and_served_as_csv(api: Api) -> None:
     assert api.get("svc", "/recordings/../../etc/passwd.csv").status_code == 404
     assert api.get("svc", "/recordings/nope.csv").status_code == 404
     assert api.get("svc", f"/recordings/{rec['id']}.csv", params={"decimate": 0}).status_code == 422
+
+
+def test_last_time_is_the_last_complete_row_written(tmp_path) -> None:
+    import numpy as np
+
+    from app import recordings
+    from app.db import Database
+
+    db = Database(tmp_path / "mns.sqlite3")
+    rec = recordings.Recorder(db, tmp_path / "recordings")
+    rec_id = rec.start("svc", 0.0)
+    path = recordings.get_path(db, rec_id)
+    assert path is not None and recordings.last_time_s(path) is None
+    rec.append({"t_s": np.array([0.0005, 0.001, 0.0015])})
+    assert recordings.last_time_s(path) == 0.0015  # unbuffered: on disk at once
+    with open(path / recordings.DATA_FILE, "ab") as f:  # a row half written
+        f.write(np.zeros(3).tobytes())
+    assert recordings.last_time_s(path) == 0.0015
+    rec.stop()
