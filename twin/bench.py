@@ -319,7 +319,7 @@ def retarget_sweep(cfg: SuiteConfig, directions, fractions: int = 10, lead_s: fl
     for the second target itself (``refused_other``), and made."""
     from twin.live import LiveTwin, Unreachable  # noqa: PLC0415 - the twin is big
 
-    per = float(LiveTwin(cfg).period_s)
+    per = float(cfg.servo.period_s)
     starts = [np.zeros(6)]
     for d in directions:
         tw = LiveTwin(cfg)

@@ -49,7 +49,6 @@ from twin.config import SuiteConfig
 from twin.kinematics import (
     JOINTS,
     as_joints,
-    geometry,
     joints_dict,
     pose_jacobian_kernel,
     pose_kernel,
@@ -58,7 +57,7 @@ from twin.magnetics import (
     MU0,
     field_and_jacobian_kernel,
     field_at,
-    magnet_arrays,
+    kernel_arrays,
     magnets,
 )
 
@@ -163,8 +162,7 @@ def packed(cfg: SuiteConfig) -> Packed:
     hit = _PACKED.get(id(cfg))
     if hit is not None and hit[0] is cfg:
         return hit[1]
-    g = geometry(cfg)
-    ma = magnet_arrays(cfg)
+    g, ma = kernel_arrays(cfg)
     lim = [cfg.manipulator.joints[j].limits.soft for j in JOINTS]
     lb = np.array([lo for lo, _ in lim] * 2, dtype=float)
     ub = np.array([hi for _, hi in lim] * 2, dtype=float)
@@ -683,7 +681,7 @@ def onto_limits(cfg: SuiteConfig, q: np.ndarray, tol: float = FEASIBILITY_TOL) -
     judged infeasible by :meth:`Clearance.ok`."""
     out = np.array(q, dtype=float, copy=True)
     pk = packed(cfg)
-    lo, hi = pk.lb.reshape(2, 3)[: out.shape[0]], pk.ub.reshape(2, 3)[: out.shape[0]]
+    lo, hi = pk.lb.reshape(2, 3), pk.ub.reshape(2, 3)
     near = ((out < lo) & (out >= lo - tol)) | ((out > hi) & (out <= hi + tol))
     out = np.where(near, np.clip(out, lo, hi), out)
     zb = cfg.manipulator.zeta_phi_bound

@@ -16,7 +16,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -172,33 +172,41 @@ class Hold:
 class PVTPath:
     """Cubic Hermite interpolation through PVT points (Sec. IV).
 
-    ``times`` (K,) absolute simulated times, ``pos`` and ``vel`` (K, 6); sampled at
-    ascending times (:func:`servo.pvt.hermite_kernel`, compiled: the loop samples it
-    every block).
+    ``times`` (K >= 2,) simulated times from ``t0`` (s; absolute with the default 0),
+    ``pos`` and ``vel`` (K, 6); sampled at ascending times
+    (:func:`servo.pvt.hermite_kernel`, compiled: the loop samples it every block).  A
+    plan's times are kept from its own start: a segment as short as a microsecond (a
+    seam stop's joints coming to rest nearly together) then keeps its length exactly,
+    which absolute times hours into a session would not (an ulp of 1e-12 s in 1e-6 s
+    bends a cubic by several rad/s^2).
     """
 
     times: np.ndarray
     pos: np.ndarray
     vel: np.ndarray
+    t0: float = 0.0
 
     def __post_init__(self) -> None:
         self.times = np.ascontiguousarray(self.times, dtype=float)
         self.pos = np.ascontiguousarray(self.pos, dtype=float)
         self.vel = np.ascontiguousarray(self.vel, dtype=float)
+        if self.times.size < 2 or self.pos.shape != (self.times.size, 6):
+            raise ValueError("a PVT path needs K >= 2 times and (K, 6) positions")
 
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         tk = self.times
-        tt = np.clip(np.asarray(t, dtype=float), tk[0], tk[-1])
+        tau = np.asarray(t, dtype=float) - self.t0
+        tt = np.clip(tau, tk[0], tk[-1])
         n = tt.size
         r, rd, rdd = np.empty((n, 6)), np.empty((n, 6)), np.empty((n, 6))
         hermite_kernel(tk, self.pos, self.vel, tt, r, rd, rdd)
-        after = t >= tk[-1]
+        after = tau >= tk[-1]
         rd[after] = 0.0
         rdd[after] = 0.0
         return r, rd, rdd
 
     def finished(self, t: float) -> bool:
-        return t >= self.times[-1]
+        return t - self.t0 >= self.times[-1]
 
 
 @dataclass
@@ -467,8 +475,9 @@ class FieldPlanner:
             # cubic between (r, v) points reproduces exactly
             stop_s = stop.duration
             seam_t = stop.breakpoints()
-            seam_r, seam_v, _ = stop.sample(start.time_s + seam_t)
-            seam_r[-1], seam_v[-1] = stop.rest, 0.0  # the new path's first point
+            # from the stop's own start, as the plan's times are kept (PVTPath): the
+            # last breakpoint is the path's first point, stop.rest exactly
+            seam_r, seam_v, _ = replace(stop, t0=0.0).sample(seam_t)
             times = np.concatenate([seam_t[:-1], stop_s + times])
             joints = np.vstack([seam_r[:-1], joints])
             velocities = np.vstack([seam_v[:-1], velocities])
@@ -678,15 +687,15 @@ class LiveTwin:
         if moved > 1e-9:
             raise StalePlan("the plan was made for another pose or speed of the machine; replan")
         t0 = self.time_s
-        times = t0 + (times - times[0])
-        self.motion = PVTPath(times, pos, vel)
+        times = times - times[0]
+        self.motion = PVTPath(times, pos, vel, t0)
         self.plan = plan
         self.target = {
             "direction": plan.get("direction"),
             "magnitude_T": plan.get("magnitude_T"),
             "point_m": plan.get("point_m"),
         }
-        self.eta_end = float(times[-1])
+        self.eta_end = t0 + float(times[-1])
         self._set_mode("moving")
 
     def move_joints(self, goal: np.ndarray, duration: float | None = None) -> float:

@@ -424,10 +424,10 @@ def field_from_primitives(primitives: list[dict], points: np.ndarray) -> np.ndar
 _FIELD_ARRAYS: dict[int, tuple[SuiteConfig, Geometry, MagnetArrays]] = {}
 
 
-def _field_arrays(cfg: SuiteConfig) -> tuple[Geometry, MagnetArrays]:
-    """:func:`geometry` and :func:`magnet_arrays` of ``cfg``, made once per config object:
-    rebuilt on every call they were a third of ``field_at``'s time, which a field plan
-    calls about 70 times."""
+def kernel_arrays(cfg: SuiteConfig) -> tuple[Geometry, MagnetArrays]:
+    """:func:`geometry` and :func:`magnet_arrays` of ``cfg``, made once per config object
+    (``twin.ik.packed`` builds on them): rebuilt on every call they were a third of
+    ``field_at``'s time, which a field plan calls about 70 times."""
     hit = _FIELD_ARRAYS.get(id(cfg))
     if hit is not None and hit[0] is cfg:
         return hit[1], hit[2]
@@ -443,7 +443,7 @@ def field_at(cfg: SuiteConfig, joints: np.ndarray | dict, points: np.ndarray) ->
     flat = np.ascontiguousarray(np.atleast_2d(pts))
     if flat.ndim != 2 or flat.shape[1] != 3:
         raise ValueError(f"points must have shape (3,) or (N, 3); got {pts.shape}")
-    g, ma = _field_arrays(cfg)
+    g, ma = kernel_arrays(cfg)
     P = np.empty((2, 3))
     RR = np.empty((2, 3, 3))
     for k in range(2):

@@ -193,6 +193,11 @@ async def _follow_live(worker, job, duration_s: float) -> None:
     job.finished_utc = time.strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
+def _recorded_until(path, t_s: float) -> bool:
+    last = recordings.last_time_s(path)
+    return last is not None and last >= t_s - 1e-9
+
+
 async def _follow_live_identify(worker, job, duration_s: float, argv: list[str], db, jobs) -> None:
     """Wait for the live run, then estimate from the session's recording (its float64
     rows over the run's window) in a child process, off the live loop."""
@@ -207,12 +212,9 @@ async def _follow_live_identify(worker, job, duration_s: float, argv: list[str],
             # window is on disk (a fixed wall-time wait cut it short when the loop lagged)
             t0, t1 = live["window_s"]
             deadline = time.monotonic() + RECORDING_WAIT_S
-            while time.monotonic() < deadline:
-                last = recordings.last_time_s(path)
-                if last is not None and last >= t1 - 1e-9:
-                    break
+            while not _recorded_until(path, t1) and time.monotonic() < deadline:
                 await asyncio.sleep(0.05)
-            else:
+            if not _recorded_until(path, t1):
                 err = (f"the recording does not reach the run's end ({t1:.3f} s of simulated "
                        f"time) after {RECORDING_WAIT_S:g} s: nothing identified")  # fmt: skip
         if err is None:

@@ -409,3 +409,32 @@ def test_the_pvt_path_is_scipys_cubic_hermite_spline_and_holds_at_its_ends():
     np.testing.assert_array_equal(r[before], np.tile(P[0], (before.sum(), 1)))
     np.testing.assert_allclose(r[after], np.tile(P[-1], (after.sum(), 1)), atol=1e-12)
     assert not np.any(rd[after]) and not np.any(rdd[after])
+
+
+def test_a_microsecond_seam_segment_keeps_its_shape_hours_into_a_session(twin):
+    """Two joints of a seam stop coming to rest 1.3 us apart make a PVT segment that
+    short, across which a third still runs at 1.5 rad/s.  Kept in the plan's own time
+    (PVTPath.t0), the cubic there is the stop's constant deceleration an hour into a
+    session (measured: within 2e-6 rad/s^2); in absolute times the segment's length is
+    off by an ulp of 3600 s, which bent it by 0.18 rad/s^2 (measured)."""
+    from twin.live import PVTPath, Stop
+
+    v0 = np.array([0.1, 2.0, -1.5, 0.0, 0.0, 0.0])
+    t_stop = np.array([0.02, 0.02 + 1.3e-6, 0.05, 0.0, 0.0, 0.0])
+    decel = np.divide(np.abs(v0), t_stop, out=np.zeros(6), where=t_stop > 0)
+    r0 = np.zeros(6)
+    T0 = 3600.0 + 0.1234567
+    st = Stop(T0, r0, v0, float(t_stop.max()), decel)
+    seam_t = st.breakpoints()
+    assert np.min(np.diff(seam_t)) == pytest.approx(1.3e-6, rel=1e-6)
+    r_k, v_k, _ = Stop(0.0, r0, v0, st.duration, decel).sample(seam_t)
+    path = PVTPath(seam_t, r_k, v_k, T0)
+    # ticks across the stop and three inside the short segment
+    t = np.concatenate([T0 + np.linspace(0.0, st.duration - 2e-6, 200),
+                        T0 + 0.02 + np.array([0.3e-6, 0.65e-6, 1.0e-6])])  # fmt: skip
+    t.sort()
+    r, rd, rdd = path.sample(t)
+    r_st, rd_st, rdd_st = st.sample(t)
+    np.testing.assert_allclose(r, r_st, atol=1e-12)
+    np.testing.assert_allclose(rd, rd_st, atol=1e-9)
+    np.testing.assert_allclose(rdd, rdd_st, atol=0.01)
