@@ -303,8 +303,8 @@ def plan_speed(cfg: SuiteConfig, directions, rounds: int = 3, moving_after_s: fl
     }
 
 
-#: the fault catalogue's moves (tests/app/test_fault_catalogue.py): four quarter turns and
-#: more between the axes, each reachable at 80 mT
+#: the fault catalogue's moves (tests/app/test_fault_catalogue.py takes them from here):
+#: turns of 90 deg and more between the axes, each reachable at 80 mT
 RETARGET_DIRECTIONS = ((0.0, 1.0, 0.0), (-1.0, 0.0, 0.3), (0.0, 0.0, 1.0), (1.0, 0.0, 0.0))
 
 
@@ -317,7 +317,7 @@ def retarget_sweep(cfg: SuiteConfig, directions, fractions: int = 10, lead_s: fl
     ahead, as the worker plans a target that replaces a move.  Counts the plans refused
     because the stop that joins them would leave the limits (``refused_seam``), refused
     for the second target itself (``refused_other``), and made."""
-    from twin.live import LiveTwin, Unreachable  # noqa: PLC0415 - the twin is big
+    from twin.live import LiveTwin, SeamUnreachable, Unreachable  # noqa: PLC0415 - big
 
     per = float(cfg.servo.period_s)
     starts = [np.zeros(6)]
@@ -349,13 +349,12 @@ def retarget_sweep(cfg: SuiteConfig, directions, fractions: int = 10, lead_s: fl
                     try:
                         tw.planner.plan(second, start=tw.planning_start(lead_s))
                         count["made"] += 1
-                    except Unreachable as e:
-                        if "stop that leaves the limits" in str(e):
-                            count["refused_seam"] += 1
-                            seam_refusals.append(
-                                {"start": s0.round(4).tolist(), "first": list(first),
-                                 "second": list(second), "fraction": round(float(frac), 3)}
-                            )  # fmt: skip
-                        else:
-                            count["refused_other"] += 1
+                    except SeamUnreachable:
+                        count["refused_seam"] += 1
+                        seam_refusals.append(
+                            {"start": s0.round(4).tolist(), "first": list(first),
+                             "second": list(second), "fraction": round(float(frac), 3)}
+                        )  # fmt: skip
+                    except Unreachable:
+                        count["refused_other"] += 1
     return {"name": "retarget", "starts": len(starts), **count, "seam_refusals": seam_refusals}

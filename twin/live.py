@@ -53,6 +53,11 @@ class Unreachable(ValueError):
         self.magnitude_T = magnitude_T  # a weaker field that reaches the direction, T
 
 
+class SeamUnreachable(Unreachable):
+    """The target may be reachable, but not from this motion: the stop that would join
+    the new path leaves the soft limits or the zeta-phi bound (stop, then choose it)."""
+
+
 class StalePlan(ValueError):
     """A plan made for another reference state than the machine's now (it came late for
     its start tick, or the motion changed): plan again from where the reference is."""
@@ -526,7 +531,7 @@ class FieldPlanner:
         zp = ZetaPhiConstraint(bound, 0, 2)
         over_bound = float(np.max(zp.excess(r.reshape(-1, 2, 3)))) > 1e-9
         if over_bound or np.any(r < self.soft_lo - 1e-9) or np.any(r > self.soft_hi + 1e-9):
-            raise Unreachable(
+            raise SeamUnreachable(
                 "a new target now would need a stop that leaves the limits on the way: "
                 "stop, then choose the target again"
             )

@@ -29,13 +29,15 @@ from conftest import REAL, Server, make_settings, seed_users
 from faultkit import Client, DelayProxy, Heartbeats, recording, stop_deviation, top_speed
 from faultkit import worker_pid as find_worker
 
+from twin.bench import RETARGET_DIRECTIONS
+
 DEV_RAD, DEV_M = 0.05, 0.005  # issue 8: deviation from the planned stop
 HEARTBEAT_TIMEOUT_S = 0.5  # configs/suite.toml [safety]
 PERIOD_S = 0.0005  # configs/suite.toml [servo]
 DETECTION_S = 0.002  # configs/suite.toml [safety] stop_detection_s
 STATE_PERIOD_S = 1 / 50  # Settings.state_rate_hz
 MAX_CHUNK_S = 0.02  # app.worker: the longest chunk of ticks between checks
-MOVES = ([0.0, 1.0, 0.0], [-1.0, 0.0, 0.3], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
+MOVES = RETARGET_DIRECTIONS  # one list: `mns bench --only retarget` sweeps these
 
 
 def report(fault: str, **figures) -> None:
