@@ -28,6 +28,7 @@ directly with a fake twin.
 from __future__ import annotations
 
 import bisect
+import logging
 import math
 import os
 import time
@@ -36,6 +37,8 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from app.lease import LeaseBook, Refused
+
+log = logging.getLogger(__name__)
 
 JOINTS = ("zeta", "theta", "phi")
 MANIPULATORS = ("left", "right")
@@ -193,6 +196,8 @@ class Supervisor:
         #: wall time the loop found itself after it, s
         self.injected_stall: dict[str, float] | None = None
         self._lag_warned = False
+        #: why the twin can no longer step (it raised), or None
+        self.twin_broken: str | None = None
         self._snap: dict[str, Any] = twin.snapshot()
         self.restored = restored
         self._last_seq: int | None = None
@@ -330,12 +335,29 @@ class Supervisor:
             if self._below(rest):
                 ls["at_rest_time_s"] = self.now - ls["time_s"]
 
-    def _fault(self, reason: str) -> None:
+    def twin_failed(self, exc: BaseException) -> None:
+        """The twin raised while stepping: its simulated time stands from here.  A
+        category-1 fault as any other (the twin told to brake, if it still can; latched,
+        audited), which no reset clears: only a new live loop has a twin to run."""
+        reason = f"the twin failed: {exc}"
+        self.twin_broken = reason
+        try:
+            self.twin.fault(reason)
+            self._snap = self.twin.snapshot()
+        except Exception:  # noqa: BLE001 - it is broken; the latch below still holds
+            log.exception("the failed twin could not be told to brake")
+        if self.fault_reason is not None:  # already latched by an earlier fault
+            self.alarm(f"fault: {reason}")
+            self._event("fault", {}, reason)
+            return
+        self._fault(reason, stopped=True)
+
+    def _fault(self, reason: str, stopped: bool = False) -> None:
         if self.fault_reason is not None:
             return
         self.fault_reason = reason
         self.alarms.append(f"fault: {reason}")
-        if self._mode() == "fault":  # the twin stopped itself; latch and say why
+        if stopped or self._mode() == "fault":  # the twin stopped itself; latch and say why
             self.latched = True
             self.latch_reason = f"fault: {reason}"
             self.last_stop = {
@@ -666,11 +688,17 @@ class Supervisor:
         self.lease.require(user)
         if not self.latched:
             return {"latched": False, "mode": self._mode(), "reset": False}
+        if self.twin_broken is not None:
+            raise Refused(
+                423,
+                "fault",
+                f"the cause persists: {self.twin_broken}; restart the console for a new live loop",
+            )
+        bad = _finite_walk({"joints": self._snap.get("joints")})
+        if bad:  # before the standstill, which a NaN velocity never reaches
+            raise Refused(423, "fault", f"the cause persists: non-finite value in {bad}")
         if not self._standstill():
             raise Refused(423, "stopping", "still stopping; reset once at standstill")
-        bad = _finite_walk({"joints": self._snap.get("joints")})
-        if bad:
-            raise Refused(423, "fault", f"the cause persists: non-finite value in {bad}")
         self.latched = False
         self.latch_reason = None
         self.fault_reason = None

@@ -120,22 +120,42 @@ def load_twin_class(spec: str) -> tuple[type, tuple[type[BaseException], ...]]:
     return cls, ((unreachable,) if isinstance(unreachable, type) else ())
 
 
+def _finite_joints(joints: Any) -> bool:
+    """``{manipulator: {joint: number}}`` with every number finite."""
+    if not isinstance(joints, dict) or not joints:
+        return False
+    for js in joints.values():
+        if not isinstance(js, dict) or not js:
+            return False
+        for v in js.values():
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                return False
+    return True
+
+
 def read_pose(path: str | Path) -> dict[str, Any] | None:
+    """The last persisted pose, or None if there is none or it cannot be used (unreadable,
+    or not finite joints: never start a twin there, start it at home instead)."""
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
-    if not isinstance(data, dict) or not isinstance(data.get("joints"), dict):
+    if not isinstance(data, dict) or not _finite_joints(data.get("joints")):
+        log.error("the persisted pose in %s is not a finite pose; ignored", path)
         return None
     return data
 
 
 def write_pose(path: str | Path, joints: dict[str, Any], time_s: float) -> None:
-    """Atomic and durable: write, fsync, rename."""
+    """Atomic and durable: write, fsync, rename.  Raises ValueError for joints that are
+    not all finite (an encoder fault reads NaN): the last finite pose stays on disk."""
+    joints = plain(joints)
+    if not _finite_joints(joints):
+        raise ValueError(f"not a finite pose: {joints}")
     path = Path(path)
     tmp = path.with_suffix(".tmp")
     doc = {
-        "joints": plain(joints),
+        "joints": joints,
         "time_s": float(time_s),
         "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
@@ -347,15 +367,22 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     next_pub = sim0
     next_rec = sim0 + RECORD_CHUNK_S
     next_persist = wall0 + wc.persist_period_s
-    broken = False
 
     # the pose is written (with fsync) off the loop's thread: a slow disk must not make
     # the live loop lag; one writer keeps the writes in order
     writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mns-pose")
 
+    unfinite = False  # said once per episode of a pose that is not finite
+
     def _write(joints: dict, t: float) -> None:
+        nonlocal unfinite
         try:
             write_pose(wc.pose_path, joints, t)
+            unfinite = False
+        except ValueError as exc:  # e.g. an encoder reading NaN: keep the last finite pose
+            if not unfinite:
+                log.warning("pose not persisted, the last finite one kept: %s", exc)
+            unfinite = True
         except Exception:  # noqa: BLE001 - persistence must not stop the loop
             log.exception("could not persist the pose")
 
@@ -412,11 +439,11 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
             # a computed plan is committed at its start tick (a move), or when it is ready
             for item in list(pending):
                 cmd_id, job, fut = item
-                if broken:  # simulated time stands: no tick will come
+                if sup.twin_broken:  # simulated time stands: no tick will come
                     pending.remove(item)
                     sup.abandon_plan_job(job)
                     err = {"status": 503, "code": "unavailable", "extra": {},
-                           "message": f"nothing was started: {sup.fault_reason}"}  # fmt: skip
+                           "message": f"nothing was started: {sup.twin_broken}"}  # fmt: skip
                     outbox.reply(("state", plain(sup.state())), ("ack", cmd_id, False, err))
                     published = True
                     continue
@@ -437,10 +464,10 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
             behind = target - twin.time_s
             if stalled:
                 sup.injected_stall = {"seconds": stalled, "behind_s": behind, "time_s": sup.now}
-            if behind > sup.lag_fault_s and not broken:
+            if behind > sup.lag_fault_s and not sup.twin_broken:
                 # judged before the late chunk runs, so the fault stop starts at once
                 sup.note_lag(behind)
-            if due > 0 and not broken:
+            if due > 0 and not sup.twin_broken:
                 n = min(due, max(1, int(MAX_CHUNK_S / period)))
                 n = min(n, max(1, math.ceil((next_pub - twin.time_s) / period - 1e-6)))
                 hb = sup.ticks_until_deadline()
@@ -453,14 +480,15 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                     sup.advance(n)
                 except Exception as exc:  # noqa: BLE001 - a broken twin is a fault
                     log.error("twin.advance failed:\n%s", traceback.format_exc())
-                    broken = True
-                    sup.fault_reason = f"the twin failed: {exc}"
-                    sup.alarms.append(f"fault: the twin failed: {exc}")
+                    sup.twin_failed(exc)
                 lag = sim0 + (time.monotonic() - wall0) - twin.time_s
                 sup.note_lag(max(0.0, lag))
                 if lag > sup.lag_fault_s:  # faulted: relock the clock
                     wall0, sim0 = time.monotonic(), float(twin.time_s)
-            if twin.time_s >= next_pub - 1e-9 and not published:
+            due_pub = twin.time_s >= next_pub - 1e-9
+            if sup.twin_broken:  # its time stands: the state (in fault) goes on in wall time
+                due_pub = time.monotonic() >= wall0 + (next_pub - sim0)
+            if due_pub and not published:
                 outbox.state(("state", plain(sup.state())))
                 next_pub = max(next_pub + pub_dt, float(twin.time_s))
             if twin.time_s >= next_rec:
@@ -474,7 +502,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 next_persist = now + wc.persist_period_s
             if os.getppid() != ppid:
                 return
-            if due <= 1 or broken:
+            if due <= 1 or sup.twin_broken:
                 conn.poll(IDLE_POLL_S)
     except (EOFError, BrokenPipeError, ConnectionResetError):
         return

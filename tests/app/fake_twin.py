@@ -232,3 +232,17 @@ class FakeTwin:
         for c in ("field_x_T", "field_y_T", "field_z_T"):
             out[c] = np.zeros(a.shape[0])
         return out
+
+
+class FailingTwin(FakeTwin):
+    """A :class:`FakeTwin` whose step raises once it has run ``MNS_TEST_TWIN_FAILS_AT_S``
+    seconds of simulated time (a bug in a real twin, a drive that stops answering)."""
+
+    def __init__(self, cfg, joints: dict | None = None) -> None:
+        super().__init__(cfg, joints)
+        self.fails_at_s = float(os.environ.get("MNS_TEST_TWIN_FAILS_AT_S", "inf"))
+
+    def advance(self, n_ticks: int) -> None:
+        if self.time_s >= self.fails_at_s:
+            raise RuntimeError("injected: the step raised")
+        super().advance(n_ticks)

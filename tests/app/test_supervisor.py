@@ -29,10 +29,37 @@ def test_non_finite_state_faults_with_words(sup: Supervisor) -> None:
     sup.handle("acquire", {"user": "a", "role": "service"})
     with pytest.raises(Refused) as e:
         sup.handle("reset", {"user": "a"})
-    assert e.value.status == 423  # the cause persists
+    assert e.value.status == 423 and e.value.code == "fault"  # the cause persists
+    assert "non-finite value in joints.left.theta.velocity" in e.value.message  # not "stopping"
     sup.twin.inject_nan = False
     sup.advance(1)
     assert sup.handle("reset", {"user": "a"})["reset"] is True
+
+
+def test_a_twin_that_raises_latches_a_fault_no_reset_clears(suite_cfg) -> None:
+    events: list[tuple[str, str]] = []
+    sup = Supervisor(
+        FakeTwin(suite_cfg), suite_cfg, on_event=lambda a, p, r, t: events.append((a, r))
+    )
+    sup.handle("acquire", {"user": "a", "role": "service"})
+    sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
+    sup.advance(40)
+    assert sup.state()["mode"] == "moving"
+    sup.twin_failed(RuntimeError("drive 3 stopped answering"))
+    s = sup.state()
+    assert s["mode"] == "fault" and s["stop_latched"]  # told to brake: category 1
+    assert sup.last_stop is not None and sup.last_stop["category"] == 1
+    assert "fault: the twin failed: drive 3 stopped answering" in s["alarms"]
+    assert events == [("fault", "the twin failed: drive 3 stopped answering")]
+    for kind, p in (
+        ("jog", {"manipulator": "left", "joint": "phi", "velocity": 0.05}),
+        ("reset", {}),
+    ):
+        with pytest.raises(Refused) as e:
+            sup.handle(kind, {"user": "a", **p})
+        assert e.value.status == 423, kind
+    assert "restart the console" in e.value.message
+    assert sup.handle("stop", {"user": "b"}) is not None  # STOP is still taken
 
 
 def test_following_error_over_its_bound_faults(sup: Supervisor, suite_cfg) -> None:
