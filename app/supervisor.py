@@ -198,6 +198,8 @@ class Supervisor:
         self._lag_warned = False
         #: why the twin can no longer step (it raised), or None
         self.twin_broken: str | None = None
+        #: the joint of the velocity jog that is the last motion command, or None
+        self._jogging: tuple[str, str] | None = None
         self._snap: dict[str, Any] = twin.snapshot()
         self.restored = restored
         self._last_seq: int | None = None
@@ -244,6 +246,22 @@ class Supervisor:
                 last_seq=self._last_seq,
             )
 
+    def _require_still(self, what: str) -> None:
+        """A jog, an experiment or an identification starts from standstill: each takes
+        the reference from where it is with the other joints held, so from a moving
+        machine it would stop them in one tick (and a step jog's short cubic would
+        bring them back at several times their acceleration limit).  A field target
+        joins a moving reference through its own stop (``FieldPlanner.seam_stop``)."""
+        mode = self._mode()
+        if mode in MOVING:
+            raise Refused(
+                409,
+                "conflict",
+                f"the machine is {mode}: {what} starts from standstill; wait for the "
+                "motion to end, or STOP",
+                mode=mode,
+            )
+
     def _accepted(self, seq: int | None) -> None:
         """A motion command accepted: its ``seq`` is the lease's newest, and what it
         started supersedes any target still being planned."""
@@ -254,6 +272,7 @@ class Supervisor:
     def _supersede(self) -> None:
         """What the machine is told changed: a target still being planned won't start."""
         self.motion_epoch += 1
+        self._jogging = None
 
     def alarm(self, text: str) -> None:
         """An alarm in words from outside the supervisor (the worker, the web process)."""
@@ -641,6 +660,9 @@ class Supervisor:
         seq: int | None = None,
     ):
         self._require_motion(user, seq)
+        # hold-to-jog repeats its velocity jog: that one goes on while it moves
+        if velocity is None or self._jogging != (manipulator, joint):
+            self._require_still(f"a jog of {manipulator}.{joint}")
         lim = self.cfg.manipulator.joints[joint].limits
         if velocity is not None and abs(velocity) > lim.jog_velocity_max:
             raise Refused(
@@ -664,6 +686,7 @@ class Supervisor:
         except ValueError as exc:
             raise Refused(422, "limit", str(exc)) from exc
         self._accepted(seq)
+        self._jogging = (manipulator, joint) if velocity is not None else None
         self._snap = self.twin.snapshot()
         return {"accepted": True, "time_s": self.now}
 
@@ -715,6 +738,7 @@ class Supervisor:
         """Start ``mns experiment``'s step or sine on the live machine (the lease holder,
         not latched); :meth:`cmd_live_experiment_result` reports it."""
         self._require_motion(user)
+        self._require_still("an experiment")
         start = getattr(self.twin, "start_experiment", None)
         if start is None:
             raise Refused(
@@ -747,6 +771,7 @@ class Supervisor:
         machine (the lease holder, not latched); :meth:`cmd_live_experiment_result`
         reports the estimate, with the session's recording that holds the same rows."""
         self._require_motion(user)
+        self._require_still("an identification")
         start = getattr(self.twin, "start_identification", None)
         if start is None:
             raise Refused(

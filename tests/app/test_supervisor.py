@@ -62,6 +62,46 @@ def test_a_twin_that_raises_latches_a_fault_no_reset_clears(suite_cfg) -> None:
     assert sup.handle("stop", {"user": "b"}) is not None  # STOP is still taken
 
 
+def test_a_jog_or_an_experiment_starts_from_standstill_only(sup: Supervisor) -> None:
+    """Each takes the reference from where it is with the other joints held: from a
+    moving machine that would stop them in one tick.  A hold-to-jog's repeats go on."""
+    sup.handle("acquire", {"user": "a", "role": "service"})
+    phi = {"user": "a", "manipulator": "left", "joint": "phi"}
+    sup.handle("target", {"user": "a", "direction": [1.0, 0.0, 0.0]})
+    sup.advance(20)
+    assert sup.state()["mode"] == "moving"
+    for kind, p in (
+        ("jog", {**phi, "velocity": 0.05}),
+        ("jog", {**phi, "delta": 0.01}),
+        ("live_experiment", {"user": "a", "kind": "step", "manipulator": "left",
+                             "joint": "phi", "amplitude_deg": 1.0}),  # fmt: skip
+        ("live_identify", {"user": "a", "experiment": "stiction", "manipulator": "left",
+                           "joint": "phi"}),  # fmt: skip
+    ):
+        with pytest.raises(Refused) as e:
+            sup.handle(kind, p)
+        assert e.value.status == 409 and e.value.code == "conflict", (kind, e.value.message)
+        assert "the machine is moving" in e.value.message
+    sup.handle("stop", {"user": "a"})
+    while sup.state()["mode"] != "stopped":
+        sup.advance(100)
+    sup.handle("reset", {"user": "a"})
+    assert sup.handle("jog", {**phi, "velocity": 0.05})["accepted"]  # from standstill
+    sup.advance(100)
+    assert sup.state()["mode"] == "moving"
+    assert sup.handle("jog", {**phi, "velocity": 0.05})["accepted"]  # held: it goes on
+    assert sup.handle("jog", {**phi, "velocity": 0.0})["accepted"]  # released: ramps down
+    with pytest.raises(Refused) as e:  # another joint while phi still moves
+        sup.handle("jog", {**phi, "joint": "theta", "velocity": 0.05})
+    assert e.value.status == 409
+    while sup.state()["mode"] == "moving":
+        sup.advance(20)
+    assert sup.handle("jog", {**phi, "joint": "theta", "delta": 0.01})["accepted"]
+    sup.advance(10)
+    with pytest.raises(Refused):  # a step jog is not a hold-to-jog's repeat
+        sup.handle("jog", {**phi, "joint": "theta", "velocity": 0.05})
+
+
 def test_following_error_over_its_bound_faults(sup: Supervisor, suite_cfg) -> None:
     bound = suite_cfg.safety.following_error_max[0]  # zeta, m
     sup.twin.following_error = 0.9 * bound
