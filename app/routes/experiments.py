@@ -58,8 +58,8 @@ class ExperimentIn(Strict):
     move_time_s: Annotated[float, Field(gt=0, le=60, allow_inf_nan=False)] | None = Field(
         default=None, description="step move time, s (default: the fastest the limits allow)"
     )
-    duration_s: Annotated[float, Field(gt=0, le=120, allow_inf_nan=False)] | None = Field(
-        default=None, description="step run length, s (default 1 s)"
+    duration_s: Annotated[float, Field(ge=0.05, le=120, allow_inf_nan=False)] | None = Field(
+        default=None, description="run length, s (default: 1 s for a step, the cycles for a sine)"
     )
     sample_rate_hz: Annotated[float, Field(gt=0, le=2000, allow_inf_nan=False)] | None = Field(
         default=None, description="output sample rate, Hz (default: the servo rate)"
@@ -94,7 +94,7 @@ class ExperimentIn(Strict):
         a += ["--controller", self.controller, "--config", config_path]
         for opt, v in (
             ("--move-time", self.move_time_s),
-            ("--duration", self.duration_s if self.kind == "step" else None),
+            ("--duration", self.duration_s),
             ("--sample-rate", self.sample_rate_hz),
         ):
             if v is not None:
@@ -106,7 +106,11 @@ class IdentifyIn(Strict):
     experiment: Literal["gain", "compliance", "frequency-response", "stiction", "friction", "load"]
     joint: JointName | None = None
     manipulator: Manipulator | None = None
-    config: ConfigName = Field(default="suite", description="the server's suite or the fixture")
+    config: ConfigName | None = Field(
+        default=None,
+        description="the fixture (default for a simulated run: Sec. III's rigs are the "
+        "fixture's) or the server's suite (default with from_recording: its data sheet)",
+    )
     from_recording: str | None = Field(
         default=None, max_length=64, description="identify from this recording (GET /recordings)"
     )
@@ -141,6 +145,11 @@ class IdentifyIn(Strict):
             self.from_recording is None or not self.window_s[0] < self.window_s[1]
         ):
             raise ValueError("window_s needs from_recording and t0 < t1")
+        if self.target == "sim" and self.from_recording is None and self.config == "suite":
+            raise ValueError(
+                "a simulated identification runs on the fixture (Sec. III's rigs): leave "
+                'config out or give "fixture"; "suite" is for from_recording'
+            )
         if self.target == "live" and self.from_recording is not None:
             raise ValueError('"target": "live" runs an experiment; from_recording reads one')
         if self.target != "live" and (self.frequencies_hz is not None or self.cycles is not None):
@@ -151,6 +160,13 @@ class IdentifyIn(Strict):
                 "friction as a fragment (mns identify load --friction-fragment)"
             )
         return self
+
+    @property
+    def config_name(self) -> str:
+        """The configuration it runs on: as given, else by where the data come from."""
+        if self.config is not None:
+            return self.config
+        return "fixture" if self.target == "sim" and self.from_recording is None else "suite"
 
     def argv(self, config_path: str) -> list[str]:
         a = ["identify", self.experiment, "--config", config_path]
@@ -279,7 +295,7 @@ async def identify(
 ) -> JobOut:
     params = body.model_dump()
     await au.begin(params)
-    argv = body.argv(_config_path(request, body.config))
+    argv = body.argv(_config_path(request, body.config_name))
     if body.target == "live":
         # friction and stiction are reference motions the live loop can run under its
         # supervisor; the gain needs an inertia disk and the compliance a locked load

@@ -14,6 +14,7 @@ from app.routes.models import Direction, Strict, Vector3, errors
 
 router = APIRouter(prefix="/field", tags=["field"])
 
+#: as twin.ik.MAX_FIELD_T (not imported: the web process does not load the IK)
 MAX_FIELD_T = 0.2
 
 

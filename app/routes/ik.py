@@ -13,6 +13,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.deps import AppSettings, CurrentUser
 from app.errors import ApiError
+from app.routes.field import MAX_FIELD_T
 from app.routes.jobs import run_tool, tool_available
 from app.routes.models import Direction, Finite, Strict, Vector3, errors
 
@@ -29,7 +30,7 @@ class IKIn(Strict):
     directions: Annotated[list[Direction], Field(min_length=1, max_length=500)] | None = Field(
         default=None, description="several directions; the answer is {results: [...]}"
     )
-    magnitude_T: Annotated[float, Field(gt=0, le=0.2, allow_inf_nan=False)] | None = Field(
+    magnitude_T: Annotated[float, Field(gt=0, le=MAX_FIELD_T, allow_inf_nan=False)] | None = Field(
         default=None, description="field magnitude, T (default: the config's)"
     )
     point_m: Vector3 | None = Field(
@@ -77,9 +78,9 @@ async def ik(body: Annotated[IKIn, Body()], user: CurrentUser, settings: AppSett
             os.unlink(f)
     if res.returncode == 2:
         raise ApiError(422, "invalid", res.error or "invalid input")
-    if res.returncode != 0 or res.result is None:
+    if res.returncode not in (0, 1) or res.result is None:
         raise ApiError(500, "failed", f"mns ik failed: {res.error}")
-    return res.result
+    return res.result  # exit 1: a target not reached, said in its success and reason
 
 
 def _tmp_json(obj: Any) -> str:

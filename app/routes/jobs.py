@@ -57,12 +57,17 @@ def run_tool(argv: list[str], timeout_s: float) -> ToolResult:
         return ToolResult(-1, None, f"timed out after {timeout_s:.0f} s")
     lines = [s for s in p.stderr.strip().splitlines() if s.strip()]
     err = lines[-1] if lines else None
-    if p.returncode != 0:
-        return ToolResult(p.returncode, None, err or f"exit {p.returncode}")
-    try:
-        return ToolResult(0, json.loads(p.stdout), None)
+    try:  # a failed run (exit 1) may still print its answer: mns ik's unreachable target
+        result = json.loads(p.stdout) if p.returncode in (0, 1) else None
     except ValueError:
+        result = None
+    if not isinstance(result, dict):
+        result = None
+    if p.returncode != 0:
+        return ToolResult(p.returncode, result, err or f"exit {p.returncode}")
+    if result is None:
         return ToolResult(1, None, "the tool did not print one JSON object")
+    return ToolResult(0, result, None)
 
 
 @dataclass

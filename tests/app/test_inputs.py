@@ -113,3 +113,23 @@ def test_validation_errors_do_not_echo_passwords(shared_api: Api) -> None:
 def test_ik_rejects_before_running_the_solver(shared_api: Api, body) -> None:
     r = shared_api.post("obs", "/ik", body)
     assert r.status_code == 422, r.text
+
+
+def test_ik_an_unreachable_target_is_answered_with_its_reason(shared_api: Api) -> None:
+    """``mns ik`` exits 1 for a target it cannot reach and still prints its answer: the
+    REST answer is that answer (CONTRACT.md: "report, don't raise"), not a 500."""
+    r = shared_api.post("obs", "/ik", {"direction": [1, 0, 0], "magnitude_T": 0.2})
+    assert r.status_code == 200, r.text
+    res = r.json()
+    assert res["success"] is False and res["reason"], res
+    assert res["nearest_feasible_direction"] is None or len(res["nearest_feasible_direction"]) == 3
+    r = shared_api.post("obs", "/ik", {"directions": [[0, 1, 0], [1, 0, 0]], "magnitude_T": 0.2})
+    assert r.status_code == 200, r.text
+    assert len(r.json()["results"]) == 2
+
+
+def test_the_web_side_caps_the_field_as_the_solver_does() -> None:
+    from app.routes import field
+    from twin import ik
+
+    assert field.MAX_FIELD_T == ik.MAX_FIELD_T
