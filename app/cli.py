@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from typing import NoReturn
+from typing import Any, NoReturn
 
 from servo.sources import ConfigError
 
@@ -36,13 +36,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _settings_error(exc: Any) -> str:
+    """A settings ValidationError in one line: the variables and what was wrong."""
+    parts = []
+    for e in exc.errors():
+        name = "MNS_" + "_".join(str(x) for x in e.get("loc", ())).upper()
+        parts.append(f"{name}={e.get('input')!r}: {e.get('msg')}")
+    return "; ".join(parts) or str(exc).splitlines()[0]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from pydantic import ValidationError  # noqa: PLC0415
+
     try:
         rc = args.func(args)
     except ConfigError as exc:
         print(f"mns: error: {exc}", file=sys.stderr)
+        return 2
+    except ValidationError as exc:  # the settings: an MNS_* variable (app.settings)
+        print(f"mns: error: {_settings_error(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -14,8 +14,10 @@ import os
 import secrets
 from pathlib import Path
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from servo.sources import ConfigError
 
 
 def default_data_dir() -> Path:
@@ -84,9 +86,22 @@ class Settings(BaseSettings):
 
         return DEFAULT_SUITE
 
+    @field_validator("data_dir", mode="before")
+    @classmethod
+    def _data_dir_given(cls, v: object) -> object:
+        if isinstance(v, str) and not v.strip():
+            raise ValueError("must not be empty (it would mean the current directory)")
+        return v
+
     def ensure_data_dir(self) -> Path:
-        self.data_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
-        self.recordings_dir.mkdir(exist_ok=True, mode=0o700)
+        """Make the data directory (0700); raises ConfigError naming it if it cannot be."""
+        try:
+            self.data_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
+            self.recordings_dir.mkdir(exist_ok=True, mode=0o700)
+        except OSError as exc:
+            raise ConfigError(
+                f"MNS_DATA_DIR {str(self.data_dir)!r}: cannot make it ({exc.strerror})"
+            ) from exc
         return self.data_dir
 
     def signing_key(self) -> str:

@@ -45,6 +45,9 @@ SETTLING_BAND = 0.01
 #: High-pass of the torque-smoothness metric: 4th-order Butterworth at 20 Hz.
 HF_CUTOFF_HZ = 20.0
 HF_ORDER = 4
+#: the shortest and longest run, simulated s: the metrics' zero-phase high-pass needs
+#: more samples than its padding (15); ten minutes is past any experiment of Sec. V
+MIN_RUN_S, MAX_RUN_S = 0.05, 600.0
 #: Time the servo holds the start pose before t = 0 (not reported), s.
 SETTLE_S = 0.5
 
@@ -461,8 +464,11 @@ def run_experiment(
         lo_exc, hi_exc = min(0.0, amplitude), max(0.0, amplitude)
         if move_time is not None and not (math.isfinite(move_time) and move_time > 0):
             raise ExperimentError(f"move-time must be > 0 s; got {move_time!r}")
-    if not (math.isfinite(run_s) and run_s > 0):
-        raise ExperimentError(f"duration must be > 0 s; got {run_s!r}")
+    if not (math.isfinite(run_s) and MIN_RUN_S <= run_s <= MAX_RUN_S):
+        what = "cycles / frequency" if kind == "sine" and duration is None else "duration"
+        raise ExperimentError(
+            f"{what} must be within [{MIN_RUN_S:g}, {MAX_RUN_S:g}] s; got {run_s!r}"
+        )
     if kind == "step" and move_time is not None and move_time >= run_s:
         raise ExperimentError(
             f"move-time {move_time:g} s must be shorter than the duration {run_s:g} s"

@@ -53,6 +53,8 @@ LOG_FIELDS = (
     "torque_command_Nm",
     "torque_motor_Nm",
 )
+#: the fewest rows of a log an estimate is tried on (10 ms at the servo rate)
+MIN_LOG_ROWS = 20
 
 
 @dataclass(frozen=True)
@@ -79,9 +81,24 @@ class JointLog:
 
     @staticmethod
     def from_recording(rec: ident.Recording, manipulator: str, joint: str) -> JointLog:
+        """One joint of a recording; raises ValueError (naming what) for a log no estimate
+        can use: fewer than :data:`MIN_LOG_ROWS` rows, a time or a signal of this joint
+        not finite."""
+        t = np.asarray(rec.t_s, dtype=float)
+        if t.size < MIN_LOG_ROWS:
+            raise ValueError(f"{t.size} rows; an estimate needs {MIN_LOG_ROWS} at least")
+        if not np.all(np.isfinite(t)):  # (it may start again: runs one after another)
+            raise ValueError(f"t_s is not finite at row {int(np.argmin(np.isfinite(t)))}")
         s = rec.joint(manipulator, joint)
+        for name in LOG_FIELDS[1:]:
+            bad = np.flatnonzero(~np.isfinite(np.asarray(s[name], dtype=float)))
+            if bad.size:
+                raise ValueError(
+                    f"{manipulator}.{joint}.{name} is not finite at t_s = {t[bad[0]]:g} s "
+                    f"({bad.size} rows)"
+                )
         return JointLog(
-            rec.t_s,
+            t,
             s["reference"],
             s["position_motor"],
             s["position_load"],

@@ -605,18 +605,25 @@ def clearance(cfg: SuiteConfig, joints: np.ndarray | dict) -> Clearance:
 # --- the public solver ------------------------------------------------------------------
 
 
+#: the strongest field a target may ask for, T: twice a Niobe-class system's 0.1 T, past
+#: what two 300 kg magnets give at the heart from outside the patient envelope (derived)
+MAX_FIELD_T = 0.2
+
+
 def _check_inputs(
     cfg: SuiteConfig, direction, magnitude_T, point_m
 ) -> tuple[np.ndarray, float, np.ndarray]:
     d = np.asarray(direction, dtype=float)
     if d.shape != (3,) or not np.all(np.isfinite(d)):
         raise ValueError(f"direction must be 3 finite numbers; got {d.tolist()}")
-    nd = float(np.linalg.norm(d))
-    if nd < 1e-12:
+    scale = float(np.max(np.abs(d)))
+    if scale < 1e-12:
         raise ValueError("direction must not be the zero vector")
+    d = d / scale  # its norm cannot overflow (1e200 would make it inf, and d / inf = 0)
+    nd = float(np.linalg.norm(d))
     b = cfg.target.field_magnitude_T if magnitude_T is None else float(magnitude_T)
-    if not math.isfinite(b) or b <= 0:
-        raise ValueError(f"magnitude_T must be a finite number > 0 T; got {magnitude_T!r}")
+    if not (math.isfinite(b) and 0 < b <= MAX_FIELD_T):
+        raise ValueError(f"magnitude_T must be in (0, {MAX_FIELD_T:g}] T; got {magnitude_T!r}")
     c0 = np.array(cfg.target.point_m, dtype=float)
     x = c0.copy() if point_m is None else np.asarray(point_m, dtype=float)
     if x.shape != (3,) or not np.all(np.isfinite(x)):

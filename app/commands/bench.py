@@ -18,10 +18,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 
 SECTIONS = ("twin", "ik", "plan", "retarget", "live")
+#: the longest run either option may ask for, s (a day)
+MAX_SECONDS = 86400.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -59,8 +62,14 @@ def _say(msg: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from twin.config import DEFAULT_SUITE, load_suite  # noqa: PLC0415
 
-    if args.seconds <= 0 or args.live_seconds <= 0:
-        print("mns bench: error: --seconds and --live-seconds must be > 0", file=sys.stderr)
+    for opt, v in (("--seconds", args.seconds), ("--live-seconds", args.live_seconds)):
+        if not (math.isfinite(v) and 0 < v <= MAX_SECONDS):
+            print(f"mns bench: error: {opt} must be in (0, {MAX_SECONDS:g}]; got {v!r}",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+    if not 0 <= args.clients <= 200 or not (math.isfinite(args.rps) and 0 < args.rps <= 1000):
+        print("mns bench: error: --clients must be in 0..200 and --rps in (0, 1000]; got "
+              f"{args.clients}, {args.rps!r}", file=sys.stderr)  # fmt: skip
         return 2
     cfg = load_suite(args.config or DEFAULT_SUITE)
     only = args.only or list(SECTIONS)

@@ -14,6 +14,7 @@ import math
 import sys
 from pathlib import Path
 
+from app.commands import plot_path
 from servo.sources import ConfigError
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "fixture.toml"
@@ -77,7 +78,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--plot",
-        type=Path,
+        type=plot_path,
         metavar="PNG",
         help="draw reference/load/motor, error and motor torque (Figs. 8-11)",
     )

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from app.commands import plot_path
 from servo.sources import ConfigError
 
 KINDS = ("gain", "compliance", "frequency-response", "stiction", "friction", "load")
@@ -81,7 +82,7 @@ def register(subparsers: Any) -> None:
         "(vented); needed from a log, optional on the twin (which otherwise identifies it)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    p.add_argument("--plot", type=Path, default=None, metavar="PNG")
+    p.add_argument("--plot", type=plot_path, default=None, metavar="PNG")
     p.add_argument(
         "--fragment",
         type=Path,
@@ -117,7 +118,6 @@ def _progress(msg: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from servo import id_experiments as X
-    from servo import id_fragment as F
     from servo import identification as ident
     from servo.config import FixtureConfig, load_fixture
     from twin.config import load_config
@@ -180,6 +180,22 @@ def run(args: argparse.Namespace) -> int:
             return _fail(f"{str(args.from_csv or args.from_recording)!r} does not exist")
         except (OSError, ValueError) as exc:
             return _fail(f"{'--from-csv' if args.from_csv else '--from-recording'}: {exc}")
+    if jl is None:
+        return _identify(args, cfg, ds, None)
+    try:
+        return _identify(args, cfg, ds, jl)
+    except ValueError as exc:  # numpy's LinAlgError too: a log the estimate cannot fit
+        src = "--from-csv" if args.from_csv else "--from-recording"
+        return _fail(f"{args.kind} from {src}: the log does not fit the estimate ({exc})")
+
+
+def _identify(args: argparse.Namespace, cfg: Any, ds: Any, jl: Any) -> int:
+    """The estimate (of the twin's own run when ``jl`` is None, else of the log) and its
+    outputs; returns the exit code."""
+    from servo import id_experiments as X
+    from servo import id_fragment as F
+    from servo import identification as ident
+
     common = dict(noise_counts=args.noise_counts, seed=args.seed, progress=_progress)
     out: dict[str, Any] = {
         "kind": args.kind,

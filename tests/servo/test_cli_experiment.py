@@ -67,6 +67,24 @@ def test_step_json(capsys, tmp_path):
         ["experiment", "step", "--joint", "phi"],  # amplitude required
         ["experiment", "sine", "--joint", "phi", "--amplitude-deg", "10"],  # frequency required
         ["experiment", "step", "--joint", "phi", "--amplitude-mm", "3"],  # wrong unit
+        # too short for the metrics' high-pass, or longer than any experiment
+        ["experiment", "step", "--joint", "phi", "--amplitude-deg", "3", "--duration", "0.001"],
+        ["experiment", "step", "--joint", "phi", "--amplitude-deg", "3", "--duration", "1e9"],
+        ["experiment", "sine", "--joint", "phi", "--amplitude-deg", "3", "--frequency", "1e-12"],
+        [
+            "experiment",
+            "sine",
+            "--joint",
+            "phi",
+            "--amplitude-deg",
+            "3",
+            "--frequency",
+            "0.5",
+            "--cycles",
+            "100000000",
+        ],
+        # a plot it could not write, said before the run
+        ["experiment", "step", "--joint", "phi", "--amplitude-deg", "3", "--plot", "/tmp/x.txt"],
     ],
 )
 def test_bad_arguments_exit_2_one_line(args, capsys):

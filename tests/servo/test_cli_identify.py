@@ -105,3 +105,38 @@ def test_load_from_the_twin_and_from_its_csv_agree(capsys, tmp_path):
     assert log["source"] == "csv"
     d = [abs(a - b) for a, b in zip(log["torque_joint_Nm"], twin["torque_joint_Nm"], strict=True)]
     assert max(d) < 0.5, d  # N m of about 250 (measured 0.2)
+
+
+def _log(path, t):
+    import numpy as np
+
+    from servo import identification as ident
+
+    t = np.asarray(t, float)
+    ident.write_recording_csv(path, t, {}, ["left"])
+    return str(path)
+
+
+@pytest.mark.parametrize(
+    "kind", ["gain", "compliance", "frequency-response", "stiction", "friction"]
+)
+@pytest.mark.parametrize(
+    "t,needle",
+    [
+        ([0.0, 0.0005], "2 rows"),
+        ([float("nan")] + [0.0005 * k for k in range(1, 40)], "t_s is not finite at row 0"),
+        ([0.0005 * k for k in range(400)], None),  # the right layout, nothing in it
+    ],
+    ids=["two rows", "nan time", "all zero"],
+)
+def test_a_log_no_estimate_fits_exits_2_with_one_line(capsys, tmp_path, kind, t, needle):
+    """A CSV in the recordings layout that no estimate can use: one line on stderr naming
+    why, nothing on stdout (no traceback, no LAPACK message), exit 2 -- or, for a log the
+    estimator takes but finds nothing in, its own failed-run exit 1 with its reason."""
+    rc, out, err = run_cli(capsys, kind, "--from-csv", _log(tmp_path / "x.csv", t), "--json")
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and out == "", (rc, out, err)
+    if needle is not None:
+        assert rc == 2 and needle in lines[0], (rc, lines)
+    else:  # the estimator's own reason (exit 1), or the fit's failure named (exit 2)
+        assert rc in (1, 2) and lines[0].startswith(f"mns identify: error: {kind}"), (rc, lines)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 from app.loadbench import TARGET_DIRECTIONS
 from twin.config import DEFAULT_SUITE, load_suite
 
@@ -23,10 +25,19 @@ def test_the_plan_benchmark_plans_every_target_from_rest_and_while_moving():
     assert r["eta_median_s"] > 0.0
 
 
-def test_mns_bench_refuses_an_unknown_section_with_exit_2():
-    p = subprocess.run([sys.executable, "-m", "app.cli", "bench", "--only", "plans"],
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["--only", "plans"], "invalid choice: 'plans'"),
+        (["--seconds", "nan"], "--seconds must be in (0, 86400]; got nan"),
+        (["--live-seconds", "inf"], "--live-seconds must be in (0, 86400]; got inf"),
+        (["--rps", "0"], "--rps in (0, 1000]"),
+    ],
+)
+def test_mns_bench_refuses_bad_options_with_exit_2(argv, needle):
+    p = subprocess.run([sys.executable, "-m", "app.cli", "bench", *argv],
                        capture_output=True, text=True, timeout=120)  # fmt: skip
-    assert p.returncode == 2 and "invalid choice: 'plans'" in p.stderr
+    assert p.returncode == 2 and needle in p.stderr and len(p.stderr.strip().splitlines()) == 1
     assert not p.stdout
 
 

@@ -69,3 +69,15 @@ def test_bad_input_exits_2_with_one_line(capsys, tmp_path):
         cap = capsys.readouterr()
         assert rc == 2, argv
         assert cap.out == "" and cap.err.count("\n") == 1, (argv, cap.err)
+
+
+def test_a_huge_direction_is_still_a_direction(capsys):
+    """Its norm overflows to inf (1e200 squared); the unit vector must not become 0."""
+    rc, r, _ = _json(capsys, ["ik", "--direction", "0", "1e200", "0", "--json"])
+    assert rc == 0 and r["direction"] == [0.0, 1.0, 0.0] and r["success"], r["reason"]
+
+
+def test_a_magnitude_past_the_cap_exits_2_naming_it(capsys):
+    rc = main(["ik", "--direction", "1", "0", "0", "--magnitude-T", "1e300", "--json"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "magnitude_T must be in (0, 0.2] T" in err[0], err
