@@ -161,3 +161,17 @@ def test_load_identification_on_the_fixture_twin(live_api):
     res = job["result"]
     assert len(res["position_rad"]) == len(res["torque_joint_Nm"]) >= 2
     assert max(res["torque_joint_Nm"]) == pytest.approx(248.6, rel=0.015)  # the 36 psi piston
+
+
+def test_identify_with_the_default_body_runs_on_the_fixture(live_api):
+    """CONTRACT.md: "target": "sim" is the default, and with it the default config is the
+    fixture (Sec. III's rigs); "suite" there is refused with the reason, not a job that
+    fails."""
+    api = live_api
+    r = api.post("svc", "/identify", json={"experiment": "compliance"})
+    assert r.status_code == 202, r.text
+    job = _job(api, "svc", r.json()["id"], 120)
+    assert job["status"] == "done", job
+    assert job["result"]["config"].endswith("fixture.toml")
+    r = api.post("svc", "/identify", json={"experiment": "compliance", "config": "suite"})
+    assert r.status_code == 422 and "runs on the fixture" in r.text, r.text
