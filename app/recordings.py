@@ -12,15 +12,20 @@ from __future__ import annotations
 
 import io
 import json
+import logging
 import secrets
 import time
+from collections import deque
 from collections.abc import Iterator
+from concurrent.futures import Executor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from app.db import Database
+
+log = logging.getLogger(__name__)
 
 JOINTS = ("zeta", "theta", "phi")
 MANIPULATORS = ("left", "right")
@@ -93,6 +98,48 @@ class Recorder:
             (self.current_id,),
         )
         self.current_id = None
+
+
+class QueuedRecorder:
+    """A :class:`Recorder` whose writes run on ``executor`` (one thread, so in order): a
+    slow disk holds up that thread, never the live loop (an unbuffered write of a
+    chunk can wait on the kernel's writeback for longer than the 100 ms lag fault).
+
+    ``start`` waits for its answer (the session's id, rare: once per lease);
+    ``append`` and ``stop`` are queued.  What fails on the thread is logged and kept in
+    ``errors`` (words) for the loop to raise as alarms."""
+
+    def __init__(self, rec: Recorder, executor: Executor, errors: deque[str]) -> None:
+        self._rec = rec
+        self._ex = executor
+        self.errors = errors
+        self.current_id: str | None = None
+
+    @property
+    def active(self) -> bool:
+        return self.current_id is not None
+
+    def start(self, user: str, time_s: float) -> str:
+        self.current_id = self._ex.submit(self._rec.start, user, time_s).result()
+        return self.current_id
+
+    def append(self, chunk: dict[str, Any]) -> int:
+        n = len(chunk.get("t_s", ())) if chunk else 0
+        if self.active and n:
+            self._ex.submit(self._guarded, self._rec.append, chunk)
+        return n
+
+    def stop(self) -> None:
+        if self.active:
+            self.current_id = None
+            self._ex.submit(self._guarded, self._rec.stop)
+
+    def _guarded(self, fn: Any, *args: Any) -> None:
+        try:
+            fn(*args)
+        except Exception as exc:  # noqa: BLE001 - storage must not stop the loop
+            log.exception("recording write failed")
+            self.errors.append(f"the session recording could not be written: {exc}")
 
 
 # ---- web side ------------------------------------------------------------------------

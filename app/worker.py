@@ -275,7 +275,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     logging.basicConfig(level=logging.INFO, format="worker: %(message)s")
     from app import audit
     from app.db import Database
-    from app.recordings import Recorder
+    from app.recordings import QueuedRecorder, Recorder
     from app.supervisor import PlanJob, Replan, Supervisor
     from twin.config import load_suite
 
@@ -290,9 +290,17 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     restored = read_pose(wc.pose_path)
     twin = cls(cfg, joints=restored["joints"] if restored else None)
     db = Database(wc.db_path)
-    recorder = Recorder(db, Path(wc.recordings_dir))
+    # the disk is written off the loop's thread (the pose with fsync, the recording, the
+    # supervisor's audit rows): a slow disk must not make the live loop lag; one writer
+    # keeps the writes in order, and what fails there comes back as alarms
+    writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mns-writer")
+    io_errors: collections.deque[str] = collections.deque(maxlen=20)
+    recorder = QueuedRecorder(Recorder(db, Path(wc.recordings_dir)), writer, io_errors)
 
     def on_event(action: str, params: dict, result: str, t: float) -> None:
+        writer.submit(_audit_event, action, params, result, t)
+
+    def _audit_event(action: str, params: dict, result: str, t: float) -> None:
         try:
             audit.append(
                 db,
@@ -306,7 +314,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 defer_on_failure=True,
             )
         except audit.AuditFailed as exc:  # never stop the loop for it: say so instead
-            sup.alarm(f"audit trail unavailable ({exc}): {action} kept, to be recorded late")
+            io_errors.append(f"audit trail unavailable ({exc}): {action} kept, to be recorded late")
 
     sup = Supervisor(
         twin,
@@ -367,10 +375,6 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     next_pub = sim0
     next_rec = sim0 + RECORD_CHUNK_S
     next_persist = wall0 + wc.persist_period_s
-
-    # the pose is written (with fsync) off the loop's thread: a slow disk must not make
-    # the live loop lag; one writer keeps the writes in order
-    writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mns-pose")
 
     unfinite = False  # said once per episode of a pose that is not finite
 
@@ -493,9 +497,10 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 next_pub = max(next_pub + pub_dt, float(twin.time_s))
             if twin.time_s >= next_rec:
                 chunk = twin.recording_chunk()
-                if recorder.active:
-                    recorder.append(chunk)
+                recorder.append(chunk)  # queued for the writer (nothing if not recording)
                 next_rec += RECORD_CHUNK_S
+            while io_errors:  # what the writer could not write, in words
+                sup.alarm(io_errors.popleft())
             now = time.monotonic()
             if now >= next_persist:
                 persist()
@@ -508,14 +513,14 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         return
     finally:
         planner.shutdown(wait=False, cancel_futures=True)
-        persist()
-        writer.shutdown(wait=True)
-        outbox.close()
         if recorder.active:
             try:
                 recorder.append(twin.recording_chunk())
             finally:
                 recorder.stop()
+        persist()
+        writer.shutdown(wait=True)  # what was queued is written
+        outbox.close()
         db.close()
 
 

@@ -70,3 +70,49 @@ def test_last_time_is_the_last_complete_row_written(tmp_path) -> None:
         f.write(np.zeros(3).tobytes())
     assert recordings.last_time_s(path) == 0.0015
     rec.stop()
+
+
+def test_the_loop_queues_its_recording_and_a_slow_disk_holds_up_only_the_writer(
+    tmp_path,
+) -> None:
+    """The worker's recorder (QueuedRecorder): append and stop return at once however
+    long the disk takes; the rows land in order, the last chunk before the stop
+    included; a write that fails comes back in words."""
+    import collections
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numpy as np
+
+    from app.db import Database
+    from app.recordings import QueuedRecorder, Recorder, last_time_s
+
+    class SlowDisk(Recorder):
+        gate = threading.Event()
+
+        def append(self, chunk):
+            self.gate.wait(5.0)
+            return super().append(chunk)
+
+    db = Database(tmp_path / "mns.db")
+    errors: collections.deque[str] = collections.deque()
+    with ThreadPoolExecutor(max_workers=1) as writer:
+        rec = QueuedRecorder(SlowDisk(db, tmp_path / "rec"), writer, errors)
+        rec_id = rec.start("svc", 0.0)
+        t0 = time.monotonic()
+        for k in range(3):
+            t = 0.25 * k + 0.0005 * np.arange(1, 501)
+            assert rec.append({"t_s": t}) == 500
+        rec.stop()
+        assert not rec.active and time.monotonic() - t0 < 0.5  # nothing waited for the disk
+        SlowDisk.gate.set()
+    path = tmp_path / "rec" / rec_id
+    assert last_time_s(path) == 0.75  # every chunk, in order, before the file was closed
+    with ThreadPoolExecutor(max_workers=1) as writer:
+        rec = QueuedRecorder(Recorder(db, tmp_path / "rec"), writer, errors)
+        rec.start("svc", 1.0)
+        rec._rec._file.close()  # the disk goes away under it
+        rec.append({"t_s": np.array([1.0005])})
+    assert errors and "the session recording could not be written" in errors[0]
+    db.close()
