@@ -73,10 +73,8 @@ def test_a_jog_or_an_experiment_starts_from_standstill_only(sup: Supervisor) -> 
     for kind, p in (
         ("jog", {**phi, "velocity": 0.05}),
         ("jog", {**phi, "delta": 0.01}),
-        ("live_experiment", {"user": "a", "kind": "step", "manipulator": "left",
-                             "joint": "phi", "amplitude_deg": 1.0}),  # fmt: skip
-        ("live_identify", {"user": "a", "experiment": "stiction", "manipulator": "left",
-                           "joint": "phi"}),  # fmt: skip
+        ("live_experiment", {**phi, "kind": "step", "amplitude_deg": 1.0}),
+        ("live_identify", {**phi, "experiment": "stiction"}),
     ):
         with pytest.raises(Refused) as e:
             sup.handle(kind, p)
