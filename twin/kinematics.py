@@ -174,13 +174,21 @@ def as_joints(joints: np.ndarray | dict) -> np.ndarray:
     wrong shape or a non-finite value.
     """
     if isinstance(joints, dict):
-        try:
-            q = np.array([[float(joints[m][j]) for j in JOINTS] for m in MANIPULATORS])
-        except (KeyError, TypeError) as exc:
-            raise ValueError(
-                "joints must be {'left': {'zeta', 'theta', 'phi'}, 'right': {...}}; "
-                f"missing or invalid {exc}"
-            ) from None
+        form = "{'left': {'zeta', 'theta', 'phi'}, 'right': {...}}"
+        if set(joints) != set(MANIPULATORS):
+            raise ValueError(f"joints must be {form}; got manipulators {sorted(map(str, joints))}")
+        rows = []
+        for m in MANIPULATORS:
+            js = joints[m]
+            if not isinstance(js, dict) or set(js) != set(JOINTS):
+                got = sorted(map(str, js)) if isinstance(js, dict) else repr(js)
+                raise ValueError(f"joints.{m} must have zeta, theta and phi; got {got}")
+            for j in JOINTS:
+                v = js[j]
+                if isinstance(v, bool) or not isinstance(v, int | float | np.floating | np.integer):
+                    raise ValueError(f"joints.{m}.{j} must be a number; got {v!r}")
+            rows.append([float(js[j]) for j in JOINTS])
+        q = np.array(rows)
     else:
         q = np.array(joints, dtype=float)
     if q.shape != (2, 3):

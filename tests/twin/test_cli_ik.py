@@ -71,6 +71,20 @@ def test_bad_input_exits_2_with_one_line(capsys, tmp_path):
         assert cap.out == "" and cap.err.count("\n") == 1, (argv, cap.err)
 
 
+def test_current_joints_that_are_not_the_contract_form_exit_2_naming_the_field(capsys, tmp_path):
+    home = {j: 0.0 for j in ("zeta", "theta", "phi")}
+    for left, needle in (
+        ({**home, "psi": 1.0}, "joints.left must have zeta, theta and phi"),
+        ({**home, "zeta": "a"}, "joints.left.zeta must be a number; got 'a'"),
+        ({**home, "zeta": True}, "joints.left.zeta must be a number; got True"),
+    ):
+        f = tmp_path / "current.json"
+        f.write_text(json.dumps({"left": left, "right": home}))
+        rc = main(["ik", "--direction", "0", "1", "0", "--current", str(f)])
+        cap = capsys.readouterr()
+        assert rc == 2 and cap.out == "" and needle in cap.err.strip(), cap.err
+
+
 def test_a_huge_direction_is_still_a_direction(capsys):
     """Its norm overflows to inf (1e200 squared); the unit vector must not become 0."""
     rc, r, _ = _json(capsys, ["ik", "--direction", "0", "1e200", "0", "--json"])
