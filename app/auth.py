@@ -16,7 +16,7 @@ import hashlib
 import re
 import secrets
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import jwt
@@ -38,6 +38,9 @@ _DUMMY_HASH = _hasher.hash(secrets.token_hex(16))
 class User:
     name: str
     role: str
+    #: the login a request came with (its token's ``sid``: one per password login, kept
+    #: by a refresh); the operator lease is bound to it.  Empty outside a request.
+    login: str = field(default="", compare=False)
 
 
 class AuthError(Exception):
@@ -121,8 +124,15 @@ def csrf_hash(token: str) -> str:
 
 
 def make_token(
-    key: str, user: User, kind: Literal["access", "session"], lifetime_s: float, csrf: str = ""
+    key: str,
+    user: User,
+    kind: Literal["access", "session"],
+    lifetime_s: float,
+    csrf: str = "",
+    sid: str | None = None,
 ) -> tuple[str, int]:
+    """A signed token; ``sid`` names the login it belongs to (a new one unless given: a
+    refresh keeps its login's)."""
     now = int(time.time())
     exp = now + int(lifetime_s)
     claims: dict[str, Any] = {
@@ -131,6 +141,7 @@ def make_token(
         "iat": now,
         "exp": exp,
         "jti": secrets.token_hex(8),
+        "sid": sid or secrets.token_hex(8),
     }
     if csrf:
         claims["csrf"] = csrf_hash(csrf)

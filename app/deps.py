@@ -22,7 +22,7 @@ import json
 import time
 from collections import OrderedDict
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Annotated, Any
 
 from fastapi import Depends, Header, Request, Response
@@ -90,7 +90,7 @@ def resolve_user(
     user = get_user(db, str(claims["sub"]))
     if user is None:
         raise ApiError(401, "not_authenticated", "this user no longer exists")
-    return user, claims, via
+    return replace(user, login=str(claims.get("sid") or claims.get("jti") or "")), claims, via
 
 
 def _authenticate(request: Request, bearer: str | None, leeway_s: float, csrf: bool) -> User:
@@ -158,6 +158,12 @@ async def lease_holder(request: Request, user: CurrentUser) -> User:
 
 
 LeaseHolder = Annotated[User, Depends(lease_holder)]
+
+
+def from_login(user: User) -> dict[str, str]:
+    """Who a lease command comes from, for the worker: the name and the login (the
+    lease is bound to the login, app/lease.py)."""
+    return {"user": user.name, "login": user.login}
 
 
 async def call_worker(worker: WorkerClient, kind: str, payload: dict[str, Any]) -> Any:

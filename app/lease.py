@@ -4,6 +4,11 @@ One holder at a time.  The holder renews it with heartbeats; a lease without a
 heartbeat for ``timeout_s`` of simulated time is stale and the supervisor frees it.
 A second user gets ``lease_held`` (409) unless they ask for a takeover, which an admin
 or a user of the holder's own role may do; the supervisor audits it with both names.
+
+The lease is bound to the holder's login (the ``sid`` of their token or session, kept
+by a refresh), not only to the name: a second login of the same user (a forgotten tab,
+a script) is a second client.  It gets 409 like a second user, and its heartbeats do
+not keep the lease alive; a takeover moves the lease to it.
 """
 
 from __future__ import annotations
@@ -29,6 +34,8 @@ class Lease:
     role: str
     acquired_s: float
     last_heartbeat_s: float
+    #: the holder's login (never published: ``as_dict`` leaves it out)
+    login: str = ""
 
 
 class LeaseBook:
@@ -40,18 +47,21 @@ class LeaseBook:
     def holder(self) -> str | None:
         return self.lease.holder if self.lease else None
 
-    def acquire(self, user: str, role: str, takeover: bool, now_s: float) -> str | None:
+    def acquire(
+        self, user: str, role: str, takeover: bool, now_s: float, login: str = ""
+    ) -> str | None:
         """Take the lease; returns the previous holder's name on a takeover, else None."""
         cur = self.lease
-        if cur is None or cur.holder == user:
+        if cur is None or (cur.holder == user and cur.login == login):
             acquired = cur.acquired_s if cur is not None else now_s
-            self.lease = Lease(user, role, acquired, now_s)
+            self.lease = Lease(user, role, acquired, now_s, login)
             return None
         if not takeover:
+            who = "another login of " + user if cur.holder == user else cur.holder
             raise Refused(
                 409,
                 "lease_held",
-                f"{cur.holder} ({cur.role}) is in control; ask them to release, "
+                f"{who} ({cur.role}) is in control; ask them to release, "
                 f"or take over (admin or {cur.role})",
                 holder=cur.holder,
             )
@@ -62,10 +72,10 @@ class LeaseBook:
                 f"a takeover from {cur.holder} ({cur.role}) needs the role admin or {cur.role}",
                 holder=cur.holder,
             )
-        self.lease = Lease(user, role, now_s, now_s)
+        self.lease = Lease(user, role, now_s, now_s, login)
         return cur.holder
 
-    def require(self, user: str) -> Lease:
+    def require(self, user: str, login: str = "") -> Lease:
         if self.lease is None:
             raise Refused(409, "lease_required", "take control first (POST /control/acquire)")
         if self.lease.holder != user:
@@ -75,13 +85,21 @@ class LeaseBook:
                 f"{self.lease.holder} is in control, not {user}",
                 holder=self.lease.holder,
             )
+        if self.lease.login != login:
+            raise Refused(
+                409,
+                "lease_required",
+                f"another login of {user} is in control, not this one; take over to move "
+                "the lease here",
+                holder=self.lease.holder,
+            )
         return self.lease
 
-    def heartbeat(self, user: str, now_s: float) -> None:
-        self.require(user).last_heartbeat_s = now_s
+    def heartbeat(self, user: str, now_s: float, login: str = "") -> None:
+        self.require(user, login).last_heartbeat_s = now_s
 
-    def release(self, user: str) -> None:
-        self.require(user)
+    def release(self, user: str, login: str = "") -> None:
+        self.require(user, login)
         self.lease = None
 
     def deadline_s(self) -> float | None:
@@ -95,6 +113,7 @@ class LeaseBook:
         if self.lease is None:
             return None
         d = asdict(self.lease)
+        del d["login"]  # a login's id is the holder's own, not for every observer
         d["heartbeat_age_s"] = max(0.0, now_s - self.lease.last_heartbeat_s)
         d["timeout_s"] = self.timeout_s
         return d

@@ -229,8 +229,8 @@ class Supervisor:
     def _mode(self) -> str:
         return str(self._snap.get("mode", "stopped"))
 
-    def _require_motion(self, user: str, seq: int | None = None) -> None:
-        self.lease.require(user)
+    def _require_motion(self, user: str, seq: int | None = None, login: str = "") -> None:
+        self.lease.require(user, login)
         if self.latched:
             raise Refused(
                 423,
@@ -490,14 +490,18 @@ class Supervisor:
     def cmd_state(self) -> dict[str, Any]:
         return self.state()
 
-    def cmd_acquire(self, user: str, role: str, takeover: bool = False) -> dict[str, Any]:
-        before = self.lease.holder
-        previous = self.lease.acquire(user, role, takeover, self.now)
-        if before != user:
+    def cmd_acquire(
+        self, user: str, role: str, takeover: bool = False, login: str = ""
+    ) -> dict[str, Any]:
+        cur = self.lease.lease
+        before = (cur.holder, cur.login) if cur is not None else None
+        previous = self.lease.acquire(user, role, takeover, self.now, login)
+        if before != (user, login):
             self._last_seq = None  # a new lease numbers its commands afresh
             self._supersede()
         if previous is not None:
-            words = f"{user} ({role}) took over control from {previous}"
+            whom = f"another login of {user}" if previous == user else previous
+            words = f"{user} ({role}) took over control from {whom}"
             if self._mode() in MOVING:
                 self._begin_stop(words + "; controlled stop", category=2, latch=False)
             self.alarms.append(words)
@@ -510,15 +514,15 @@ class Supervisor:
                 self.alarm(f"the session could not be recorded: {exc}")
         return {"lease": self.lease.as_dict(self.now), "took_over_from": previous}
 
-    def cmd_release(self, user: str) -> dict[str, Any]:
-        self.lease.release(user)
+    def cmd_release(self, user: str, login: str = "") -> dict[str, Any]:
+        self.lease.release(user, login)
         self._supersede()
         if self._mode() in MOVING and not self.latched:
             self._begin_stop(f"{user} released control; controlled stop", 2, latch=False)
         return {"lease": None}
 
-    def cmd_heartbeat(self, user: str) -> dict[str, Any]:
-        self.lease.heartbeat(user, self.now)
+    def cmd_heartbeat(self, user: str, login: str = "") -> dict[str, Any]:
+        self.lease.heartbeat(user, self.now, login)
         return {"lease": self.lease.as_dict(self.now)}
 
     def _unreachable(self, exc: BaseException) -> Refused:
@@ -540,9 +544,15 @@ class Supervisor:
             raise self._unreachable(exc) from exc
 
     def cmd_target(
-        self, user: str, direction, magnitude_T=None, point_m=None, seq: int | None = None
+        self,
+        user: str,
+        direction,
+        magnitude_T=None,
+        point_m=None,
+        seq: int | None = None,
+        login: str = "",
     ) -> dict[str, Any]:
-        self._require_motion(user, seq)
+        self._require_motion(user, seq, login)
         plan = self.cmd_plan(direction, magnitude_T, point_m)
         return self._start(plan, seq)
 
@@ -586,7 +596,7 @@ class Supervisor:
             return None
         args = dict(p)
         if kind == "target":
-            self._require_motion(args.get("user", ""), args.get("seq"))
+            self._require_motion(args.get("user", ""), args.get("seq"), args.get("login", ""))
             self._supersede()
         elif self.plans_queued["plan"] >= self.PREVIEWS_QUEUED_MAX:
             raise Refused(
@@ -621,7 +631,8 @@ class Supervisor:
             return plan
         args = job.args
         seq = args.get("seq")
-        self._require_motion(args.get("user", ""), seq)  # again: STOP or lease meanwhile
+        # again: STOP or the lease meanwhile
+        self._require_motion(args.get("user", ""), seq, args.get("login", ""))
         if job.epoch != self.motion_epoch:
             raise Refused(
                 409,
@@ -658,8 +669,9 @@ class Supervisor:
         velocity=None,
         delta=None,
         seq: int | None = None,
+        login: str = "",
     ):
-        self._require_motion(user, seq)
+        self._require_motion(user, seq, login)
         # hold-to-jog repeats its velocity jog: that one goes on while it moves
         if velocity is None or self._jogging != (manipulator, joint):
             self._require_still(f"a jog of {manipulator}.{joint}")
@@ -707,8 +719,8 @@ class Supervisor:
         self.alarm(str(text)[:500])
         return {"alarms": len(self.alarms)}
 
-    def cmd_reset(self, user: str) -> dict[str, Any]:
-        self.lease.require(user)
+    def cmd_reset(self, user: str, login: str = "") -> dict[str, Any]:
+        self.lease.require(user, login)
         if not self.latched:
             return {"latched": False, "mode": self._mode(), "reset": False}
         if self.twin_broken is not None:
@@ -734,10 +746,10 @@ class Supervisor:
         self._snap = self.twin.snapshot()
         return {"latched": False, "mode": self._mode(), "reset": True}
 
-    def cmd_live_experiment(self, user: str, **options: Any) -> dict[str, Any]:
+    def cmd_live_experiment(self, user: str, login: str = "", **options: Any) -> dict[str, Any]:
         """Start ``mns experiment``'s step or sine on the live machine (the lease holder,
         not latched); :meth:`cmd_live_experiment_result` reports it."""
-        self._require_motion(user)
+        self._require_motion(user, login=login)
         self._require_still("an experiment")
         start = getattr(self.twin, "start_experiment", None)
         if start is None:
@@ -766,11 +778,11 @@ class Supervisor:
         self._snap = self.twin.snapshot()
         return {"started": True, "duration_s": float(duration), "time_s": self.now}
 
-    def cmd_live_identify(self, user: str, **options: Any) -> dict[str, Any]:
+    def cmd_live_identify(self, user: str, login: str = "", **options: Any) -> dict[str, Any]:
         """Start a Sec. III identification (friction or stiction) on one joint of the live
         machine (the lease holder, not latched); :meth:`cmd_live_experiment_result`
         reports the estimate, with the session's recording that holds the same rows."""
-        self._require_motion(user)
+        self._require_motion(user, login=login)
         self._require_still("an identification")
         start = getattr(self.twin, "start_identification", None)
         if start is None:

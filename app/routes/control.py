@@ -11,7 +11,7 @@ from typing import Any, Literal
 from fastapi import APIRouter, Request
 from pydantic import BaseModel, Field
 
-from app.deps import Audit, Live, Operator, ServiceOrAdmin, call_worker
+from app.deps import Audit, Live, Operator, ServiceOrAdmin, call_worker, from_login
 from app.errors import ApiError
 from app.routes.models import Strict, errors
 from app.worker import FAULT_INJECTION_ENV, MAX_STALL_S, fault_injection_enabled
@@ -41,10 +41,13 @@ async def acquire(user: Operator, worker: Live, au: Audit, body: AcquireIn | Non
     params = {"takeover": takeover}
     await au.begin(params)
     res = await call_worker(
-        worker, "acquire", {"user": user.name, "role": user.role, "takeover": takeover}
+        worker,
+        "acquire",
+        {**from_login(user), "role": user.role, "takeover": takeover},
     )
     prev = res.get("took_over_from")
-    words = f"{user.name} took over control from {prev}" if prev else f"{user.name} in control"
+    whom = f"another login of {prev}" if prev == user.name else prev
+    words = f"{user.name} took over control from {whom}" if prev else f"{user.name} in control"
     await au.ok({**params, "previous_holder": prev}, words)
     return res
 
@@ -52,7 +55,7 @@ async def acquire(user: Operator, worker: Live, au: Audit, body: AcquireIn | Non
 @router.post("/release", response_model=LeaseOut, responses=errors(401, 403, 409))
 async def release(user: Operator, worker: Live, au: Audit) -> Any:
     await au.begin({})
-    res = await call_worker(worker, "release", {"user": user.name})
+    res = await call_worker(worker, "release", from_login(user))
     await au.ok({}, f"{user.name} released control")
     return res
 
@@ -61,7 +64,7 @@ async def release(user: Operator, worker: Live, au: Audit) -> Any:
 async def heartbeat(user: Operator, worker: Live) -> Any:
     """Keeps the lease.  Accepted heartbeats are not audited (a keep-alive, not a
     command, several a second); refused ones are."""
-    return await call_worker(worker, "heartbeat", {"user": user.name})
+    return await call_worker(worker, "heartbeat", from_login(user))
 
 
 class FaultIn(Strict):

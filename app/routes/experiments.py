@@ -18,7 +18,7 @@ from pydantic import Field, model_validator
 from starlette.concurrency import run_in_threadpool
 
 from app import recordings
-from app.deps import Audit, Db, Live, Service, call_worker
+from app.deps import Audit, Db, Live, Service, call_worker, from_login
 from app.errors import ApiError
 from app.routes.jobs import JobOut, Jobs, job_out, run_tool
 from app.routes.models import Finite, JointName, Manipulator, Strict, errors
@@ -182,7 +182,7 @@ class IdentifyIn(Strict):
 
 
 async def _live(worker, user, options: dict[str, Any]) -> dict[str, Any]:
-    return await call_worker(worker, "live_experiment", {"user": user.name, **options})
+    return await call_worker(worker, "live_experiment", {**from_login(user), **options})
 
 
 async def _wait_live(worker, duration_s: float) -> tuple[Any, str | None]:
@@ -310,7 +310,7 @@ async def identify(
             "experiment": body.experiment, "manipulator": body.manipulator,
             "joint": body.joint, "frequencies_hz": body.frequencies_hz, "cycles": body.cycles,
         }  # fmt: skip
-        started = await call_worker(worker, "live_identify", {"user": user.name, **options})
+        started = await call_worker(worker, "live_identify", {**from_login(user), **options})
         job = jobs.track("identify", user.name)
         live_argv = [
             "identify", body.experiment, "--config", str(request.app.state.settings.config_path()),

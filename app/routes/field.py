@@ -8,7 +8,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter
 from pydantic import Field
 
-from app.deps import Audit, Cfg, Clinician, Commands, LeaseHolder, Live, call_worker
+from app.deps import Audit, Cfg, Clinician, Commands, LeaseHolder, Live, call_worker, from_login
 from app.errors import ApiError
 from app.routes.models import Direction, Strict, Vector3, errors
 
@@ -77,7 +77,7 @@ async def target(
 
     async def run() -> dict[str, Any]:
         await au.begin({**p, **cmd.payload()})
-        res = await call_worker(worker, "target", {"user": user.name, **p, **cmd.payload()})
+        res = await call_worker(worker, "target", {**from_login(user), **p, **cmd.payload()})
         await au.ok({**p, **cmd.payload()}, {"started": True, "duration_s": res.get("duration_s")})
         return res
 

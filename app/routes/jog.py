@@ -7,7 +7,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter
 from pydantic import BaseModel, Field, model_validator
 
-from app.deps import Audit, Commands, LeaseHolder, Live, Service, call_worker
+from app.deps import Audit, Commands, LeaseHolder, Live, Service, call_worker, from_login
 from app.routes.models import JointName, Manipulator, Strict, errors
 
 router = APIRouter(tags=["jog"])
@@ -49,7 +49,7 @@ async def jog(
 
     async def run() -> dict[str, Any]:
         await au.begin({**p, **cmd.payload()})
-        res = await call_worker(worker, "jog", {"user": user.name, **p, **cmd.payload()})
+        res = await call_worker(worker, "jog", {**from_login(user), **p, **cmd.payload()})
         await au.ok({**p, **cmd.payload()}, "jog accepted")
         return JogOut.model_validate(res).model_dump()
 

@@ -13,7 +13,7 @@ from typing import Any
 from fastapi import APIRouter
 from pydantic import BaseModel, Field
 
-from app.deps import Audit, LeaseHolder, Live, StopUser, call_worker
+from app.deps import Audit, LeaseHolder, Live, StopUser, call_worker, from_login
 from app.errors import ApiError
 from app.routes.models import errors
 
@@ -63,6 +63,6 @@ async def stop(user: StopUser, worker: Live, au: Audit) -> Any:
 async def reset(user: LeaseHolder, worker: Live, au: Audit) -> Any:
     """Clears a latched STOP or fault once the machine stands still and the cause is gone."""
     await au.begin({})
-    res = await call_worker(worker, "reset", {"user": user.name})
+    res = await call_worker(worker, "reset", from_login(user))
     await au.ok({}, "reset" if res["reset"] else "nothing latched")
     return res

@@ -113,6 +113,26 @@ export function leaseHolder(state) {
   return l.holder || l.user || null;
 }
 
+// The lease is bound to the login, not only to the name (docs/reliability.md): a page
+// of the holder's own account that is not that login learns so from a refused heartbeat
+// (409), stops claiming the lease (its heartbeats would not count), and offers the
+// takeover.  `other` is cleared by a successful acquire, or once the name no longer holds.
+export const loginLease = { other: false };
+
+// This page's login holds the lease, as far as it knows.
+export function holdsLease(state, me) {
+  const h = leaseHolder(state);
+  if (!h || !me || h !== me.name) { loginLease.other = false; return false; }
+  return !loginLease.other;
+}
+
+export function leaseWords(state, me) {
+  const h = leaseHolder(state);
+  if (!h) return "Control: free";
+  if (!me || h !== me.name) return `Control: ${h}`;
+  return loginLease.other ? "Control: you, in another login (take over to move it here)" : "Control: you";
+}
+
 // Joint value from a snapshot: joints[m][j] may be an object {position, ...} or a number.
 export function jointValue(state, m, j, key = "position") {
   const v = state && state.joints && state.joints[m] && state.joints[m][j];

@@ -1,6 +1,6 @@
 // The navigation console (clinician).  Directions in the world frame of CONTRACT.md:
 // +x patient right, +y anterior, +z head.  The API is SI; the page shows deg and mT.
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, leaseHolder, fieldVector,
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, fieldVector,
   alarmWords, unit, norm, angleBetween, csrfToken, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -59,7 +59,7 @@ function invalidatePlan(text = "") {
 
 // ---------------------------------------------------------------------------- controls
 function canCommand() { return S.me && MOTION_ROLES.includes(S.me.role); }
-function holdLease() { return S.me && leaseHolder(S.state) === S.me.name; }
+function holdLease() { return holdsLease(S.state, S.me); }
 
 function refreshControls() {
   const blocked = S.stale !== false || !canCommand();
@@ -118,6 +118,7 @@ async function preview() {
 async function ensureLease() {
   if (holdLease()) return;
   const r = await api(EP.acquire, { method: "POST", body: {} });
+  loginLease.other = false;
   S.worker.postMessage({ cmd: "lease", held: true });
   return r;
 }
@@ -151,6 +152,7 @@ async function stop() {
 async function takeLease(takeover = false) {
   try {
     await api(EP.acquire, { method: "POST", body: takeover ? { takeover: true } : {} });
+    loginLease.other = false;
     S.worker.postMessage({ cmd: "lease", held: true });
     say($("lease-msg"), "You are in control. Heartbeats go every 150 ms from a background worker.", "ok");
     $("lease-takeover").classList.add("hidden");
@@ -192,9 +194,8 @@ function jointsMoved(a, b) {
 function render(st) {
   const mode = st.mode || "–";
   const me = $("mode"); me.textContent = mode; me.className = "mode " + mode;
-  const holder = leaseHolder(st);
-  $("lease-status").textContent = holder ? (S.me && holder === S.me.name ? "Control: you" : `Control: ${holder}`) : "Control: free";
-  S.worker && S.worker.postMessage({ cmd: "lease", held: !!(S.me && holder === S.me.name) });
+  $("lease-status").textContent = leaseWords(st, S.me);
+  S.worker && S.worker.postMessage({ cmd: "lease", held: holdsLease(st, S.me) });
   const b = fieldVector(st);
   const tgt = (st.target && (st.target.direction || st.target.direction_unit)) || (S.move && S.move.direction);
   if (b) {
@@ -347,7 +348,12 @@ async function main() {
   S.worker.onmessage = (ev) => {
     const m = ev.data;
     if (m.type === "state") onState(m.state, m.t);
-    else if (m.type === "heartbeat" && !m.ok && m.status && m.status !== 200) say($("lease-msg"), `Heartbeat refused (HTTP ${m.status}).`, "err");
+    else if (m.type === "heartbeat" && m.status === 409 && holdLease()) {
+      loginLease.other = true;  // the name holds it, not this login: stop claiming it
+      S.worker.postMessage({ cmd: "lease", held: false });
+      say($("lease-msg"), "Another login of yours is in control; take over to move control here.", "err");
+      $("lease-takeover").classList.remove("hidden");
+    } else if (m.type === "heartbeat" && !m.ok && m.status && m.status !== 200 && !loginLease.other) say($("lease-msg"), `Heartbeat refused (HTTP ${m.status}).`, "err");
   };
   S.worker.postMessage({ cmd: "start", wsUrl: `${proto}//${location.host}${EP.telemetry}`, heartbeatUrl: EP.heartbeat,
     csrf: csrfToken(), hiddenLimitS: S.cfg ? S.cfg.hidden_heartbeat_limit_s : 60 });

@@ -1,5 +1,5 @@
 // The service jog page.  Joint units: zeta m (shown mm), theta and phi rad (shown deg).
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, leaseHolder, jointValue,
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, jointValue,
   csrfToken, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -35,8 +35,9 @@ function refreshControls() {
 function showError(el, e) { say(el, e instanceof ApiError ? `${e.message} (${e.code})` : String(e.message || e), "err"); }
 
 async function ensureLease() {
-  if (S.me && leaseHolder(S.state) === S.me.name) return;
+  if (holdsLease(S.state, S.me)) return;
   await api(EP.acquire, { method: "POST", body: {} });
+  loginLease.other = false;
   S.worker.postMessage({ cmd: "lease", held: true });
 }
 
@@ -100,9 +101,8 @@ function onState(st, receivedUnixMs) {
   while (b.t.length && b.t[0] < t - WINDOW_S) { b.t.shift(); b.pos.shift(); b.err.shift(); b.tq.shift(); }
   const mode = st.mode || "–";
   const me = $("mode"); me.textContent = mode; me.className = "mode " + mode;
-  const holder = leaseHolder(st);
-  $("lease-status").textContent = holder ? (S.me && holder === S.me.name ? "Control: you" : `Control: ${holder}`) : "Control: free";
-  S.worker.postMessage({ cmd: "lease", held: !!(S.me && holder === S.me.name) });
+  $("lease-status").textContent = leaseWords(st, S.me);
+  S.worker.postMessage({ cmd: "lease", held: holdsLease(st, S.me) });
   const latched = st.stop_latched || mode === "stopped" || mode === "fault";
   $("latched-banner").classList.toggle("hidden", !latched);
   $("latch-reason").textContent = st.latch_reason || (mode === "fault" ? "fault" : "STOP pressed");
@@ -249,11 +249,11 @@ function wire() {
     catch (e) { showError($("jog-msg"), e); }
   });
   $("lease-take").addEventListener("click", async () => {
-    try { await api(EP.acquire, { method: "POST", body: {} }); S.worker.postMessage({ cmd: "lease", held: true }); say($("jog-msg"), "You are in control.", "ok"); }
+    try { await api(EP.acquire, { method: "POST", body: {} }); loginLease.other = false; S.worker.postMessage({ cmd: "lease", held: true }); say($("jog-msg"), "You are in control.", "ok"); }
     catch (e) { showError($("jog-msg"), e); if (e.status === 409) $("lease-takeover").classList.remove("hidden"); }
   });
   $("lease-takeover").addEventListener("click", async () => {
-    try { await api(EP.acquire, { method: "POST", body: { takeover: true } }); S.worker.postMessage({ cmd: "lease", held: true }); $("lease-takeover").classList.add("hidden"); }
+    try { await api(EP.acquire, { method: "POST", body: { takeover: true } }); loginLease.other = false; S.worker.postMessage({ cmd: "lease", held: true }); $("lease-takeover").classList.add("hidden"); }
     catch (e) { showError($("jog-msg"), e); }
   });
   $("lease-release").addEventListener("click", async () => {
@@ -276,7 +276,16 @@ async function main() {
   onJointChange();
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   S.worker = new Worker("/static/js/telemetry-worker.js");
-  S.worker.onmessage = (ev) => { if (ev.data.type === "state") onState(ev.data.state, ev.data.t); };
+  S.worker.onmessage = (ev) => {
+    const m = ev.data;
+    if (m.type === "state") onState(m.state, m.t);
+    else if (m.type === "heartbeat" && m.status === 409 && holdsLease(S.state, S.me)) {
+      loginLease.other = true;  // the name holds it, not this login: stop claiming it
+      S.worker.postMessage({ cmd: "lease", held: false });
+      say($("jog-msg"), "Another login of yours is in control; take over to move control here.", "err");
+      $("lease-takeover").classList.remove("hidden");
+    }
+  };
   S.worker.postMessage({ cmd: "start", wsUrl: `${proto}//${location.host}${EP.telemetry}`, heartbeatUrl: EP.heartbeat,
     csrf: csrfToken(), hiddenLimitS: S.cfg ? S.cfg.hidden_heartbeat_limit_s : 60 });
   setInterval(staleTick, 50);

@@ -13,6 +13,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -172,6 +173,8 @@ class Server:
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc: subprocess.Popen | None = None
         self.log = data_dir.parent / f"server-{self.port}.log"
+        self._tokens: dict[str, str] = {}
+        self._tokens_lock = threading.Lock()
 
     def env(self) -> dict[str, str]:
         env = dict(os.environ)
@@ -223,13 +226,21 @@ class Server:
                 self.kill()
 
     def token(self, user: str) -> str:
-        r = httpx.post(
-            self.url + "/api/v1/auth/token",
-            data={"username": user, "password": password(user)},
-            timeout=10,
-        )
-        assert r.status_code == 200, r.text
-        return r.json()["access_token"]
+        """``user``'s bearer token: one login per user and server, as a script keeps its
+        token (the lease is bound to the login: a second one is a second client)."""
+        with self._tokens_lock:  # heartbeat threads ask too: one login, not two
+            return self._token(user)
+
+    def _token(self, user: str) -> str:
+        if user not in self._tokens:
+            r = httpx.post(
+                self.url + "/api/v1/auth/token",
+                data={"username": user, "password": password(user)},
+                timeout=10,
+            )
+            assert r.status_code == 200, r.text
+            self._tokens[user] = r.json()["access_token"]
+        return self._tokens[user]
 
 
 @pytest.fixture

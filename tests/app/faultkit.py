@@ -35,13 +35,11 @@ class Client:
     def __init__(self, srv: Any, base_url: str | None = None) -> None:
         self.srv = srv
         self.base = (base_url or srv.url) + "/api/v1"
-        self.tokens: dict[str, str] = {}
         self.http = httpx.Client(timeout=30)
 
     def h(self, user: str) -> dict[str, str]:
-        if user not in self.tokens:
-            self.tokens[user] = self.srv.token(user)
-        return {"Authorization": f"Bearer {self.tokens[user]}"}
+        """``user``'s bearer header: the server's one login of that user (Server.token)."""
+        return {"Authorization": f"Bearer {self.srv.token(user)}"}
 
     def get(self, user: str, path: str, **kw) -> httpx.Response:
         return self.http.get(self.base + path, headers=self.h(user), **kw)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import time
 
-from conftest import Api
+from conftest import Api, password
 
 FIELD = {"direction": [1.0, 0.0, 0.0]}
 HEARTBEAT_TIMEOUT_S = 0.5  # configs/suite.toml [safety] heartbeat_timeout_s
@@ -28,6 +28,37 @@ def test_single_lease_second_user_409(api: Api) -> None:
     assert api.post("cli", "/control/release").status_code == 200
     assert api.state()["lease"] is None
     assert api.post("svc", "/control/acquire", {}).status_code == 200
+
+
+def test_the_lease_is_bound_to_the_login_not_only_to_the_name(api: Api) -> None:
+    """A second login of the holder (a forgotten tab, a second script) is a second
+    client: 409 on acquire, and its heartbeats and commands do not count for the lease;
+    a refresh stays the same login; a takeover moves the lease to the new login."""
+    first = api.headers("cli")
+    r = api.c.post("/api/v1/auth/token", data={"username": "cli", "password": password("cli")})
+    second = {"Authorization": f"Bearer {r.json()['access_token']}"}
+
+    def post(h: dict, path: str, body: dict | None = None):
+        return api.c.post("/api/v1" + path, headers=h, json=body)
+
+    assert post(first, "/control/acquire", {}).status_code == 200
+    r = post(second, "/control/acquire", {})
+    assert r.status_code == 409 and r.json()["detail"]["code"] == "lease_held"
+    assert "another login of cli" in r.json()["detail"]["message"]
+    for path, body in (("/control/heartbeat", {}), ("/field/target", FIELD), ("/reset", {})):
+        r = post(second, path, body)
+        assert r.status_code == 409 and r.json()["detail"]["code"] == "lease_required", path
+        assert "another login of cli" in r.json()["detail"]["message"], path
+    assert "login" not in api.state()["lease"]  # the login's id is not published
+    r = post(first, "/auth/refresh")
+    refreshed = {"Authorization": f"Bearer {r.json()['access_token']}"}
+    assert post(refreshed, "/control/heartbeat", {}).status_code == 200  # the same login
+    r = post(second, "/control/acquire", {"takeover": True})
+    assert r.status_code == 200 and r.json()["took_over_from"] == "cli"
+    row = api.audit(action="/control/acquire", who="cli")[0]
+    assert "cli took over control from another login of cli" in row["result"]
+    assert post(first, "/control/heartbeat", {}).status_code == 409  # it moved
+    assert post(second, "/control/heartbeat", {}).status_code == 200
 
 
 def test_takeover_same_role_or_admin_audited_with_both_names(api: Api) -> None:

@@ -13,6 +13,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -45,15 +46,26 @@ class Server:
     #: every 50 ms starved the server's event loop and the pages' heartbeats of the CPU
     #: (leases lost under load on a slow day), which no real client does
     _tokens: dict[str, tuple[str, float]] = field(default_factory=dict)
+    _tokens_lock: threading.Lock = field(default_factory=threading.Lock)
 
     def token(self, role: str) -> str:
+        with self._tokens_lock:  # heartbeat threads ask too: one login, not two
+            return self._token(role)
+
+    def _token(self, role: str) -> str:
         cached = self._tokens.get(role)
         if cached is not None and time.monotonic() < cached[1]:
             return cached[0]
-        r = httpx.post(
-            self.base + "/api/v1/auth/token",
-            data={"username": role, "password": self.passwords[role]},
-        )
+        if cached is not None:  # refreshed, so it stays the same login (the lease is bound to it)
+            r = httpx.post(
+                self.base + "/api/v1/auth/refresh",
+                headers={"Authorization": f"Bearer {cached[0]}"},
+            )
+        else:
+            r = httpx.post(
+                self.base + "/api/v1/auth/token",
+                data={"username": role, "password": self.passwords[role]},
+            )
         r.raise_for_status()
         body = r.json()
         # renewed at half its lifetime, well before it expires

@@ -233,6 +233,27 @@ def test_hold_to_jog_moves_and_release_stops(server: Server, login) -> None:  # 
     shot(page, "jog")
 
 
+def test_another_login_of_the_holder_says_so_and_can_take_over(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """The lease is bound to the login: a console page of the holder's own account (a
+    second login) learns from its refused heartbeat that it is not in control, says so,
+    offers the takeover, and takes the lease over to its own login."""
+    _ready(server, "clinician")
+    with server.api("clinician") as c, _heartbeats(server, "clinician"):
+        c.post("/control/acquire", json={}).raise_for_status()
+        page = login("clinician", "/")
+        status = page.locator("#lease-status")
+        _wait(lambda: "another login" in status.inner_text(), 10, "the page to see another login")
+        page.locator("#lease-takeover").wait_for(state="visible", timeout=5_000)
+        assert "Another login of yours is in control" in page.locator("#lease-msg").inner_text()
+        page.click("#lease-takeover")
+        _wait(lambda: status.inner_text() == "Control: you", 10, "the takeover")
+        time.sleep(1.0)  # the page's own heartbeats keep it; the script's now count for nothing
+        assert c.post("/control/heartbeat", json={}).status_code == 409
+    assert (server.state().get("lease") or {}).get("holder") == "clinician"
+    page.click("#lease-release")
+    _wait(lambda: server.state().get("lease") is None, 5, "the page to release")
+
+
 def test_clinician_cannot_use_the_jog_controls(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     page = login("clinician", "/jog")
     page.locator("#role-note").wait_for(state="visible", timeout=10_000)
