@@ -56,9 +56,14 @@ class Recorder:
     def active(self) -> bool:
         return self._file is not None
 
-    def start(self, user: str, time_s: float) -> str:
+    @staticmethod
+    def new_id() -> str:
+        """A session's id: its UTC start and 6 random hex digits."""
+        return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + "-" + secrets.token_hex(3)
+
+    def start(self, user: str, time_s: float, rec_id: str | None = None) -> str:
         self.stop()
-        rec_id = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + "-" + secrets.token_hex(3)
+        rec_id = rec_id or self.new_id()
         path = self.root / rec_id
         path.mkdir(parents=True, exist_ok=True)
         (path / "columns.json").write_text(json.dumps(COLUMNS))
@@ -105,9 +110,10 @@ class QueuedRecorder:
     slow disk holds up that thread, never the live loop (an unbuffered write of a
     chunk can wait on the kernel's writeback for longer than the 100 ms lag fault).
 
-    ``start`` waits for its answer (the session's id, rare: once per lease);
-    ``append`` and ``stop`` are queued.  What fails on the thread is logged and kept in
-    ``errors`` (words) for the loop to raise as alarms."""
+    ``start``, ``append`` and ``stop`` are all queued: the session's id is made here,
+    its directory, file and row there, so the loop waits for nothing (not even a backlog
+    of slow writes).  What fails on the thread is logged and kept in ``errors`` (words)
+    for the loop to raise as alarms; a session whose start failed records nothing."""
 
     def __init__(self, rec: Recorder, executor: Executor, errors: deque[str]) -> None:
         self._rec = rec
@@ -120,8 +126,11 @@ class QueuedRecorder:
         return self.current_id is not None
 
     def start(self, user: str, time_s: float) -> str:
-        self.current_id = self._ex.submit(self._rec.start, user, time_s).result()
-        return self.current_id
+        self.stop()
+        rec_id = Recorder.new_id()
+        self._ex.submit(self._guarded, self._rec.start, user, time_s, rec_id)
+        self.current_id = rec_id
+        return rec_id
 
     def append(self, chunk: dict[str, Any]) -> int:
         n = len(chunk.get("t_s", ())) if chunk else 0

@@ -121,11 +121,12 @@ def load_twin_class(spec: str) -> tuple[type, tuple[type[BaseException], ...]]:
 
 
 def _finite_joints(joints: Any) -> bool:
-    """``{manipulator: {joint: number}}`` with every number finite."""
-    if not isinstance(joints, dict) or not joints:
+    """The CONTRACT form ``{"left"|"right": {"zeta"|"theta"|"phi": number}}``, exactly
+    those keys, every number finite (what ``LiveTwin`` starts from)."""
+    if not isinstance(joints, dict) or set(joints) != {"left", "right"}:
         return False
     for js in joints.values():
-        if not isinstance(js, dict) or not js:
+        if not isinstance(js, dict) or set(js) != {"zeta", "theta", "phi"}:
             return False
         for v in js.values():
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
@@ -315,6 +316,9 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
             )
         except audit.AuditFailed as exc:  # never stop the loop for it: say so instead
             io_errors.append(f"audit trail unavailable ({exc}): {action} kept, to be recorded late")
+        except Exception as exc:  # noqa: BLE001 - on the writer: nothing else would see it
+            log.exception("audit row of %s not written", action)
+            io_errors.append(f"audit trail unavailable ({exc}): {action} not recorded")
 
     sup = Supervisor(
         twin,
@@ -390,8 +394,14 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         except Exception:  # noqa: BLE001 - persistence must not stop the loop
             log.exception("could not persist the pose")
 
+    pose_write: Future | None = None
+
     def persist() -> None:
-        writer.submit(_write, twin.joints(), float(twin.time_s))
+        """Queue the pose, unless the last one is still being written (a slow disk): the
+        next one carries a newer pose, and the writer's queue does not grow."""
+        nonlocal pose_write
+        if pose_write is None or pose_write.done():
+            pose_write = writer.submit(_write, twin.joints(), float(twin.time_s))
 
     # field plans are computed here, off the loop: STOP, heartbeats and the servo go on
     planner = ThreadPoolExecutor(
@@ -516,9 +526,13 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         if recorder.active:
             try:
                 recorder.append(twin.recording_chunk())
-            finally:
-                recorder.stop()
-        persist()
+            except Exception:  # noqa: BLE001 - a failed twin: close what was recorded
+                log.exception("the recording's last chunk could not be taken")
+            recorder.stop()
+        try:  # the last pose, after any still being written
+            writer.submit(_write, twin.joints(), float(twin.time_s))
+        except Exception:  # noqa: BLE001
+            log.exception("the last pose could not be queued")
         writer.shutdown(wait=True)  # what was queued is written
         outbox.close()
         db.close()

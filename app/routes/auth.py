@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import secrets
 import time
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Request, Response
 from fastapi.security import OAuth2PasswordRequestForm
@@ -105,6 +105,21 @@ async def refresh(
     return TokenOut(access_token=tok, expires_in=exp)
 
 
+def _same_browser_login(request: Request, settings: Any, name: str) -> str | None:
+    """The login (``sid``) of this browser's session cookie if it is ``name``'s and still
+    good (within the STOP grace): logging in again in one browser continues its login,
+    so a lease one of its tabs holds stays held (the lease is bound to the login)."""
+    old = request.cookies.get(SESSION_COOKIE)
+    if not old:
+        return None
+    try:
+        claims = auth.decode_token(settings.signing_key(), old, "session", settings.stop_grace_s)
+    except auth.AuthError:
+        return None
+    sid = claims.get("sid")
+    return str(sid) if claims.get("sub") == name and sid else None
+
+
 @router.post("/login", response_model=SessionOut, responses=errors(401, 429))
 async def login(
     request: Request, body: LoginIn, response: Response, db: Db, settings: AppSettings, au: Audit
@@ -115,7 +130,12 @@ async def login(
     request.state.user = user
     csrf = secrets.token_urlsafe(24)
     tok, exp = auth.make_token(
-        settings.signing_key(), user, "session", settings.session_expire_s, csrf
+        settings.signing_key(),
+        user,
+        "session",
+        settings.session_expire_s,
+        csrf,
+        sid=_same_browser_login(request, settings, user.name),
     )
     # the cookie outlives the session by the STOP grace so an expired page can still stop
     max_age = exp + int(settings.stop_grace_s)

@@ -133,7 +133,11 @@ class JobOut(BaseModel):
     status: str = Field(description="queued, running, done or failed")
     created_utc: str
     finished_utc: str | None = None
-    result: dict[str, Any] | None = Field(default=None, description="the CLI's JSON (CONTRACT.md)")
+    result: dict[str, Any] | None = Field(
+        default=None,
+        description="the CLI's JSON (CONTRACT.md); a failed run's too, when it printed one "
+        "(it says why, e.g. an estimate's reason)",
+    )
     error: str | None = Field(default=None, description="why it failed, one line")
     poll: str = Field(description="where to poll")
 

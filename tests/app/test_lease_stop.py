@@ -61,6 +61,25 @@ def test_the_lease_is_bound_to_the_login_not_only_to_the_name(api: Api) -> None:
     assert post(second, "/control/heartbeat", {}).status_code == 200
 
 
+def test_logging_in_again_in_the_same_browser_keeps_its_login(api: Api) -> None:
+    """A browser's second login (its session cookie still good) continues its login, so
+    the lease one of its tabs holds stays held; another browser is another login."""
+
+    def login() -> dict[str, str]:
+        r = api.c.post("/api/v1/auth/login", json={"username": "cli", "password": password("cli")})
+        assert r.status_code == 200, r.text
+        return {"X-CSRF-Token": r.json()["csrf_token"]}
+
+    h = login()
+    assert api.c.post("/api/v1/control/acquire", json={}, headers=h).status_code == 200
+    h = login()  # the same cookie jar: the same browser
+    assert api.c.post("/api/v1/control/heartbeat", json={}, headers=h).status_code == 200
+    api.c.cookies.clear()  # another browser
+    h = login()
+    r = api.c.post("/api/v1/control/heartbeat", json={}, headers=h)
+    assert r.status_code == 409 and "another login of cli" in r.json()["detail"]["message"]
+
+
 def test_takeover_same_role_or_admin_audited_with_both_names(api: Api) -> None:
     api.post("cli", "/control/acquire", {})
     r = api.post("svc", "/control/acquire", {"takeover": True})

@@ -75,8 +75,8 @@ def test_last_time_is_the_last_complete_row_written(tmp_path) -> None:
 def test_the_loop_queues_its_recording_and_a_slow_disk_holds_up_only_the_writer(
     tmp_path,
 ) -> None:
-    """The worker's recorder (QueuedRecorder): append and stop return at once however
-    long the disk takes; the rows land in order, the last chunk before the stop
+    """The worker's recorder (QueuedRecorder): start, append and stop return at once
+    however long the disk takes; the rows land in order, the last chunk before the stop
     included; a write that fails comes back in words."""
     import collections
     import threading
@@ -99,8 +99,10 @@ def test_the_loop_queues_its_recording_and_a_slow_disk_holds_up_only_the_writer(
     errors: collections.deque[str] = collections.deque()
     with ThreadPoolExecutor(max_workers=1) as writer:
         rec = QueuedRecorder(SlowDisk(db, tmp_path / "rec"), writer, errors)
-        rec_id = rec.start("svc", 0.0)
         t0 = time.monotonic()
+        rec.start("svc", -1.0)  # a session ended before the next began, behind a slow disk
+        rec.append({"t_s": np.array([-0.5])})
+        rec_id = rec.start("svc", 0.0)
         for k in range(3):
             t = 0.25 * k + 0.0005 * np.arange(1, 501)
             assert rec.append({"t_s": t}) == 500
@@ -112,6 +114,7 @@ def test_the_loop_queues_its_recording_and_a_slow_disk_holds_up_only_the_writer(
     with ThreadPoolExecutor(max_workers=1) as writer:
         rec = QueuedRecorder(Recorder(db, tmp_path / "rec"), writer, errors)
         rec.start("svc", 1.0)
+        writer.submit(lambda: None).result()  # the queued start has run
         rec._rec._file.close()  # the disk goes away under it
         rec.append({"t_s": np.array([1.0005])})
     assert errors and "the session recording could not be written" in errors[0]
