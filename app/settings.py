@@ -10,7 +10,9 @@ audit, saved vectors and recordings (``mns.db``, ``recordings/``), the last reco
 
 from __future__ import annotations
 
+import ipaddress
 import os
+import re
 import secrets
 from pathlib import Path
 
@@ -25,14 +27,45 @@ def default_data_dir() -> Path:
     return Path(base) / "mns"
 
 
+_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
+
+
+def check_host(host: str) -> str:
+    """``host`` if it is an IP address or a well-formed host name, else ValueError naming why.
+
+    A dotted string of numbers that is not an IPv4 address (``256.1.1.1``) is refused here
+    rather than looked up as a name.
+    """
+    h = host.strip()
+    try:
+        return str(ipaddress.ip_address(h.strip("[]")))
+    except ValueError:
+        pass
+    labels = h.rstrip(".").split(".")
+    if all(lab.isdigit() for lab in labels) or ":" in h:
+        raise ValueError(f"not an IP address: {host!r}")
+    if not h or len(h) > 253 or not all(_LABEL.match(lab) for lab in labels):
+        raise ValueError(f"not an IP address nor a host name: {host!r}")
+    return h
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="MNS_", extra="ignore", frozen=True)
 
     data_dir: Path = Field(default_factory=default_data_dir, description="where data lives")
     secret_key: SecretStr | None = Field(default=None, description="JWT signing key; default: file")
     config: Path | None = Field(default=None, description="suite TOML; default configs/suite.toml")
-    host: str = "127.0.0.1"
-    port: int = 8000
+    host: str = Field(default="127.0.0.1", description="address to bind: an IP or a host name")
+    port: int = Field(default=8000, ge=1, le=65535, description="TCP port")
     token_expire_s: float = Field(default=900.0, gt=0, description="bearer token lifetime, s")
     session_expire_s: float = Field(default=8 * 3600.0, gt=0, description="browser session, s")
     stop_grace_s: float = Field(
@@ -85,6 +118,16 @@ class Settings(BaseSettings):
         from twin.config import DEFAULT_SUITE
 
         return DEFAULT_SUITE
+
+    @field_validator("host")
+    @classmethod
+    def _host_is_an_address(cls, v: str) -> str:
+        return check_host(v)
+
+    @property
+    def loopback_only(self) -> bool:
+        """True when the console binds to this machine's loopback only (the default)."""
+        return is_loopback(self.host)
 
     @field_validator("data_dir", mode="before")
     @classmethod

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import secrets
+import socket
 import sys
 from pathlib import Path
 
@@ -38,19 +39,39 @@ def _demo_users(db) -> list[tuple[str, str, str]]:
     return made
 
 
+def _can_listen(host: str, port: int) -> None:
+    """Bind and close a socket as uvicorn will, so a name that does not resolve or a port in
+    use is one line naming it (exit 2) before the worker and the scene start, not a log."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        why = f"not an address of this machine ({exc.strerror})"
+        raise ConfigError(f"--host {host}: {why}") from exc
+    family, kind, proto, _, addr = infos[0]
+    with socket.socket(family, kind, proto) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(addr)
+        except OSError as exc:
+            raise ConfigError(f"cannot listen on {host} port {port}: {exc.strerror}") from exc
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from app.db import Database
     from app.main import create_app
-    from app.settings import Settings
+    from app.settings import Settings, check_host
     from twin.config import load_suite
 
     overrides: dict = {}
     if args.config is not None:
         overrides["config"] = args.config
     if args.host is not None:
-        overrides["host"] = args.host
+        try:
+            overrides["host"] = check_host(args.host)
+        except ValueError as exc:
+            raise ConfigError(f"--host: {exc}") from exc
     if args.port is not None:
         if not 0 < args.port < 65536:
             raise ConfigError(f"--port must be in 1..65535; got {args.port}")
@@ -59,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
     if not settings.config_path().is_file():
         raise ConfigError(f"--config {settings.config_path()}: no such file")
     load_suite(settings.config_path())  # exit 2 with the reason before anything starts
+    _can_listen(settings.host, settings.port)  # before demo users are made and shown
     settings.ensure_data_dir()
 
     from app import auth
@@ -73,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
         for name, role, pw in made:
             print(f"  {name:10s} role {role:10s} password {pw}", file=sys.stderr)
     db.close()
-    if settings.host not in ("127.0.0.1", "localhost", "::1"):
+    if not settings.loopback_only:
         print(
             f"WARNING: serving on {settings.host}, reachable from the network, over plain "
             "HTTP: passwords and tokens travel unencrypted. Put a TLS proxy in front and set "

@@ -33,3 +33,43 @@ def test_a_bad_setting_exits_2_with_one_line(tmp_path, env, needle) -> None:
     lines = p.stderr.strip().splitlines()
     assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], p.stderr
     assert not (REPO / "mns.db").exists()
+
+
+def _serve(tmp_path: Path, *args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    full = {**os.environ, "MNS_DATA_DIR": str(tmp_path / "data"), **(env or {})}
+    return subprocess.run(
+        [sys.executable, "-m", "app.cli", "serve", *args],
+        capture_output=True, text=True, cwd=REPO, env=full, timeout=120,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "args,env,needle",
+    [
+        (["--host", "256.1.1.1"], None, "--host: not an IP address: '256.1.1.1'"),
+        (["--host", "bad host"], None, "--host: not an IP address nor a host name: 'bad host'"),
+        (["--host", "1:2:3"], None, "--host: not an IP address: '1:2:3'"),
+        (["--port", "0"], None, "--port must be in 1..65535; got 0"),
+        ([], {"MNS_HOST": "999.0.0.1"}, "MNS_HOST='999.0.0.1'"),
+        ([], {"MNS_PORT": "70000"}, "MNS_PORT='70000'"),
+    ],
+)
+def test_serve_with_a_bad_address_exits_2_with_one_line(tmp_path, args, env, needle) -> None:
+    p = _serve(tmp_path, *args, env=env)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], p.stderr
+    assert not (tmp_path / "data").exists()  # refused before anything is made
+
+
+def test_serve_on_a_port_in_use_says_so_before_it_starts(tmp_path) -> None:
+    import socket
+
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        p = _serve(tmp_path, "--port", str(port), env={"MNS_SCENE": "0"})
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1, p.stderr
+    assert lines[0] == f"mns: error: cannot listen on 127.0.0.1 port {port}: Address already in use"
+    assert not (tmp_path / "data").exists()  # no demo users made whose passwords were shown
