@@ -2,7 +2,11 @@
 
 WAL journal, ``synchronous=FULL``: a commit is on disk before :func:`Database.execute`
 returns, so a row appended before an answer survives a SIGKILL right after it.  One
-connection per process, guarded by a lock (FastAPI runs sync code in a thread pool).
+writing connection per process, guarded by a lock (FastAPI runs sync code in a thread
+pool), and one reading connection with a lock of its own for :meth:`Database.read`: in
+WAL a reader never waits for a writer, so the login check that every request (STOP
+included) makes on the event loop never waits behind an audit row's fsync on a slow
+disk.
 
 Fault injection (``MNS_FAULT_INJECTION=1`` servers only, docs/reliability.md): with
 ``fail_audit_writes`` set, every write to the ``audit`` table raises
@@ -79,6 +83,12 @@ class Database:
         self._conn.execute("PRAGMA busy_timeout=30000")
         with self._lock:
             self._conn.executescript(SCHEMA)
+        self._rlock = threading.Lock()
+        self._rconn = sqlite3.connect(
+            self.path, check_same_thread=False, isolation_level=None, timeout=5.0
+        )
+        self._rconn.row_factory = sqlite3.Row
+        self._rconn.execute("PRAGMA query_only=ON")
 
     def execute(self, sql: str, params: Iterable[Any] = ()) -> sqlite3.Cursor:
         """Run one statement in autocommit mode (durable when it returns)."""
@@ -92,6 +102,14 @@ class Database:
             rows = self._conn.execute(sql, tuple(params)).fetchall()
         return [dict(r) for r in rows]
 
+    def read(self, sql: str, params: Iterable[Any] = ()) -> list[dict[str, Any]]:
+        """A read on the reading connection: it does not wait for a write in progress."""
+        with self._rlock:
+            rows = self._rconn.execute(sql, tuple(params)).fetchall()
+        return [dict(r) for r in rows]
+
     def close(self) -> None:
+        with self._rlock:
+            self._rconn.close()
         with self._lock:
             self._conn.close()

@@ -19,6 +19,7 @@ import contextlib
 import hashlib
 import hmac
 import json
+import sqlite3
 import time
 from collections import OrderedDict
 from collections.abc import Awaitable, Callable
@@ -68,6 +69,11 @@ Cfg = Annotated[Any, Depends(get_cfg)]
 AppSettings = Annotated[Settings, Depends(get_settings)]
 
 
+#: the role each user had at their last successful lookup in this process, for a STOP
+#: when the user table cannot be read (:func:`resolve_user`)
+_KNOWN_ROLES: dict[str, str] = {}
+
+
 def resolve_user(
     settings: Settings,
     db: Database,
@@ -75,8 +81,15 @@ def resolve_user(
     cookie: str | None,
     *,
     leeway_s: float = 0.0,
+    for_stop: bool = False,
 ) -> tuple[User, dict[str, Any], str]:
-    """(user, claims, "bearer"|"cookie") or raises ApiError 401."""
+    """(user, claims, "bearer"|"cookie") or raises ApiError 401.
+
+    The user table is read on its own connection (app/db.py), so this never waits for an
+    audit write.  If it cannot be read at all, a request is refused 503 ``storage_unavailable``,
+    except a STOP (``for_stop``): a validly signed login is enough to stop the machine,
+    and it is audited under the role its user had when last seen ("unknown" if never).
+    """
     if bearer:
         token, kind, via = bearer, "access", "bearer"
     elif cookie:
@@ -87,13 +100,27 @@ def resolve_user(
         claims = decode_token(settings.signing_key(), token, kind, leeway_s)
     except AuthError as exc:
         raise ApiError(401, exc.code, exc.message) from exc
-    user = get_user(db, str(claims["sub"]))
+    name = str(claims["sub"])
+    try:
+        user = get_user(db, name)
+    except sqlite3.Error as exc:
+        if not for_stop:
+            raise ApiError(
+                503,
+                "storage_unavailable",
+                f"the user database cannot be read ({exc}); STOP still works",
+            ) from exc
+        user = User(name, _KNOWN_ROLES.get(name, "unknown"))
     if user is None:
+        _KNOWN_ROLES.pop(name, None)
         raise ApiError(401, "not_authenticated", "this user no longer exists")
+    _KNOWN_ROLES[name] = user.role
     return replace(user, login=str(claims.get("sid") or claims.get("jti") or "")), claims, via
 
 
-def _authenticate(request: Request, bearer: str | None, leeway_s: float, csrf: bool) -> User:
+def _authenticate(
+    request: Request, bearer: str | None, leeway_s: float, csrf: bool, for_stop: bool = False
+) -> User:
     settings: Settings = request.app.state.settings
     user, claims, via = resolve_user(
         settings,
@@ -101,6 +128,7 @@ def _authenticate(request: Request, bearer: str | None, leeway_s: float, csrf: b
         bearer,
         request.cookies.get(SESSION_COOKIE),
         leeway_s=leeway_s,
+        for_stop=for_stop,
     )
     request.state.user = user
     if via == "cookie" and csrf and request.method not in SAFE_METHODS:
@@ -119,7 +147,7 @@ async def stop_user(request: Request, bearer: Annotated[str | None, Depends(oaut
     forged stop is a nuisance (audited), a refused one a hazard.  SameSite=Strict on the
     cookie keeps other sites from sending it anyway."""
     grace = request.app.state.settings.stop_grace_s
-    return _authenticate(request, bearer, grace, csrf=False)
+    return _authenticate(request, bearer, grace, csrf=False, for_stop=True)
 
 
 CurrentUser = Annotated[User, Depends(current_user)]

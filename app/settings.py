@@ -1,7 +1,8 @@
 """Server settings from the environment (``MNS_*``), via pydantic-settings.
 
 No secret lives in code: the JWT signing key comes from ``MNS_SECRET_KEY`` or, when that
-is unset, from ``$MNS_DATA_DIR/secret_key``, generated on first use with mode 0600.
+is unset, from ``$MNS_DATA_DIR/secret_key``, generated on first use with mode 0600 and
+read once per process (a new key file takes effect at the next start).
 
 ``MNS_DATA_DIR`` defaults to ``$XDG_DATA_HOME/mns`` (``~/.local/share/mns``): users,
 audit, saved vectors and recordings (``mns.db``, ``recordings/``), the last recorded pose
@@ -26,6 +27,9 @@ def default_data_dir() -> Path:
     base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
     return Path(base) / "mns"
 
+
+#: the data dir's signing key, read once per process (Settings.signing_key)
+_FILE_KEYS: dict[Path, str] = {}
 
 _LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
 
@@ -151,12 +155,19 @@ class Settings(BaseSettings):
         """The JWT key: ``MNS_SECRET_KEY`` or the data dir's ``secret_key`` (created 0600)."""
         if self.secret_key is not None:
             return self.secret_key.get_secret_value()
-        self.ensure_data_dir()
         path = self.data_dir / "secret_key"
+        key = _FILE_KEYS.get(path)
+        if key is not None:  # every request checks a token: no file read each time
+            return key
+        self.ensure_data_dir()
         try:
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         except FileExistsError:
-            return path.read_text().strip()
-        with os.fdopen(fd, "w") as f:
-            f.write(secrets.token_hex(32))
-        return path.read_text().strip()
+            pass
+        else:
+            with os.fdopen(fd, "w") as f:
+                f.write(secrets.token_hex(32))
+        key = path.read_text().strip()
+        if key:
+            _FILE_KEYS[path] = key
+        return key

@@ -7,6 +7,7 @@ still stops the machine.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 from typing import Any
 
@@ -19,12 +20,20 @@ from app.routes.models import errors
 
 router = APIRouter(tags=["stop"])
 
+#: how long a STOP's answer waits for its audit row, s: the stop is executed before; a
+#: disk slower than this answers ``"audited": false`` (``X-Audit-Pending``) and the row
+#: is written when the disk answers
+STOP_AUDIT_WAIT_S = 0.5
+_PENDING: set[asyncio.Future] = set()
+
 
 class StopOut(BaseModel):
     audited: bool = Field(
         default=True,
         description="false if the audit trail could not be written: the stop was executed "
-        "all the same, an alarm says so and the row is written when the trail works again",
+        "all the same, an alarm says so and the row is written when the trail works again; "
+        "or if it was not written within 0.5 s (a slow disk; X-Audit-Pending: true): it is "
+        "written when the disk answers",
     )
     latched: bool
     time_s: float = Field(description="simulated time of the stop command, s")
@@ -44,7 +53,14 @@ async def stop(user: StopUser, worker: Live, au: Audit) -> Any:
     cannot be written (docs/reliability.md); ``audited`` says whether it was."""
     res = await call_worker(worker, "stop", {"user": user.name, "role": user.role})
     words = f"STOP latched; planned stopping time {res['planned_stopping_time_s']:.3f} s"
-    row = await au.ok({}, words, required=False, defer=True)
+    writing = asyncio.ensure_future(au.ok({}, words, required=False, defer=True))
+    try:  # the answer waits for the row a while, not for a disk that hangs
+        row = await asyncio.wait_for(asyncio.shield(writing), STOP_AUDIT_WAIT_S)
+    except TimeoutError:
+        au.response.headers["X-Audit-Pending"] = "true"
+        _PENDING.add(writing)  # the write goes on; its row comes when the disk answers
+        writing.add_done_callback(_PENDING.discard)
+        return {**res, "audited": False}
     if row is None:
         au.response.headers["X-Audit-Failed"] = "true"
         with contextlib.suppress(ApiError):

@@ -6,6 +6,8 @@ the lease's heartbeat times in ``/state``.
 
 from __future__ import annotations
 
+import sqlite3
+import threading
 import time
 
 from conftest import Api, password
@@ -130,6 +132,71 @@ def test_stop_is_never_rate_limited(api: Api) -> None:
     for _ in range(100):
         assert api.post("obs", "/stop").status_code == 200
     assert len(api.audit(who="obs", action="/stop")) == 100
+
+
+def test_stop_does_not_wait_behind_a_slow_audit_write(api: Api) -> None:
+    """An audit row's fsync on a slow disk holds the writing connection: the login check
+    of a STOP (and of everything else) reads on its own connection, so the event loop
+    never waits for it and the STOP takes effect at once; its answer waits for its row
+    0.5 s at most (``audited: false``, ``X-Audit-Pending``) and the row comes later."""
+    db = api.app.state.db
+    api.state()  # warm
+    held = threading.Event()
+    release = threading.Event()
+
+    def slow_disk() -> None:
+        with db._lock:  # what a write stuck in fsync holds
+            held.set()
+            release.wait(10.0)
+
+    disk = threading.Thread(target=slow_disk)
+    disk.start()
+    held.wait(5.0)
+    answers: list = []
+    sender = threading.Thread(target=lambda: answers.append(api.post("obs", "/stop")))
+    t0 = time.monotonic()
+    try:
+        sender.start()
+        s = api.wait(lambda s: s["stop_latched"], timeout_s=2.5)
+        latched_after = time.monotonic() - t0
+        assert s["mode"] in ("stopping", "stopped")
+        sender.join(2.5)
+        answered_after = time.monotonic() - t0
+        assert answers and release.is_set() is False  # answered while the disk still hangs
+    finally:
+        release.set()
+        disk.join()
+        sender.join(10.0)
+    assert latched_after < 1.0, latched_after
+    assert answered_after < 2.0, answered_after
+    r = answers[0]
+    assert r.status_code == 200 and r.json()["audited"] is False, r.text
+    assert r.headers.get("X-Audit-Pending") == "true"
+    api.wait(lambda s: bool(api.audit(who="obs", action="/stop")), timeout_s=5.0)
+
+
+def test_stop_works_when_the_user_table_cannot_be_read(api: Api, monkeypatch) -> None:
+    """A validly signed login stops the machine even if the user table cannot be read;
+    anything else is a 503 that says STOP still works."""
+    db = api.app.state.db
+    assert api.state("cli")  # cli seen: its role is known to the process
+
+    def unreadable(sql, params=()):
+        raise sqlite3.OperationalError("disk I/O error")
+
+    monkeypatch.setattr(db, "read", unreadable)
+    r = api.get("cli", "/state")
+    assert r.status_code == 503 and r.json()["detail"]["code"] == "storage_unavailable"
+    assert "STOP still works" in r.json()["detail"]["message"]
+    r = api.post("cli", "/stop")
+    assert r.status_code == 200 and r.json()["latched"] is True, r.text
+    # a token that is not validly signed is still refused
+    r = api.c.post("/api/v1/stop", headers={"Authorization": "Bearer not-a-token"})
+    assert r.status_code == 401
+    monkeypatch.undo()
+    assert api.state()["stop_latched"]
+    rows = api.audit(who="cli", action="/stop")
+    assert rows and rows[0]["role"] == "clinician"
 
 
 def test_heartbeat_loss_stops_and_frees_the_lease(api: Api) -> None:
