@@ -14,6 +14,7 @@ import io
 import json
 import logging
 import secrets
+import threading
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -105,6 +106,12 @@ class Recorder:
         self.current_id = None
 
 
+#: the most rows of a session recording waiting for a slow disk (60 s at 2 kHz, about
+#: 33 MB): beyond it chunks are dropped, with an alarm, rather than the live loop's
+#: process growing until it is killed (docs/reliability.md)
+MAX_BACKLOG_ROWS = 120_000
+
+
 class QueuedRecorder:
     """A :class:`Recorder` whose writes run on ``executor`` (one thread, so in order): a
     slow disk holds up that thread, never the live loop (an unbuffered write of a
@@ -113,17 +120,40 @@ class QueuedRecorder:
     ``start``, ``append`` and ``stop`` are all queued: the session's id is made here,
     its directory, file and row there, so the loop waits for nothing (not even a backlog
     of slow writes).  What fails on the thread is logged and kept in ``errors`` (words)
-    for the loop to raise as alarms; a session whose start failed records nothing."""
+    for the loop to raise as alarms; a session whose start failed records nothing.
 
-    def __init__(self, rec: Recorder, executor: Executor, errors: deque[str]) -> None:
+    The backlog is bounded (``max_backlog_rows``): a disk that stays stuck does not grow
+    the process without end.  Past the bound a chunk is dropped, the first drop says so
+    in ``errors`` with its simulated time, and once the backlog is down to half the
+    recording goes on and says how much is missing (the gap shows in ``t_s``)."""
+
+    def __init__(
+        self,
+        rec: Recorder,
+        executor: Executor,
+        errors: deque[str],
+        max_backlog_rows: int = MAX_BACKLOG_ROWS,
+    ) -> None:
         self._rec = rec
         self._ex = executor
         self.errors = errors
         self.current_id: str | None = None
+        self.max_backlog_rows = max_backlog_rows
+        self._pending = 0  # rows queued and not yet written (read here, lowered there)
+        self._lock = threading.Lock()
+        self._dropped = 0  # rows dropped in the current gap
+        self._gap_from_s: float | None = None
+        #: rows dropped over this recorder's life (telemetry for tests and the log)
+        self.dropped_rows = 0
 
     @property
     def active(self) -> bool:
         return self.current_id is not None
+
+    @property
+    def backlog_rows(self) -> int:
+        with self._lock:
+            return self._pending
 
     def start(self, user: str, time_s: float) -> str:
         self.stop()
@@ -133,14 +163,60 @@ class QueuedRecorder:
         return rec_id
 
     def append(self, chunk: dict[str, Any]) -> int:
+        """Queue a chunk; returns its rows (0 when not recording or dropped)."""
         n = len(chunk.get("t_s", ())) if chunk else 0
-        if self.active and n:
-            self._ex.submit(self._guarded, self._rec.append, chunk)
+        if not (self.active and n):
+            return 0
+        with self._lock:
+            pending = self._pending
+            if self._gap_from_s is not None and pending > self.max_backlog_rows // 2:
+                full = True
+            else:
+                full = pending + n > self.max_backlog_rows
+            if not full:
+                self._pending += n
+        if full:
+            self._drop(chunk, n)
+            return 0
+        if self._gap_from_s is not None:
+            t = float(chunk["t_s"][0])
+            self.errors.append(
+                f"the session recording goes on at t = {t:.3f} s; its signals from "
+                f"t = {self._gap_from_s:.3f} s ({t - self._gap_from_s:.3f} s, "
+                f"{self._dropped} rows) are missing"
+            )
+            self._gap_from_s, self._dropped = None, 0
+        self._ex.submit(self._write, chunk, n)
         return n
+
+    def _drop(self, chunk: dict[str, Any], n: int) -> None:
+        if self._gap_from_s is None:
+            self._gap_from_s = float(chunk["t_s"][0])
+            self.errors.append(
+                f"the disk is too slow for the session recording: its signals from "
+                f"t = {self._gap_from_s:.3f} s are not recorded until it catches up"
+            )
+            log.warning("recording backlog full (%d rows): dropping", self.max_backlog_rows)
+        self._dropped += n
+        self.dropped_rows += n
+
+    def _write(self, chunk: dict[str, Any], n: int) -> None:
+        try:
+            self._guarded(self._rec.append, chunk)
+        finally:
+            with self._lock:
+                self._pending -= n
 
     def stop(self) -> None:
         if self.active:
+            if self._gap_from_s is not None:
+                self.errors.append(
+                    f"the session recording ended with its signals from "
+                    f"t = {self._gap_from_s:.3f} s missing ({self._dropped} rows): the disk "
+                    "did not catch up"
+                )
             self.current_id = None
+            self._gap_from_s, self._dropped = None, 0
             self._ex.submit(self._guarded, self._rec.stop)
 
     def _guarded(self, fn: Any, *args: Any) -> None:

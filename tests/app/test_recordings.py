@@ -119,3 +119,57 @@ def test_the_loop_queues_its_recording_and_a_slow_disk_holds_up_only_the_writer(
         rec.append({"t_s": np.array([1.0005])})
     assert errors and "the session recording could not be written" in errors[0]
     db.close()
+
+
+def test_a_stuck_disk_bounds_the_recording_backlog_and_says_what_is_missing(tmp_path) -> None:
+    """A disk that stays stuck: the queue stops at its bound (chunks dropped, an alarm
+    with the simulated time), and once the disk has caught up to half of it the
+    recording goes on, saying which span is missing; the file shows the gap in t_s."""
+    import collections
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    import numpy as np
+
+    from app.db import Database
+    from app.recordings import COLUMNS, DATA_FILE, QueuedRecorder, Recorder
+
+    class StuckDisk(Recorder):
+        gate = threading.Event()
+
+        def append(self, chunk):
+            self.gate.wait(10.0)
+            return super().append(chunk)
+
+    db = Database(tmp_path / "mns.db")
+    errors: collections.deque[str] = collections.deque()
+    chunk_rows, bound = 40, 400  # a 20 ms chunk at 2 kHz; room for 10 chunks
+    with ThreadPoolExecutor(max_workers=1) as writer:
+        rec = QueuedRecorder(StuckDisk(db, tmp_path / "rec"), writer, errors, bound)
+        rec_id = rec.start("svc", 0.0)
+
+        def chunk(k: int) -> dict:
+            return {"t_s": 0.0005 * (k * chunk_rows + np.arange(1, chunk_rows + 1))}
+
+        queued = [rec.append(chunk(k)) for k in range(30)]
+        assert rec.backlog_rows <= bound
+        assert sum(queued) <= bound + chunk_rows  # one may be in the writer's hands
+        assert rec.dropped_rows >= 30 * chunk_rows - bound - chunk_rows
+        assert len(errors) == 1 and "too slow for the session recording" in errors[0]
+        first_dropped = queued.index(0)
+        assert f"t = {chunk(first_dropped)['t_s'][0]:.3f} s" in errors[0]
+        StuckDisk.gate.set()  # the disk comes back
+        writer.submit(lambda: None).result()
+        assert rec.backlog_rows == 0
+        assert rec.append(chunk(30)) == chunk_rows  # goes on
+        assert len(errors) == 2, errors
+        assert f"goes on at t = {chunk(30)['t_s'][0]:.3f} s" in errors[1]
+        assert "missing" in errors[1]
+        rec.stop()
+    data = np.fromfile(tmp_path / "rec" / rec_id / DATA_FILE).reshape(-1, len(COLUMNS))
+    t = data[:, 0]
+    assert np.all(np.diff(t) > 0)  # in order
+    assert t.shape[0] == sum(queued) + chunk_rows
+    gaps = np.flatnonzero(np.diff(t) > 0.001)
+    assert len(gaps) == 1 and t[gaps[0] + 1] == chunk(30)["t_s"][0]
+    db.close()
