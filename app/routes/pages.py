@@ -139,11 +139,18 @@ def ui_config(cfg: Any) -> dict[str, Any]:
             "heartbeat_timeout_s": cfg.safety.heartbeat_timeout_s,
         },
         "hidden_heartbeat_limit_s": HIDDEN_HEARTBEAT_LIMIT_S,
+        "page_alive_limit_s": PAGE_ALIVE_LIMIT_S,
     }
 
 
 # How long the console keeps its lease while its tab is hidden (the page says so).
 HIDDEN_HEARTBEAT_LIMIT_S = 60.0
+# How long a visible page's own thread may be silent (frozen: its STOP button and keys
+# dead) before its heartbeat worker stops the heartbeats; then the lease lapses and the
+# supervisor stops the motion (static/js/telemetry-worker.js).  Measured in the browser
+# test's move (software WebGL): the longest silence while holding the lease 0.2-0.6 s,
+# 1.0 s with two CPU hogs beside it (2.5 s during the scene's first load, before the lease).
+PAGE_ALIVE_LIMIT_S = 3.0
 
 
 @router.get("/api/v1/ui/config", tags=["pages"])

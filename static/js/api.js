@@ -119,6 +119,17 @@ export function leaseHolder(state) {
 // takeover.  `other` is cleared by a successful acquire, or once the name no longer holds.
 export const loginLease = { other: false };
 
+// The page's own thread says it is alive to the heartbeat worker every 200 ms.  The worker
+// keeps time in a hidden tab, so its heartbeats alone would keep the lease of a page whose
+// thread has frozen (its STOP button and keys dead); while the page is visible, the worker
+// stops them when it has not heard from the page for `page_alive_limit_s`, and the
+// supervisor stops any motion a heartbeat timeout later (docs/architecture.md).
+export function keepPageAlive(worker) {
+  const tell = () => worker.postMessage({ cmd: "alive" });
+  tell();
+  return setInterval(tell, 200);
+}
+
 // This page's login holds the lease, as far as it knows.
 export function holdsLease(state, me) {
   const h = leaseHolder(state);

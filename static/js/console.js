@@ -1,6 +1,6 @@
 // The navigation console (clinician).  Directions in the world frame of CONTRACT.md:
 // +x patient right, +y anterior, +z head.  The API is SI; the page shows deg and mT.
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, fieldVector,
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, keepPageAlive, fieldVector,
   alarmWords, unit, norm, angleBetween, csrfToken, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -342,12 +342,14 @@ async function main() {
   if (S.cfg) {
     $("hidden-limit").textContent = fmt(S.cfg.hidden_heartbeat_limit_s, 0);
     $("hb-timeout").textContent = fmt(S.cfg.safety.heartbeat_timeout_s, 1);
+    $("alive-limit").textContent = fmt(S.cfg.page_alive_limit_s, 0);
   }
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   S.worker = new Worker("/static/js/telemetry-worker.js");
   S.worker.onmessage = (ev) => {
     const m = ev.data;
     if (m.type === "state") onState(m.state, m.t);
+    else if (m.type === "alive") window.mnsPageAlive = m;  // the longest silences, for the tests
     else if (m.type === "heartbeat" && m.status === 409 && holdLease()) {
       loginLease.other = true;  // the name holds it, not this login: stop claiming it
       S.worker.postMessage({ cmd: "lease", held: false });
@@ -356,7 +358,9 @@ async function main() {
     } else if (m.type === "heartbeat" && !m.ok && m.status && m.status !== 200 && !loginLease.other) say($("lease-msg"), `Heartbeat refused (HTTP ${m.status}).`, "err");
   };
   S.worker.postMessage({ cmd: "start", wsUrl: `${proto}//${location.host}${EP.telemetry}`, heartbeatUrl: EP.heartbeat,
-    csrf: csrfToken(), hiddenLimitS: S.cfg ? S.cfg.hidden_heartbeat_limit_s : 60 });
+    csrf: csrfToken(), hiddenLimitS: S.cfg ? S.cfg.hidden_heartbeat_limit_s : 60,
+    pageAliveLimitS: S.cfg ? S.cfg.page_alive_limit_s : 3 });
+  keepPageAlive(S.worker);
   setInterval(staleTick, 50);
   setInterval(pollChoice, 300);
   choose(S.chosen);

@@ -1,5 +1,5 @@
 // The service jog page.  Joint units: zeta m (shown mm), theta and phi rad (shown deg).
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, jointValue,
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, keepPageAlive, jointValue,
   csrfToken, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -279,6 +279,7 @@ async function main() {
   S.worker.onmessage = (ev) => {
     const m = ev.data;
     if (m.type === "state") onState(m.state, m.t);
+    else if (m.type === "alive") window.mnsPageAlive = m;  // the longest silences, for the tests
     else if (m.type === "heartbeat" && m.status === 409 && holdsLease(S.state, S.me)) {
       loginLease.other = true;  // the name holds it, not this login: stop claiming it
       S.worker.postMessage({ cmd: "lease", held: false });
@@ -287,7 +288,9 @@ async function main() {
     }
   };
   S.worker.postMessage({ cmd: "start", wsUrl: `${proto}//${location.host}${EP.telemetry}`, heartbeatUrl: EP.heartbeat,
-    csrf: csrfToken(), hiddenLimitS: S.cfg ? S.cfg.hidden_heartbeat_limit_s : 60 });
+    csrf: csrfToken(), hiddenLimitS: S.cfg ? S.cfg.hidden_heartbeat_limit_s : 60,
+    pageAliveLimitS: S.cfg ? S.cfg.page_alive_limit_s : 3 });
+  keepPageAlive(S.worker);
   setInterval(staleTick, 50);
   setInterval(refreshPlots, 100);
   refreshControls();

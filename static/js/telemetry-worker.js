@@ -4,7 +4,9 @@
 // a lease with a 0.5 s timeout lapse; a worker's timers keep time.  Policy, stated on the
 // console page: while the console is hidden, heartbeats go on for at most `hiddenLimitS`
 // seconds (a move in progress finishes); after that they stop, the server's supervisor
-// brings any motion to a controlled stop and frees the lease.
+// brings any motion to a controlled stop and frees the lease.  While the console is
+// visible, the page's own thread must say it is alive (`{cmd: "alive"}`, every 200 ms):
+// a page frozen for `pageAliveLimitS` (its STOP button dead) sends no more heartbeats.
 "use strict";
 
 let ws = null;
@@ -20,6 +22,10 @@ let reconnectTimer = null;
 let lastHbOk = 0;
 let wsHeartbeat = false;
 let inFlight = 0;
+let lastAlive = Date.now();
+let pageAliveLimitS = 3;
+let maxAliveGapMs = 0;      // the page's thread's longest silence while shown
+let maxAliveGapHeldMs = 0;  // the same, while the lease is held (where the limit acts)
 
 function post(msg) { self.postMessage(msg); }
 
@@ -49,6 +55,10 @@ async function beat() {
     post({ type: "heartbeat", ok: false, paused: true, why: "hidden" });
     return;
   }
+  if (hiddenSince === null && (Date.now() - lastAlive) / 1000 > pageAliveLimitS) {
+    post({ type: "heartbeat", ok: false, paused: true, why: "page frozen" });
+    return;
+  }
   // Over the WebSocket only once the server has shown it takes heartbeats there
   // (a {"type": "heartbeat_ack"}); else POST /control/heartbeat.
   if (wsHeartbeat && ws && ws.readyState === WebSocket.OPEN) {
@@ -75,6 +85,8 @@ self.onmessage = (ev) => {
     wsUrl = m.wsUrl; heartbeatUrl = m.heartbeatUrl || heartbeatUrl; csrf = m.csrf || "";
     if (m.hiddenLimitS) hiddenLimitS = m.hiddenLimitS;
     if (m.periodMs) periodMs = m.periodMs;
+    if (m.pageAliveLimitS) pageAliveLimitS = m.pageAliveLimitS;
+    lastAlive = Date.now();
     connect();
     if (!hbTimer) hbTimer = setInterval(beat, periodMs);
   } else if (m.cmd === "lease") {
@@ -82,8 +94,17 @@ self.onmessage = (ev) => {
     if (leaseHeld && !was) beat();
   } else if (m.cmd === "csrf") {
     csrf = m.csrf || "";
+  } else if (m.cmd === "alive") {
+    const now = Date.now();
+    if (hiddenSince === null) {
+      maxAliveGapMs = Math.max(maxAliveGapMs, now - lastAlive);
+      if (leaseHeld) maxAliveGapHeldMs = Math.max(maxAliveGapHeldMs, now - lastAlive);
+    }
+    lastAlive = now;
+    post({ type: "alive", maxGapMs: maxAliveGapMs, maxGapHeldMs: maxAliveGapHeldMs });
   } else if (m.cmd === "visibility") {
     hiddenSince = m.hidden ? Date.now() : null;
+    lastAlive = Date.now();  // the page's thread just ran
   } else if (m.cmd === "send" && ws && ws.readyState === WebSocket.OPEN) {
     ws.send(JSON.stringify(m.data));
   }

@@ -175,6 +175,10 @@ def test_preset_preview_go_moves_the_field_and_stop_stops(server: Server, login,
         "go_click_to_first_motion_ms": m["firstMotionAt"] - m["goClickAt"],
         "go_click_to_answer_ms": m["goAnsweredAt"] - m["goClickAt"],
         "note": "the test clicks preset, preview and Go back to back; a person adds their own time",
+        # the longest silences of the page's own thread while shown, and while it held
+        # the lease (where PAGE_ALIVE_LIMIT_S acts)
+        "page_thread_max_gap_ms": page.evaluate("window.mnsPageAlive.maxGapMs"),
+        "page_thread_max_gap_holding_lease_ms": page.evaluate("window.mnsPageAlive.maxGapHeldMs"),
     }
     (ARTIFACTS / "latency.json").write_text(json.dumps(latency, indent=2))
     print("latency", latency)
@@ -252,6 +256,24 @@ def test_another_login_of_the_holder_says_so_and_can_take_over(server: Server, l
     assert (server.state().get("lease") or {}).get("holder") == "clinician"
     page.click("#lease-release")
     _wait(lambda: server.state().get("lease") is None, 5, "the page to release")
+
+
+def test_a_frozen_console_page_loses_its_lease(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """The heartbeats come from a Web Worker, which keeps time while the page's thread is
+    frozen (its STOP button and keys dead): the worker stops them once the visible page
+    has been silent for page_alive_limit_s (3 s), and the lease lapses."""
+    _ready(server, "clinician")
+    page = login("clinician", "/")
+    _wait(lambda: page.evaluate("window.__mns.stale === false"), 10, "fresh telemetry")
+    page.click("#lease-take")
+    _wait(lambda: page.locator("#lease-status").inner_text() == "Control: you", 10, "the lease")
+    time.sleep(1.5)  # three heartbeat timeouts: the page's worker keeps it
+    assert (server.state().get("lease") or {}).get("holder") == "clinician"
+    page.evaluate("() => { const t = Date.now(); while (Date.now() - t < 4500) {} }")
+    s = server.state()
+    assert s.get("lease") is None, s.get("lease")
+    assert any("lease of clinician lost" in a for a in s["alarms"]), s["alarms"]
+    assert page.locator("#stop").is_enabled()
 
 
 def test_clinician_cannot_use_the_jog_controls(server: Server, login) -> None:  # type: ignore[no-untyped-def]
