@@ -18,11 +18,13 @@ next row that can be.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import sqlite3
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import Request
@@ -156,6 +158,37 @@ def finish(db: Database, row_id: int, status: int, result: Any, params: Any = No
 def action_of(request: Request) -> str:
     path = request.url.path
     return f"{request.method} {path.removeprefix('/api/v1')}"
+
+
+#: database writes an answer stopped waiting for, kept referenced until they end
+_LATE: set[asyncio.Future] = set()
+
+
+async def within(
+    fut: asyncio.Future,
+    wait_s: float,
+    late: Callable[[asyncio.Future], None] | None = None,
+) -> tuple[bool, Any]:
+    """``(True, result)`` if ``fut`` ends within ``wait_s`` (its exception raised here),
+    else ``(False, None)``: it goes on, kept referenced; when it ends its exception is
+    logged and ``late(fut)`` runs.  For an answer that must not wait on a hung disk."""
+    try:
+        return True, await asyncio.wait_for(asyncio.shield(fut), wait_s)
+    except TimeoutError:
+        _LATE.add(fut)
+
+        def ended(f: asyncio.Future) -> None:
+            _LATE.discard(f)
+            if f.cancelled():
+                return
+            exc = f.exception()
+            if exc is not None:
+                log.error("a database write that was answered before it ended failed: %s", exc)
+            if late is not None:
+                late(f)
+
+        fut.add_done_callback(ended)
+        return False, None
 
 
 def record_refusal(request: Request, params: Any, status: int, detail: Any) -> int | None:

@@ -89,7 +89,7 @@ def set_password(db: Database, name: str, password: str) -> None:
 
 
 def get_user(db: Database, name: str) -> User | None:
-    rows = db.read("SELECT name, role FROM users WHERE name = ?", (name,))
+    rows = db.query("SELECT name, role FROM users WHERE name = ?", (name,))
     return User(rows[0]["name"], rows[0]["role"]) if rows else None
 
 

@@ -30,7 +30,6 @@ from fastapi import Depends, Header, Request, Response
 from fastapi.encoders import jsonable_encoder
 from fastapi.responses import JSONResponse
 from fastapi.security import OAuth2PasswordBearer
-from starlette.concurrency import run_in_threadpool
 
 from app import audit
 from app.auth import AuthError, User, csrf_hash, decode_token, get_user
@@ -47,22 +46,24 @@ SAFE_METHODS = ("GET", "HEAD", "OPTIONS")
 oauth2 = OAuth2PasswordBearer(tokenUrl="/api/v1/auth/token", auto_error=False)
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_db(request: Request) -> Database:
+async def get_db(request: Request) -> Database:
     return request.app.state.db
 
 
-def get_worker(request: Request) -> WorkerClient:
+async def get_worker(request: Request) -> WorkerClient:
     return request.app.state.worker
 
 
-def get_cfg(request: Request) -> Any:
+async def get_cfg(request: Request) -> Any:
     return request.app.state.cfg
 
 
+# the getters are ``async`` so that FastAPI does not run them in the event loop's
+# shared thread pool: a STOP must not wait for a thread there (app/db.py)
 Db = Annotated[Database, Depends(get_db)]
 Live = Annotated[WorkerClient, Depends(get_worker)]
 Cfg = Annotated[Any, Depends(get_cfg)]
@@ -233,7 +234,7 @@ class Auditor:
     async def begin(self, params: Any) -> int:
         db = self.request.app.state.db
         try:
-            row = await run_in_threadpool(audit.begin, db, params=params, **self._fields())
+            row = await db.run(audit.begin, db, params=params, **self._fields())
         except audit.AuditFailed as exc:
             raise ApiError(
                 503,
@@ -259,14 +260,14 @@ class Auditor:
         db = self.request.app.state.db
         if self.row is not None:
             try:
-                await run_in_threadpool(audit.finish, db, self.row, status, result, params)
+                await db.run(audit.finish, db, self.row, status, result, params)
             except audit.AuditFailed:
                 # executed and on record as pending: answer as executed (a 503 now would
                 # invite a retry of a command that ran)
                 self.response.headers["X-Audit-Incomplete"] = "true"
             return self.row
         try:
-            row = await run_in_threadpool(
+            row = await db.run(
                 audit.append,
                 db,
                 params=params,
@@ -285,7 +286,11 @@ class Auditor:
         return row
 
 
-Audit = Annotated[Auditor, Depends(Auditor)]
+async def get_auditor(request: Request, response: Response) -> Auditor:
+    return Auditor(request, response)  # async: no thread pool (see Db)
+
+
+Audit = Annotated[Auditor, Depends(get_auditor)]
 
 
 # ---- duplicated and reordered commands -------------------------------------------------

@@ -13,6 +13,7 @@ request is written to the audit trail by the handlers here before the answer goe
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import sqlite3
@@ -63,16 +64,30 @@ def _raw_params(request: Request) -> dict[str, Any]:
     return data if isinstance(data, dict) else {"body": data}
 
 
-def _audit_refusal(request: Request, status: int, detail: Any) -> int | None:
+#: how long a refusal's answer waits for its audit row, s (it is written all the same)
+REFUSAL_AUDIT_WAIT_S = 0.5
+
+
+async def _audit_refusal(request: Request, status: int, detail: Any) -> int | None:
+    """The refusal's audit row, written on the database's own threads: a disk that hangs
+    holds up neither the event loop (and STOP with it) nor this answer past
+    ``REFUSAL_AUDIT_WAIT_S`` (then no ``X-Audit-Id``; the row is written when it can)."""
     if request.method in ("GET", "HEAD", "OPTIONS"):
         return None
-    from app.audit import record_refusal
+    db = getattr(request.app.state, "db", None)
+    if db is None:
+        return None
+    from app.audit import record_refusal, within
 
-    return record_refusal(request, _raw_params(request), status, detail)
+    fut = asyncio.ensure_future(
+        db.run(record_refusal, request, _raw_params(request), status, detail)
+    )
+    done, row = await within(fut, REFUSAL_AUDIT_WAIT_S)
+    return row if done else None
 
 
-def _response(request: Request, status: int, detail: Any, headers: dict | None = None):
-    audit_id = _audit_refusal(request, status, detail)
+async def _response(request: Request, status: int, detail: Any, headers: dict | None = None):
+    audit_id = await _audit_refusal(request, status, detail)
     headers = dict(headers or {})
     if audit_id is not None:
         headers["X-Audit-Id"] = str(audit_id)
@@ -83,7 +98,7 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError):
         headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
-        return _response(request, exc.status, exc.detail(), headers)
+        return await _response(request, exc.status, exc.detail(), headers)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException):
@@ -92,7 +107,7 @@ def install(app: FastAPI) -> None:
         else:
             code = _STATUS_CODES.get(exc.status_code, "error")
             detail = {"code": code, "message": str(exc.detail)}
-        return _response(request, exc.status_code, detail, getattr(exc, "headers", None))
+        return await _response(request, exc.status_code, detail, getattr(exc, "headers", None))
 
     @app.exception_handler(sqlite3.Error)
     async def _storage_error(request: Request, exc: sqlite3.Error):
@@ -100,7 +115,7 @@ def install(app: FastAPI) -> None:
             "%s %s: database error: %s", request.method, request.url.path, exc
         )
         detail = {"code": "storage_unavailable", "message": f"the database refused it: {exc}"}
-        return _response(request, 503, detail)
+        return await _response(request, 503, detail)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError):
@@ -118,4 +133,4 @@ def install(app: FastAPI) -> None:
             "message": "; ".join(parts) or "invalid input",
             "errors": errors,
         }
-        return _response(request, 422, detail)
+        return await _response(request, 422, detail)

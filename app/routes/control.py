@@ -10,6 +10,7 @@ from typing import Any, Literal
 
 from fastapi import APIRouter, Request
 from pydantic import BaseModel, Field
+from starlette.concurrency import run_in_threadpool
 
 from app.deps import Audit, Live, Operator, ServiceOrAdmin, call_worker, from_login
 from app.errors import ApiError
@@ -68,9 +69,10 @@ async def heartbeat(user: Operator, worker: Live) -> Any:
 
 
 class FaultIn(Strict):
-    fault: Literal["stall", "audit_write_failure"] = Field(
+    fault: Literal["stall", "audit_write_failure", "slow_disk"] = Field(
         description="stall: the live loop does not run for `seconds`; audit_write_failure: "
-        "writes to the audit table fail (web process and worker) while `on`"
+        "writes to the audit table fail (web process and worker) while `on`; slow_disk: "
+        "database writes (web process and worker) hang for `seconds`"
     )
     seconds: float = Field(default=0.0, ge=0.0, le=MAX_STALL_S, allow_inf_nan=False)
     on: bool = True
@@ -101,6 +103,13 @@ async def fault_injection(
         await au.ok(params, "fault injection: audit writes fail from now on")
         res = await call_worker(worker, "inject", params)
         db.fail_audit_writes = True
+        return res
+    if body.fault == "slow_disk":
+        if not 0.0 < body.seconds:
+            raise ApiError(422, "invalid", "slow_disk needs seconds > 0")
+        await au.ok(params, f"fault injection: database writes hang for {body.seconds:.3f} s")
+        res = await call_worker(worker, "inject", params)
+        await run_in_threadpool(db.hold_writes, body.seconds)
         return res
     res = await call_worker(worker, "inject", params)
     await au.ok(params, f"fault injection: loop stall of {body.seconds:.3f} s")

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 from typing import Any
 
 from fastapi import APIRouter
 from pydantic import BaseModel, Field
 
+from app.audit import within
 from app.deps import Audit, LeaseHolder, Live, StopUser, call_worker, from_login
 from app.errors import ApiError
 from app.routes.models import errors
@@ -24,7 +26,8 @@ router = APIRouter(tags=["stop"])
 #: disk slower than this answers ``"audited": false`` (``X-Audit-Pending``) and the row
 #: is written when the disk answers
 STOP_AUDIT_WAIT_S = 0.5
-_PENDING: set[asyncio.Future] = set()
+_ALARMS: set[asyncio.Future] = set()
+log = logging.getLogger("mns.stop")
 
 
 class StopOut(BaseModel):
@@ -54,25 +57,39 @@ async def stop(user: StopUser, worker: Live, au: Audit) -> Any:
     res = await call_worker(worker, "stop", {"user": user.name, "role": user.role})
     words = f"STOP latched; planned stopping time {res['planned_stopping_time_s']:.3f} s"
     writing = asyncio.ensure_future(au.ok({}, words, required=False, defer=True))
-    try:  # the answer waits for the row a while, not for a disk that hangs
-        row = await asyncio.wait_for(asyncio.shield(writing), STOP_AUDIT_WAIT_S)
-    except TimeoutError:
+
+    def late(f: asyncio.Future) -> None:  # the row, once the disk answered
+        if not f.cancelled() and f.exception() is None and f.result() is None:
+            alarm = asyncio.ensure_future(_unaudited_alarm(worker, user.name))
+            _ALARMS.add(alarm)
+            alarm.add_done_callback(_ALARMS.discard)
+
+    # the answer waits for the row a while, not for a disk that hangs
+    done, row = await within(writing, STOP_AUDIT_WAIT_S, late)
+    if not done:
+        log.warning(
+            "STOP by %s at t = %.3f s executed; its audit row waits for the disk",
+            user.name,
+            res["time_s"],
+        )
         au.response.headers["X-Audit-Pending"] = "true"
-        _PENDING.add(writing)  # the write goes on; its row comes when the disk answers
-        writing.add_done_callback(_PENDING.discard)
         return {**res, "audited": False}
     if row is None:
         au.response.headers["X-Audit-Failed"] = "true"
-        with contextlib.suppress(ApiError):
-            await call_worker(
-                worker,
-                "alarm",
-                {
-                    "text": f"audit trail unavailable: STOP by {user.name} executed but not "
-                    "yet recorded (kept, to be recorded late)"
-                },
-            )
+        await _unaudited_alarm(worker, user.name)
     return {**res, "audited": row is not None}
+
+
+async def _unaudited_alarm(worker: Live, name: str) -> None:
+    with contextlib.suppress(ApiError):
+        await call_worker(
+            worker,
+            "alarm",
+            {
+                "text": f"audit trail unavailable: STOP by {name} executed but not "
+                "yet recorded (kept, to be recorded late)"
+            },
+        )
 
 
 @router.post("/reset", response_model=ResetOut, responses=errors(401, 409, 423, 503))

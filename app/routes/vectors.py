@@ -44,7 +44,8 @@ async def put_vector(name: Name, body: VectorIn, user: Clinician, db: Db, au: Au
     n = math.sqrt(sum(x * x for x in body.direction))
     d = [x / n for x in body.direction]
     await au.begin({"name": name, "direction": d, "magnitude_T": body.magnitude_T})
-    db.execute(
+    await db.run(  # a write waits for the disk: not on the event loop
+        db.execute,
         "INSERT OR REPLACE INTO vectors (name, direction, magnitude_T, created_by) "
         "VALUES (?, ?, ?, ?)",
         (name, json.dumps(d), body.magnitude_T, user.name),
@@ -56,6 +57,7 @@ async def put_vector(name: Name, body: VectorIn, user: Clinician, db: Db, au: Au
 @router.delete("/{name}", status_code=204, responses=errors(401, 403, 404))
 async def delete_vector(name: Name, user: Clinician, db: Db, au: Audit) -> None:
     await au.begin({"name": name})
-    if db.execute("DELETE FROM vectors WHERE name = ?", (name,)).rowcount == 0:
+    cur = await db.run(db.execute, "DELETE FROM vectors WHERE name = ?", (name,))
+    if cur.rowcount == 0:
         raise ApiError(404, "not_found", f"no vector {name!r}")
     await au.ok({"name": name}, "deleted", status=204)

@@ -499,6 +499,45 @@ def test_audit_write_failure_refuses_commands_but_stops(c: Client, a_max) -> Non
         hb.stop()
 
 
+def test_slow_disk_holds_up_neither_stop_nor_heartbeats(c: Client, a_max) -> None:
+    """Database writes hang for 2 s (web process and worker), as an fsync on a slow disk
+    would: the lease's heartbeats and a STOP get through at once (the login check reads
+    on its own connection), the STOP's answer waits 0.5 s at most for its row, and the
+    row comes when the disk does."""
+    hb = Heartbeats(c, "cli").start()
+    try:
+        m = _start_move(c, hb, 1.0, min_eta_s=1.5)
+        c.inject(fault="slow_disk", seconds=2.0)
+        time.sleep(0.8)  # past the 0.5 s lease timeout: only heartbeats keep it
+        s = c.state()
+        assert s["mode"] == "moving" and (s["lease"] or {}).get("holder") == "cli", s["alarms"]
+        t_stop = time.monotonic()
+        r = c.post("obs", "/stop")
+        stop_rtt = time.monotonic() - t_stop
+        assert r.status_code == 200 and r.json()["latched"] is True, r.text
+        assert r.json()["audited"] is False and r.headers["x-audit-pending"] == "true"
+        assert stop_rtt < 1.2, stop_rtt  # 0.5 s for the row at most, and the request
+        s = _after_stop(c, m["time_s"])
+        ls = s["last_stop"]
+        assert ls["reason"] == "STOP by obs"
+        assert ls["stopping_time_s"] <= ls["planned_stopping_time_s"] + 0.02, ls
+        c.wait(lambda s: any(r["action"] == "POST /stop" for r in c.audit()[:20]), 10)
+        dev = _deviation(c, s, a_max)
+        assert dev.rad <= DEV_RAD and dev.m <= DEV_M, dev
+        report(
+            "slow disk",
+            heartbeats_kept_lease=True,
+            stop_answer_s=round(stop_rtt, 3),
+            speed_at_stop_rad_s=round(dev.speed_at_stop, 3),
+            planned_stop_s=round(ls["planned_stopping_time_s"], 4),
+            stopping_time_s=round(ls["stopping_time_s"], 4),
+            deviation_rad=dev.rad,
+            deviation_m=dev.m,
+        )
+    finally:
+        hb.stop()
+
+
 # ---- worker crash (last: the worker restarts) -------------------------------------------------
 def test_worker_crash_is_detected_and_comes_back_stopped(c: Client, srv) -> None:
     hb = Heartbeats(c, "cli").start()

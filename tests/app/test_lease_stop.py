@@ -131,7 +131,8 @@ def test_stop_latches_until_the_holder_resets(api: Api) -> None:
 def test_stop_is_never_rate_limited(api: Api) -> None:
     for _ in range(100):
         assert api.post("obs", "/stop").status_code == 200
-    assert len(api.audit(who="obs", action="/stop")) == 100
+    # a STOP's row may come after its answer on a slow disk (0.5 s at most waited)
+    api.wait(lambda s: len(api.audit(who="obs", action="/stop")) == 100)
 
 
 def test_stop_does_not_wait_behind_a_slow_audit_write(api: Api) -> None:
@@ -162,7 +163,7 @@ def test_stop_does_not_wait_behind_a_slow_audit_write(api: Api) -> None:
         assert s["mode"] in ("stopping", "stopped")
         sender.join(2.5)
         answered_after = time.monotonic() - t0
-        assert answers and release.is_set() is False  # answered while the disk still hangs
+        assert answers  # answered while the disk still hangs (released in finally)
     finally:
         release.set()
         disk.join()
@@ -184,7 +185,7 @@ def test_stop_works_when_the_user_table_cannot_be_read(api: Api, monkeypatch) ->
     def unreadable(sql, params=()):
         raise sqlite3.OperationalError("disk I/O error")
 
-    monkeypatch.setattr(db, "read", unreadable)
+    monkeypatch.setattr(db, "query", unreadable)
     r = api.get("cli", "/state")
     assert r.status_code == 503 and r.json()["detail"]["code"] == "storage_unavailable"
     assert "STOP still works" in r.json()["detail"]["message"]
@@ -195,8 +196,48 @@ def test_stop_works_when_the_user_table_cannot_be_read(api: Api, monkeypatch) ->
     assert r.status_code == 401
     monkeypatch.undo()
     assert api.state()["stop_latched"]
-    rows = api.audit(who="cli", action="/stop")
-    assert rows and rows[0]["role"] == "clinician"
+    api.wait(lambda s: bool(api.audit(who="cli", action="/stop")))
+    assert api.audit(who="cli", action="/stop")[0]["role"] == "clinician"
+
+
+def test_a_refusal_on_a_slow_disk_holds_up_neither_stop_nor_its_answer(api: Api) -> None:
+    """A refused command is audited too: on the database's own threads, its answer
+    waiting 0.5 s at most, so a refusal sent while the disk hangs does not freeze the
+    event loop for the STOP sent after it."""
+    db = api.app.state.db
+    api.state()
+    held, release = threading.Event(), threading.Event()
+
+    def slow_disk() -> None:
+        with db._lock:
+            held.set()
+            release.wait(10.0)
+
+    disk = threading.Thread(target=slow_disk)
+    disk.start()
+    held.wait(5.0)
+    refusals: list = []
+    refused = threading.Thread(
+        target=lambda: refusals.append(api.post("obs", "/control/acquire", {}))
+    )  # an observer may not hold the lease: 403, audited
+    t0 = time.monotonic()
+    try:
+        refused.start()
+        time.sleep(0.1)  # the refusal's row is waiting for the disk
+        r = api.post("cli", "/stop")
+        stop_after = time.monotonic() - t0
+        refused.join(2.0)
+        refusal_after = time.monotonic() - t0
+    finally:
+        release.set()
+        disk.join()
+        refused.join(10.0)
+    assert r.status_code == 200 and r.json()["latched"] is True, r.text
+    assert stop_after < 1.5, stop_after  # its own row waited 0.5 s at most
+    assert refusal_after < 2.0, refusal_after
+    assert refusals and refusals[0].status_code == 403
+    assert "X-Audit-Id" not in refusals[0].headers  # answered before its row was written
+    api.wait(lambda s: bool(api.audit(who="obs", action="/control/acquire")))
 
 
 def test_heartbeat_loss_stops_and_frees_the_lease(api: Api) -> None:
