@@ -169,12 +169,12 @@ class QueuedRecorder:
             return 0
         with self._lock:
             pending = self._pending
-            if self._gap_from_s is not None and pending > self.max_backlog_rows // 2:
-                full = True
-            else:
-                full = pending + n > self.max_backlog_rows
-            if not full:
+            room = pending == 0 or pending + n <= self.max_backlog_rows
+            if self._gap_from_s is not None:  # goes on once down to half (hysteresis)
+                room = pending == 0 or (room and pending <= self.max_backlog_rows // 2)
+            if room:
                 self._pending += n
+            full = not room
         if full:
             self._drop(chunk, n)
             return 0
@@ -213,7 +213,7 @@ class QueuedRecorder:
                 self.errors.append(
                     f"the session recording ended with its signals from "
                     f"t = {self._gap_from_s:.3f} s missing ({self._dropped} rows): the disk "
-                    "did not catch up"
+                    "had not caught up in time"
                 )
             self.current_id = None
             self._gap_from_s, self._dropped = None, 0

@@ -31,22 +31,27 @@ def default_data_dir() -> Path:
 #: the data dir's signing key, read once per process (Settings.signing_key)
 _FILE_KEYS: dict[Path, str] = {}
 
-_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
+_LABEL = re.compile(r"^(?!-)[A-Za-z0-9_-]{1,63}(?<!-)$")  # "_": /etc/hosts, containers
 
 
 def check_host(host: str) -> str:
-    """``host`` if it is an IP address or a well-formed host name, else ValueError naming why.
+    """``host`` (stripped; an IPv6 address without its brackets) if it is an IP address
+    or a well-formed host name, else ValueError naming why.
 
     A dotted string of numbers that is not an IPv4 address (``256.1.1.1``) is refused here
     rather than looked up as a name.
     """
     h = host.strip()
+    bracketed = h.startswith("[") and h.endswith("]")
+    bare = h[1:-1] if bracketed else h
     try:
-        return str(ipaddress.ip_address(h.strip("[]")))
+        ip = ipaddress.ip_address(bare)
     except ValueError:
-        pass
+        ip = None
+    if ip is not None and (not bracketed or ip.version == 6):
+        return bare
     labels = h.rstrip(".").split(".")
-    if all(lab.isdigit() for lab in labels) or ":" in h:
+    if all(lab.isdigit() for lab in labels) or ":" in h or "[" in h or "]" in h:
         raise ValueError(f"not an IP address: {host!r}")
     if not h or len(h) > 253 or not all(_LABEL.match(lab) for lab in labels):
         raise ValueError(f"not an IP address nor a host name: {host!r}")
@@ -54,12 +59,15 @@ def check_host(host: str) -> str:
 
 
 def is_loopback(host: str) -> bool:
-    if host == "localhost":
+    """True for localhost and the loopback addresses (an IPv4-mapped one included)."""
+    if host.rstrip(".").lower() == "localhost":
         return True
     try:
-        return ipaddress.ip_address(host).is_loopback
+        ip = ipaddress.ip_address(host)
     except ValueError:
         return False
+    mapped = getattr(ip, "ipv4_mapped", None)
+    return ip.is_loopback or (mapped is not None and mapped.is_loopback)
 
 
 class Settings(BaseSettings):

@@ -45,8 +45,7 @@ def _can_listen(host: str, port: int) -> None:
     try:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
     except socket.gaierror as exc:
-        why = f"not an address of this machine ({exc.strerror})"
-        raise ConfigError(f"--host {host}: {why}") from exc
+        raise ConfigError(f"--host {host}: the name does not resolve ({exc.strerror})") from exc
     family, kind, proto, _, addr = infos[0]
     with socket.socket(family, kind, proto) as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -81,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--config {settings.config_path()}: no such file")
     load_suite(settings.config_path())  # exit 2 with the reason before anything starts
     _can_listen(settings.host, settings.port)  # before demo users are made and shown
+    # (the scene's port is not checked: viser takes the next free one if it is in use)
     settings.ensure_data_dir()
 
     from app import auth

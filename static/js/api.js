@@ -123,7 +123,7 @@ export const loginLease = { other: false };
 // keeps time in a hidden tab, so its heartbeats alone would keep the lease of a page whose
 // thread has frozen (its STOP button and keys dead); while the page is visible, the worker
 // stops them when it has not heard from the page for `page_alive_limit_s`, and the
-// supervisor stops any motion a heartbeat timeout later (docs/architecture.md).
+// supervisor stops any motion a heartbeat timeout later (docs/reliability.md).
 export function keepPageAlive(worker) {
   const tell = () => worker.postMessage({ cmd: "alive" });
   tell();

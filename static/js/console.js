@@ -359,7 +359,7 @@ async function main() {
   };
   S.worker.postMessage({ cmd: "start", wsUrl: `${proto}//${location.host}${EP.telemetry}`, heartbeatUrl: EP.heartbeat,
     csrf: csrfToken(), hiddenLimitS: S.cfg ? S.cfg.hidden_heartbeat_limit_s : 60,
-    pageAliveLimitS: S.cfg ? S.cfg.page_alive_limit_s : 3 });
+    pageAliveLimitS: S.cfg ? S.cfg.page_alive_limit_s : 3, hidden: document.hidden });
   keepPageAlive(S.worker);
   setInterval(staleTick, 50);
   setInterval(pollChoice, 300);

@@ -22,7 +22,10 @@ let reconnectTimer = null;
 let lastHbOk = 0;
 let wsHeartbeat = false;
 let inFlight = 0;
-let lastAlive = Date.now();
+// the page's liveness and visibility are timed on the worker's monotonic clock (a wall
+// clock step back must not switch the frozen-page rule off)
+const now = () => performance.now();
+let lastAlive = now();
 let pageAliveLimitS = 3;
 let maxAliveGapMs = 0;      // the page's thread's longest silence while shown
 let maxAliveGapHeldMs = 0;  // the same, while the lease is held (where the limit acts)
@@ -51,11 +54,11 @@ function retry() {
 
 async function beat() {
   if (!leaseHeld) return;
-  if (hiddenSince !== null && (Date.now() - hiddenSince) / 1000 > hiddenLimitS) {
+  if (hiddenSince !== null && (now() - hiddenSince) / 1000 > hiddenLimitS) {
     post({ type: "heartbeat", ok: false, paused: true, why: "hidden" });
     return;
   }
-  if (hiddenSince === null && (Date.now() - lastAlive) / 1000 > pageAliveLimitS) {
+  if (hiddenSince === null && (now() - lastAlive) / 1000 > pageAliveLimitS) {
     post({ type: "heartbeat", ok: false, paused: true, why: "page frozen" });
     return;
   }
@@ -86,7 +89,8 @@ self.onmessage = (ev) => {
     if (m.hiddenLimitS) hiddenLimitS = m.hiddenLimitS;
     if (m.periodMs) periodMs = m.periodMs;
     if (m.pageAliveLimitS) pageAliveLimitS = m.pageAliveLimitS;
-    lastAlive = Date.now();
+    hiddenSince = m.hidden ? now() : null;  // a page loaded in a background tab
+    lastAlive = now();
     connect();
     if (!hbTimer) hbTimer = setInterval(beat, periodMs);
   } else if (m.cmd === "lease") {
@@ -95,16 +99,16 @@ self.onmessage = (ev) => {
   } else if (m.cmd === "csrf") {
     csrf = m.csrf || "";
   } else if (m.cmd === "alive") {
-    const now = Date.now();
+    const t = now();
     if (hiddenSince === null) {
-      maxAliveGapMs = Math.max(maxAliveGapMs, now - lastAlive);
-      if (leaseHeld) maxAliveGapHeldMs = Math.max(maxAliveGapHeldMs, now - lastAlive);
+      maxAliveGapMs = Math.max(maxAliveGapMs, t - lastAlive);
+      if (leaseHeld) maxAliveGapHeldMs = Math.max(maxAliveGapHeldMs, t - lastAlive);
     }
-    lastAlive = now;
+    lastAlive = t;
     post({ type: "alive", maxGapMs: maxAliveGapMs, maxGapHeldMs: maxAliveGapHeldMs });
   } else if (m.cmd === "visibility") {
-    hiddenSince = m.hidden ? Date.now() : null;
-    lastAlive = Date.now();  // the page's thread just ran
+    hiddenSince = m.hidden ? now() : null;
+    lastAlive = now();  // the page's thread just ran
   } else if (m.cmd === "send" && ws && ws.readyState === WebSocket.OPEN) {
     ws.send(JSON.stringify(m.data));
   }

@@ -144,7 +144,8 @@ def test_a_stuck_disk_bounds_the_recording_backlog_and_says_what_is_missing(tmp_
     db = Database(tmp_path / "mns.db")
     errors: collections.deque[str] = collections.deque()
     chunk_rows, bound = 40, 400  # a 20 ms chunk at 2 kHz; room for 10 chunks
-    with ThreadPoolExecutor(max_workers=1) as writer:
+    writer = ThreadPoolExecutor(max_workers=1)
+    try:
         rec = QueuedRecorder(StuckDisk(db, tmp_path / "rec"), writer, errors, bound)
         rec_id = rec.start("svc", 0.0)
 
@@ -153,7 +154,7 @@ def test_a_stuck_disk_bounds_the_recording_backlog_and_says_what_is_missing(tmp_
 
         queued = [rec.append(chunk(k)) for k in range(30)]
         assert rec.backlog_rows <= bound
-        assert sum(queued) <= bound + chunk_rows  # one may be in the writer's hands
+        assert sum(queued) == bound  # the one in the writer's hands counts till written
         assert rec.dropped_rows >= 30 * chunk_rows - bound - chunk_rows
         assert len(errors) == 1 and "too slow for the session recording" in errors[0]
         first_dropped = queued.index(0)
@@ -166,6 +167,9 @@ def test_a_stuck_disk_bounds_the_recording_backlog_and_says_what_is_missing(tmp_
         assert f"goes on at t = {chunk(30)['t_s'][0]:.3f} s" in errors[1]
         assert "missing" in errors[1]
         rec.stop()
+    finally:
+        StuckDisk.gate.set()  # a failed check must not leave the writer waiting 10 s a chunk
+        writer.shutdown(wait=True)
     data = np.fromfile(tmp_path / "rec" / rec_id / DATA_FILE).reshape(-1, len(COLUMNS))
     t = data[:, 0]
     assert np.all(np.diff(t) > 0)  # in order
