@@ -73,3 +73,33 @@ def test_serve_on_a_port_in_use_says_so_before_it_starts(tmp_path) -> None:
     assert p.returncode == 2 and len(lines) == 1, p.stderr
     assert lines[0] == f"mns: error: cannot listen on 127.0.0.1 port {port}: Address already in use"
     assert not (tmp_path / "data").exists()  # no demo users made whose passwords were shown
+
+
+@pytest.mark.parametrize(
+    "host,bound,loopback",
+    [
+        ("127.0.0.1", "127.0.0.1", True),
+        ("127.0.0.2", "127.0.0.2", True),
+        ("localhost", "localhost", True),
+        ("LOCALHOST.", "LOCALHOST.", True),
+        ("[::1]", "::1", True),
+        ("::ffff:127.0.0.1", "::ffff:127.0.0.1", True),
+        ("0.0.0.0", "0.0.0.0", False),
+        ("::", "::", False),
+        ("my_host", "my_host", False),
+        ("Console.Example.ORG.", "Console.Example.ORG.", False),
+    ],
+)
+def test_hosts_that_are_addresses_bind_as_given(host, bound, loopback) -> None:
+    from app.settings import check_host, is_loopback
+
+    assert check_host(host) == bound
+    assert is_loopback(bound) is loopback
+
+
+@pytest.mark.parametrize("host", ["[1.2.3.4]", "[::1", "256.1.1.1", "1.2.3", "a..b", "-a", ""])
+def test_hosts_that_are_not_addresses_are_refused(host) -> None:
+    from app.settings import check_host
+
+    with pytest.raises(ValueError, match="not an IP address"):
+        check_host(host)
