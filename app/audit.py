@@ -172,23 +172,28 @@ async def within(
     """``(True, result)`` if ``fut`` ends within ``wait_s`` (its exception raised here),
     else ``(False, None)``: it goes on, kept referenced; when it ends its exception is
     logged and ``late(fut)`` runs.  For an answer that must not wait on a hung disk."""
+
+    def ended(f: asyncio.Future) -> None:
+        _LATE.discard(f)
+        if f.cancelled():
+            return
+        exc = f.exception()
+        if exc is not None:
+            log.error("a database write that was answered before it ended failed: %s", exc)
+        if late is not None:
+            late(f)
+
     try:
         return True, await asyncio.wait_for(asyncio.shield(fut), wait_s)
     except TimeoutError:
         _LATE.add(fut)
-
-        def ended(f: asyncio.Future) -> None:
-            _LATE.discard(f)
-            if f.cancelled():
-                return
-            exc = f.exception()
-            if exc is not None:
-                log.error("a database write that was answered before it ended failed: %s", exc)
-            if late is not None:
-                late(f)
-
         fut.add_done_callback(ended)
         return False, None
+    except BaseException:  # the waiting request was cancelled: the write still counts
+        if not fut.done():
+            _LATE.add(fut)
+            fut.add_done_callback(ended)
+        raise
 
 
 def record_refusal(request: Request, params: Any, status: int, detail: Any) -> int | None:

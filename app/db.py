@@ -3,7 +3,7 @@
 WAL journal, ``synchronous=FULL``: a commit is on disk before :func:`Database.execute`
 returns, so a row appended before an answer survives a SIGKILL right after it.  One
 writing connection per process, guarded by a lock (FastAPI runs sync code in a thread
-pool), and one reading connection with a lock of its own for :meth:`Database.query`: in
+pool), and one reading connection per thread for :meth:`Database.query`: in
 WAL a reader never waits for a writer, so the login check that every request (STOP
 included) makes on the event loop never waits behind an audit row's fsync on a slow
 disk.
@@ -18,6 +18,7 @@ connection as a write stuck on a slow disk would.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import logging
 import sqlite3
@@ -62,6 +63,7 @@ CREATE TABLE IF NOT EXISTS recordings (
     columns TEXT NOT NULL,
     path TEXT NOT NULL
 );
+CREATE INDEX IF NOT EXISTS audit_user ON audit (user);
 """
 
 
@@ -89,20 +91,40 @@ class Database:
         self._conn.execute("PRAGMA busy_timeout=30000")
         with self._lock:
             self._conn.executescript(SCHEMA)
-        self._rlock = threading.Lock()
-        self._rconn = sqlite3.connect(
-            self.path, check_same_thread=False, isolation_level=None, timeout=0.5
-        )
-        self._rconn.row_factory = sqlite3.Row
-        self._rconn.execute("PRAGMA query_only=ON")
-        mode = self._rconn.execute("PRAGMA journal_mode").fetchone()[0]
+        # reads: one query-only connection per thread (created on first use), so a long
+        # read in a thread pool (an audit search) never holds up the login check that
+        # runs on the event loop
+        self._local = threading.local()
+        self._readers: dict[threading.Thread, sqlite3.Connection] = {}
+        self._readers_lock = threading.Lock()
+        mode = self._reader().execute("PRAGMA journal_mode").fetchone()[0]
         if str(mode).lower() != "wal":  # then a read can wait for a write
             logging.getLogger("mns.storage").warning(
                 "%s: journal mode %s, not WAL: reads may wait behind writes", self.path, mode
             )
-        #: the web process's database writes run here, not in the event loop's shared
-        #: thread pool: a disk that hangs holds up these threads only (:meth:`run`)
-        self.writes = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mns-db-write")
+        #: the web process's database writes run on this one thread (in order), not on
+        #: the event loop nor in its shared thread pool: a disk that hangs holds up this
+        #: thread only (:meth:`run`)
+        self.writes = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mns-db-write")
+
+    def _reader(self) -> sqlite3.Connection:
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            # busy only in WAL's rare cases (recovery); then a read fails fast, and a
+            # failed login check still lets a signed STOP through (app/deps.py)
+            conn = sqlite3.connect(
+                self.path, check_same_thread=False, isolation_level=None, timeout=0.1
+            )  # used by this thread only; closed by another once this one has ended
+            conn.row_factory = sqlite3.Row
+            conn.execute("PRAGMA query_only=ON")
+            self._local.conn = conn
+            with self._readers_lock:
+                ended = [t for t in self._readers if not t.is_alive()]  # pool threads end
+                for t in ended:
+                    with contextlib.suppress(sqlite3.Error):
+                        self._readers.pop(t).close()
+                self._readers[threading.current_thread()] = conn
+        return conn
 
     def execute(self, sql: str, params: Iterable[Any] = ()) -> sqlite3.Cursor:
         """Run one statement in autocommit mode (durable when it returns)."""
@@ -111,9 +133,10 @@ class Database:
         with self._lock:
             return self._conn.execute(sql, tuple(params))
 
-    def hold_writes(self, seconds: float) -> None:
+    def hold_writes(self, seconds: float, wait: bool = True) -> None:
         """Fault injection: the writing connection is held for ``seconds``, as a write
-        stuck in fsync on a slow disk holds it; returns once it is held."""
+        stuck in fsync on a slow disk holds it; returns once it is held (at once if not
+        ``wait``: the live loop's thread must not wait for the lock)."""
         held = threading.Event()
 
         def hold() -> None:
@@ -122,13 +145,13 @@ class Database:
                 time.sleep(seconds)
 
         threading.Thread(target=hold, name="mns-slow-disk", daemon=True).start()
-        held.wait(5.0)
+        if wait:
+            held.wait(5.0)
 
     def query(self, sql: str, params: Iterable[Any] = ()) -> list[dict[str, Any]]:
-        """A read, on the reading connection: it does not wait for a write in progress
-        (and cannot write: ``query_only``)."""
-        with self._rlock:
-            rows = self._rconn.execute(sql, tuple(params)).fetchall()
+        """A read, on this thread's reading connection: it waits for no write in
+        progress and no other thread's read (and cannot write: ``query_only``)."""
+        rows = self._reader().execute(sql, tuple(params)).fetchall()
         return [dict(r) for r in rows]
 
     async def run(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
@@ -137,8 +160,13 @@ class Database:
         return await loop.run_in_executor(self.writes, functools.partial(fn, *args, **kw))
 
     def close(self) -> None:
-        self.writes.shutdown(wait=True)  # what was queued is written
-        with self._rlock:
-            self._rconn.close()
+        """Write what was queued, then close (call it off the event loop: the queue may
+        wait for the disk)."""
+        self.writes.shutdown(wait=True)
+        with self._readers_lock:
+            readers, self._readers = self._readers, {}
+        for conn in readers.values():
+            with contextlib.suppress(sqlite3.Error):
+                conn.close()
         with self._lock:
             self._conn.close()

@@ -66,6 +66,10 @@ def _raw_params(request: Request) -> dict[str, Any]:
 
 #: how long a refusal's answer waits for its audit row, s (it is written all the same)
 REFUSAL_AUDIT_WAIT_S = 0.5
+#: the most refusals' rows waiting for a hung disk; past it a refusal (which executed
+#: nothing) is logged, counted and named in the next row written, not queued
+MAX_QUEUED_REFUSALS = 1000
+_refusals = {"queued": 0, "skipped": 0}
 
 
 async def _audit_refusal(request: Request, status: int, detail: Any) -> int | None:
@@ -79,9 +83,23 @@ async def _audit_refusal(request: Request, status: int, detail: Any) -> int | No
         return None
     from app.audit import record_refusal, within
 
-    fut = asyncio.ensure_future(
-        db.run(record_refusal, request, _raw_params(request), status, detail)
-    )
+    if _refusals["queued"] >= MAX_QUEUED_REFUSALS:
+        _refusals["skipped"] += 1
+        logging.getLogger("mns.audit").error(
+            "refusal not audited (the disk is not keeping up): %s %s -> %s %s",
+            request.method,
+            request.url.path,
+            status,
+            detail,
+        )
+        return None
+    params = _raw_params(request)
+    if _refusals["skipped"]:
+        params = {**params, "refusals_not_audited_before": _refusals["skipped"]}
+        _refusals["skipped"] = 0
+    _refusals["queued"] += 1
+    fut = asyncio.ensure_future(db.run(record_refusal, request, params, status, detail))
+    fut.add_done_callback(lambda _: _refusals.__setitem__("queued", _refusals["queued"] - 1))
     done, row = await within(fut, REFUSAL_AUDIT_WAIT_S)
     return row if done else None
 

@@ -124,7 +124,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 server.stop()
             app.state.jobs.close()
             await asyncio.get_running_loop().run_in_executor(None, worker.close)
-            app.state.db.close()
+            # the queued writes first, off the loop: they may wait for the disk
+            await asyncio.get_running_loop().run_in_executor(None, app.state.db.close)
 
     app = FastAPI(
         title="Magnetic navigation suite",

@@ -350,7 +350,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         if fault == "slow_disk":
             if not 0.0 < float(seconds) <= MAX_STALL_S:
                 raise Refused(422, "invalid", f"slow disk seconds must be in (0, {MAX_STALL_S}]")
-            db.hold_writes(float(seconds))  # the writer thread waits, not the loop
+            db.hold_writes(float(seconds), wait=False)  # the writer thread waits, not the loop
             log.warning("fault injection: database writes hang for %.3f s", seconds)
             return {"fault": fault, "seconds": float(seconds), "time_s": sup.now}
         if fault == "audit_write_failure":

@@ -275,6 +275,7 @@ def test_a_frozen_console_page_loses_its_lease(server: Server, login) -> None:  
     page.evaluate("() => { const t = performance.now(); while (performance.now() - t < 6000) {} }")
     s = _wait(lambda: (st := server.state()).get("lease") is None and st, 5, "the lease to lapse")
     assert any("lease of clinician lost" in a for a in s["alarms"]), s["alarms"]
+    assert page.locator("#stop").is_enabled()  # and the page runs again
 
 
 def test_clinician_cannot_use_the_jog_controls(server: Server, login) -> None:  # type: ignore[no-untyped-def]
