@@ -165,6 +165,19 @@ def _after_stop(cl: Client, since_s: float) -> dict:
     return s
 
 
+def _stop_figures(stop_rtt: float, ls: dict, dev) -> dict:  # type: ignore[no-untyped-def]
+    """A STOP's figures for the report: its answer time, the planned and the measured
+    stop, the deviation from the planned one."""
+    return {
+        "stop_answer_s": round(stop_rtt, 3),
+        "speed_at_stop_rad_s": round(dev.speed_at_stop, 3),
+        "planned_stop_s": round(ls["planned_stopping_time_s"], 4),
+        "stopping_time_s": round(ls["stopping_time_s"], 4),
+        "deviation_rad": dev.rad,
+        "deviation_m": dev.m,
+    }
+
+
 def _deviation(cl: Client, s: dict, a_max, rec_id: str | None = None):
     rec = recording(cl, rec_id or s["recording"])
     return stop_deviation(rec, s["last_stop"]["time_s"], a_max)
@@ -488,12 +501,7 @@ def test_audit_write_failure_refuses_commands_but_stops(c: Client, a_max) -> Non
             "audit write failure",
             command_answer="503 audit_unavailable",
             stop_executed=True,
-            stop_answer_s=round(stop_rtt, 3),
-            speed_at_stop_rad_s=round(dev.speed_at_stop, 3),
-            planned_stop_s=round(ls["planned_stopping_time_s"], 4),
-            stopping_time_s=round(ls["stopping_time_s"], 4),
-            deviation_rad=dev.rad,
-            deviation_m=dev.m,
+            **_stop_figures(stop_rtt, ls, dev),
         )
     finally:
         hb.stop()
@@ -527,12 +535,7 @@ def test_slow_disk_holds_up_neither_stop_nor_heartbeats(c: Client, a_max) -> Non
         report(
             "slow disk",
             heartbeats_kept_lease=True,
-            stop_answer_s=round(stop_rtt, 3),
-            speed_at_stop_rad_s=round(dev.speed_at_stop, 3),
-            planned_stop_s=round(ls["planned_stopping_time_s"], 4),
-            stopping_time_s=round(ls["stopping_time_s"], 4),
-            deviation_rad=dev.rad,
-            deviation_m=dev.m,
+            **_stop_figures(stop_rtt, ls, dev),
         )
     finally:
         hb.stop()

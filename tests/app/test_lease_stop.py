@@ -135,6 +135,22 @@ def test_stop_is_never_rate_limited(api: Api) -> None:
     api.wait(lambda s: len(api.audit(who="obs", action="/stop")) == 100)
 
 
+def _disk_hangs(db) -> tuple[threading.Event, threading.Thread]:  # type: ignore[no-untyped-def]
+    """Hold the writing connection, as a write stuck in fsync holds it, until the event
+    is set (10 s at most); returns once it is held."""
+    held, release = threading.Event(), threading.Event()
+
+    def hang() -> None:
+        with db._lock:
+            held.set()
+            release.wait(10.0)
+
+    disk = threading.Thread(target=hang)
+    disk.start()
+    held.wait(5.0)
+    return release, disk
+
+
 def test_stop_does_not_wait_behind_a_slow_audit_write(api: Api) -> None:
     """An audit row's fsync on a slow disk holds the writing connection: the login check
     of a STOP (and of everything else) reads on its own connection, so the event loop
@@ -142,17 +158,7 @@ def test_stop_does_not_wait_behind_a_slow_audit_write(api: Api) -> None:
     0.5 s at most (``audited: false``, ``X-Audit-Pending``) and the row comes later."""
     db = api.app.state.db
     api.state()  # warm
-    held = threading.Event()
-    release = threading.Event()
-
-    def slow_disk() -> None:
-        with db._lock:  # what a write stuck in fsync holds
-            held.set()
-            release.wait(10.0)
-
-    disk = threading.Thread(target=slow_disk)
-    disk.start()
-    held.wait(5.0)
+    release, disk = _disk_hangs(db)
     answers: list = []
     sender = threading.Thread(target=lambda: answers.append(api.post("obs", "/stop")))
     t0 = time.monotonic()
@@ -206,16 +212,7 @@ def test_a_refusal_on_a_slow_disk_holds_up_neither_stop_nor_its_answer(api: Api)
     event loop for the STOP sent after it."""
     db = api.app.state.db
     api.state()
-    held, release = threading.Event(), threading.Event()
-
-    def slow_disk() -> None:
-        with db._lock:
-            held.set()
-            release.wait(10.0)
-
-    disk = threading.Thread(target=slow_disk)
-    disk.start()
-    held.wait(5.0)
+    release, disk = _disk_hangs(db)
     refusals: list = []
     refused = threading.Thread(
         target=lambda: refusals.append(api.post("obs", "/control/acquire", {}))
