@@ -41,9 +41,15 @@ MAX_DEFERRED = 10000
 log = logging.getLogger("mns.audit")
 
 _INSERT = (
-    "INSERT INTO audit (user, role, action, params, status, result, sim_time_s) "
-    "VALUES (?, ?, ?, ?, ?, ?, ?)"
+    "INSERT INTO audit (user, role, action, params, status, result, sim_time_s, time_utc) "
+    "VALUES (?, ?, ?, ?, ?, ?, ?, ?)"
 )
+
+
+def now_utc() -> str:
+    """The audit trail's wall time, as the table's default writes it (ms, UTC)."""
+    t = time.time()
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t % 1 * 1000):03d}Z"
 
 
 class AuditFailed(Exception):
@@ -69,17 +75,20 @@ def append(
     result: Any,
     sim_time_s: float | None = None,
     defer_on_failure: bool = False,
+    time_utc: str | None = None,
 ) -> int:
     """Append one row; durable when this returns.  Returns the row id.
 
-    Raises :class:`AuditFailed` if the database refuses it; with ``defer_on_failure``
-    the row is kept and written (marked "recorded late") with the next one that can be.
+    ``time_utc`` is when the event happened (default: now); a row queued behind a slow
+    disk, or kept and written late, keeps it.  Raises :class:`AuditFailed` if the
+    database refuses it; with ``defer_on_failure`` the row is kept and written (marked
+    "recorded late") with the next one that can be.
     """
     p = json.dumps(_clean(params), default=str)
     if len(p) > MAX_PARAMS:
         p = json.dumps({"truncated": p[:MAX_PARAMS]})
     r = result if isinstance(result, str) else json.dumps(result, default=str)
-    row = (user, role, action, p, int(status), r[:MAX_PARAMS], sim_time_s)
+    row = (user, role, action, p, int(status), r[:MAX_PARAMS], sim_time_s, time_utc or now_utc())
     try:
         flush_deferred(db)
         cur = db.execute(_INSERT, row)
@@ -89,7 +98,7 @@ def append(
             utc = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
             words = f"recorded late (at {utc} the trail failed: {exc}): {row[5]}"
             with _deferred_lock:
-                _deferred.append((*row[:5], words, row[6]))
+                _deferred.append((*row[:5], words, *row[6:]))
                 del _deferred[:-MAX_DEFERRED]
         raise AuditFailed(str(exc)) from exc
     return int(cur.lastrowid or 0)
@@ -123,6 +132,7 @@ def begin(
     action: str,
     params: Any,
     sim_time_s: float | None = None,
+    time_utc: str | None = None,
 ) -> int:
     """Write-ahead row of a command about to be executed (status 0, ``pending``)."""
     return append(
@@ -134,6 +144,7 @@ def begin(
         status=0,
         result=PENDING,
         sim_time_s=sim_time_s,
+        time_utc=time_utc,
     )
 
 
@@ -196,7 +207,9 @@ async def within(
         raise
 
 
-def record_refusal(request: Request, params: Any, status: int, detail: Any) -> int | None:
+def record_refusal(
+    request: Request, params: Any, status: int, detail: Any, time_utc: str | None = None
+) -> int | None:
     """The refusal's row: completes the request's write-ahead row if it has one.  A
     refusal that cannot be audited is still answered (nothing was executed); None then."""
     db: Database | None = getattr(request.app.state, "db", None)
@@ -219,6 +232,7 @@ def record_refusal(request: Request, params: Any, status: int, detail: Any) -> i
             params=params,
             status=status,
             result=f"refused: {text}",
+            time_utc=time_utc,
         )
     except AuditFailed:
         return None

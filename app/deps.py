@@ -229,6 +229,8 @@ class Auditor:
             "role": getattr(user, "role", None),
             "action": audit.action_of(self.request),
             "sim_time_s": state.get("time_s") if state else None,
+            # the event's time, not the insert's: a row may wait for a slow disk
+            "time_utc": audit.now_utc(),
         }
 
     async def begin(self, params: Any) -> int:

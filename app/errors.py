@@ -81,7 +81,7 @@ async def _audit_refusal(request: Request, status: int, detail: Any) -> int | No
     db = getattr(request.app.state, "db", None)
     if db is None:
         return None
-    from app.audit import record_refusal, within
+    from app.audit import now_utc, record_refusal, within
 
     if _refusals["queued"] >= MAX_QUEUED_REFUSALS:
         _refusals["skipped"] += 1
@@ -98,7 +98,9 @@ async def _audit_refusal(request: Request, status: int, detail: Any) -> int | No
         params = {**params, "refusals_not_audited_before": _refusals["skipped"]}
         _refusals["skipped"] = 0
     _refusals["queued"] += 1
-    fut = asyncio.ensure_future(db.run(record_refusal, request, params, status, detail))
+    fut = asyncio.ensure_future(
+        db.run(record_refusal, request, params, status, detail, time_utc=now_utc())
+    )
     fut.add_done_callback(lambda _: _refusals.__setitem__("queued", _refusals["queued"] - 1))
     done, row = await within(fut, REFUSAL_AUDIT_WAIT_S)
     return row if done else None

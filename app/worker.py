@@ -299,9 +299,9 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     recorder = QueuedRecorder(Recorder(db, Path(wc.recordings_dir)), writer, io_errors)
 
     def on_event(action: str, params: dict, result: str, t: float) -> None:
-        writer.submit(_audit_event, action, params, result, t)
+        writer.submit(_audit_event, action, params, result, t, audit.now_utc())
 
-    def _audit_event(action: str, params: dict, result: str, t: float) -> None:
+    def _audit_event(action: str, params: dict, result: str, t: float, utc: str) -> None:
         try:
             audit.append(
                 db,
@@ -313,6 +313,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 result=result,
                 sim_time_s=t,
                 defer_on_failure=True,
+                time_utc=utc,
             )
         except audit.AuditFailed as exc:  # never stop the loop for it: say so instead
             io_errors.append(f"audit trail unavailable ({exc}): {action} kept, to be recorded late")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import sqlite3
 import threading
 import time
+from datetime import UTC, datetime
 
 from conftest import Api, password
 
@@ -159,9 +160,11 @@ def test_stop_does_not_wait_behind_a_slow_audit_write(api: Api) -> None:
     db = api.app.state.db
     api.state()  # warm
     release, disk = _disk_hangs(db)
+    db.writes.submit(db.execute, "SELECT 1")  # a write ahead of the STOP's waits too
     answers: list = []
     sender = threading.Thread(target=lambda: answers.append(api.post("obs", "/stop")))
     t0 = time.monotonic()
+    sent_utc = datetime.now(UTC)
     try:
         sender.start()
         s = api.wait(lambda s: s["stop_latched"], timeout_s=2.5)
@@ -170,6 +173,7 @@ def test_stop_does_not_wait_behind_a_slow_audit_write(api: Api) -> None:
         sender.join(2.5)
         answered_after = time.monotonic() - t0
         assert answers  # answered while the disk still hangs (released in finally)
+        time.sleep(1.5)  # the disk hangs on after the answer
     finally:
         release.set()
         disk.join()
@@ -180,6 +184,10 @@ def test_stop_does_not_wait_behind_a_slow_audit_write(api: Api) -> None:
     assert r.status_code == 200 and r.json()["audited"] is False, r.text
     assert r.headers.get("X-Audit-Pending") == "true"
     api.wait(lambda s: bool(api.audit(who="obs", action="/stop")), timeout_s=5.0)
+    # the row, written 2 s or more after the STOP, carries the STOP's time
+    row = api.audit(who="obs", action="/stop")[0]
+    at = datetime.strptime(row["time_utc"], "%Y-%m-%dT%H:%M:%S.%fZ").replace(tzinfo=UTC)
+    assert abs((at - sent_utc).total_seconds()) < 0.5, (row["time_utc"], sent_utc)
 
 
 def test_stop_works_when_the_user_table_cannot_be_read(api: Api, monkeypatch) -> None:
