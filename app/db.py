@@ -155,7 +155,7 @@ class Database:
         return [dict(r) for r in rows]
 
     async def run(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
-        """``fn(*args, **kw)`` on the database's writing threads, awaited."""
+        """``fn(*args, **kw)`` on the database's writing thread, awaited (in order)."""
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self.writes, functools.partial(fn, *args, **kw))
 

@@ -148,8 +148,9 @@ HIDDEN_HEARTBEAT_LIMIT_S = 60.0
 # How long a visible page's own thread may be silent (frozen: its STOP button and keys
 # dead) before its heartbeat worker stops the heartbeats; then the lease lapses and the
 # supervisor stops the motion (static/js/telemetry-worker.js).  Measured in the browser
-# test's move (software WebGL): the longest silence while holding the lease 0.2-0.6 s,
-# 1.0 s with two CPU hogs beside it (2.5 s during the scene's first load, before the lease).
+# test's move (software WebGL): the longest silence while holding the lease 0.2-1.0 s,
+# 1.0 s with two CPU hogs beside it (2.5 s during the scene's first load, before the lease;
+# a reload of the scene froze it 6 s: docs/reliability.md, "A frozen console page").
 PAGE_ALIVE_LIMIT_S = 3.0
 
 

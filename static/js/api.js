@@ -126,6 +126,8 @@ export const loginLease = { other: false };
 // supervisor stops any motion a heartbeat timeout later (docs/reliability.md).
 export function keepPageAlive(worker) {
   const tell = () => worker.postMessage({ cmd: "alive" });
+  // the worker answers with the longest silences it saw, kept for the browser tests
+  worker.addEventListener("message", (ev) => { if (ev.data && ev.data.type === "alive") window.mnsPageAlive = ev.data; });
   tell();
   return setInterval(tell, 200);
 }

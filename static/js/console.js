@@ -349,7 +349,6 @@ async function main() {
   S.worker.onmessage = (ev) => {
     const m = ev.data;
     if (m.type === "state") onState(m.state, m.t);
-    else if (m.type === "alive") window.mnsPageAlive = m;  // the longest silences, for the tests
     else if (m.type === "heartbeat" && m.status === 409 && holdLease()) {
       loginLease.other = true;  // the name holds it, not this login: stop claiming it
       S.worker.postMessage({ cmd: "lease", held: false });

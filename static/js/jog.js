@@ -273,13 +273,16 @@ async function main() {
   $("user-name").textContent = `${S.me.name} (${S.me.role})`;
   if (!canJog()) { $("role-note").classList.remove("hidden"); $("role-name").textContent = S.me.role; }
   try { S.cfg = await api(EP.uiConfig); } catch { S.cfg = null; }
+  if (S.cfg) {
+    $("hidden-limit").textContent = fmt(S.cfg.hidden_heartbeat_limit_s, 0);
+    $("alive-limit").textContent = fmt(S.cfg.page_alive_limit_s, 0);
+  }
   onJointChange();
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   S.worker = new Worker("/static/js/telemetry-worker.js");
   S.worker.onmessage = (ev) => {
     const m = ev.data;
     if (m.type === "state") onState(m.state, m.t);
-    else if (m.type === "alive") window.mnsPageAlive = m;  // the longest silences, for the tests
     else if (m.type === "heartbeat" && m.status === 409 && holdsLease(S.state, S.me)) {
       loginLease.other = true;  // the name holds it, not this login: stop claiming it
       S.worker.postMessage({ cmd: "lease", held: false });

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import csv
 import io
+import threading
 
 from conftest import Api
+
+from app.recordings import Recorder
 
 COLUMNS = (
     ["t_s"]
@@ -23,6 +26,19 @@ COLUMNS = (
     ]
     + ["field_x_T", "field_y_T", "field_z_T"]
 )
+
+
+class _GatedDisk(Recorder):
+    """A Recorder whose appends wait until ``gate`` is set (10 s at most): a disk that
+    hangs."""
+
+    def __init__(self, db, root) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(db, root)
+        self.gate = threading.Event()
+
+    def append(self, chunk):  # type: ignore[no-untyped-def]
+        self.gate.wait(10.0)
+        return super().append(chunk)
 
 
 def test_a_session_is_recorded_and_served_as_csv(api: Api) -> None:
@@ -79,7 +95,6 @@ def test_the_loop_queues_its_recording_and_a_slow_disk_holds_up_only_the_writer(
     however long the disk takes; the rows land in order, the last chunk before the stop
     included; a write that fails comes back in words."""
     import collections
-    import threading
     import time
     from concurrent.futures import ThreadPoolExecutor
 
@@ -88,17 +103,11 @@ def test_the_loop_queues_its_recording_and_a_slow_disk_holds_up_only_the_writer(
     from app.db import Database
     from app.recordings import QueuedRecorder, Recorder, last_time_s
 
-    class SlowDisk(Recorder):
-        gate = threading.Event()
-
-        def append(self, chunk):
-            self.gate.wait(5.0)
-            return super().append(chunk)
-
     db = Database(tmp_path / "mns.db")
     errors: collections.deque[str] = collections.deque()
     with ThreadPoolExecutor(max_workers=1) as writer:
-        rec = QueuedRecorder(SlowDisk(db, tmp_path / "rec"), writer, errors)
+        disk = _GatedDisk(db, tmp_path / "rec")
+        rec = QueuedRecorder(disk, writer, errors)
         t0 = time.monotonic()
         rec.start("svc", -1.0)  # a session ended before the next began, behind a slow disk
         rec.append({"t_s": np.array([-0.5])})
@@ -108,7 +117,7 @@ def test_the_loop_queues_its_recording_and_a_slow_disk_holds_up_only_the_writer(
             assert rec.append({"t_s": t}) == 500
         rec.stop()
         assert not rec.active and time.monotonic() - t0 < 0.5  # nothing waited for the disk
-        SlowDisk.gate.set()
+        disk.gate.set()
     path = tmp_path / "rec" / rec_id
     assert last_time_s(path) == 0.75  # every chunk, in order, before the file was closed
     with ThreadPoolExecutor(max_workers=1) as writer:
@@ -126,27 +135,20 @@ def test_a_stuck_disk_bounds_the_recording_backlog_and_says_what_is_missing(tmp_
     with the simulated time), and once the disk has caught up to half of it the
     recording goes on, saying which span is missing; the file shows the gap in t_s."""
     import collections
-    import threading
     from concurrent.futures import ThreadPoolExecutor
 
     import numpy as np
 
     from app.db import Database
-    from app.recordings import COLUMNS, DATA_FILE, QueuedRecorder, Recorder
-
-    class StuckDisk(Recorder):
-        gate = threading.Event()
-
-        def append(self, chunk):
-            self.gate.wait(10.0)
-            return super().append(chunk)
+    from app.recordings import COLUMNS, DATA_FILE, QueuedRecorder
 
     db = Database(tmp_path / "mns.db")
     errors: collections.deque[str] = collections.deque()
     chunk_rows, bound = 40, 400  # a 20 ms chunk at 2 kHz; room for 10 chunks
     writer = ThreadPoolExecutor(max_workers=1)
     try:
-        rec = QueuedRecorder(StuckDisk(db, tmp_path / "rec"), writer, errors, bound)
+        disk = _GatedDisk(db, tmp_path / "rec")
+        rec = QueuedRecorder(disk, writer, errors, bound)
         rec_id = rec.start("svc", 0.0)
 
         def chunk(k: int) -> dict:
@@ -159,7 +161,7 @@ def test_a_stuck_disk_bounds_the_recording_backlog_and_says_what_is_missing(tmp_
         assert len(errors) == 1 and "too slow for the session recording" in errors[0]
         first_dropped = queued.index(0)
         assert f"t = {chunk(first_dropped)['t_s'][0]:.3f} s" in errors[0]
-        StuckDisk.gate.set()  # the disk comes back
+        disk.gate.set()  # the disk comes back
         writer.submit(lambda: None).result()
         assert rec.backlog_rows == 0
         assert rec.append(chunk(30)) == chunk_rows  # goes on
@@ -168,7 +170,7 @@ def test_a_stuck_disk_bounds_the_recording_backlog_and_says_what_is_missing(tmp_
         assert "missing" in errors[1]
         rec.stop()
     finally:
-        StuckDisk.gate.set()  # a failed check must not leave the writer waiting 10 s a chunk
+        disk.gate.set()  # a failed check must not leave the writer waiting 10 s a chunk
         writer.shutdown(wait=True)
     data = np.fromfile(tmp_path / "rec" / rec_id / DATA_FILE).reshape(-1, len(COLUMNS))
     t = data[:, 0]
