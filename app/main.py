@@ -58,7 +58,9 @@ ROUTERS = (
 
 def _start_scene(app: FastAPI, settings: Settings):
     """The viser scene on loopback, fed from the worker's snapshots at 30 Hz; reachable
-    by browsers only through the cookie-authenticated proxy under /viser/."""
+    by browsers only through the cookie-authenticated proxy under /viser/, on the
+    console's origin and (``settings.scene_isolated``) on one of its own, which the
+    console page embeds (:mod:`app.scene_origin`)."""
     from twin.scene import start_scene  # noqa: PLC0415 - viser is heavy
 
     server, scene, feeder = start_scene(
@@ -66,7 +68,19 @@ def _start_scene(app: FastAPI, settings: Settings):
     )
     viser_proxy.attach(app, scene)
     app.state.viser_port = server.get_port()
-    return server, feeder
+    origin = None
+    if settings.scene_isolated:
+        from app.scene_origin import SceneOrigin  # noqa: PLC0415
+
+        origin = SceneOrigin(settings, app.state)
+        try:
+            app.state.scene_port = origin.start()
+        except Exception:
+            if feeder is not None:
+                feeder.stop()
+            server.stop()
+            raise
+    return server, feeder, origin
 
 
 def worker_config(settings: Settings) -> WorkerConfig:
@@ -117,13 +131,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             yield
         finally:
             gc.unfreeze()  # an app started again in this process freezes its own
+            origin = scene[2] if scene is not None else None
+            if origin is not None:
+                origin.stop(wait=False)  # it winds down while the rest does
+            app.state.jobs.close()
+            await asyncio.get_running_loop().run_in_executor(None, worker.close)
             if scene is not None:
-                server, feeder = scene
+                server, feeder, _ = scene
+                if origin is not None:
+                    await asyncio.get_running_loop().run_in_executor(None, origin.stop)
                 if feeder is not None:
                     feeder.stop()
                 server.stop()
-            app.state.jobs.close()
-            await asyncio.get_running_loop().run_in_executor(None, worker.close)
             # the queued writes first, off the loop: they may wait for the disk
             await asyncio.get_running_loop().run_in_executor(None, app.state.db.close)
 
@@ -136,11 +155,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.worker = None
     app.state.db = None
+    app.state.scene_port = None
     errors.install(app)
     for r in ROUTERS:
         app.include_router(r.router, prefix=API)
-    # the pages (/, /jog, /login, /static/...) and the scene proxy (/viser/...) carry
-    # their own paths
+    # the pages (/, /jog, /login, /static/...), the scene bridge (/api/v1/scene/...) and
+    # the scene proxy (/viser/...) carry their own paths
     app.include_router(pages.router)
     app.include_router(viser_proxy.router)
+    app.include_router(viser_proxy.proxy_router)
     return app

@@ -111,6 +111,19 @@ class Settings(BaseSettings):
         default=8090, ge=0, le=65535, description="loopback port of the 3D scene (proxied)"
     )
     scene: bool = Field(default=True, description="serve the 3D scene (viser) behind /viser/")
+    scene_isolated: bool = Field(
+        default=True,
+        description="embed the scene from an origin of its own (a second port), so that "
+        "its work never holds the console page's thread (off: from the console's origin, "
+        "e.g. behind a one-port TLS proxy)",
+    )
+    scene_port: int = Field(
+        default=0,
+        ge=0,
+        le=65535,
+        description="port of the scene's own origin, on the console's host (0: a free "
+        "port, told to the page)",
+    )
 
     @property
     def db_path(self) -> Path:

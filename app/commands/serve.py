@@ -80,7 +80,14 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--config {settings.config_path()}: no such file")
     load_suite(settings.config_path())  # exit 2 with the reason before anything starts
     _can_listen(settings.host, settings.port)  # before demo users are made and shown
-    # (the scene's port is not checked: viser takes the next free one if it is in use)
+    if settings.scene and settings.scene_isolated and settings.scene_port:
+        if settings.scene_port == settings.port:
+            raise ConfigError(
+                f"MNS_SCENE_PORT {settings.scene_port} is the console's own port; the 3D "
+                "scene needs another (or 0 for any free one)"
+            )
+        _can_listen(settings.host, settings.scene_port)
+    # (viser's loopback port is not checked: viser takes the next free one if it is busy)
     settings.ensure_data_dir()
 
     from app import auth
@@ -99,7 +106,9 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"WARNING: serving on {settings.host}, reachable from the network, over plain "
             "HTTP: passwords and tokens travel unencrypted. Put a TLS proxy in front and set "
-            "MNS_COOKIE_SECURE=1.",
+            "MNS_COOKIE_SECURE=1. The 3D scene is served on a second port (MNS_SCENE_PORT, "
+            "default any free one: fix it to open it in a firewall or a proxy, or set "
+            "MNS_SCENE_ISOLATED=0 to serve it on the console's port).",
             file=sys.stderr,
         )
     shown = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host

@@ -18,7 +18,8 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse, RedirectResponse, Response
 
-from app.routes.viser_proxy import _require
+from app.deps import CurrentUser
+from app.scene_origin import scene_source
 
 router = APIRouter()
 
@@ -33,30 +34,36 @@ _TYPES = {
     ".json": "application/json",
     ".txt": "text/plain; charset=utf-8",
 }
-# The pages embed the scene from the same origin only; scripts and styles are local files.
+# Scripts and styles are local files; the pages frame only the scene, from the console's
+# origin or from the scene's own (app/scene_origin.py).
 _CSP = (
     "default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; "
     "img-src 'self' data: blob:; connect-src 'self'; worker-src 'self'; "
-    "frame-src 'self'; frame-ancestors 'none'; base-uri 'none'; form-action 'self'"
+    "frame-src 'self'{scene}; frame-ancestors 'none'; base-uri 'none'; form-action 'self'"
 )
 
 
-def _file(path: Path, *, page: bool = False) -> Response:
+def _file(path: Path, *, csp: str | None = None) -> Response:
     headers = {"cache-control": "no-cache", "x-content-type-options": "nosniff"}
-    if page:
-        headers["content-security-policy"] = _CSP
+    if csp is not None:
+        headers["content-security-policy"] = csp
         headers["referrer-policy"] = "same-origin"
     media = _TYPES.get(path.suffix.lower(), "application/octet-stream")
     return FileResponse(path, media_type=media, headers=headers)
 
 
-def _page(name: str) -> Response:
-    return _file(STATIC / name, page=True)
+def _scene_port(request: Request) -> int | None:
+    return getattr(request.app.state, "scene_port", None)
+
+
+def _page(name: str, request: Request) -> Response:
+    scene = scene_source(request, _scene_port(request))
+    return _file(STATIC / name, csp=_CSP.format(scene=f" {scene}" if scene else ""))
 
 
 @router.get("/", include_in_schema=False)
-async def console_page() -> Response:
-    return _page("index.html")
+async def console_page(request: Request) -> Response:
+    return _page("index.html", request)
 
 
 @router.get("/console", include_in_schema=False)
@@ -65,13 +72,13 @@ async def console_alias() -> RedirectResponse:
 
 
 @router.get("/jog", include_in_schema=False)
-async def jog_page() -> Response:
-    return _page("jog.html")
+async def jog_page(request: Request) -> Response:
+    return _page("jog.html", request)
 
 
 @router.get("/login", include_in_schema=False)
-async def login_page() -> Response:
-    return _page("login.html")
+async def login_page(request: Request) -> Response:
+    return _page("login.html", request)
 
 
 @router.get("/static/{path:path}", include_in_schema=False)
@@ -149,13 +156,14 @@ HIDDEN_HEARTBEAT_LIMIT_S = 60.0
 # dead) before its heartbeat worker stops the heartbeats; then the lease lapses and the
 # supervisor stops the motion (static/js/telemetry-worker.js).  Measured in the browser
 # test's move (software WebGL): the longest silence while holding the lease 0.2-1.0 s,
-# 1.0 s with two CPU hogs beside it (2.5 s during the scene's first load, before the lease;
-# a reload of the scene froze it 6 s: docs/reliability.md, "A frozen console page").
+# 1.0 s with two CPU hogs beside it (2.5 s during the scene's first load, before the lease,
+# and a reload of the scene froze it 6 s, while the scene was framed from the console's
+# origin; now it has its own: app/scene_origin.py, docs/reliability.md).
 PAGE_ALIVE_LIMIT_S = 3.0
 
 
 @router.get("/api/v1/ui/config", tags=["pages"])
-async def get_ui_config(request: Request) -> dict[str, Any]:
+async def get_ui_config(request: Request, user: CurrentUser) -> dict[str, Any]:
     """Limits, jog speeds, field magnitudes and timing the pages show (SI units)."""
-    await _require(request)
-    return ui_config(_suite(request))
+    # the port of the scene's own origin (null: embed /viser/ from this origin)
+    return {**ui_config(_suite(request)), "scene_port": _scene_port(request)}

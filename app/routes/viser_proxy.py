@@ -18,7 +18,12 @@ the page sends the REST command with its own login, lease and audit):
 - ``POST /api/v1/scene/plan``: show (or, with ``{"plan": null}``, hide) the ghost of a
   planned pose with its ETA.
 
-Wiring (``app/main.py``): ``app.include_router(viser_proxy.router)``, and at start-up
+The console page embeds the scene from an origin of its own (:mod:`app.scene_origin`,
+which serves :data:`proxy_router` on a second port); ``/viser/`` stays on the console's
+origin too, for a full-window view and for ``settings.scene_isolated`` off.
+
+Wiring (``app/main.py``): ``app.include_router(viser_proxy.router)`` and
+``app.include_router(viser_proxy.proxy_router)``, and at start-up
 ``app.state.scene`` (a :class:`twin.scene.Scene`) and ``app.state.viser_port``
 (``server.get_port()``).  Authentication: ``app.state.cookie_user`` may be set to a
 callable ``(conn, csrf: bool) -> user | None`` (sync or async); without it the session
@@ -46,10 +51,12 @@ from starlette.requests import HTTPConnection
 from starlette.websockets import WebSocketDisconnect
 
 from app.auth import csrf_hash
+from app.deps import CurrentUser
 
 log = logging.getLogger(__name__)
 
-router = APIRouter()
+router = APIRouter()  # the scene bridge, on the console's origin
+proxy_router = APIRouter()  # the scene itself: on the console's origin and on its own
 
 PREFIX = "/viser"
 CSRF_HEADER = "x-csrf-token"
@@ -95,13 +102,6 @@ async def session_user(conn: HTTPConnection, csrf: bool = False) -> Any:
     return user
 
 
-async def _require(conn: HTTPConnection, csrf: bool = False) -> Any:
-    user = await session_user(conn, csrf)
-    if user is None:
-        raise HTTPException(401, {"code": "not_authenticated", "message": "log in first"})
-    return user
-
-
 def _same_origin(conn: HTTPConnection) -> bool:
     origin = conn.headers.get("origin")
     if origin is None:
@@ -121,6 +121,26 @@ def _port(conn: HTTPConnection) -> int:
     return int(port)
 
 
+def _frame_ancestors(conn: HTTPConnection) -> list[str] | None:
+    """The origins that may frame the scene when it is served on its own origin
+    (:mod:`app.scene_origin`), or None on the console's origin."""
+    hook = getattr(conn.app.state, "frame_ancestors", None)
+    return None if hook is None else list(hook(conn))
+
+
+def _frame_headers(conn: HTTPConnection) -> dict[str, str]:
+    """On the console's origin the scene may be framed by that origin only.  On its own
+    origin, by the console's; and it asks for an agent cluster (a process) of its own so
+    that its work never holds the console page's thread."""
+    ancestors = _frame_ancestors(conn)
+    if ancestors is None:
+        return {"x-frame-options": "SAMEORIGIN"}
+    return {
+        "content-security-policy": "frame-ancestors " + " ".join(ancestors),
+        "origin-agent-cluster": "?1",
+    }
+
+
 # ------------------------------------------------------------------------------ HTTP
 def _client(conn: HTTPConnection) -> httpx.AsyncClient:
     c = getattr(conn.app.state, "_viser_http", None)
@@ -130,15 +150,19 @@ def _client(conn: HTTPConnection) -> httpx.AsyncClient:
     return c
 
 
-@router.get(PREFIX, include_in_schema=False)
+@proxy_router.get(PREFIX, include_in_schema=False)
 async def viser_root() -> RedirectResponse:
     return RedirectResponse(PREFIX + "/", status_code=307)
 
 
-@router.api_route(PREFIX + "/{path:path}", methods=["GET", "HEAD"], include_in_schema=False)
+@proxy_router.api_route(PREFIX + "/{path:path}", methods=["GET", "HEAD"], include_in_schema=False)
 async def viser_http(path: str, request: Request) -> Response:
     if await session_user(request) is None:
         if path in ("", "index.html"):
+            if _frame_ancestors(request) is not None:  # the scene's own origin has no login
+                return Response(
+                    "Log in to the console first.", status_code=401, media_type="text/plain"
+                )
             return RedirectResponse("/login?next=/", status_code=303)
         raise HTTPException(401, {"code": "not_authenticated", "message": "log in first"})
     port = _port(request)
@@ -159,14 +183,14 @@ async def viser_http(path: str, request: Request) -> Response:
         await up.aclose()
     out = {k: v for k, v in up.headers.items() if k.lower() not in _HOP}
     out["cache-control"] = "no-store"
-    out["x-frame-options"] = "SAMEORIGIN"
+    out.update(_frame_headers(request))
     return Response(body, status_code=up.status_code, headers=out)
 
 
 # ------------------------------------------------------------------------- WebSocket
-@router.websocket(PREFIX)
-@router.websocket(PREFIX + "/")
-@router.websocket(PREFIX + "/{path:path}")
+@proxy_router.websocket(PREFIX)
+@proxy_router.websocket(PREFIX + "/")
+@proxy_router.websocket(PREFIX + "/{path:path}")
 async def viser_ws(ws: WebSocket, path: str = "") -> None:
     import websockets
     from websockets.asyncio.client import connect
@@ -229,8 +253,10 @@ async def viser_ws(ws: WebSocket, path: str = "") -> None:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
         await upstream.close()
+        # viser's own close code and reason (a version mismatch is 1002) reach the browser
+        code = upstream.close_code if upstream.close_code not in (None, 1005, 1006) else 1000
         with contextlib.suppress(RuntimeError, WebSocketDisconnect):
-            await ws.close()
+            await ws.close(code=code, reason=(upstream.close_reason or "")[:120])
 
 
 # -------------------------------------------------------------------- scene bridge
@@ -284,18 +310,16 @@ class PlanIn(BaseModel):
 
 
 @router.get("/api/v1/scene/choice", response_model=ChoiceOut, tags=["scene"])
-async def get_choice(request: Request) -> ChoiceOut:
+async def get_choice(request: Request, user: CurrentUser) -> ChoiceOut:
     """The direction chosen with the 3D gizmo (the page decides what to do with it)."""
-    await _require(request)
     book = _book(request)
     with book.lock:
         return ChoiceOut(seq=book.seq, direction=book.direction)
 
 
 @router.post("/api/v1/scene/choice", response_model=ChoiceOut, tags=["scene"])
-async def set_choice(body: Choice, request: Request) -> ChoiceOut:
+async def set_choice(body: Choice, request: Request, user: CurrentUser) -> ChoiceOut:
     """Turn the gizmo to the page's choice; visual only, moves nothing."""
-    await _require(request, csrf=True)
     d = body.direction
     if not all(math.isfinite(x) for x in d) or math.hypot(*d) == 0:
         raise HTTPException(
@@ -310,9 +334,8 @@ async def set_choice(body: Choice, request: Request) -> ChoiceOut:
 
 
 @router.post("/api/v1/scene/plan", tags=["scene"])
-async def show_plan(body: PlanIn, request: Request) -> dict[str, bool]:
+async def show_plan(body: PlanIn, request: Request, user: CurrentUser) -> dict[str, bool]:
     """Show the ghost of a planned pose of both magnets with its ETA; visual only."""
-    await _require(request, csrf=True)
     scene = getattr(request.app.state, "scene", None)
     if scene is None:
         return {"shown": False}

@@ -332,6 +332,14 @@ function wire() {
   document.addEventListener("visibilitychange", () => S.worker && S.worker.postMessage({ cmd: "visibility", hidden: document.hidden }));
 }
 
+// The scene from an origin of its own (another port of this host), so that its work runs
+// on a thread of its own and never freezes this page's STOP button (app/scene_origin.py);
+// from this origin when the server serves it only here.
+function sceneUrl(cfg) {
+  const port = cfg && cfg.scene_port;
+  return port ? `${location.protocol}//${location.hostname}:${port}/viser/` : "/viser/";
+}
+
 async function main() {
   wire();
   refreshControls();
@@ -339,6 +347,7 @@ async function main() {
   $("user-name").textContent = `${S.me.name} (${S.me.role})`;
   if (!canCommand()) say($("plan-msg"), `Your role (${S.me.role}) can watch and STOP; commanding the field needs a clinician.`);
   try { S.cfg = await api(EP.uiConfig); } catch { S.cfg = null; }
+  $("twin").src = sceneUrl(S.cfg);
   if (S.cfg) {
     $("hidden-limit").textContent = fmt(S.cfg.hidden_heartbeat_limit_s, 0);
     $("hb-timeout").textContent = fmt(S.cfg.safety.heartbeat_timeout_s, 1);

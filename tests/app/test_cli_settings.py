@@ -75,6 +75,28 @@ def test_serve_on_a_port_in_use_says_so_before_it_starts(tmp_path) -> None:
     assert not (tmp_path / "data").exists()  # no demo users made whose passwords were shown
 
 
+def test_serve_names_a_scene_port_it_cannot_have(tmp_path) -> None:
+    """The scene's own origin (MNS_SCENE_PORT) is checked like the console's port."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        free = str(s.getsockname()[1])
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        busy = held.getsockname()[1]
+        p = _serve(tmp_path, "--port", free, env={"MNS_SCENE_PORT": str(busy)})
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1, p.stderr
+    assert lines[0] == f"mns: error: cannot listen on 127.0.0.1 port {busy}: Address already in use"
+    p = _serve(tmp_path, "--port", free, env={"MNS_SCENE_PORT": free})
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1, p.stderr
+    assert f"MNS_SCENE_PORT {free} is the console's own port" in lines[0]
+    assert not (tmp_path / "data").exists()
+
+
 @pytest.mark.parametrize(
     "host,bound,loopback",
     [

@@ -278,6 +278,64 @@ def test_a_frozen_console_page_loses_its_lease(server: Server, login) -> None:  
     assert page.locator("#stop").is_enabled()  # and the page runs again
 
 
+def test_a_scene_reload_does_not_freeze_the_console(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """The scene is framed from an origin of its own (app/scene_origin.py), so its work
+    runs outside the console page's thread: reloading it while the page holds the lease
+    (viser rebuilds the whole scene, as after a reconnect) keeps the page's thread
+    answering and the lease held.  Framed from the console's origin, one reload froze
+    the page's thread 6.0 s here and the lease lapsed."""
+    _ready(server, "clinician")
+    page = login("clinician", "/")
+    _twin_ready(page)
+    frame = next(f for f in page.frames if "/viser/" in f.url)
+    console_port = int(server.base.rsplit(":", 1)[1])
+    scene_port = page.evaluate("() => Number(new URL(document.getElementById('twin').src).port)")
+    assert scene_port and scene_port != console_port, frame.url
+    page.click("#lease-take")
+    _wait(lambda: page.locator("#lease-status").inner_text() == "Control: you", 10, "the lease")
+    lease = server.state()["lease"]
+    reloads = []
+    for _ in range(2):
+        t0 = time.monotonic()
+        page.evaluate("() => { const f = document.getElementById('twin'); f.src = f.src; }")
+        time.sleep(1.0)  # the old scene goes away before the new one is awaited
+        _twin_ready(page)
+        reloads.append(time.monotonic() - t0)
+        # the same lease all along (one that lapsed and was taken again starts anew)
+        s = server.state()
+        now = s.get("lease") or {}
+        assert (now.get("holder"), now.get("acquired_s")) == ("clinician", lease["acquired_s"]), (
+            now,
+            s["alarms"],
+        )
+    gap_ms = page.evaluate("window.mnsPageAlive.maxGapHeldMs")
+    # the frame's own thread held for 2 s: the page's timers go on
+    page.evaluate(
+        """() => { window.__gaps = []; let last = performance.now();
+        window.__gapTimer = setInterval(() => { const n = performance.now();
+          window.__gaps.push(n - last); last = n; }, 50); }"""
+    )
+    scene = next(f for f in page.frames if "/viser/" in f.url)
+    scene.evaluate("() => { const t = performance.now(); while (performance.now() - t < 2000) {} }")
+    busy_gap_ms = page.evaluate(
+        "() => { clearInterval(window.__gapTimer); return Math.max(...window.__gaps); }"
+    )
+    with server.api("observer") as c:
+        limit_ms = 1000 * c.get("/ui/config").json()["page_alive_limit_s"]
+    figures = {
+        "scene_reload_s": [round(x, 2) for x in reloads],
+        "page_thread_max_gap_holding_lease_ms": gap_ms,
+        "page_timer_max_gap_while_the_frame_is_busy_2s_ms": busy_gap_ms,
+        "page_alive_limit_ms": limit_ms,
+    }
+    (ARTIFACTS / "scene_reload.json").write_text(json.dumps(figures, indent=2))
+    print("scene reload", figures)
+    # the page's thread went on through both reloads, well inside the frozen-page limit
+    assert gap_ms < limit_ms / 2, figures
+    assert busy_gap_ms < 1000, figures  # a same-origin frame holds them the whole 2 s
+    page.click("#lease-release")
+
+
 def test_clinician_cannot_use_the_jog_controls(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     page = login("clinician", "/jog")
     page.locator("#role-note").wait_for(state="visible", timeout=10_000)
@@ -291,7 +349,7 @@ def test_clinician_cannot_use_the_jog_controls(server: Server, login) -> None:  
 
 def test_stale_telemetry_disables_motion_but_not_stop(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     page = login("clinician", "/")
-    _twin_ready(page)  # past the scene's first load, which can hold the page's thread for seconds
+    _twin_ready(page)  # past the scene's first load, which takes the 2 cores for seconds
     # one evaluation for both, so a long software-WebGL frame between them cannot interleave
     fresh = "window.__mns.stale === false"
     fresh += " && document.getElementById('stale-banner').classList.contains('hidden')"

@@ -1,0 +1,125 @@
+"""The 3D scene on an origin of its own (app/scene_origin.py), on a real ``mns serve``.
+
+The console page frames the scene from another port of its host, so that the scene's
+work runs outside the page's thread (the measurement is in the module's docstring; the
+browser-level check is tests/browser/test_pages.py::test_a_scene_reload_*).  Here: the
+scene origin asks the same login as the console, frames only into the console, serves
+nothing but the scene, and the WebSocket checks the Origin.
+"""
+
+from __future__ import annotations
+
+import asyncio
+
+import httpx
+import pytest
+import viser
+import websockets
+from conftest import FAKE, Server, make_settings, password, seed_users
+from websockets.asyncio.client import connect
+
+
+@pytest.fixture(scope="module")
+def srv(tmp_path_factory) -> Server:  # type: ignore[misc]
+    d = tmp_path_factory.mktemp("scene_origin") / "data"
+    seed_users(make_settings(d))
+    s = Server(d, FAKE).start()
+    yield s
+    s.stop()
+
+
+def _session(srv: Server, host: str = "127.0.0.1") -> tuple[httpx.Client, int]:
+    """A browser-like login (the session cookie) and the scene's port from /ui/config."""
+    c = httpx.Client(base_url=f"http://{host}:{srv.port}", timeout=20)
+    r = c.post("/api/v1/auth/login", json={"username": "cli", "password": password("cli")})
+    assert r.status_code == 200, r.text
+    port = c.get("/api/v1/ui/config").json()["scene_port"]
+    assert isinstance(port, int) and port not in (0, srv.port), port
+    return c, port
+
+
+def test_the_scene_asks_the_console_login_and_frames_only_into_the_console(srv: Server) -> None:
+    c, port = _session(srv)
+    scene = f"http://127.0.0.1:{port}"
+    # no cookie: nothing of the scene, and no login page of its own to send one to
+    r = httpx.get(scene + "/viser/", timeout=20)
+    assert r.status_code == 401 and "Log in to the console" in r.text
+    assert httpx.get(scene + "/viser/index.html", timeout=20).status_code == 401
+    # the console's cookie (cookies do not carry ports): the scene, framed by the console
+    r = httpx.get(scene + "/viser/", cookies=dict(c.cookies), timeout=20)
+    assert r.status_code == 200, r.text[:200]
+    assert "<html" in r.text.lower()
+    assert r.headers["content-security-policy"] == f"frame-ancestors http://127.0.0.1:{srv.port}"
+    assert r.headers["origin-agent-cluster"] == "?1"
+    assert "x-frame-options" not in r.headers  # SAMEORIGIN would refuse the console
+    # the console page may frame it (and nothing else)
+    page = c.get("/")
+    assert f"frame-src 'self' {scene};" in page.headers["content-security-policy"]
+    # on the console's own origin the scene stays framed by that origin only
+    r = c.get("/viser/")
+    assert r.status_code == 200 and r.headers["x-frame-options"] == "SAMEORIGIN"
+    assert "origin-agent-cluster" not in r.headers
+
+
+def test_the_scene_names_the_host_the_console_was_reached_by(srv: Server) -> None:
+    """Opened as http://localhost:PORT, the page frames http://localhost:SCENE, and the
+    scene lets that origin frame it (cookies are per host name: 127.0.0.1's do not go)."""
+    c, port = _session(srv, host="localhost")
+    page = c.get("/")
+    assert f"frame-src 'self' http://localhost:{port};" in page.headers["content-security-policy"]
+    r = httpx.get(f"http://localhost:{port}/viser/", cookies=dict(c.cookies), timeout=20)
+    assert r.status_code == 200
+    assert r.headers["content-security-policy"] == f"frame-ancestors http://localhost:{srv.port}"
+
+
+def test_the_scene_origin_serves_the_scene_only(srv: Server) -> None:
+    c, port = _session(srv)
+    scene = f"http://127.0.0.1:{port}"
+    bearer = {"Authorization": "Bearer " + srv.token("cli")}
+    for path in ("/api/v1/state", "/api/v1/health", "/", "/login", "/docs", "/openapi.json"):
+        r = httpx.get(scene + path, headers=bearer, cookies=dict(c.cookies), timeout=20)
+        assert r.status_code == 404, (path, r.status_code)
+    r = httpx.post(scene + "/api/v1/stop", headers=bearer, json={}, timeout=20)
+    assert r.status_code in (404, 405), r.status_code
+
+
+def _ws(url: str, origin: str, cookie: str | None, protocol: str = "") -> tuple[str, object]:
+    """Open the scene's WebSocket as viser's client does (its version's subprotocol);
+    ('open', first message), ('closed', close code) or ('refused', HTTP status)."""
+
+    async def go() -> tuple[str, object]:
+        headers = {"Cookie": cookie} if cookie else None
+        try:
+            async with connect(
+                url,
+                origin=origin,  # type: ignore[arg-type]
+                additional_headers=headers,
+                subprotocols=[protocol or f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+                open_timeout=20,
+            ) as ws:
+                msg = await asyncio.wait_for(ws.recv(), 20)
+                return "open", msg
+        except websockets.exceptions.InvalidStatus as exc:
+            return "refused", exc.response.status_code
+        except websockets.exceptions.ConnectionClosed as exc:
+            return "closed", exc.rcvd.code if exc.rcvd else None
+
+    return asyncio.run(go())
+
+
+def test_the_scene_websocket_checks_the_origin_and_the_login(srv: Server) -> None:
+    c, port = _session(srv)
+    scene = f"http://127.0.0.1:{port}"
+    url = f"ws://127.0.0.1:{port}/viser/"
+    cookie = "; ".join(f"{k}={v}" for k, v in c.cookies.items())
+    kind, what = _ws(url, scene, cookie)
+    assert kind == "open" and what, (kind, what)  # viser's first message of the scene
+    # another site's page, with the user's cookie: refused
+    kind, what = _ws(url, "http://evil.example", cookie)
+    assert kind in ("closed", "refused") and what in (1008, 403), (kind, what)
+    # a client of another viser version: viser's own refusal comes through
+    kind, what = _ws(url, scene, cookie, "viser-v0.0.0")
+    assert (kind, what) == ("closed", 1002), (kind, what)
+    # the right Origin without the login: refused
+    kind, what = _ws(url, scene, None)
+    assert kind in ("closed", "refused") and what in (1008, 403), (kind, what)
