@@ -2,7 +2,8 @@
 
 ``create_app()`` builds it; ``mns serve`` runs it under uvicorn.  The lifespan opens
 the database, starts the worker process (which may compile numba kernels on its first
-run) and the job runner, and stops them in the reverse order.
+run), the job runner and the scene (viser, and its own origin), and at the end stops them
+all, the database last.
 """
 
 from __future__ import annotations
@@ -63,18 +64,25 @@ def _start_scene(app: FastAPI, settings: Settings):
     console page embeds (:mod:`app.scene_origin`)."""
     from twin.scene import start_scene  # noqa: PLC0415 - viser is heavy
 
-    server, scene, feeder = start_scene(
-        app.state.cfg, settings.viser_port, get_snapshot=lambda: app.state.worker.state
-    )
-    viser_proxy.attach(app, scene)
-    app.state.viser_port = server.get_port()
     origin = None
     if settings.scene_isolated:
         from app.scene_origin import SceneOrigin  # noqa: PLC0415
 
         origin = SceneOrigin(settings, app.state)
+        origin.bind()  # first: viser moves to another port if it wanted this one
+    try:
+        server, scene, feeder = start_scene(
+            app.state.cfg, settings.viser_port, get_snapshot=lambda: app.state.worker.state
+        )
+    except Exception:
+        if origin is not None:
+            origin.stop()
+        raise
+    viser_proxy.attach(app, scene)
+    app.state.viser_port = server.get_port()
+    if origin is not None:
         try:
-            app.state.scene_port = origin.start()
+            app.state.scene_port = origin.start(app.state.viser_port)
         except Exception:
             if feeder is not None:
                 feeder.stop()
@@ -119,17 +127,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         await asyncio.get_running_loop().run_in_executor(None, worker.start)
         app.state.worker = worker
         app.state.jobs = jobs.JobManager(settings.job_timeout_s)
-        scene = _start_scene(app, settings) if settings.scene else None
-        app.state.scene_wired = scene is not None
-        # what start-up made (FastAPI, pydantic, viser, scipy, the scene: about 190 000
-        # objects) is never garbage; out of the collector's sight, a full collection no
-        # longer holds every request, STOP included, for 76-84 ms (measured idle, twice
-        # that on a loaded day), as the worker does for its loop
-        gc.collect()
-        gc.freeze()
+        scene = None
         try:
+            scene = _start_scene(app, settings) if settings.scene else None
+            app.state.scene_wired = scene is not None
+            # what start-up made (FastAPI, pydantic, viser, scipy, the scene: about 190 000
+            # objects) is never garbage; out of the collector's sight, a full collection no
+            # longer holds every request, STOP included, for 76-84 ms (measured idle, twice
+            # that on a loaded day), as the worker does for its loop
+            gc.collect()
+            gc.freeze()
             yield
-        finally:
+        finally:  # also when the scene failed to start: the worker and the rest end
             gc.unfreeze()  # an app started again in this process freezes its own
             origin = scene[2] if scene is not None else None
             if origin is not None:

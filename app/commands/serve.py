@@ -81,11 +81,13 @@ def run(args: argparse.Namespace) -> int:
     load_suite(settings.config_path())  # exit 2 with the reason before anything starts
     _can_listen(settings.host, settings.port)  # before demo users are made and shown
     if settings.scene and settings.scene_isolated and settings.scene_port:
-        if settings.scene_port == settings.port:
-            raise ConfigError(
-                f"MNS_SCENE_PORT {settings.scene_port} is the console's own port; the 3D "
-                "scene needs another (or 0 for any free one)"
-            )
+        for other, name in ((settings.port, "the console's own port"),
+                            (settings.viser_port, "MNS_VISER_PORT, viser's own")):  # fmt: skip
+            if settings.scene_port == other:
+                raise ConfigError(
+                    f"MNS_SCENE_PORT {settings.scene_port} is {name}; the 3D scene's origin "
+                    "needs another (or 0 for any free one)"
+                )
         _can_listen(settings.host, settings.scene_port)
     # (viser's loopback port is not checked: viser takes the next free one if it is busy)
     settings.ensure_data_dir()

@@ -19,7 +19,7 @@ from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse, RedirectResponse, Response
 
 from app.deps import CurrentUser
-from app.scene_origin import scene_source
+from app.scene_origin import scene_port_for, scene_source
 
 router = APIRouter()
 
@@ -165,5 +165,6 @@ PAGE_ALIVE_LIMIT_S = 3.0
 @router.get("/api/v1/ui/config", tags=["pages"])
 async def get_ui_config(request: Request, user: CurrentUser) -> dict[str, Any]:
     """Limits, jog speeds, field magnitudes and timing the pages show (SI units)."""
-    # the port of the scene's own origin (null: embed /viser/ from this origin)
-    return {**ui_config(_suite(request)), "scene_port": _scene_port(request)}
+    # the port of the scene's own origin (null: frame /viser/ from this origin)
+    scene_port = scene_port_for(request, _scene_port(request))
+    return {**ui_config(_suite(request)), "scene_port": scene_port}

@@ -1,4 +1,4 @@
-"""The 3D scene on the console's origin: a cookie-authenticated reverse proxy of viser.
+"""The 3D scene behind the console's login: a cookie-authenticated reverse proxy of viser.
 
 Viser has no authentication and cannot be mounted inside FastAPI (it runs its own HTTP
 and WebSocket server).  It listens on 127.0.0.1 only; browsers reach it here, under
@@ -25,9 +25,9 @@ origin too, for a full-window view and for ``settings.scene_isolated`` off.
 Wiring (``app/main.py``): ``app.include_router(viser_proxy.router)`` and
 ``app.include_router(viser_proxy.proxy_router)``, and at start-up
 ``app.state.scene`` (a :class:`twin.scene.Scene`) and ``app.state.viser_port``
-(``server.get_port()``).  Authentication: ``app.state.cookie_user`` may be set to a
-callable ``(conn, csrf: bool) -> user | None`` (sync or async); without it the session
-cookie is checked here with :mod:`app.auth`.
+(``server.get_port()``).  Authentication of the proxy (the bridge takes the API's usual
+login): ``app.state.cookie_user`` may be set to a callable ``(conn, csrf: bool) -> user |
+None`` (sync or async); without it the session cookie is checked here with :mod:`app.auth`.
 """
 
 from __future__ import annotations
@@ -121,24 +121,10 @@ def _port(conn: HTTPConnection) -> int:
     return int(port)
 
 
-def _frame_ancestors(conn: HTTPConnection) -> list[str] | None:
-    """The origins that may frame the scene when it is served on its own origin
-    (:mod:`app.scene_origin`), or None on the console's origin."""
-    hook = getattr(conn.app.state, "frame_ancestors", None)
-    return None if hook is None else list(hook(conn))
-
-
-def _frame_headers(conn: HTTPConnection) -> dict[str, str]:
-    """On the console's origin the scene may be framed by that origin only.  On its own
-    origin, by the console's; and it asks for an agent cluster (a process) of its own so
-    that its work never holds the console page's thread."""
-    ancestors = _frame_ancestors(conn)
-    if ancestors is None:
-        return {"x-frame-options": "SAMEORIGIN"}
-    return {
-        "content-security-policy": "frame-ancestors " + " ".join(ancestors),
-        "origin-agent-cluster": "?1",
-    }
+def _own_origin(conn: HTTPConnection) -> bool:
+    """True on the scene's own origin (:mod:`app.scene_origin`, whose middleware adds the
+    framing headers), False on the console's."""
+    return bool(getattr(conn.app.state, "own_origin", False))
 
 
 # ------------------------------------------------------------------------------ HTTP
@@ -159,7 +145,7 @@ async def viser_root() -> RedirectResponse:
 async def viser_http(path: str, request: Request) -> Response:
     if await session_user(request) is None:
         if path in ("", "index.html"):
-            if _frame_ancestors(request) is not None:  # the scene's own origin has no login
+            if _own_origin(request):  # the scene's own origin has no login page
                 return Response(
                     "Log in to the console first.", status_code=401, media_type="text/plain"
                 )
@@ -183,7 +169,8 @@ async def viser_http(path: str, request: Request) -> Response:
         await up.aclose()
     out = {k: v for k, v in up.headers.items() if k.lower() not in _HOP}
     out["cache-control"] = "no-store"
-    out.update(_frame_headers(request))
+    if not _own_origin(request):
+        out["x-frame-options"] = "SAMEORIGIN"
     return Response(body, status_code=up.status_code, headers=out)
 
 

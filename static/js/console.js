@@ -333,11 +333,13 @@ function wire() {
 }
 
 // The scene from an origin of its own (another port of this host), so that its work runs
-// on a thread of its own and never freezes this page's STOP button (app/scene_origin.py);
-// from this origin when the server serves it only here.
+// outside this page's thread and cannot freeze its STOP button (app/scene_origin.py);
+// from this origin when the server serves it only here, or when the page was reached by
+// an IPv6 address (which CSP, and so the scene's framing rule, cannot name).
 function sceneUrl(cfg) {
   const port = cfg && cfg.scene_port;
-  return port ? `${location.protocol}//${location.hostname}:${port}/viser/` : "/viser/";
+  if (!port || location.hostname.startsWith("[")) return "/viser/";
+  return `${location.protocol}//${location.hostname}:${port}/viser/`;
 }
 
 async function main() {

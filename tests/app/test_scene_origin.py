@@ -28,28 +28,36 @@ def srv(tmp_path_factory) -> Server:  # type: ignore[misc]
     s.stop()
 
 
-def _session(srv: Server, host: str = "127.0.0.1") -> tuple[httpx.Client, int]:
+def _session(srv: Server, host: str = "127.0.0.1", scene: bool = True) -> tuple[httpx.Client, int]:
     """A browser-like login (the session cookie) and the scene's port from /ui/config."""
     c = httpx.Client(base_url=f"http://{host}:{srv.port}", timeout=20)
     r = c.post("/api/v1/auth/login", json={"username": "cli", "password": password("cli")})
     assert r.status_code == 200, r.text
     port = c.get("/api/v1/ui/config").json()["scene_port"]
-    assert isinstance(port, int) and port not in (0, srv.port), port
+    if scene:
+        assert isinstance(port, int) and port not in (0, srv.port), port
     return c, port
 
 
 def test_the_scene_asks_the_console_login_and_frames_only_into_the_console(srv: Server) -> None:
     c, port = _session(srv)
     scene = f"http://127.0.0.1:{port}"
-    # no cookie: nothing of the scene, and no login page of its own to send one to
+    framing = "frame-ancestors http://127.0.0.1:* https://127.0.0.1:*"
+    # no cookie: nothing of the scene, and no login page of its own to send one to; the
+    # refusal asks for the agent cluster of its own too (a browser keeps an origin's
+    # first choice for the tab's life)
+    for path in ("/viser/", "/viser/index.html", "/viser/assets/x.js", "/nothing"):
+        r = httpx.get(scene + path, timeout=20)
+        assert r.status_code in (401, 404), (path, r.status_code)
+        assert r.headers["origin-agent-cluster"] == "?1", path
+        assert r.headers["content-security-policy"] == framing, path
     r = httpx.get(scene + "/viser/", timeout=20)
     assert r.status_code == 401 and "Log in to the console" in r.text
-    assert httpx.get(scene + "/viser/index.html", timeout=20).status_code == 401
     # the console's cookie (cookies do not carry ports): the scene, framed by the console
     r = httpx.get(scene + "/viser/", cookies=dict(c.cookies), timeout=20)
     assert r.status_code == 200, r.text[:200]
     assert "<html" in r.text.lower()
-    assert r.headers["content-security-policy"] == f"frame-ancestors http://127.0.0.1:{srv.port}"
+    assert r.headers["content-security-policy"] == framing
     assert r.headers["origin-agent-cluster"] == "?1"
     assert "x-frame-options" not in r.headers  # SAMEORIGIN would refuse the console
     # the console page may frame it (and nothing else)
@@ -69,7 +77,29 @@ def test_the_scene_names_the_host_the_console_was_reached_by(srv: Server) -> Non
     assert f"frame-src 'self' http://localhost:{port};" in page.headers["content-security-policy"]
     r = httpx.get(f"http://localhost:{port}/viser/", cookies=dict(c.cookies), timeout=20)
     assert r.status_code == 200
-    assert r.headers["content-security-policy"] == f"frame-ancestors http://localhost:{srv.port}"
+    assert r.headers["content-security-policy"] == (
+        "frame-ancestors http://localhost:* https://localhost:*"
+    )
+
+
+@pytest.mark.parametrize("host", ["[::1]", "bad_host"])
+def test_a_host_csp_cannot_name_frames_the_scene_from_the_console(srv: Server, host) -> None:
+    """CSP has no syntax for IPv6 literals: reached by one, the console frames /viser/
+    from its own origin (the page does the same by its location)."""
+    c, _ = _session(srv)
+    h = {"host": f"{host}:{srv.port}"}
+    assert c.get("/api/v1/ui/config", headers=h).json()["scene_port"] is None
+    csp = c.get("/", headers=h).headers["content-security-policy"]
+    assert "frame-src 'self';" in csp, csp
+
+
+def test_the_console_still_writes_its_access_log(srv: Server) -> None:
+    """The scene's listener leaves the console's logging alone (uvicorn's stock config
+    with access_log off empties the shared uvicorn.access logger)."""
+    c, _ = _session(srv)
+    c.get("/api/v1/health?probe=scene-origin-log")
+    log = srv.log.read_text()
+    assert '"GET /api/v1/health?probe=scene-origin-log HTTP/1.1" 200' in log, log[-2000:]
 
 
 def test_the_scene_origin_serves_the_scene_only(srv: Server) -> None:
@@ -108,6 +138,7 @@ def _ws(url: str, origin: str, cookie: str | None, protocol: str = "") -> tuple[
 
 
 def test_the_scene_websocket_checks_the_origin_and_the_login(srv: Server) -> None:
+    """The WebSocket opens only from the scene's own origin, with the login."""
     c, port = _session(srv)
     scene = f"http://127.0.0.1:{port}"
     url = f"ws://127.0.0.1:{port}/viser/"
@@ -117,9 +148,28 @@ def test_the_scene_websocket_checks_the_origin_and_the_login(srv: Server) -> Non
     # another site's page, with the user's cookie: refused
     kind, what = _ws(url, "http://evil.example", cookie)
     assert kind in ("closed", "refused") and what in (1008, 403), (kind, what)
+    # the console's own origin and another port of the host: same site, so the browser
+    # sends the cookie; refused all the same (only the scene's frame opens it)
+    for origin in (f"http://127.0.0.1:{srv.port}", f"http://127.0.0.1:{port + 1}"):
+        kind, what = _ws(url, origin, cookie)
+        assert kind in ("closed", "refused") and what in (1008, 403), (origin, kind, what)
     # a client of another viser version: viser's own refusal comes through
     kind, what = _ws(url, scene, cookie, "viser-v0.0.0")
     assert (kind, what) == ("closed", 1002), (kind, what)
     # the right Origin without the login: refused
     kind, what = _ws(url, scene, None)
     assert kind in ("closed", "refused") and what in (1008, 403), (kind, what)
+
+
+def test_with_isolation_off_the_scene_is_framed_from_the_console(tmp_path) -> None:
+    d = tmp_path / "data"
+    seed_users(make_settings(d))
+    s = Server(d, FAKE, extra_env={"MNS_SCENE_ISOLATED": "0"}).start()
+    try:
+        c, port = _session(s, scene=False)
+        assert port is None
+        assert "frame-src 'self';" in c.get("/").headers["content-security-policy"]
+        r = c.get("/viser/")
+        assert r.status_code == 200 and r.headers["x-frame-options"] == "SAMEORIGIN"
+    finally:
+        s.stop()

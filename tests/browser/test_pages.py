@@ -278,6 +278,21 @@ def test_a_frozen_console_page_loses_its_lease(server: Server, login) -> None:  
     assert page.locator("#stop").is_enabled()  # and the page runs again
 
 
+def _scene_frame(page, new: bool = False):  # type: ignore[no-untyped-def]
+    """The scene's frame (with ``new``: only once its document is not the marked old one)."""
+    for f in page.frames:
+        if "/viser/" not in f.url:
+            continue
+        if not new:
+            return f
+        with contextlib.suppress(Exception):  # a document being replaced does not answer
+            if f.evaluate("() => document.readyState !== 'loading' && !window.__oldScene"):
+                return f
+    if not new:
+        raise AssertionError(f"no scene frame in {[f.url for f in page.frames]}")
+    return None
+
+
 def test_a_scene_reload_does_not_freeze_the_console(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     """The scene is framed from an origin of its own (app/scene_origin.py), so its work
     runs outside the console page's thread: reloading it while the page holds the lease
@@ -287,18 +302,20 @@ def test_a_scene_reload_does_not_freeze_the_console(server: Server, login) -> No
     _ready(server, "clinician")
     page = login("clinician", "/")
     _twin_ready(page)
-    frame = next(f for f in page.frames if "/viser/" in f.url)
     console_port = int(server.base.rsplit(":", 1)[1])
     scene_port = page.evaluate("() => Number(new URL(document.getElementById('twin').src).port)")
-    assert scene_port and scene_port != console_port, frame.url
+    assert scene_port and scene_port != console_port, _scene_frame(page).url
     page.click("#lease-take")
     _wait(lambda: page.locator("#lease-status").inner_text() == "Control: you", 10, "the lease")
     lease = server.state()["lease"]
     reloads = []
     for _ in range(2):
         t0 = time.monotonic()
+        _scene_frame(page).evaluate("() => { window.__oldScene = true; }")
         page.evaluate("() => { const f = document.getElementById('twin'); f.src = f.src; }")
-        time.sleep(1.0)  # the old scene goes away before the new one is awaited
+        # the new document, not the old canvas, is the one awaited (viser rewrites the
+        # frame's address, so a marker in the old document tells them apart)
+        _wait(lambda: _scene_frame(page, new=True), 30, "the scene's new document")
         _twin_ready(page)
         reloads.append(time.monotonic() - t0)
         # the same lease all along (one that lapsed and was taken again starts anew)
@@ -315,8 +332,9 @@ def test_a_scene_reload_does_not_freeze_the_console(server: Server, login) -> No
         window.__gapTimer = setInterval(() => { const n = performance.now();
           window.__gaps.push(n - last); last = n; }, 50); }"""
     )
-    scene = next(f for f in page.frames if "/viser/" in f.url)
-    scene.evaluate("() => { const t = performance.now(); while (performance.now() - t < 2000) {} }")
+    _scene_frame(page).evaluate(
+        "() => { const t = performance.now(); while (performance.now() - t < 2000) {} }"
+    )
     busy_gap_ms = page.evaluate(
         "() => { clearInterval(window.__gapTimer); return Math.max(...window.__gaps); }"
     )
