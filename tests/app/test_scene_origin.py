@@ -10,6 +10,8 @@ nothing but the scene, and the WebSocket checks the Origin.
 from __future__ import annotations
 
 import asyncio
+import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -173,3 +175,30 @@ def test_with_isolation_off_the_scene_is_framed_from_the_console(tmp_path) -> No
         assert r.status_code == 200 and r.headers["x-frame-options"] == "SAMEORIGIN"
     finally:
         s.stop()
+
+
+def test_a_scene_port_in_use_fails_the_start_and_ends_the_worker(tmp_path) -> None:
+    """A console whose scene cannot have its port does not start; the live-loop worker it
+    had started ends with it (no orphan process holding the last pose)."""
+    import socket
+
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    with socket.socket() as held:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        busy = held.getsockname()[1]
+        app = create_app(make_settings(tmp_path / "data", scene_port=busy))
+        with pytest.raises(
+            RuntimeError, match=f"cannot serve the 3D scene on 127.0.0.1 port {busy}"
+        ):
+            with TestClient(app):
+                pass
+    pid = app.state.worker.pid
+    assert pid is not None
+    deadline = time.monotonic() + 10
+    while Path(f"/proc/{pid}").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not Path(f"/proc/{pid}").exists(), f"the worker {pid} outlived the failed start"

@@ -135,7 +135,6 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         check=True,
     )
     port = _free_port()
-    env["MNS_PORT"] = str(port)  # the console's origin, which the scene's frame-ancestors name
     log = open(data / "server.log", "w")  # noqa: SIM115 - closed below
     proc = subprocess.Popen(
         [sys.executable, "-m", "uvicorn", "--factory", "tests.browser.server_app:make_app",
