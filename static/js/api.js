@@ -124,7 +124,33 @@ export const loginLease = { other: false };
 // thread has frozen (its STOP button and keys dead); while the page is visible, the worker
 // stops them when it has not heard from the page for `page_alive_limit_s`, and the
 // supervisor stops any motion a heartbeat timeout later (docs/reliability.md).
-export function keepPageAlive(worker) {
+// Start the page's telemetry and heartbeat worker (telemetry-worker.js) with the limits
+// of /ui/config (`cfg`, may be null): states go to onState(state, t); a heartbeat refused
+// because another login of this user holds the lease (409 while `holds()`) stops this
+// page claiming it and calls onOtherLogin(); any other refused heartbeat calls
+// onRefused(status).  The page's thread keeps telling the worker it is alive, and its
+// visibility, so a frozen or long-hidden page loses the lease.
+export function startTelemetryWorker(cfg, { onState, holds, onOtherLogin, onRefused = null }) {
+  const worker = new Worker("/static/js/telemetry-worker.js");
+  worker.onmessage = (ev) => {
+    const m = ev.data;
+    if (m.type === "state") onState(m.state, m.t);
+    else if (m.type === "heartbeat" && m.status === 409 && holds()) {
+      loginLease.other = true;  // the name holds it, not this login: stop claiming it
+      worker.postMessage({ cmd: "lease", held: false });
+      onOtherLogin();
+    } else if (m.type === "heartbeat" && !m.ok && m.status && m.status !== 200 && !loginLease.other && onRefused) onRefused(m.status);
+  };
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  worker.postMessage({ cmd: "start", wsUrl: `${proto}//${location.host}${EP.telemetry}`, heartbeatUrl: EP.heartbeat,
+    csrf: csrfToken(), hiddenLimitS: cfg ? cfg.hidden_heartbeat_limit_s : 60,
+    pageAliveLimitS: cfg ? cfg.page_alive_limit_s : 3, hidden: document.hidden });
+  document.addEventListener("visibilitychange", () => worker.postMessage({ cmd: "visibility", hidden: document.hidden }));
+  keepPageAlive(worker);
+  return worker;
+}
+
+function keepPageAlive(worker) {
   const tell = () => worker.postMessage({ cmd: "alive" });
   // the worker answers with the longest silences it saw, kept for the browser tests
   worker.addEventListener("message", (ev) => { if (ev.data && ev.data.type === "alive") window.mnsPageAlive = ev.data; });

@@ -1,7 +1,7 @@
 // The navigation console (clinician).  Directions in the world frame of CONTRACT.md:
 // +x patient right, +y anterior, +z head.  The API is SI; the page shows deg and mT.
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, keepPageAlive, fieldVector,
-  alarmWords, unit, norm, angleBetween, csrfToken, ApiError } from "./api.js";
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, fieldVector,
+  alarmWords, unit, norm, angleBetween, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
 const AXIAL = {
@@ -329,7 +329,6 @@ function wire() {
   $("vector-save").addEventListener("click", saveVector);
   $("vector-recall").addEventListener("click", recallVector);
   $("logout").addEventListener("click", (e) => { e.preventDefault(); logout(); });
-  document.addEventListener("visibilitychange", () => S.worker && S.worker.postMessage({ cmd: "visibility", hidden: document.hidden }));
 }
 
 // The scene from an origin of its own (another port of this host), so that its work runs
@@ -355,22 +354,15 @@ async function main() {
     $("hb-timeout").textContent = fmt(S.cfg.safety.heartbeat_timeout_s, 1);
     $("alive-limit").textContent = fmt(S.cfg.page_alive_limit_s, 0);
   }
-  const proto = location.protocol === "https:" ? "wss:" : "ws:";
-  S.worker = new Worker("/static/js/telemetry-worker.js");
-  S.worker.onmessage = (ev) => {
-    const m = ev.data;
-    if (m.type === "state") onState(m.state, m.t);
-    else if (m.type === "heartbeat" && m.status === 409 && holdLease()) {
-      loginLease.other = true;  // the name holds it, not this login: stop claiming it
-      S.worker.postMessage({ cmd: "lease", held: false });
+  S.worker = startTelemetryWorker(S.cfg, {
+    onState,
+    holds: holdLease,
+    onOtherLogin: () => {
       say($("lease-msg"), "Another login of yours is in control; take over to move control here.", "err");
       $("lease-takeover").classList.remove("hidden");
-    } else if (m.type === "heartbeat" && !m.ok && m.status && m.status !== 200 && !loginLease.other) say($("lease-msg"), `Heartbeat refused (HTTP ${m.status}).`, "err");
-  };
-  S.worker.postMessage({ cmd: "start", wsUrl: `${proto}//${location.host}${EP.telemetry}`, heartbeatUrl: EP.heartbeat,
-    csrf: csrfToken(), hiddenLimitS: S.cfg ? S.cfg.hidden_heartbeat_limit_s : 60,
-    pageAliveLimitS: S.cfg ? S.cfg.page_alive_limit_s : 3, hidden: document.hidden });
-  keepPageAlive(S.worker);
+    },
+    onRefused: (status) => say($("lease-msg"), `Heartbeat refused (HTTP ${status}).`, "err"),
+  });
   setInterval(staleTick, 50);
   setInterval(pollChoice, 300);
   choose(S.chosen);

@@ -1,6 +1,6 @@
 // The service jog page.  Joint units: zeta m (shown mm), theta and phi rad (shown deg).
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, keepPageAlive, jointValue,
-  csrfToken, ApiError } from "./api.js";
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, jointValue,
+  ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
 const JOG_ROLES = ["service", "admin"];
@@ -238,7 +238,7 @@ function wire() {
     b.addEventListener("contextmenu", (ev) => ev.preventDefault());
   }
   window.addEventListener("blur", () => endJog("window lost focus"));
-  document.addEventListener("visibilitychange", () => { if (document.hidden) endJog("page hidden"); S.worker && S.worker.postMessage({ cmd: "visibility", hidden: document.hidden }); });
+  document.addEventListener("visibilitychange", () => { if (document.hidden) endJog("page hidden"); });
   $("step-neg").addEventListener("click", () => stepJog(-1));
   $("step-pos").addEventListener("click", () => stepJog(1));
   $("speed").addEventListener("input", () => { const { j } = sel(); $("speed-value").textContent = `${fmt(speedSI() * scale(j), 1)} ${unitOf(j)}/s`; });
@@ -278,22 +278,14 @@ async function main() {
     $("alive-limit").textContent = fmt(S.cfg.page_alive_limit_s, 0);
   }
   onJointChange();
-  const proto = location.protocol === "https:" ? "wss:" : "ws:";
-  S.worker = new Worker("/static/js/telemetry-worker.js");
-  S.worker.onmessage = (ev) => {
-    const m = ev.data;
-    if (m.type === "state") onState(m.state, m.t);
-    else if (m.type === "heartbeat" && m.status === 409 && holdsLease(S.state, S.me)) {
-      loginLease.other = true;  // the name holds it, not this login: stop claiming it
-      S.worker.postMessage({ cmd: "lease", held: false });
+  S.worker = startTelemetryWorker(S.cfg, {
+    onState,
+    holds: () => holdsLease(S.state, S.me),
+    onOtherLogin: () => {
       say($("jog-msg"), "Another login of yours is in control; take over to move control here.", "err");
       $("lease-takeover").classList.remove("hidden");
-    }
-  };
-  S.worker.postMessage({ cmd: "start", wsUrl: `${proto}//${location.host}${EP.telemetry}`, heartbeatUrl: EP.heartbeat,
-    csrf: csrfToken(), hiddenLimitS: S.cfg ? S.cfg.hidden_heartbeat_limit_s : 60,
-    pageAliveLimitS: S.cfg ? S.cfg.page_alive_limit_s : 3, hidden: document.hidden });
-  keepPageAlive(S.worker);
+    },
+  });
   setInterval(staleTick, 50);
   setInterval(refreshPlots, 100);
   refreshControls();
