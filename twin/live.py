@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from servo import kernel as K
 from servo.config import ZetaPhiBound
@@ -351,37 +352,90 @@ class Jog:
     def sample_with(
         self, t: np.ndarray, twin: LiveTwin
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        n = t.size
-        dt = twin.period_s
-        r = np.empty((n, 6))
-        rd = np.zeros((n, 6))
-        rdd = np.zeros((n, 6))
-        lo, hi, zone = (
-            twin.soft_lo[self.index],
-            twin.soft_hi[self.index],
-            twin.slow_zone[self.index],
+        """References at the servo ticks ``t`` (one planner block), stepping the jog."""
+        zb = twin.cfg.manipulator.zeta_phi_bound
+        i = int(self.index)
+        # every argument as the one compiled signature (a new one would compile mid-loop)
+        r, rd, rdd, v = jog_kernel(
+            np.ascontiguousarray(t, dtype=np.float64),
+            float(self.expires),
+            float(self.velocity),
+            float(self.a_max),
+            float(self.v),
+            np.ascontiguousarray(self.r, dtype=np.float64),
+            i,
+            float(twin.period_s),
+            float(twin.soft_lo[i]),
+            float(twin.soft_hi[i]),
+            float(twin.slow_zone[i]),
+            float(twin.slow_zone[0]),
+            float(zb.zeta_max_at_phi0),
+            float(zb.drop / (1.0 - math.cos(zb.phi_ref))),
         )
-        pos = self.r.copy()
-        for k in range(n):
-            target = self.velocity if t[k] < self.expires else 0.0
-            x = pos[self.index]
-            # slow down near the soft limits: |v| <= v_jog * distance / zone
-            if target > 0:
-                target = min(target, abs(self.velocity) * max(hi - x, 0.0) / zone)
-            elif target < 0:
-                target = max(target, -abs(self.velocity) * max(x - lo, 0.0) / zone)
-            target = twin.bound_jog(self.index, pos, target)
-            dv = np.clip(target - self.v, -self.a_max * dt, self.a_max * dt)
-            self.v += dv
-            pos[self.index] = min(max(x + self.v * dt, lo), hi)
-            r[k] = pos
-            rd[k, self.index] = self.v
-            rdd[k, self.index] = dv / dt
-        self.r = pos
+        self.v = float(v)
+        self.r = r[-1].copy()
         return r, rd, rdd
 
     def finished(self, t: float) -> bool:
         return t >= self.expires and abs(self.v) < 1e-12
+
+
+@njit(cache=True, nogil=True)
+def jog_kernel(
+    t: np.ndarray,
+    expires: float,
+    velocity: float,
+    a_max: float,
+    v: float,
+    r0: np.ndarray,
+    index: int,
+    dt: float,
+    lo: float,
+    hi: float,
+    zone: float,
+    zeta_zone: float,
+    zeta_max0: float,
+    drop_gain: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """A velocity jog of joint ``index`` (of the six) over the ticks ``t``: the velocity
+    ramps at ``a_max`` toward ``velocity`` until ``expires``, then to 0.  Near the soft
+    limits [lo, hi] it slows as |v| <= |velocity| * distance / ``zone``, and the position
+    is clipped to them.  The zeta-phi bound (req. (vi)), zeta <= zeta_max0 - drop_gain
+    (1 - cos phi): a zeta jog up slows as margin / ``zeta_zone``, and within ``zeta_zone``
+    of it a phi jog only moves toward phi = 0 at full speed (away from 0 it slows with
+    the margin).  Returns r, r-dot, r-ddot (n, 6) and the final velocity.  Compiled:
+    this runs once per planner block of the live loop (the Python loop it replaced took
+    0.33 ms of a 20 ms block, more than the rest of a jog's block but the servo kernel)."""
+    n = t.size
+    r = np.empty((n, 6))
+    rd = np.zeros((n, 6))
+    rdd = np.zeros((n, 6))
+    pos = r0.copy()
+    m, j = index // 3, index % 3
+    speed = abs(velocity)
+    for k in range(n):
+        target = velocity if t[k] < expires else 0.0
+        x = pos[index]
+        # slow down near the soft limits: |v| <= v_jog * distance / zone
+        if target > 0.0:
+            target = min(target, speed * max(hi - x, 0.0) / zone)
+        elif target < 0.0:
+            target = max(target, -speed * max(x - lo, 0.0) / zone)
+        # the zeta-phi bound: margin to zeta_max(phi), metres
+        phi = pos[3 * m + 2]
+        margin = zeta_max0 - drop_gain * (1.0 - math.cos(phi)) - pos[3 * m]
+        if j == 0 and target > 0.0:
+            target = min(target, max(margin, 0.0) / zeta_zone * abs(target))
+        elif j == 2 and margin < zeta_zone and phi * target > 0.0:
+            # phi moving away from 0 lowers the bound: slowed with the margin
+            target = target * max(margin, 0.0) / zeta_zone
+        dv = min(max(target - v, -a_max * dt), a_max * dt)
+        v += dv
+        pos[index] = min(max(x + v * dt, lo), hi)
+        r[k] = pos
+        rd[k, index] = v
+        rdd[k, index] = dv / dt
+    return r, rd, rdd, v
 
 
 @dataclass
@@ -614,7 +668,7 @@ class LiveTwin:
     # ---- planning --------------------------------------------------------------------------
     def warm_up(self) -> None:
         """Run once what the loop and the planner call, before the clock starts: the
-        magnetics at both depths, the PVT interpolation and a field plan (30 deg from the
+        magnetics at both depths, the PVT interpolation, the jog and a field plan (30 deg from the
         field here; refused or not, it loads the IK and the path planner).  Numba loads
         compiled code from its
         cache under a process-wide lock, so a first plan on the planning thread would
@@ -623,6 +677,7 @@ class LiveTwin:
         nothing."""
         self.coupling.warm_up()
         r = self.ref_r.copy()
+        Jog(0, 0.0, 0.0, 1.0, r.copy()).sample_with(np.array([self.time_s]), self)
         PVTPath(np.array([0.0, 1.0]), np.stack([r, r]), np.zeros((2, 6))).sample(np.array([0.5]))
         b = field_at(self.cfg, self.ref_r.reshape(2, 3), np.asarray(self.cfg.target.point_m))
         d = b / max(float(np.linalg.norm(b)), 1e-12)
@@ -783,20 +838,6 @@ class LiveTwin:
                 np.stack([self.ref_v, np.zeros(6)]),
             )
             self._set_mode("moving")
-
-    def bound_jog(self, index: int, pos: np.ndarray, target_v: float) -> float:
-        """Limit a jog velocity so the zeta-phi bound (req. (vi)) is never crossed."""
-        m, j = divmod(index, 3)
-        zb = self.cfg.manipulator.zeta_phi_bound
-        zeta, phi = pos[3 * m], pos[3 * m + 2]
-        margin = zb.zeta_max(phi) - zeta
-        if j == 0 and target_v > 0:
-            return min(target_v, max(margin, 0.0) / self.slow_zone[0] * abs(target_v))
-        if j == 2 and margin < self.slow_zone[0]:
-            # phi moving away from 0 lowers the bound: allow only motion toward phi = 0
-            if phi * target_v > 0:
-                return target_v * max(margin, 0.0) / self.slow_zone[0]
-        return target_v
 
     # ---- experiments on the live machine --------------------------------------------------
     def start_experiment(

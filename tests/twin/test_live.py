@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from twin.live import LiveTwin, Unreachable
+from twin.live import Jog, LiveTwin, Unreachable
 
 DEG = math.pi / 180
 
@@ -302,6 +302,69 @@ def test_velocity_jog_lasts_200_ms_unless_repeated(twin):
     assert abs(th["velocity"]) < 1e-3
     assert twin.mode == "ready"
     assert 0.02 < th["position"] < 0.2 * 0.2 + 0.02
+
+
+def _jog_reference(jog: Jog, t: np.ndarray, twin: LiveTwin) -> tuple[np.ndarray, ...]:
+    """The jog as written plainly in Python (the loop the compiled kernel replaced), with
+    the zeta-phi bound from the config's own ZetaPhiBound.zeta_max."""
+    zb = twin.cfg.manipulator.zeta_phi_bound
+    dt, i = twin.period_s, jog.index
+    m, j = divmod(i, 3)
+    lo, hi, zone, zzone = twin.soft_lo[i], twin.soft_hi[i], twin.slow_zone[i], twin.slow_zone[0]
+    r, rd, rdd = np.empty((t.size, 6)), np.zeros((t.size, 6)), np.zeros((t.size, 6))
+    pos, v = jog.r.copy(), jog.v
+    for k in range(t.size):
+        target = jog.velocity if t[k] < jog.expires else 0.0
+        x = pos[i]
+        if target > 0:
+            target = min(target, abs(jog.velocity) * max(hi - x, 0.0) / zone)
+        elif target < 0:
+            target = max(target, -abs(jog.velocity) * max(x - lo, 0.0) / zone)
+        margin = zb.zeta_max(pos[3 * m + 2]) - pos[3 * m]
+        if j == 0 and target > 0:
+            target = min(target, max(margin, 0.0) / zzone * abs(target))
+        elif j == 2 and margin < zzone and pos[3 * m + 2] * target > 0:
+            target = target * max(margin, 0.0) / zzone
+        dv = float(np.clip(target - v, -jog.a_max * dt, jog.a_max * dt))
+        v += dv
+        pos[i] = min(max(x + v * dt, lo), hi)
+        r[k], rd[k, i], rdd[k, i] = pos, v, dv / dt
+    return r, rd, rdd, v
+
+
+def test_the_compiled_jog_is_the_plain_one(twin):
+    """The jog kernel against the plain loop: random joints, speeds and starts, near the
+    soft limits and near the zeta-phi bound, over blocks that end mid-ramp and expire."""
+    rng = np.random.default_rng(7)
+    zb = twin.cfg.manipulator.zeta_phi_bound
+    n = twin.planner_ticks
+    near = 0
+    for case in range(300):
+        i = int(rng.integers(6))
+        pos = rng.uniform(twin.soft_lo, twin.soft_hi)
+        m = i // 3
+        if case % 3 == 0:  # zeta close under its bound (at this phi)
+            pos[3 * m] = zb.zeta_max(pos[3 * m + 2]) - rng.uniform(0.0, 2 * twin.slow_zone[0])
+        elif case % 3 == 1:  # close to a soft limit
+            edge = twin.soft_hi[i] if rng.random() < 0.5 else twin.soft_lo[i]
+            pos[i] = edge - np.sign(edge - pos[i]) * rng.uniform(0.0, 2 * twin.slow_zone[i])
+            pos[i] = min(max(pos[i], twin.soft_lo[i]), twin.soft_hi[i])
+        v_jog = float(rng.uniform(-1.0, 1.0) * twin.v_jog[i])
+        t0 = float(rng.uniform(0, 5))
+        jog = Jog(i, v_jog, t0 + float(rng.uniform(0, 0.05)), float(twin.a_max[i]), pos.copy(),
+                  float(rng.uniform(-0.5, 0.5) * abs(v_jog)))  # fmt: skip
+        plain = Jog(jog.index, jog.velocity, jog.expires, jog.a_max, jog.r.copy(), jog.v)
+        for block in range(3):
+            t = t0 + twin.period_s * np.arange(1 + block * n, 1 + (block + 1) * n)
+            r, rd, rdd = jog.sample_with(t, twin)
+            r0, rd0, rdd0, v0 = _jog_reference(plain, t, twin)
+            plain.r, plain.v = r0[-1].copy(), v0
+            np.testing.assert_allclose(r, r0, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(rd, rd0, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(rdd, rdd0, rtol=0, atol=1e-9)
+            assert jog.v == pytest.approx(v0, abs=1e-12)
+        near += int(case % 3 == 0 and i % 3 in (0, 2))
+    assert near > 50  # the bound's branches were exercised
 
 
 def test_stop_within_v_over_a_plus_detection(twin, suite_cfg):
