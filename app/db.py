@@ -5,14 +5,16 @@ returns, so a row appended before an answer survives a SIGKILL right after it.  
 writing connection per process, guarded by a lock (FastAPI runs sync code in a thread
 pool), and one reading connection per thread for :meth:`Database.query`: in
 WAL a reader never waits for a writer, so the login check that every request (STOP
-included) makes on the event loop never waits behind an audit row's fsync on a slow
-disk.
+included) makes never waits behind an audit row's fsync on a slow disk.  The web
+process reads on threads of their own (:meth:`Database.read`, with a bounded wait), never
+on the event loop: a read stuck on a disk holds up its own request, not STOP.
 
 Fault injection (``MNS_FAULT_INJECTION=1`` servers only, docs/reliability.md): with
 ``fail_audit_writes`` set, every write to the ``audit`` table raises
 ``sqlite3.OperationalError`` as a failing disk would; the other tables keep working so
 the test isolates the audit path.  ``hold_writes(seconds)`` holds the writing
-connection as a write stuck on a slow disk would.
+connection as a write stuck on a slow disk would; ``hold_reads(seconds)`` makes every
+read wait as on a disk whose reads hang.
 """
 
 from __future__ import annotations
@@ -106,6 +108,11 @@ class Database:
         #: the event loop nor in its shared thread pool: a disk that hangs holds up this
         #: thread only (:meth:`run`)
         self.writes = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mns-db-write")
+        #: the web process's reads (:meth:`read`): a few threads, so one long read (an
+        #: audit search) does not queue the login checks
+        self.reads = ThreadPoolExecutor(max_workers=4, thread_name_prefix="mns-db-read")
+        #: fault injection: reads wait until this time (monotonic; :meth:`hold_reads`)
+        self._reads_held_until = 0.0
 
     def _reader(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
@@ -151,6 +158,9 @@ class Database:
     def query(self, sql: str, params: Iterable[Any] = ()) -> list[dict[str, Any]]:
         """A read, on this thread's reading connection: it waits for no write in
         progress and no other thread's read (and cannot write: ``query_only``)."""
+        held = self._reads_held_until - time.monotonic()
+        if held > 0.0:  # fault injection: a disk whose reads hang
+            time.sleep(held)
         rows = self._reader().execute(sql, tuple(params)).fetchall()
         return [dict(r) for r in rows]
 
@@ -159,9 +169,22 @@ class Database:
         loop = asyncio.get_running_loop()
         return await loop.run_in_executor(self.writes, functools.partial(fn, *args, **kw))
 
+    async def read(self, fn: Callable[..., Any], *args: Any, wait_s: float | None = None) -> Any:
+        """``fn(*args)`` (a read) on a reading thread, awaited; with ``wait_s``, at most
+        that long (then :class:`TimeoutError`; the read goes on in its thread)."""
+        fut = asyncio.get_running_loop().run_in_executor(self.reads, functools.partial(fn, *args))
+        if wait_s is None:
+            return await fut
+        return await asyncio.wait_for(asyncio.shield(fut), wait_s)
+
+    def hold_reads(self, seconds: float) -> None:
+        """Fault injection: every read started in the next ``seconds`` waits until then."""
+        self._reads_held_until = time.monotonic() + seconds
+
     def close(self) -> None:
         """Write what was queued, then close (call it off the event loop: the queue may
         wait for the disk)."""
+        self.reads.shutdown(wait=False, cancel_futures=True)  # a read stuck on the disk
         self.writes.shutdown(wait=True)
         with self._readers_lock:
             readers, self._readers = self._readers, {}

@@ -73,9 +73,14 @@ AppSettings = Annotated[Settings, Depends(get_settings)]
 #: the role each user had at their last successful lookup in this process, for a STOP
 #: when the user table cannot be read (:func:`resolve_user`)
 _KNOWN_ROLES: dict[str, str] = {}
+#: how long a login check waits for the user table (a read on a thread of its own,
+#: app/db.py) before it answers 503 ``storage_unavailable``; a STOP waits this long at
+#: most, then goes on with the role last seen
+USER_READ_WAIT_S = 0.5
+STOP_USER_READ_WAIT_S = 0.05
 
 
-def resolve_user(
+async def resolve_user(
     settings: Settings,
     db: Database,
     bearer: str | None,
@@ -86,10 +91,13 @@ def resolve_user(
 ) -> tuple[User, dict[str, Any], str]:
     """(user, claims, "bearer"|"cookie") or raises ApiError 401.
 
-    The user table is read on its own connection (app/db.py), so this never waits for an
-    audit write.  If it cannot be read at all, a request is refused 503 ``storage_unavailable``,
-    except a STOP (``for_stop``): a validly signed login is enough to stop the machine,
-    and it is audited under the role its user had when last seen ("unknown" if never).
+    The user table is read on a reading thread with its own connection (app/db.py), so
+    this never waits for an audit write, and a read that the disk holds up holds up this
+    request only, never the event loop.  If it cannot be read (an error, or no answer
+    within ``USER_READ_WAIT_S``), a request is refused 503 ``storage_unavailable``, except
+    a STOP (``for_stop``, which waits ``STOP_USER_READ_WAIT_S`` at most): a validly signed
+    login is enough to stop the machine, and it is audited under the role its user had
+    when last seen ("unknown" if never).
     """
     if bearer:
         token, kind, via = bearer, "access", "bearer"
@@ -102,14 +110,18 @@ def resolve_user(
     except AuthError as exc:
         raise ApiError(401, exc.code, exc.message) from exc
     name = str(claims["sub"])
+    wait_s = STOP_USER_READ_WAIT_S if for_stop else USER_READ_WAIT_S
     try:
-        user = get_user(db, name)
-    except sqlite3.Error as exc:
+        user = await db.read(get_user, db, name, wait_s=wait_s)
+    except (sqlite3.Error, TimeoutError) as exc:
         if not for_stop:
+            why = (
+                f"does not answer within {wait_s:.1f} s"
+                if isinstance(exc, TimeoutError)
+                else f"cannot be read ({exc})"
+            )
             raise ApiError(
-                503,
-                "storage_unavailable",
-                f"the user database cannot be read ({exc}); STOP still works",
+                503, "storage_unavailable", f"the user database {why}; STOP still works"
             ) from exc
         user = User(name, _KNOWN_ROLES.get(name, "unknown"))
     if user is None:
@@ -119,11 +131,11 @@ def resolve_user(
     return replace(user, login=str(claims.get("sid") or claims.get("jti") or "")), claims, via
 
 
-def _authenticate(
+async def _authenticate(
     request: Request, bearer: str | None, leeway_s: float, csrf: bool, for_stop: bool = False
 ) -> User:
     settings: Settings = request.app.state.settings
-    user, claims, via = resolve_user(
+    user, claims, via = await resolve_user(
         settings,
         request.app.state.db,
         bearer,
@@ -140,7 +152,7 @@ def _authenticate(
 
 
 async def current_user(request: Request, bearer: Annotated[str | None, Depends(oauth2)]) -> User:
-    return _authenticate(request, bearer, 0.0, csrf=True)
+    return await _authenticate(request, bearer, 0.0, csrf=True)
 
 
 async def stop_user(request: Request, bearer: Annotated[str | None, Depends(oauth2)]) -> User:
@@ -148,7 +160,7 @@ async def stop_user(request: Request, bearer: Annotated[str | None, Depends(oaut
     forged stop is a nuisance (audited), a refused one a hazard.  SameSite=Strict on the
     cookie keeps other sites from sending it anyway."""
     grace = request.app.state.settings.stop_grace_s
-    return _authenticate(request, bearer, grace, csrf=False, for_stop=True)
+    return await _authenticate(request, bearer, grace, csrf=False, for_stop=True)
 
 
 CurrentUser = Annotated[User, Depends(current_user)]

@@ -98,7 +98,7 @@ async def refresh(
     bearer: Annotated[str | None, Depends(oauth2)],
 ) -> TokenOut:
     """A fresh bearer token for a valid (unexpired) bearer token or session."""
-    user, _, _ = resolve_user(settings, db, bearer, request.cookies.get(SESSION_COOKIE))
+    user, _, _ = await resolve_user(settings, db, bearer, request.cookies.get(SESSION_COOKIE))
     tok, exp = auth.make_token(
         settings.signing_key(), user, "access", settings.token_expire_s, sid=user.login
     )  # the same login: a lease it holds stays its own

@@ -69,10 +69,11 @@ async def heartbeat(user: Operator, worker: Live) -> Any:
 
 
 class FaultIn(Strict):
-    fault: Literal["stall", "audit_write_failure", "slow_disk"] = Field(
+    fault: Literal["stall", "audit_write_failure", "slow_disk", "slow_reads"] = Field(
         description="stall: the live loop does not run for `seconds`; audit_write_failure: "
         "writes to the audit table fail (web process and worker) while `on`; slow_disk: "
-        "database writes (web process and worker) hang for `seconds`"
+        "database writes (web process and worker) hang for `seconds`; slow_reads: the web "
+        "process's database reads hang for `seconds`"
     )
     seconds: float = Field(default=0.0, ge=0.0, le=MAX_STALL_S, allow_inf_nan=False)
     on: bool = True
@@ -111,6 +112,12 @@ async def fault_injection(
         res = await call_worker(worker, "inject", params)
         await run_in_threadpool(db.hold_writes, body.seconds)
         return res
+    if body.fault == "slow_reads":
+        if not 0.0 < body.seconds:
+            raise ApiError(422, "invalid", "slow_reads needs seconds > 0")
+        await au.ok(params, f"fault injection: database reads hang for {body.seconds:.3f} s")
+        db.hold_reads(body.seconds)  # the worker does not read: only the web process
+        return {"injected": "slow_reads", "seconds": body.seconds}
     res = await call_worker(worker, "inject", params)
     await au.ok(params, f"fault injection: loop stall of {body.seconds:.3f} s")
     return res

@@ -83,7 +83,7 @@ async def telemetry(ws: WebSocket) -> None:
             raise ApiError(403, "forbidden", "origin not allowed")
         if bearer is None and ws.headers.get("origin") is None:
             raise ApiError(401, "not_authenticated", "a script must send a bearer token")
-        user, claims, _ = resolve_user(
+        user, claims, _ = await resolve_user(
             settings, ws.app.state.db, bearer, ws.cookies.get(SESSION_COOKIE)
         )
     except ApiError as exc:

@@ -35,7 +35,9 @@ class VectorOut(BaseModel):
 
 @router.get("", response_model=list[VectorOut], responses=errors(401))
 async def list_vectors(user: CurrentUser, db: Db) -> list[VectorOut]:
-    rows = db.query("SELECT name, direction, magnitude_T, created_by FROM vectors ORDER BY name")
+    rows = await db.read(
+        db.query, "SELECT name, direction, magnitude_T, created_by FROM vectors ORDER BY name"
+    )
     return [VectorOut(**{**r, "direction": json.loads(r["direction"])}) for r in rows]
 
 

@@ -74,7 +74,7 @@ _HOP = {
 
 
 # ------------------------------------------------------------------------------ auth
-def _default_user(conn: HTTPConnection, csrf: bool) -> Any:
+async def _default_user(conn: HTTPConnection, csrf: bool) -> Any:
     """The user of the session cookie (and, with ``csrf``, the matching X-CSRF-Token)."""
     from app import deps
     from app.errors import ApiError
@@ -83,7 +83,9 @@ def _default_user(conn: HTTPConnection, csrf: bool) -> Any:
     if not token:
         return None
     try:
-        user, claims, _ = deps.resolve_user(conn.app.state.settings, conn.app.state.db, None, token)
+        user, claims, _ = await deps.resolve_user(
+            conn.app.state.settings, conn.app.state.db, None, token
+        )
     except ApiError:
         return None
     if csrf:

@@ -541,6 +541,49 @@ def test_slow_disk_holds_up_neither_stop_nor_heartbeats(c: Client, a_max) -> Non
         hb.stop()
 
 
+def test_slow_reads_hold_up_no_stop(c: Client, a_max) -> None:
+    """The web process's database reads hang for 2 s, as on a disk that does not answer
+    them: the login checks wait on their reading threads, never on the event loop, so a
+    STOP is executed and answered at once (its check waits 0.05 s at most, then goes on
+    with the role last seen), while the heartbeats' checks, which cannot confirm their
+    user, are refused 503 ``storage_unavailable`` after 0.5 s each."""
+    hb = Heartbeats(c, "cli").start()
+    try:
+        m = _start_move(c, hb, 1.0, min_eta_s=1.5)
+        rec_id = m["recording"]  # the lease lapses meanwhile, and its session's recording ends
+        c.inject(fault="slow_reads", seconds=2.0)
+        t_stop = time.monotonic()
+        r = c.post("obs", "/stop")
+        stop_rtt = time.monotonic() - t_stop
+        assert r.status_code == 200 and r.json()["latched"] is True, r.text
+        assert stop_rtt < 0.5, stop_rtt  # 0.05 s for the read at most, and the request
+        t_health = time.monotonic()
+        assert c.http.get(c.base + "/health").status_code == 200  # the event loop is free
+        health_s = time.monotonic() - t_health
+        assert health_s < 0.3, health_s
+        time.sleep(1.0)  # heartbeats meanwhile: refused after their 0.5 s wait
+        refused = [st for t, st, _ in hb.sent if t > t_stop and st == 503]
+        assert refused, hb.sent[-5:]
+        s = _after_stop(c, m["time_s"])  # polls through the 503s until the disk answers
+        ls = s["last_stop"]
+        assert ls["reason"] == "STOP by obs", ls
+        assert ls["stopping_time_s"] <= ls["planned_stopping_time_s"] + 0.02, ls
+        assert s["lease"] is None and any("lease of cli lost" in a for a in s["alarms"])
+        c.wait(lambda s: any(r["action"] == "POST /stop" for r in c.audit()[:20]), 10)
+        row = next(r for r in c.audit()[:20] if r["action"] == "POST /stop")
+        assert row["user"] == "obs" and row["role"] == "observer", row
+        dev = _deviation(c, s, a_max, rec_id)
+        assert dev.rad <= DEV_RAD and dev.m <= DEV_M, dev
+        report(
+            "slow reads",
+            heartbeats_refused_503=len(refused),
+            health_answer_s=round(health_s, 3),
+            **_stop_figures(stop_rtt, ls, dev),
+        )
+    finally:
+        hb.stop()
+
+
 # ---- worker crash (last: the worker restarts) -------------------------------------------------
 def test_worker_crash_is_detected_and_comes_back_stopped(c: Client, srv) -> None:
     hb = Heartbeats(c, "cli").start()

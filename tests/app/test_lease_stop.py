@@ -190,6 +190,40 @@ def test_stop_does_not_wait_behind_a_slow_audit_write(api: Api) -> None:
     assert abs((at - sent_utc).total_seconds()) < 0.5, (row["time_utc"], sent_utc)
 
 
+def test_stop_does_not_wait_for_reads_the_disk_holds_up(api: Api) -> None:
+    """Reads that hang (a disk that does not answer them) hold up only the requests that
+    read, on their reading threads, never the event loop: a STOP is executed and
+    answered at once (its login check waits 0.05 s at most, then goes on with the role
+    last seen), /health answers, and a request that needs the user table gets 503
+    ``storage_unavailable`` after 0.5 s.  Before, the login check read on the event loop,
+    and one read held every request, STOP included, for as long as the disk did."""
+    db = api.app.state.db
+    assert api.state("cli")  # cli seen: its role is known to the process
+    db.hold_reads(3.0)
+    try:
+        t0 = time.monotonic()
+        r = api.post("cli", "/stop")
+        stop_s = time.monotonic() - t0
+        assert r.status_code == 200 and r.json()["latched"] is True, r.text
+        t0 = time.monotonic()
+        assert api.c.get("/api/v1/health").status_code == 200
+        health_s = time.monotonic() - t0
+        t0 = time.monotonic()
+        r = api.get("cli", "/state")
+        state_s = time.monotonic() - t0
+        assert r.status_code == 503 and r.json()["detail"]["code"] == "storage_unavailable"
+        assert "does not answer within 0.5 s; STOP still works" in r.json()["detail"]["message"]
+    finally:
+        db.hold_reads(0.0)
+    assert stop_s < 0.5, stop_s  # 0.05 s for the read at most, the rest is the request
+    assert health_s < 0.5, health_s
+    assert 0.45 < state_s < 2.0, state_s
+    time.sleep(3.0)  # the held reads finish
+    assert api.state("cli")["stop_latched"]
+    api.wait(lambda s: bool(api.audit(who="cli", action="/stop")))
+    assert api.audit(who="cli", action="/stop")[0]["role"] == "clinician"
+
+
 def test_stop_works_when_the_user_table_cannot_be_read(api: Api, monkeypatch) -> None:
     """A validly signed login stops the machine even if the user table cannot be read;
     anything else is a 503 that says STOP still works."""
