@@ -6,8 +6,10 @@ writing connection per process, guarded by a lock (FastAPI runs sync code in a t
 pool), and one reading connection per thread for :meth:`Database.query`: in
 WAL a reader never waits for a writer, so the login check that every request (STOP
 included) makes never waits behind an audit row's fsync on a slow disk.  The web
-process reads on threads of their own (:meth:`Database.read`, with a bounded wait), never
-on the event loop: a read stuck on a disk holds up its own request, not STOP.
+process's login checks read on two threads of their own (:meth:`Database.read`, with a
+bounded wait), never on the event loop nor behind the long reads (audit searches,
+recording lists: Starlette's thread pool): a read stuck on a disk holds up requests,
+never the event loop, and a STOP never more than 0.05 s.
 
 Fault injection (``MNS_FAULT_INJECTION=1`` servers only, docs/reliability.md): with
 ``fail_audit_writes`` set, every write to the ``audit`` table raises
@@ -94,8 +96,7 @@ class Database:
         with self._lock:
             self._conn.executescript(SCHEMA)
         # reads: one query-only connection per thread (created on first use), so a long
-        # read in a thread pool (an audit search) never holds up the login check that
-        # runs on the event loop
+        # read in a thread pool (an audit search) never holds up a login check
         self._local = threading.local()
         self._readers: dict[threading.Thread, sqlite3.Connection] = {}
         self._readers_lock = threading.Lock()
@@ -108,9 +109,9 @@ class Database:
         #: the event loop nor in its shared thread pool: a disk that hangs holds up this
         #: thread only (:meth:`run`)
         self.writes = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mns-db-write")
-        #: the web process's reads (:meth:`read`): a few threads, so one long read (an
-        #: audit search) does not queue the login checks
-        self.reads = ThreadPoolExecutor(max_workers=4, thread_name_prefix="mns-db-read")
+        #: the login checks' reads (:meth:`read`): point queries only, so that no long
+        #: read (those run in Starlette's thread pool) queues a heartbeat's check
+        self.reads = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mns-db-login")
         #: fault injection: reads wait until this time (monotonic; :meth:`hold_reads`)
         self._reads_held_until = 0.0
 
@@ -170,12 +171,23 @@ class Database:
         return await loop.run_in_executor(self.writes, functools.partial(fn, *args, **kw))
 
     async def read(self, fn: Callable[..., Any], *args: Any, wait_s: float | None = None) -> Any:
-        """``fn(*args)`` (a read) on a reading thread, awaited; with ``wait_s``, at most
-        that long (then :class:`TimeoutError`; the read goes on in its thread)."""
-        fut = asyncio.get_running_loop().run_in_executor(self.reads, functools.partial(fn, *args))
-        if wait_s is None:
-            return await fut
-        return await asyncio.wait_for(asyncio.shield(fut), wait_s)
+        """``fn(*args)``, a short read (a login check's), on a reading thread of its own,
+        awaited; with ``wait_s``, at most that long, then :class:`TimeoutError` (a read
+        that had not started is dropped, one that had finishes in its thread).  A closed
+        database raises ``sqlite3.OperationalError``, as a failing one would."""
+        loop = asyncio.get_running_loop()
+        try:
+            fut = loop.run_in_executor(self.reads, functools.partial(fn, *args))
+        except RuntimeError as exc:  # shut down: after close()
+            raise sqlite3.OperationalError("the database is closed") from exc
+        try:
+            return await (fut if wait_s is None else asyncio.wait_for(fut, wait_s))
+        except asyncio.CancelledError:
+            task = asyncio.current_task()
+            if task is not None and task.cancelling():
+                raise  # this request was cancelled
+            # the read was, by close(): not this request's doing
+            raise sqlite3.OperationalError("the database is closed") from None
 
     def hold_reads(self, seconds: float) -> None:
         """Fault injection: every read started in the next ``seconds`` waits until then."""
@@ -184,7 +196,9 @@ class Database:
     def close(self) -> None:
         """Write what was queued, then close (call it off the event loop: the queue may
         wait for the disk)."""
-        self.reads.shutdown(wait=False, cancel_futures=True)  # a read stuck on the disk
+        # reads not started are dropped; a running one is waited for (as the writes are:
+        # close waits for the disk), so no connection is closed under a read
+        self.reads.shutdown(wait=True, cancel_futures=True)
         self.writes.shutdown(wait=True)
         with self._readers_lock:
             readers, self._readers = self._readers, {}

@@ -80,6 +80,11 @@ USER_READ_WAIT_S = 0.5
 STOP_USER_READ_WAIT_S = 0.05
 
 
+def forget_user(name: str) -> None:
+    """A deleted user's role is no longer the one a STOP falls back to."""
+    _KNOWN_ROLES.pop(name, None)
+
+
 async def resolve_user(
     settings: Settings,
     db: Database,
@@ -125,7 +130,7 @@ async def resolve_user(
             ) from exc
         user = User(name, _KNOWN_ROLES.get(name, "unknown"))
     if user is None:
-        _KNOWN_ROLES.pop(name, None)
+        forget_user(name)
         raise ApiError(401, "not_authenticated", "this user no longer exists")
     _KNOWN_ROLES[name] = user.role
     return replace(user, login=str(claims.get("sid") or claims.get("jti") or "")), claims, via

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import functools
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
 from pydantic import BaseModel, Field
+from starlette.concurrency import run_in_threadpool
 
 from app import audit
 from app.deps import Db, ServiceOrAdmin
@@ -43,8 +43,8 @@ async def get_audit(
     who: Annotated[str | None, Query(max_length=64, description="only this user")] = None,
     action: Annotated[str | None, Query(max_length=64, description="action contains")] = None,
 ) -> AuditPage:
-    rows = await db.read(
-        functools.partial(audit.page, db, before=before, limit=limit, user=who, action=action)
+    rows = await run_in_threadpool(  # a long read: not on the login checks' threads
+        audit.page, db, before=before, limit=limit, user=who, action=action
     )
     nxt = rows[-1]["id"] if len(rows) == limit else None
     return AuditPage(items=[AuditRow(**r) for r in rows], next_before=nxt)

@@ -220,7 +220,7 @@ async def _follow_live_identify(worker, job, duration_s: float, argv: list[str],
     job.status = "running"
     live, err = await _wait_live(worker, duration_s)
     if err is None:
-        path = await db.read(recordings.get_path, db, live.get("recording") or "")
+        path = await run_in_threadpool(recordings.get_path, db, live.get("recording") or "")
         if path is None:
             err = "the session was not recorded: nothing to identify from"
         else:

@@ -7,6 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Query
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
+from starlette.concurrency import run_in_threadpool
 
 from app import recordings
 from app.deps import Db, ServiceOrAdmin
@@ -36,7 +37,7 @@ class RecordingsOut(BaseModel):
 async def list_recordings(
     user: ServiceOrAdmin, db: Db, limit: Annotated[int, Query(ge=1, le=1000)] = 100
 ) -> RecordingsOut:
-    items = await db.read(recordings.list_recordings, db, limit)
+    items = await run_in_threadpool(recordings.list_recordings, db, limit)
     return RecordingsOut(items=[RecordingOut(**r) for r in items], columns=list(recordings.COLUMNS))
 
 
@@ -54,7 +55,7 @@ async def get_csv(
     """``t_s``, then ``m.j.{reference, position_motor, position_load, torque_command_Nm,
     torque_motor_Nm}`` for m in left, right and j in zeta, theta, phi, then
     ``field_x_T, field_y_T, field_z_T`` (SI)."""
-    path = await db.read(recordings.get_path, db, rec_id)
+    path = await run_in_threadpool(recordings.get_path, db, rec_id)
     if path is None:
         raise ApiError(404, "not_found", f"no recording {rec_id!r}")
     return StreamingResponse(

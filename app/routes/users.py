@@ -8,7 +8,7 @@ from fastapi import APIRouter, Path
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
-from app import auth
+from app import auth, deps
 from app.deps import Admin, Audit, Db
 from app.errors import ApiError
 from app.routes.models import Strict, errors
@@ -32,13 +32,13 @@ class UserOut(BaseModel):
 
 @router.get("", response_model=list[UserOut], responses=errors(401, 403))
 async def list_users(user: Admin, db: Db) -> list[UserOut]:
-    return [UserOut(**u) for u in await db.read(auth.list_users, db)]
+    return [UserOut(**u) for u in await run_in_threadpool(auth.list_users, db)]
 
 
 @router.post("", status_code=201, response_model=UserOut, responses=errors(401, 403, 409, 422))
 async def add_user(body: UserIn, user: Admin, db: Db, au: Audit) -> UserOut:
     await au.begin({"name": body.name, "role": body.role})
-    if await db.read(auth.get_user, db, body.name) is not None:
+    if await run_in_threadpool(auth.get_user, db, body.name) is not None:
         raise ApiError(409, "conflict", f"user {body.name!r} exists")
     try:
         await run_in_threadpool(auth.add_user, db, body.name, body.role, body.password)
@@ -57,4 +57,5 @@ async def delete_user(
     await au.begin({"name": name})
     if not await run_in_threadpool(auth.delete_user, db, name):
         raise ApiError(404, "not_found", f"no user {name!r}")
+    deps.forget_user(name)
     await au.ok({"name": name}, "user deleted", status=204)

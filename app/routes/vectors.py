@@ -9,6 +9,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Path
 from pydantic import BaseModel, Field
+from starlette.concurrency import run_in_threadpool
 
 from app.deps import Audit, Clinician, CurrentUser, Db
 from app.errors import ApiError
@@ -35,7 +36,7 @@ class VectorOut(BaseModel):
 
 @router.get("", response_model=list[VectorOut], responses=errors(401))
 async def list_vectors(user: CurrentUser, db: Db) -> list[VectorOut]:
-    rows = await db.read(
+    rows = await run_in_threadpool(
         db.query, "SELECT name, direction, magnitude_T, created_by FROM vectors ORDER BY name"
     )
     return [VectorOut(**{**r, "direction": json.loads(r["direction"])}) for r in rows]

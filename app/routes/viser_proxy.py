@@ -86,7 +86,9 @@ async def _default_user(conn: HTTPConnection, csrf: bool) -> Any:
         user, claims, _ = await deps.resolve_user(
             conn.app.state.settings, conn.app.state.db, None, token
         )
-    except ApiError:
+    except ApiError as exc:
+        if exc.status == 503:  # the user table does not answer: not a logged-out user
+            raise HTTPException(503, exc.detail()) from exc
         return None
     if csrf:
         sent = conn.headers.get(CSRF_HEADER, "")
@@ -189,7 +191,10 @@ async def viser_ws(ws: WebSocket, path: str = "") -> None:
         return
     try:
         user = await session_user(ws)
-    except HTTPException:
+    except HTTPException as exc:
+        if exc.status_code == 503:
+            await ws.close(code=1011, reason="storage unavailable")
+            return
         user = None
     if user is None:
         await ws.close(code=1008, reason="not authenticated")

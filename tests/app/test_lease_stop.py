@@ -224,6 +224,35 @@ def test_stop_does_not_wait_for_reads_the_disk_holds_up(api: Api) -> None:
     assert api.audit(who="cli", action="/stop")[0]["role"] == "clinician"
 
 
+def test_long_reads_do_not_queue_the_login_checks(api: Api, monkeypatch) -> None:
+    """Six audit searches that take 2 s each (long scans) run in Starlette's thread pool:
+    the login checks' own reading threads stay free, so heartbeats and state reads are
+    answered at once, not 503 after queueing 0.5 s behind the scans."""
+    import app.audit as audit_mod
+
+    page = audit_mod.page
+
+    def slow_page(*a, **kw):
+        time.sleep(2.0)
+        return page(*a, **kw)
+
+    monkeypatch.setattr(audit_mod, "page", slow_page)
+    api.audit()  # adm logged in (argon2 first) before the scans start
+    scans = [threading.Thread(target=api.audit) for _ in range(6)]
+    for t in scans:
+        t.start()
+    time.sleep(0.3)  # the scans are running
+    answers = []
+    for _ in range(5):
+        t0 = time.monotonic()
+        r = api.get("cli", "/state")
+        answers.append((r.status_code, time.monotonic() - t0))
+    for t in scans:
+        t.join(10)
+    assert all(code == 200 for code, _ in answers), answers
+    assert max(dt for _, dt in answers) < 0.4, answers
+
+
 def test_stop_works_when_the_user_table_cannot_be_read(api: Api, monkeypatch) -> None:
     """A validly signed login stops the machine even if the user table cannot be read;
     anything else is a 503 that says STOP still works."""
