@@ -61,7 +61,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app.routes import viser_proxy
 from app.settings import Settings
 
-log = logging.getLogger(__name__)
+# uvicorn's own logger: its default configuration shows it beside "Uvicorn running on"
+log = logging.getLogger("uvicorn.error")
 
 START_TIMEOUT_S = 10.0
 STOP_TIMEOUT_S = 5.0
@@ -213,7 +214,7 @@ class SceneOrigin:
                 self.stop()
                 raise RuntimeError("the 3D scene's listener did not start")
             time.sleep(0.01)
-        log.info("3D scene on its own origin, port %d", self.port)
+        log.info("3D scene on its own origin: port %d (MNS_SCENE_PORT)", self.port)
         assert self.port is not None
         return self.port
 

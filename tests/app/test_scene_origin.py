@@ -102,6 +102,9 @@ def test_the_console_still_writes_its_access_log(srv: Server) -> None:
     c.get("/api/v1/health?probe=scene-origin-log")
     log = srv.log.read_text()
     assert '"GET /api/v1/health?probe=scene-origin-log HTTP/1.1" 200' in log, log[-2000:]
+    # and says where the scene is (a firewall or a proxy needs its port)
+    _, port = _session(srv)
+    assert f"3D scene on its own origin: port {port} (MNS_SCENE_PORT)" in log, log[-2000:]
 
 
 def test_the_scene_origin_serves_the_scene_only(srv: Server) -> None:
