@@ -180,9 +180,6 @@ class SceneOrigin:
         st.settings = settings
         st.db = console_state.db
         st.own_origin = True
-        hook = getattr(console_state, "cookie_user", None)
-        if hook is not None:
-            st.cookie_user = hook
         self.app = app
         self.port: int | None = None
         self._socks: list[socket.socket] = []

@@ -25,9 +25,9 @@ origin too, for a full-window view and for ``settings.scene_isolated`` off.
 Wiring (``app/main.py``): ``app.include_router(viser_proxy.router)`` and
 ``app.include_router(viser_proxy.proxy_router)``, and at start-up
 ``app.state.scene`` (a :class:`twin.scene.Scene`) and ``app.state.viser_port``
-(``server.get_port()``).  Authentication of the proxy (the bridge takes the API's usual
-login): ``app.state.cookie_user`` may be set to a callable ``(conn, csrf: bool) -> user |
-None`` (sync or async); without it the session cookie is checked here with :mod:`app.auth`.
+(``server.get_port()``).  The proxy checks the session cookie (a frame and a WebSocket
+carry no bearer token) with :func:`app.deps.resolve_user`; the bridge takes the API's
+usual login.
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
-import inspect
 import logging
 import math
 import os
@@ -74,8 +73,9 @@ _HOP = {
 
 
 # ------------------------------------------------------------------------------ auth
-async def _default_user(conn: HTTPConnection, csrf: bool) -> Any:
-    """The user of the session cookie (and, with ``csrf``, the matching X-CSRF-Token)."""
+async def session_user(conn: HTTPConnection, csrf: bool = False) -> Any:
+    """The logged-in user of a browser connection's session cookie (and, with ``csrf``,
+    the matching X-CSRF-Token), or None; 503 if the user table does not answer."""
     from app import deps
     from app.errors import ApiError
 
@@ -94,15 +94,6 @@ async def _default_user(conn: HTTPConnection, csrf: bool) -> Any:
         sent = conn.headers.get(CSRF_HEADER, "")
         if not sent or not hmac.compare_digest(csrf_hash(sent), str(claims.get("csrf", ""))):
             raise HTTPException(403, {"code": "csrf", "message": "missing or wrong X-CSRF-Token"})
-    return user
-
-
-async def session_user(conn: HTTPConnection, csrf: bool = False) -> Any:
-    """The logged-in user of a browser connection, or None."""
-    hook = getattr(conn.app.state, "cookie_user", None)
-    user = hook(conn, csrf) if hook is not None else _default_user(conn, csrf)
-    if inspect.isawaitable(user):
-        user = await user
     return user
 
 

@@ -119,11 +119,6 @@ export function leaseHolder(state) {
 // takeover.  `other` is cleared by a successful acquire, or once the name no longer holds.
 export const loginLease = { other: false };
 
-// The page's own thread says it is alive to the heartbeat worker every 200 ms.  The worker
-// keeps time in a hidden tab, so its heartbeats alone would keep the lease of a page whose
-// thread has frozen (its STOP button and keys dead); while the page is visible, the worker
-// stops them when it has not heard from the page for `page_alive_limit_s`, and the
-// supervisor stops any motion a heartbeat timeout later (docs/reliability.md).
 // Start the page's telemetry and heartbeat worker (telemetry-worker.js) with the limits
 // of /ui/config (`cfg`, may be null): states go to onState(state, t); a heartbeat refused
 // because another login of this user holds the lease (409 while `holds()`) stops this
@@ -150,6 +145,11 @@ export function startTelemetryWorker(cfg, { onState, holds, onOtherLogin, onRefu
   return worker;
 }
 
+// The page's own thread says it is alive to the heartbeat worker every 200 ms.  The worker
+// keeps time in a hidden tab, so its heartbeats alone would keep the lease of a page whose
+// thread has frozen (its STOP button and keys dead); while the page is visible, the worker
+// stops them when it has not heard from the page for `page_alive_limit_s`, and the
+// supervisor stops any motion a heartbeat timeout later (docs/reliability.md).
 function keepPageAlive(worker) {
   const tell = () => worker.postMessage({ cmd: "alive" });
   // the worker answers with the longest silences it saw, kept for the browser tests
