@@ -124,7 +124,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             settings.worker_start_timeout_s,
             hang_timeout_s=settings.worker_hang_timeout_s,
         )
-        await asyncio.get_running_loop().run_in_executor(None, worker.start)
+        try:
+            await asyncio.get_running_loop().run_in_executor(None, worker.start)
+        except BaseException:  # the worker spawn kills what it started; the db is ours
+            await asyncio.get_running_loop().run_in_executor(None, app.state.db.close)
+            raise
         app.state.worker = worker
         app.state.jobs = jobs.JobManager(settings.job_timeout_s)
         scene = None

@@ -11,6 +11,7 @@ import os
 import signal
 import time
 
+import pytest
 from conftest import Api, make_settings, running_app
 
 MOVE = {"direction": [-1.0, 0.2, 0.3]}
@@ -68,3 +69,23 @@ def test_server_restart_comes_up_stopped_where_it_was(tmp_path) -> None:
         for m in before:
             for j in before[m]:
                 assert abs(s["joints"][m][j]["position"] - before[m][j]["position"]) < 1e-12
+
+
+def test_a_worker_that_cannot_start_fails_the_start_and_closes_the_database(tmp_path) -> None:
+    """A live loop that dies at start fails the console's start with the reason, and the
+    database it had opened is closed (its writer thread ended, nothing left half-open)."""
+    import sqlite3
+
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+
+    app = create_app(make_settings(tmp_path / "data", twin="twin.no_such_module:Twin"))
+    with pytest.raises(RuntimeError, match="the live-loop worker died at start"):
+        with TestClient(app):
+            pass
+    db = app.state.db
+    assert db is not None
+    with pytest.raises(sqlite3.ProgrammingError):
+        db._conn.execute("SELECT 1")  # closed
+    assert db.writes._shutdown
