@@ -145,7 +145,8 @@ def _bind(host: str, port: int) -> list[socket.socket]:
     seen: set[tuple[int, Any]] = set()
     socks: list[socket.socket] = []
     try:
-        for family, kind, proto, _, addr in infos:
+        for family, kind, proto, _, found in infos:
+            addr: tuple[Any, ...] = tuple(found)
             if (family, addr[0]) in seen:
                 continue
             seen.add((family, addr[0]))

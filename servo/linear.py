@@ -138,7 +138,8 @@ class DiscreteFilter:
     def freqresp(self, w: ArrayLike) -> NDArray[np.complex128]:
         """C(exp(j w Ts)) at angular frequencies w (rad/s)."""
         zinv = np.exp(-1j * np.asarray(w, dtype=float) * self.Ts)
-        return np.polyval(self.b[::-1], zinv) / np.polyval(self.a[::-1], zinv)
+        h = np.polyval(self.b[::-1], zinv) / np.polyval(self.a[::-1], zinv)
+        return np.asarray(h, dtype=np.complex128)
 
     def zpk(self) -> tuple[NDArray[Any], NDArray[Any]]:
         """Zeros and poles in the z plane (trailing padding removed)."""
