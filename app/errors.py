@@ -50,6 +50,11 @@ class ApiError(Refused):
         return {"code": self.code, "message": self.message, **self.extra}
 
 
+#: the largest refused body whose JSON the audit row keeps (its params are cut at 4000
+#: characters anyway), bytes
+MAX_PARSED_BODY = 64 * 1024
+
+
 def _raw_params(request: Request) -> dict[str, Any]:
     given = getattr(request.state, "audit_params", None)
     if given is not None:
@@ -57,6 +62,8 @@ def _raw_params(request: Request) -> dict[str, Any]:
     body = getattr(request, "_body", None)
     if not body:
         return dict(request.query_params)
+    if len(body) > MAX_PARSED_BODY:  # not parsed again on the loop for an audit row
+        return {"body_bytes": len(body)}
     try:
         data = json.loads(body)
     except (ValueError, UnicodeDecodeError):

@@ -15,7 +15,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from app import errors
+from app import errors, limits
 from app.db import Database
 from app.routes import (
     audit,
@@ -170,6 +170,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.db = None
     app.state.scene_port = None
     errors.install(app)
+    limits.install(app)  # bodies over 1 MiB refused before they are read whole
     for r in ROUTERS:
         app.include_router(r.router, prefix=API)
     # the pages (/, /jog, /login, /static/...), the scene bridge (/api/v1/scene/...) and

@@ -58,6 +58,7 @@ from fastapi import FastAPI
 from starlette.requests import HTTPConnection
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.limits import MAX_BODY_BYTES
 from app.routes import viser_proxy
 from app.settings import Settings
 
@@ -198,7 +199,12 @@ class SceneOrigin:
             self.bind()
         self.app.state.viser_port = viser_port
         config = _QuietConfig(
-            self.app, lifespan="off", log_config=None, access_log=False, timeout_graceful_shutdown=2
+            self.app,
+            lifespan="off",
+            log_config=None,
+            access_log=False,
+            timeout_graceful_shutdown=2,
+            ws_max_size=MAX_BODY_BYTES,  # the scene's client sends clicks and camera moves
         )
         server = uvicorn.Server(config)
         self._server = server

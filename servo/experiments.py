@@ -369,6 +369,101 @@ def _manipulator_index(cfg: Any, manipulator: str) -> int:
     return names.index(manipulator)
 
 
+@dataclass(frozen=True)
+class CheckedExperiment:
+    """What :func:`check_experiment` found the arguments to mean: the manipulator's and
+    joint's indices, the servo period, the run's length, the moving joint's start, its
+    planner and the reported samples' stride."""
+
+    m: int
+    j: int
+    Ts: float
+    run_s: float
+    q_start: float
+    planner: Planner
+    stride: int
+
+
+def check_experiment(
+    cfg: Any,
+    *,
+    kind: str = "step",
+    joint: str,
+    amplitude: float,
+    manipulator: str = "left",
+    controller: str = "ctc",
+    move_time: float | None = None,
+    duration: float | None = None,
+    frequency: float | None = None,
+    cycles: int = 3,
+    sample_rate: float | None = None,
+) -> CheckedExperiment:
+    """The checks of :func:`run_experiment`'s arguments (the same parameters), without
+    running it: milliseconds, so a server refuses a request before it queues a job.
+
+    Raises
+    ------
+    ExperimentError
+        On arguments that do not fit the machine (one line naming what was wrong).
+    """
+    if kind not in ("step", "sine"):
+        raise ExperimentError(f"kind must be 'step' or 'sine'; got {kind!r}")
+    if controller not in ("ctc", "pid"):
+        raise ExperimentError(f"controller must be 'ctc' or 'pid'; got {controller!r}")
+    if joint not in JOINTS:
+        raise ExperimentError(f"joint must be one of zeta, theta, phi; got {joint!r}")
+    m = _manipulator_index(cfg, manipulator)
+    jt = cfg.manipulator.joints[joint]
+    if not jt.enabled:
+        raise ExperimentError(f"joint {joint} is not on this machine ({getattr(cfg, 'kind', '?')})")
+    if not math.isfinite(amplitude) or amplitude == 0.0:
+        raise ExperimentError(f"amplitude must be finite and nonzero; got {amplitude!r}")
+    j = JOINTS.index(joint)
+    Ts = float(cfg.servo.period_s)
+    fs = 1.0 / Ts
+    if kind == "sine":
+        if frequency is None or not (math.isfinite(frequency) and frequency > 0):
+            raise ExperimentError(f"frequency must be > 0 Hz for a sine; got {frequency!r}")
+        if cycles < 1:
+            raise ExperimentError(f"cycles must be >= 1; got {cycles}")
+        a = abs(amplitude)
+        if fs < 4 * HF_CUTOFF_HZ:
+            raise ExperimentError(f"servo rate {fs:g} Hz too low for the metrics")
+        run_s = float(duration) if duration is not None else cycles / frequency
+        lo_exc, hi_exc = -a, a
+    else:
+        run_s = 1.0 if duration is None else float(duration)
+        lo_exc, hi_exc = min(0.0, amplitude), max(0.0, amplitude)
+        if move_time is not None and not (math.isfinite(move_time) and move_time > 0):
+            raise ExperimentError(f"move-time must be > 0 s; got {move_time!r}")
+    if not (math.isfinite(run_s) and MIN_RUN_S <= run_s <= MAX_RUN_S):
+        what = "cycles / frequency" if kind == "sine" and duration is None else "duration"
+        raise ExperimentError(
+            f"{what} must be within [{MIN_RUN_S:g}, {MAX_RUN_S:g}] s; got {run_s!r}"
+        )
+    if kind == "step" and move_time is not None and move_time >= run_s:
+        raise ExperimentError(
+            f"move-time {move_time:g} s must be shorter than the duration {run_s:g} s"
+        )
+    q_start = _start_value(joint, jt, lo_exc, hi_exc)
+    planner = _planner(cfg, joint)
+    if kind == "sine":
+        assert frequency is not None
+        try:  # the planner's checks: velocity, acceleration, soft limits
+            planner.sine([q_start], [amplitude], frequency, cycles=run_s * frequency)
+        except ValueError as exc:
+            raise ExperimentError(str(exc)) from None
+    stride = 1
+    if sample_rate is not None:
+        if not (math.isfinite(sample_rate) and 0 < sample_rate <= fs * (1 + 1e-9)):
+            raise ExperimentError(f"sample-rate must be in (0, {fs:g}] Hz; got {sample_rate!r}")
+        stride = max(1, int(round(fs / sample_rate)))
+
+    if kind == "step":  # the planner's checks of the shaped move
+        _plan_step(planner, q_start, q_start + amplitude, move_time, Ts, 1)
+    return CheckedExperiment(m, j, Ts, run_s, q_start, planner, stride)
+
+
 def run_experiment(
     cfg: Any,
     *,
@@ -434,59 +529,15 @@ def run_experiment(
     ExperimentError
         On arguments that do not fit the machine (one line naming what was wrong).
     """
-    if kind not in ("step", "sine"):
-        raise ExperimentError(f"kind must be 'step' or 'sine'; got {kind!r}")
-    if controller not in ("ctc", "pid"):
-        raise ExperimentError(f"controller must be 'ctc' or 'pid'; got {controller!r}")
-    if joint not in JOINTS:
-        raise ExperimentError(f"joint must be one of zeta, theta, phi; got {joint!r}")
-    m = _manipulator_index(cfg, manipulator)
-    jt = cfg.manipulator.joints[joint]
-    if not jt.enabled:
-        raise ExperimentError(f"joint {joint} is not on this machine ({getattr(cfg, 'kind', '?')})")
-    if not math.isfinite(amplitude) or amplitude == 0.0:
-        raise ExperimentError(f"amplitude must be finite and nonzero; got {amplitude!r}")
-    j = JOINTS.index(joint)
-    Ts = float(cfg.servo.period_s)
+    c = check_experiment(
+        cfg, kind=kind, joint=joint, amplitude=amplitude, manipulator=manipulator,
+        controller=controller, move_time=move_time, duration=duration, frequency=frequency,
+        cycles=cycles, sample_rate=sample_rate,
+    )  # fmt: skip
+    m, j, Ts, run_s, q_start, planner, stride = (
+        c.m, c.j, c.Ts, c.run_s, c.q_start, c.planner, c.stride
+    )  # fmt: skip
     fs = 1.0 / Ts
-    if kind == "sine":
-        if frequency is None or not (math.isfinite(frequency) and frequency > 0):
-            raise ExperimentError(f"frequency must be > 0 Hz for a sine; got {frequency!r}")
-        if cycles < 1:
-            raise ExperimentError(f"cycles must be >= 1; got {cycles}")
-        a = abs(amplitude)
-        if fs < 4 * HF_CUTOFF_HZ:
-            raise ExperimentError(f"servo rate {fs:g} Hz too low for the metrics")
-        run_s = float(duration) if duration is not None else cycles / frequency
-        lo_exc, hi_exc = -a, a
-    else:
-        run_s = 1.0 if duration is None else float(duration)
-        lo_exc, hi_exc = min(0.0, amplitude), max(0.0, amplitude)
-        if move_time is not None and not (math.isfinite(move_time) and move_time > 0):
-            raise ExperimentError(f"move-time must be > 0 s; got {move_time!r}")
-    if not (math.isfinite(run_s) and MIN_RUN_S <= run_s <= MAX_RUN_S):
-        what = "cycles / frequency" if kind == "sine" and duration is None else "duration"
-        raise ExperimentError(
-            f"{what} must be within [{MIN_RUN_S:g}, {MAX_RUN_S:g}] s; got {run_s!r}"
-        )
-    if kind == "step" and move_time is not None and move_time >= run_s:
-        raise ExperimentError(
-            f"move-time {move_time:g} s must be shorter than the duration {run_s:g} s"
-        )
-    q_start = _start_value(joint, jt, lo_exc, hi_exc)
-    planner = _planner(cfg, joint)
-    if kind == "sine":
-        assert frequency is not None
-        try:  # the planner's checks: velocity, acceleration, soft limits
-            planner.sine([q_start], [amplitude], frequency, cycles=run_s * frequency)
-        except ValueError as exc:
-            raise ExperimentError(str(exc)) from None
-    stride = 1
-    if sample_rate is not None:
-        if not (math.isfinite(sample_rate) and 0 < sample_rate <= fs * (1 + 1e-9)):
-            raise ExperimentError(f"sample-rate must be in (0, {fs:g}] Hz; got {sample_rate!r}")
-        stride = max(1, int(round(fs / sample_rate)))
-
     n_run = int(round(run_s / Ts))
     n_ticks = n_run + 1  # one more tick: its encoder read and command are sample n_run
     q0 = np.zeros((len(cfg.manipulator_names), 3))

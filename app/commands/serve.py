@@ -59,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from app.db import Database
+    from app.limits import MAX_BODY_BYTES
     from app.main import create_app
     from app.settings import Settings, check_host
     from twin.config import load_suite
@@ -124,5 +125,11 @@ def run(args: argparse.Namespace) -> int:
         f"scripts: POST {url}/api/v1/auth/token",
         file=sys.stderr,
     )
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_level="info",
+        ws_max_size=MAX_BODY_BYTES,  # a client's frames are heartbeats and commands
+    )
     return 0

@@ -34,6 +34,20 @@ router = APIRouter(prefix="/auth", tags=["auth"])
 MAX_FAILURES = 5
 LOCKOUT_S = 30.0
 _failures: dict[str, tuple[int, float]] = {}
+#: names whose failures are counted at once; past it the lapsed ones are forgotten, then
+#: the oldest (a stream of made-up names must not grow the process without bound)
+MAX_TRACKED_NAMES = 10_000
+
+
+def _count_failure(name: str, n: int) -> None:
+    now = time.monotonic()
+    _failures.pop(name, None)  # re-inserted last: the dict's order is the failures' age
+    _failures[name] = (n, now + LOCKOUT_S)
+    if len(_failures) > MAX_TRACKED_NAMES:
+        for k in [k for k, (_, until) in _failures.items() if until <= now]:
+            del _failures[k]
+        while len(_failures) > MAX_TRACKED_NAMES:
+            del _failures[next(iter(_failures))]
 
 
 class TokenOut(BaseModel):
@@ -65,8 +79,7 @@ async def _check_password(db, name: str, password: str) -> auth.User:
         raise ApiError(429, "busy", f"too many failed logins for {name!r}; wait {LOCKOUT_S:.0f} s")
     user = await run_in_threadpool(auth.authenticate, db, name, password)
     if user is None:
-        n = n + 1 if n < MAX_FAILURES else 1
-        _failures[name] = (n, time.monotonic() + LOCKOUT_S)
+        _count_failure(name, n + 1 if n < MAX_FAILURES else 1)
         raise ApiError(401, "not_authenticated", "wrong user name or password")
     _failures.pop(name, None)
     return user

@@ -8,6 +8,9 @@ lease and runs on the live loop under the supervisor.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import functools
+import math
 import os
 import tempfile
 import time
@@ -30,6 +33,31 @@ RECORDING_WAIT_S = 10.0
 
 ConfigName = Literal["suite", "fixture"]
 Target = Literal["sim", "live"]
+
+
+@functools.cache
+def _fixture() -> Any:
+    from twin.config import DEFAULT_FIXTURE, load_config
+
+    return load_config(DEFAULT_FIXTURE)
+
+
+def _check_sim(body: ExperimentIn, request: Request) -> None:
+    """The run's own checks (limits, planner, duration) before a job is queued: what the
+    command line would refuse with exit 2 is a 422 here, not a job that fails."""
+    from servo.experiments import ExperimentError, check_experiment
+
+    cfg = _fixture() if body.config == "fixture" else request.app.state.cfg
+    try:
+        check_experiment(
+            cfg, kind=body.kind, joint=body.joint, amplitude=body.amplitude_si,
+            manipulator=body.manipulator, controller=body.controller,
+            move_time=body.move_time_s if body.kind == "step" else None,
+            duration=body.duration_s, frequency=body.frequency_hz, cycles=body.cycles,
+            sample_rate=body.sample_rate_hz,
+        )  # fmt: skip
+    except ExperimentError as exc:
+        raise ApiError(422, "invalid", str(exc)) from None
 
 
 def _config_path(request: Request, name: str) -> str:
@@ -79,7 +107,20 @@ class ExperimentIn(Strict):
             raise ValueError("a sine needs frequency_hz")
         if self.config == "fixture" and (self.joint == "zeta" or self.manipulator == "right"):
             raise ValueError("the fixture has Theta and Phi of one manipulator only")
+        if self.target == "live" and self.config == "fixture":
+            raise ValueError('"target": "live" runs on the server\'s suite; the fixture is "sim"')
+        if self.target == "live" and self.sample_rate_hz is not None:
+            raise ValueError('a live run reports at the servo rate: sample_rate_hz is for "sim"')
         return self
+
+    @property
+    def amplitude_si(self) -> float:
+        """The amplitude in m (zeta) or rad, as the CLI's option gives it to the run."""
+        if self.joint == "zeta":
+            assert self.amplitude_mm is not None
+            return self.amplitude_mm * 1e-3
+        assert self.amplitude_deg is not None
+        return math.radians(self.amplitude_deg)
 
     def argv(self, config_path: str) -> list[str]:
         a = ["experiment", self.kind, "--joint", self.joint]
@@ -141,6 +182,10 @@ class IdentifyIn(Strict):
 
     @model_validator(mode="after")
     def _check_options(self) -> IdentifyIn:
+        if self.joint == "zeta":
+            raise ValueError("the identification experiments are Theta's and Phi's (Sec. III)")
+        if self.target == "sim" and self.from_recording is None and self.manipulator == "right":
+            raise ValueError("a simulated identification runs on the fixture: manipulator left")
         if self.window_s is not None and (
             self.from_recording is None or not self.window_s[0] < self.window_s[1]
         ):
@@ -279,6 +324,7 @@ async def experiments(
         task.add_done_callback(request.app.state.live_jobs.discard)
         await au.ok(params, {"job": job.id, "live": True}, status=202)
         return job_out(job)
+    await run_in_threadpool(_check_sim, body, request)
     job = jobs.submit("experiment", user.name, body.argv(_config_path(request, body.config)))
     await au.ok(params, {"job": job.id}, status=202)
     return job_out(job)
@@ -330,6 +376,12 @@ async def identify(
         csv = await run_in_threadpool(_export_csv, db, body.from_recording)
         cleanup.append(csv)
         argv += ["--from-csv", csv]
-    job = jobs.submit("identify", user.name, argv, cleanup)
+    try:
+        job = jobs.submit("identify", user.name, argv, cleanup)
+    except BaseException:  # refused (busy): the exported log is nobody's
+        for path in cleanup:
+            with contextlib.suppress(OSError):
+                os.unlink(path)
+        raise
     await au.ok(params, {"job": job.id}, status=202)
     return job_out(job)

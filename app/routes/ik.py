@@ -20,6 +20,11 @@ from app.routes.models import Direction, Finite, Strict, Vector3, errors
 router = APIRouter(tags=["ik"])
 
 IK_TIMEOUT_S = 120.0
+#: IK child processes at once (each a Python with magpylib, ~1 s of a core cold); more
+#: is 429 busy, so a burst of requests cannot take the cores and the thread pool the
+#: login checks' long reads share
+MAX_IK_RUNS = 2
+_running = {"ik": 0}
 Joints = dict[str, dict[str, Finite]]
 
 
@@ -53,10 +58,20 @@ class IKIn(Strict):
         return self
 
 
-@router.post("/ik", responses=errors(401, 422, 503))
+@router.post("/ik", responses=errors(401, 422, 429, 503))
 async def ik(body: Annotated[IKIn, Body()], user: CurrentUser, settings: AppSettings) -> Any:
     if not tool_available("ik"):
         raise ApiError(503, "unavailable", "the IK tool (mns ik) is not installed")
+    if _running["ik"] >= MAX_IK_RUNS:
+        raise ApiError(429, "busy", f"{MAX_IK_RUNS} IK solves are running; try again shortly")
+    _running["ik"] += 1  # the event loop's thread only: no lock needed
+    try:
+        return await _solve(body)
+    finally:
+        _running["ik"] -= 1
+
+
+async def _solve(body: IKIn) -> Any:
     files: list[str] = []
     argv = ["ik"]
     try:

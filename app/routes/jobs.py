@@ -2,8 +2,10 @@
 
 The tools run as the ``mns`` command line itself (``python -m app.cli ... --json``) in
 a child process: the answer is by construction the CLI's JSON of CONTRACT.md, a long
-numba run never holds the web process's GIL, and a runaway job can be killed.  Exit 2
-(bad arguments) becomes 422, exit 1 a failed job.  One job runs at a time; at most
+numba run never holds the web process's GIL, and a runaway job can be killed.  For
+``/ik`` exit 2 (bad arguments) becomes 422; ``/experiments`` and ``/identify`` check
+their arguments before they queue a job (422 then), so a job's exit 2 or 1 is a failed
+job.  One job runs at a time; at most
 ``MAX_QUEUED`` wait (429 beyond).  ``GET /jobs/{id}`` polls (service, admin).
 """
 

@@ -86,10 +86,91 @@ def test_experiment_options_are_checked(shared_api: Api) -> None:
             "manipulator": "right",
         },
         {"kind": "step", "joint": "phi", "amplitude_deg": 1000},
+        # what the run itself refuses is refused before a job is queued, not a failed job
+        {"kind": "step", "joint": "phi", "amplitude_deg": 0},
+        {"kind": "sine", "joint": "phi", "amplitude_deg": 10, "frequency_hz": 0.001},
+        {"kind": "step", "joint": "phi", "amplitude_deg": 3, "duration_s": 1, "move_time_s": 2},
+        {"kind": "step", "joint": "phi", "amplitude_deg": 170},  # past the soft limits
+        {"kind": "sine", "joint": "phi", "amplitude_deg": 60, "frequency_hz": 5},  # too fast
+        # a live run is the suite's, at the servo rate
+        {"kind": "step", "joint": "phi", "amplitude_deg": 3, "target": "live", "config": "fixture"},
+        {
+            "kind": "step",
+            "joint": "phi",
+            "amplitude_deg": 3,
+            "target": "live",
+            "sample_rate_hz": 100,
+        },
     ]
+    before = shared_api.audit(action="/experiments")
     for body in bad:
         r = shared_api.post("svc", "/experiments", body)
         assert r.status_code == 422, (body, r.text)
+        assert r.json()["detail"]["code"] == "invalid", (body, r.text)
+    rows = shared_api.audit(action="/experiments")
+    assert len(rows) >= len(before) + len(bad)
+    assert all(row["status"] == 422 for row in rows[: len(bad)]), rows[: len(bad)]
+
+
+def test_identify_options_are_checked(shared_api: Api) -> None:
+    bad = [
+        {"experiment": "friction", "joint": "zeta"},  # Sec. III: Theta and Phi only
+        {"experiment": "gain", "manipulator": "right"},  # the fixture is the left one
+    ]
+    for body in bad:
+        r = shared_api.post("svc", "/identify", body)
+        assert r.status_code == 422, (body, r.text)
+        assert r.json()["detail"]["code"] == "invalid", (body, r.text)
+
+
+def test_a_body_over_the_bound_is_refused_unread(shared_api: Api) -> None:
+    """1 MiB at most: a larger body (declared or chunked) is 413 before it is parsed,
+    also without a login; the bound is 25 times the largest body a client sends."""
+    from app.limits import MAX_BODY_BYTES
+
+    big = b'{"direction": [1, 0, 0], "pad": "' + b"x" * MAX_BODY_BYTES + b'"}'
+    h = {"Content-Type": "application/json"}
+    for headers in ({}, shared_api.headers("obs")):
+        r = shared_api.c.post("/api/v1/ik", headers={**headers, **h}, content=big)
+        assert r.status_code == 413, r.text
+        d = r.json()["detail"]
+        assert d["code"] == "invalid" and str(MAX_BODY_BYTES) in d["message"], d
+
+    def chunks():
+        for _ in range(40):
+            yield b" " * 32768  # no Content-Length: the bytes are counted as they come
+
+    r = shared_api.c.post("/api/v1/field/plan", headers={**shared_api.headers("cli"), **h},
+                          content=chunks())  # fmt: skip
+    assert r.status_code == 413, r.text
+    row = shared_api.audit(action="/field/plan")[0]
+    assert row["status"] == 413  # audited (before the login check: by no name)
+    # a body within the bound is read as before
+    r = shared_api.post("cli", "/field/plan", {"direction": [0, 1, 0]})
+    assert r.status_code == 200, r.text
+
+
+def test_ik_solves_at_once_are_bounded(shared_api: Api, monkeypatch) -> None:
+    from app.routes import ik
+
+    monkeypatch.setitem(ik._running, "ik", ik.MAX_IK_RUNS)  # as if two were running
+    r = shared_api.post("obs", "/ik", {"direction": [0, 1, 0]})
+    assert r.status_code == 429 and r.json()["detail"]["code"] == "busy", r.text
+    monkeypatch.setitem(ik._running, "ik", 0)
+    r = shared_api.post("obs", "/ik", {"direction": [0, 1, 0]})
+    assert r.status_code == 200, r.text
+    assert ik._running["ik"] == 0  # released after the solve
+
+
+def test_failed_logins_of_made_up_names_are_bounded(monkeypatch) -> None:
+    from app.routes import auth
+
+    monkeypatch.setattr(auth, "_failures", {})
+    monkeypatch.setattr(auth, "MAX_TRACKED_NAMES", 50)
+    for i in range(200):
+        auth._count_failure(f"nobody-{i}", 1)
+    assert len(auth._failures) == 50
+    assert "nobody-199" in auth._failures and "nobody-0" not in auth._failures
 
 
 def test_validation_errors_do_not_echo_passwords(shared_api: Api) -> None:
