@@ -4,6 +4,8 @@ One holder at a time.  The holder renews it with heartbeats; a lease without a
 heartbeat for ``timeout_s`` of simulated time is stale and the supervisor frees it.
 A second user gets ``lease_held`` (409) unless they ask for a takeover, which an admin
 or a user of the holder's own role may do; the supervisor audits it with both names.
+An admin takes even a free lease only by a takeover (403 otherwise): the lease is the
+clinician's and the service engineer's, an admin's is an intervention (to reset).
 
 The lease is bound to the holder's login (the ``sid`` of their token or session, kept
 by a refresh), not only to the name: a second login of the same user (a forgotten tab,
@@ -52,6 +54,15 @@ class LeaseBook:
     ) -> str | None:
         """Take the lease; returns the previous holder's name on a takeover, else None."""
         cur = self.lease
+        if role == "admin" and not takeover and cur is None:
+            # CONTRACT.md: the lease is the clinician's and the service engineer's; an
+            # admin takes it only by an explicit takeover (audited as one); a lease held
+            # by another is 409 below, as for anyone
+            raise Refused(
+                403,
+                "forbidden",
+                'an admin takes control only by a takeover ({"takeover": true})',
+            )
         if cur is None or (cur.holder == user and cur.login == login):
             acquired = cur.acquired_s if cur is not None else now_s
             self.lease = Lease(user, role, acquired, now_s, login)

@@ -119,6 +119,13 @@ export function leaseHolder(state) {
 // takeover.  `other` is cleared by a successful acquire, or once the name no longer holds.
 export const loginLease = { other: false };
 
+// The body of POST /control/acquire: an admin takes control only by a takeover
+// (CONTRACT.md: the lease is the clinician's and the service engineer's; app/lease.py),
+// so the admin's page asks for one; the server still answers 409 if another holds it.
+export function acquireBody(me, takeover = false) {
+  return takeover || (me && me.role === "admin") ? { takeover: true } : {};
+}
+
 // Start the page's telemetry and heartbeat worker (telemetry-worker.js) with the limits
 // of /ui/config (`cfg`, may be null): states go to onState(state, t); a heartbeat refused
 // because another login of this user holds the lease (409 while `holds()`) stops this

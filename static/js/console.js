@@ -1,6 +1,6 @@
 // The navigation console (clinician).  Directions in the world frame of CONTRACT.md:
 // +x patient right, +y anterior, +z head.  The API is SI; the page shows deg and mT.
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, fieldVector,
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, fieldVector,
   alarmWords, unit, norm, angleBetween, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -9,7 +9,8 @@ const AXIAL = {
   "anterior-left": [-1, 1, 0], "anterior-right": [1, 1, 0],
   "posterior-left": [-1, -1, 0], "posterior-right": [1, -1, 0],
 };
-const MOTION_ROLES = ["clinician", "admin"];
+const MOTION_ROLES = ["clinician"];                  // field targets (CONTRACT.md)
+const LEASE_ROLES = ["clinician", "service", "admin"]; // take control, reset after STOP
 
 const S = {
   me: null, cfg: null, state: null, fresh: freshness(), stale: null,
@@ -59,11 +60,13 @@ function invalidatePlan(text = "") {
 
 // ---------------------------------------------------------------------------- controls
 function canCommand() { return S.me && MOTION_ROLES.includes(S.me.role); }
+function canHoldLease() { return S.me && LEASE_ROLES.includes(S.me.role); }
 function holdLease() { return holdsLease(S.state, S.me); }
 
 function refreshControls() {
   const blocked = S.stale !== false || !canCommand();
   for (const el of document.querySelectorAll("[data-motion]")) el.disabled = blocked;
+  for (const el of document.querySelectorAll("[data-lease]")) el.disabled = S.stale !== false || !canHoldLease();
   $("go").disabled = blocked || !S.plan || !!S.move;
   $("stop").disabled = false; // never
 }
@@ -117,7 +120,7 @@ async function preview() {
 
 async function ensureLease() {
   if (holdLease()) return;
-  const r = await api(EP.acquire, { method: "POST", body: {} });
+  const r = await api(EP.acquire, { method: "POST", body: acquireBody(S.me) });
   loginLease.other = false;
   S.worker.postMessage({ cmd: "lease", held: true });
   return r;
@@ -151,7 +154,7 @@ async function stop() {
 // ---------------------------------------------------------------------------- lease
 async function takeLease(takeover = false) {
   try {
-    await api(EP.acquire, { method: "POST", body: takeover ? { takeover: true } : {} });
+    await api(EP.acquire, { method: "POST", body: acquireBody(S.me, takeover) });
     loginLease.other = false;
     S.worker.postMessage({ cmd: "lease", held: true });
     say($("lease-msg"), "You are in control. Heartbeats go every 150 ms from a background worker.", "ok");

@@ -1,9 +1,10 @@
 // The service jog page.  Joint units: zeta m (shown mm), theta and phi rad (shown deg).
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, jointValue,
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, jointValue,
   ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
-const JOG_ROLES = ["service", "admin"];
+const JOG_ROLES = ["service"];                          // jog, experiments (CONTRACT.md)
+const LEASE_ROLES = ["clinician", "service", "admin"];  // take control, reset after STOP
 const PERIOD_MS = 100;      // a velocity jog lasts 200 ms unless repeated (CONTRACT.md)
 const WINDOW_S = 10;        // live plot window
 
@@ -17,6 +18,7 @@ const sel = () => ({ m: $("manipulator").value, j: $("joint").value });
 const scale = (j) => (j === "zeta" ? 1000 : DEG);           // SI -> display
 const unitOf = (j) => (j === "zeta" ? "mm" : "°");
 const canJog = () => S.me && JOG_ROLES.includes(S.me.role);
+const canHoldLease = () => S.me && LEASE_ROLES.includes(S.me.role);
 const jcfg = (j) => S.cfg && S.cfg.joints && S.cfg.joints[j];
 
 function speedSI() {
@@ -28,6 +30,7 @@ function speedSI() {
 function refreshControls() {
   const blocked = S.stale !== false || !canJog();
   for (const el of document.querySelectorAll("[data-jog]")) el.disabled = blocked;
+  for (const el of document.querySelectorAll("[data-lease]")) el.disabled = S.stale !== false || !canHoldLease();
   $("stop").disabled = false;
   if (blocked && S.jog) endJog("controls disabled");
 }
@@ -36,7 +39,7 @@ function showError(el, e) { say(el, e instanceof ApiError ? `${e.message} (${e.c
 
 async function ensureLease() {
   if (holdsLease(S.state, S.me)) return;
-  await api(EP.acquire, { method: "POST", body: {} });
+  await api(EP.acquire, { method: "POST", body: acquireBody(S.me) });
   loginLease.other = false;
   S.worker.postMessage({ cmd: "lease", held: true });
 }
@@ -249,7 +252,7 @@ function wire() {
     catch (e) { showError($("jog-msg"), e); }
   });
   $("lease-take").addEventListener("click", async () => {
-    try { await api(EP.acquire, { method: "POST", body: {} }); loginLease.other = false; S.worker.postMessage({ cmd: "lease", held: true }); say($("jog-msg"), "You are in control.", "ok"); }
+    try { await api(EP.acquire, { method: "POST", body: acquireBody(S.me) }); loginLease.other = false; S.worker.postMessage({ cmd: "lease", held: true }); say($("jog-msg"), "You are in control.", "ok"); }
     catch (e) { showError($("jog-msg"), e); if (e.status === 409) $("lease-takeover").classList.remove("hidden"); }
   });
   $("lease-takeover").addEventListener("click", async () => {

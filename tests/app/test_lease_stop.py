@@ -98,6 +98,19 @@ def test_takeover_same_role_or_admin_audited_with_both_names(api: Api) -> None:
     assert r.status_code == 409 and r.json()["detail"]["code"] == "lease_required"
 
 
+def test_an_admin_takes_control_only_by_a_takeover(api: Api) -> None:
+    """CONTRACT.md: the lease is the clinician's and the service engineer's; an admin
+    takes it by an explicit takeover, audited, also when it is free."""
+    r = api.post("adm", "/control/acquire", {})
+    assert r.status_code == 403 and r.json()["detail"]["code"] == "forbidden"
+    assert "takeover" in r.json()["detail"]["message"]
+    assert api.state("adm")["lease"] is None  # nothing taken
+    r = api.post("adm", "/control/acquire", {"takeover": True})
+    assert r.status_code == 200 and r.json()["lease"]["holder"] == "adm"
+    assert api.post("adm", "/control/acquire", {}).status_code == 200  # it holds it now
+    assert api.post("adm", "/control/release", {}).status_code == 200
+
+
 def test_motion_needs_the_lease(api: Api) -> None:
     r = api.post("cli", "/field/target", FIELD)
     assert r.status_code == 409 and r.json()["detail"]["code"] == "lease_required"

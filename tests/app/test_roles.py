@@ -17,7 +17,7 @@ EXPERIMENT = {"kind": "step", "joint": "phi", "amplitude_deg": 3.0}
 
 MATRIX = [
     ("GET", "/state", None, ANY),
-    ("POST", "/control/acquire", {}, {"clinician", "service", "admin"}),
+    ("POST", "/control/acquire", {}, {"clinician", "service"}),  # admin: by takeover
     ("POST", "/control/heartbeat", None, {"clinician", "service", "admin"}),
     ("POST", "/control/release", None, {"clinician", "service", "admin"}),
     ("POST", "/field/plan", FIELD, {"clinician"}),
