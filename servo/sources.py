@@ -82,6 +82,8 @@ def load_toml_with_sources(path: str | Path) -> Sourced:
         raise ConfigError(f"config file {str(p)!r} does not exist") from None
     except OSError as exc:
         raise ConfigError(f"config file {str(p)!r} cannot be read: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file {str(p)!r} is not UTF-8 text (TOML)") from None
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from app.commands import plot_path
+from app.commands import output_path, plot_path
 from servo.sources import ConfigError
 
 KINDS = ("gain", "compliance", "frequency-response", "stiction", "friction", "load")
@@ -85,14 +85,14 @@ def register(subparsers: Any) -> None:
     p.add_argument("--plot", type=plot_path, default=None, metavar="PNG")
     p.add_argument(
         "--fragment",
-        type=Path,
+        type=output_path,
         default=None,
         metavar="TOML",
         help="write the identified values as a config fragment",
     )
     p.add_argument(
         "--save-csv",
-        type=Path,
+        type=output_path,
         default=None,
         metavar="FILE",
         help="write the twin run's log in the recordings' CSV layout",
@@ -103,7 +103,7 @@ def register(subparsers: Any) -> None:
         default=1.0,
         help="encoder noise of the twin, counts rms (default 1)",
     )
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="the twin's noise seed (>= 0)")
     p.set_defaults(func=run)
 
 
@@ -122,6 +122,8 @@ def run(args: argparse.Namespace) -> int:
     from servo.config import FixtureConfig, load_fixture
     from twin.config import load_config
 
+    if not 0 <= args.seed < 2**31:
+        return _fail(f"--seed must be in [0, 2**31); got {args.seed}")
     if args.noise_counts < 0 or not math.isfinite(args.noise_counts):
         return _fail(f"--noise-counts must be >= 0; got {args.noise_counts}")
     if args.from_csv is not None and args.from_recording is not None:

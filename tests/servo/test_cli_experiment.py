@@ -85,6 +85,9 @@ def test_step_json(capsys, tmp_path):
         ],
         # a plot it could not write, said before the run
         ["experiment", "step", "--joint", "phi", "--amplitude-deg", "3", "--plot", "/tmp/x.txt"],
+        # a plot into a directory that is not there: said before the run, not after it
+        ["experiment", "step", "--joint", "phi", "--amplitude-deg", "3", "--plot", "/no/x.png"],
+        ["experiment", "step", "--joint", "phi", "--amplitude-deg", "3", "--plot", "/tmp"],
     ],
 )
 def test_bad_arguments_exit_2_one_line(args, capsys):

@@ -74,6 +74,10 @@ def test_gain_json(capsys):
         (["load", "--joint", "theta"], "Phi"),
         (["load", "--from-csv", "/nonexistent.csv"], "--friction-fragment"),
         (["friction", "--friction-fragment", "/x.toml"], "load only"),
+        (["friction", "--seed", "-1"], "--seed"),
+        (["friction", "--fragment", "/no/such/dir/f.toml"], "does not exist"),
+        (["frequency-response", "--save-csv", "/no/such/dir/r.csv"], "does not exist"),
+        (["friction", "--plot", "/no/such/dir/p.png"], "does not exist"),
     ],
 )
 def test_bad_input_exit_2_one_line(capsys, argv, needle):

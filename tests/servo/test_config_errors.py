@@ -401,6 +401,16 @@ def test_missing_file(config: str, tmp_path):
     assert "\n" not in msg and str(path) in msg and "does not exist" in msg, msg
 
 
+@pytest.mark.parametrize("config", [F, S])
+def test_a_file_that_is_not_text(config: str, tmp_path):
+    path = tmp_path / f"{config}.toml"
+    path.write_bytes(b"\x7fELF\x02\x01\x01\x00\xff\xfe binary")
+    with pytest.raises(ConfigError) as info:
+        LOADERS[config](path)
+    msg = str(info.value)
+    assert "\n" not in msg and str(path) in msg and "UTF-8" in msg, msg
+
+
 # --- through the CLI (CONTRACT.md: exit 2, one line on stderr) --------------------------
 CLI_FAULTS = [
     f for f in FAULTS if f.id in {"negative mass", "bare number without source", "not TOML"}
