@@ -265,9 +265,15 @@ class Supervisor:
     def _accepted(self, seq: int | None) -> None:
         """A motion command accepted: its ``seq`` is the lease's newest, and what it
         started supersedes any target still being planned."""
-        if seq is not None:
-            self._last_seq = int(seq)
+        self._take_seq(seq)
         self._supersede()
+
+    def _take_seq(self, seq: int | None) -> None:
+        """``seq`` is the newest number of the lease: a command numbered at or below it
+        is stale from now on (a target takes its number when it goes to be planned, so
+        an older one arriving during the plan is refused, not started in its place)."""
+        if seq is not None:
+            self._last_seq = int(seq) if self._last_seq is None else max(self._last_seq, int(seq))
 
     def _supersede(self) -> None:
         """What the machine is told changed: a target still being planned won't start."""
@@ -597,6 +603,7 @@ class Supervisor:
         args = dict(p)
         if kind == "target":
             self._require_motion(args.get("user", ""), args.get("seq"), args.get("login", ""))
+            self._take_seq(args.get("seq"))
             self._supersede()
         elif self.plans_queued["plan"] >= self.PREVIEWS_QUEUED_MAX:
             raise Refused(
@@ -631,8 +638,9 @@ class Supervisor:
             return plan
         args = job.args
         seq = args.get("seq")
-        # again: STOP or the lease meanwhile
-        self._require_motion(args.get("user", ""), seq, args.get("login", ""))
+        # again: STOP or the lease meanwhile (its number was taken when it was queued:
+        # anything newer since has superseded it, below)
+        self._require_motion(args.get("user", ""), None, args.get("login", ""))
         if job.epoch != self.motion_epoch:
             raise Refused(
                 409,

@@ -306,6 +306,30 @@ def test_real_twin_what_comes_while_a_target_is_planned_supersedes_it(suite_cfg,
         assert twin.mode == "moving"
 
 
+@pytest.mark.parametrize("late", ["target", "jog"])
+def test_real_twin_an_older_command_during_a_plan_is_stale(suite_cfg, late) -> None:
+    """Safety review: a target takes its number when it goes to be planned.  Before, the
+    number moved only when the move started, so an older target (or jog) arriving during
+    the plan passed the check, superseded the newer one and moved the machine to the
+    older direction."""
+    twin, sup = _planning(suite_cfg)
+    sup.handle("target", {"user": "a", "direction": [1.0, 0.0, 0.0], "seq": 4})
+    _run(sup, 1.0)
+    job = sup.plan_job("target", {"user": "a", "direction": [0.0, 0.0, 1.0], "seq": 6})
+    with pytest.raises(Refused) as e:
+        if late == "target":
+            sup.plan_job("target", {"user": "a", "direction": [0.0, 1.0, 1.0], "seq": 5})
+        else:
+            args = {"manipulator": "left", "joint": "theta", "velocity": 0.05, "seq": 5}
+            sup.handle("jog", {"user": "a", **args})
+    assert e.value.status == 409 and e.value.code == "stale_command", e.value.message
+    plan = job.compute()
+    _to(sup, job.join_s)
+    sup.finish_plan_job(job, lambda: plan)  # the newer one still starts
+    assert twin.target["direction"] == pytest.approx([0.0, 0.0, 1.0], abs=1e-9)
+    assert sup._last_seq == 6
+
+
 def test_previews_queue_at_most_two_and_targets_plan_further_ahead_behind_them(sup) -> None:
     sup.handle("acquire", {"user": "a", "role": "clinician"})
     alone = sup.plan_lead_s()
