@@ -102,6 +102,7 @@ class Safety(Model):
     standstill_dwell_s: Pos
     standstill_settle_max_s: Pos
     pacemaker_line_T: Pos
+    max_live_run_s: Pos = Field(description="longest live experiment or identification, s")
 
 
 class SuiteConfig(Model):

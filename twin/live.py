@@ -840,6 +840,16 @@ class LiveTwin:
             self._set_mode("moving")
 
     # ---- experiments on the live machine --------------------------------------------------
+    def _check_run_length(self, run_s: float, what: str) -> None:
+        """A live run's reference is built whole on the loop's thread when the command
+        comes: at most ``safety.max_live_run_s`` of it."""
+        most = self.cfg.safety.max_live_run_s
+        if not (math.isfinite(run_s) and 0.0 < run_s <= most):
+            raise ValueError(
+                f"{what} of {run_s:.4g} s: a live run lasts at most {most:g} s "
+                "(fewer cycles, or a higher frequency)"
+            )
+
     def start_experiment(
         self,
         kind: str,
@@ -873,6 +883,7 @@ class LiveTwin:
         lim = self.cfg.manipulator.joints[joint].limits
         if kind == "step":
             run_s = 1.0 if duration is None else float(duration)
+            self._check_run_length(run_s, "a step")
             goal = hold.copy()
             goal[i] = q0 + amplitude
             self._check_goal(goal)
@@ -892,6 +903,7 @@ class LiveTwin:
                 raise ValueError(
                     f"cycles must be > 1 (the metrics start after the first); got {cycles!r}"
                 )
+            self._check_run_length(cycles / frequency, f"{cycles:g} cycles at {frequency:g} Hz")
             w = 2 * math.pi * frequency
             if (
                 abs(amplitude) * w > lim.velocity_max
@@ -1000,6 +1012,7 @@ class LiveTwin:
             n_cyc = 2 if cycles is None else int(cycles)
             if not freqs or not all(math.isfinite(f) and f > 0 for f in freqs) or n_cyc < 1:
                 raise ValueError("friction needs frequencies > 0 Hz and at least one cycle")
+            self._check_run_length(n_cyc * sum(1.0 / f for f in freqs), "the friction sweep")
             # centred on where it stands (odd loads such as gravity average out): a move
             # out to -A, the sines, the move back
             room = 0.98 * min(self.soft_hi[i] - q0, q0 - self.soft_lo[i])
@@ -1038,6 +1051,7 @@ class LiveTwin:
             if not (math.isfinite(A) and A > 0) or n_cyc < 1:
                 raise ValueError("stiction needs an amplitude > 0 and at least one cycle")
             period = X.stiction_period_s(A, ds)
+            self._check_run_length(n_cyc * period, "the stiction triangles")
             prof = X.stiction_profile(
                 q0, [q0], A, period, n_cyc, lim.jog_velocity_max, 0.25 * lim.acceleration_max, Ts
             )

@@ -436,6 +436,23 @@ def test_experiment_refuses_what_the_limits_forbid(twin):
         twin.start_experiment("step", "left", "theta", 5.0)  # soft limits +-4.71 rad
 
 
+@pytest.mark.parametrize(
+    "start",
+    [
+        # 1e5 s of reference built on the loop's thread (safety review: 2e8 ticks, GBs)
+        lambda t: t.start_experiment("sine", "left", "phi", 5 * DEG, frequency=0.001, cycles=100),
+        lambda t: t.start_experiment("step", "left", "phi", 3 * DEG, duration=1e6),
+        lambda t: t.start_identification("friction", "left", "phi", frequencies_hz=[1e-4]),
+    ],
+    ids=["sine", "step", "friction"],
+)
+def test_a_live_run_longer_than_its_bound_is_refused_before_it_is_built(twin, start):
+    most = twin.cfg.safety.max_live_run_s
+    with pytest.raises(ValueError, match=f"at most {most:g} s"):
+        start(twin)
+    assert twin.mode != "moving" and twin.snapshot()["mode"] != "moving"
+
+
 def test_a_dead_ended_arc_is_refused_with_the_direction_it_reaches(twin):
     """The goal is reachable, but not continuously from where the magnets stand: the
     refusal carries the furthest direction along the arc, which then plans."""
