@@ -328,9 +328,11 @@ class Supervisor:
         return True
 
     def _stop_reference_done(self) -> bool:
-        """The stop's reference has come to rest (the joints may still be settling)."""
+        """The stop's reference has come to rest (the joints may still be settling); a
+        fault's category-1 stop, once its brakes are on (a jammed joint reads still while
+        the stop runs: a reset then would cancel the stop and keep torque on)."""
         mode = self._mode()
-        if mode == "moving":
+        if mode == "moving" or getattr(self.twin, "fault_stopping", False):
             return False
         return mode != "stopping" or bool(getattr(self.twin, "settling", False))
 

@@ -1152,6 +1152,12 @@ class LiveTwin:
         return st.duration
 
     @property
+    def fault_stopping(self) -> bool:
+        """A fault's category-1 stop still on its way: its reference runs to rest, and the
+        brakes and torque off come at its end."""
+        return self.mode == "fault" and self._brake_after_stop
+
+    @property
     def settling(self) -> bool:
         """Stopping, the stop's reference ended, the joints not yet at rest."""
         return self.mode == "stopping" and self._settle_since is not None

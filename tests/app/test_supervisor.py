@@ -330,6 +330,29 @@ def test_real_twin_an_older_command_during_a_plan_is_stale(suite_cfg, late) -> N
     assert sup._last_seq == 6
 
 
+def test_real_twin_a_fault_resets_only_once_its_category_1_stop_has_braked(suite_cfg) -> None:
+    """Safety review: a fault's stop runs to rest, then brakes.  A jammed joint reads
+    still meanwhile; a reset then cancelled the stop and kept torque on, and the
+    standstill was stamped at the fault's instant."""
+    twin, sup = _planning(suite_cfg)
+    _moving(sup)
+    twin.fault("following error of left.zeta (a jam, for the test)")
+    sup.advance(1)
+    assert sup.latched and twin.fault_stopping
+    assert sup.last_stop is not None and sup.last_stop["standstill_time_s"] is None
+    still = {m: {j: {"velocity": 0.0} for j in ("zeta", "theta", "phi")} for m in ("left", "right")}
+    sup._snap = {**sup._snap, "joints": still}  # the jam: every joint reads at rest
+    with pytest.raises(Refused) as e:
+        sup.handle("reset", {"user": "a"})
+    assert e.value.code == "stopping" and twin.mode == "fault" and twin.fault_stopping
+    for _ in range(200):  # the stop runs out, the brakes come on
+        _run(sup, 0.02)
+        if not twin.fault_stopping:
+            break
+    assert not twin.fault_stopping and sup.last_stop["standstill_time_s"] is not None
+    assert sup.last_stop["standstill_time_s"] > sup.last_stop["time_s"]
+
+
 def test_previews_queue_at_most_two_and_targets_plan_further_ahead_behind_them(sup) -> None:
     sup.handle("acquire", {"user": "a", "role": "clinician"})
     alone = sup.plan_lead_s()
