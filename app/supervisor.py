@@ -209,6 +209,11 @@ class Supervisor:
                 f"restarted at the last recorded pose ({restored.get('utc', '?')}); "
                 "stopped, no motion resumed"
             )
+        before = restored.get("latched") if restored else None
+        if before and not crash:  # a clean restart keeps a latch nobody reset
+            self.latched = True
+            self.latch_reason = f"{before} (latched before the restart)"
+            self.alarms.append(f"latched before the restart: {before}; reset to continue")
         if crash:
             where = "the last recorded pose" if restored else "home (no pose was recorded)"
             self.crash_words = f"{crash}; stopped at {where}, reset to continue"
@@ -218,6 +223,10 @@ class Supervisor:
             self.alarms.append(f"fault: {self.crash_words}")
 
     # ---- helpers ------------------------------------------------------------------
+    def latched_for(self) -> str | None:
+        """Why the supervisor is latched (what the persisted pose keeps), or None."""
+        return (self.latch_reason or "latched") if self.latched else None
+
     @property
     def now(self) -> float:
         return float(self.twin.time_s)

@@ -144,12 +144,19 @@ def read_pose(path: str | Path) -> dict[str, Any] | None:
     if not isinstance(data, dict) or not _finite_joints(data.get("joints")):
         log.error("the persisted pose in %s is not a finite pose; ignored", path)
         return None
+    if not isinstance(data.get("latched"), str | None):
+        data["latched"] = str(data["latched"])  # latched all the same, in its words
     return data
 
 
-def write_pose(path: str | Path, joints: dict[str, Any], time_s: float) -> None:
+def write_pose(
+    path: str | Path, joints: dict[str, Any], time_s: float, latched: str | None = None
+) -> None:
     """Atomic and durable: write, fsync, rename.  Raises ValueError for joints that are
-    not all finite (an encoder fault reads NaN): the last finite pose stays on disk."""
+    not all finite (an encoder fault reads NaN): the last finite pose stays on disk.
+    ``latched``: why a STOP or a fault was latched then (None: not latched); a worker
+    started on this file comes up latched for it, so a restart does not clear a latch
+    the lease holder never reset."""
     joints = plain(joints)
     if not _finite_joints(joints):
         raise ValueError(f"not a finite pose: {joints}")
@@ -159,6 +166,7 @@ def write_pose(path: str | Path, joints: dict[str, Any], time_s: float) -> None:
         "joints": joints,
         "time_s": float(time_s),
         "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "latched": None if latched is None else str(latched),
     }
     with open(tmp, "w") as f:
         json.dump(doc, f)
@@ -389,10 +397,10 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
 
     unfinite = False  # said once per episode of a pose that is not finite
 
-    def _write(joints: dict, t: float) -> None:
+    def _write(joints: dict, t: float, latched: str | None) -> None:
         nonlocal unfinite
         try:
-            write_pose(wc.pose_path, joints, t)
+            write_pose(wc.pose_path, joints, t, latched)
             unfinite = False
         except ValueError as exc:  # e.g. an encoder reading NaN: keep the last finite pose
             if not unfinite:
@@ -408,7 +416,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         next one carries a newer pose, and the writer's queue does not grow."""
         nonlocal pose_write
         if pose_write is None or pose_write.done():
-            pose_write = writer.submit(_write, twin.joints(), float(twin.time_s))
+            pose_write = writer.submit(_write, twin.joints(), float(twin.time_s), sup.latched_for())
 
     # field plans are computed here, off the loop: STOP, heartbeats and the servo go on
     planner = ThreadPoolExecutor(
@@ -537,7 +545,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 log.exception("the recording's last chunk could not be taken")
             recorder.stop()
         try:  # the last pose, after any still being written
-            writer.submit(_write, twin.joints(), float(twin.time_s))
+            writer.submit(_write, twin.joints(), float(twin.time_s), sup.latched_for())
         except Exception:  # noqa: BLE001
             log.exception("the last pose could not be queued")
         writer.shutdown(wait=True)  # what was queued is written
@@ -707,7 +715,8 @@ class WorkerClient:
                     m: {j: float(v["position"]) for j, v in js.items()}
                     for m, js in last["joints"].items()
                 }
-                write_pose(self.wc.pose_path, joints, float(last["time_s"]))
+                latched = last.get("stop_latched") and (last.get("latch_reason") or "latched")
+                write_pose(self.wc.pose_path, joints, float(last["time_s"]), latched or None)
             except (KeyError, TypeError, ValueError, OSError):
                 log.exception("could not write the last reported pose")
         if last is not None:

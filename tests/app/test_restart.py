@@ -56,7 +56,7 @@ def test_worker_killed_mid_move_restarts_stopped_at_the_last_pose(api: Api, tmp_
     assert api.state()["mode"] == "ready"
 
 
-def test_server_restart_comes_up_stopped_where_it_was(tmp_path) -> None:
+def test_server_restart_comes_up_stopped_where_it_was_and_latched_if_it_was(tmp_path) -> None:
     settings = make_settings(tmp_path / "data")
     with running_app(settings) as api:
         _start_move(api)
@@ -65,10 +65,20 @@ def test_server_restart_comes_up_stopped_where_it_was(tmp_path) -> None:
         before = s["joints"]
     with running_app(settings) as api:
         s = api.state()
-        assert s["mode"] == "stopped" and not s["stop_latched"] and s["lease"] is None
+        # a restart is not a reset: the STOP nobody reset is latched still, in words
+        assert s["mode"] == "stopped" and s["stop_latched"] and s["lease"] is None
+        assert "before the restart" in s["latch_reason"], s["latch_reason"]
+        assert any("latched before the restart" in a for a in s["alarms"]), s["alarms"]
         for m in before:
             for j in before[m]:
                 assert abs(s["joints"][m][j]["position"] - before[m][j]["position"]) < 1e-12
+        assert api.post("cli", "/control/acquire", {}).status_code == 200
+        assert api.post("cli", "/field/target", MOVE).status_code == 423
+        assert api.post("cli", "/reset").status_code == 200
+        assert api.wait(lambda s: not s["stop_latched"], heartbeat="cli")["mode"] == "ready"
+    with running_app(settings) as api:  # reset before the restart: not latched after it
+        s = api.state()
+        assert not s["stop_latched"] and s["mode"] in ("stopped", "ready"), s
 
 
 def test_a_worker_that_cannot_start_fails_the_start_and_closes_the_database(tmp_path) -> None:
