@@ -116,9 +116,14 @@ class LeaseBook:
     def deadline_s(self) -> float | None:
         return None if self.lease is None else self.lease.last_heartbeat_s + self.timeout_s
 
+    #: simulated time is a sum of chunk lengths: after hours a chunk meant to end on the
+    #: deadline ends an ulp or two short of it (seen in 28 % of lapses at 40 000 s); a
+    #: nanosecond's slack keeps the lapse on that tick, not the next one, 0.5 ms late
+    STALE_SLACK_S = 1e-9
+
     def stale(self, now_s: float) -> bool:
         d = self.deadline_s()
-        return d is not None and now_s >= d
+        return d is not None and now_s >= d - self.STALE_SLACK_S
 
     def as_dict(self, now_s: float) -> dict[str, Any] | None:
         if self.lease is None:

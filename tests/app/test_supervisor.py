@@ -131,6 +131,25 @@ def test_chunks_end_on_the_heartbeat_deadline(sup: Supervisor, suite_cfg) -> Non
     assert sup.state()["lease"] is None
 
 
+def test_a_lease_lapses_on_its_deadline_tick_hours_into_a_session() -> None:
+    """Simulated time is a float sum of 20 ms chunks: at 40 000 s the chunk meant to end
+    on the deadline can end an ulp short of it (safety review); the lapse is on it."""
+    from app.lease import LeaseBook
+
+    book = LeaseBook(0.5)
+    t = 0.0
+    for _ in range(2_000_000):  # 40 000 s of 20 ms chunks, summed as the loop does
+        t += 0.02
+    book.acquire("a", "clinician", False, t)
+    d = book.deadline_s()
+    assert d is not None
+    short = d
+    for _ in range(3):
+        short = math.nextafter(short, 0.0)
+    assert short < d and book.stale(short)  # three ulps short: lapsed on this tick
+    assert not book.stale(d - 0.5e-3)  # one servo tick before: not yet
+
+
 def test_takeover_stops_a_moving_machine_without_latching(sup: Supervisor) -> None:
     sup.handle("acquire", {"user": "a", "role": "clinician"})
     sup.handle("target", {"user": "a", "direction": [1.0, 0.0, 0.0]})
