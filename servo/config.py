@@ -110,8 +110,9 @@ class Friction(Model):
     paper's explanation of the loops in Fig. 5.  ``stiction_ripple`` is the relative
     amplitude of the breakaway's position dependence with period
     ``stiction_ripple_period_rad`` of motor angle.  ``load_coefficient`` adds that
-    fraction of the load torque (at the motor shaft) to Coulomb and stiction (gear
-    friction grows with transmitted torque; significant on Phi).
+    fraction of the load torque (at the motor shaft) to the stiction (gear friction
+    grows with transmitted torque; Sec. III: Phi's stiction is load dependent, its
+    Coulomb friction less so, and the kernel leaves Coulomb alone).
     """
 
     coulomb_pct: tuple[NonNeg, NonNeg]

@@ -147,6 +147,30 @@ def _table(x, motor, j, col):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def amp_inverse(x, motor, j, col):
+    """The command u >= 0 whose delivered torque u * ratio(u) is x >= 0, with ratio the
+    piecewise-linear table ``col`` over the commanded torques: exact (the quadratic of
+    the segment it falls in).  Looking the ratio up at x instead (the desired torque)
+    misses by up to 0.5 % on the table's 5-10 N·m slope."""
+    n = int(motor[j, M_NTAB])
+    t_prev = 0.0
+    r_prev = motor[j, col]
+    for i in range(n):
+        t1 = motor[j, M_TAB_T + i]
+        r1 = motor[j, col + i]
+        if t1 > t_prev and x <= t1 * r1:
+            s = (r1 - r_prev) / (t1 - t_prev)  # ratio = r_prev + s (u - t_prev)
+            b = r_prev - s * t_prev
+            if abs(s) < 1e-15:
+                return x / b
+            # s u^2 + b u - x = 0, the root of the increasing branch (b > 0)
+            return 2.0 * x / (b + math.sqrt(b * b + 4.0 * s * x))
+        t_prev = t1
+        r_prev = r1
+    return x / r_prev  # past the table: its last ratio
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _smooth_sign(v, eps):
     return math.tanh(v / eps)
 
@@ -269,6 +293,8 @@ def run(
     locked : ndarray of int64, shape (n, 4)
         Nonzero holds a plant coordinate fixed (the fixture's absent Zeta; a locked load).
     friction_on : int
+        Nonzero: friction and the cable's damper act; 0: a conservative plant (the
+        energy checks), which the closed loop of eq. (13) does not keep stable.
     tm0, q_lin, jac : ndarray, shapes (n, 3), (3 n,), (n, 3, 3 n)
         Magnetic surrogate: generalized forces T0 + J (q_all - q_lin).
     piston_phi, piston_tau : ndarray, shape (2 n, K); piston_n : ndarray of int64, (2 n,)
@@ -445,9 +471,10 @@ def run(
             for j in range(3):
                 u = u3[j]
                 if md == CTC or md == PID:
-                    # amplifier table inverse (Sec. III): command u / ratio(|u|)
-                    r = _table(abs(u), motor[m], j, M_CTAB_R)
-                    u = u / r
+                    # amplifier table inverse (Sec. III): the command whose delivered
+                    # torque, by the controller's table, is u
+                    u_amp = amp_inverse(abs(u), motor[m], j, M_CTAB_R)
+                    u = u_amp if u >= 0.0 else -u_amp
                 peak = motor[m, j, M_PEAK]
                 code = int(fault[m, j, 0])
                 if code == FAULT_AMP_SAT:

@@ -184,3 +184,32 @@ def test_singular_perturbation_convergence(suite_cfg):
     assert errors[1] < errors[0] and errors[2] < errors[1]
     assert errors[2] < 0.02 * errors[0], errors
     assert sim.mech[0, NP] > 1.0
+
+
+def test_the_amplifier_inverse_delivers_the_desired_torque(fixture_cfg, suite_cfg):
+    """Sec. III's table is delivered / commanded torque at the commanded torque; the
+    controller's command for a desired torque x is the u with u ratio(u) = x, exactly
+    (the ratio looked up at x missed by up to 0.5 % on the 5-10 N·m slope)."""
+    from scipy.optimize import brentq
+
+    from servo import kernel as K
+    from servo.sim import JOINTS as K_JOINTS
+    from servo.sim import simulator_for
+
+    for cfg in (fixture_cfg, suite_cfg):
+        sim = simulator_for(cfg, mode="ctc")
+        motor = sim.motor[0]
+        for j in range(3):
+            if motor[j, K.M_NTAB] < 2:
+                continue
+            peak = motor[j, K.M_PEAK]
+            for x in np.linspace(0.0, 1.5 * peak, 301):
+                u = K.amp_inverse(x, motor, j, K.M_CTAB_R)
+                delivered = u * K._table(u, motor, j, K.M_CTAB_R)
+                assert delivered == pytest.approx(x, rel=1e-12, abs=1e-12), (j, x, u)
+            # the same as a root finder on the table as configured (numpy's interp)
+            t = np.asarray(cfg.manipulator.joints[K_JOINTS[j]].motor.gain_table_torque_Nm)
+            r = np.asarray(cfg.manipulator.joints[K_JOINTS[j]].motor.gain_table_ratio)
+            for x in (1.0, 4.9, 6.0, 8.7):
+                root = brentq(lambda u: u * np.interp(u, t, r) - x, 0.0, 2.0 * x)  # noqa: B023
+                assert K.amp_inverse(x, motor, j, K.M_CTAB_R) == pytest.approx(root, rel=1e-9)
