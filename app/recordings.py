@@ -10,9 +10,12 @@ leaves at most a torn last row, which the reader drops.  The index is the
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import io
 import json
 import logging
+import os
 import secrets
 import threading
 import time
@@ -52,6 +55,8 @@ class Recorder:
         self.root = Path(root)
         self.current_id: str | None = None
         self._file: io.FileIO | None = None
+        #: bytes of whole rows in the open file: a failed write is cut back to it
+        self._size = 0
 
     @property
     def active(self) -> bool:
@@ -68,13 +73,31 @@ class Recorder:
         path = self.root / rec_id
         path.mkdir(parents=True, exist_ok=True)
         (path / "columns.json").write_text(json.dumps(COLUMNS))
-        self._file = io.FileIO(path / DATA_FILE, "ab")
-        self.current_id = rec_id
+        # the row first: data that no row lists could never be found or downloaded
         self.db.execute(
             "INSERT INTO recordings (id, user, start_time_s, columns, path) VALUES (?, ?, ?, ?, ?)",
             (rec_id, user, time_s, json.dumps(COLUMNS), str(path)),
         )
+        try:
+            self._file = io.FileIO(path / DATA_FILE, "ab")
+        except OSError:
+            self.db.execute("DELETE FROM recordings WHERE id = ?", (rec_id,))
+            raise
+        row = 8 * len(COLUMNS)
+        self._size = os.fstat(self._file.fileno()).st_size // row * row
+        self.current_id = rec_id
         return rec_id
+
+    def close_stale(self) -> int:
+        """Sessions a killed live loop left open (no end): ended now, so the list does not
+        say "still recording" of them for ever; returns how many."""
+        if self._file is not None:
+            return 0
+        cur = self.db.execute(
+            "UPDATE recordings SET ended_utc = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') "
+            "WHERE ended_utc IS NULL"
+        )
+        return int(getattr(cur, "rowcount", 0) or 0)
 
     def append(self, chunk: dict[str, Any]) -> int:
         """Write one chunk of the twin's ``recording_chunk()``; returns the rows written."""
@@ -91,8 +114,27 @@ class Recorder:
                 a = np.asarray(v, dtype=np.float64).reshape(-1)
                 if a.shape[0] == n:
                     block[:, i] = a
-        self._file.write(block.tobytes())
+        self._write_rows(memoryview(block.tobytes()))
         return n
+
+    def _write_rows(self, data: memoryview) -> None:
+        """All of ``data`` or none of it: a short write (a full disk writes part of a
+        chunk, then refuses) is cut back to the last whole row, so rows written once
+        the disk has room again start on a row boundary (else every later row would be
+        shifted, its t_s another column's value, with no error anywhere)."""
+        assert self._file is not None
+        done = 0
+        try:
+            while done < len(data):
+                k = self._file.write(data[done:])
+                if not k:
+                    raise OSError(errno.ENOSPC, "short write to the recording")
+                done += k
+        except OSError:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._file.fileno(), self._size)
+            raise
+        self._size += len(data)
 
     def stop(self) -> None:
         if self._file is None:
@@ -296,6 +338,9 @@ def get_path(db: Database, rec_id: str) -> Path | None:
     return Path(rows[0]["path"]) if rows else None
 
 
+_CSV_FMT = ["%.15g"] + ["%.10g"] * (len(COLUMNS) - 1)
+
+
 def iter_csv(path: Path, decimate: int = 1, block_rows: int = 20000) -> Iterator[bytes]:
     """The CSV of a recording, every ``decimate``-th row, in blocks (streamed)."""
     yield (",".join(COLUMNS) + "\n").encode()
@@ -307,5 +352,6 @@ def iter_csv(path: Path, decimate: int = 1, block_rows: int = 20000) -> Iterator
     for start in range(0, n, step):
         block = np.asarray(data[start : start + step : decimate])
         buf = io.StringIO()
-        np.savetxt(buf, block, fmt="%.10g", delimiter=",")
+        # t_s to the microsecond also after weeks of uptime (%.10g is 1 ms at 1e6 s)
+        np.savetxt(buf, block, fmt=_CSV_FMT, delimiter=",")
         yield buf.getvalue().encode()

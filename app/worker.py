@@ -304,7 +304,14 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     # keeps the writes in order, and what fails there comes back as alarms
     writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mns-writer")
     io_errors: collections.deque[str] = collections.deque(maxlen=20)
-    recorder = QueuedRecorder(Recorder(db, Path(wc.recordings_dir)), writer, io_errors)
+    plain_recorder = Recorder(db, Path(wc.recordings_dir))
+    try:  # before any session of this worker: what a killed one left open is over
+        stale = plain_recorder.close_stale()
+        if stale:
+            log.info("%d recording(s) a previous live loop left open marked ended", stale)
+    except Exception:  # noqa: BLE001 - the index's end times are not worth a start
+        log.exception("could not close the recordings left open")
+    recorder = QueuedRecorder(plain_recorder, writer, io_errors)
 
     def on_event(action: str, params: dict, result: str, t: float) -> None:
         writer.submit(_audit_event, action, params, result, t, audit.now_utc())

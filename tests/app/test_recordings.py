@@ -179,3 +179,73 @@ def test_a_stuck_disk_bounds_the_recording_backlog_and_says_what_is_missing(tmp_
     gaps = np.flatnonzero(np.diff(t) > 0.001)
     assert len(gaps) == 1 and t[gaps[0] + 1] == chunk(30)["t_s"][0]
     db.close()
+
+
+class _FullDisk:
+    """A file whose disk fills after ``room`` more bytes: a short write, then ENOSPC,
+    until ``room`` is given again (space freed)."""
+
+    def __init__(self, f, room: int) -> None:  # type: ignore[no-untyped-def]
+        self.f, self.room = f, room
+
+    def write(self, data) -> int:  # type: ignore[no-untyped-def]
+        import errno
+
+        if self.room <= 0:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        k = min(len(data), self.room)
+        self.room -= k
+        return self.f.write(data[:k])
+
+    def __getattr__(self, name):  # type: ignore[no-untyped-def]
+        return getattr(self.f, name)
+
+
+def test_a_full_disk_cuts_a_chunk_back_to_whole_rows(tmp_path) -> None:
+    """Storage review: a short write (the disk full mid-chunk) left part of a row, so
+    every row written once space was freed was shifted: t_s read another column."""
+    import numpy as np
+    import pytest
+
+    from app import recordings
+    from app.db import Database
+
+    db = Database(tmp_path / "mns.sqlite3")
+    rec = recordings.Recorder(db, tmp_path / "recordings")
+    rec_id = rec.start("svc", 0.0)
+    path = recordings.get_path(db, rec_id)
+    assert path is not None
+    rec.append({"t_s": np.array([0.0005, 0.001])})
+    disk = _FullDisk(rec._file, room=8 * len(COLUMNS) + 100)  # a row and a bit
+    rec._file = disk  # type: ignore[assignment]
+    with pytest.raises(OSError):
+        rec.append({"t_s": np.array([0.0015, 0.002, 0.0025])})
+    disk.room = 10**9  # space freed
+    rec.append({"t_s": np.array([0.003, 0.0035]), "left.phi.reference": np.array([1.0, 2.0])})
+    rec.stop()
+    rows = list(csv.reader(io.StringIO(b"".join(recordings.iter_csv(path)).decode())))
+    assert [float(r[0]) for r in rows[1:]] == [0.0005, 0.001, 0.003, 0.0035]
+    assert [float(r[rows[0].index("left.phi.reference")]) for r in rows[1:]][2:] == [1.0, 2.0]
+    db.close()
+
+
+def test_sessions_a_killed_loop_left_open_are_ended_at_the_next_start(tmp_path) -> None:
+    from app import recordings
+    from app.db import Database
+
+    db = Database(tmp_path / "mns.sqlite3")
+    rec = recordings.Recorder(db, tmp_path / "recordings")
+    rec_id = rec.start("svc", 0.0)  # and the process killed: no stop()
+    assert db.query("SELECT ended_utc FROM recordings WHERE id = ?", (rec_id,))[0]["ended_utc"] is None
+    again = recordings.Recorder(db, tmp_path / "recordings")
+    assert again.close_stale() == 1
+    assert db.query("SELECT ended_utc FROM recordings WHERE id = ?", (rec_id,))[0]["ended_utc"]
+    db.close()
+
+
+def test_the_csv_keeps_t_s_to_the_microsecond_after_weeks() -> None:
+    from app import recordings
+
+    t = 3.0e6 + 0.0005  # five weeks of uptime, one servo tick past
+    assert float(recordings._CSV_FMT[0] % t) == t
+    assert float(recordings._CSV_FMT[0] % (t + 0.0005)) != float(recordings._CSV_FMT[0] % t)
