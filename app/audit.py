@@ -99,7 +99,10 @@ def append(
             words = f"recorded late (at {utc} the trail failed: {exc}): {row[5]}"
             with _deferred_lock:
                 _deferred.append((*row[:5], words, *row[6:]))
-                del _deferred[:-MAX_DEFERRED]
+                dropped = len(_deferred) - MAX_DEFERRED
+                if dropped > 0:
+                    del _deferred[:dropped]
+                    log.error("%d deferred audit rows dropped (%d kept)", dropped, MAX_DEFERRED)
         raise AuditFailed(str(exc)) from exc
     return int(cur.lastrowid or 0)
 
@@ -117,6 +120,17 @@ def flush_deferred(db: Database) -> int:
             if _deferred and _deferred[0] is row:
                 _deferred.pop(0)
         n += 1
+
+
+def flush_deferred_quietly(db: Database) -> int:
+    """:func:`flush_deferred` at a close: the rows kept while the trail failed are written
+    if it works again (a STOP's row would be lost with the process otherwise); what
+    still fails is logged, not raised."""
+    try:
+        return flush_deferred(db)
+    except sqlite3.Error as exc:
+        log.error("%d deferred audit rows not written at close: %s", deferred_count(), exc)
+        return 0
 
 
 def deferred_count() -> int:
@@ -166,9 +180,15 @@ def finish(db: Database, row_id: int, status: int, result: Any, params: Any = No
         raise AuditFailed(str(exc)) from exc
 
 
+#: the longest path an audit row keeps (the server takes request lines of about 16 kB)
+MAX_ACTION = 200
+
+
 def action_of(request: Request) -> str:
-    path = request.url.path
-    return f"{request.method} {path.removeprefix('/api/v1')}"
+    path = request.url.path.removeprefix("/api/v1")
+    if len(path) > MAX_ACTION:
+        path = f"{path[:MAX_ACTION]}... ({len(path)} characters)"
+    return f"{request.method} {path}"
 
 
 #: database writes an answer stopped waiting for, kept referenced until they end
@@ -219,10 +239,13 @@ def record_refusal(
     name = getattr(user, "name", None) or getattr(request.state, "audit_user", None)
     role = getattr(user, "role", None)
     text = detail if isinstance(detail, str) else json.dumps(detail, default=str)
+    # a command the live loop had, then died or went silent on, was not refused
+    unknown = isinstance(detail, dict) and bool(detail.get("outcome_unknown"))
+    head = "outcome unknown" if unknown else "refused"
     begun = getattr(request.state, "audit_row", None)
     try:
         if begun is not None:
-            finish(db, begun, status, f"refused: {text}")
+            finish(db, begun, status, f"{head}: {text}")
             return int(begun)
         return append(
             db,
@@ -231,7 +254,7 @@ def record_refusal(
             action=action_of(request),
             params=params,
             status=status,
-            result=f"refused: {text}",
+            result=f"{head}: {text}",
             time_utc=time_utc,
         )
     except AuditFailed:

@@ -219,6 +219,14 @@ async def call_worker(worker: WorkerClient, kind: str, payload: dict[str, Any]) 
     except WorkerRefused as exc:
         raise ApiError(exc.status, exc.code, exc.message, **exc.extra) from exc
     except WorkerUnavailable as exc:
+        if exc.sent:  # the loop had it: not a refusal, and the audit row must not say so
+            raise ApiError(
+                503,
+                "unavailable",
+                f"{exc}; it had the command: whether it was carried out is not known "
+                "(GET /state shows what the machine does)",
+                outcome_unknown=True,
+            ) from exc
         raise ApiError(503, "unavailable", str(exc)) from exc
 
 

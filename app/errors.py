@@ -17,6 +17,7 @@ import asyncio
 import json
 import logging
 import sqlite3
+import time
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -73,6 +74,27 @@ def _raw_params(request: Request) -> dict[str, Any]:
 
 #: how long a refusal's answer waits for its audit row, s (it is written all the same)
 REFUSAL_AUDIT_WAIT_S = 0.5
+#: refusals of requests with no login (wrong paths, no token) audited at most this many a
+#: second, in bursts of at most ANON_BURST: past it they are counted and the count named in
+#: the next row written, so anyone who can reach the port cannot fill the disk with rows
+ANON_ROWS_PER_S, ANON_BURST = 5.0, 50.0
+_anon = {"tokens": ANON_BURST, "at": 0.0}
+
+
+def _anonymous_row_allowed(request: Request) -> bool:
+    if getattr(request.state, "user", None) is not None or getattr(
+        request.state, "audit_user", None
+    ):
+        return True
+    now = time.monotonic()
+    _anon["tokens"] = min(ANON_BURST, _anon["tokens"] + (now - _anon["at"]) * ANON_ROWS_PER_S)
+    _anon["at"] = now
+    if _anon["tokens"] < 1.0:
+        return False
+    _anon["tokens"] -= 1.0
+    return True
+
+
 #: the most refusals' rows waiting for a hung disk; past it a refusal (which executed
 #: nothing) is logged, counted and named in the next row written, not queued
 MAX_QUEUED_REFUSALS = 1000
@@ -90,6 +112,9 @@ async def _audit_refusal(request: Request, status: int, detail: Any) -> int | No
         return None
     from app.audit import now_utc, record_refusal, within
 
+    if not _anonymous_row_allowed(request):
+        _refusals["skipped"] += 1
+        return None
     if _refusals["queued"] >= MAX_QUEUED_REFUSALS:
         _refusals["skipped"] += 1
         logging.getLogger("mns.audit").error(

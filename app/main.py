@@ -15,6 +15,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
+from app import audit as audit_trail
 from app import errors, limits
 from app.db import Database
 from app.routes import (
@@ -156,7 +157,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 if feeder is not None:
                     feeder.stop()
                 server.stop()
-            # the queued writes first, off the loop: they may wait for the disk
+            # the rows kept while the trail failed, then the queued writes, off the loop:
+            # they may wait for the disk
+            await asyncio.get_running_loop().run_in_executor(
+                None, audit_trail.flush_deferred_quietly, app.state.db
+            )
             await asyncio.get_running_loop().run_in_executor(None, app.state.db.close)
 
     app = FastAPI(

@@ -556,13 +556,19 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         except Exception:  # noqa: BLE001
             log.exception("the last pose could not be queued")
         writer.shutdown(wait=True)  # what was queued is written
+        audit.flush_deferred_quietly(db)  # and what was kept while the trail failed
         outbox.close()
         db.close()
 
 
 # ---- the web side ---------------------------------------------------------------------
 class WorkerUnavailable(Exception):
-    pass
+    """The live loop could not take a command, or did not answer it.  ``sent``: it had
+    the command (it died or went silent after): what it did of it is not known."""
+
+    def __init__(self, message: str, sent: bool = False) -> None:
+        super().__init__(message)
+        self.sent = sent
 
 
 class WorkerRefused(Refused):
@@ -694,7 +700,7 @@ class WorkerClient:
             pending, self._pending = self._pending, {}
         for fut in pending.values():
             if not fut.done():
-                fut.set_exception(WorkerUnavailable("the live loop stopped"))
+                fut.set_exception(WorkerUnavailable("the live loop stopped", sent=True))
         if self._proc is not None:
             self._proc.join(5)
             if self._proc.is_alive():
@@ -767,7 +773,7 @@ class WorkerClient:
             ok, result = await asyncio.wait_for(asyncio.wrap_future(fut), timeout_s)
         except TimeoutError as exc:
             raise WorkerUnavailable(
-                f"the live loop did not answer {kind} in {timeout_s} s"
+                f"the live loop did not answer {kind} in {timeout_s} s", sent=True
             ) from exc
         if not ok:
             raise WorkerRefused(

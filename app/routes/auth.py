@@ -7,6 +7,7 @@ stop endpoint never passes through here, so nothing slows a STOP.
 from __future__ import annotations
 
 import secrets
+import threading
 import time
 from typing import Annotated, Any
 
@@ -73,13 +74,28 @@ class MeOut(BaseModel):
     role: str
 
 
+#: password checks at once: argon2id takes 64 MiB and a core's tens of milliseconds each,
+#: so a burst of logins (made-up ones included) waits here, not in memory and every core
+#: (a thread's semaphore: the checks run on Starlette's threads, whatever the event loop;
+#: the login checks of requests read on threads of their own, app/db.py)
+MAX_HASHING = 2
+_hashing = threading.BoundedSemaphore(MAX_HASHING)
+
+
+def _authenticate(db, name: str, password: str) -> auth.User | None:
+    with _hashing:
+        return auth.authenticate(db, name, password)
+
+
 async def _check_password(db, name: str, password: str) -> auth.User:
     n, until = _failures.get(name, (0, 0.0))
     if n >= MAX_FAILURES and time.monotonic() < until:
         raise ApiError(429, "busy", f"too many failed logins for {name!r}; wait {LOCKOUT_S:.0f} s")
-    user = await run_in_threadpool(auth.authenticate, db, name, password)
+    # counted before the check, as a failure until it succeeds: concurrent attempts all
+    # read the count first, so counting after let a burst of any size through
+    _count_failure(name, n + 1 if n < MAX_FAILURES else 1)
+    user = await run_in_threadpool(_authenticate, db, name, password)
     if user is None:
-        _count_failure(name, n + 1 if n < MAX_FAILURES else 1)
         raise ApiError(401, "not_authenticated", "wrong user name or password")
     _failures.pop(name, None)
     return user

@@ -9,6 +9,7 @@ import sys
 import time
 
 import jwt
+import pytest
 from conftest import KEY, REPO, USERS, Api, make_settings, password
 
 from app.auth import User, make_token
@@ -141,3 +142,72 @@ def test_the_signing_key_is_generated_once_with_mode_0600(tmp_path) -> None:
 def test_roles_of_the_seeded_users(shared_api: Api) -> None:
     r = shared_api.get("adm", "/users")
     assert {u["name"]: u["role"] for u in r.json()} == USERS
+
+
+def test_a_burst_of_logins_gets_the_same_five_tries_as_a_sequence(monkeypatch) -> None:
+    """Storage review: the failure count was read before the (slow) password check and
+    written after it, so concurrent attempts all saw 0 and every one was checked."""
+    import asyncio
+    import time
+
+    from app.errors import ApiError
+    from app.routes import auth as routes
+
+    checked = []
+
+    def slow_wrong(db, name, password):  # type: ignore[no-untyped-def]
+        checked.append(name)
+        time.sleep(0.05)  # argon2's time
+        return None
+
+    monkeypatch.setattr(routes, "_failures", {})
+    monkeypatch.setattr(routes.auth, "authenticate", slow_wrong)
+
+    async def burst() -> list[int]:
+        tries = [routes._check_password(None, "victim", f"guess-{i}") for i in range(20)]
+        out = await asyncio.gather(*tries, return_exceptions=True)
+        return [e.status for e in out if isinstance(e, ApiError)]
+
+    statuses = asyncio.run(burst())
+    assert sorted(statuses) == [401] * routes.MAX_FAILURES + [429] * (20 - routes.MAX_FAILURES)
+    assert len(checked) == routes.MAX_FAILURES
+
+
+def test_anonymous_refusals_are_audited_at_a_bounded_rate(shared_api: Api, monkeypatch) -> None:
+    """Anyone who can reach the port gets 401/404 answers; their rows are bounded (a
+    burst, then a few a second), the rest counted in the next row, and a long path is
+    cut: a loop of such requests cannot fill the disk with rows."""
+    from app import errors
+
+    monkeypatch.setattr(errors, "ANON_BURST", 5.0)
+    monkeypatch.setattr(errors, "ANON_ROWS_PER_S", 0.001)
+    monkeypatch.setattr(errors, "_anon", {"tokens": 5.0, "at": 0.0})
+    before = len(shared_api.audit(action="/nope"))
+    path = "/api/v1/nope" + "x" * 5000
+    for _ in range(12):
+        assert shared_api.c.post(path, json={}).status_code in (401, 404)
+    rows = shared_api.audit(action="/nope")
+    assert len(rows) - before == 5, len(rows) - before
+    assert all(len(r["action"]) < 300 and "characters" in r["action"] for r in rows[:5])
+    monkeypatch.setattr(errors, "_anon", {"tokens": 5.0, "at": 0.0})
+    shared_api.c.post(path, json={})
+    newest = shared_api.audit(action="/nope")[0]
+    assert newest["params"]["refusals_not_audited_before"] >= 7, newest
+
+
+def test_rows_kept_while_the_trail_failed_are_written_at_close(tmp_path) -> None:
+    from app import audit
+    from app.db import Database
+
+    db = Database(tmp_path / "mns.sqlite3")
+    db.fail_audit_writes = True
+    with pytest.raises(audit.AuditFailed):  # said, and the row kept for later
+        audit.append(db, user="obs", role="observer", action="POST /stop", params={},
+                     status=200, result="stopped", defer_on_failure=True)  # fmt: skip
+    assert audit.deferred_count() >= 1
+    db.fail_audit_writes = False
+    assert audit.flush_deferred_quietly(db) >= 1  # what a close now does first
+    assert audit.deferred_count() == 0
+    rows = audit.page(db, before=None, limit=10, user=None, action="/stop")
+    assert any("stopped" in r["result"] for r in rows), rows
+    db.close()

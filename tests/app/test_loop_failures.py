@@ -82,3 +82,35 @@ def test_a_pose_on_disk_that_is_not_finite_is_not_started_from(tmp_path, value) 
         assert api.post("svc", "/control/acquire", {}).status_code == 200
         assert api.post("svc", "/jog", JOG).status_code == 200
         assert api.post("svc", "/stop").status_code == 200
+
+
+def test_a_command_the_loop_had_when_it_went_silent_is_not_audited_as_refused(
+    api, monkeypatch
+) -> None:
+    """Storage review: a 503 after the live loop had the command (it died, or did not
+    answer in time) overwrote the write-ahead row with "refused", though the machine may
+    have moved.  The answer and the row say the outcome is not known."""
+    from app.worker import WorkerUnavailable
+
+    assert api.post("cli", "/control/acquire", {}).status_code == 200
+    worker = api.app.state.worker
+
+    async def silent(kind, payload, timeout_s=30.0):  # type: ignore[no-untyped-def]
+        raise WorkerUnavailable(f"the live loop did not answer {kind} in 30 s", sent=True)
+
+    monkeypatch.setattr(worker, "call", silent)
+    r = api.post("cli", "/field/target", {"direction": [0.0, 1.0, 0.0]})
+    assert r.status_code == 503, r.text
+    d = r.json()["detail"]
+    assert d["code"] == "unavailable" and d["outcome_unknown"] is True
+    assert "not known" in d["message"]
+    row = api.audit(action="/field/target", who="cli")[0]
+    assert row["status"] == 503 and row["result"].startswith("outcome unknown"), row
+
+    async def gone(kind, payload, timeout_s=30.0):  # type: ignore[no-untyped-def]
+        raise WorkerUnavailable("the live loop is restarting")  # never sent: refused
+
+    monkeypatch.setattr(worker, "call", gone)
+    r = api.post("cli", "/field/target", {"direction": [0.0, 1.0, 0.0]})
+    assert r.status_code == 503 and "outcome_unknown" not in r.json()["detail"]
+    assert api.audit(action="/field/target", who="cli")[0]["result"].startswith("refused")
