@@ -22,9 +22,12 @@ Plan
    the sampled velocity or acceleration exceeds a limit anywhere, the whole timing is
    stretched uniformly (velocity scales with 1/k, acceleration with 1/k^2) until it fits.
 
-If the start field is below the minimum (e.g. at home, where the two magnets cancel at
-the target), there is no start direction to turn from: the plan is the direct joint
-move to the goal (``arc = False``) and says so.
+A goal magnitude below the minimum is refused (the turning field would go down with it).
+If the start field is below the minimum but has a direction (at least ``RAMP_FROM_T``,
+e.g. after a jog), the path first raises it along that direction to the minimum, then
+turns.  If there is no start direction to turn from (at home the two magnets cancel at
+the target), the plan is the direct joint move to the goal (``arc = False``), checked
+for the clearances along it (a chord between two clear poses need not be clear).
 """
 
 from __future__ import annotations
@@ -47,6 +50,20 @@ BOUND_PASSES = 12  # rounds of lowering waypoints' zeta until the cubic keeps th
 OFFER_FRACTIONS = (0.95, 0.8, 0.6, 0.4)  # of a dead-ended arc, tried as shorter goals in turn
 # (not the last waypoint itself: it stands at the limit that stopped the turn)
 AT_LIMIT = (1e-3, math.radians(0.5), math.radians(0.5))  # "at a limit": m, rad, rad
+#: a start field at least this strong, yet below the rotation's minimum, has a direction
+#: to keep: the path first raises it along that direction (a straight joint move from it
+#: could pass the field through zero and reverse it), T
+RAMP_FROM_T = 0.01
+RAMP_STEP_T = 0.004  # |B| added per waypoint of that ramp, T
+RAMP_OVER = 1.05  # the ramp ends this much over the minimum (at most at the goal's |B|)
+#: a path's clearances (the magnets from the patient envelope and from each other) are
+#: checked along it every this many seconds: a joint-space chord between two poses clear
+#: of the envelope need not be clear itself (a direct move came 4.2 mm from it, with
+#: 10 mm required)
+CLEARANCE_DT_S = 0.01
+#: what the cubic between two waypoints, each solved at the envelope's margin, may lose of
+#: it (measured on arcs: up to 0.1 mm of the 10 mm), m
+PATH_CLEARANCE_TOL_M = 0.5e-3
 
 
 @dataclass(frozen=True)
@@ -283,6 +300,7 @@ def plan_rotation(
     step_rad: float = math.radians(1.0),
     *,
     offer: bool = True,
+    ramp: bool = True,
 ) -> FieldPath:
     """Plan the field rotation from the field at ``current`` joints to ``direction``.
 
@@ -298,6 +316,10 @@ def plan_rotation(
         Where (default the target).
     step_rad : float
         Largest angle between consecutive waypoint fields.
+    ramp : bool
+        A start field below the rotation's minimum but with a direction (at least
+        ``RAMP_FROM_T``) is first raised along it (False: the direct move; the ramp's own
+        turn is planned so).
     offer : bool
         If the arc dead-ends part way, look for the furthest direction along it that can
         be planned from ``current`` (``reachable_direction``): the shares
@@ -325,6 +347,20 @@ def plan_rotation(
                              weaker)  # fmt: skip
         # the nearest direction at this magnitude (the IK's search, 0.1-0.5 s)
         goal_direct = with_nearest_direction(cfg, goal_direct, q_cur)
+    if mag1 < bmin * (1.0 - 1e-9):
+        # issue #4: the field never drops below the minimum while it turns; a goal below
+        # it would take the turning field down with it
+        choices = " or ".join(f"{c * 1e3:.0f}" for c in cfg.target.field_magnitude_choices_T)
+        return FieldPath(
+            False,
+            f"a navigation field of {mag1 * 1e3:.1f} mT is below the {bmin * 1e3:.0f} mT the "
+            f"field keeps while it turns: ask {choices} mT",
+            m0 >= bmin, np.zeros(1), q_cur[None], np.zeros((1, 2, 3)), B0[None], 0.0, goal_direct,
+        )  # fmt: skip
+    if ramp and RAMP_FROM_T <= m0 < bmin and goal_direct.success:
+        ramped = _ramp_then_turn(cfg, q_cur, B0, direction, mag1, x, step_rad, offer)
+        if ramped is not None:
+            return ramped
     if m0 < bmin:
         # a straight joint-space line, in enough waypoints for the timing to accelerate
         u = np.linspace(0.0, 1.0, DIRECT_WAYPOINTS)[:, None, None]
@@ -332,6 +368,9 @@ def plan_rotation(
         ok, reason = goal_direct.success, "ok" if goal_direct.success else goal_direct.reason
         if ok and excess > FEASIBILITY_TOL:
             ok, reason = False, _bound_words(excess)
+        if ok:
+            ok, why = _clear_along(cfg, t, q, V)
+            reason = reason if ok else f"the direct move from here: {why}"
         return FieldPath(
             ok,
             reason + f"; start field {m0 * 1e3:.1f} mT is below {bmin * 1e3:.0f} mT: direct move",
@@ -383,11 +422,80 @@ def plan_rotation(
     if excess > FEASIBILITY_TOL:
         return FieldPath(False, _bound_words(excess), True, t, q_kept, V, np.stack(fields),
                          float(t[-1]), res)  # fmt: skip
+    clear, why = _clear_along(cfg, t, q_kept, V)
+    if not clear:
+        return FieldPath(False, f"between the waypoints: {why}", True, t, q_kept, V,
+                         np.stack(fields), float(t[-1]), res)  # fmt: skip
     moved = np.flatnonzero(np.any(q_kept != q, axis=(1, 2)))
     fields_T = np.stack(fields)
     for w in moved.tolist():  # the lowered waypoints' field (a few micrometres of zeta)
         fields_T[w] = field_at(cfg, q_kept[w], x)
     return FieldPath(ok, reason, True, t, q_kept, V, fields_T, float(t[-1]), res)
+
+
+def _clear_along(cfg: SuiteConfig, t: np.ndarray, q: np.ndarray, V: np.ndarray) -> tuple[bool, str]:
+    """The timed path's clearances (the magnets from the patient envelope, within
+    :data:`PATH_CLEARANCE_TOL_M` of its margin, and from each other) every
+    :data:`CLEARANCE_DT_S`: (True, "ok") or (False, what failed where).  The limits and
+    the zeta-phi bound between waypoints are :func:`time_within_bound`'s."""
+    margin = cfg.envelope.magnet_clearance_m - PATH_CLEARANCE_TOL_M
+    ts, qs, _, _ = sample(t, q, V, CLEARANCE_DT_S)
+    for ti, qi in zip(ts, qs, strict=True):
+        c = clearance(cfg, qi)
+        for k, m in enumerate(("left", "right")):
+            if c.envelope_m[k] < margin:
+                mm = c.envelope_m[k] * 1e3
+                return False, f"{m} magnet {mm:.1f} mm from the envelope at {ti:.2f} s"
+        if not c.magnets_separated:
+            return False, f"the magnets within their clearance of each other at {ti:.2f} s"
+    return True, "ok"
+
+
+def _ramp_then_turn(
+    cfg: SuiteConfig,
+    q_cur: np.ndarray,
+    B0: np.ndarray,
+    direction,
+    mag1: float,
+    x: np.ndarray,
+    step_rad: float,
+    offer: bool,
+) -> FieldPath | None:
+    """From a start field weaker than the rotation's minimum but with a direction: raise
+    it along that direction to the minimum (IK waypoints, each from the last), then the
+    turn from there, timed as one path.  None if the ramp does not solve (the caller
+    makes the direct move)."""
+    bmin = cfg.target.min_field_during_rotation_T
+    m0 = float(np.linalg.norm(B0))
+    b0 = B0 / m0
+    top = min(mag1, RAMP_OVER * bmin)  # a little over: the turn's start is solved to tolerance
+    n = max(2, math.ceil((top - m0) / RAMP_STEP_T))
+    qs, fields = [q_cur], [B0]
+    for mag in np.linspace(m0, top, n + 1)[1:]:
+        res = solve(cfg, b0, float(mag), x, current=qs[-1], restarts=False,
+                    nearest_direction=False)  # fmt: skip
+        if not res.success:
+            return None
+        qs.append(res.joints)
+        fields.append(res.field_T)
+    turn = plan_rotation(cfg, qs[-1], direction, mag1, x, step_rad, offer=offer, ramp=False)
+    if not turn.success:
+        return turn  # what fails is the turn; reported from where the ramp ends
+    q = np.concatenate([np.stack(qs), turn.joints[1:]])
+    fields_T = np.concatenate([np.stack(fields), turn.fields_T[1:]])
+    t, V, q_kept, excess = time_within_bound(cfg, q)
+    if excess > FEASIBILITY_TOL:
+        return FieldPath(False, _bound_words(excess), True, t, q_kept, V, fields_T,
+                         float(t[-1]), turn.goal)  # fmt: skip
+    clear, why = _clear_along(cfg, t, q_kept, V)
+    if not clear:
+        return FieldPath(False, f"between the waypoints: {why}", True, t, q_kept, V, fields_T,
+                         float(t[-1]), turn.goal)  # fmt: skip
+    for w in np.flatnonzero(np.any(q_kept != q, axis=(1, 2))).tolist():
+        fields_T[w] = field_at(cfg, q_kept[w], x)
+    reason = (f"ok; the start field {m0 * 1e3:.1f} mT is first raised along its direction "
+              f"to {top * 1e3:.0f} mT")  # fmt: skip
+    return FieldPath(True, reason, True, t, q_kept, V, fields_T, float(t[-1]), turn.goal)
 
 
 def _dead_end_words(cfg: SuiteConfig, om: float, k: int, n: int, q: np.ndarray, why: str) -> str:

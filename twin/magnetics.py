@@ -602,7 +602,10 @@ class FieldContour:
     planes : dict[str, list[ndarray]]
         ``"xy"``, ``"xz"``, ``"yz"``: polylines, each of shape (K, 3), world m.
     max_distance_m : float
-        Farthest point of any line from the target, m.
+        Farthest point of any line from the target, m: the extent in these three planes
+        through the target, not of the surface in 3D, which reaches further where its
+        farthest lobe lies off them (for the (1, 1, 1) 80 mT pose: 3.16 m in the planes,
+        3.28 m over 20 000 directions; review, 2026-12-20).
     """
 
     level_T: float

@@ -187,3 +187,44 @@ def test_sample_is_the_cubic_hermite_spline_of_scipy():
     # the second derivative jumps at the knots: compare away from them
     away = np.min(np.abs(t[:, None] - T[None, :]), axis=1) > 1e-9
     np.testing.assert_allclose(qdd.reshape(-1, 6)[away], ref(t[away], 2), atol=1e-6, rtol=1e-8)
+
+
+def test_a_goal_below_the_rotation_minimum_is_refused(cfg):
+    """Review: a 30 mT goal took the turning field down to 30 mT (issue #4: never below
+    60 mT while it turns); it is refused, nothing planned."""
+    start = plan_rotation(cfg, np.zeros((2, 3)), [0.0, 1.0, 0.0])
+    p = plan_rotation(cfg, start.joints[-1], [0.0, 0.0, 1.0], 0.03)
+    assert not p.success and "below the 60 mT" in p.reason, p.reason
+    assert p.duration_s == 0.0 and len(p.joints) == 1
+
+
+def _clearance_along(cfg, p, dt=0.005):  # type: ignore[no-untyped-def]
+    from twin.ik import clearance
+
+    _, qs, _, _ = sample(p.times_s, p.joints, p.velocities, dt)
+    return min(float(min(clearance(cfg, q).envelope_m)) for q in qs)
+
+
+def test_a_weak_start_field_is_raised_along_its_direction_before_it_turns(cfg):
+    """Review: from a start under 60 mT the plan was a straight joint move, unchecked:
+    from 59 mT along +y to -y the field passed through zero and reversed, and another such
+    move came 4.2 mm from the patient envelope (10 mm required).  Now the field is first
+    raised along its own direction, then turned; the straight move, where it is still
+    made (no start direction, at home), is checked for the clearances along it."""
+    from twin.survey import random_directions
+
+    s59 = solve(cfg, [0.0, 1.0, 0.0], 0.059)
+    assert s59.success
+    p = plan_rotation(cfg, s59.joints, [0.0, -1.0, 0.0])
+    assert p.success and "first raised along its direction" in p.reason, p.reason
+    c = check_path(cfg, p)
+    assert c.min_field_T >= 0.059 * 0.98, c.min_field_T  # never through zero
+    assert c.max_off_arc_rad < math.radians(1.0), math.degrees(c.max_off_arc_rad)
+    # the reviewer's envelope case: a 59 mT start, its straight move not clear
+    D = random_directions(60, 21)
+    s = solve(cfg, D[16], 0.059)
+    direct = plan_rotation(cfg, s.joints, D[46], ramp=False)
+    assert not direct.success and "from the envelope" in direct.reason, direct.reason
+    p = plan_rotation(cfg, s.joints, D[46])
+    assert p.success, p.reason
+    assert _clearance_along(cfg, p) > cfg.envelope.magnet_clearance_m - 0.5e-3
