@@ -39,6 +39,7 @@ import logging
 import math
 import os
 import threading
+from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -136,6 +137,28 @@ async def viser_root() -> RedirectResponse:
     return RedirectResponse(PREFIX + "/", status_code=307)
 
 
+#: the console's STOP keys in the scene's frame, loaded by viser's page (see _with_keys)
+SCENE_KEYS = Path(__file__).resolve().parents[2] / "static" / "js" / "scene-keys.js"
+SCENE_KEYS_PATH = PREFIX + "/__mns_keys.js"
+_KEYS_TAG = f'<script src="{SCENE_KEYS_PATH}"></script>'.encode()
+
+
+@proxy_router.get(SCENE_KEYS_PATH, include_in_schema=False)
+async def scene_keys() -> Response:
+    return Response(
+        SCENE_KEYS.read_bytes(),
+        media_type="text/javascript",
+        headers={"cache-control": "no-store", "x-content-type-options": "nosniff"},
+    )
+
+
+def _with_keys(body: bytes) -> bytes:
+    """Viser's page with the console's STOP keys: a key pressed while the scene has the
+    focus goes to the scene's document, never to the console page around it."""
+    i = body.lower().find(b"</head>")
+    return body if i < 0 else body[:i] + _KEYS_TAG + body[i:]
+
+
 @proxy_router.api_route(PREFIX + "/{path:path}", methods=["GET", "HEAD"], include_in_schema=False)
 async def viser_http(path: str, request: Request) -> Response:
     if await session_user(request) is None:
@@ -148,7 +171,10 @@ async def viser_http(path: str, request: Request) -> Response:
         raise HTTPException(401, {"code": "not_authenticated", "message": "log in first"})
     port = _port(request)
     url = f"http://127.0.0.1:{port}/{path}"
-    headers = {"accept-encoding": request.headers.get("accept-encoding", "identity")}
+    page = path in ("", "index.html")
+    # the page is rewritten (the STOP keys): plain; the rest as the browser accepts
+    enc = "identity" if page else request.headers.get("accept-encoding", "identity")
+    headers = {"accept-encoding": enc}
     try:
         req = _client(request).build_request(
             request.method, url, params=request.query_params, headers=headers
@@ -163,6 +189,8 @@ async def viser_http(path: str, request: Request) -> Response:
     finally:
         await up.aclose()
     out = {k: v for k, v in up.headers.items() if k.lower() not in _HOP}
+    if page and up.status_code == 200 and "text/html" in up.headers.get("content-type", ""):
+        body = _with_keys(body)
     out["cache-control"] = "no-store"
     if not _own_origin(request):
         out["x-frame-options"] = "SAMEORIGIN"

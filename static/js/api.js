@@ -32,8 +32,11 @@ function readCookie(name) {
   return m ? decodeURIComponent(m.slice(name.length + 1)) : "";
 }
 
+// The session's CSRF token: the cookie first (a newer login in another tab replaces it
+// there, and this tab's copy would be refused), the copy from the login answer if the
+// cookie is not readable.
 export function csrfToken() {
-  return sessionStorage.getItem("mns_csrf") || readCookie("mns_csrf") || readCookie("csrf_token") || "";
+  return readCookie("mns_csrf") || readCookie("csrf_token") || sessionStorage.getItem("mns_csrf") || "";
 }
 
 export function setCsrf(token) { if (token) sessionStorage.setItem("mns_csrf", token); }
@@ -50,16 +53,17 @@ export function errorWords(status, body) {
   return [String(status), `HTTP ${status}`];
 }
 
-// fetch with the cookie; state-changing requests carry X-CSRF-Token.
-export async function api(path, { method = "GET", body, keepalive = false, form = false } = {}) {
-  const headers = { Accept: "application/json" };
+// fetch with the cookie; state-changing requests carry X-CSRF-Token.  `headers` adds
+// more (Idempotency-Key, X-Command-Seq); `signal` aborts.
+export async function api(path, { method = "GET", body, keepalive = false, form = false, headers: more = {}, signal } = {}) {
+  const headers = { Accept: "application/json", ...more };
   if (method !== "GET") headers["X-CSRF-Token"] = csrfToken();
   let payload;
   if (body !== undefined) {
     if (form) { payload = new URLSearchParams(body); headers["Content-Type"] = "application/x-www-form-urlencoded"; }
     else { payload = JSON.stringify(body); headers["Content-Type"] = "application/json"; }
   }
-  const r = await fetch(path, { method, headers, body: payload, credentials: "same-origin", keepalive, cache: "no-store" });
+  const r = await fetch(path, { method, headers, body: payload, credentials: "same-origin", keepalive, cache: "no-store", signal });
   let data = null;
   const text = await r.text();
   try { data = text ? JSON.parse(text) : null; } catch { data = text; }
@@ -93,6 +97,24 @@ export async function logout() {
   try { await api(EP.logout, { method: "POST" }); } catch { /* gone anyway */ }
   sessionStorage.removeItem("mns_csrf");
   location.replace("/login");
+}
+
+// A motion command's number (X-Command-Seq): increasing across this origin's tabs and
+// reloads (one login may hold the lease over a reload), so a request that arrives late,
+// after a newer one, is refused by the server as stale instead of executed.
+export function commandSeq() {
+  let last = 0;
+  try { last = Number(localStorage.getItem("mns_seq")) || 0; } catch { /* private mode */ }
+  const seq = Math.max(Date.now() * 1000, last + 1);
+  try { localStorage.setItem("mns_seq", String(seq)); } catch { /* private mode */ }
+  return seq;
+}
+
+// A fresh Idempotency-Key (crypto.randomUUID needs a secure context; this does not).
+export function idempotencyKey() {
+  const b = new Uint8Array(16);
+  crypto.getRandomValues(b);
+  return Array.from(b, (x) => x.toString(16).padStart(2, "0")).join("");
 }
 
 // STOP: any role, never blocked by the page; keepalive so it leaves even while unloading.
@@ -141,6 +163,9 @@ export function startTelemetryWorker(cfg, { onState, holds, onOtherLogin, onRefu
       loginLease.other = true;  // the name holds it, not this login: stop claiming it
       worker.postMessage({ cmd: "lease", held: false });
       onOtherLogin();
+    } else if (m.type === "heartbeat" && m.status === 403) {
+      worker.postMessage({ cmd: "csrf", csrf: csrfToken() });  // a newer login's token
+      if (onRefused) onRefused(m.status);
     } else if (m.type === "heartbeat" && !m.ok && m.status && m.status !== 200 && !loginLease.other && onRefused) onRefused(m.status);
   };
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
@@ -211,18 +236,23 @@ export const angleBetween = (a, b) => {
 };
 
 // Telemetry freshness: how old the newest state is, as data, not as an arrival.  Each state
-// carries the server's publish stamp (published_unix_s).  Date.now() minus that stamp is
-// the latency plus the clock offset between server and browser; its minimum over a window
-// is the offset (plus the best latency), so a state's age at arrival is its excess over
-// that minimum.  States that queue up behind a busy page (a long render) arrive old and
-// count as old; a state whose simulated time did not advance (a paused loop re-sending its
-// last state) does not count as fresh at all.  A second clock needs no offset: the time the
+// carries the server's publish stamp (published_unix_s).  This browser's clock (its
+// monotonic one, so a step of the wall clock does not move it) minus that stamp is the
+// latency plus the clock offset between server and browser; its minimum is the offset
+// (plus the best latency), so a state's age at arrival is its excess over that minimum.
+// The minimum may rise only as fast as two clocks drift apart (DRIFT: 100 ppm), so a delay
+// that rises and stays (a congested link) is seen as a delay for hours, not taken for the
+// new offset within seconds.  States that queue up behind a busy page arrive old and count
+// as old; a state whose simulated time did not advance (a paused loop re-sending its last
+// state) does not count as fresh at all.  A second clock needs no offset: the time the
 // telemetry Web Worker took the state off the socket (`receivedUnixMs`, this browser's
 // Date.now()); the worker's thread is not held up by the page's, so a queue behind a long
 // render is measured exactly, however steady it is.  The state's age is the larger of the two.
-export function freshness(windowMs = 20000) {
-  const skews = []; // [arrival, performance.now() ms; skew, ms]
+export const FRESHNESS_DRIFT = 1e-4;
+export function freshness() {
+  let minSkew = Infinity, minAt = 0;
   let lastTimeS = null, freshAt = 0;
+  const clock = () => performance.timeOrigin + performance.now();
   return {
     update(st, receivedUnixMs) {
       const now = performance.now();
@@ -231,12 +261,11 @@ export function freshness(windowMs = 20000) {
       let publishedAt = now;
       const pub = Number(st.published_unix_s);
       if (isFinite(pub) && pub > 0) {
-        const skew = Date.now() - 1000 * pub;
-        skews.push([now, skew]);
-        while (skews.length > 1 && now - skews[0][0] > windowMs) skews.shift();
-        let min = Infinity;
-        for (const s of skews) if (s[1] < min) min = s[1];
-        publishedAt = now - (skew - min);
+        const skew = clock() - 1000 * pub;
+        const allowed = minSkew + FRESHNESS_DRIFT * (now - minAt);  // drift since the minimum
+        if (!(skew >= allowed)) { minSkew = skew; minAt = now; }
+        else { minSkew = allowed; minAt = now; }
+        publishedAt = now - (skew - minSkew);
       }
       const rx = Number(receivedUnixMs);
       if (isFinite(rx) && rx > 0) publishedAt = Math.min(publishedAt, now - Math.max(0, Date.now() - rx));

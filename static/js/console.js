@@ -1,6 +1,6 @@
 // The navigation console (clinician).  Directions in the world frame of CONTRACT.md:
 // +x patient right, +y anterior, +z head.  The API is SI; the page shows deg and mT.
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, fieldVector,
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, idempotencyKey, fieldVector,
   alarmWords, unit, norm, angleBetween, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -16,6 +16,7 @@ const S = {
   me: null, cfg: null, state: null, fresh: freshness(), stale: null,
   chosen: [0, 1, 0], tiltDeg: 0, axial: "anterior", plan: null, planFor: null,
   move: null, choiceSeq: null, worker: null,
+  planSeq: 0, planKey: null, going: false, releasing: false, sceneStops: 0,
   metrics: { presetClickAt: null, previewAt: null, goClickAt: null, goAnsweredAt: null, firstMotionAt: null },
 };
 window.__mns = S; // for the browser tests and for debugging
@@ -29,7 +30,11 @@ function toAngles(d) {
   const u = unit(d);
   return [Math.atan2(-u[0], u[1]) * DEG, Math.asin(Math.max(-1, Math.min(1, u[2]))) * DEG];
 }
-const magnitude = () => Number(document.querySelector("input[name=magnitude]:checked").value);
+const magnitude = () => {
+  const r = document.querySelector("input[name=magnitude]:checked") || document.querySelector("input[name=magnitude]");
+  r.checked = true;  // one is always chosen
+  return Number(r.value);
+};
 
 function choose(d, { fromGizmo = false, source = "" } = {}) {
   if (!d || !(norm(d) > 0)) return;
@@ -52,7 +57,8 @@ function presetDirection(name) {
 
 function invalidatePlan(text = "") {
   if (S.plan) api(EP.scenePlan, { method: "POST", body: { plan: null } }).catch(() => {});
-  S.plan = null; S.planFor = null;
+  S.planSeq += 1;  // a preview still on its way is for the old choice: it is dropped
+  S.plan = null; S.planFor = null; S.planKey = null;
   $("eta").textContent = "–";
   if (text) say($("plan-msg"), text);
   refreshControls();
@@ -67,7 +73,7 @@ function refreshControls() {
   const blocked = S.stale !== false || !canCommand();
   for (const el of document.querySelectorAll("[data-motion]")) el.disabled = blocked;
   for (const el of document.querySelectorAll("[data-lease]")) el.disabled = S.stale !== false || !canHoldLease();
-  $("go").disabled = blocked || !S.plan || !!S.move;
+  $("go").disabled = blocked || !S.plan || !!S.move || S.going;
   $("stop").disabled = false; // never
 }
 
@@ -101,17 +107,21 @@ function showError(el, e) {
 async function preview() {
   S.metrics.previewAt = performance.now();
   say($("plan-msg"), "Planning…");
+  await pollChoice();  // a gizmo turn not yet polled is the choice this preview is for
+  const seq = ++S.planSeq;
   const body = { direction: S.chosen, magnitude_T: magnitude() };
   try {
     const plan = await api(EP.plan, { method: "POST", body });
+    if (seq !== S.planSeq) return;  // the choice changed, or a newer preview: not this one
     if (plan && plan.success === false) throw new ApiError(422, "unreachable", plan.reason || "unreachable", plan);
-    S.plan = plan; S.planFor = body;
+    S.plan = plan; S.planFor = body; S.planKey = idempotencyKey();
     const eta = plan.duration_s ?? plan.eta_s;
     $("eta").textContent = fmt(eta, 1);
     const rest = plan.stop_first_s > 0 ? ` The magnets come to rest first (${fmt(plan.stop_first_s, 2)} s), then turn.` : "";
-    say($("plan-msg"), `Planned: ${fmt(eta, 1)} s to ${fmt(magnitude() * 1000, 0)} mT.${rest} Check the pale blue ghost, then Go.`, "ok");
+    say($("plan-msg"), `Planned: ${fmt(eta, 1)} s to ${fmt(body.magnitude_T * 1000, 0)} mT.${rest} Check the pale blue ghost, then Go.`, "ok");
     api(EP.scenePlan, { method: "POST", body: { plan } }).catch(() => {});
   } catch (e) {
+    if (seq !== S.planSeq) return;
     S.plan = null;
     showError($("plan-msg"), e);
   }
@@ -119,25 +129,39 @@ async function preview() {
 }
 
 async function ensureLease() {
-  if (holdLease()) return;
+  if (holdLease() && !S.releasing) return;
   const r = await api(EP.acquire, { method: "POST", body: acquireBody(S.me) });
   loginLease.other = false;
+  S.releasing = false;
   S.worker.postMessage({ cmd: "lease", held: true });
   return r;
 }
 
+// Go sends what was previewed, once: the plan's body and key are taken at the click; a
+// second click (or a held Enter) while it is on its way does nothing, and a choice changed
+// meanwhile (while control is being taken) sends nothing.
 async function go() {
-  if (!S.plan) return;
+  if (!S.plan || S.going) return;
+  const planFor = S.planFor, key = S.planKey;
+  S.going = true;
+  refreshControls();
   S.metrics.goClickAt = performance.now();
   try {
     await ensureLease();
-    const plan = await api(EP.target, { method: "POST", body: S.planFor });
+    if (S.planFor !== planFor || S.stale !== false) {
+      say($("plan-msg"), S.stale !== false ? "Telemetry is stale: nothing sent." : "The choice changed: preview it again.", "err");
+      return;
+    }
+    const plan = await api(EP.target, { method: "POST", body: planFor,
+      headers: { "Idempotency-Key": key, "X-Command-Seq": String(commandSeq()) } });
     S.metrics.goAnsweredAt = performance.now();
     const dur = plan.duration_s ?? plan.eta_s ?? (S.plan.duration_s || 1);
-    S.move = { t0: S.state ? S.state.time_s : null, dur, wall0: performance.now(), direction: S.planFor.direction, seenMoving: false };
+    S.move = { t0: S.state ? S.state.time_s : null, dur, wall0: performance.now(), direction: planFor.direction, seenMoving: false };
     say($("plan-msg"), `Moving: ETA ${fmt(dur, 1)} s.`);
   } catch (e) {
     showError($("plan-msg"), e);
+  } finally {
+    S.going = false;
   }
   refreshControls();
 }
@@ -153,6 +177,7 @@ async function stop() {
 
 // ---------------------------------------------------------------------------- lease
 async function takeLease(takeover = false) {
+  S.releasing = false;
   try {
     await api(EP.acquire, { method: "POST", body: acquireBody(S.me, takeover) });
     loginLease.other = false;
@@ -165,11 +190,12 @@ async function takeLease(takeover = false) {
   }
 }
 async function releaseLease() {
+  S.releasing = true;
+  S.worker.postMessage({ cmd: "lease", held: false });
   try {
     await api(EP.release, { method: "POST", body: {} });
-    S.worker.postMessage({ cmd: "lease", held: false });
     say($("lease-msg"), "Control released.");
-  } catch (e) { showError($("lease-msg"), e); }
+  } catch (e) { S.releasing = false; showError($("lease-msg"), e); }
 }
 
 // ---------------------------------------------------------------------------- telemetry
@@ -198,7 +224,10 @@ function render(st) {
   const mode = st.mode || "–";
   const me = $("mode"); me.textContent = mode; me.className = "mode " + mode;
   $("lease-status").textContent = leaseWords(st, S.me);
-  S.worker && S.worker.postMessage({ cmd: "lease", held: holdsLease(st, S.me) });
+  const held = holdsLease(st, S.me);
+  if (!held) S.releasing = false;  // a state from after the release
+  // a state from before a release still names this login: not a reason to beat again
+  S.worker && S.worker.postMessage({ cmd: "lease", held: held && !S.releasing });
   const b = fieldVector(st);
   const tgt = (st.target && (st.target.direction || st.target.direction_unit)) || (S.move && S.move.direction);
   if (b) {
@@ -280,10 +309,13 @@ function recallVector() {
   const v = $("vector-list").value;
   if (!v) return;
   const vec = JSON.parse(v);
-  if (vec.magnitude_T) {
-    for (const r of document.querySelectorAll("input[name=magnitude]")) r.checked = Math.abs(Number(r.value) - vec.magnitude_T) < 1e-6;
-  }
+  const radio = vec.magnitude_T && [...document.querySelectorAll("input[name=magnitude]")]
+    .find((r) => Math.abs(Number(r.value) - vec.magnitude_T) < 1e-6);
+  if (radio) radio.checked = true;
   choose(vec.direction, { source: `saved vector "${vec.name}"` });
+  if (vec.magnitude_T && !radio) {
+    say($("vector-msg"), `"${vec.name}" was saved at ${fmt(vec.magnitude_T * 1000, 0)} mT, which this console does not offer: ${fmt(magnitude() * 1000, 0)} mT kept.`, "err");
+  }
 }
 
 // ---------------------------------------------------------------------------- start
@@ -344,8 +376,20 @@ function sceneUrl(cfg) {
   return `${location.protocol}//${location.hostname}:${port}/viser/`;
 }
 
+// The STOP keys inside the 3D scene's frame: its page (served through the proxy) posts
+// {type: "mns-stop"} on Escape or Space, since keys there never reach this page.
+function wireSceneStop() {
+  window.addEventListener("message", (ev) => {
+    if (ev.source === $("twin").contentWindow && ev.data && ev.data.type === "mns-stop") {
+      S.sceneStops += 1;
+      stop();
+    }
+  });
+}
+
 async function main() {
   wire();
+  wireSceneStop();
   refreshControls();
   S.me = await requireLogin();
   $("user-name").textContent = `${S.me.name} (${S.me.role})`;

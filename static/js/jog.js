@@ -1,5 +1,5 @@
 // The service jog page.  Joint units: zeta m (shown mm), theta and phi rad (shown deg).
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, jointValue,
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, jointValue,
   ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -10,7 +10,8 @@ const WINDOW_S = 10;        // live plot window
 
 const S = {
   me: null, cfg: null, state: null, fresh: freshness(), stale: null,
-  jog: null, worker: null, buf: { t: [], pos: [], err: [], tq: [] }, plots: {}, jogsSent: 0,
+  jog: null, worker: null, buf: { t: [], pos: [], err: [], tq: [] }, plots: {}, jogsSent: 0, jogsSkipped: 0,
+  releasing: false,
 };
 window.__mnsJog = S;
 
@@ -38,9 +39,10 @@ function refreshControls() {
 function showError(el, e) { say(el, e instanceof ApiError ? `${e.message} (${e.code})` : String(e.message || e), "err"); }
 
 async function ensureLease() {
-  if (holdsLease(S.state, S.me)) return;
+  if (holdsLease(S.state, S.me) && !S.releasing) return;
   await api(EP.acquire, { method: "POST", body: acquireBody(S.me) });
   loginLease.other = false;
+  S.releasing = false;
   S.worker.postMessage({ cmd: "lease", held: true });
 }
 
@@ -49,16 +51,24 @@ async function beginJog(sign, btn, ev) {
   if (btn.disabled || S.jog) return;
   if (ev && ev.pointerId !== undefined) { try { btn.setPointerCapture(ev.pointerId); } catch { /* ok */ } }
   const { m, j } = sel();
-  const jog = { m, j, v: sign * speedSI(), btn, timer: null, alive: true };
+  const jog = { m, j, v: sign * speedSI(), btn, timer: null, alive: true, inFlight: false, abort: new AbortController() };
   S.jog = jog;
   btn.classList.add("active");
   try { await ensureLease(); } catch (e) { showError($("jog-msg"), e); endJog(); return; }
   if (!jog.alive) return;
+  // One repeat on its way at a time (a slow server does not get a pile of them, nor the
+  // browser's few connections, which STOP needs); each numbered, so one that arrives
+  // after the release's velocity 0 is refused as stale; the server ends a velocity jog
+  // 200 ms after its last repeat, whatever the page does.
   const send = () => {
     if (!jog.alive) return;
+    if (jog.inFlight) { S.jogsSkipped += 1; return; }
+    jog.inFlight = true;
     S.jogsSent += 1;
-    api(EP.jog, { method: "POST", body: { manipulator: m, joint: j, velocity: jog.v } })
-      .catch((e) => { showError($("jog-msg"), e); endJog(); });
+    api(EP.jog, { method: "POST", body: { manipulator: m, joint: j, velocity: jog.v },
+      headers: { "X-Command-Seq": String(commandSeq()) }, signal: jog.abort.signal })
+      .catch((e) => { if (jog.alive) { showError($("jog-msg"), e); endJog(); } })
+      .finally(() => { jog.inFlight = false; });
   };
   send();
   jog.timer = setInterval(send, PERIOD_MS);
@@ -70,9 +80,11 @@ function endJog(why = "") {
   if (!jog) return;
   jog.alive = false;
   clearInterval(jog.timer);
+  jog.abort.abort();  // a repeat not yet answered is not waited for
   jog.btn.classList.remove("active");
   S.jog = null;
-  api(EP.jog, { method: "POST", body: { manipulator: jog.m, joint: jog.j, velocity: 0 }, keepalive: true }).catch(() => {});
+  api(EP.jog, { method: "POST", body: { manipulator: jog.m, joint: jog.j, velocity: 0 }, keepalive: true,
+    headers: { "X-Command-Seq": String(commandSeq()) } }).catch(() => {});
   say($("jog-msg"), "Released: stopped" + (why ? ` (${why})` : "") + ".");
 }
 
@@ -81,7 +93,8 @@ async function stepJog(sign) {
   const delta = sign * Number($("step-size").value) / scale(j);
   try {
     await ensureLease();
-    await api(EP.jog, { method: "POST", body: { manipulator: m, joint: j, delta } });
+    await api(EP.jog, { method: "POST", body: { manipulator: m, joint: j, delta },
+      headers: { "X-Command-Seq": String(commandSeq()) } });
     say($("jog-msg"), `Step of ${fmt(delta * scale(j), 2)} ${unitOf(j)} on ${m} ${j}.`);
   } catch (e) { showError($("jog-msg"), e); }
 }
@@ -105,7 +118,9 @@ function onState(st, receivedUnixMs) {
   const mode = st.mode || "–";
   const me = $("mode"); me.textContent = mode; me.className = "mode " + mode;
   $("lease-status").textContent = leaseWords(st, S.me);
-  S.worker.postMessage({ cmd: "lease", held: holdsLease(st, S.me) });
+  const held = holdsLease(st, S.me);
+  if (!held) S.releasing = false;  // a state from after the release
+  S.worker.postMessage({ cmd: "lease", held: held && !S.releasing });
   const latched = st.stop_latched || mode === "stopped" || mode === "fault";
   $("latched-banner").classList.toggle("hidden", !latched);
   $("latch-reason").textContent = st.latch_reason || (mode === "fault" ? "fault" : "STOP pressed");
@@ -186,7 +201,7 @@ async function runExperiment() {
   const kind = $("exp-kind").value;
   const body = { kind, manipulator: m, joint: j, controller: $("exp-controller").value, target: "sim" };
   body[j === "zeta" ? "amplitude_mm" : "amplitude_deg"] = Number($("exp-amplitude").value);
-  if (kind === "sine") body.frequency = Number($("exp-frequency").value);
+  if (kind === "sine") body.frequency_hz = Number($("exp-frequency").value);
   try {
     const r = await runJob(EP.experiments, body, $("exp-msg"));
     say($("exp-msg"), `${r.kind || kind} on ${m} ${j} done.`, "ok");
@@ -202,11 +217,14 @@ async function runExperiment() {
   } catch (e) { showError($("exp-msg"), e); }
 }
 
+// Sec. III's rigs are the fixture's (one manipulator, Theta and Phi): a simulated
+// identification runs there, on the chosen joint.
 async function runIdentify() {
-  const { m, j } = sel();
+  const { j } = sel();
   const kind = $("id-kind").value;
+  if (j === "zeta") { say($("id-msg"), "The identification experiments are Theta's and Phi's (Sec. III): choose one of them.", "err"); return; }
   try {
-    const r = await runJob(EP.identify, { kind, manipulator: m, joint: j, target: "sim" }, $("id-msg"));
+    const r = await runJob(EP.identify, { experiment: kind, joint: j, target: "sim" }, $("id-msg"));
     say($("id-msg"), `Identification ${kind} done.`, "ok");
     const shown = { ...r };
     for (const key of ["frequency_hz", "magnitude_db", "phase_deg"]) if (Array.isArray(shown[key])) shown[key] = `[${shown[key].length} values]`;
@@ -252,17 +270,21 @@ function wire() {
     catch (e) { showError($("jog-msg"), e); }
   });
   $("lease-take").addEventListener("click", async () => {
+    S.releasing = false;
     try { await api(EP.acquire, { method: "POST", body: acquireBody(S.me) }); loginLease.other = false; S.worker.postMessage({ cmd: "lease", held: true }); say($("jog-msg"), "You are in control.", "ok"); }
     catch (e) { showError($("jog-msg"), e); if (e.status === 409) $("lease-takeover").classList.remove("hidden"); }
   });
   $("lease-takeover").addEventListener("click", async () => {
+    S.releasing = false;
     try { await api(EP.acquire, { method: "POST", body: { takeover: true } }); loginLease.other = false; S.worker.postMessage({ cmd: "lease", held: true }); $("lease-takeover").classList.add("hidden"); }
     catch (e) { showError($("jog-msg"), e); }
   });
   $("lease-release").addEventListener("click", async () => {
     endJog();
-    try { await api(EP.release, { method: "POST", body: {} }); S.worker.postMessage({ cmd: "lease", held: false }); say($("jog-msg"), "Control released."); }
-    catch (e) { showError($("jog-msg"), e); }
+    S.releasing = true;
+    S.worker.postMessage({ cmd: "lease", held: false });
+    try { await api(EP.release, { method: "POST", body: {} }); say($("jog-msg"), "Control released."); }
+    catch (e) { S.releasing = false; showError($("jog-msg"), e); }
   });
   $("exp-run").addEventListener("click", runExperiment);
   $("id-run").addEventListener("click", runIdentify);

@@ -3,9 +3,17 @@ import { api, EP, setCsrf, say } from "./api.js";
 const form = document.getElementById("login-form");
 const msg = document.getElementById("login-msg");
 
+// Where to go after the login: ?next= only if it resolves to a page of this origin (a
+// "/\\evil.example" passes a starts-with-one-slash test, and the URL parser takes the
+// backslash for a slash: another origin).
 function nextPage(role) {
   const p = new URLSearchParams(location.search).get("next");
-  if (p && p.startsWith("/") && !p.startsWith("//")) return p;
+  if (p) {
+    try {
+      const u = new URL(p, location.origin);
+      if (u.origin === location.origin && p.startsWith("/")) return u.pathname + u.search + u.hash;
+    } catch { /* not a URL: the default */ }
+  }
   return role === "service" ? "/jog" : "/";
 }
 

@@ -532,3 +532,104 @@ def test_a_field_too_strong_for_its_direction_offers_the_weaker_one(server: Serv
 
     _wait(answered, 30, "the 80 mT plan")
     assert "reaches this direction" not in msg.inner_text()
+
+
+def test_stop_keys_work_while_the_scene_has_the_focus(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """Frontend review: after turning the gizmo the focus is in the scene's frame, whose
+    keys never reached the console page, so Escape did not STOP.  The scene's page (the
+    proxy adds static/js/scene-keys.js) asks the console, which sends the STOP."""
+    _ready(server, "clinician")
+    page = login("clinician", "/")
+    _twin_ready(page)
+    frame = page.frame_locator("#twin")
+    before = (server.state().get("last_stop") or {}).get("time_s")
+    # the focus in the scene's document (as after a drag there): its keys go there, and
+    # the console's own key handler never sees them
+    frame.locator("body").evaluate("b => { b.tabIndex = -1; b.focus(); }")
+    assert page.evaluate("document.activeElement && document.activeElement.id") == "twin"
+    page.keyboard.press("Escape")
+    _wait(lambda: page.evaluate("window.__mns.sceneStops") >= 1, 5, "the scene's STOP message")
+    s = _wait(
+        lambda: (
+            (st := server.state()).get("stop_latched")
+            and (st.get("last_stop") or {}).get("time_s") != before
+            and st
+        ),
+        5,
+        "the STOP sent from the scene's frame",
+    )
+    assert s["last_stop"]["reason"], s["last_stop"]
+    _ready(server, "clinician")
+
+
+def test_a_preview_answered_after_the_choice_changed_is_dropped(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """Frontend review: a preview's answer that came back after the choice changed was
+    taken as the plan (Go would send the old direction).  And Go sends once."""
+    _ready(server, "clinician")
+    page = login("clinician", "/")
+    _wait(lambda: page.evaluate("window.__mns.stale === false"), 10, "fresh telemetry")
+    page.click("#preset-anterior")
+    # the plan request held in the network while the choice changes
+    held: list = []
+    page.route("**/api/v1/field/plan", held.append)
+    page.click("#preview")
+    for _ in range(200):
+        if held:
+            break
+        page.wait_for_timeout(50)  # Playwright's events are handled while it waits
+    assert held, "the preview sent no plan request"
+    page.click("#preset-left")
+    held[0].continue_()
+    page.unroute("**/api/v1/field/plan")
+    _wait(lambda: page.evaluate("window.__mns.planSeq") >= 2, 5, "the choice's change")
+    page.wait_for_timeout(3000)  # the held plan's answer comes back meanwhile
+    assert page.evaluate("window.__mns.plan") is None  # the late answer was dropped
+    assert page.locator("#go").is_disabled()
+    # a fresh preview, then Go clicked twice: one command
+    targets: list[str] = []
+    page.on("request", lambda r: targets.append(r.url) if r.url.endswith("/field/target") else None)
+    page.click("#preview")
+    _wait(lambda: page.locator("#eta").inner_text() not in ("–", ""), 30, "the plan")
+    page.evaluate("document.getElementById('go').click(); document.getElementById('go').click()")
+    _wait(lambda: server.state().get("mode") == "moving", 15, "the move")
+    page.wait_for_timeout(300)
+    assert len(targets) == 1, targets
+    page.click("#stop")
+    _wait(lambda: server.state().get("stop_latched"), 5, "the STOP")
+    page.click("#lease-release")  # the next test's _ready resets it
+
+
+def test_the_jog_page_runs_its_sine_and_identification(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """Frontend review: the page sent `frequency` (the API's field is `frequency_hz`) and
+    `kind` (it is `experiment`): every sine and every identification was refused 422.
+    The requests are accepted now (202, a job)."""
+    page = login("service", "/jog")
+    _wait(lambda: page.evaluate("window.__mnsJog.stale === false"), 10, "fresh telemetry")
+    page.select_option("#joint", "phi")
+    page.select_option("#exp-kind", "sine")
+    with page.expect_response(lambda r: r.url.endswith("/api/v1/experiments")) as exp:
+        page.click("#exp-run")
+    assert exp.value.status == 202, exp.value.text()
+    page.select_option("#id-kind", "compliance")
+    with page.expect_response(lambda r: r.url.endswith("/api/v1/identify")) as ident:
+        page.click("#id-run")
+    assert ident.value.status == 202, ident.value.text()
+    page.select_option("#joint", "zeta")
+    page.click("#id-run")
+    _wait(lambda: "Theta" in page.locator("#id-msg").inner_text(), 5, "the zeta refusal in words")
+
+
+def test_login_goes_on_only_to_a_page_of_this_origin(server: Server, browser) -> None:  # type: ignore[no-untyped-def]
+    """Frontend review: ?next=/\\evil.example passed the one-slash test and the URL
+    parser took the backslash for a slash: another origin after the login."""
+    ctx = browser.new_context()
+    try:
+        page = ctx.new_page()
+        page.goto(server.base + "/login?next=/%5Cevil.example/x")
+        page.fill("#username", "observer")
+        page.fill("#password", server.passwords["observer"])
+        page.click("#login-submit")
+        page.wait_for_url(server.base + "/", timeout=10_000)
+        assert page.url == server.base + "/", page.url
+    finally:
+        ctx.close()
