@@ -236,10 +236,14 @@ def test_sessions_a_killed_loop_left_open_are_ended_at_the_next_start(tmp_path) 
     db = Database(tmp_path / "mns.sqlite3")
     rec = recordings.Recorder(db, tmp_path / "recordings")
     rec_id = rec.start("svc", 0.0)  # and the process killed: no stop()
-    assert db.query("SELECT ended_utc FROM recordings WHERE id = ?", (rec_id,))[0]["ended_utc"] is None
+
+    def ended() -> str | None:
+        return db.query("SELECT ended_utc FROM recordings WHERE id = ?", (rec_id,))[0]["ended_utc"]
+
+    assert ended() is None
     again = recordings.Recorder(db, tmp_path / "recordings")
     assert again.close_stale() == 1
-    assert db.query("SELECT ended_utc FROM recordings WHERE id = ?", (rec_id,))[0]["ended_utc"]
+    assert ended()
     db.close()
 
 
