@@ -6,9 +6,12 @@ stop endpoint never passes through here, so nothing slows a STOP.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import secrets
 import threading
 import time
+from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Request, Response
@@ -87,18 +90,47 @@ def _authenticate(db, name: str, password: str) -> auth.User | None:
         return auth.authenticate(db, name, password)
 
 
+class _NameTurns:
+    """One password check at a time per user name, so the failure count each reads is
+    the one the last check left (concurrent attempts all read 0 and all were checked);
+    a name's lock is dropped when nobody waits on it (made-up names do not pile up)."""
+
+    def __init__(self) -> None:
+        self._locks: dict[str, tuple[asyncio.Lock, int]] = {}
+
+    @contextlib.asynccontextmanager
+    async def turn(self, name: str) -> AsyncIterator[None]:
+        lock, users = self._locks.get(name, (None, 0))
+        if lock is None:
+            lock = asyncio.Lock()
+        self._locks[name] = (lock, users + 1)
+        try:
+            async with lock:
+                yield
+        finally:
+            lock, users = self._locks[name]
+            if users <= 1:
+                del self._locks[name]
+            else:
+                self._locks[name] = (lock, users - 1)
+
+
+_turns = _NameTurns()
+
+
 async def _check_password(db, name: str, password: str) -> auth.User:
-    n, until = _failures.get(name, (0, 0.0))
-    if n >= MAX_FAILURES and time.monotonic() < until:
-        raise ApiError(429, "busy", f"too many failed logins for {name!r}; wait {LOCKOUT_S:.0f} s")
-    # counted before the check, as a failure until it succeeds: concurrent attempts all
-    # read the count first, so counting after let a burst of any size through
-    _count_failure(name, n + 1 if n < MAX_FAILURES else 1)
-    user = await run_in_threadpool(_authenticate, db, name, password)
-    if user is None:
-        raise ApiError(401, "not_authenticated", "wrong user name or password")
-    _failures.pop(name, None)
-    return user
+    async with _turns.turn(name):
+        n, until = _failures.get(name, (0, 0.0))
+        if n >= MAX_FAILURES and time.monotonic() < until:
+            raise ApiError(
+                429, "busy", f"too many failed logins for {name!r}; wait {LOCKOUT_S:.0f} s"
+            )
+        user = await run_in_threadpool(_authenticate, db, name, password)
+        if user is None:
+            _count_failure(name, n + 1 if n < MAX_FAILURES else 1)
+            raise ApiError(401, "not_authenticated", "wrong user name or password")
+        _failures.pop(name, None)
+        return user
 
 
 @router.post("/token", response_model=TokenOut, responses=errors(401, 429))

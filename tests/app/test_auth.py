@@ -211,3 +211,27 @@ def test_rows_kept_while_the_trail_failed_are_written_at_close(tmp_path) -> None
     rows = audit.page(db, before=None, limit=10, user=None, action="/stop")
     assert any("stopped" in r["result"] for r in rows), rows
     db.close()
+
+
+def test_concurrent_logins_of_one_user_all_get_in(monkeypatch) -> None:
+    """Ten logins of the same user at once (a script's clients starting together) are
+    all checked and all succeed: the per-name turn serializes them, it refuses none."""
+    import asyncio
+    import time
+
+    from app.auth import User
+    from app.routes import auth as routes
+
+    def slow_right(db, name, password):  # type: ignore[no-untyped-def]
+        time.sleep(0.02)
+        return User(name, "clinician")
+
+    monkeypatch.setattr(routes, "_failures", {})
+    monkeypatch.setattr(routes.auth, "authenticate", slow_right)
+
+    async def together() -> list:
+        return await asyncio.gather(*[routes._check_password(None, "cli", "pw") for _ in range(10)])
+
+    users = asyncio.run(together())
+    assert [u.name for u in users] == ["cli"] * 10
+    assert routes._turns._locks == {}  # nothing kept for the name
