@@ -211,8 +211,10 @@ class Supervisor:
             )
         before = restored.get("latched") if restored else None
         if before and not crash:  # a clean restart keeps a latch nobody reset
+            mark = " (latched before the restart)"
+            before = before.removesuffix(mark)  # once, however many restarts it has seen
             self.latched = True
-            self.latch_reason = f"{before} (latched before the restart)"
+            self.latch_reason = before + mark
             self.alarms.append(f"latched before the restart: {before}; reset to continue")
         if crash:
             where = "the last recorded pose" if restored else "home (no pose was recorded)"

@@ -72,6 +72,10 @@ def test_server_restart_comes_up_stopped_where_it_was_and_latched_if_it_was(tmp_
         for m in before:
             for j in before[m]:
                 assert abs(s["joints"][m][j]["position"] - before[m][j]["position"]) < 1e-12
+        reason = s["latch_reason"]
+    with running_app(settings) as api:  # a second restart: the same words, once
+        s = api.state()
+        assert s["stop_latched"] and s["latch_reason"] == reason, (s["latch_reason"], reason)
         assert api.post("cli", "/control/acquire", {}).status_code == 200
         assert api.post("cli", "/field/target", MOVE).status_code == 423
         assert api.post("cli", "/reset").status_code == 200
