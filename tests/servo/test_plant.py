@@ -200,8 +200,7 @@ def test_the_amplifier_inverse_delivers_the_desired_torque(fixture_cfg, suite_cf
         sim = simulator_for(cfg, mode="ctc")
         motor = sim.motor[0]
         for j in range(3):
-            if motor[j, K.M_NTAB] < 2:
-                continue
+            assert motor[j, K.M_NTAB] >= 2  # every motor has its table (Sec. III)
             peak = motor[j, K.M_PEAK]
             for x in np.linspace(0.0, 1.5 * peak, 301):
                 u = K.amp_inverse(x, motor, j, K.M_CTAB_R)
