@@ -551,6 +551,7 @@ def test_slow_reads_hold_up_no_stop(c: Client, a_max) -> None:
     try:
         m = _start_move(c, hb, 1.0, min_eta_s=1.5)
         rec_id = m["recording"]  # the lease lapses meanwhile, and its session's recording ends
+        t_inject = time.monotonic()
         c.inject(fault="slow_reads", seconds=2.0)
         t_stop = time.monotonic()
         r = c.post("obs", "/stop")
@@ -561,8 +562,14 @@ def test_slow_reads_hold_up_no_stop(c: Client, a_max) -> None:
         assert c.http.get(c.base + "/health").status_code == 200  # the event loop is free
         health_s = time.monotonic() - t_health
         assert health_s < 0.3, health_s
-        time.sleep(1.0)  # heartbeats meanwhile: refused after their 0.5 s wait
-        refused = [st for t, st, _ in hb.sent if t > t_stop and st == 503]
+        # heartbeats meanwhile: refused after their 0.5 s wait, one at a time (a heartbeat
+        # is recorded when its answer comes: the one in flight at the STOP and the next
+        # may both still be waiting a second later on a slow day)
+        deadline = time.monotonic() + 1.8  # the hold's 2 s, from the injection
+        refused: list[int] = []
+        while not refused and time.monotonic() < deadline:
+            time.sleep(0.05)
+            refused = [st for t, st, _ in list(hb.sent) if t >= t_inject and st == 503]
         assert refused, hb.sent[-5:]
         s = _after_stop(c, m["time_s"])  # polls through the 503s until the disk answers
         ls = s["last_stop"]
