@@ -559,7 +559,8 @@ def test_stop_keys_work_while_the_scene_has_the_focus(server: Server, login) -> 
         "the STOP sent from the scene's frame",
     )
     assert s["last_stop"]["reason"], s["last_stop"]
-    _ready(server, "clinician")
+    # left latched: the next test's _ready resets it once this page (its software WebGL
+    # taking the cores) is closed; here the lease lapsed between a heartbeat and the reset
 
 
 def test_a_preview_answered_after_the_choice_changed_is_dropped(server: Server, login) -> None:  # type: ignore[no-untyped-def]
