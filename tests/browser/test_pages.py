@@ -612,12 +612,14 @@ def test_the_jog_page_runs_its_sine_and_identification(server: Server, login) ->
         page.click("#exp-run")
     assert exp.value.status == 202, exp.value.text()
     page.select_option("#id-kind", "compliance")
-    with page.expect_response(lambda r: r.url.endswith("/api/v1/identify")) as ident:
-        page.click("#id-run")
-    assert ident.value.status == 202, ident.value.text()
+    # zeta first (before a job's progress lines take the message over): said, not sent
     page.select_option("#joint", "zeta")
     page.click("#id-run")
     _wait(lambda: "Theta" in page.locator("#id-msg").inner_text(), 5, "the zeta refusal in words")
+    page.select_option("#joint", "phi")
+    with page.expect_response(lambda r: r.url.endswith("/api/v1/identify")) as ident:
+        page.click("#id-run")
+    assert ident.value.status == 202, ident.value.text()
 
 
 def test_login_goes_on_only_to_a_page_of_this_origin(server: Server, browser) -> None:  # type: ignore[no-untyped-def]
