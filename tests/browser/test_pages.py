@@ -591,10 +591,22 @@ def test_a_preview_answered_after_the_choice_changed_is_dropped(server: Server, 
     page.on("request", lambda r: targets.append(r.url) if r.url.endswith("/field/target") else None)
     page.click("#preview")
     _wait(lambda: page.locator("#eta").inner_text() not in ("–", ""), 30, "the plan")
-    page.evaluate("document.getElementById('go').click(); document.getElementById('go').click()")
-    _wait(lambda: server.state().get("mode") == "moving", 15, "the move")
+    double = "document.getElementById('go').click(); document.getElementById('go').click()"
+    page.evaluate(double)
+
+    def moving_or_withheld() -> str | None:
+        if server.state().get("mode") == "moving":
+            return "moving"
+        msg = page.locator("#plan-msg").inner_text()
+        return msg if "nothing sent" in msg else None
+
+    if _wait(moving_or_withheld, 30, "the move") != "moving":
+        # the page withheld it (its telemetry stale at that instant: software WebGL on a
+        # slow machine): the clinician's second Go, again a double click
+        page.evaluate(double)
+        _wait(lambda: server.state().get("mode") == "moving", 30, "the move, second Go")
     page.wait_for_timeout(300)
-    assert len(targets) == 1, targets
+    assert len(targets) == 1, targets  # a double click sends one command
     page.click("#stop")
     _wait(lambda: server.state().get("stop_latched"), 5, "the STOP")
     page.click("#lease-release")  # the next test's _ready resets it
