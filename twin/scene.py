@@ -691,10 +691,11 @@ class Scene:
     def set_choice(self, direction: Sequence[float] | np.ndarray) -> None:
         """Turn the gizmo to ``direction`` (a preset chosen on the page); fires no callback."""
         d = np.asarray(direction, dtype=float)
-        n = float(np.linalg.norm(d))
-        if not (n > 0 and math.isfinite(n)):
-            raise ValueError(f"direction must be a finite non-zero vector; got {list(direction)}")
-        self._choice = d / n
+        scale = float(np.max(np.abs(d))) if d.shape == (3,) else math.nan
+        if not (scale > 0 and math.isfinite(scale)):
+            raise ValueError(f"direction must be a finite non-zero vector; got {d.tolist()}")
+        d = d / scale  # its norm cannot overflow (a norm of 1e200s is inf, d / inf is 0)
+        self._choice = d / float(np.linalg.norm(d))
         self.gizmo.wxyz = _wxyz(rotation_x_to(self._choice))
 
     def set_contour(self, points_m: np.ndarray | None) -> None:

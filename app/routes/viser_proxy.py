@@ -334,13 +334,16 @@ async def get_choice(request: Request, user: CurrentUser) -> ChoiceOut:
 async def set_choice(body: Choice, request: Request, user: CurrentUser) -> ChoiceOut:
     """Turn the gizmo to the page's choice; visual only, moves nothing."""
     d = body.direction
-    if not all(math.isfinite(x) for x in d) or math.hypot(*d) == 0:
+    if not all(math.isfinite(x) for x in d) or not any(d):
         raise HTTPException(
             422, {"code": "invalid", "message": "direction must be finite, non-zero"}
         )
     scene = getattr(request.app.state, "scene", None)
     if scene is not None:
-        scene.set_choice(d)
+        try:
+            scene.set_choice(d)
+        except ValueError as exc:
+            raise HTTPException(422, {"code": "invalid", "message": str(exc)}) from exc
     book = _book(request)
     with book.lock:
         return ChoiceOut(seq=book.seq, direction=book.direction)

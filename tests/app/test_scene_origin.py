@@ -10,6 +10,7 @@ nothing but the scene, and the WebSocket checks the Origin.
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 from pathlib import Path
 
@@ -205,3 +206,20 @@ def test_a_scene_port_in_use_fails_the_start_and_ends_the_worker(tmp_path) -> No
     while Path(f"/proc/{pid}").exists() and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not Path(f"/proc/{pid}").exists(), f"the worker {pid} outlived the failed start"
+
+
+def test_the_gizmo_takes_any_finite_non_zero_direction(srv: Server) -> None:
+    """Fuzzing found a 500: a direction whose norm overflows (components near 1e250)
+    passed the route's check and the scene refused it; it is a direction like any."""
+    h = {"Authorization": f"Bearer {srv.token('obs')}"}
+    url = srv.url + "/api/v1/scene/choice"
+    r = httpx.post(url, json={"direction": [1800.0, 8.5e237, -7.2e252]}, headers=h, timeout=20)
+    assert r.status_code == 200, r.text
+    for bad in ([0.0, 0.0, 0.0], [1.0, float("inf"), 0.0]):
+        r = httpx.post(
+            url,
+            content=json.dumps({"direction": bad}),
+            headers={**h, "Content-Type": "application/json"},
+            timeout=20,
+        )
+        assert r.status_code == 422, (bad, r.text)
