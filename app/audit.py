@@ -32,6 +32,12 @@ from fastapi import Request
 from app.db import Database
 
 SECRET_KEYS = {"password", "new_password", "access_token", "token", "csrf_token"}
+
+
+def _secret(key: Any) -> bool:
+    return key in SECRET_KEYS or "password" in str(key).lower()
+
+
 MAX_PARAMS = 4000
 PENDING = "pending: accepted for execution, outcome not yet known"
 #: rows that could not be written (STOP, supervisor events), oldest first; bounded
@@ -58,7 +64,7 @@ class AuditFailed(Exception):
 
 def _clean(params: Any) -> Any:
     if isinstance(params, dict):
-        return {k: ("***" if k in SECRET_KEYS else _clean(v)) for k, v in params.items()}
+        return {k: ("***" if _secret(k) else _clean(v)) for k, v in params.items()}
     if isinstance(params, list):
         return [_clean(v) for v in params]
     return params

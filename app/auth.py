@@ -7,7 +7,17 @@ Two kinds of token, both short JWTs signed with the server key (HS256):
   token the page must echo in ``X-CSRF-Token`` (double submit, bound to the session).
 
 The role is read from the database on every request, so a role change or a deleted
-user takes effect at once; the token only says who.
+user takes effect at once; the token only says who, and which login it belongs to.
+
+A login can end before its tokens expire (:func:`login_state`):
+
+- ``sid``: one per password login, kept by a refresh; a logout ends it
+  (:func:`end_login`);
+- ``gen``: the user's login generation when the login was made; a password change
+  draws a new one and so ends every earlier login of that user, and a name deleted and
+  given to a new user does not let the old user's tokens in;
+- ``auth_time``: when the password was given; a refresh does not carry a login past
+  ``Settings.login_max_s`` (a stolen token cannot be renewed for ever).
 """
 
 from __future__ import annotations
@@ -77,15 +87,59 @@ def add_user(db: Database, name: str, role: str, password: str) -> User:
     if get_user(db, name) is not None:
         raise ValueError(f"user {name!r} exists")
     db.execute(
-        "INSERT INTO users (name, role, password_hash) VALUES (?, ?, ?)",
-        (name, role, hash_password(password)),
+        "INSERT INTO users (name, role, password_hash, login_gen) VALUES (?, ?, ?, ?)",
+        (name, role, hash_password(password), new_gen()),
     )
     return User(name, role)
 
 
-def set_password(db: Database, name: str, password: str) -> None:
+def new_gen() -> str:
+    return secrets.token_hex(8)
+
+
+def set_password(db: Database, name: str, password: str) -> bool:
+    """A new password, which ends every login the user had (a new generation); False if
+    there is no such user."""
     check_password(password)
-    db.execute("UPDATE users SET password_hash = ? WHERE name = ?", (hash_password(password), name))
+    cur = db.execute(
+        "UPDATE users SET password_hash = ?, login_gen = ? WHERE name = ?",
+        (hash_password(password), new_gen(), name),
+    )
+    return cur.rowcount > 0
+
+
+def end_login(db: Database, name: str, sid: str, until_unix: float) -> None:
+    """End the login ``sid`` of ``name`` (a logout); kept until ``until_unix``, when its
+    tokens are of no use any more.  Rows of the past are dropped on the way."""
+    db.execute("DELETE FROM ended_logins WHERE until_unix < ?", (time.time(),))
+    db.execute(
+        "INSERT OR REPLACE INTO ended_logins (sid, name, until_unix) VALUES (?, ?, ?)",
+        (sid, name, float(until_unix)),
+    )
+
+
+@dataclass(frozen=True)
+class LoginState:
+    user: User
+    #: the user's current login generation
+    gen: str
+    #: the login was ended (a logout)
+    ended: bool
+
+
+def login_state(db: Database, name: str, sid: str) -> LoginState | None:
+    """The user and whether the login ``sid`` still stands, in one read (the login check
+    of every request); None if there is no such user."""
+    rows = db.query(
+        "SELECT name, role, login_gen, "
+        "EXISTS (SELECT 1 FROM ended_logins WHERE sid = ? AND name = ?) AS ended "
+        "FROM users WHERE name = ?",
+        (sid, name, name),
+    )
+    if not rows:
+        return None
+    r = rows[0]
+    return LoginState(User(r["name"], r["role"]), str(r["login_gen"]), bool(r["ended"]))
 
 
 def get_user(db: Database, name: str) -> User | None:
@@ -107,16 +161,25 @@ def count_users(db: Database) -> int:
 
 def authenticate(db: Database, name: str, password: str) -> User | None:
     """The user if the password matches; constant work whether or not the name exists."""
-    rows = db.query("SELECT name, role, password_hash FROM users WHERE name = ?", (name,))
+    found = check_credentials(db, name, password)
+    return found[0] if found else None
+
+
+def check_credentials(db: Database, name: str, password: str) -> tuple[User, str] | None:
+    """(user, login generation) if the password matches; constant work whether or not
+    the name exists."""
+    rows = db.query(
+        "SELECT name, role, password_hash, login_gen FROM users WHERE name = ?", (name,)
+    )
     if not rows:
         _hasher.verify(password, _DUMMY_HASH)
         return None
     ok, new_hash = _hasher.verify_and_update(password, rows[0]["password_hash"])
     if not ok:
         return None
-    if new_hash:
+    if new_hash:  # the same password, rehashed: the generation stays
         db.execute("UPDATE users SET password_hash = ? WHERE name = ?", (new_hash, name))
-    return User(rows[0]["name"], rows[0]["role"])
+    return User(rows[0]["name"], rows[0]["role"]), str(rows[0]["login_gen"])
 
 
 def csrf_hash(token: str) -> str:
@@ -130,9 +193,13 @@ def make_token(
     lifetime_s: float,
     csrf: str = "",
     sid: str | None = None,
+    *,
+    gen: str = "",
+    auth_time: int | None = None,
 ) -> tuple[str, int]:
     """A signed token; ``sid`` names the login it belongs to (a new one unless given: a
-    refresh keeps its login's)."""
+    refresh keeps its login's), ``gen`` the user's login generation, ``auth_time`` when
+    its password was given (now unless given: a refresh keeps its login's)."""
     now = int(time.time())
     exp = now + int(lifetime_s)
     claims: dict[str, Any] = {
@@ -142,6 +209,8 @@ def make_token(
         "exp": exp,
         "jti": secrets.token_hex(8),
         "sid": sid or secrets.token_hex(8),
+        "gen": gen,
+        "auth_time": now if auth_time is None else int(auth_time),
     }
     if csrf:
         claims["csrf"] = csrf_hash(csrf)

@@ -38,7 +38,17 @@ CREATE TABLE IF NOT EXISTS users (
     name TEXT PRIMARY KEY,
     role TEXT NOT NULL CHECK (role IN ('observer', 'clinician', 'service', 'admin')),
     password_hash TEXT NOT NULL,
-    created_utc TEXT NOT NULL DEFAULT (strftime('%Y-%m-%dT%H:%M:%fZ', 'now'))
+    created_utc TEXT NOT NULL DEFAULT (strftime('%Y-%m-%dT%H:%M:%fZ', 'now')),
+    -- a random value each token carries: a new one (a password change, the name given
+    -- to a new user) ends every login made before it (app/auth.py)
+    login_gen TEXT NOT NULL DEFAULT ''
+);
+-- logins ended before their tokens expire (a logout), kept until those tokens could
+-- no longer be used even for a STOP (their expiry plus the STOP grace)
+CREATE TABLE IF NOT EXISTS ended_logins (
+    sid TEXT PRIMARY KEY,
+    name TEXT NOT NULL,
+    until_unix REAL NOT NULL
 );
 CREATE TABLE IF NOT EXISTS audit (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -95,6 +105,7 @@ class Database:
         self._conn.execute("PRAGMA busy_timeout=30000")
         with self._lock:
             self._conn.executescript(SCHEMA)
+            self._migrate()
         # reads: one query-only connection per thread (created on first use), so a long
         # read in a thread pool (an audit search) never holds up a login check
         self._local = threading.local()
@@ -114,6 +125,19 @@ class Database:
         self.reads = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mns-db-login")
         #: fault injection: reads wait until this time (monotonic; :meth:`hold_reads`)
         self._reads_held_until = 0.0
+
+    def _migrate(self) -> None:
+        """Columns added since a database was created (``CREATE TABLE IF NOT EXISTS``
+        leaves an existing table as it was)."""
+        cols = {r[1] for r in self._conn.execute("PRAGMA table_info(users)")}
+        if "login_gen" not in cols:
+            try:  # the logins made before it carry no generation: '' matches them
+                self._conn.execute(
+                    "ALTER TABLE users ADD COLUMN login_gen TEXT NOT NULL DEFAULT ''"
+                )
+            except sqlite3.OperationalError as exc:  # another process added it first
+                if "duplicate column" not in str(exc):
+                    raise
 
     def _reader(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)

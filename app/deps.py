@@ -32,7 +32,7 @@ from fastapi.responses import JSONResponse
 from fastapi.security import OAuth2PasswordBearer
 
 from app import audit
-from app.auth import AuthError, User, csrf_hash, decode_token, get_user
+from app.auth import AuthError, User, csrf_hash, decode_token, login_state
 from app.db import Database
 from app.errors import ApiError
 from app.settings import Settings
@@ -115,9 +115,10 @@ async def resolve_user(
     except AuthError as exc:
         raise ApiError(401, exc.code, exc.message) from exc
     name = str(claims["sub"])
+    login = str(claims.get("sid") or claims.get("jti") or "")
     wait_s = STOP_USER_READ_WAIT_S if for_stop else USER_READ_WAIT_S
     try:
-        user = await db.read(get_user, db, name, wait_s=wait_s)
+        found = await db.read(login_state, db, name, login, wait_s=wait_s)
     except (sqlite3.Error, TimeoutError) as exc:
         if not for_stop:
             why = (
@@ -128,12 +129,26 @@ async def resolve_user(
             raise ApiError(
                 503, "storage_unavailable", f"the user database {why}; STOP still works"
             ) from exc
+        found = None
         user = User(name, _KNOWN_ROLES.get(name, "unknown"))
-    if user is None:
-        forget_user(name)
-        raise ApiError(401, "not_authenticated", "this user no longer exists")
+    else:
+        if found is None:
+            forget_user(name)
+            raise ApiError(401, "not_authenticated", "this user no longer exists")
+        user = found.user
+    if found is not None and not for_stop:
+        # a STOP is never refused for a login that has ended (as for one that expired
+        # minutes ago): it stops, it is audited under the name, and nothing else is done
+        if found.ended:
+            raise ApiError(401, "login_ended", "this login was ended (logged out); log in again")
+        if found.gen != str(claims.get("gen", "")):
+            raise ApiError(
+                401,
+                "login_ended",
+                "this login was ended: the password was changed since; log in again",
+            )
     _KNOWN_ROLES[name] = user.role
-    return replace(user, login=str(claims.get("sid") or claims.get("jti") or "")), claims, via
+    return replace(user, login=login), claims, via
 
 
 async def _authenticate(

@@ -80,6 +80,12 @@ class Settings(BaseSettings):
     port: int = Field(default=8000, ge=1, le=65535, description="TCP port")
     token_expire_s: float = Field(default=900.0, gt=0, description="bearer token lifetime, s")
     session_expire_s: float = Field(default=8 * 3600.0, gt=0, description="browser session, s")
+    login_max_s: float = Field(
+        default=12 * 3600.0,
+        gt=0,
+        description="a refresh does not carry a login past this age since its password, s "
+        "(assumed: a long shift)",
+    )
     stop_grace_s: float = Field(
         default=600.0, ge=0, description="POST /stop accepts tokens expired this long ago, s"
     )

@@ -1,4 +1,5 @@
-"""``mns user add NAME --role ROLE``: the password is read from stdin."""
+"""``mns user add NAME --role ROLE``, ``mns user passwd NAME``, ``mns user list``: a
+password is read from stdin."""
 
 from __future__ import annotations
 
@@ -23,9 +24,35 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--role", required=True, choices=("observer", "clinician", "service", "admin"))
     a.add_argument("--json", action="store_true", help="print one JSON object")
     a.set_defaults(func=add)
+    pw = s.add_parser(
+        "passwd",
+        help="set a user's password (ends every login of the user); read from stdin",
+        description="Set a user's password in $MNS_DATA_DIR/mns.db; the password is read from "
+        "stdin (first line; prompted without echo on a terminal). Every login the user has "
+        "ends, on a running server too: a lease it holds lapses.",
+    )
+    pw.add_argument("name")
+    pw.add_argument("--json", action="store_true", help="print one JSON object")
+    pw.set_defaults(func=passwd)
     ls = s.add_parser("list", help="list the users")
     ls.add_argument("--json", action="store_true", help="print one JSON object")
     ls.set_defaults(func=list_)
+
+
+def _read_password(name: str) -> str:
+    """The password from stdin (exit 2 for a bad name or password)."""
+    from app import auth
+
+    if sys.stdin.isatty():
+        password = getpass.getpass(f"password for {name}: ")
+    else:
+        password = sys.stdin.readline().rstrip("\r\n")
+    try:
+        auth.check_name(name)
+        auth.check_password(password)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+    return password
 
 
 def add(args: argparse.Namespace) -> int:
@@ -33,15 +60,7 @@ def add(args: argparse.Namespace) -> int:
     from app.db import Database
     from app.settings import Settings
 
-    if sys.stdin.isatty():
-        password = getpass.getpass(f"password for {args.name}: ")
-    else:
-        password = sys.stdin.readline().rstrip("\r\n")
-    try:
-        auth.check_name(args.name)
-        auth.check_password(password)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from exc
+    password = _read_password(args.name)
     settings = Settings()
     settings.ensure_data_dir()
     db = Database(settings.db_path)
@@ -58,6 +77,31 @@ def add(args: argparse.Namespace) -> int:
         )
     else:
         print(f"added {args.name} ({args.role}) in {settings.db_path}", file=sys.stderr)
+    return 0
+
+
+def passwd(args: argparse.Namespace) -> int:
+    from app import auth
+    from app.db import Database
+    from app.settings import Settings
+
+    password = _read_password(args.name)
+    settings = Settings()
+    if not settings.db_path.exists():
+        print(f"mns user passwd: error: no users in {settings.data_dir}", file=sys.stderr)
+        return 1
+    db = Database(settings.db_path)
+    try:
+        found = auth.set_password(db, args.name, password)
+    finally:
+        db.close()
+    if not found:
+        print(f"mns user passwd: error: no user {args.name!r}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps({"name": args.name, "logins_ended": True}))
+    else:
+        print(f"password of {args.name} set; every login of theirs ended", file=sys.stderr)
     return 0
 
 

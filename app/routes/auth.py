@@ -15,6 +15,7 @@ from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Request, Response
+from fastapi.responses import JSONResponse
 from fastapi.security import OAuth2PasswordRequestForm
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
@@ -23,10 +24,14 @@ from app import auth
 from app.deps import (
     CSRF_COOKIE,
     SESSION_COOKIE,
+    USER_READ_WAIT_S,
     AppSettings,
     Audit,
     CurrentUser,
     Db,
+    Live,
+    call_worker,
+    from_login,
     oauth2,
     resolve_user,
 )
@@ -85,9 +90,9 @@ MAX_HASHING = 2
 _hashing = threading.BoundedSemaphore(MAX_HASHING)
 
 
-def _authenticate(db, name: str, password: str) -> auth.User | None:
+def _authenticate(db, name: str, password: str) -> tuple[auth.User, str] | None:
     with _hashing:
-        return auth.authenticate(db, name, password)
+        return auth.check_credentials(db, name, password)
 
 
 class _NameTurns:
@@ -118,19 +123,20 @@ class _NameTurns:
 _turns = _NameTurns()
 
 
-async def _check_password(db, name: str, password: str) -> auth.User:
+async def _check_password(db, name: str, password: str) -> tuple[auth.User, str]:
+    """(user, login generation), or 401 / 429; a run of failures slows the name down."""
     async with _turns.turn(name):
         n, until = _failures.get(name, (0, 0.0))
         if n >= MAX_FAILURES and time.monotonic() < until:
             raise ApiError(
                 429, "busy", f"too many failed logins for {name!r}; wait {LOCKOUT_S:.0f} s"
             )
-        user = await run_in_threadpool(_authenticate, db, name, password)
-        if user is None:
+        found = await run_in_threadpool(_authenticate, db, name, password)
+        if found is None:
             _count_failure(name, n + 1 if n < MAX_FAILURES else 1)
             raise ApiError(401, "not_authenticated", "wrong user name or password")
         _failures.pop(name, None)
-        return user
+        return found
 
 
 @router.post("/token", response_model=TokenOut, responses=errors(401, 429))
@@ -144,9 +150,11 @@ async def token(
     """OAuth2 password flow: form fields ``username``, ``password``."""
     request.state.audit_params = {"username": form.username}
     request.state.audit_user = form.username
-    user = await _check_password(db, form.username, form.password)
+    user, gen = await _check_password(db, form.username, form.password)
     request.state.user = user
-    tok, exp = auth.make_token(settings.signing_key(), user, "access", settings.token_expire_s)
+    tok, exp = auth.make_token(
+        settings.signing_key(), user, "access", settings.token_expire_s, gen=gen
+    )
     await au.ok({"username": user.name}, "token issued")
     return TokenOut(access_token=tok, expires_in=exp)
 
@@ -158,18 +166,36 @@ async def refresh(
     db: Db,
     bearer: Annotated[str | None, Depends(oauth2)],
 ) -> TokenOut:
-    """A fresh bearer token for a valid (unexpired) bearer token or session."""
-    user, _, _ = await resolve_user(settings, db, bearer, request.cookies.get(SESSION_COOKIE))
+    """A fresh bearer token for a valid (unexpired) bearer token or session of a login
+    that stands (not logged out, no password change since), younger than
+    ``login_max_s``; the token expires with the login at the latest."""
+    user, claims, _ = await resolve_user(settings, db, bearer, request.cookies.get(SESSION_COOKIE))
+    auth_time = int(claims.get("auth_time", claims.get("iat", 0)))
+    left = auth_time + settings.login_max_s - time.time()
+    if left < 1.0:
+        raise ApiError(
+            401,
+            "token_expired",
+            f"this login is older than {settings.login_max_s / 3600:g} h; log in again",
+        )
     tok, exp = auth.make_token(
-        settings.signing_key(), user, "access", settings.token_expire_s, sid=user.login
-    )  # the same login: a lease it holds stays its own
+        settings.signing_key(),
+        user,
+        "access",
+        min(settings.token_expire_s, left),
+        sid=user.login,  # the same login: a lease it holds stays its own
+        gen=str(claims.get("gen", "")),
+        auth_time=auth_time,
+    )
     return TokenOut(access_token=tok, expires_in=exp)
 
 
-def _same_browser_login(request: Request, settings: Any, name: str) -> str | None:
-    """The login (``sid``) of this browser's session cookie if it is ``name``'s and still
-    good (within the STOP grace): logging in again in one browser continues its login,
-    so a lease one of its tabs holds stays held (the lease is bound to the login)."""
+def _same_browser_login(request: Request, settings: Any, name: str, gen: str) -> str | None:
+    """The login (``sid``) of this browser's session cookie if it is ``name``'s, of the
+    user's current generation and still good (within the STOP grace): logging in again
+    in one browser continues its login, so a lease one of its tabs holds stays held (the
+    lease is bound to the login).  A login ended by a logout is not continued (the
+    logout wiped this browser's cookie anyway)."""
     old = request.cookies.get(SESSION_COOKIE)
     if not old:
         return None
@@ -178,7 +204,8 @@ def _same_browser_login(request: Request, settings: Any, name: str) -> str | Non
     except auth.AuthError:
         return None
     sid = claims.get("sid")
-    return str(sid) if claims.get("sub") == name and sid else None
+    same = claims.get("sub") == name and str(claims.get("gen", "")) == gen
+    return str(sid) if same and sid else None
 
 
 @router.post("/login", response_model=SessionOut, responses=errors(401, 429))
@@ -187,16 +214,16 @@ async def login(
 ) -> SessionOut:
     """Browser login: sets the HttpOnly session cookie and the CSRF cookie."""
     request.state.audit_user = body.username
-    user = await _check_password(db, body.username, body.password)
+    user, gen = await _check_password(db, body.username, body.password)
     request.state.user = user
     csrf = secrets.token_urlsafe(24)
+    sid = _same_browser_login(request, settings, user.name, gen)
+    if sid is not None:
+        state = await db.read(auth.login_state, db, user.name, sid, wait_s=USER_READ_WAIT_S)
+        if state is None or state.ended:
+            sid = None  # a login that was logged out is not taken up again
     tok, exp = auth.make_token(
-        settings.signing_key(),
-        user,
-        "session",
-        settings.session_expire_s,
-        csrf,
-        sid=_same_browser_login(request, settings, user.name),
+        settings.signing_key(), user, "session", settings.session_expire_s, csrf, sid=sid, gen=gen
     )
     # the cookie outlives the session by the STOP grace so an expired page can still stop
     max_age = exp + int(settings.stop_grace_s)
@@ -207,9 +234,77 @@ async def login(
     return SessionOut(user=user.name, role=user.role, csrf_token=csrf, expires_in=exp)
 
 
-@router.post("/logout", status_code=204)
-async def logout(response: Response) -> Response:
-    """Clears the session cookies."""
+@router.post("/logout", status_code=204, responses=errors(503))
+async def logout(
+    request: Request,
+    settings: AppSettings,
+    db: Db,
+    worker: Live,
+    au: Audit,
+    bearer: Annotated[str | None, Depends(oauth2)],
+) -> Response:
+    """Ends this login (the session cookie's, or the bearer token's): its tokens are
+    refused from now on (``login_ended``), but for a STOP, which they may still send
+    until they expire; a lease this login holds is released (a move in progress comes
+    to a controlled stop). Clears the session cookies in any case."""
+    out: Response = Response(status_code=204)
+    try:
+        user, claims, _ = await resolve_user(
+            settings, db, bearer, request.cookies.get(SESSION_COOKIE)
+        )
+    except ApiError as exc:
+        if exc.status == 503:  # not known to have ended: say so, and clear the cookies
+            out = JSONResponse({"detail": exc.detail()}, status_code=503)
+        user = None  # not a login (any more): nothing to end
+    if user is not None:
+        request.state.user = user
+        until = float(claims["exp"]) + settings.stop_grace_s
+        try:
+            await db.run(auth.end_login, db, user.name, user.login, until)
+        except Exception as exc:  # noqa: BLE001 - the disk: the login is not ended
+            out = JSONResponse(
+                {
+                    "detail": {
+                        "code": "storage_unavailable",
+                        "message": f"the logout cannot be stored ({exc}); the login "
+                        "stands until it expires",
+                    }
+                },
+                status_code=503,
+            )
+        else:
+            lease = (worker.state or {}).get("lease") or {}
+            if lease.get("holder") == user.name:  # this login's, or the worker refuses
+                with contextlib.suppress(ApiError):
+                    await call_worker(worker, "release", from_login(user))
+            await au.ok({}, "login ended (logged out)", status=204, required=False)
+    out.delete_cookie(SESSION_COOKIE, path="/")
+    out.delete_cookie(CSRF_COOKIE, path="/")
+    return out
+
+
+class PasswordIn(Strict):
+    old_password: str = Field(min_length=1, max_length=1024)
+    new_password: str = Field(min_length=auth.MIN_PASSWORD, max_length=1024)
+
+
+@router.post("/password", status_code=204, responses=errors(401, 409, 422, 429))
+async def change_password(
+    request: Request, body: PasswordIn, user: CurrentUser, db: Db, worker: Live, au: Audit
+) -> Response:
+    """Change one's own password (the old one is checked as at a login): every login of
+    the user ends, this one included; log in again with the new one.  Refused while this
+    user holds the lease (409: release control first), so a move is not cut short."""
+    request.state.audit_params = {}
+    lease = (worker.state or {}).get("lease") or {}
+    if lease.get("holder") == user.name:
+        raise ApiError(409, "lease_held", "release control first: a password change ends the login")
+    if body.new_password == body.old_password:
+        raise ApiError(422, "invalid", "the new password is the old one")
+    await _check_password(db, user.name, body.old_password)
+    await au.begin({})
+    await run_in_threadpool(auth.set_password, db, user.name, body.new_password)
+    await au.ok({}, "password changed; every login of the user ended", status=204)
     out = Response(status_code=204)
     out.delete_cookie(SESSION_COOKIE, path="/")
     out.delete_cookie(CSRF_COOKIE, path="/")

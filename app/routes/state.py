@@ -5,7 +5,9 @@ The WebSocket checks the login (session cookie, or a bearer token in the
 Origin must be this server's own (``http(s)://`` + the Host header) or one of
 ``MNS_ALLOWED_ORIGINS``; a connection without an Origin (not a browser) must use a
 bearer token.  It then sends every state the worker publishes (``state_rate_hz``,
-50 Hz of simulated time by default) and closes with 1008 when the login expires.
+50 Hz of simulated time by default) and closes with 1008 when the login expires or
+ends (a logout, a password change, a deleted user; checked every ``LOGIN_RECHECK_S``),
+the reason being the code: ``token_expired``, ``login_ended``, ``not_authenticated``.
 
 The socket is read-only: it carries no commands (the lease heartbeats and every command
 go over HTTP, audited).  Whatever a client sends (text, bytes, JSON of any shape) is
@@ -18,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
@@ -91,8 +94,16 @@ async def telemetry(ws: WebSocket) -> None:
         return
     await ws.accept()
     drain = asyncio.create_task(_discard_incoming(ws))
+
+    async def login_ended() -> str | None:
+        try:
+            await resolve_user(settings, ws.app.state.db, bearer, ws.cookies.get(SESSION_COOKIE))
+        except ApiError as exc:
+            return None if exc.status == 503 else exc.code  # a slow disk ends no login
+        return None
+
     try:
-        await _send_states(ws, float(claims["exp"]))
+        await _send_states(ws, float(claims["exp"]), login_ended)
     finally:
         drain.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
@@ -111,14 +122,28 @@ async def _discard_incoming(ws: WebSocket) -> None:
         return
 
 
-async def _send_states(ws: WebSocket, exp: float) -> None:
+#: how often an open telemetry socket checks that its login still stands (a logout, a
+#: password change, a deleted user end it: the socket is closed 1008 with the code), s
+LOGIN_RECHECK_S = 2.0
+
+
+async def _send_states(
+    ws: WebSocket, exp: float, login_ended: Callable[[], Awaitable[str | None]]
+) -> None:
     hub = ws.app.state.hub
     version = -1
+    checked = time.monotonic()
     try:
         while True:
             if time.time() >= exp:
                 await ws.close(code=1008, reason="token_expired")
                 return
+            if time.monotonic() - checked >= LOGIN_RECHECK_S:
+                checked = time.monotonic()
+                code = await login_ended()
+                if code is not None:
+                    await ws.close(code=1008, reason=code)
+                    return
             snap, version = await hub.next(version)
             if snap is not None:
                 await ws.send_json(snap)

@@ -24,6 +24,10 @@ class UserIn(Strict):
     password: str = Field(min_length=auth.MIN_PASSWORD, max_length=1024)
 
 
+class PasswordIn(Strict):
+    password: str = Field(min_length=auth.MIN_PASSWORD, max_length=1024)
+
+
 class UserOut(BaseModel):
     name: str
     role: str
@@ -59,3 +63,24 @@ async def delete_user(
         raise ApiError(404, "not_found", f"no user {name!r}")
     deps.forget_user(name)
     await au.ok({"name": name}, "user deleted", status=204)
+
+
+@router.put("/{name}/password", status_code=204, responses=errors(401, 403, 404, 422))
+async def reset_password(
+    name: Annotated[str, Path(max_length=64)],
+    body: PasswordIn,
+    user: Admin,
+    db: Db,
+    au: Audit,
+) -> None:
+    """Set a user's password (a reset, or an account thought compromised): every login
+    the user had ends at once, a lease it holds lapses (a move comes to a controlled
+    stop), and a STOP from it is still accepted until its token expires."""
+    await au.begin({"name": name})
+    try:
+        found = await run_in_threadpool(auth.set_password, db, name, body.password)
+    except ValueError as exc:
+        raise ApiError(422, "invalid", str(exc)) from exc
+    if not found:
+        raise ApiError(404, "not_found", f"no user {name!r}")
+    await au.ok({"name": name}, "password set; every login of the user ended", status=204)

@@ -154,11 +154,29 @@ export function acquireBody(me, takeover = false) {
 // page claiming it and calls onOtherLogin(); any other refused heartbeat calls
 // onRefused(status).  The page's thread keeps telling the worker it is alive, and its
 // visibility, so a frozen or long-hidden page loses the lease.
+// Why the server closed the telemetry socket of a login that no longer stands (1008 and
+// the code as the reason): the page says so and offers a new login; its STOP still works
+// (the server accepts a STOP of an ended or expired login for a while).
+const LOGIN_ENDED = {
+  token_expired: "it has expired",
+  login_ended: "it was ended: logged out, or the password was changed",
+  not_authenticated: "the user no longer exists",
+};
+
+function loginEnded(reason) {
+  const box = document.getElementById("login-ended");
+  if (!box) return;
+  document.getElementById("login-ended-why").textContent = LOGIN_ENDED[reason];
+  document.getElementById("login-again").href = "/login?next=" + encodeURIComponent(location.pathname);
+  box.classList.remove("hidden");
+}
+
 export function startTelemetryWorker(cfg, { onState, holds, onOtherLogin, onRefused = null }) {
   const worker = new Worker("/static/js/telemetry-worker.js");
   worker.onmessage = (ev) => {
     const m = ev.data;
     if (m.type === "state") onState(m.state, m.t);
+    else if (m.type === "ws" && m.status === "closed" && m.code === 1008 && LOGIN_ENDED[m.reason]) loginEnded(m.reason);
     else if (m.type === "heartbeat" && m.status === 409 && holds()) {
       loginLease.other = true;  // the name holds it, not this login: stop claiming it
       worker.postMessage({ cmd: "lease", held: false });

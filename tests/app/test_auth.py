@@ -161,7 +161,7 @@ def test_a_burst_of_logins_gets_the_same_five_tries_as_a_sequence(monkeypatch) -
         return None
 
     monkeypatch.setattr(routes, "_failures", {})
-    monkeypatch.setattr(routes.auth, "authenticate", slow_wrong)
+    monkeypatch.setattr(routes.auth, "check_credentials", slow_wrong)
 
     async def burst() -> list[int]:
         tries = [routes._check_password(None, "victim", f"guess-{i}") for i in range(20)]
@@ -224,14 +224,14 @@ def test_concurrent_logins_of_one_user_all_get_in(monkeypatch) -> None:
 
     def slow_right(db, name, password):  # type: ignore[no-untyped-def]
         time.sleep(0.02)
-        return User(name, "clinician")
+        return User(name, "clinician"), "gen"
 
     monkeypatch.setattr(routes, "_failures", {})
-    monkeypatch.setattr(routes.auth, "authenticate", slow_right)
+    monkeypatch.setattr(routes.auth, "check_credentials", slow_right)
 
     async def together() -> list:
         return await asyncio.gather(*[routes._check_password(None, "cli", "pw") for _ in range(10)])
 
     users = asyncio.run(together())
-    assert [u.name for u in users] == ["cli"] * 10
+    assert [u.name for u, _ in users] == ["cli"] * 10
     assert routes._turns._locks == {}  # nothing kept for the name

@@ -4,6 +4,11 @@ against a real server process, once per role: no answer may be a server error.
 ``MNS_FUZZ_EXAMPLES`` sets the examples per operation and role (default 8, so the suite
 stays fast; ``make fuzz`` runs 1000).  ``POST /ik`` is left out: each call runs the IK
 solver in a child process (seconds); its validation is tested in test_inputs.py.
+
+The operations that end a login (``/auth/logout``, ``/auth/password``) are sent with a
+login of their own each time, so that they do not end the logins the other operations
+are fuzzed with (which would leave them only the 401 path); a password reset is never
+aimed at a seeded user, for the same reason.
 """
 
 from __future__ import annotations
@@ -32,16 +37,20 @@ def fuzz_server(tmp_path_factory):
     srv.stop()
 
 
+def login_of(server: Server, user: str) -> dict[str, str]:
+    r = httpx.post(
+        server.url + "/api/v1/auth/token", data={"username": user, "password": password(user)}
+    )
+    r.raise_for_status()
+    return {"Authorization": f"Bearer {r.json()['access_token']}"}
+
+
+ENDS_LOGIN = ("/api/v1/auth/logout", "/api/v1/auth/password")
+
+
 @pytest.fixture(scope="module")
 def tokens(fuzz_server) -> dict[str, dict[str, str]]:
-    out = {}
-    for u in USERS:
-        r = httpx.post(
-            fuzz_server.url + "/api/v1/auth/token",
-            data={"username": u, "password": password(u)},
-        )
-        out[u] = {"Authorization": f"Bearer {r.json()['access_token']}"}
-    return out
+    return {u: login_of(fuzz_server, u) for u in USERS}
 
 
 # the same document the server serves at /openapi.json (built without starting it:
@@ -64,9 +73,21 @@ def test_the_served_document_is_the_fuzzed_one(fuzz_server) -> None:
 )
 def test_no_server_error(case, tokens, fuzz_server) -> None:
     """Each generated request is sent as every role (and with no login at all)."""
+    ends_login = case.path in ENDS_LOGIN
+    if case.path == "/api/v1/users/{name}/password" and case.path_parameters:
+        if case.path_parameters.get("name") in USERS:
+            case.path_parameters["name"] += "-not-seeded"
     for user in [*ROLES, None]:
-        headers = tokens[user] if user else {}
+        headers = (login_of(fuzz_server, user) if ends_login else tokens[user]) if user else {}
         r = case.call(base_url=fuzz_server.url, headers=headers, timeout=30)
         assert r.status_code < 500, (
             f"as {user}: {case.method} {case.formatted_path} -> {r.status_code} {r.text}"
         )
+
+
+def test_the_fuzzed_logins_stand_at_the_end(tokens, fuzz_server) -> None:
+    """Runs after the fuzzing (pytest keeps the file's order): had an operation ended
+    the shared logins, most of the fuzzing would have seen only 401."""
+    for user in ROLES:
+        r = httpx.get(fuzz_server.url + "/api/v1/state", headers=tokens[user])
+        assert r.status_code == 200, (user, r.text)

@@ -365,6 +365,29 @@ def test_clinician_cannot_use_the_jog_controls(server: Server, login) -> None:  
     assert r.status_code == 403
 
 
+def test_a_page_whose_login_ends_says_so_and_still_stops(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """An admin's password reset ends every login of the user: the telemetry socket of
+    the user's open page closes with ``login_ended``, the page says so and offers a new
+    login, and its STOP is still accepted (docs/reliability.md "Logins that end")."""
+    page = login("observer", "/")
+    _twin_ready(page)
+    with server.api("admin") as c:  # the same password again: a new login generation
+        r = c.put("/users/observer/password", json={"password": server.passwords["observer"]})
+        assert r.status_code == 204, r.text
+    with server._tokens_lock:
+        server._tokens.pop("observer", None)  # the harness's own login of it ended too
+    box = page.locator("#login-ended")
+    box.wait_for(state="visible", timeout=10_000)
+    assert "password was changed" in box.inner_text()
+    assert page.locator("#login-again").get_attribute("href") == "/login?next=%2F"
+    assert page.locator("#stop").is_enabled()
+    with page.expect_response(lambda r: r.url.endswith("/api/v1/stop")) as stop:
+        page.click("#stop")
+    assert stop.value.status == 200
+    _state_when(server, lambda s: bool(s.get("stop_latched")), "the latched stop")
+    _ready(server, "clinician")
+
+
 def test_stale_telemetry_disables_motion_but_not_stop(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     page = login("clinician", "/")
     _twin_ready(page)  # past the scene's first load, which takes the 2 cores for seconds
