@@ -6,6 +6,12 @@ the twin's full-rate chunks to ``recordings/<id>/data.f64``: rows of float64 in 
 column order of :data:`COLUMNS` (CONTRACT.md), raw and append-only, so a killed process
 leaves at most a torn last row, which the reader drops.  The index is the
 ``recordings`` table.  Missing signals are written as NaN.
+
+A recording (about 2 GB an hour) never takes the disk's last ``reserve_bytes``: the
+audit trail is written there, and a command that cannot be audited is refused, so a
+full disk would leave the console unable to move the machine.  Below the reserve the
+recording pauses, with an alarm in words; it goes on once there is room again
+(hysteresis: the reserve and 10 %), saying what is missing.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ import errno
 import io
 import json
 import logging
+import math
 import os
 import secrets
 import threading
@@ -47,16 +54,72 @@ def valid_id(rec_id: str) -> bool:
     return 0 < len(rec_id) <= 64 and set(rec_id) <= ID_CHARS
 
 
-class Recorder:
-    """Worker side: one open session at a time."""
+#: the disk space a recording leaves free, bytes (assumed: the audit trail writes a few
+#: hundred bytes a command, so 1 GiB is years of it, and the database's own journal)
+RESERVE_BYTES = 1 << 30
+#: how often the free space is looked at while recording, s (wall time)
+FREE_SPACE_PERIOD_S = 1.0
 
-    def __init__(self, db: Database, root: Path) -> None:
+
+class Recorder:
+    """Worker side: one open session at a time.
+
+    ``errors`` (optional) receives what the loop should raise as alarms: the pause of a
+    recording that reached the disk reserve, and its going on."""
+
+    def __init__(
+        self,
+        db: Database,
+        root: Path,
+        reserve_bytes: int = RESERVE_BYTES,
+        errors: deque[str] | None = None,
+    ) -> None:
         self.db = db
         self.root = Path(root)
         self.current_id: str | None = None
         self._file: io.FileIO | None = None
         #: bytes of whole rows in the open file: a failed write is cut back to it
         self._size = 0
+        self.reserve_bytes = int(reserve_bytes)
+        self.errors: deque[str] = deque(maxlen=20) if errors is None else errors
+        self._free_checked = -math.inf  # monotonic time of the last look
+        #: (simulated time the pause began, rows not written) while paused
+        self._paused: tuple[float, int] | None = None
+        #: rows not written for want of disk space, over this recorder's life
+        self.withheld_rows = 0
+
+    def free_bytes(self) -> int:
+        st = os.statvfs(self.root if self.root.exists() else self.root.parent)
+        return int(st.f_bavail) * int(st.f_frsize)
+
+    def _room(self, t0: float) -> bool:
+        """Whether a chunk starting at simulated ``t0`` may be written (the reserve)."""
+        now = time.monotonic()
+        if now - self._free_checked < FREE_SPACE_PERIOD_S:
+            return self._paused is None
+        self._free_checked = now
+        try:
+            free = self.free_bytes()
+        except OSError:
+            return self._paused is None  # cannot tell: as before
+        mib = self.reserve_bytes / 2**20
+        if self._paused is None and free < self.reserve_bytes:
+            self._paused = (t0, 0)
+            self.errors.append(
+                f"the disk has less than {mib:.0f} MiB free: the session recording pauses "
+                f"at t = {t0:.3f} s (that room is kept for the audit trail); free space "
+                "to let it go on"
+            )
+            log.warning("recording paused: %d bytes free, reserve %d", free, self.reserve_bytes)
+        elif self._paused is not None and free >= 1.1 * self.reserve_bytes:
+            since, rows = self._paused
+            self._paused = None
+            self.errors.append(
+                f"the session recording goes on at t = {t0:.3f} s; its signals from "
+                f"t = {since:.3f} s ({t0 - since:.3f} s, {rows} rows) are missing "
+                "(the disk was full to its reserve)"
+            )
+        return self._paused is None
 
     @property
     def active(self) -> bool:
@@ -107,6 +170,11 @@ class Recorder:
         n = t.shape[0]
         if n == 0:
             return 0
+        if not self._room(float(t[0])):
+            since, rows = self._paused or (float(t[0]), 0)
+            self._paused = (since, rows + n)
+            self.withheld_rows += n
+            return 0
         block = np.full((n, len(COLUMNS)), np.nan)
         for i, c in enumerate(COLUMNS):
             v = chunk.get(c)
@@ -139,6 +207,14 @@ class Recorder:
     def stop(self) -> None:
         if self._file is None:
             return
+        if self._paused is not None:
+            since, rows = self._paused
+            self.errors.append(
+                f"the session recording ended with its signals from t = {since:.3f} s "
+                f"missing ({rows} rows): the disk was full to its reserve"
+            )
+            self._paused = None
+        self._free_checked = -math.inf  # the next session looks at once
         self._file.close()
         self._file = None
         self.db.execute(

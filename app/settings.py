@@ -80,6 +80,12 @@ class Settings(BaseSettings):
     port: int = Field(default=8000, ge=1, le=65535, description="TCP port")
     token_expire_s: float = Field(default=900.0, gt=0, description="bearer token lifetime, s")
     session_expire_s: float = Field(default=8 * 3600.0, gt=0, description="browser session, s")
+    recording_reserve_bytes: int = Field(
+        default=1 << 30,
+        ge=0,
+        description="disk space a session recording leaves free for the audit trail, bytes "
+        "(assumed: 1 GiB)",
+    )
     login_max_s: float = Field(
         default=12 * 3600.0,
         gt=0,

@@ -94,6 +94,7 @@ class WorkerConfig:
     state_rate_hz: float = 50.0
     persist_period_s: float = 0.5
     lag_fault_s: float | None = None
+    recording_reserve_bytes: int = 1 << 30
     #: set on a worker started after its predecessor died: what happened, in words
     crash: str | None = None
 
@@ -304,7 +305,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     # keeps the writes in order, and what fails there comes back as alarms
     writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mns-writer")
     io_errors: collections.deque[str] = collections.deque(maxlen=20)
-    plain_recorder = Recorder(db, Path(wc.recordings_dir))
+    plain_recorder = Recorder(db, Path(wc.recordings_dir), wc.recording_reserve_bytes, io_errors)
     try:  # before any session of this worker: what a killed one left open is over
         stale = plain_recorder.close_stale()
         if stale:

@@ -253,3 +253,52 @@ def test_the_csv_keeps_t_s_to_the_microsecond_after_weeks() -> None:
     t = 3.0e6 + 0.0005  # five weeks of uptime, one servo tick past
     assert float(recordings._CSV_FMT[0] % t) == t
     assert float(recordings._CSV_FMT[0] % (t + 0.0005)) != float(recordings._CSV_FMT[0] % t)
+
+
+def test_a_recording_pauses_at_the_disk_reserve_and_goes_on_with_room(
+    tmp_path, monkeypatch
+) -> None:
+    """Storage review: at about 2 GB an hour a recording would fill the disk, and then
+    no command could be audited, so none accepted.  It pauses at the reserve (alarm in
+    words), goes on once there is 10 % more than the reserve, and says what is missing."""
+    import numpy as np
+
+    from app import recordings
+    from app.db import Database
+
+    monkeypatch.setattr(recordings, "FREE_SPACE_PERIOD_S", 0.0)
+    free = iter([10_000, 500, 1050, 2000, 2000])
+    db = Database(tmp_path / "mns.sqlite3")
+    rec = recordings.Recorder(db, tmp_path / "recordings", reserve_bytes=1000)
+    monkeypatch.setattr(rec, "free_bytes", lambda: next(free))
+    rec_id = rec.start("svc", 0.0)
+    for k in range(4):  # free space 10 000, 500 (pause), 1050 (still), 2000 (goes on)
+        assert rec.append({"t_s": np.array([k + 0.25, k + 0.5])}) == (2 if k in (0, 3) else 0)
+    assert rec.withheld_rows == 4
+    words = list(rec.errors)
+    assert len(words) == 2
+    assert "less than 0 MiB free" in words[0] and "pauses at t = 1.250 s" in words[0]
+    assert "goes on at t = 3.250 s" in words[1] and "from t = 1.250 s (2.000 s, 4 rows)" in words[1]
+    path = recordings.get_path(db, rec_id)
+    assert path is not None
+    t = recordings.read_recording(path).t_s
+    assert list(t) == [0.25, 0.5, 3.25, 3.5]
+    rec.stop()
+    db.close()
+
+
+def test_a_recording_that_ends_paused_says_what_is_missing(tmp_path, monkeypatch) -> None:
+    import numpy as np
+
+    from app import recordings
+    from app.db import Database
+
+    monkeypatch.setattr(recordings, "FREE_SPACE_PERIOD_S", 0.0)
+    db = Database(tmp_path / "mns.sqlite3")
+    rec = recordings.Recorder(db, tmp_path / "recordings", reserve_bytes=1000)
+    monkeypatch.setattr(rec, "free_bytes", lambda: 10)
+    rec.start("svc", 0.0)
+    assert rec.append({"t_s": np.array([0.5, 1.0, 1.5])}) == 0
+    rec.stop()
+    assert "ended with its signals from t = 0.500 s missing (3 rows)" in rec.errors[-1]
+    db.close()
