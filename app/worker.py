@@ -813,6 +813,8 @@ class StateHub:
         self._ring: collections.deque[tuple[int, dict[str, Any]]] = collections.deque(
             maxlen=STATE_BACKLOG
         )
+        #: each kept state's JSON text, made once for all the clients (by version)
+        self._texts: dict[int, str] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._event: asyncio.Event | None = None
 
@@ -836,6 +838,9 @@ class StateHub:
     def _publish(self, snap: dict[str, Any]) -> None:
         self.version += 1
         self._ring.append((self.version, snap))
+        first = self._ring[0][0]
+        for v in [v for v in self._texts if v < first]:
+            del self._texts[v]
         ev, self._event = self._event, asyncio.Event()
         if ev is not None:
             ev.set()
@@ -852,3 +857,17 @@ class StateHub:
         if self.version <= after or not self._ring or after + 1 < self._ring[0][0]:
             return self.latest, self.version
         return self._ring[after + 1 - self._ring[0][0]][1], after + 1
+
+    async def next_text(self, after: int, timeout_s: float = 5.0) -> tuple[str | None, int]:
+        """:meth:`next` as the JSON text a WebSocket sends (what Starlette's
+        ``send_json`` writes), encoded once per state for all the clients: twenty
+        clients at 50 Hz encoded the same state a thousand times a second."""
+        snap, version = await self.next(after, timeout_s)
+        if snap is None:
+            return None, version
+        text = self._texts.get(version)
+        if text is None:
+            text = json.dumps(snap, separators=(",", ":"), ensure_ascii=False)
+            if self._ring and version >= self._ring[0][0]:
+                self._texts[version] = text
+        return text, version

@@ -8,6 +8,8 @@ bearer token.  It then sends every state the worker publishes (``state_rate_hz``
 50 Hz of simulated time by default) and closes with 1008 when the login expires or
 ends (a logout, a password change, a deleted user; checked every ``LOGIN_RECHECK_S``),
 the reason being the code: ``token_expired``, ``login_ended``, ``not_authenticated``.
+A user has at most ``MAX_SOCKETS_PER_USER`` sockets open, the server ``MAX_SOCKETS``;
+past them a socket is closed 1013 ``busy`` before it is accepted.
 
 The socket is read-only: it carries no commands (the lease heartbeats and every command
 go over HTTP, audited).  Whatever a client sends (text, bytes, JSON of any shape) is
@@ -18,6 +20,7 @@ disconnect; a dropped socket ends only that client's stream, never a motion.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import time
 from collections.abc import Awaitable, Callable
@@ -92,6 +95,30 @@ async def telemetry(ws: WebSocket) -> None:
     except ApiError as exc:
         await ws.close(code=1008, reason=exc.code)
         return
+    counts: collections.Counter[str] | None = getattr(ws.app.state, "telemetry_sockets", None)
+    if counts is None:
+        counts = ws.app.state.telemetry_sockets = collections.Counter()
+    if counts[user.name] >= MAX_SOCKETS_PER_USER or counts.total() >= MAX_SOCKETS:
+        await ws.close(code=1013, reason="busy")  # try again later
+        return
+    counts[user.name] += 1
+    try:
+        await _serve(ws, settings, bearer, claims)
+    finally:
+        counts[user.name] -= 1
+        if counts[user.name] <= 0:
+            del counts[user.name]
+
+
+#: open telemetry sockets of one user, and in all: past them a socket is refused (1013
+#: "busy"), so that one login (a script gone wrong, a stolen token) cannot take the web
+#: process's memory and time; generous against the pages (a console, a jog page, a few
+#: wall displays) and the load benchmark's twenty clients of one user
+MAX_SOCKETS_PER_USER = 32
+MAX_SOCKETS = 128
+
+
+async def _serve(ws: WebSocket, settings: Any, bearer: str | None, claims: dict) -> None:
     await ws.accept()
     drain = asyncio.create_task(_discard_incoming(ws))
 
@@ -102,13 +129,16 @@ async def telemetry(ws: WebSocket) -> None:
             return None if exc.status == 503 else exc.code  # a slow disk ends no login
         return None
 
+    send = asyncio.create_task(_send_states(ws, float(claims["exp"]), login_ended))
     try:
-        await _send_states(ws, float(claims["exp"]), login_ended)
+        # whichever ends first: the client gone (the sender, waiting for the next state,
+        # would not notice until its next send), or the sender done (expiry, an error)
+        await asyncio.wait((drain, send), return_when=asyncio.FIRST_COMPLETED)
     finally:
-        drain.cancel()
-        with contextlib.suppress(asyncio.CancelledError, Exception):
-            await drain
-    _ = user
+        for task in (send, drain):
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
 
 
 async def _discard_incoming(ws: WebSocket) -> None:
@@ -144,8 +174,8 @@ async def _send_states(
                 if code is not None:
                     await ws.close(code=1008, reason=code)
                     return
-            snap, version = await hub.next(version)
-            if snap is not None:
-                await ws.send_json(snap)
+            text, version = await hub.next_text(version)
+            if text is not None:
+                await ws.send_text(text)
     except (WebSocketDisconnect, RuntimeError, OSError):
         return

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import threading
 import time
 
@@ -115,6 +116,35 @@ def test_the_outbox_sends_the_states_a_held_up_reader_missed_in_order() -> None:
         box.close()
 
 
+def test_the_state_hub_encodes_each_state_once_for_all_clients(monkeypatch) -> None:
+    """Twenty clients at 50 Hz encoded the same state a thousand times a second: the
+    text is made once per state, the same that Starlette's send_json would write, and
+    kept no longer than the state itself."""
+    import json
+
+    from app import worker
+    from app.worker import STATE_BACKLOG, StateHub
+
+    calls = []
+    real = json.dumps
+    monkeypatch.setattr(worker.json, "dumps", lambda *a, **k: calls.append(1) or real(*a, **k))
+
+    async def scenario() -> None:
+        hub = StateHub()
+        hub.attach(asyncio.get_running_loop())
+        snap = {"time_s": 1.5, "mode": "ready", "alarms": ["é"], "x": [float("nan")]}
+        hub._publish(snap)
+        texts = [await hub.next_text(-1) for _ in range(20)]
+        assert len(calls) == 1 and all(t is texts[0][0] for t, _ in texts)
+        assert texts[0][0] == real(snap, separators=(",", ":"), ensure_ascii=False)
+        for i in range(3 * STATE_BACKLOG):
+            hub._publish({"time_s": i})
+            await hub.next_text(hub.version - 1)
+        assert len(hub._texts) <= STATE_BACKLOG
+
+    asyncio.run(scenario())
+
+
 def test_the_state_hub_gives_a_late_sender_the_next_state_or_else_the_latest() -> None:
     from app.worker import STATE_BACKLOG, StateHub
 
@@ -141,3 +171,31 @@ def test_the_state_hub_gives_a_late_sender_the_next_state_or_else_the_latest() -
         assert snap == {"time_s": 109} and v2 == v and time.monotonic() - t0 >= 0.04
 
     asyncio.run(scenario())
+
+
+def test_one_user_cannot_open_telemetry_sockets_without_bound(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Past MAX_SOCKETS_PER_USER open sockets of one user the next is refused (1013
+    "busy"); another user still gets in, and a closed socket frees its place."""
+    from app.routes import state
+
+    monkeypatch.setattr(state, "MAX_SOCKETS_PER_USER", 3)
+    h = {"Origin": ORIGIN, **api.headers("obs")}
+    with contextlib.ExitStack() as stack:
+        socks = [stack.enter_context(api.c.websocket_connect(WS, headers=h)) for _ in range(3)]
+        for s in socks:
+            assert "mode" in s.receive_json()
+        with pytest.raises(WebSocketDisconnect) as refused:
+            with api.c.websocket_connect(WS, headers=h) as ws:
+                ws.receive_json()
+        assert refused.value.code == 1013
+        other = {"Origin": ORIGIN, **api.headers("cli")}
+        with api.c.websocket_connect(WS, headers=other) as ws:
+            assert "mode" in ws.receive_json()
+        socks[0].close()
+        t_end = time.monotonic() + 5.0
+        while api.app.state.telemetry_sockets["obs"] >= 3 and time.monotonic() < t_end:
+            time.sleep(0.02)
+        with api.c.websocket_connect(WS, headers=h) as ws:
+            assert "mode" in ws.receive_json()
