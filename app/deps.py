@@ -19,6 +19,7 @@ import contextlib
 import hashlib
 import hmac
 import json
+import random
 import sqlite3
 import time
 from collections import OrderedDict
@@ -30,6 +31,7 @@ from fastapi import Depends, Header, Request, Response
 from fastapi.encoders import jsonable_encoder
 from fastapi.responses import JSONResponse
 from fastapi.security import OAuth2PasswordBearer
+from starlette.concurrency import run_in_threadpool
 
 from app import audit
 from app.auth import AuthError, User, csrf_hash, decode_token, login_state
@@ -93,6 +95,7 @@ async def resolve_user(
     *,
     leeway_s: float = 0.0,
     for_stop: bool = False,
+    background: bool = False,
 ) -> tuple[User, dict[str, Any], str]:
     """(user, claims, "bearer"|"cookie") or raises ApiError 401.
 
@@ -102,7 +105,9 @@ async def resolve_user(
     within ``USER_READ_WAIT_S``), a request is refused 503 ``storage_unavailable``, except
     a STOP (``for_stop``, which waits ``STOP_USER_READ_WAIT_S`` at most): a validly signed
     login is enough to stop the machine, and it is audited under the role its user had
-    when last seen ("unknown" if never).
+    when last seen ("unknown" if never).  ``background`` checks (an open socket's, every
+    few seconds: :func:`watch_login`) read in Starlette's thread pool instead, so that
+    they never queue a heartbeat's or a STOP's check.
     """
     if bearer:
         token, kind, via = bearer, "access", "bearer"
@@ -118,7 +123,10 @@ async def resolve_user(
     login = str(claims.get("sid") or claims.get("jti") or "")
     wait_s = STOP_USER_READ_WAIT_S if for_stop else USER_READ_WAIT_S
     try:
-        found = await db.read(login_state, db, name, login, wait_s=wait_s)
+        if background:
+            found = await asyncio.wait_for(run_in_threadpool(login_state, db, name, login), wait_s)
+        else:
+            found = await db.read(login_state, db, name, login, wait_s=wait_s)
     except (sqlite3.Error, TimeoutError) as exc:
         if not for_stop:
             why = (
@@ -149,6 +157,28 @@ async def resolve_user(
             )
     _KNOWN_ROLES[name] = user.role
     return replace(user, login=login), claims, via
+
+
+#: how often an open socket (telemetry, the 3D scene) checks that its login still
+#: stands, s; each check waits a random tenth more or less, so sockets opened together
+#: (after a restart) do not check together
+LOGIN_RECHECK_S = 2.0
+
+
+async def watch_login(
+    settings: Settings, db: Database, bearer: str | None, cookie: str | None
+) -> str:
+    """Wait until the login of an open socket expires or ends (a logout, a password
+    change, a deleted user); return its code (``token_expired``, ``login_ended``,
+    ``not_authenticated``) for the close reason.  A database that does not answer ends
+    no login: that check is tried again at the next period."""
+    while True:
+        await asyncio.sleep(LOGIN_RECHECK_S * random.uniform(0.9, 1.1))
+        try:
+            await resolve_user(settings, db, bearer, cookie, background=True)
+        except ApiError as exc:
+            if exc.status != 503:
+                return exc.code
 
 
 async def _authenticate(

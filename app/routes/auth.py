@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hmac
 import secrets
+import sqlite3
 import threading
 import time
 from collections.abc import AsyncIterator
@@ -23,6 +25,7 @@ from starlette.concurrency import run_in_threadpool
 from app import auth
 from app.deps import (
     CSRF_COOKIE,
+    CSRF_HEADER,
     SESSION_COOKIE,
     USER_READ_WAIT_S,
     AppSettings,
@@ -219,7 +222,10 @@ async def login(
     csrf = secrets.token_urlsafe(24)
     sid = _same_browser_login(request, settings, user.name, gen)
     if sid is not None:
-        state = await db.read(auth.login_state, db, user.name, sid, wait_s=USER_READ_WAIT_S)
+        try:
+            state = await db.read(auth.login_state, db, user.name, sid, wait_s=USER_READ_WAIT_S)
+        except (sqlite3.Error, TimeoutError):
+            state = None  # cannot tell whether it was logged out: a new login
         if state is None or state.ended:
             sid = None  # a login that was logged out is not taken up again
     tok, exp = auth.make_token(
@@ -243,22 +249,31 @@ async def logout(
     au: Audit,
     bearer: Annotated[str | None, Depends(oauth2)],
 ) -> Response:
-    """Ends this login (the session cookie's, or the bearer token's): its tokens are
-    refused from now on (``login_ended``), but for a STOP, which they may still send
-    until they expire; a lease this login holds is released (a move in progress comes
-    to a controlled stop). Clears the session cookies in any case."""
+    """Ends this login (the bearer token's, or the session cookie's with its
+    ``X-CSRF-Token``): its tokens are refused from now on (``login_ended``), but for a
+    STOP, which they may still send until they expire; a lease this login holds is
+    released (a move in progress comes to a controlled stop).  Clears the session
+    cookies in any case; a cookie without its CSRF token only clears them (another
+    page of the site must not end a login and stop a move)."""
     out: Response = Response(status_code=204)
+    user = None
     try:
-        user, claims, _ = await resolve_user(
+        user, claims, via = await resolve_user(
             settings, db, bearer, request.cookies.get(SESSION_COOKIE)
         )
     except ApiError as exc:
         if exc.status == 503:  # not known to have ended: say so, and clear the cookies
             out = JSONResponse({"detail": exc.detail()}, status_code=503)
-        user = None  # not a login (any more): nothing to end
+    if user is not None and via == "cookie":
+        sent = request.headers.get(CSRF_HEADER, "")
+        if not sent or not hmac.compare_digest(auth.csrf_hash(sent), str(claims.get("csrf", ""))):
+            user = None  # cookies cleared, the login left as it is
     if user is not None:
         request.state.user = user
-        until = float(claims["exp"]) + settings.stop_grace_s
+        # every token of this login was issued by now and lives at most its lifetime;
+        # after that the row is of no use (a refresh of an ended login is refused)
+        lifetime = max(settings.session_expire_s, settings.token_expire_s)
+        until = time.time() + lifetime + settings.stop_grace_s
         try:
             await db.run(auth.end_login, db, user.name, user.login, until)
         except Exception as exc:  # noqa: BLE001 - the disk: the login is not ended
@@ -288,17 +303,15 @@ class PasswordIn(Strict):
     new_password: str = Field(min_length=auth.MIN_PASSWORD, max_length=1024)
 
 
-@router.post("/password", status_code=204, responses=errors(401, 409, 422, 429))
+@router.post("/password", status_code=204, responses=errors(401, 422, 429))
 async def change_password(
-    request: Request, body: PasswordIn, user: CurrentUser, db: Db, worker: Live, au: Audit
+    request: Request, body: PasswordIn, user: CurrentUser, db: Db, au: Audit
 ) -> Response:
     """Change one's own password (the old one is checked as at a login): every login of
-    the user ends, this one included; log in again with the new one.  Refused while this
-    user holds the lease (409: release control first), so a move is not cut short."""
+    the user ends, this one included; log in again with the new one.  A lease one of
+    them holds lapses for want of heartbeats (a move comes to a controlled stop): the
+    change is also how a user shuts out a login that is not theirs."""
     request.state.audit_params = {}
-    lease = (worker.state or {}).get("lease") or {}
-    if lease.get("holder") == user.name:
-        raise ApiError(409, "lease_held", "release control first: a password change ends the login")
     if body.new_password == body.old_password:
         raise ApiError(422, "invalid", "the new password is the old one")
     await _check_password(db, user.name, body.old_password)

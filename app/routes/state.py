@@ -6,8 +6,9 @@ Origin must be this server's own (``http(s)://`` + the Host header) or one of
 ``MNS_ALLOWED_ORIGINS``; a connection without an Origin (not a browser) must use a
 bearer token.  It then sends every state the worker publishes (``state_rate_hz``,
 50 Hz of simulated time by default) and closes with 1008 when the login expires or
-ends (a logout, a password change, a deleted user; checked every ``LOGIN_RECHECK_S``),
-the reason being the code: ``token_expired``, ``login_ended``, ``not_authenticated``.
+ends (a logout, a password change, a deleted user; checked every 2 s by
+:func:`app.deps.watch_login`, which never holds up the sender), the reason being the
+code: ``token_expired``, ``login_ended``, ``not_authenticated``.
 A user has at most ``MAX_SOCKETS_PER_USER`` sockets open, the server ``MAX_SOCKETS``;
 past them a socket is closed 1013 ``busy`` before it is accepted.
 
@@ -23,13 +24,12 @@ import asyncio
 import collections
 import contextlib
 import time
-from collections.abc import Awaitable, Callable
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.deps import SESSION_COOKIE, CurrentUser, Live, resolve_user
+from app.deps import SESSION_COOKIE, CurrentUser, Live, resolve_user, watch_login
 from app.errors import ApiError
 from app.routes.models import errors
 
@@ -120,22 +120,26 @@ MAX_SOCKETS = 128
 
 async def _serve(ws: WebSocket, settings: Any, bearer: str | None, claims: dict) -> None:
     await ws.accept()
-    drain = asyncio.create_task(_discard_incoming(ws))
-
-    async def login_ended() -> str | None:
-        try:
-            await resolve_user(settings, ws.app.state.db, bearer, ws.cookies.get(SESSION_COOKIE))
-        except ApiError as exc:
-            return None if exc.status == 503 else exc.code  # a slow disk ends no login
-        return None
-
-    send = asyncio.create_task(_send_states(ws, float(claims["exp"]), login_ended))
+    tasks = {
+        "drain": asyncio.create_task(_discard_incoming(ws)),
+        "send": asyncio.create_task(_send_states(ws, float(claims["exp"]))),
+        # on a task of its own: the sender never waits for the database
+        "login": asyncio.create_task(
+            watch_login(settings, ws.app.state.db, bearer, ws.cookies.get(SESSION_COOKIE))
+        ),
+    }
     try:
         # whichever ends first: the client gone (the sender, waiting for the next state,
-        # would not notice until its next send), or the sender done (expiry, an error)
-        await asyncio.wait((drain, send), return_when=asyncio.FIRST_COMPLETED)
+        # would not notice until its next send), the sender done (expiry, an error), or
+        # the login ended
+        done, _ = await asyncio.wait(tasks.values(), return_when=asyncio.FIRST_COMPLETED)
+        login = tasks["login"]
+        if login in done and not login.cancelled() and login.exception() is None:
+            tasks["send"].cancel()
+            with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError):
+                await ws.close(code=1008, reason=login.result())
     finally:
-        for task in (send, drain):
+        for task in tasks.values():
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await task
@@ -152,28 +156,14 @@ async def _discard_incoming(ws: WebSocket) -> None:
         return
 
 
-#: how often an open telemetry socket checks that its login still stands (a logout, a
-#: password change, a deleted user end it: the socket is closed 1008 with the code), s
-LOGIN_RECHECK_S = 2.0
-
-
-async def _send_states(
-    ws: WebSocket, exp: float, login_ended: Callable[[], Awaitable[str | None]]
-) -> None:
+async def _send_states(ws: WebSocket, exp: float) -> None:
     hub = ws.app.state.hub
     version = -1
-    checked = time.monotonic()
     try:
         while True:
             if time.time() >= exp:
                 await ws.close(code=1008, reason="token_expired")
                 return
-            if time.monotonic() - checked >= LOGIN_RECHECK_S:
-                checked = time.monotonic()
-                code = await login_ended()
-                if code is not None:
-                    await ws.close(code=1008, reason=code)
-                    return
             text, version = await hub.next_text(version)
             if text is not None:
                 await ws.send_text(text)

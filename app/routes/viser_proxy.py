@@ -256,9 +256,21 @@ async def viser_ws(ws: WebSocket, path: str = "") -> None:
             elif m.get("text") is not None:
                 await upstream.send(m["text"])
 
-    tasks = [asyncio.create_task(down()), asyncio.create_task(up())]
+    from app import deps
+
+    login = asyncio.create_task(
+        deps.watch_login(
+            ws.app.state.settings, ws.app.state.db, None, ws.cookies.get(deps.SESSION_COOKIE)
+        )
+    )  # a login that ends (or expires) ends its scene too: the gizmo is a control
+    tasks = [asyncio.create_task(down()), asyncio.create_task(up()), login]
     try:
-        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+        if login in done and not login.cancelled() and login.exception() is None:
+            for t in tasks:
+                t.cancel()
+            with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError):
+                await ws.close(code=1008, reason=login.result())
     finally:
         for t in tasks:
             t.cancel()

@@ -22,6 +22,10 @@ const canJog = () => S.me && JOG_ROLES.includes(S.me.role);
 const canHoldLease = () => S.me && LEASE_ROLES.includes(S.me.role);
 const jcfg = (j) => S.cfg && S.cfg.joints && S.cfg.joints[j];
 
+// The buttons whose job runs: one job per button at a time (a second click would start
+// a second job, and the two would write their progress over each other's words).
+const busy = new Set();
+
 function speedSI() {
   const c = jcfg(sel().j);
   const vmax = c ? c.jog_velocity_max : (sel().j === "zeta" ? 0.02 : 0.15);
@@ -30,7 +34,7 @@ function speedSI() {
 
 function refreshControls() {
   const blocked = S.stale !== false || !canJog();
-  for (const el of document.querySelectorAll("[data-jog]")) el.disabled = blocked;
+  for (const el of document.querySelectorAll("[data-jog]")) el.disabled = blocked || busy.has(el.id);
   for (const el of document.querySelectorAll("[data-lease]")) el.disabled = S.stale !== false || !canHoldLease();
   $("stop").disabled = false;
   if (blocked && S.jog) endJog("controls disabled");
@@ -183,6 +187,13 @@ function refreshPlots() {
 }
 
 // ------------------------------------------------------------------------- experiments
+async function oneAtATime(buttonId, run) {
+  if (busy.has(buttonId)) return;
+  busy.add(buttonId);
+  refreshControls();
+  try { await run(); } finally { busy.delete(buttonId); refreshControls(); }
+}
+
 async function runJob(path, body, msgEl) {
   say(msgEl, "Running…");
   let r = await api(path, { method: "POST", body });
@@ -286,8 +297,8 @@ function wire() {
     try { await api(EP.release, { method: "POST", body: {} }); say($("jog-msg"), "Control released."); }
     catch (e) { S.releasing = false; showError($("jog-msg"), e); }
   });
-  $("exp-run").addEventListener("click", runExperiment);
-  $("id-run").addEventListener("click", runIdentify);
+  $("exp-run").addEventListener("click", () => oneAtATime("exp-run", runExperiment));
+  $("id-run").addEventListener("click", () => oneAtATime("id-run", runIdentify));
   $("logout").addEventListener("click", (e) => { e.preventDefault(); logout(); });
 }
 

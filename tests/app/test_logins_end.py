@@ -53,7 +53,8 @@ def test_a_copied_session_cookie_is_refused_after_its_logout(api: Api) -> None:
     stolen = c.cookies.get("mns_session")
     domain = next(k.domain for k in c.cookies.jar if k.name == "mns_session")
     assert stolen and c.get("/api/v1/auth/me").status_code == 200
-    assert c.post("/api/v1/auth/logout").status_code == 204
+    h = {"X-CSRF-Token": r.json()["csrf_token"]}
+    assert c.post("/api/v1/auth/logout", headers=h).status_code == 204
     assert c.cookies.get("mns_session") is None
     c.cookies.set("mns_session", stolen, domain=domain)
     r = c.get("/api/v1/auth/me")
@@ -114,12 +115,58 @@ def test_a_password_change_ends_every_login_of_the_user(api: Api) -> None:
     assert "wrong-one!" not in trail and '"short"' not in trail
 
 
-def test_the_lease_holder_releases_before_changing_the_password(api: Api) -> None:
+def test_the_lease_holders_password_change_ends_its_lease_too(api: Api) -> None:
+    """Also how a user shuts out a login that is not theirs (a stolen one holding the
+    lease): its heartbeats are refused and the lease lapses."""
     assert api.post("cli", "/control/acquire", json={}).status_code == 200
     body = {"old_password": password("cli"), "new_password": "a-new-long-password"}
-    r = api.post("cli", "/auth/password", json=body)
-    assert r.status_code == 409 and code_of(r) == "lease_held"
-    assert api.post("cli", "/control/heartbeat").status_code == 200
+    assert api.post("cli", "/auth/password", json=body).status_code == 204
+    r = api.post("cli", "/control/heartbeat")
+    assert r.status_code == 401 and code_of(r) == "login_ended"
+    api.wait(lambda s: s["lease"] is None, timeout_s=5.0)
+
+
+def test_a_cookie_logout_ends_the_login_only_with_its_csrf_token(api: Api) -> None:
+    """Another page of the site (the scene's origin is the same site) can send the
+    cookie with a bodiless POST: without the CSRF token the cookies are cleared and
+    the login and its lease are left alone."""
+    c = api.c
+    r = c.post("/api/v1/auth/login", json={"username": "cli", "password": password("cli")})
+    csrf = r.json()["csrf_token"]
+    cookie = c.cookies.get("mns_session")
+    domain = next(k.domain for k in c.cookies.jar if k.name == "mns_session")
+    h = {"X-CSRF-Token": csrf}
+    assert c.post("/api/v1/control/acquire", json={}, headers=h).status_code == 200
+    r = c.post("/api/v1/auth/logout")  # no CSRF token
+    assert r.status_code == 204 and c.cookies.get("mns_session") is None
+    c.cookies.set("mns_session", cookie, domain=domain)
+    assert c.post("/api/v1/control/heartbeat", headers=h).status_code == 200
+    assert api.state()["lease"]["holder"] == "cli"
+    assert c.post("/api/v1/auth/logout", headers=h).status_code == 204
+    assert api.state()["lease"] is None
+    c.cookies.set("mns_session", cookie, domain=domain)
+    assert code_of(c.get("/api/v1/auth/me")) == "login_ended"
+    c.cookies.clear()
+
+
+def test_an_ended_login_stays_ended_for_all_its_tokens(api: Api, monkeypatch) -> None:
+    """Review: the row was kept only until the expiry of the token that logged out, so
+    a newer token of the same login (a refresh) came back once the row was purged."""
+    older = login(api, "obs")
+    r = api.c.post("/api/v1/auth/refresh", headers=older)
+    newer = {"Authorization": f"Bearer {r.json()['access_token']}"}
+    assert api.c.post("/api/v1/auth/logout", headers=older).status_code == 204
+    db: Database = api.app.state.db
+    until = db.query("SELECT until_unix FROM ended_logins")[0]["until_unix"]
+    settings = api.app.state.settings
+    assert until >= time.time() + settings.session_expire_s + settings.stop_grace_s - 5
+    # a purge at the newer token's last useful moment keeps the row
+    later = float(jwt.decode(newer["Authorization"][7:], KEY, algorithms=["HS256"])["exp"])
+    monkeypatch.setattr(auth.time, "time", lambda: later + settings.stop_grace_s)
+    auth.end_login(db, "someone", "another-login", later + 10_000)
+    monkeypatch.undo()
+    r = api.c.get("/api/v1/state", headers=newer)
+    assert r.status_code == 401 and code_of(r) == "login_ended"
 
 
 def test_an_admin_reset_ends_the_logins_and_the_lease_lapses(api: Api) -> None:
@@ -190,9 +237,9 @@ def test_a_refresh_does_not_carry_a_login_past_its_maximum_age(tmp_path) -> None
 def test_an_open_telemetry_socket_closes_when_its_login_ends(
     api: Api, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from app.routes import state
+    from app import deps
 
-    monkeypatch.setattr(state, "LOGIN_RECHECK_S", 0.2)
+    monkeypatch.setattr(deps, "LOGIN_RECHECK_S", 0.2)
     mine = login(api, "obs")
     with api.c.websocket_connect("/api/v1/telemetry", headers={"Origin": ORIGIN, **mine}) as ws:
         assert "mode" in ws.receive_json()
@@ -258,3 +305,25 @@ def test_mns_user_passwd(tmp_path) -> None:
     assert p.returncode == 1 and "no user 'nobody'" in p.stderr
     p = mns("passwd", "nurse", stdin="short\n")
     assert p.returncode == 2 and "at least 8" in p.stderr
+
+
+def test_the_login_check_of_an_open_socket_never_holds_up_its_states(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Review: the check ran in the sender, so with reads hung (a slow disk) every
+    stream went silent 0.5 s each period, past the pages' 250 ms stale limit."""
+    from app import deps
+
+    monkeypatch.setattr(deps, "LOGIN_RECHECK_S", 0.2)
+    with api.c.websocket_connect(
+        "/api/v1/telemetry", headers={"Origin": ORIGIN, **api.headers("obs")}
+    ) as ws:
+        ws.receive_json()
+        api.app.state.db.hold_reads(3.2)
+        arrivals = []
+        t_end = time.monotonic() + 3.0
+        while time.monotonic() < t_end:
+            ws.receive_json()
+            arrivals.append(time.monotonic())
+    gaps = [b - a for a, b in zip(arrivals, arrivals[1:], strict=False)]
+    assert len(arrivals) > 30 and max(gaps) < 0.2, max(gaps)

@@ -167,6 +167,41 @@ def test_the_scene_websocket_checks_the_origin_and_the_login(srv: Server) -> Non
     assert kind in ("closed", "refused") and what in (1008, 403), (kind, what)
 
 
+def test_the_scene_websocket_closes_when_its_login_ends(srv: Server) -> None:
+    """Review: the scene's socket was checked at connect only, so a logged-out (or
+    password-changed) login kept turning the gizmo the console reads."""
+    c = httpx.Client(base_url=f"http://127.0.0.1:{srv.port}", timeout=20)
+    r = c.post("/api/v1/auth/login", json={"username": "svc", "password": password("svc")})
+    csrf = r.json()["csrf_token"]
+    port = c.get("/api/v1/ui/config").json()["scene_port"]
+    cookie = "; ".join(f"{k}={v}" for k, v in c.cookies.items())
+
+    async def go() -> tuple[int | None, str | None, float]:
+        async with connect(
+            f"ws://127.0.0.1:{port}/viser/",
+            origin=f"http://127.0.0.1:{port}",  # type: ignore[arg-type]
+            additional_headers={"Cookie": cookie},
+            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+            open_timeout=20,
+        ) as ws:
+            await asyncio.wait_for(ws.recv(), 20)
+            r = await asyncio.to_thread(
+                c.post, "/api/v1/auth/logout", headers={"X-CSRF-Token": csrf}
+            )
+            assert r.status_code == 204
+            t0 = time.monotonic()
+            try:
+                while time.monotonic() - t0 < 8.0:
+                    await asyncio.wait_for(ws.recv(), 8.0)
+            except websockets.exceptions.ConnectionClosed as exc:
+                rc = exc.rcvd
+                return (rc.code if rc else None), (rc.reason if rc else None), time.monotonic() - t0
+        return None, None, 8.0
+
+    code, reason, after = asyncio.run(go())
+    assert (code, reason) == (1008, "login_ended") and after < 3.0, (code, reason, after)
+
+
 def test_with_isolation_off_the_scene_is_framed_from_the_console(tmp_path) -> None:
     d = tmp_path / "data"
     seed_users(make_settings(d))

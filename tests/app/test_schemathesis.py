@@ -5,10 +5,10 @@ against a real server process, once per role: no answer may be a server error.
 stays fast; ``make fuzz`` runs 1000).  ``POST /ik`` is left out: each call runs the IK
 solver in a child process (seconds); its validation is tested in test_inputs.py.
 
-The operations that end a login (``/auth/logout``, ``/auth/password``) are sent with a
-login of their own each time, so that they do not end the logins the other operations
-are fuzzed with (which would leave them only the 401 path); a password reset is never
-aimed at a seeded user, for the same reason.
+The operations that end a login do not end the logins the other operations are fuzzed
+with (which would leave them only the 401 path): ``/auth/logout`` is sent with a login
+of its own each time, ``/auth/password`` as users of their own (its wrong old passwords
+lock out only them), and a password reset is never aimed at a seeded user.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ import schemathesis
 from conftest import FAKE, USERS, Server, make_settings, password, seed_users
 from hypothesis import HealthCheck, Phase, settings
 
+from app import auth
+from app.db import Database
 from app.main import create_app
 from app.settings import Settings
 
@@ -45,12 +47,19 @@ def login_of(server: Server, user: str) -> dict[str, str]:
     return {"Authorization": f"Bearer {r.json()['access_token']}"}
 
 
-ENDS_LOGIN = ("/api/v1/auth/logout", "/api/v1/auth/password")
+#: users of their own for ``/auth/password`` (name: role's seeded user)
+OWN = {f"pw-{u}": u for u in ("obs", "cli", "svc", "adm")}
 
 
 @pytest.fixture(scope="module")
 def tokens(fuzz_server) -> dict[str, dict[str, str]]:
-    return {u: login_of(fuzz_server, u) for u in USERS}
+    db = Database(fuzz_server.data_dir / "mns.db")
+    try:
+        for own, u in OWN.items():
+            auth.add_user(db, own, USERS[u], password(own))
+    finally:
+        db.close()
+    return {u: login_of(fuzz_server, u) for u in [*USERS, *OWN]}
 
 
 # the same document the server serves at /openapi.json (built without starting it:
@@ -73,12 +82,18 @@ def test_the_served_document_is_the_fuzzed_one(fuzz_server) -> None:
 )
 def test_no_server_error(case, tokens, fuzz_server) -> None:
     """Each generated request is sent as every role (and with no login at all)."""
-    ends_login = case.path in ENDS_LOGIN
+    logout = case.path == "/api/v1/auth/logout"
+    own = case.path == "/api/v1/auth/password"
     if case.path == "/api/v1/users/{name}/password" and case.path_parameters:
         if case.path_parameters.get("name") in USERS:
             case.path_parameters["name"] += "-not-seeded"
     for user in [*ROLES, None]:
-        headers = (login_of(fuzz_server, user) if ends_login else tokens[user]) if user else {}
+        if user is None:
+            headers = {}
+        elif logout:
+            headers = login_of(fuzz_server, user)
+        else:
+            headers = tokens[f"pw-{user}" if own else user]
         r = case.call(base_url=fuzz_server.url, headers=headers, timeout=30)
         assert r.status_code < 500, (
             f"as {user}: {case.method} {case.formatted_path} -> {r.status_code} {r.text}"

@@ -199,3 +199,20 @@ def test_one_user_cannot_open_telemetry_sockets_without_bound(
             time.sleep(0.02)
         with api.c.websocket_connect(WS, headers=h) as ws:
             assert "mode" in ws.receive_json()
+
+
+def test_the_server_bounds_its_telemetry_sockets_in_all(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from app.routes import state
+
+    monkeypatch.setattr(state, "MAX_SOCKETS", 2)
+    with contextlib.ExitStack() as stack:
+        for user in ("obs", "cli"):
+            h = {"Origin": ORIGIN, **api.headers(user)}
+            stack.enter_context(api.c.websocket_connect(WS, headers=h)).receive_json()
+        with pytest.raises(WebSocketDisconnect) as refused:
+            h = {"Origin": ORIGIN, **api.headers("svc")}
+            with api.c.websocket_connect(WS, headers=h) as ws:
+                ws.receive_json()
+        assert refused.value.code == 1013

@@ -242,9 +242,13 @@ def test_another_login_of_the_holder_says_so_and_can_take_over(server: Server, l
     second login) learns from its refused heartbeat that it is not in control, says so,
     offers the takeover, and takes the lease over to its own login."""
     _ready(server, "clinician")
+    # the page first: its login and first scene render take both cores for a moment, and
+    # the script's lease lapsed under them (its heartbeats answered later than 0.5 s) in
+    # two runs of six on a slow day, so the page then saw a free lease
+    page = login("clinician", "/")
+    _twin_ready(page)
     with server.api("clinician") as c, _heartbeats(server, "clinician"):
         c.post("/control/acquire", json={}).raise_for_status()
-        page = login("clinician", "/")
         status = page.locator("#lease-status")
         _wait(lambda: "another login" in status.inner_text(), 10, "the page to see another login")
         page.locator("#lease-takeover").wait_for(state="visible", timeout=5_000)
@@ -638,7 +642,8 @@ def test_a_preview_answered_after_the_choice_changed_is_dropped(server: Server, 
 def test_the_jog_page_runs_its_sine_and_identification(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     """Frontend review: the page sent `frequency` (the API's field is `frequency_hz`) and
     `kind` (it is `experiment`): every sine and every identification was refused 422.
-    The requests are accepted now (202, a job)."""
+    The requests are accepted now (202, a job), and a button is disabled while its job
+    runs."""
     page = login("service", "/jog")
     _wait(lambda: page.evaluate("window.__mnsJog.stale === false"), 10, "fresh telemetry")
     page.select_option("#joint", "phi")
@@ -646,6 +651,8 @@ def test_the_jog_page_runs_its_sine_and_identification(server: Server, login) ->
     with page.expect_response(lambda r: r.url.endswith("/api/v1/experiments")) as exp:
         page.click("#exp-run")
     assert exp.value.status == 202, exp.value.text()
+    # one job per button: a second click while it runs would start a second job
+    assert page.locator("#exp-run").is_disabled()
     page.select_option("#id-kind", "compliance")
     # zeta first (before a job's progress lines take the message over): said, not sent
     page.select_option("#joint", "zeta")
@@ -655,6 +662,9 @@ def test_the_jog_page_runs_its_sine_and_identification(server: Server, login) ->
     with page.expect_response(lambda r: r.url.endswith("/api/v1/identify")) as ident:
         page.click("#id-run")
     assert ident.value.status == 202, ident.value.text()
+    assert page.locator("#id-run").is_disabled()
+    _wait(lambda: "done" in page.locator("#exp-msg").inner_text(), 180, "the experiment's end")
+    _wait(lambda: page.locator("#exp-run").is_enabled(), 5, "the button back")
 
 
 def test_login_goes_on_only_to_a_page_of_this_origin(server: Server, browser) -> None:  # type: ignore[no-untyped-def]
