@@ -845,39 +845,51 @@ def _reproducible(cfg, q0, d, mag, x) -> bool:
 
 def _nearest_direction(cfg, pk, q0, q_best, b, mag, x, max_iter):
     """Search cones of growing half-angle (2, 5, 10, 20, 35, 60, 90 deg; 8 azimuths) about
-    ``b`` for a direction reachable at ``mag``, warm-started from the best iterate; refine
-    the first hit by bisection on the angle (6 halvings: better than 1/64 of the ring step).
-    """
+    ``b`` for a direction reachable at ``mag``, warm-started from the best iterate; in the
+    first cone with a hit, refine every azimuth that hit by bisection on the angle (6
+    halvings: better than 1/64 of the ring step) and offer the nearest of them.  (The
+    first hit alone, refined, was up to 22 deg farther: 58.4 against 36.6 deg for
+    (0.2, 1, 0.1) at 100 mT, tests/twin/test_ik.py.)"""
     iters = 0
     e1 = np.cross(b, [1.0, 0.0, 0.0] if abs(b[0]) < 0.9 else [0.0, 1.0, 0.0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(b, e1)
+
+    def toward(angle: float, az: float) -> np.ndarray:
+        return math.cos(angle) * b + math.sin(angle) * (math.cos(az) * e1 + math.sin(az) * e2)
+
+    def reachable(d: np.ndarray, qs: np.ndarray) -> tuple[bool, np.ndarray, int]:
+        ok, q, it = _feasible_at(cfg, pk, q0, qs.reshape(6), d, mag, x, max_iter)
+        return bool(ok and _reproducible(cfg, q0, d, mag, x)), q, it
+
     prev = 0.0
     for ang_deg in (2.0, 5.0, 10.0, 20.0, 35.0, 60.0, 90.0):
         a = math.radians(ang_deg)
         hits = []
         for az in np.linspace(0.0, 2 * math.pi, 8, endpoint=False):
-            d = math.cos(a) * b + math.sin(a) * (math.cos(az) * e1 + math.sin(az) * e2)
-            ok, q, it = _feasible_at(cfg, pk, q0, q_best.reshape(6), d, mag, x, max_iter)
+            ok, q, it = reachable(toward(a, az), q_best)
             iters += it
-            if ok and _reproducible(cfg, q0, d, mag, x):
-                hits.append((az, q))
-                break
-        if hits:
-            az, q = hits[0]
+            if ok:
+                hits.append((float(az), q))
+        if not hits:
+            prev = a
+            continue
+        best: tuple[float, float] | None = None
+        for az, q in hits:
             lo, hi = prev, a
             for _ in range(6):
                 mid = 0.5 * (lo + hi)
-                d = math.cos(mid) * b + math.sin(mid) * (math.cos(az) * e1 + math.sin(az) * e2)
-                ok, q2, it = _feasible_at(cfg, pk, q0, q.reshape(6), d, mag, x, max_iter)
+                ok, q2, it = reachable(toward(mid, az), q)
                 iters += it
-                if ok and _reproducible(cfg, q0, d, mag, x):
+                if ok:
                     hi, q = mid, q2
                 else:
                     lo = mid
-            d = math.cos(hi) * b + math.sin(hi) * (math.cos(az) * e1 + math.sin(az) * e2)
-            return d / np.linalg.norm(d), iters
-        prev = a
+            if best is None or hi < best[0]:
+                best = (hi, az)
+        assert best is not None
+        d = toward(*best)
+        return d / np.linalg.norm(d), iters
     return None, iters
 
 

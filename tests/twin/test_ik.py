@@ -110,6 +110,17 @@ def test_unreachable_reports_nearest_feasible_direction(cfg):
     _check(cfg, r2, nfd, 0.1)
 
 
+def test_the_offered_direction_is_the_nearest_of_its_ring(cfg):
+    """IK review: the search refined the first azimuth that hit and offered it; another
+    azimuth of the same cone reached much nearer (58.4 deg offered, 36.6 found)."""
+    b = np.array([0.2, 1.0, 0.1]) / np.linalg.norm([0.2, 1.0, 0.1])
+    r = solve(cfg, b, magnitude_T=0.1)
+    assert not r.success and r.nearest_feasible_direction is not None
+    nfd = r.nearest_feasible_direction
+    assert math.degrees(math.acos(min(1.0, float(b @ nfd)))) < 45.0
+    assert solve(cfg, nfd, magnitude_T=0.1).success
+
+
 def test_small_target_change_gives_small_motion(cfg):
     # issue 4 item 5: a sweep in 1 deg steps, each solved from the previous solution
     rng = np.random.default_rng(21)
