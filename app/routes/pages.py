@@ -24,7 +24,13 @@ from app.scene_origin import scene_port_for, scene_source
 router = APIRouter()
 
 STATIC = Path(__file__).resolve().parent.parent.parent / "static"
-_PAGES = {"/": "index.html", "/console": "index.html", "/jog": "jog.html", "/login": "login.html"}
+_PAGES = {
+    "/": "index.html",
+    "/console": "index.html",
+    "/jog": "jog.html",
+    "/login": "login.html",
+    "/password": "password.html",
+}
 _TYPES = {
     ".html": "text/html; charset=utf-8",
     ".js": "text/javascript; charset=utf-8",
@@ -79,6 +85,12 @@ async def jog_page(request: Request) -> Response:
 @router.get("/login", include_in_schema=False)
 async def login_page(request: Request) -> Response:
     return _page("login.html", request)
+
+
+@router.get("/password", include_in_schema=False)
+async def password_page(request: Request) -> Response:
+    """Change one's own password (``POST /api/v1/auth/password``)."""
+    return _page("password.html", request)
 
 
 @router.get("/static/{path:path}", include_in_schema=False)

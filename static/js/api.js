@@ -2,6 +2,7 @@
 // CSRF header, errors in words, units.  The API is SI; pages show mm, deg and mT.
 export const API = "/api/v1";
 export const EP = {
+  password: API + "/auth/password",  // POST {old_password, new_password}: every login of the user ends
   login: API + "/auth/login",        // POST {username, password} -> HttpOnly cookie + csrf_token
   logout: API + "/auth/logout",
   me: API + "/auth/me",              // {user, role}

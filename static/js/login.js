@@ -2,6 +2,9 @@ import { api, EP, setCsrf, say } from "./api.js";
 
 const form = document.getElementById("login-form");
 const msg = document.getElementById("login-msg");
+if (new URLSearchParams(location.search).get("changed")) {
+  say(msg, "Your password was changed and every login of yours ended: log in with the new one.", "ok");
+}
 
 // Where to go after the login: ?next= only if it resolves to a page of this origin (a
 // "/\\evil.example" passes a starts-with-one-slash test, and the URL parser takes the
