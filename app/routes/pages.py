@@ -24,13 +24,6 @@ from app.scene_origin import scene_port_for, scene_source
 router = APIRouter()
 
 STATIC = Path(__file__).resolve().parent.parent.parent / "static"
-_PAGES = {
-    "/": "index.html",
-    "/console": "index.html",
-    "/jog": "jog.html",
-    "/login": "login.html",
-    "/password": "password.html",
-}
 _TYPES = {
     ".html": "text/html; charset=utf-8",
     ".js": "text/javascript; charset=utf-8",
