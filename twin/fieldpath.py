@@ -345,7 +345,7 @@ def plan_rotation(
             return FieldPath(False, goal_direct.reason, m0 >= bmin, np.zeros(1), q_cur[None],
                              np.zeros((1, 2, 3)), B0[None], 0.0, goal_direct, None,
                              weaker)  # fmt: skip
-        # the nearest direction at this magnitude (the IK's search, 0.1-0.5 s)
+        # the nearest direction at this magnitude (the IK's search, 0.2-0.7 s)
         goal_direct = with_nearest_direction(cfg, goal_direct, q_cur)
     if mag1 < bmin * (1.0 - 1e-9):
         # issue #4: the field never drops below the minimum while it turns; a goal below

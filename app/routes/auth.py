@@ -303,18 +303,25 @@ class PasswordIn(Strict):
     new_password: str = Field(min_length=auth.MIN_PASSWORD, max_length=1024)
 
 
-@router.post("/password", status_code=204, responses=errors(401, 422, 429))
+@router.post("/password", status_code=204, responses=errors(401, 403, 422, 429))
 async def change_password(
     request: Request, body: PasswordIn, user: CurrentUser, db: Db, au: Audit
 ) -> Response:
-    """Change one's own password (the old one is checked as at a login): every login of
+    """Change one's own password (the old one is checked as at a login, with its lockout;
+    a wrong one is 403 ``wrong_password``): every login of
     the user ends, this one included; log in again with the new one.  A lease one of
     them holds lapses for want of heartbeats (a move comes to a controlled stop): the
     change is also how a user shuts out a login that is not theirs."""
     request.state.audit_params = {}
     if body.new_password == body.old_password:
         raise ApiError(422, "invalid", "the new password is the old one")
-    await _check_password(db, user.name, body.old_password)
+    try:
+        await _check_password(db, user.name, body.old_password)
+    except ApiError as exc:
+        if exc.status != 401:
+            raise
+        # its own code: a 401 would read as "this login is not good" (log in again)
+        raise ApiError(403, "wrong_password", "the current password is wrong") from exc
     await au.begin({})
     await run_in_threadpool(auth.set_password, db, user.name, body.new_password)
     await au.ok({}, "password changed; every login of the user ended", status=204)

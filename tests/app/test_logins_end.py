@@ -96,7 +96,7 @@ def test_a_password_change_ends_every_login_of_the_user(api: Api) -> None:
     body = {"old_password": password("svc"), "new_password": "a-new-long-password"}
     # the old password is checked, as at a login
     r = api.c.post("/api/v1/auth/password", json={**body, "old_password": "wrong-one!"}, headers=a)
-    assert r.status_code == 401
+    assert r.status_code == 403 and code_of(r) == "wrong_password"  # not "log in again"
     r = api.c.post("/api/v1/auth/password", json={**body, "new_password": "short"}, headers=a)
     assert r.status_code == 422
     assert api.c.get("/api/v1/state", headers=a).status_code == 200

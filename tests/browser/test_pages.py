@@ -394,36 +394,49 @@ def test_a_page_whose_login_ends_says_so_and_still_stops(server: Server, login) 
 
 def test_a_user_changes_their_password_on_the_password_page(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     """The console's "password" link: the new password twice, the current one checked;
-    every login of the user ends, and the login page says why."""
+    every login of the user ends (the old password and the page's session are refused),
+    and the login page says why."""
     page = login("observer", "/")
     page.click("#password-link")
     page.wait_for_url(server.base + "/password")
     old, new = server.passwords["observer"], f"a-new-long-password-{time.time():.0f}"
-    page.fill("#old-password", old)
-    page.fill("#new-password", new)
-    page.fill("#new-password-2", new + "x")
-    page.click("#password-submit")
-    assert "differ" in page.locator("#password-msg").inner_text()
-    page.fill("#old-password", "wrong-" + old)
-    page.fill("#new-password-2", new)
-    page.click("#password-submit")
-    _wait(lambda: "wrong" in page.locator("#password-msg").inner_text(), 10, "the refusal")
-    page.fill("#old-password", old)
-    page.click("#password-submit")
-    page.wait_for_url(server.base + "/login?changed=1", timeout=10_000)
-    assert "log in with the new one" in page.locator("#login-msg").inner_text()
-    with server._tokens_lock:
-        server._tokens.pop("observer", None)  # the harness's login of it ended too
-    r = httpx.post(
-        server.base + "/api/v1/auth/token", data={"username": "observer", "password": new}
-    )
-    assert r.status_code == 200, r.text
-    back = httpx.post(
-        server.base + "/api/v1/auth/password",
-        json={"old_password": new, "new_password": old},
-        headers={"Authorization": "Bearer " + r.json()["access_token"]},
-    )
-    assert back.status_code == 204, back.text  # the harness's password again
+    changed = False
+    try:
+        _wait(lambda: page.locator("#password-submit").is_enabled(), 10, "the login known")
+        page.fill("#old-password", old)
+        page.fill("#new-password", new)
+        page.fill("#new-password-2", new + "x")
+        page.click("#password-submit")
+        assert "differ" in page.locator("#password-msg").inner_text()
+        page.fill("#old-password", "wrong-" + old)
+        page.fill("#new-password-2", new)
+        page.click("#password-submit")
+        _wait(lambda: "wrong" in page.locator("#password-msg").inner_text(), 10, "the refusal")
+        assert page.url == server.base + "/password"  # no passwords in any URL
+        page.fill("#old-password", old)
+        page.click("#password-submit")
+        page.wait_for_url(server.base + "/login?changed=1", timeout=10_000)
+        changed = True
+        assert "log in with the new one" in page.locator("#login-msg").inner_text()
+        r = httpx.post(
+            server.base + "/api/v1/auth/token", data={"username": "observer", "password": old}
+        )
+        assert r.status_code == 401
+        page.goto(server.base + "/")  # the page's session ended with the change
+        page.wait_for_url(server.base + "/login?next=%2F", timeout=10_000)
+    finally:
+        with server._tokens_lock:
+            server._tokens.pop("observer", None)  # the harness's login of it ended too
+        if changed:  # the harness's password again, whatever failed above
+            r = httpx.post(
+                server.base + "/api/v1/auth/token", data={"username": "observer", "password": new}
+            )
+            back = httpx.post(
+                server.base + "/api/v1/auth/password",
+                json={"old_password": new, "new_password": old},
+                headers={"Authorization": "Bearer " + r.json()["access_token"]},
+            )
+            assert back.status_code == 204, back.text
 
 
 def test_stale_telemetry_disables_motion_but_not_stop(server: Server, login) -> None:  # type: ignore[no-untyped-def]
