@@ -61,6 +61,13 @@ RESERVE_BYTES = 1 << 30
 FREE_SPACE_PERIOD_S = 1.0
 
 
+def _size(n: float) -> str:
+    for unit, k in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if n >= k:
+            return f"{n / k:.3g} {unit}"
+    return f"{n:.0f} bytes"
+
+
 class Recorder:
     """Worker side: one open session at a time.
 
@@ -102,11 +109,11 @@ class Recorder:
             free = self.free_bytes()
         except OSError:
             return self._paused is None  # cannot tell: as before
-        mib = self.reserve_bytes / 2**20
         if self._paused is None and free < self.reserve_bytes:
             self._paused = (t0, 0)
             self.errors.append(
-                f"the disk has less than {mib:.0f} MiB free: the session recording pauses "
+                f"the disk has less than {_size(self.reserve_bytes)} free: the session "
+                "recording pauses "
                 f"at t = {t0:.3f} s (that room is kept for the audit trail); free space "
                 "to let it go on"
             )

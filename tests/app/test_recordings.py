@@ -277,7 +277,7 @@ def test_a_recording_pauses_at_the_disk_reserve_and_goes_on_with_room(
     assert rec.withheld_rows == 4
     words = list(rec.errors)
     assert len(words) == 2
-    assert "less than 0 MiB free" in words[0] and "pauses at t = 1.250 s" in words[0]
+    assert "less than 1000 bytes free" in words[0] and "pauses at t = 1.250 s" in words[0]
     assert "goes on at t = 3.250 s" in words[1] and "from t = 1.250 s (2.000 s, 4 rows)" in words[1]
     path = recordings.get_path(db, rec_id)
     assert path is not None
@@ -301,4 +301,25 @@ def test_a_recording_that_ends_paused_says_what_is_missing(tmp_path, monkeypatch
     assert rec.append({"t_s": np.array([0.5, 1.0, 1.5])}) == 0
     rec.stop()
     assert "ended with its signals from t = 0.500 s missing (3 rows)" in rec.errors[-1]
+    db.close()
+
+
+def test_the_free_space_is_looked_at_once_a_period(tmp_path) -> None:
+    """statvfs once a second at most, not for every 20 ms chunk; the answer stands between
+    looks (here: the pause lasts until the next look)."""
+    import numpy as np
+
+    from app import recordings
+    from app.db import Database
+
+    db = Database(tmp_path / "mns.sqlite3")
+    rec = recordings.Recorder(db, tmp_path / "recordings", reserve_bytes=2 * 2**30)
+    looks = []
+    rec.free_bytes = lambda: looks.append(1) or 2**30  # type: ignore[method-assign]
+    rec.start("svc", 0.0)
+    for k in range(50):
+        assert rec.append({"t_s": np.array([0.02 * k])}) == 0
+    assert len(looks) == 1 and rec.withheld_rows == 50
+    assert "less than 2 GiB free" in rec.errors[0]
+    rec.stop()
     db.close()
