@@ -855,10 +855,10 @@ def _nearest_direction(cfg, pk, q0, q_best, b, mag, x, max_iter):
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(b, e1)
 
-    def toward(angle: float, az: float) -> np.ndarray:
+    def toward(angle, az):
         return math.cos(angle) * b + math.sin(angle) * (math.cos(az) * e1 + math.sin(az) * e2)
 
-    def reachable(d: np.ndarray, qs: np.ndarray) -> tuple[bool, np.ndarray, int]:
+    def reachable(d, qs):  # (ok, joints, iterations)
         ok, q, it = _feasible_at(cfg, pk, q0, qs.reshape(6), d, mag, x, max_iter)
         return bool(ok and _reproducible(cfg, q0, d, mag, x)), q, it
 
@@ -874,7 +874,7 @@ def _nearest_direction(cfg, pk, q0, q_best, b, mag, x, max_iter):
         if not hits:
             prev = a
             continue
-        best: tuple[float, float] | None = None
+        best = None  # (angle, azimuth) of the nearest hit refined so far
         for az, q in hits:
             lo, hi = prev, a
             for _ in range(6):
