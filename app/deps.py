@@ -32,6 +32,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.responses import JSONResponse
 from fastapi.security import OAuth2PasswordBearer
 from starlette.concurrency import run_in_threadpool
+from starlette.requests import HTTPConnection
 
 from app import audit
 from app.auth import AuthError, User, csrf_hash, decode_token, login_state
@@ -195,10 +196,16 @@ async def _authenticate(
     )
     request.state.user = user
     if via == "cookie" and csrf and request.method not in SAFE_METHODS:
-        sent = request.headers.get(CSRF_HEADER, "")
-        if not sent or not hmac.compare_digest(csrf_hash(sent), str(claims.get("csrf", ""))):
+        if not csrf_ok(request, claims):
             raise ApiError(403, "csrf", f"the {CSRF_HEADER} header is missing or wrong")
     return user
+
+
+def csrf_ok(conn: HTTPConnection, claims: dict[str, Any]) -> bool:
+    """The connection's ``X-CSRF-Token`` is the one its session (``claims``) was issued
+    with (double submit: the session JWT carries the token's hash)."""
+    sent = conn.headers.get(CSRF_HEADER, "")
+    return bool(sent) and hmac.compare_digest(csrf_hash(sent), str(claims.get("csrf", "")))
 
 
 async def current_user(request: Request, bearer: Annotated[str | None, Depends(oauth2)]) -> User:

@@ -178,7 +178,8 @@ class Recorder:
         if n == 0:
             return 0
         if not self._room(float(t[0])):
-            since, rows = self._paused or (float(t[0]), 0)
+            assert self._paused is not None  # what _room's False means
+            since, rows = self._paused
             self._paused = (since, rows + n)
             self.withheld_rows += n
             return 0

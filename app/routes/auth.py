@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import hmac
 import secrets
 import sqlite3
 import threading
@@ -25,7 +24,6 @@ from starlette.concurrency import run_in_threadpool
 from app import auth
 from app.deps import (
     CSRF_COOKIE,
-    CSRF_HEADER,
     SESSION_COOKIE,
     USER_READ_WAIT_S,
     AppSettings,
@@ -34,6 +32,7 @@ from app.deps import (
     Db,
     Live,
     call_worker,
+    csrf_ok,
     from_login,
     oauth2,
     resolve_user,
@@ -264,10 +263,8 @@ async def logout(
     except ApiError as exc:
         if exc.status == 503:  # not known to have ended: say so, and clear the cookies
             out = JSONResponse({"detail": exc.detail()}, status_code=503)
-    if user is not None and via == "cookie":
-        sent = request.headers.get(CSRF_HEADER, "")
-        if not sent or not hmac.compare_digest(auth.csrf_hash(sent), str(claims.get("csrf", ""))):
-            user = None  # cookies cleared, the login left as it is
+    if user is not None and via == "cookie" and not csrf_ok(request, claims):
+        user = None  # cookies cleared, the login left as it is
     if user is not None:
         request.state.user = user
         # every token of this login was issued by now and lives at most its lifetime;
@@ -293,6 +290,10 @@ async def logout(
                 with contextlib.suppress(ApiError):
                     await call_worker(worker, "release", from_login(user))
             await au.ok({}, "login ended (logged out)", status=204, required=False)
+    return _cookies_cleared(out)
+
+
+def _cookies_cleared(out: Response) -> Response:
     out.delete_cookie(SESSION_COOKIE, path="/")
     out.delete_cookie(CSRF_COOKIE, path="/")
     return out
@@ -325,10 +326,7 @@ async def change_password(
     await au.begin({})
     await run_in_threadpool(auth.set_password, db, user.name, body.new_password)
     await au.ok({}, "password changed; every login of the user ended", status=204)
-    out = Response(status_code=204)
-    out.delete_cookie(SESSION_COOKIE, path="/")
-    out.delete_cookie(CSRF_COOKIE, path="/")
-    return out
+    return _cookies_cleared(Response(status_code=204))
 
 
 @router.get("/me", response_model=MeOut, responses=errors(401))

@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import hmac
 import logging
 import math
 import os
@@ -50,7 +49,6 @@ from pydantic import BaseModel, Field
 from starlette.requests import HTTPConnection
 from starlette.websockets import WebSocketDisconnect
 
-from app.auth import csrf_hash
 from app.deps import CurrentUser
 
 log = logging.getLogger(__name__)
@@ -59,7 +57,6 @@ router = APIRouter()  # the scene bridge, on the console's origin
 proxy_router = APIRouter()  # the scene itself: on the console's origin and on its own
 
 PREFIX = "/viser"
-CSRF_HEADER = "x-csrf-token"
 _HOP = {
     "connection",
     "keep-alive",
@@ -91,10 +88,8 @@ async def session_user(conn: HTTPConnection, csrf: bool = False) -> Any:
         if exc.status == 503:  # the user table does not answer: not a logged-out user
             raise HTTPException(503, exc.detail()) from exc
         return None
-    if csrf:
-        sent = conn.headers.get(CSRF_HEADER, "")
-        if not sent or not hmac.compare_digest(csrf_hash(sent), str(claims.get("csrf", ""))):
-            raise HTTPException(403, {"code": "csrf", "message": "missing or wrong X-CSRF-Token"})
+    if csrf and not deps.csrf_ok(conn, claims):
+        raise HTTPException(403, {"code": "csrf", "message": "missing or wrong X-CSRF-Token"})
     return user
 
 
