@@ -32,10 +32,14 @@ from fastapi import Request
 from app.db import Database
 
 SECRET_KEYS = {"password", "new_password", "access_token", "token", "csrf_token"}
+#: parts of a key that mark its value as a secret, misspelt or abbreviated ones included
+#: (``old_pasword``, ``passwd``, ``pwd``, ``refresh_token``, ``client_secret``)
+SECRET_PARTS = ("pass", "pwd", "secret", "token")
 
 
 def _secret(key: Any) -> bool:
-    return key in SECRET_KEYS or "password" in str(key).lower()
+    k = str(key).lower()
+    return key in SECRET_KEYS or any(part in k for part in SECRET_PARTS)
 
 
 MAX_PARAMS = 4000

@@ -56,6 +56,12 @@ class ApiError(Refused):
 MAX_PARSED_BODY = 64 * 1024
 
 
+#: the paths whose bodies carry passwords, and the keys of theirs a refusal's audit row
+#: keeps the values of: any other key's value (a misspelt ``old_pasword`` too) is masked
+CREDENTIAL_PATHS = ("/api/v1/auth/", "/api/v1/users")
+CREDENTIAL_SAFE_KEYS = frozenset({"username", "name", "role"})
+
+
 def _raw_params(request: Request) -> dict[str, Any]:
     given = getattr(request.state, "audit_params", None)
     if given is not None:
@@ -69,7 +75,14 @@ def _raw_params(request: Request) -> dict[str, Any]:
         data = json.loads(body)
     except (ValueError, UnicodeDecodeError):
         return {"body_bytes": len(body)}
-    return data if isinstance(data, dict) else {"body": data}
+    if not isinstance(data, dict):
+        data = {"body": data}
+    if request.url.path.startswith(CREDENTIAL_PATHS):
+        data = {
+            k: (v if k in CREDENTIAL_SAFE_KEYS and isinstance(v, str) else "***")
+            for k, v in data.items()
+        }
+    return data
 
 
 #: how long a refusal's answer waits for its audit row, s (it is written all the same)

@@ -38,6 +38,28 @@ def test_wrong_password_is_401_and_audited_without_the_password(shared_api: Api)
     assert "nope-nope" not in str(shared_api.audit())
 
 
+def test_a_refused_credential_body_is_audited_with_no_secret_even_misspelt(
+    shared_api: Api,
+) -> None:
+    """A body refused before its route runs (a misspelt key is 422) is audited as sent,
+    but not on the credential paths: there only the name and role keep their values."""
+    h = shared_api.headers("cli")
+    bodies = [
+        ("/api/v1/auth/password", {"old_pasword": "leak-one-1", "new_password": "leak-two-22"}),
+        ("/api/v1/auth/password", {"old_password": ["leak-three-3"], "new_password": 5}),
+        ("/api/v1/users", {"name": "x", "role": "observer", "passwd": "leak-four-44"}),
+        ("/api/v1/users/cli/password", {"pwd": "leak-five-55"}),
+    ]
+    for path, body in bodies:
+        method = "PUT" if path.endswith("cli/password") else "POST"
+        r = shared_api.c.request(method, path, json=body, headers=h)
+        assert r.status_code in (403, 422), (path, r.text)
+    trail = str(shared_api.audit())
+    assert "leak-" not in trail
+    row = shared_api.audit(action="POST /users", who="cli")[0]
+    assert row["params"]["name"] == "x" and row["params"]["passwd"] == "***", row
+
+
 def test_every_endpoint_but_health_and_token_needs_a_login(shared_api: Api) -> None:
     assert shared_api.c.get("/api/v1/health").status_code == 200
     for method, path in [
