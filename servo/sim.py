@@ -58,18 +58,20 @@ class SimLog:
 
     @staticmethod
     def from_raw(t0: float, dt: float, raw: np.ndarray) -> SimLog:
+        """The log of ``raw`` (n, n_manipulators, 3, NLOG), as views of it: ``raw`` is
+        each run's own array, never written again."""
         n = raw.shape[0]
         t = t0 + dt * np.arange(1, n + 1)
         return SimLog(
             t_s=t,
-            reference=raw[:, :, :, K.L_REF].copy(),
-            velocity_reference=raw[:, :, :, K.L_VEL_REF].copy(),
-            position_motor=raw[:, :, :, K.L_POS_MOTOR].copy(),
-            position_load=raw[:, :, :, K.L_POS_LOAD].copy(),
-            velocity_load=raw[:, :, :, K.L_VEL_LOAD].copy(),
-            torque_command_Nm=raw[:, :, :, K.L_TAU_CMD].copy(),
-            torque_motor_Nm=raw[:, :, :, K.L_TAU_MOTOR].copy(),
-            friction_Nm=raw[:, :, :, K.L_FRICTION].copy(),
+            reference=raw[:, :, :, K.L_REF],
+            velocity_reference=raw[:, :, :, K.L_VEL_REF],
+            position_motor=raw[:, :, :, K.L_POS_MOTOR],
+            position_load=raw[:, :, :, K.L_POS_LOAD],
+            velocity_load=raw[:, :, :, K.L_VEL_LOAD],
+            torque_command_Nm=raw[:, :, :, K.L_TAU_CMD],
+            torque_motor_Nm=raw[:, :, :, K.L_TAU_MOTOR],
+            friction_Nm=raw[:, :, :, K.L_FRICTION],
             status=raw[:, :, :, K.L_STATUS].astype(np.int64),
         )
 

@@ -92,21 +92,39 @@ class MagneticCoupling:
     def __init__(self, cfg: SuiteConfig, sim: Simulator) -> None:
         self.cfg = cfg
         self.sim = sim
-        self.point = np.asarray(cfg.target.point_m, dtype=float)
+        self.point = np.asarray(cfg.target.point_m, dtype=float).reshape(1, 3)
         g = geometry(cfg)
         ma = magnet_arrays(cfg)
         gx, gw = gauss_legendre(self.N_QUAD)
         self._args = (g.base_pos, g.base_rot, g.d3, g.L1, ma.dim, ma.pol, gx, gw)
-        self._fargs = (g.base_pos, g.base_rot, g.d3, g.L1, ma.dim, ma.pol)
+        self._radii = (self.T0_RADIUS.copy(), self.J_RADIUS.copy(), float(self.MAX_AGE_S))
         self._P = np.empty((2, 3))
         self._R = np.empty((2, 3, 3))
-        self._T0 = np.empty((2, 3))
-        self._J = np.zeros((2, 3, 6))
         self._B = np.empty((1, 3))
-        self.q_lin: np.ndarray | None = None
-        self.q_jac: np.ndarray | None = None
-        self.time_s = -math.inf
-        self.field_T = np.zeros(3)
+        self._q = np.empty((2, 3))
+        #: whether a Jacobian and a value were ever taken, and the Jacobian's time, s
+        self._state = np.array([0.0, 0.0, -math.inf])
+        self._q_jac = np.zeros(6)
+
+    @property
+    def q_jac(self) -> np.ndarray | None:
+        """The joints (6,) of the Jacobian's point; None before the first refresh."""
+        return self._q_jac.copy() if self._state[0] else None
+
+    @property
+    def q_lin(self) -> np.ndarray | None:
+        """The joints (6,) of the value's point; None before the first refresh."""
+        return self.sim.q_lin.copy() if self._state[1] else None
+
+    @property
+    def time_s(self) -> float:
+        """Simulated time the Jacobian was taken at, s (-inf before the first)."""
+        return float(self._state[2])
+
+    @property
+    def field_T(self) -> np.ndarray:
+        """The field at the target at the last refresh, T (3,)."""
+        return self._B[0].copy()
 
     def warm_up(self) -> None:
         """Load both refresh depths' compiled code (numba loads from its cache under a
@@ -115,36 +133,78 @@ class MagneticCoupling:
         T0, J = np.empty((2, 3)), np.zeros((2, 3, 6))
         _surrogate_kernel(q, *self._args, SURROGATE_STEPS, T0, J)
         joint_torques_kernel(q, *self._args, T0)
+        self._kernel(force=False, state=self._state.copy(), q_jac=self._q_jac.copy(), dry=True)
 
     def refresh(self, force: bool = False) -> int:
-        """Refresh what is stale; returns 2 (value and Jacobian), 1 (value) or 0."""
-        q = self.sim.joint_positions
-        if not np.all(np.isfinite(q)):
-            return 0
-        qf = q.reshape(6)
-        done = 0
-        if (
-            force
-            or self.q_jac is None
-            or bool(np.any(np.abs(qf - self.q_jac) > self.J_RADIUS))
-            or self.sim.time_s - self.time_s >= self.MAX_AGE_S
-        ):
-            _surrogate_kernel(q, *self._args, SURROGATE_STEPS, self._T0, self._J)
-            self.q_jac = qf.copy()
-            self.time_s = self.sim.time_s
-            done = 2
-        elif self.q_lin is None or bool(np.any(np.abs(qf - self.q_lin) > self.T0_RADIUS)):
-            joint_torques_kernel(q, *self._args, self._T0)
+        """Refresh what is stale; returns 2 (value and Jacobian), 1 (value) or 0.  One
+        compiled call (the decision, the refresh into the simulator's surrogate arrays,
+        and the field at the target), so the planner tick costs no Python beyond it."""
+        return self._kernel(force, self._state, self._q_jac)
+
+    def _kernel(self, force: bool, state: np.ndarray, q_jac: np.ndarray, dry: bool = False):
+        sim = self.sim
+        tm0, q_lin, jac = (
+            (sim.tm0.copy(), sim.q_lin.copy(), sim.jac.copy())
+            if dry
+            else (sim.tm0, sim.q_lin, sim.jac)
+        )
+        return int(
+            coupling_refresh_kernel(
+                sim.q, bool(force), float(sim.time_s), state, q_jac, *self._radii,
+                *self._args, SURROGATE_STEPS, tm0, q_lin, jac,
+                self._q, self._P, self._R, self.point, self._B,
+            )
+        )  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def coupling_refresh_kernel(  # pragma: no cover - compiled
+    q4, force, now, state, q_jac, t0_radius, j_radius, max_age,
+    base_pos, base_rot, d3, L1, dim, pol, gx, gw, steps,
+    tm0, q_lin, jac, q, P, R, point, B,
+):  # fmt: skip
+    """:meth:`MagneticCoupling.refresh` compiled: from the plant's joints ``q4`` (2, 4),
+    refresh the surrogate ``tm0``, ``q_lin``, ``jac`` (the simulator's own arrays) as far
+    as it is stale, and the field at ``point`` into ``B``.  ``state``: [a Jacobian taken,
+    a value taken, the Jacobian's time]; ``q_jac`` (6,) its point; ``q`` (2, 3), ``P``,
+    ``R`` scratch.  Non-finite joints refresh nothing (returns 0)."""
+    for k in range(2):
+        for j in range(3):
+            if not math.isfinite(q4[k, j]):
+                return 0
+            q[k, j] = q4[k, j]
+    need_jac = force or state[0] == 0.0 or now - state[2] >= max_age
+    if not need_jac:
+        for c in range(6):
+            if abs(q[c // 3, c % 3] - q_jac[c]) > j_radius[c]:
+                need_jac = True
+                break
+    done = 0
+    if need_jac:
+        _surrogate_kernel(q, base_pos, base_rot, d3, L1, dim, pol, gx, gw, steps, tm0, jac)
+        for c in range(6):
+            q_jac[c] = q[c // 3, c % 3]
+        state[0] = 1.0
+        state[2] = now
+        done = 2
+    else:
+        need_lin = state[1] == 0.0
+        if not need_lin:
+            for c in range(6):
+                if abs(q[c // 3, c % 3] - q_lin[c]) > t0_radius[c]:
+                    need_lin = True
+                    break
+        if need_lin:
+            joint_torques_kernel(q, base_pos, base_rot, d3, L1, dim, pol, gx, gw, tm0)
             done = 1
-        if done:
-            self.q_lin = qf.copy()
-            self.sim.set_surrogate(self._T0, self.q_lin, self._J)
-        base_pos, base_rot, d3, L1, dim, pol = self._fargs
-        for k in range(2):
-            pose_kernel(q[k], base_pos[k], base_rot[k], d3, L1, self._P[k], self._R[k])
-        field_points_kernel(self._P, self._R, dim, pol, self.point.reshape(1, 3), self._B)
-        self.field_T = self._B[0].copy()
-        return done
+    if done:
+        for c in range(6):
+            q_lin[c] = q[c // 3, c % 3]
+        state[1] = 1.0
+    for k in range(2):
+        pose_kernel(q[k], base_pos[k], base_rot[k], d3, L1, P[k], R[k])
+    field_points_kernel(P, R, dim, pol, point, B)
+    return done
 
 
 # --- where a plan joins the reference ------------------------------------------------------

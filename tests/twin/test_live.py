@@ -518,3 +518,57 @@ def test_a_microsecond_seam_segment_keeps_its_shape_hours_into_a_session(twin):
     np.testing.assert_allclose(r, r_st, atol=1e-12)
     np.testing.assert_allclose(rd, rd_st, atol=1e-9)
     np.testing.assert_allclose(rdd, rdd_st, atol=0.01)
+
+
+def test_the_compiled_coupling_refresh_keeps_the_surrogate_to_the_full_model(suite_cfg):
+    """twin.live.coupling_refresh_kernel against the model it refreshes from: the value
+    taken where the joints left T0_RADIUS, the Jacobian where they left J_RADIUS or it
+    aged, nothing inside; at each refresh the simulator's surrogate equals the full
+    magnet-magnet torques there, and the field is the target's (twin.magnetics)."""
+    from servo.sim import simulator_for
+    from twin.live import MagneticCoupling
+    from twin.magnetics import field_at, joint_torques
+
+    sim = simulator_for(suite_cfg, mode="ctc", joints=np.zeros((2, 3)))
+    c = MagneticCoupling(suite_cfg, sim)
+    assert c.q_jac is None and c.q_lin is None
+    point = np.asarray(suite_cfg.target.point_m)
+
+    def at(q, time_s=0.0, force=False):
+        sim.q[:, :3] = q
+        sim.time_s = time_s
+        return c.refresh(force)
+
+    q = np.array([[0.02, 0.1, -0.1], [0.01, -0.2, 0.15]])
+    assert at(q) == 2  # first: value and Jacobian
+    np.testing.assert_allclose(sim.tm0, joint_torques(suite_cfg, q), rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(c.field_T, field_at(suite_cfg, q, point[None])[0], rtol=1e-9)
+    np.testing.assert_allclose(c.q_jac, q.reshape(6))
+    jac = sim.jac.copy()
+    step = 1e-3
+    dq = np.zeros((2, 3))
+    dq[1, 2] = step
+    numeric = (joint_torques(suite_cfg, q + dq) - joint_torques(suite_cfg, q - dq)) / (2 * step)
+    np.testing.assert_allclose(jac[:, :, 5], numeric, rtol=1e-3, atol=1e-2)
+
+    inside = q + 0.5 * MagneticCoupling.T0_RADIUS.reshape(2, 3)
+    assert at(inside, 0.1) == 0  # within the value's radius: the surrogate stands
+    np.testing.assert_allclose(sim.q_lin, q.reshape(6))
+    np.testing.assert_allclose(c.field_T, field_at(suite_cfg, inside, point[None])[0], rtol=1e-9)
+
+    beyond = q.copy()
+    beyond[0, 1] += 2 * MagneticCoupling.T0_RADIUS[1]
+    assert at(beyond, 0.2) == 1  # the value again, at the same Jacobian
+    np.testing.assert_allclose(sim.tm0, joint_torques(suite_cfg, beyond), rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(sim.jac, jac)
+    np.testing.assert_allclose(c.q_jac, q.reshape(6))
+
+    assert at(beyond, 0.2 + MagneticCoupling.MAX_AGE_S) == 2  # an old Jacobian
+    far = beyond.copy()
+    far[1, 0] += 2 * MagneticCoupling.J_RADIUS[3]
+    assert at(far, 1.3) == 2
+    assert at(far, 1.35, force=True) == 2
+    before = (sim.tm0.copy(), c.field_T)
+    assert at(np.full((2, 3), np.nan), 1.4) == 0  # non-finite joints: nothing changes
+    np.testing.assert_array_equal(sim.tm0, before[0])
+    np.testing.assert_array_equal(c.field_T, before[1])
