@@ -16,7 +16,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -397,6 +397,167 @@ class Stop:
 
 
 @dataclass
+class PathStop(Stop):
+    """Controlled stop on the planned path itself (IEC 60204-1 category 2, literally):
+    the path's own time ``sigma`` slows to standstill, so the reference stays on the
+    path's geometry and inside every bound the path keeps (the zeta-phi bound where a
+    path rides it: there the tangent stop curves off it, 4.5 mm in the test's state,
+    zeta on the bound at 0.09 m/s while phi turns at 2.6 rad/s and the bound curves
+    down faster than any braking zeta follows).
+
+    Reference ``P(sigma)``, ``P'(sigma) sigma'``, ``P''(sigma) sigma'^2 + P'(sigma)
+    sigma''``.  ``sigma''`` is tabulated per ``STEP_S`` (``sig``, ``sd``, ``sdd`` at
+    ``knots`` from ``t0``): the fastest deceleration of the path time that keeps every
+    joint within ``SAFETY`` of its acceleration limit (the time-optimal braking along a
+    path), which brings the stop to ``|v| / a_max`` where the path allows it; else a
+    constant ``sigma''`` (the largest of :data:`RATES` within the limits)."""
+
+    path: PVTPath | None = None
+    knots: np.ndarray = field(default_factory=lambda: np.zeros(1))
+    sig: np.ndarray = field(default_factory=lambda: np.zeros(1))
+    sd: np.ndarray = field(default_factory=lambda: np.zeros(1))
+    sdd: np.ndarray = field(default_factory=lambda: np.zeros(1))
+
+    STEP_S = 1e-3
+    SAFETY = 0.97
+    #: constant decelerations of the path time tried when the time-optimal one does not
+    #: keep the limits, as multiples of 1 / the tangent stop's time
+    RATES = (1.0, 0.85, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1)
+
+    @staticmethod
+    def along(
+        stop: Stop, path: PVTPath, a_max: np.ndarray, bound: ZetaPhiBound | None
+    ) -> PathStop | None:
+        """The shortest path stop from ``stop``'s start that keeps ``a_max`` and keeps
+        ``bound`` as well as the path does; None if none found does."""
+        if stop.duration <= 0.0:
+            return None
+        sigma0 = stop.t0 - path.t0
+        cands = [PathStop._optimal(stop, path, sigma0, a_max)]
+        cands += [PathStop._constant(stop, path, sigma0, f / stop.duration) for f in PathStop.RATES]
+        for cand in cands:
+            if cand is not None and cand._keeps(a_max, bound):
+                return cand
+        return None
+
+    @staticmethod
+    def _make(stop: Stop, path: PVTPath, knots, sig, sd, sdd) -> PathStop:
+        k, si, sv, sa = (np.asarray(x, dtype=float) for x in (knots, sig, sd, sdd))
+        return PathStop(stop.t0, stop.r0, stop.v0, float(k[-1]), None, path, k, si, sv, sa)
+
+    @staticmethod
+    def _constant(stop: Stop, path: PVTPath, sigma0: float, c: float) -> PathStop:
+        T = 1.0 / c
+        return PathStop._make(stop, path, [0.0, T], [sigma0, sigma0 + 0.5 * T], [1.0, 0.0], [-c])
+
+    @staticmethod
+    def _optimal(stop: Stop, path: PVTPath, sigma0: float, a_max: np.ndarray) -> PathStop | None:
+        a = PathStop.SAFETY * a_max
+        end = float(path.times[-1])
+        # P' and P'' on a grid of path time: sigma advances at most as fast as time
+        span = min(end, sigma0 + 4.0 * stop.duration) - sigma0
+        if span <= 0.0:
+            return None
+        grid = sigma0 + np.linspace(0.0, span, 4097)
+        _, g1, g2 = path.sample(path.t0 + grid)
+        n_max = int(10.0 / PathStop.STEP_S) + 2
+        out = np.empty((4, n_max))
+        n = path_brake_kernel(g1, g2, sigma0, span / (grid.size - 1), end, a, PathStop.STEP_S, out)
+        if n < 2:
+            return None
+        return PathStop._make(stop, path, out[0, :n], out[1, :n], out[2, :n], out[3, : n - 1])
+
+    def _keeps(self, a_max: np.ndarray, bound: ZetaPhiBound | None) -> bool:
+        assert self.path is not None
+        tau = self.t0 + np.linspace(0.0, self.duration, 1025)
+        r, rd, rdd = self.sample(tau)
+        if np.any(np.abs(rdd) > a_max) or np.any(np.abs(rd[-1]) > 1e-9):
+            return False
+        if bound is None:
+            return True
+        zc = ZetaPhiConstraint(bound, 0, 2)
+        rp, _, _ = self.path.sample(
+            self.path.t0 + np.linspace(float(self.sig[0]), float(self.sig[-1]), 1025)
+        )
+        for m in (0, 1):
+            own = float(np.max(rp[:, 3 * m] - zc.zeta_max(rp[:, 3 * m + 2])))
+            if float(np.max(r[:, 3 * m] - zc.zeta_max(r[:, 3 * m + 2]))) > max(own, 0.0) + 1e-9:
+                return False
+        return True
+
+    def _sigma(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        tau = np.clip(np.asarray(t, dtype=float) - self.t0, 0.0, self.duration)
+        k = np.clip(np.searchsorted(self.knots, tau, side="right") - 1, 0, self.sdd.size - 1)
+        dt = tau - self.knots[k]
+        a = np.where(np.asarray(t, dtype=float) - self.t0 < self.duration, self.sdd[k], 0.0)
+        sd = np.maximum(self.sd[k] + self.sdd[k] * dt, 0.0)
+        sig = self.sig[k] + self.sd[k] * dt + 0.5 * self.sdd[k] * dt * dt
+        return sig, sd, a
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        assert self.path is not None
+        sig, sd, sdd = self._sigma(t)
+        p, pd, pdd = self.path.sample(self.path.t0 + sig)
+        return p, pd * sd[:, None], pdd * (sd * sd)[:, None] + pd * sdd[:, None]
+
+    @property
+    def rest(self) -> np.ndarray:
+        r, _, _ = self.sample(np.array([self.t0 + self.duration]))
+        return r[0]
+
+    def breakpoints(self) -> np.ndarray:
+        return np.array([0.0, self.duration])
+
+
+@njit(cache=True, nogil=True)
+def path_brake_kernel(g1, g2, sigma0, step, end, a, h, out):  # pragma: no cover - compiled
+    """The fastest braking of the path time ``sigma`` from 1 to 0 with every joint's
+    acceleration ``P'' sigma'^2 + P' sigma''`` within ``a`` (6,): ``P'``, ``P''`` given on
+    a uniform grid (``g1``, ``g2`` (G, 6), spacing ``step`` from ``sigma0``), steps of
+    ``h`` s.  Writes times, sigma, sigma' (rows 0-2) and each step's sigma'' (row 3) to
+    ``out``; returns the number of knots, or 0 where it cannot brake (sigma'' would not
+    be negative, or it needs more path than the grid holds)."""
+    sig, sd, t = sigma0, 1.0, 0.0
+    out[0, 0], out[1, 0], out[2, 0] = t, sig, sd
+    n = 1
+    G = g1.shape[0]
+    while n < out.shape[1]:
+        x = (sig - sigma0) / step
+        i = int(x)
+        if i >= G - 1:
+            return n if sig >= end else 0
+        w = x - i
+        sdd = -math.inf
+        moving = False
+        for j in range(6):
+            p1 = g1[i, j] + w * (g1[i + 1, j] - g1[i, j])
+            p2 = g2[i, j] + w * (g2[i + 1, j] - g2[i, j])
+            if abs(p1) <= 1e-9 * max(a[j], 1.0):
+                continue
+            moving = True
+            lo = ((-a[j] - p2 * sd * sd) if p1 > 0 else (a[j] - p2 * sd * sd)) / p1
+            sdd = max(sdd, lo)
+        if not moving:
+            out[2, n - 1] = 0.0
+            return n
+        if not sdd < 0.0:
+            return 0
+        dt = h
+        if sd + sdd * dt <= 0.0:
+            dt = -sd / sdd
+        sig += sd * dt + 0.5 * sdd * dt * dt
+        sd = max(0.0, sd + sdd * dt)
+        t += dt
+        out[3, n - 1] = sdd
+        out[0, n], out[1, n], out[2, n] = t, sig, sd
+        n += 1
+        if sd <= 0.0:
+            out[2, n - 1] = 0.0
+            return n
+    return 0
+
+
+@dataclass
 class Jog:
     """Velocity jog of one joint: accelerates to ``velocity``, lasts until ``expires``
     (200 ms after the last command), then decelerates; slows down near soft limits and
@@ -739,6 +900,8 @@ class LiveTwin:
         r = self.ref_r.copy()
         Jog(0, 0.0, 0.0, 1.0, r.copy()).sample_with(np.array([self.time_s]), self)
         PVTPath(np.array([0.0, 1.0]), np.stack([r, r]), np.zeros((2, 6))).sample(np.array([0.5]))
+        g = np.zeros((3, 6))
+        path_brake_kernel(g, g, 0.0, 0.5, 1.0, self.a_max, PathStop.STEP_S, np.empty((4, 4)))
         b = field_at(self.cfg, self.ref_r.reshape(2, 3), np.asarray(self.cfg.target.point_m))
         d = b / max(float(np.linalg.norm(b)), 1e-12)
         c, s_ = math.cos(math.radians(30.0)), math.sin(math.radians(30.0))
@@ -1196,14 +1359,21 @@ class LiveTwin:
         time, s (from now)."""
         if self.mode == "fault" and category == 2:
             return 0.0
-        st = Stop.plan(
-            self.time_s,
-            self.ref_r,
-            self.ref_v,
-            self.a_max,
-            self.cfg.manipulator.zeta_phi_bound,
+        bound = self.cfg.manipulator.zeta_phi_bound
+        st: Stop = Stop.plan(
+            self.time_s, self.ref_r, self.ref_v, self.a_max, bound,
             limits=(self.soft_lo, self.soft_hi),
-        )
+        )  # fmt: skip
+        if isinstance(self.motion, PVTPath) and st.duration > 0.0:
+            zc = ZetaPhiConstraint(bound, 0, 2)
+            r, _, _ = st.sample(st.t0 + np.linspace(0.0, st.duration, 129))
+            floor = max(
+                0.0,
+                *(float(self.ref_r[3 * m] - zc.zeta_max(self.ref_r[3 * m + 2])) for m in (0, 1)),
+            )
+            off = max(float(np.max(r[:, 3 * m] - zc.zeta_max(r[:, 3 * m + 2]))) for m in (0, 1))
+            if off > floor + 1e-9:  # the tangent leaves the bound: stop on the path
+                st = PathStop.along(st, self.motion, self.a_max, bound) or st
         self.motion = st
         self._brake_after_stop = category == 1
         self.eta_end = None

@@ -572,3 +572,55 @@ def test_the_compiled_coupling_refresh_keeps_the_surrogate_to_the_full_model(sui
     assert at(np.full((2, 3), np.nan), 1.4) == 0  # non-finite joints: nothing changes
     np.testing.assert_array_equal(sim.tm0, before[0])
     np.testing.assert_array_equal(c.field_T, before[1])
+
+
+def test_a_stop_where_the_path_rides_the_bound_stops_on_the_path(suite_cfg):
+    """The tangent stop of a path riding the zeta-phi bound down at speed (zeta on the
+    bound, phi at 2.5 rad/s and decelerating) leaves the bound by millimetres, however
+    zeta and phi brake: the bound curves down faster than any braking zeta follows.  The
+    stop then keeps to the path (twin.live.PathStop): the bound as the path keeps it, the
+    accelerations within their limits, and the manipulators at rest at its end."""
+    from servo.pvt import ZetaPhiConstraint
+    from twin.live import PathStop, PVTPath, Stop
+
+    bound = suite_cfg.manipulator.zeta_phi_bound
+    zc = ZetaPhiConstraint(bound, 0, 2)
+    k = bound.drop / (1.0 - math.cos(bound.phi_ref))
+    start = np.array([[float(zc.zeta_max(np.array([0.0]))[0]) - 2e-5, 0.0, 0.0], [0.0] * 3])
+    t = LiveTwin(suite_cfg, joints=start)
+    t.advance(t.planner_ticks)
+    # phi: 12 rad/s^2 for 0.22 s, then -6 rad/s^2 to rest; zeta 20 um under the bound
+    s = np.linspace(0.0, 0.66, 133)
+    s1 = np.minimum(s, 0.22)
+    s2 = np.maximum(s - 0.22, 0.0)
+    phi = 6.0 * s1**2 + 2.64 * s2 - 3.0 * s2**2
+    dphi = np.where(s < 0.22, 12.0 * s, 2.64 - 6.0 * s2)
+    pos = np.tile(t.ref_r, (s.size, 1))
+    vel = np.zeros((s.size, 6))
+    pos[:, 2], vel[:, 2] = phi, dphi
+    pos[:, 0] = zc.zeta_max(phi) - 2e-5
+    vel[:, 0] = -k * np.sin(phi) * dphi
+    path = PVTPath(s, pos, vel, t0=t.time_s)
+    t.motion, t.mode = path, "moving"
+    while t.ref_r[2] < 0.3:
+        t.advance(1)
+    r0, v0 = t.ref_r.copy(), t.ref_v.copy()
+    assert v0[2] > 2.5 and v0[0] < -0.08, (v0, t.alarms)
+    tangent = Stop.plan(t.time_s, r0, v0, t.a_max, bound, limits=(t.soft_lo, t.soft_hi))
+    r, _, _ = tangent.sample(tangent.t0 + np.linspace(0, tangent.duration, 400))
+    assert np.max(r[:, 0] - zc.zeta_max(r[:, 2])) > 1e-3  # what the tangent stop does
+
+    t.stop()
+    st = t.motion
+    assert isinstance(st, PathStop)
+    tau = st.t0 + np.linspace(0.0, st.duration, 2001)
+    r, rd, rdd = st.sample(tau)
+    np.testing.assert_allclose(r[0], r0, atol=1e-12)
+    np.testing.assert_allclose(rd[0], v0, atol=1e-9)
+    assert np.max(r[:, 0] - zc.zeta_max(r[:, 2])) < 0.0  # the path's 20 um margin kept
+    assert np.all(np.abs(rdd) <= t.a_max * (1 + 1e-9))
+    np.testing.assert_allclose(rd[-1], 0.0, atol=1e-12)
+    # the time-optimal braking along the path: within 5 % of |v| / a_max here
+    assert st.duration <= 1.05 * float(np.max(np.abs(v0) / t.a_max)) + 0.002, st.duration
+    _seconds(t, st.duration + 0.5)
+    assert t.mode == "stopped", t.alarms
