@@ -173,6 +173,8 @@ class Supervisor:
         self.latch_reason: str | None = None
         self.fault_reason: str | None = None
         self.alarms: list[str] = []
+        #: the twin's last second fault (during a fault stop) audited
+        self._escalation_audited: str | None = None
         self.last_stop: dict[str, Any] | None = None
         self.lag_s = 0.0
         self.max_lag_s = 0.0
@@ -462,6 +464,13 @@ class Supervisor:
             why = getattr(self.twin, "fault_reason", None) or (snap.get("alarms") or ["?"])[-1]
             self._fault(str(why))
             return
+        second = getattr(self.twin, "escalation", None)
+        if second is not None and second != self._escalation_audited:
+            # a second fault during the fault stop braked at once: said and audited
+            self._escalation_audited = second
+            words = f"during the fault stop: {second}"
+            self.alarm(f"fault: {words}")
+            self._event("fault", {}, words)
         bad = _finite_walk({"joints": snap.get("joints"), "field_T": snap.get("field_T")})
         if bad:
             self._fault(f"non-finite value in {bad}")

@@ -860,6 +860,8 @@ class LiveTwin:
         self.mode = "stopped"
         self.alarms: list[str] = []
         self.fault_reason: str | None = None
+        #: a second fault during the first's controlled stop, which braked at once
+        self.escalation: str | None = None
         self.fault_time: float | None = None
         self._brake_after_stop = False
         r0 = q0.reshape(6).copy()
@@ -1401,6 +1403,7 @@ class LiveTwin:
         """After a stop or a fault: hold the current position under servo, ready to move."""
         if self.mode == "fault":
             self.fault_reason = None
+            self.escalation = None
             self.sim.set_mode("ctc")
             self.sim.cstate[:] = 0.0
         r = self._last["position"].copy()
@@ -1413,6 +1416,16 @@ class LiveTwin:
         """Fault stop (category 1): controlled stop, then brakes and torque off; with
         ``immediate`` (the servo's measurement cannot be trusted) brakes at once."""
         if self.mode == "fault":
+            if immediate and self._brake_after_stop:
+                # a second fault while the first's controlled stop runs (the measurement
+                # gone, a joint at its torque limit falling behind, a hard limit): the
+                # stop cannot be trusted either, brake now
+                self.escalation = reason
+                self._alarm(f"{reason} (during the fault stop)")
+                self._brake_after_stop = False
+                self.sim.set_mode("brake")
+                self.motion = Hold(self.ref_r.copy())
+                self.ref_v[:] = 0.0
             return
         self.fault_reason = reason
         self.fault_time = self.time_s if at is None else at
@@ -1574,8 +1587,10 @@ class LiveTwin:
         self._sat_blocks = np.where(sat, self._sat_blocks + 1, 0)
         for k in np.flatnonzero(self._sat_blocks == self.SATURATION_ALARM_BLOCKS).tolist():
             self._alarm(f"amplifier of {self._joint_name(k)} saturated at its peak torque")
-        if self.mode == "fault":
-            return
+        if self.mode == "fault" and not self._brake_after_stop:
+            return  # braked: nothing follows a reference any more
+        # during a fault's controlled stop the checks stand, each one then braking at once
+        in_stop = self.mode == "fault"
         worst = np.max(np.abs(fe), axis=0)
         # a joint whose drive is at its torque limit and falling behind cannot follow a
         # controlled stop either: brake at once
@@ -1595,7 +1610,8 @@ class LiveTwin:
             unit, scale = ("mm", 1e3) if i % 3 == 0 else ("deg", 180 / math.pi)
             self.fault(
                 f"following error on {self._joint_name(i)}: "
-                f"{worst[i] * scale:.2f} {unit} exceeds {self.fe_max[i] * scale:.2f} {unit}"
+                f"{worst[i] * scale:.2f} {unit} exceeds {self.fe_max[i] * scale:.2f} {unit}",
+                immediate=in_stop,
             )
             return
         lo = pos.min(axis=0) < self.hard_lo

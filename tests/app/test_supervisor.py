@@ -372,6 +372,30 @@ def test_real_twin_a_fault_resets_only_once_its_category_1_stop_has_braked(suite
     assert sup.last_stop["standstill_time_s"] > sup.last_stop["time_s"]
 
 
+def test_real_twin_a_second_fault_during_a_fault_stop_is_said_and_audited(suite_cfg) -> None:
+    """Safety review: a second fault during a fault's controlled stop brakes at once
+    (twin.live); the supervisor says it in words and audits it once, the first cause
+    standing as the latch's."""
+    from servo import kernel as K
+
+    twin, sup = _planning(suite_cfg)
+    events: list[tuple[str, str]] = []
+    sup.on_event = lambda a, p, r, t: events.append((a, r))
+    _moving(sup)
+    twin.fault("following error of left.zeta (a jam, for the test)")
+    sup.advance(1)
+    assert sup.latched and twin.fault_stopping
+    twin.sim.set_fault(0, 2, K.FAULT_ENC_FREEZE, 0.0)
+    for _ in range(10):
+        _run(sup, 0.02)
+    assert not twin.fault_stopping  # braked before the stop's end
+    said = [r for a, r in events if a == "fault" and "during the fault stop" in r]
+    assert len(said) == 1 and "encoder of left phi" in said[0], events
+    s = sup.state()
+    assert any("during the fault stop" in a for a in s["alarms"])
+    assert sup.latch_reason == "fault: following error of left.zeta (a jam, for the test)"
+
+
 def test_previews_queue_at_most_two_and_targets_plan_further_ahead_behind_them(sup) -> None:
     sup.handle("acquire", {"user": "a", "role": "clinician"})
     alone = sup.plan_lead_s()

@@ -624,3 +624,31 @@ def test_a_stop_where_the_path_rides_the_bound_stops_on_the_path(suite_cfg):
     assert st.duration <= 1.05 * float(np.max(np.abs(v0) / t.a_max)) + 0.002, st.duration
     _seconds(t, st.duration + 0.5)
     assert t.mode == "stopped", t.alarms
+
+
+@pytest.mark.parametrize("second", ["torque_limit", "encoder_freeze"])
+def test_a_second_fault_during_a_fault_stop_brakes_at_once(suite_cfg, second):
+    """A category-1 fault stop is a controlled stop under servo: a second fault during it
+    (a joint at its torque limit falling behind, an encoder frozen) brakes at once, as it
+    would have alone, rather than when the stop's reference ends."""
+    from servo import kernel as K
+    from twin.faults import MOVE_GOAL
+
+    t = LiveTwin(suite_cfg)
+    t.move_joints(MOVE_GOAL)
+    _seconds(t, 0.6)
+    t.fault("loop lag 0.150 s exceeds 0.100 s")  # as the supervisor's lag fault
+    assert t.fault_stopping and t.escalation is None
+    code, value = (K.FAULT_AMP_SAT, 1.0) if second == "torque_limit" else (K.FAULT_ENC_FREEZE, 0.0)
+    t.sim.set_fault(0, 2, code, value)
+    t0, worst, braked = t.time_s, 0.0, None
+    while t.time_s - t0 < 0.5 and braked is None:
+        t.advance(t.planner_ticks)
+        worst = max(worst, abs(t._last["following_error"][2]))
+        if np.all(t.sim.modes == K.BRAKE):
+            braked = t.time_s - t0
+    assert braked is not None and braked <= 0.1, braked  # the stop alone runs ~0.3 s
+    assert worst < t.fe_max[2]
+    assert t.escalation is not None and "left phi" in t.escalation
+    assert any("(during the fault stop)" in a for a in t.alarms), t.alarms
+    assert t.fault_reason == "loop lag 0.150 s exceeds 0.100 s"  # the first cause stands
