@@ -1181,6 +1181,8 @@ class LiveTwin:
             "index": i,
             "t0": t0,
             "chunks": [],
+            "samples": 0,
+            "motion": self.motion,
             "done": False,
         }
         self._set_mode("moving")
@@ -1313,7 +1315,7 @@ class LiveTwin:
 
     def experiment_result(self) -> dict | None:
         """The CONTRACT JSON of the experiment once it has run (None while it runs or if
-        it was interrupted: then ``experiment_error`` says why)."""
+        it was interrupted before its window was whole: the supervisor says why)."""
         from servo.experiments import (  # noqa: PLC0415
             ExperimentResult,
             sine_metrics,
@@ -1321,15 +1323,10 @@ class LiveTwin:
         )
 
         ex = self._experiment
-        if ex is None or not ex["chunks"]:
-            return None
-        if not isinstance(self.motion, Scripted) and not ex["done"] and self.mode != "ready":
-            return None
-        data = np.concatenate(ex["chunks"], axis=1)
-        n = ex["commanded"].size  # the measured window (a sine's stop tail is not in it)
-        if data.shape[1] < n:
-            return None
-        data = data[:, :n]
+        n = 0 if ex is None else ex["commanded"].size  # the measured window (not the tail)
+        if ex is None or ex["samples"] < n or not ex["chunks"]:
+            return None  # running, or ended before its window was whole (interrupted)
+        data = np.concatenate(ex["chunks"], axis=1)[:, :n]
         ex["done"] = True
         if ex.get("identify"):
             return self._identification_result(ex, data)
@@ -1677,7 +1674,15 @@ class LiveTwin:
             cols[key] = np.full(n, self.field_T[a])
         self._rec.append(cols)
         ex = self._experiment
-        if ex is not None and not ex["done"]:
+        if ex is not None and not ex["done"] and ex["motion"] is not None:
+            if self.motion is not ex["motion"]:
+                # its reference ended (done, or replaced by a STOP, a fault, another
+                # motion): nothing more is its; an incomplete window is dropped
+                ex["motion"] = None
+                if ex["samples"] < ex["commanded"].size:
+                    ex["chunks"] = []
+                return
+            ex["samples"] += log.t_s.size
             m, j = divmod(ex["index"], 3)
             ex["chunks"].append(np.stack([
                 log.t_s, log.reference[:, m, j], log.position_motor[:, m, j],

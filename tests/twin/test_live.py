@@ -429,6 +429,29 @@ def test_live_experiments_meet_the_spec(twin):
     assert twin.mode == "ready"
 
 
+def test_an_interrupted_experiment_records_no_more_and_never_reports_done(twin):
+    """Safety review: after a STOP mid-experiment its joint's signals were kept at 2 kHz
+    until the next experiment (330 MiB an hour), and after a reset (mode ready) the
+    result came back "done", its metrics from the stop and the hold."""
+    T = twin.start_experiment("step", "left", "phi", 5 * DEG)
+    _seconds(twin, 0.2)
+    assert T > 0.3
+    twin.stop(2)
+    _seconds(twin, 1.0)
+    kept = sum(c.shape[1] for c in twin._experiment["chunks"])
+    assert kept == 0  # the incomplete window dropped, nothing recorded after the STOP
+    assert twin.experiment_result() is None and not twin.experiment_running
+    twin.hold()
+    assert twin.mode == "ready"
+    _seconds(twin, 0.5)
+    assert twin.experiment_result() is None  # never "done" from a stop and a hold
+    T = twin.start_experiment("step", "left", "phi", 3 * DEG)  # the next one runs whole
+    _seconds(twin, T + 0.05)
+    res = twin.experiment_result()
+    assert res is not None and res["metrics"]["rise_time_s"] <= 0.100
+    assert res["samples"]["t_s"][-1] <= T + 1e-9  # its own window only
+
+
 def test_experiment_refuses_what_the_limits_forbid(twin):
     with pytest.raises(ValueError, match="limit"):
         twin.start_experiment("sine", "left", "phi", 80 * DEG, frequency=0.5)
