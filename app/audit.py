@@ -43,6 +43,9 @@ def _secret(key: Any) -> bool:
 
 
 MAX_PARAMS = 4000
+#: the longest ``user`` a row keeps (a user name has at most 64 characters; a longer
+#: one is cut, marked with "...")
+MAX_USER = 64
 PENDING = "pending: accepted for execution, outcome not yet known"
 #: rows that could not be written (STOP, supervisor events), oldest first; bounded
 _deferred: list[tuple[Any, ...]] = []
@@ -98,6 +101,8 @@ def append(
     if len(p) > MAX_PARAMS:
         p = json.dumps({"truncated": p[:MAX_PARAMS]})
     r = result if isinstance(result, str) else json.dumps(result, default=str)
+    if user is not None and len(user) > MAX_USER:
+        user = user[: MAX_USER - 3] + "..."
     row = (user, role, action, p, int(status), r[:MAX_PARAMS], sim_time_s, time_utc or now_utc())
     try:
         flush_deferred(db)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import re
 import secrets
+import sqlite3
 import time
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -36,7 +37,10 @@ from app.db import Database
 
 Role = Literal["observer", "clinician", "service", "admin"]
 ROLES: tuple[str, ...] = ("observer", "clinician", "service", "admin")
-NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+#: the longest user name (NAME_RE's); a login with a longer one is refused before any
+#: password check (app/routes/auth.py)
+MAX_NAME = 64
+NAME_RE = re.compile(rf"^[A-Za-z0-9_.-]{{1,{MAX_NAME}}}$")
 MIN_PASSWORD = 8
 ALGORITHM = "HS256"
 
@@ -78,18 +82,30 @@ def check_password(password: str) -> str:
     return password
 
 
+class NameTaken(ValueError):
+    """The user name is taken (:func:`add_user`)."""
+
+
 def add_user(db: Database, name: str, role: str, password: str) -> User:
-    """Create a user; raises ValueError (bad name, role or password, or name taken)."""
+    """Create a user; raises ValueError (bad name, role or password), :class:`NameTaken`
+    (a ValueError) if the name is taken, also by a user added meanwhile by another
+    request or process."""
     check_name(name)
     check_password(password)
     if role not in ROLES:
         raise ValueError(f"role must be one of {', '.join(ROLES)}; got {role!r}")
     if get_user(db, name) is not None:
-        raise ValueError(f"user {name!r} exists")
-    db.execute(
-        "INSERT INTO users (name, role, password_hash, login_gen) VALUES (?, ?, ?, ?)",
-        (name, role, hash_password(password), new_gen()),
-    )
+        raise NameTaken(f"user {name!r} exists")
+    try:
+        db.execute(
+            "INSERT INTO users (name, role, password_hash, login_gen) VALUES (?, ?, ?, ?)",
+            (name, role, hash_password(password), new_gen()),
+        )
+    except sqlite3.IntegrityError as exc:
+        # added between the check and the insert (the name is the table's key)
+        if get_user(db, name) is not None:
+            raise NameTaken(f"user {name!r} exists") from exc
+        raise
     return User(name, role)
 
 

@@ -6,7 +6,9 @@ Codes: ``not_authenticated``, ``token_expired``, ``forbidden``, ``csrf``, ``leas
 (docs/reliability.md): ``audit_unavailable`` (503: the command could not be audited and
 was not executed), ``storage_unavailable`` (503: the database refused a write),
 ``stale_command`` (409: overtaken by a newer command of the lease), ``idempotency_mismatch``
-(422: an ``Idempotency-Key`` reused for another command).  Every refused state-changing
+(422: an ``Idempotency-Key`` reused for another command), ``internal`` (500: an
+unexpected error in the server, logged with its traceback; a command whose write-ahead
+row was written is on record with its outcome unknown).  Every refused state-changing
 request is written to the audit trail by the handlers here before the answer goes out
 (if the trail itself has failed, the refusal is still answered and logged).
 """
@@ -181,6 +183,26 @@ def install(app: FastAPI) -> None:
         )
         detail = {"code": "storage_unavailable", "message": f"the database refused it: {exc}"}
         return await _response(request, 503, detail)
+
+    @app.exception_handler(Exception)
+    async def _internal_error(request: Request, exc: Exception):
+        # Starlette's outermost middleware calls this (then re-raises for the server's
+        # log): the answer is JSON as every other, and the write-ahead row is completed
+        logging.getLogger("mns.server").error(
+            "%s %s: unexpected error", request.method, request.url.path, exc_info=exc
+        )
+        detail: dict[str, Any] = {
+            "code": "internal",
+            "message": f"internal error ({type(exc).__name__}); it is in the server log",
+        }
+        if getattr(request.state, "audit_row", None) is not None:
+            detail["message"] += "; the command's outcome is not known (see /state)"
+            detail["outcome_unknown"] = True
+        try:
+            return await _response(request, 500, detail)
+        except Exception:  # noqa: BLE001 - the answer goes out whatever the trail does
+            logging.getLogger("mns.audit").exception("the internal error's row not written")
+            return JSONResponse({"detail": detail}, 500)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError):

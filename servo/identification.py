@@ -1058,8 +1058,9 @@ def read_recording_csv(path: str | Path) -> Recording:
     Raises
     ------
     ValueError
-        A missing ``t_s`` column, an unknown column name, or a non-numeric value; the
-        message names the column or line.
+        A missing ``t_s`` column, an unknown column name, a non-numeric value, or a
+        ``t_s`` not finite or not increasing (:func:`check_time`); the message names the
+        column or line.
     """
     with open(path, newline="", encoding="utf-8") as fh:
         rows = list(csv.reader(fh))
@@ -1068,21 +1069,58 @@ def read_recording_csv(path: str | Path) -> Recording:
     head = [h.strip() for h in rows[0]]
     if not head or head[0] != "t_s":
         raise ValueError(f"{path}: the first column must be t_s; got {head[:1]}")
+    lines = [k + 1 for k, r in enumerate(rows) if k > 0 and r]  # the file's, 1 the header
     try:
         arr = np.array([[float(x) for x in r] for r in rows[1:] if r], dtype=float)
     except ValueError as exc:
         raise ValueError(f"{path}: non-numeric value ({exc})") from None
-    return recording_from_columns(head, arr, str(path))
+    return recording_from_columns(head, arr, str(path), lines=lines)
 
 
-def recording_from_columns(head: Sequence[str], arr: FloatArray, where: str) -> Recording:
+def check_time(t: ArrayLike, where: str, lines: Sequence[int] | None = None) -> None:
+    """A log's ``t_s``: finite, and strictly increasing within each run (a log may hold
+    runs one after another, each starting its time again: a step back begins a run, and
+    most steps go forward).  Raises ValueError naming the column and the row (0 the
+    first data row; and the file's line when ``lines`` gives them)."""
+    t = np.asarray(t, dtype=float)
+
+    def at(i: int) -> str:
+        line = f" (line {lines[i]})" if lines is not None and i < len(lines) else ""
+        return f"row {i}{line}"
+
+    bad = np.flatnonzero(~np.isfinite(t))
+    if bad.size:
+        raise ValueError(f"{where}: t_s is not finite at {at(int(bad[0]))}")
+    d = np.diff(t)
+    same = np.flatnonzero(d == 0)
+    if same.size:
+        i = int(same[0]) + 1
+        raise ValueError(
+            f"{where}: t_s does not strictly increase at {at(i)} ({t[i]!r} s again; "
+            f"{same.size} such rows)"
+        )
+    back = np.flatnonzero(d < 0)
+    if d.size and not float(np.median(d)) > 0:
+        i = int(back[0]) + 1
+        raise ValueError(
+            f"{where}: t_s does not increase: it goes back at {back.size} of {d.size} rows, "
+            f"first at {at(i)} ({t[i]!r} s after {t[i - 1]!r} s)"
+        )
+
+
+def recording_from_columns(
+    head: Sequence[str], arr: FloatArray, where: str, lines: Sequence[int] | None = None
+) -> Recording:
     """A :class:`Recording` from the recordings layout's column names and rows (shape
-    (n, len(head))); ``where`` names the source in errors."""
+    (n, len(head))); ``where`` names the source in errors, ``lines`` the rows' lines in
+    it (a CSV's).  Raises ValueError for a ``t_s`` not finite, or not increasing
+    (:func:`check_time`)."""
     path = where
     if arr.ndim != 2 or arr.shape[0] < 2 or arr.shape[1] != len(head):
         raise ValueError(f"{path}: expected {len(head)} columns and at least 2 rows")
     if head[0] != "t_s":
         raise ValueError(f"{path}: the first column must be t_s; got {list(head[:1])}")
+    check_time(arr[:, 0], path, lines)
     sig: dict[tuple[str, str, str], FloatArray] = {}
     fieldv = np.zeros((arr.shape[0], 3))
     for i, h in enumerate(head[1:], start=1):

@@ -164,10 +164,15 @@ def run(args: argparse.Namespace) -> int:
     if from_log:
         try:
             if args.from_recording is not None:
-                from app.recordings import read_recording  # noqa: PLC0415
+                from app.recordings import DATA_FILE, read_recording  # noqa: PLC0415
 
                 if not args.from_recording.is_dir():
                     raise FileNotFoundError(args.from_recording)
+                if not (args.from_recording / DATA_FILE).is_file():
+                    return _fail(
+                        f"--from-recording {str(args.from_recording)!r}: no {DATA_FILE} in it "
+                        "(not a recording's directory, or nothing recorded yet)"
+                    )
                 rec = read_recording(args.from_recording)
             else:
                 rec = ident.read_recording_csv(args.from_csv)
@@ -178,6 +183,7 @@ def run(args: argparse.Namespace) -> int:
                 if keep.size < 10:
                     return _fail(f"--window {t0:g} {t1:g}: no rows in it")
                 jl = jl.sliced(slice(int(keep[0]), int(keep[-1]) + 1))
+                ident.check_time(jl.t_s, f"--window {t0:g} {t1:g}")
         except FileNotFoundError:
             return _fail(f"{str(args.from_csv or args.from_recording)!r} does not exist")
         except (OSError, ValueError) as exc:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import secrets
 import socket
+import sqlite3
 import sys
 from pathlib import Path
 
@@ -58,7 +59,6 @@ def _can_listen(host: str, port: int) -> None:
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from app.db import Database
     from app.limits import MAX_BODY_BYTES
     from app.main import create_app
     from app.settings import Settings, check_host
@@ -94,10 +94,15 @@ def run(args: argparse.Namespace) -> int:
     settings.ensure_data_dir()
 
     from app import auth
+    from app.commands import open_database
 
-    db = Database(settings.db_path)
-    if auth.count_users(db) == 0:
-        made = _demo_users(db)
+    db = open_database(settings.db_path)  # a file that is not a database: exit 2, named
+    try:
+        made = _demo_users(db) if auth.count_users(db) == 0 else None
+    except sqlite3.Error as exc:
+        db.close()
+        raise ConfigError(f"{str(settings.db_path)!r}: the user database failed ({exc})") from exc
+    if made:
         print(
             "No users yet: created demo users (shown once; change with mns user add):",
             file=sys.stderr,

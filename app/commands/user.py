@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import getpass
 import json
+import sqlite3
 import sys
 
 from servo.sources import ConfigError
@@ -55,20 +56,39 @@ def _read_password(name: str) -> str:
     return password
 
 
+def _data_dir(settings, create: bool):
+    """The data directory: made by ``user add`` (as by ``serve``), only read by ``passwd``
+    and ``list`` (a missing or wrong one is named: exit 2)."""
+    from app.commands import data_dir_problem
+
+    if create:
+        return settings.ensure_data_dir()
+    problem = data_dir_problem(settings.data_dir)
+    if problem is not None:
+        raise ConfigError(f"MNS_DATA_DIR {str(settings.data_dir)!r}: {problem}")
+    return settings.data_dir
+
+
+def _db_error(settings, exc: Exception) -> ConfigError:
+    return ConfigError(f"{str(settings.db_path)!r}: the user database failed ({exc})")
+
+
 def add(args: argparse.Namespace) -> int:
     from app import auth
-    from app.db import Database
+    from app.commands import open_database
     from app.settings import Settings
 
     password = _read_password(args.name)
     settings = Settings()
-    settings.ensure_data_dir()
-    db = Database(settings.db_path)
+    _data_dir(settings, create=True)
+    db = open_database(settings.db_path)
     try:
         auth.add_user(db, args.name, args.role, password)
-    except ValueError as exc:
+    except ValueError as exc:  # the name is taken: a wrong argument (exit 2)
         print(f"mns user add: error: {exc}", file=sys.stderr)
-        return 1
+        return 2
+    except sqlite3.Error as exc:
+        raise _db_error(settings, exc) from exc
     finally:
         db.close()
     if args.json:
@@ -82,22 +102,25 @@ def add(args: argparse.Namespace) -> int:
 
 def passwd(args: argparse.Namespace) -> int:
     from app import auth
-    from app.db import Database
+    from app.commands import open_database
     from app.settings import Settings
 
     password = _read_password(args.name)
     settings = Settings()
+    _data_dir(settings, create=False)
     if not settings.db_path.exists():
         print(f"mns user passwd: error: no users in {settings.data_dir}", file=sys.stderr)
-        return 1
-    db = Database(settings.db_path)
+        return 2
+    db = open_database(settings.db_path)
     try:
         found = auth.set_password(db, args.name, password)
+    except sqlite3.Error as exc:
+        raise _db_error(settings, exc) from exc
     finally:
         db.close()
-    if not found:
+    if not found:  # a wrong argument (exit 2)
         print(f"mns user passwd: error: no user {args.name!r}", file=sys.stderr)
-        return 1
+        return 2
     if args.json:
         print(json.dumps({"name": args.name, "logins_ended": True}))
     else:
@@ -107,13 +130,20 @@ def passwd(args: argparse.Namespace) -> int:
 
 def list_(args: argparse.Namespace) -> int:
     from app import auth
-    from app.db import Database
+    from app.commands import open_database
     from app.settings import Settings
 
     settings = Settings()
-    db = Database(settings.db_path)
-    users = auth.list_users(db)
-    db.close()
+    _data_dir(settings, create=False)
+    users: list = []
+    if settings.db_path.exists():  # (a data dir without one has no users; none is made)
+        db = open_database(settings.db_path)
+        try:
+            users = auth.list_users(db)
+        except sqlite3.Error as exc:
+            raise _db_error(settings, exc) from exc
+        finally:
+            db.close()
     if args.json:
         print(json.dumps({"users": users}))
     else:

@@ -141,7 +141,7 @@ async def _check_password(db, name: str, password: str) -> tuple[auth.User, str]
         return found
 
 
-@router.post("/token", response_model=TokenOut, responses=errors(401, 429))
+@router.post("/token", response_model=TokenOut, responses=errors(401, 422, 429))
 async def token(
     request: Request,
     form: Annotated[OAuth2PasswordRequestForm, Depends()],
@@ -150,6 +150,15 @@ async def token(
     au: Audit,
 ) -> TokenOut:
     """OAuth2 password flow: form fields ``username``, ``password``."""
+    if len(form.username) > auth.MAX_NAME:
+        # no user has such a name: refused before the password check, the failure count
+        # and the name's lockout, and audited as a refusal with no login (rate-bounded)
+        request.state.audit_params = {"username_chars": len(form.username)}
+        raise ApiError(
+            422,
+            "invalid",
+            f"username: at most {auth.MAX_NAME} characters; got {len(form.username)}",
+        )
     request.state.audit_params = {"username": form.username}
     request.state.audit_user = form.username
     user, gen = await _check_password(db, form.username, form.password)

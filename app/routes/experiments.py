@@ -17,7 +17,7 @@ import time
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Request
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from starlette.concurrency import run_in_threadpool
 
 from app import recordings
@@ -162,8 +162,8 @@ class IdentifyIn(Strict):
     )
     load_degree: Annotated[int, Field(ge=-1, le=8)] | None = Field(
         default=None,
-        description="friction: the degree of the position-dependent load fitted beside it "
-        "(-1 none; a live suite joint needs one: the live answer says which)",
+        description="friction: the degree (1..8) of the position-dependent load fitted "
+        "beside it (-1 none; a live suite joint needs one: the live answer says which)",
     )
     frequencies_hz: (
         Annotated[
@@ -179,6 +179,13 @@ class IdentifyIn(Strict):
         default=None, description="live friction or stiction: cycles per frequency (default 2)"
     )
     target: Target = "sim"
+
+    @field_validator("load_degree")
+    @classmethod
+    def _degree_is_none_or_a_polynomial(cls, v: int | None) -> int | None:
+        if v == 0:  # the command line's rule (--load-degree): a constant is no load model
+            raise ValueError("must be -1 (none) or 1..8; got 0")
+        return v
 
     @model_validator(mode="after")
     def _check_options(self) -> IdentifyIn:

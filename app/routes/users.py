@@ -46,6 +46,8 @@ async def add_user(body: UserIn, user: Admin, db: Db, au: Audit) -> UserOut:
         raise ApiError(409, "conflict", f"user {body.name!r} exists")
     try:
         await run_in_threadpool(auth.add_user, db, body.name, body.role, body.password)
+    except auth.NameTaken as exc:  # added meanwhile (two admins at once)
+        raise ApiError(409, "conflict", str(exc)) from exc
     except ValueError as exc:
         raise ApiError(422, "invalid", str(exc)) from exc
     await au.ok({"name": body.name, "role": body.role}, "user added", status=201)

@@ -257,3 +257,132 @@ def test_concurrent_logins_of_one_user_all_get_in(monkeypatch) -> None:
     users = asyncio.run(together())
     assert [u.name for u, _ in users] == ["cli"] * 10
     assert routes._turns._locks == {}  # nothing kept for the name
+
+
+def test_a_user_name_longer_than_any_is_refused_before_the_password_check(
+    shared_api: Api, monkeypatch
+) -> None:
+    """Review: a 100 kB ``username`` was checked, counted, locked out (429 after five) and
+    written in full into each audit row's ``user`` (which also skipped the rate bound of
+    refusals with no login)."""
+    from app import audit, auth
+    from app.routes import auth as auth_routes
+
+    checked: list[str] = []
+    real = auth_routes._authenticate
+    monkeypatch.setattr(
+        auth_routes, "_authenticate", lambda db, n, p: checked.append(n) or real(db, n, p)
+    )
+    name = "x" * 100_000
+    shared_api.headers("adm")
+    for _ in range(auth_routes.MAX_FAILURES + 2):  # never the lockout's 429
+        r = shared_api.c.post("/api/v1/auth/token", data={"username": name, "password": "pw-pw"})
+        assert r.status_code == 422, r.text[:300]
+        d = r.json()["detail"]
+        assert d["code"] == "invalid" and "username" in d["message"], d
+        assert f"at most {auth.MAX_NAME} characters" in d["message"], d
+        assert name not in r.text
+    assert checked == [] and name not in auth_routes._failures
+    rows = shared_api.audit()
+    assert all(len(row["user"] or "") <= audit.MAX_USER for row in rows)
+    refused = [row for row in shared_api.audit(action="/auth/token") if row["status"] == 422]
+    assert refused and refused[0]["params"] == {"username_chars": 100_000}
+    # a name of the longest length is still checked (and refused as any wrong one)
+    longest = "y" * auth.MAX_NAME
+    r = shared_api.c.post("/api/v1/auth/token", data={"username": longest, "password": "pw-pw"})
+    assert r.status_code == 401 and checked == [longest]
+
+
+def test_an_audit_row_keeps_a_bounded_user(tmp_path) -> None:
+    from app import audit
+    from app.db import Database
+
+    db = Database(tmp_path / "mns.db")
+    try:
+        row = audit.append(db, user="z" * 10_000, role=None, action="POST /x", params={},
+                           status=401, result="refused")  # fmt: skip
+        ok = audit.append(db, user="a" * audit.MAX_USER, role=None, action="POST /x",
+                          params={}, status=401, result="refused")  # fmt: skip
+        users = {r["id"]: r["user"] for r in db.query("SELECT id, user FROM audit")}
+    finally:
+        db.close()
+    assert len(users[row]) == audit.MAX_USER and users[row].endswith("...")
+    assert users[ok] == "a" * audit.MAX_USER  # a name within the bound as it is
+
+
+def test_a_user_added_meanwhile_is_a_conflict_not_a_storage_error(
+    shared_api: Api, monkeypatch
+) -> None:
+    """Review: two ``POST /users`` of one name at once both found it free, and the
+    second insert's UNIQUE error answered 503 ``storage_unavailable``.  Here both checks
+    are made to miss the user the insert then runs into, as the second request's do."""
+    from app import auth
+
+    r = shared_api.post("adm", "/users", {"name": "twin", "role": "observer",
+                                          "password": "a-long-password"})  # fmt: skip
+    assert r.status_code == 201, r.text
+    real, missed = auth.get_user, []
+
+    def stale(db, name):  # the two checks before the insert read the table before it
+        if name == "twin" and len(missed) < 2:
+            missed.append(name)
+            return None
+        return real(db, name)
+
+    monkeypatch.setattr(auth, "get_user", stale)
+    r = shared_api.post("adm", "/users", {"name": "twin", "role": "admin",
+                                          "password": "another-long-password"})  # fmt: skip
+    assert len(missed) == 2  # both checks were passed, as in the race
+    assert r.status_code == 409, r.text
+    assert r.json()["detail"]["code"] == "conflict" and "exists" in r.json()["detail"]["message"]
+    monkeypatch.setattr(auth, "get_user", real)
+    assert real(shared_api.app.state.db, "twin") == User("twin", "observer")  # unchanged
+    row = shared_api.audit(action="/users")[0]
+    assert row["status"] == 409 and row["result"].startswith("refused")  # not left pending
+    # the sequential duplicate: the same answer
+    r = shared_api.post("adm", "/users", {"name": "twin", "role": "admin",
+                                          "password": "another-long-password"})  # fmt: skip
+    assert r.status_code == 409 and r.json()["detail"]["code"] == "conflict"
+
+
+def test_concurrent_adds_of_one_name_one_wins_the_other_conflicts(tmp_path, monkeypatch) -> None:
+    """The same race at the storage level, with threads: exactly one insert wins, every
+    other is :class:`app.auth.NameTaken` (a ValueError), none an sqlite3 error."""
+    import threading
+
+    from app import auth
+    from app.db import Database
+
+    db = Database(tmp_path / "mns.db")
+    barrier = threading.Barrier(4)
+    real = auth.get_user
+    outcomes: list[str] = []
+
+    def add(i: int) -> None:
+        try:
+            auth.add_user(db, "same", "observer", f"password-{i}-long")
+            outcomes.append("added")
+        except auth.NameTaken:
+            outcomes.append("taken")
+        except Exception as exc:  # noqa: BLE001 - what the test looks for
+            outcomes.append(repr(exc))
+
+    waited: set[int] = set()
+
+    def slow_check(d, name):  # all four pass the first check before any inserts
+        found = real(d, name)
+        if threading.get_ident() not in waited:
+            waited.add(threading.get_ident())
+            barrier.wait(30)
+        return found
+
+    monkeypatch.setattr(auth, "get_user", slow_check)
+    try:
+        threads = [threading.Thread(target=add, args=(i,)) for i in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+    finally:
+        db.close()
+    assert sorted(outcomes) == ["added", "taken", "taken", "taken"], outcomes

@@ -125,3 +125,113 @@ def test_hosts_that_are_not_addresses_are_refused(host) -> None:
 
     with pytest.raises(ValueError, match="not an IP address"):
         check_host(host)
+
+
+def _mns(monkeypatch, capsys, data_dir: Path, *argv: str, stdin: str = "") -> tuple[int, str, str]:
+    """``mns ARGV`` in this process with ``MNS_DATA_DIR=data_dir``: (exit, stdout, stderr)."""
+    import io
+
+    from app.cli import main
+
+    monkeypatch.setenv("MNS_DATA_DIR", str(data_dir))
+    monkeypatch.setattr(sys, "stdin", io.StringIO(stdin))
+    capsys.readouterr()
+    try:
+        rc = main(list(argv))
+    except SystemExit as exc:  # argparse
+        rc = int(exc.code or 0)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+USER_COMMANDS = [
+    ("user", "list"),
+    ("user", "list", "--json"),
+    ("user", "passwd", "nurse"),
+    ("user", "add", "nurse", "--role", "observer"),
+]
+
+
+@pytest.mark.parametrize("argv", USER_COMMANDS, ids=lambda a: " ".join(a[1:]))
+def test_user_commands_under_a_file_exit_2_naming_the_data_dir(
+    tmp_path, monkeypatch, capsys, argv
+) -> None:
+    """Review: ``MNS_DATA_DIR=/etc/passwd/x mns user list`` was a NotADirectoryError
+    traceback (exit 1)."""
+    (tmp_path / "a-file").write_text("not a directory\n")
+    data = tmp_path / "a-file" / "x"
+    rc, out, err = _mns(monkeypatch, capsys, data, *argv, stdin="a-long-password\n")
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and out == "", (rc, out, err)
+    assert f"MNS_DATA_DIR {str(data)!r}" in lines[0], lines
+    assert "not a directory" in lines[0].lower(), lines
+    assert "Traceback" not in err
+
+
+@pytest.mark.parametrize("argv", USER_COMMANDS, ids=lambda a: " ".join(a[1:]))
+def test_user_commands_on_a_file_that_is_no_database_exit_2_naming_it(
+    tmp_path, monkeypatch, capsys, argv
+) -> None:
+    """Review: an ``mns.db`` that is not a database was a sqlite3.DatabaseError traceback."""
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "mns.db").write_bytes(b"this is not an SQLite database, just some text\n" * 50)
+    rc, out, err = _mns(monkeypatch, capsys, data, *argv, stdin="a-long-password\n")
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and out == "", (rc, out, err)
+    assert str(data / "mns.db") in lines[0] and "not a database" in lines[0], lines
+
+
+def test_serve_on_a_file_that_is_no_database_exits_2_naming_it(tmp_path) -> None:
+    import socket
+
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "mns.db").write_bytes(b"this is not an SQLite database, just some text\n" * 50)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = str(s.getsockname()[1])
+    p = _serve(tmp_path, "--port", port, env={"MNS_SCENE": "0"})
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(lines) == 1, p.stderr
+    assert str(data / "mns.db") in lines[0] and "not a database" in lines[0], lines
+
+
+@pytest.mark.parametrize(
+    "argv", [("user", "list"), ("user", "passwd", "nurse")], ids=["list", "passwd"]
+)
+def test_user_list_and_passwd_make_no_data_dir(tmp_path, monkeypatch, capsys, argv) -> None:
+    """Only ``user add`` and ``serve`` make the data directory: ``user list`` made it
+    (and an empty mns.db in it) for a mistyped MNS_DATA_DIR and said nothing."""
+    data = tmp_path / "typo" / "data"
+    rc, out, err = _mns(monkeypatch, capsys, data, *argv, stdin="a-long-password\n")
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and out == "", (rc, out, err)
+    assert f"MNS_DATA_DIR {str(data)!r}: does not exist" in lines[0], lines
+    assert not (tmp_path / "typo").exists()
+    # a data dir with no database yet: no users, and none made
+    data.mkdir(parents=True)
+    rc, out, err = _mns(monkeypatch, capsys, data, *argv, stdin="a-long-password\n")
+    if argv[1] == "list":
+        assert rc == 0 and out == "" and err == "", (rc, out, err)
+    else:
+        assert rc == 2 and f"no users in {data}" in err, (rc, err)
+    assert not (data / "mns.db").exists()
+
+
+def test_user_add_of_a_taken_name_and_passwd_of_an_unknown_one_exit_2(
+    tmp_path, monkeypatch, capsys
+) -> None:
+    """CONTRACT.md: a bad argument exits 2 (one line), a failed run 1; a name that is
+    taken (add) or unknown (passwd) is a wrong argument."""
+    data = tmp_path / "data"
+    pw = "a-long-password\n"
+    assert _mns(monkeypatch, capsys, data, "user", "add", "nurse", "--role", "observer",
+                stdin=pw)[0] == 0  # fmt: skip
+    rc, out, err = _mns(monkeypatch, capsys, data, "user", "add", "nurse", "--role", "admin",
+                        stdin=pw)  # fmt: skip
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "'nurse' exists" in err, (rc, err)
+    rc, out, err = _mns(monkeypatch, capsys, data, "user", "passwd", "nobody", stdin=pw)
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "no user 'nobody'" in err, (rc, err)
+    rc, out, err = _mns(monkeypatch, capsys, data, "user", "list", "--json")
+    assert rc == 0 and '"name": "nurse", "role": "observer"' in out, (rc, out, err)

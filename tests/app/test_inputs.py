@@ -214,3 +214,63 @@ def test_the_web_side_caps_the_field_as_the_solver_does() -> None:
     from twin import ik
 
     assert field.MAX_FIELD_T == ik.MAX_FIELD_T
+
+
+def test_an_unexpected_error_is_json_500_and_completes_its_audit_row(
+    shared_api: Api, monkeypatch, caplog
+) -> None:
+    """Review: an exception no handler knew was Starlette's plain-text 500 and left the
+    command's write-ahead row ``pending``; now 500 ``internal`` in the usual shape, the
+    traceback in the log, and the row completed with the outcome not known."""
+    import logging
+
+    from conftest import ORIGIN
+    from fastapi.testclient import TestClient
+
+    from app import auth
+
+    def broken(*a, **kw):
+        raise RuntimeError("a bug in the route")
+
+    c = TestClient(shared_api.app, base_url=ORIGIN, raise_server_exceptions=False)
+    h = shared_api.headers("adm")
+    monkeypatch.setattr(auth, "add_user", broken)
+    body = {"name": "newcomer", "role": "observer", "password": "a-long-password"}
+    with caplog.at_level(logging.ERROR, logger="mns.server"):
+        r = c.post("/api/v1/users", headers=h, json=body)
+    assert r.status_code == 500, r.text
+    assert r.headers["content-type"].startswith("application/json")
+    d = r.json()["detail"]
+    assert d["code"] == "internal" and "RuntimeError" in d["message"], d
+    assert d["outcome_unknown"] is True  # the row was begun: it may have been executed
+    assert "a bug in the route" not in r.text  # the details are the log's
+    logged = [rec for rec in caplog.records if rec.name == "mns.server"]
+    assert logged and logged[0].exc_info and "POST /api/v1/users" in logged[0].getMessage()
+    row = shared_api.audit(action="/users")[0]
+    assert row["status"] == 500 and row["result"].startswith("outcome unknown"), row  # not 0
+    assert str(row["id"]) == r.headers.get("X-Audit-Id")
+    # a read that fails: the same answer, no row (reads are not audited)
+    monkeypatch.setattr(auth, "list_users", broken)
+    r = c.get("/api/v1/users", headers=h)
+    assert r.status_code == 500 and r.json()["detail"]["code"] == "internal", r.text
+    assert "outcome_unknown" not in r.json()["detail"]
+
+
+def test_identify_load_degree_zero_is_refused_as_the_command_line_does(
+    shared_api: Api, capsys
+) -> None:
+    """Review: the route took ``load_degree: 0`` (its bounds were -1..8), answered 202,
+    and the job then failed on the command line's rule (-1, or 1..8)."""
+    from app.cli import main
+
+    r = shared_api.post("svc", "/identify", {"experiment": "friction", "load_degree": 0})
+    assert r.status_code == 422, r.text
+    d = r.json()["detail"]
+    assert d["code"] == "invalid" and "load_degree" in d["message"], d
+    assert "-1" in d["message"] and "1..8" in d["message"], d
+    assert main(["identify", "friction", "--load-degree", "0"]) == 2  # the same rule
+    assert "--load-degree must be -1 or 1..8" in capsys.readouterr().err
+    from app.routes.experiments import IdentifyIn
+
+    for ok in (-1, 1, 8, None):  # what the command line takes is still taken
+        assert IdentifyIn(experiment="friction", load_degree=ok).load_degree == ok

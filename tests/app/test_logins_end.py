@@ -285,8 +285,8 @@ def test_mns_user_passwd(tmp_path) -> None:
         cmd = [sys.executable, "-m", "app.cli", "user", *args]
         return subprocess.run(cmd, input=stdin, capture_output=True, text=True, env=env, cwd=REPO)
 
-    p = mns("passwd", "nurse", stdin="a-long-password\n")
-    assert p.returncode == 1 and "no users" in p.stderr
+    p = mns("passwd", "nurse", stdin="a-long-password\n")  # no data dir: a bad setting
+    assert p.returncode == 2 and "does not exist" in p.stderr
     assert mns("add", "nurse", "--role", "clinician", stdin="a-long-password\n").returncode == 0
     db = Database(tmp_path / "d" / "mns.db")
     gen = auth.login_state(db, "nurse", "x").gen
@@ -302,7 +302,7 @@ def test_mns_user_passwd(tmp_path) -> None:
     finally:
         db.close()
     p = mns("passwd", "nobody", stdin="another-long-password\n")
-    assert p.returncode == 1 and "no user 'nobody'" in p.stderr
+    assert p.returncode == 2 and "no user 'nobody'" in p.stderr  # a wrong argument
     p = mns("passwd", "nurse", stdin="short\n")
     assert p.returncode == 2 and "at least 8" in p.stderr
 

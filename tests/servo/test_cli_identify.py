@@ -144,3 +144,53 @@ def test_a_log_no_estimate_fits_exits_2_with_one_line(capsys, tmp_path, kind, t,
         assert rc == 2 and needle in lines[0], (rc, lines)
     else:  # the estimator's own reason (exit 1), or the fit's failure named (exit 2)
         assert rc in (1, 2) and lines[0].startswith(f"mns identify: error: {kind}"), (rc, lines)
+
+
+_T = [0.0005 * k for k in range(400)]  # a log's time at the servo rate
+
+
+@pytest.mark.parametrize(
+    "kind", ["gain", "compliance", "frequency-response", "stiction", "friction"]
+)
+@pytest.mark.parametrize(
+    "t,needle",
+    [
+        ([0.0] * 400, "t_s does not strictly increase at row 1 (line 3)"),
+        (_T[:200] + [_T[199]] * 200, "t_s does not strictly increase at row 200 (line 202)"),
+        ([-x for x in _T], "t_s does not increase: it goes back at 399"),
+        (_T[:50] + [float("inf")] + _T[51:], "t_s is not finite at row 50 (line 52)"),
+    ],
+    ids=["constant", "stands still", "backwards", "infinite"],
+)
+def test_a_log_whose_time_does_not_increase_exits_2_naming_the_row(
+    capsys, tmp_path, kind, t, needle
+):  # fmt: skip
+    """Review: a log whose ``t_s`` stood still divided by its zero median step
+    (ZeroDivisionError traceback); refused on reading, naming the column and the row."""
+    rc, out, err = run_cli(capsys, kind, "--from-csv", _log(tmp_path / "x.csv", t), "--json")
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and out == "", (rc, out, err)
+    assert lines[0].startswith("mns identify: error: --from-csv: ") and needle in lines[0], lines
+
+
+def test_a_log_of_runs_one_after_another_is_still_read(tmp_path):
+    """A log may hold runs each starting its time again (the frequency response's, one
+    run per frequency): a step back begins a run and is not refused."""
+    import numpy as np
+
+    from servo import identification as ident
+
+    run = 0.0005 * np.arange(1, 300)
+    rec = ident.read_recording_csv(_log(tmp_path / "runs.csv", np.concatenate([run, run])))
+    assert rec.t_s.size == 2 * run.size
+
+
+def test_from_recording_names_what_the_directory_lacks(capsys, tmp_path):
+    """Review: a directory without ``data.f64`` was said not to exist."""
+    (tmp_path / "rec").mkdir()
+    rc, out, err = run_cli(capsys, "friction", "--from-recording", str(tmp_path / "rec"))
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and out == "", (rc, out, err)
+    assert "no data.f64 in it" in lines[0] and "does not exist" not in lines[0], lines
+    rc, out, err = run_cli(capsys, "friction", "--from-recording", str(tmp_path / "nowhere"))
+    assert rc == 2 and "does not exist" in err, err
