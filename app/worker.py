@@ -147,17 +147,29 @@ def read_pose(path: str | Path) -> dict[str, Any] | None:
         return None
     if not isinstance(data.get("latched"), str | None):
         data["latched"] = str(data["latched"])  # latched all the same, in its words
+    if data.get("running") and data.get("latched") is None:
+        data["latched"] = UNCLEAN_END  # (a file of before the flag has none: clean)
     return data
 
 
+#: why a start on a pose left "running" is latched: its live loop never shut down
+UNCLEAN_END = "the console ended without a shutdown (a crash, a kill or a power loss)"
+
+
 def write_pose(
-    path: str | Path, joints: dict[str, Any], time_s: float, latched: str | None = None
+    path: str | Path,
+    joints: dict[str, Any],
+    time_s: float,
+    latched: str | None = None,
+    running: bool = False,
 ) -> None:
     """Atomic and durable: write, fsync, rename.  Raises ValueError for joints that are
     not all finite (an encoder fault reads NaN): the last finite pose stays on disk.
     ``latched``: why a STOP or a fault was latched then (None: not latched); a worker
     started on this file comes up latched for it, so a restart does not clear a latch
-    the lease holder never reset."""
+    the lease holder never reset.  ``running``: written by a live loop while it runs
+    (and at an end that was no shutdown); a start on such a file is latched for
+    :data:`UNCLEAN_END` (:func:`read_pose`)."""
     joints = plain(joints)
     if not _finite_joints(joints):
         raise ValueError(f"not a finite pose: {joints}")
@@ -168,6 +180,7 @@ def write_pose(
         "time_s": float(time_s),
         "utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "latched": None if latched is None else str(latched),
+        "running": bool(running),
     }
     with open(tmp, "w") as f:
         json.dump(doc, f)
@@ -405,10 +418,10 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
 
     unfinite = False  # said once per episode of a pose that is not finite
 
-    def _write(joints: dict, t: float, latched: str | None) -> None:
+    def _write(joints: dict, t: float, latched: str | None, running: bool = True) -> None:
         nonlocal unfinite
         try:
-            write_pose(wc.pose_path, joints, t, latched)
+            write_pose(wc.pose_path, joints, t, latched, running=running)
             unfinite = False
         except ValueError as exc:  # e.g. an encoder reading NaN: keep the last finite pose
             if not unfinite:
@@ -457,12 +470,16 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         job = sup.plan_job(kind, payload)
         return job if job is not None else sup.handle(kind, payload)
 
+    #: how the loop ends: a shutdown from the web side, or its end unseen (the server
+    #: crashed or was killed: the next start is latched, a person looks first)
+    clean = False
     try:
         while True:
             published = False
             while conn.poll(0):
                 msg = conn.recv()
                 if msg[0] == "shutdown":
+                    clean = True
                     return
                 _, cmd_id, kind, payload = msg
                 t0 = time.monotonic()
@@ -553,7 +570,9 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 log.exception("the recording's last chunk could not be taken")
             recorder.stop()
         try:  # the last pose, after any still being written
-            writer.submit(_write, twin.joints(), float(twin.time_s), sup.latched_for())
+            # a shutdown marks the pose clean; any other end leaves it "running", so the
+            # next start is latched (a person looks before anything moves)
+            writer.submit(_write, twin.joints(), float(twin.time_s), sup.latched_for(), not clean)
         except Exception:  # noqa: BLE001
             log.exception("the last pose could not be queued")
         writer.shutdown(wait=True)  # what was queued is written
@@ -574,6 +593,18 @@ class WorkerUnavailable(Exception):
 
 class WorkerRefused(Refused):
     """The live loop's refusal of a command, as the web side receives it."""
+
+
+def _settle(fut: Future, result: Any = None, exc: BaseException | None = None) -> None:
+    """Complete ``fut`` unless it already is: the awaiting request may cancel it at any
+    moment (a 30 s timeout, a closed connection), also between a check and the set."""
+    try:
+        if exc is not None:
+            fut.set_exception(exc)
+        else:
+            fut.set_result(result)
+    except concurrent.futures.InvalidStateError:
+        pass
 
 
 class WorkerClient:
@@ -683,16 +714,22 @@ class WorkerClient:
                 self._on_death()
                 continue
             self._last_msg = time.monotonic()
-            if msg[0] == "state":
-                self._fresh = True
-                self.state = msg[1]
-                if self.on_state is not None:
-                    self.on_state(msg[1])
-            elif msg[0] == "ack":
-                with self._lock:
-                    fut = self._pending.pop(msg[1], None)
-                if fut is not None and not fut.done():
-                    fut.set_result((msg[2], msg[3]))
+            try:
+                self._handle(msg)
+            except Exception:  # noqa: BLE001 - the reader is all the web side hears by
+                log.exception("the live loop's message %r could not be handled", msg[:1])
+
+    def _handle(self, msg: tuple) -> None:
+        if msg[0] == "state":
+            self._fresh = True
+            self.state = msg[1]
+            if self.on_state is not None:
+                self.on_state(msg[1])
+        elif msg[0] == "ack":
+            with self._lock:
+                fut = self._pending.pop(msg[1], None)
+            if fut is not None:
+                _settle(fut, result=(msg[2], msg[3]))
 
     def _on_death(self) -> None:
         t_detect = time.monotonic()
@@ -700,8 +737,7 @@ class WorkerClient:
             self._conn = None
             pending, self._pending = self._pending, {}
         for fut in pending.values():
-            if not fut.done():
-                fut.set_exception(WorkerUnavailable("the live loop stopped", sent=True))
+            _settle(fut, exc=WorkerUnavailable("the live loop stopped", sent=True))
         if self._proc is not None:
             self._proc.join(5)
             if self._proc.is_alive():
@@ -730,7 +766,9 @@ class WorkerClient:
                     for m, js in last["joints"].items()
                 }
                 latched = last.get("stop_latched") and (last.get("latch_reason") or "latched")
-                write_pose(self.wc.pose_path, joints, float(last["time_s"]), latched or None)
+                write_pose(
+                    self.wc.pose_path, joints, float(last["time_s"]), latched or None, running=True
+                )
             except (KeyError, TypeError, ValueError, OSError):
                 log.exception("could not write the last reported pose")
         if last is not None:

@@ -114,3 +114,46 @@ def test_a_command_the_loop_had_when_it_went_silent_is_not_audited_as_refused(
     r = api.post("cli", "/field/target", {"direction": [0.0, 1.0, 0.0]})
     assert r.status_code == 503 and "outcome_unknown" not in r.json()["detail"]
     assert api.audit(action="/field/target", who="cli")[0]["result"].startswith("refused")
+
+
+def test_the_reader_of_the_live_loop_survives_a_cancelled_request_and_a_failing_hook() -> None:
+    """Safety review: an ack for a command whose request had just timed out or been
+    cancelled raised InvalidStateError in the reader thread (the check and the set raced
+    the cancel), and so would any error in the state hook: the reader died, no state or
+    ack arrived again, and no new worker was started (only the reader restarts one)."""
+    import concurrent.futures
+
+    from app.worker import WorkerClient, WorkerConfig
+
+    seen: list[dict] = []
+
+    def hook(state: dict) -> None:
+        seen.append(state)
+        if state.get("bad"):
+            raise RuntimeError("the hub failed")
+
+    client = WorkerClient(WorkerConfig("c", "t", "d", "r", "p"), on_state=hook)
+    cancelled: concurrent.futures.Future = concurrent.futures.Future()
+    later: concurrent.futures.Future = concurrent.futures.Future()
+    client._pending = {1: cancelled, 2: later}
+    # cancelled after the reader's check, before its set: the race, made certain
+    cancelled.done = lambda: False  # type: ignore[method-assign]
+    cancelled.cancel()
+    messages = [
+        ("ack", 1, True, {"n": 1}),
+        ("state", {"bad": True}),
+        ("state", {"mode": "ready"}),
+        ("ack", 2, True, {"n": 2}),
+    ]
+
+    class Conn:
+        def recv(self):
+            if messages:
+                return messages.pop(0)
+            client._closing = True
+            raise EOFError
+
+    client._conn = Conn()  # type: ignore[assignment]
+    client._read_loop()  # returns only once closing: it read every message
+    assert client.state == {"mode": "ready"} and len(seen) == 2
+    assert later.result(timeout=0) == (True, {"n": 2})

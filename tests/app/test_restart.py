@@ -85,6 +85,31 @@ def test_server_restart_comes_up_stopped_where_it_was_and_latched_if_it_was(tmp_
         assert not s["stop_latched"] and s["mode"] in ("stopped", "ready"), s
 
 
+def test_a_start_after_an_end_that_was_no_shutdown_is_latched(tmp_path) -> None:
+    """Safety review: a server that crashed or was killed (or lost power) left a pose the
+    next start took as a clean restart, unlatched.  The live loop's pose says "running"
+    until a shutdown; a start on it is latched, in words, and a reset clears it."""
+    from app.worker import UNCLEAN_END, read_pose
+
+    settings = make_settings(tmp_path / "data")
+    with running_app(settings) as api:
+        deadline = time.monotonic() + 10.0
+        while (running := read_pose(settings.pose_path)) is None and time.monotonic() < deadline:
+            time.sleep(0.05)  # the first pose persisted
+        assert running is not None and running["latched"] == UNCLEAN_END  # while it runs
+        pose = json.loads(settings.pose_path.read_text())
+    assert read_pose(settings.pose_path)["latched"] is None  # a shutdown: clean
+    settings.pose_path.write_text(json.dumps(pose))  # as a kill -9 leaves it
+    with running_app(settings) as api:
+        s = api.state()
+        assert s["stop_latched"] and UNCLEAN_END in s["latch_reason"], s["latch_reason"]
+        assert api.post("cli", "/control/acquire", {}).status_code == 200
+        assert api.post("cli", "/field/target", MOVE).status_code == 423
+        assert api.post("cli", "/reset").status_code == 200
+    with running_app(settings) as api:
+        assert not api.state()["stop_latched"]
+
+
 def test_a_worker_that_cannot_start_fails_the_start_and_closes_the_database(tmp_path) -> None:
     """A live loop that dies at start fails the console's start with the reason, and the
     database it had opened is closed (its writer thread ended, nothing left half-open)."""
