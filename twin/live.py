@@ -968,9 +968,14 @@ class LiveTwin:
         times = np.asarray(plan["times_s"], float)
         pos = np.asarray(plan["joints"], float).reshape(len(times), 6)
         vel = np.asarray(plan["velocities"], float).reshape(len(times), 6)
+        if not (
+            np.all(np.isfinite(times)) and np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))
+        ):
+            raise ValueError("the plan has a value that is not finite: refused")
         moved = max(np.max(np.abs(pos[0] - self.ref_r)), np.max(np.abs(vel[0] - self.ref_v)))
         if moved > 1e-9:
             raise StalePlan("the plan was made for another pose or speed of the machine; replan")
+        self._check_plan(times, pos)
         t0 = self.time_s
         times = times - times[0]
         self.motion = PVTPath(times, pos, vel, t0)
@@ -982,6 +987,24 @@ class LiveTwin:
         }
         self.eta_end = t0 + float(times[-1])
         self._set_mode("moving")
+
+    def _check_plan(self, times: np.ndarray, pos: np.ndarray) -> None:
+        """The last look at a plan before it moves the machine (the planner keeps all of
+        this; a plan from anywhere else is not trusted): times ascending, the PVT points
+        within the soft limits and the zeta-phi bound, no further past either than the
+        start already is (a reset may hold a pose there)."""
+        if np.any(np.diff(times) <= 0.0):
+            raise ValueError("the plan's times do not ascend: refused")
+        over = np.maximum(pos - self.soft_hi, self.soft_lo - pos)
+        floor = np.maximum(over[0], 0.0)
+        if np.any(over > floor + 1e-7):
+            k, i = np.unravel_index(int(np.argmax(over - floor)), over.shape)
+            raise ValueError(f"the plan takes {self._joint_name(int(i))} past its soft limit")
+        zc = ZetaPhiConstraint(self.cfg.manipulator.zeta_phi_bound, 0, 2)
+        for m in (0, 1):
+            ex = pos[:, 3 * m] - zc.zeta_max(pos[:, 3 * m + 2])
+            if np.any(ex > max(float(ex[0]), 0.0) + 1e-7):
+                raise ValueError(f"the plan takes {MANIPULATORS[m]} past the zeta-phi bound")
 
     def move_joints(self, goal: np.ndarray, duration: float | None = None) -> float:
         """Point-to-point move of all six joints to ``goal`` (2, 3) within the velocity and
@@ -1152,6 +1175,14 @@ class LiveTwin:
             rd = amplitude * (dfade * sn + fade * w * cs)
             rdd = amplitude * (ddfade * sn + 2 * dfade * w * cs - fade * w * w * sn)
             commanded = q0 + amplitude * sn
+            # the fade-in's own terms: its peaks reach 1.05 x the plain sine's
+            v_pk, a_pk = float(np.max(np.abs(rd))), float(np.max(np.abs(rdd)))
+            if v_pk > lim.velocity_max or a_pk > lim.acceleration_max:
+                raise ValueError(
+                    f"{joint} sine of {abs(amplitude):.4g} at {frequency:g} Hz, faded in over "
+                    f"its first cycle, peaks at {v_pk:.4g} /s and {a_pk:.4g} /s^2: over its "
+                    f"limits {lim.velocity_max:g} and {lim.acceleration_max:g}"
+                )
         else:
             raise ValueError(f"kind must be 'step' or 'sine'; got {kind!r}")
         if rd[-1] != 0.0:

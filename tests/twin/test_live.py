@@ -457,6 +457,13 @@ def test_experiment_refuses_what_the_limits_forbid(twin):
         twin.start_experiment("sine", "left", "phi", 80 * DEG, frequency=0.5)
     with pytest.raises(ValueError, match="soft limits"):
         twin.start_experiment("step", "left", "theta", 5.0)  # soft limits +-4.71 rad
+    # the plain sine within phi's 12 rad/s^2 (11.86), its fade-in not (12.44): review
+    a_max = twin.cfg.manipulator.joints["phi"].limits.acceleration_max
+    amp = 0.99 * a_max / (2 * math.pi * 2.0) ** 2
+    with pytest.raises(ValueError, match="faded in"):
+        twin.start_experiment("sine", "left", "phi", amp, frequency=2.0)
+    assert twin.mode != "moving"
+    twin.start_experiment("sine", "left", "phi", 0.95 * amp, frequency=2.0)  # 1.05 x fits
 
 
 @pytest.mark.parametrize(
@@ -675,3 +682,31 @@ def test_a_second_fault_during_a_fault_stop_brakes_at_once(suite_cfg, second):
     assert t.escalation is not None and "left phi" in t.escalation
     assert any("(during the fault stop)" in a for a in t.alarms), t.alarms
     assert t.fault_reason == "loop lag 0.150 s exceeds 0.100 s"  # the first cause stands
+
+
+@pytest.mark.parametrize("spoil", ["nan", "limit", "bound", "times"])
+def test_start_plan_refuses_a_plan_that_breaks_what_the_planner_keeps(twin, spoil):
+    """Safety review: start_plan trusted its plan whole (a NaN passed the staleness check
+    as max(nan, x) is x).  The last look: finite, ascending, within the soft limits and
+    the zeta-phi bound; refused as ValueError (the supervisor's 422 ``limit``)."""
+    plan = twin.plan_field([0.0, 1.0, 1.0])
+    joints = np.asarray(plan["joints"], float).reshape(-1, 6)
+    times = np.asarray(plan["times_s"], float)
+    k = joints.shape[0] // 2
+    if spoil == "nan":
+        joints[k, 4] = np.nan
+    elif spoil == "limit":
+        joints[k, 1] = twin.soft_hi[1] + 1e-3
+    elif spoil == "bound":
+        joints[k, 2] = 0.5
+        joints[k, 0] = twin.cfg.manipulator.zeta_phi_bound.zeta_max(0.5) + 1e-4
+    else:
+        times[k] = times[k - 1]
+    bad = {**plan, "joints": joints.tolist(), "times_s": times.tolist()}
+    before = type(twin.motion)
+    with pytest.raises(ValueError, match="refused|soft limit|zeta-phi bound") as e:
+        twin.start_plan(bad)
+    assert not getattr(e.value, "stale", False)
+    assert type(twin.motion) is before and twin.mode != "moving"
+    twin.start_plan(plan)  # the plan as made starts
+    assert twin.mode == "moving"
