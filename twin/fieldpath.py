@@ -5,9 +5,12 @@ Plan
 1. The start field ``B0`` is the field at the point at the current joints.  The path
    turns its direction along the great circle to the goal direction (slerp) in steps of
    at most ``step_rad`` while its magnitude goes linearly from ``|B0|`` to the goal
-   magnitude (never below ``cfg.target.min_field_during_rotation_T`` if both ends are
-   above it).  Each intermediate field is solved by :func:`twin.ik.solve` warm-started
-   from the previous waypoint's joints (no restarts), so the joint path is continuous.
+   magnitude (the waypoints between the ends aimed at least :data:`FLOOR_MARGIN` over
+   ``cfg.target.min_field_during_rotation_T``: both ends are at or above it).  Each
+   intermediate field is solved by :func:`twin.ik.solve` warm-started from the previous
+   waypoint's joints (no restarts), so the joint path is continuous.  For nearly
+   antipodal ends the great circle is a choice (:func:`_slerp`); the path ends at the
+   requested direction either way.
 2. Time parametrization (simple, documented for the PVT planner): all six joints move
    along the waypoint path with one path parameter ``s`` (waypoint index), so they are
    synchronized by construction.  With ``q'`` and ``q''`` the central differences of
@@ -19,13 +22,22 @@ Plan
    velocities are ``q' sdot``.
 3. The waypoints (times, positions, velocities) are what a cubic PVT planner consumes;
    :func:`sample` interpolates them the same way (cubic Hermite) at the servo rate.  If
-   the sampled velocity or acceleration exceeds a limit anywhere, the whole timing is
+   the cubic's velocity or acceleration exceeds a limit anywhere (its exact peaks,
+   :func:`peak_ratios`, at whatever phase the servo samples it), the whole timing is
    stretched uniformly (velocity scales with 1/k, acceleration with 1/k^2) until it fits.
+4. Before a turn is reported planned, its timed path is checked as it will run, with the
+   field model at every servo sample: |B| at least the minimum (the start's own |B| on a
+   ramp from under it, the goal's for the last segment where the IK landed it a rounding
+   under), the direction within ``direction_tolerance_rad`` of the arc, the limits at the
+   exact peaks.  A path whose field dips under the minimum is planned again with a larger
+   margin (:data:`FLOOR_RETRIES`); otherwise it is refused with what failed.
 
 A goal magnitude below the minimum is refused (the turning field would go down with it).
+Start and goal magnitudes are compared with the minimum to :data:`FIELD_RTOL` (a pose
+solved at 60 mT lands at 0.05999999999999994 T: that is at the minimum, not under it).
 If the start field is below the minimum but has a direction (at least ``RAMP_FROM_T``,
-e.g. after a jog), the path first raises it along that direction to the minimum, then
-turns.  If there is no start direction to turn from (at home the two magnets cancel at
+e.g. after a jog), the path first raises it along that direction to over the minimum,
+then turns.  If there is no start direction to turn from (at home the two magnets cancel at
 the target), the plan is the direct joint move to the goal (``arc = False``), checked
 for the clearances along it (a chord between two clear poses need not be clear).
 """
@@ -33,18 +45,29 @@ for the clearances along it (a chord between two clear poses need not be clear).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+from numba import njit
 
-from servo.pvt import ZetaPhiConstraint, hermite_kernel
+from servo.numba_cache import invalidate_on_change
+from servo.pvt import LIMIT_RTOL, ZetaPhiConstraint, hermite_kernel
+from twin import kinematics as _kinematics
+from twin import magnetics as _magnetics
 from twin.config import SuiteConfig
 from twin.ik import FEASIBILITY_TOL, IKResult, clearance, solve, with_nearest_direction
-from twin.kinematics import JOINTS, as_joints
-from twin.magnetics import field_at
+from twin.kinematics import JOINTS, as_joints, pose_kernel
+from twin.magnetics import field_at, field_points_kernel, kernel_arrays
 
 ANTIPODAL_RAD = 1e-3  # ends closer than this to opposite: the circle is a free choice
 ANTIPODAL_TURNS = 8
+#: nearly antipodal ends define their great circle when b1's component perpendicular to
+#: b0 (the sine of its angle from exact opposition) is longer than this: shorter, the
+#: ends are opposite to the precision a field direction is solved to (measured on the
+#: half-turn survey: 1e-9 to 1.6e-8 rad between the request and the start's field), and
+#: a circle chosen by that noise made some half turns 4.8 x as long (1.13 s -> 5.41 s)
+ANTIPODAL_PLANE_RAD = 1e-6
+PLANE_DEFINED = 1e-9  # a cross product shorter than this has no direction
 DIRECT_WAYPOINTS = 41  # circles tried about the start direction for a half turn
 BOUND_PASSES = 12  # rounds of lowering waypoints' zeta until the cubic keeps the bound
 OFFER_FRACTIONS = (0.95, 0.8, 0.6, 0.4)  # of a dead-ended arc, tried as shorter goals in turn
@@ -56,6 +79,16 @@ AT_LIMIT = (1e-3, math.radians(0.5), math.radians(0.5))  # "at a limit": m, rad,
 RAMP_FROM_T = 0.01
 RAMP_STEP_T = 0.004  # |B| added per waypoint of that ramp, T
 RAMP_OVER = 1.05  # the ramp ends this much over the minimum (at most at the goal's |B|)
+#: a start or end |B| this close (relative) under the minimum is at it: rounding (an IK
+#: aimed at 60 mT lands at 0.05999999999999994 T)
+FIELD_RTOL = 1e-9
+#: a turn's waypoints between its ends, and the ramp's end, are aimed at least this much
+#: (relative) over the minimum: the field of the cubic between two waypoints dips under
+#: theirs (measured: up to 2.5 uT at 60 mT, 64 uT at 63 mT), and a plan must not (the
+#: check before it is returned)
+FLOOR_MARGIN = 2e-3
+#: the margins tried in turn when a plan's field dips under the minimum all the same
+FLOOR_RETRIES = (FLOOR_MARGIN, 4 * FLOOR_MARGIN, 16 * FLOOR_MARGIN)
 #: a path's clearances (the magnets from the patient envelope and from each other) are
 #: checked along it every this many seconds: a joint-space chord between two poses clear
 #: of the envelope need not be clear itself (a direct move came 4.2 mm from it, with
@@ -64,6 +97,8 @@ CLEARANCE_DT_S = 0.01
 #: what the cubic between two waypoints, each solved at the envelope's margin, may lose of
 #: it (measured on arcs: up to 0.1 mm of the 10 mm), m
 PATH_CLEARANCE_TOL_M = 0.5e-3
+STRETCH_ROUNDS = 8  # uniform stretches of a timing at most (one fits, to rounding)
+STRETCH_OVER = 1e-9  # a stretch goes this much (relative) past the exact fit
 
 
 @dataclass(frozen=True)
@@ -98,6 +133,11 @@ class FieldPath:
     reachable_magnitude_T : float or None
         When the goal's direction is out of reach at the requested magnitude but one of
         ``cfg.target.field_magnitude_choices_T`` below it reaches it: the largest such.
+    arc_normal : ndarray, shape (3,) or None
+        Unit normal of the plane the field turns in (turning from the start toward the
+        goal is positive about it); None for a direct move.  For nearly antipodal ends
+        the plane is a choice (:func:`_slerp`), and :func:`check_path` measures against
+        it.
     """
 
     success: bool
@@ -111,27 +151,88 @@ class FieldPath:
     goal: IKResult
     reachable_direction: np.ndarray | None = None
     reachable_magnitude_T: float | None = None
+    arc_normal: np.ndarray | None = None
+
+
+def _antipodal_frame(b0: np.ndarray, b1: np.ndarray) -> np.ndarray:
+    """A unit vector perpendicular to ``b0`` for nearly opposite ends: b1's component
+    perpendicular to ``b0`` where it is well defined (the plane of the great circle
+    through both), else one through the world x axis (or y)."""
+    w = b1 - float(b1 @ b0) * b0
+    nw = float(np.linalg.norm(w))
+    if nw > ANTIPODAL_PLANE_RAD:
+        return w / nw
+    ref = np.array([1.0, 0.0, 0.0]) if abs(b0[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(b0, ref)
+    return e1 / np.linalg.norm(e1)
+
+
+def _antipodal_perp(b0: np.ndarray, b1: np.ndarray, turn: float) -> np.ndarray:
+    """The circle's direction out of ``b0`` for nearly opposite ends: the frame of
+    :func:`_antipodal_frame` turned about ``b0`` by ``turn`` (rad)."""
+    e1 = _antipodal_frame(b0, b1)
+    e2 = np.cross(b0, e1)
+    return math.cos(turn) * e1 + math.sin(turn) * e2
+
+
+def _arc_normal(b0: np.ndarray, b1: np.ndarray, turn: float = 0.0) -> np.ndarray | None:
+    """Unit normal of the plane :func:`_slerp` turns in (rotating ``b0`` toward ``b1`` is
+    positive about it), or None for ends that coincide."""
+    c = float(np.clip(b0 @ b1, -1.0, 1.0))
+    om = math.acos(c)
+    if om < 1e-9:
+        return None
+    if math.pi - om < ANTIPODAL_RAD:
+        ax = np.cross(b0, _antipodal_perp(b0, b1, turn))
+    else:
+        ax = np.cross(b0, b1)
+    return ax / np.linalg.norm(ax)
 
 
 def _slerp(b0: np.ndarray, b1: np.ndarray, n: int, turn: float = 0.0) -> np.ndarray:
-    """``n + 1`` unit vectors from ``b0`` to ``b1`` along the great circle, (n+1, 3).
+    """``n + 1`` unit vectors from ``b0`` to ``b1`` along the great circle, (n+1, 3); the
+    last is ``b1`` itself.
 
-    For antipodal ends any great circle joins them: ``turn`` (rad) picks one, turned
-    about ``b0`` from the one through the world x axis (or y)."""
+    For nearly antipodal ends (``pi - omega < ANTIPODAL_RAD``) the circle is a free
+    choice: ``turn`` (rad) turns it about ``b0`` from the great circle through ``b1``
+    (when b1's component perpendicular to ``b0`` is well defined,
+    :data:`ANTIPODAL_PLANE_RAD`; else from the one through the world x axis, or y).
+    ``turn = 0`` is then the exact great circle to ``b1``.  On any other circle ``b0``
+    turned by omega misses ``b1`` by at most 2 (pi - omega) (0.11 deg); that shortfall is
+    taken up linearly along the way, so the path still ends at ``b1`` (review: it ended
+    at the turned end, 0.07-0.115 deg from the request, and the goal's direction error,
+    solved against that end, said 0)."""
     c = float(np.clip(b0 @ b1, -1.0, 1.0))
     om = math.acos(c)
     if om < 1e-9:
         return np.repeat(b0[None], n + 1, axis=0)
     if math.pi - om < ANTIPODAL_RAD:
-        ref = np.array([1.0, 0.0, 0.0]) if abs(b0[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        e1 = np.cross(b0, ref)
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(b0, e1)
-        perp = math.cos(turn) * e1 + math.sin(turn) * e2
+        perp = _antipodal_perp(b0, b1, turn)
         t = np.linspace(0.0, om, n + 1)[:, None]
-        return np.cos(t) * b0 + np.sin(t) * perp
-    t = np.linspace(0.0, 1.0, n + 1)[:, None]
-    return (np.sin((1 - t) * om) * b0 + np.sin(t * om) * b1) / math.sin(om)
+        d = np.cos(t) * b0 + np.sin(t) * perp
+        d = d + (t / om) * (b1 - d[-1])
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+    else:
+        t = np.linspace(0.0, 1.0, n + 1)[:, None]
+        d = (np.sin((1 - t) * om) * b0 + np.sin(t * om) * b1) / math.sin(om)
+    d[0], d[-1] = b0, b1
+    return d
+
+
+def off_arc(u: np.ndarray, b0: np.ndarray, b1: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """Angle (rad) of each unit direction ``u`` (M, 3) out of the arc from ``b0`` to ``b1``
+    in the plane of unit ``normal`` (rotating ``b0`` toward ``b1`` positive about it): out
+    of the plane, or along it beyond the arc's ends, whichever is larger."""
+    out_of_plane = np.abs(np.arcsin(np.clip(u @ normal, -1.0, 1.0)))
+    e2 = np.cross(normal, b0)
+
+    def along(v: np.ndarray) -> np.ndarray:  # angle from b0 about normal, [0, 2 pi)
+        return np.mod(np.arctan2(v @ e2, v @ b0), 2.0 * math.pi)
+
+    om = float(along(b1[None])[0])
+    th = along(u)
+    beyond = np.where(th <= om, 0.0, np.minimum(th - om, 2.0 * math.pi - th))
+    return np.maximum(out_of_plane, beyond)
 
 
 def _limits(cfg: SuiteConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -192,20 +293,63 @@ def time_parametrize(
     V = d1 * sd[:, None]
     V[0] = V[-1] = 0.0
     V = _monotone_slopes(t, Q, V)
-    # stretch uniformly until the cubic interpolation at the servo rate fits the limits
-    # (a uniform stretch scales every slope and secant alike: monotonicity is kept)
-    dt_s = cfg.servo.period_s if servo_dt is None else servo_dt
-    for _ in range(20):
-        _, _, qd, qdd = sample(t, Q.reshape(n, 2, 3), V.reshape(n, 2, 3), dt_s)
-        rv = float(np.max(np.abs(qd.reshape(-1, 6)) / vmax))
-        ra = float(np.max(np.abs(qdd.reshape(-1, 6)) / amax))
+    # stretch uniformly until the cubic interpolation fits the limits everywhere: its
+    # exact peaks (acceleration at the segment ends, velocity at the waypoints or where
+    # the acceleration crosses zero), not samples of it (review: a servo grid from t = 0
+    # missed the peaks at the waypoint times, up to 1.02 x a_max at other phases).  A
+    # uniform stretch scales every slope and secant alike (monotonicity is kept), the
+    # velocities by 1/k and the accelerations by 1/k^2, so one stretch fits up to
+    # rounding; the loop re-checks after every stretch, the last one included
+    del servo_dt  # the check is exact: no sampling period
+    for _ in range(STRETCH_ROUNDS):
+        rv, ra = peak_ratios(t, Q, V, vmax, amax)
         k = max(rv, math.sqrt(ra))
         if k <= 1.0:
             break
-        k *= 1.001
+        k *= 1.0 + STRETCH_OVER
         t = t * k
         V = V / k
+    else:
+        rv, ra = peak_ratios(t, Q, V, vmax, amax)
+        if max(rv, ra) > 1.0:  # never seen: each stretch fits to rounding
+            raise RuntimeError(f"timing does not fit the limits: {rv:.6f} x v, {ra:.6f} x a")
     return t, V.reshape(n, 2, 3)
+
+
+def peak_ratios(
+    times_s: np.ndarray,
+    joints: np.ndarray,
+    velocities: np.ndarray,
+    vmax: np.ndarray,
+    amax: np.ndarray,
+) -> tuple[float, float]:
+    """Exact largest |qd| / v_max and |qdd| / a_max of the cubic Hermite interpolation
+    (:func:`sample`'s) through PVT points, over all joints and times.
+
+    On a segment of length h from (p0, v0) to (p1, v1) the acceleration is linear, so its
+    extremes are at the ends: (6 (p1 - p0) - 2 h (2 v0 + v1)) / h^2 and
+    (-6 (p1 - p0) + 2 h (v0 + 2 v1)) / h^2.  The velocity is quadratic: its extremes are at
+    the ends (the waypoint velocities) or where the acceleration crosses zero inside."""
+    T = np.asarray(times_s, dtype=float)
+    n = len(T)
+    Q = np.asarray(joints, dtype=float).reshape(n, -1)
+    V = np.asarray(velocities, dtype=float).reshape(n, -1)
+    rv = float(np.max(np.abs(V) / vmax))
+    if n < 2:
+        return rv, 0.0
+    h = np.diff(T)[:, None]
+    dp = np.diff(Q, axis=0)
+    v0, v1 = V[:-1], V[1:]
+    a0 = (6.0 * dp - 2.0 * h * (2.0 * v0 + v1)) / h**2
+    a1 = (-6.0 * dp + 2.0 * h * (v0 + 2.0 * v1)) / h**2
+    ra = float(np.max(np.maximum(np.abs(a0), np.abs(a1)) / amax))
+    inside = a0 * a1 < 0.0  # the acceleration crosses zero inside: a velocity extreme
+    if np.any(inside):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tau = np.where(inside, a0 * h / (a0 - a1), 0.0)
+            vs = v0 + a0 * tau + 0.5 * (a1 - a0) / h * tau**2
+        rv = max(rv, float(np.max(np.where(inside, np.abs(vs), 0.0) / vmax)))
+    return rv, ra
 
 
 def time_within_bound(
@@ -335,19 +479,20 @@ def plan_rotation(
     q_cur = as_joints(current)
     goal_direct = solve(cfg, direction, magnitude_T, point_m, current=q_cur,
                         nearest_direction=False)  # fmt: skip
-    b1, mag1, x = goal_direct.direction, goal_direct.magnitude_target_T, goal_direct.point_m
+    mag1, x = goal_direct.magnitude_target_T, goal_direct.point_m
     B0 = field_at(cfg, q_cur, x)
     m0 = float(np.linalg.norm(B0))
     bmin = cfg.target.min_field_during_rotation_T
+    below = m0 < bmin * (1.0 - FIELD_RTOL)  # rounding under the minimum is at it
     if not goal_direct.success and offer:
         weaker = _weaker_choice(cfg, goal_direct, q_cur, step_rad)
         if weaker is not None:  # refused, nothing planned: the start alone
-            return FieldPath(False, goal_direct.reason, m0 >= bmin, np.zeros(1), q_cur[None],
+            return FieldPath(False, goal_direct.reason, not below, np.zeros(1), q_cur[None],
                              np.zeros((1, 2, 3)), B0[None], 0.0, goal_direct, None,
                              weaker)  # fmt: skip
         # the nearest direction at this magnitude (the IK's search, 0.2-0.7 s)
         goal_direct = with_nearest_direction(cfg, goal_direct, q_cur)
-    if mag1 < bmin * (1.0 - 1e-9):
+    if mag1 < bmin * (1.0 - FIELD_RTOL):
         # issue #4: the field never drops below the minimum while it turns; a goal below
         # it would take the turning field down with it
         choices = " or ".join(f"{c * 1e3:.0f}" for c in cfg.target.field_magnitude_choices_T)
@@ -355,13 +500,13 @@ def plan_rotation(
             False,
             f"a navigation field of {mag1 * 1e3:.1f} mT is below the {bmin * 1e3:.0f} mT the "
             f"field keeps while it turns: ask {choices} mT",
-            m0 >= bmin, np.zeros(1), q_cur[None], np.zeros((1, 2, 3)), B0[None], 0.0, goal_direct,
+            not below, np.zeros(1), q_cur[None], np.zeros((1, 2, 3)), B0[None], 0.0, goal_direct,
         )  # fmt: skip
-    if ramp and RAMP_FROM_T <= m0 < bmin and goal_direct.success:
-        ramped = _ramp_then_turn(cfg, q_cur, B0, direction, mag1, x, step_rad, offer)
+    if ramp and below and m0 >= RAMP_FROM_T and goal_direct.success:
+        ramped = _ramp_then_turn(cfg, q_cur, B0, goal_direct, step_rad, offer)
         if ramped is not None:
             return ramped
-    if m0 < bmin:
+    if below:
         # a straight joint-space line, in enough waypoints for the timing to accelerate
         u = np.linspace(0.0, 1.0, DIRECT_WAYPOINTS)[:, None, None]
         t, V, q, excess = time_within_bound(cfg, (1 - u) * q_cur + u * goal_direct.joints)
@@ -376,15 +521,43 @@ def plan_rotation(
             reason + f"; start field {m0 * 1e3:.1f} mT is below {bmin * 1e3:.0f} mT: direct move",
             False, t, q, V, np.array([field_at(cfg, qi, x) for qi in q]), float(t[-1]), goal_direct,
         )  # fmt: skip
+    for margin in FLOOR_RETRIES:
+        path, dipped = _turn(cfg, q_cur, B0, goal_direct, step_rad, offer, margin)
+        if not dipped:
+            break
+    return path
+
+
+def _turn(
+    cfg: SuiteConfig,
+    q_cur: np.ndarray,
+    B0: np.ndarray,
+    goal_direct: IKResult,
+    step_rad: float,
+    offer: bool,
+    margin: float,
+    head: tuple[list, list] | None = None,
+) -> tuple[FieldPath, bool]:
+    """The turn along the great circle from the field ``B0`` (at least the minimum, to
+    :data:`FIELD_RTOL`) at ``q_cur`` to ``goal_direct``'s, its waypoints between the ends
+    aimed ``margin`` (relative) over the minimum at least.  ``head``: the joints and fields
+    of a ramp before it (ending at ``q_cur``), timed with it as one path, its field held
+    to the start's own |B|.  Returns the path and whether it was refused only because
+    its field dipped under the minimum (a larger margin may plan it)."""
+    b1, mag1, x = goal_direct.direction, goal_direct.magnitude_target_T, goal_direct.point_m
+    bmin = cfg.target.min_field_during_rotation_T
+    m0 = float(np.linalg.norm(B0))
     b0 = B0 / m0
     om = math.acos(float(np.clip(b0 @ b1, -1.0, 1.0)))
     n = max(2, math.ceil(om / step_rad))
     mags = np.linspace(m0, mag1, n + 1)
+    mags[1:-1] = np.maximum(mags[1:-1], bmin * (1.0 + margin))
     turns = [0.0]
     if math.pi - om < ANTIPODAL_RAD:
         turns = [2 * math.pi * k / ANTIPODAL_TURNS for k in range(ANTIPODAL_TURNS)]
     # the turn that went furthest: waypoint, its slerp, joints and fields so far, why
     furthest: tuple[int, np.ndarray, list, list, str] | None = None
+    furthest_turn = 0.0
     for turn in turns:
         dirs = _slerp(b0, b1, n, turn)
         qs = [q_cur]
@@ -398,11 +571,13 @@ def plan_rotation(
                 ok, reason = False, f"waypoint {i} of {n}: {res.reason}"
                 if furthest is None or i - 1 > furthest[0]:
                     furthest = (i - 1, dirs, list(qs), list(fields), res.reason)
+                    furthest_turn = turn
                 break
             qs.append(res.joints)
             fields.append(res.field_T)
         if ok:
             break
+    normal = _arc_normal(b0, b1, turn if ok else furthest_turn)
     if ok and not goal_direct.success:
         ok, reason = False, goal_direct.reason
     q = np.stack(qs)
@@ -417,20 +592,106 @@ def plan_rotation(
             if offer:
                 reachable = _furthest_plannable(cfg, q_cur, dirs_k, k, mag1, x, step_rad)
         return FieldPath(False, reason, True, z, q, np.zeros_like(q), np.stack(fields), 0.0, res,
-                         reachable)  # fmt: skip
+                         reachable, arc_normal=normal), False  # fmt: skip
+    # the floor of the field at each waypoint (a segment's is the lower of its ends'): the
+    # minimum, or the start's |B| where that is a rounding under it; the goal's own |B|
+    # (the IK's, within its magnitude tolerance) for the last segment; on a ramp the
+    # start's |B|
+    lo = np.full(n + 1, min(bmin, m0))
+    lo[-1] = min(bmin, float(np.linalg.norm(res.field_T)))
+    if head is not None:
+        q = np.concatenate([np.stack(head[0]), q[1:]])
+        fields = list(head[1]) + fields[1:]
+        lo = np.concatenate([np.full(len(head[0]) - 1, float(np.linalg.norm(head[1][0]))), lo])
+    fields_T = np.stack(fields)
     t, V, q_kept, excess = time_within_bound(cfg, q)
     if excess > FEASIBILITY_TOL:
-        return FieldPath(False, _bound_words(excess), True, t, q_kept, V, np.stack(fields),
-                         float(t[-1]), res)  # fmt: skip
+        return FieldPath(False, _bound_words(excess), True, t, q_kept, V, fields_T,
+                         float(t[-1]), res, arc_normal=normal), False  # fmt: skip
     clear, why = _clear_along(cfg, t, q_kept, V)
     if not clear:
         return FieldPath(False, f"between the waypoints: {why}", True, t, q_kept, V,
-                         np.stack(fields), float(t[-1]), res)  # fmt: skip
-    moved = np.flatnonzero(np.any(q_kept != q, axis=(1, 2)))
-    fields_T = np.stack(fields)
-    for w in moved.tolist():  # the lowered waypoints' field (a few micrometres of zeta)
-        fields_T[w] = field_at(cfg, q_kept[w], x)
-    return FieldPath(ok, reason, True, t, q_kept, V, fields_T, float(t[-1]), res)
+                         fields_T, float(t[-1]), res, arc_normal=normal), False  # fmt: skip
+    for w in np.flatnonzero(np.any(q_kept != q, axis=(1, 2))).tolist():
+        fields_T[w] = field_at(cfg, q_kept[w], x)  # the lowered waypoints' (um of zeta)
+    # the path as the machine runs it, with the model, before it is reported planned:
+    # the field at or over its floor and on the arc at every servo sample, the limits
+    # at the cubic's exact peaks (review: a turn went down to 20 mT and 24 deg off the arc
+    # while it said "ok")
+    failed, dipped = _verify_path(cfg, t, q_kept, V, x, lo, b0, b1, normal)
+    if failed is not None:
+        return FieldPath(False, f"the planned path: {failed}", True, t, q_kept, V, fields_T,
+                         float(t[-1]), res, arc_normal=normal), dipped  # fmt: skip
+    return FieldPath(True, reason, True, t, q_kept, V, fields_T, float(t[-1]), res,
+                     arc_normal=normal), False  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def _fields_kernel(Q, x, base_pos, base_rot, d3, L1, dim, pol, out):  # pragma: no cover
+    """Field (T) at the point ``x`` (1, 3) for each row of joints ``Q`` (M, 2, 3), into
+    ``out`` (M, 3): :func:`twin.magnetics.field_at` over many poses."""
+    P = np.empty((2, 3))
+    RR = np.empty((2, 3, 3))
+    b = np.empty((1, 3))
+    for m in range(Q.shape[0]):
+        for k in range(2):
+            pose_kernel(Q[m, k], base_pos[k], base_rot[k], d3, L1, P[k], RR[k])
+        field_points_kernel(P, RR, dim, pol, x, b)
+        out[m, 0], out[m, 1], out[m, 2] = b[0, 0], b[0, 1], b[0, 2]
+
+
+def fields_along(cfg: SuiteConfig, joints: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """Field (T) at ``point`` (3,) for each pose of ``joints`` (M, 2, 3): (M, 3)."""
+    Q = np.ascontiguousarray(np.asarray(joints, dtype=float).reshape(-1, 2, 3))
+    g, ma = kernel_arrays(cfg)
+    out = np.empty((len(Q), 3))
+    x = np.ascontiguousarray(np.asarray(point, dtype=float).reshape(1, 3))
+    _fields_kernel(Q, x, g.base_pos, g.base_rot, g.d3, g.L1, ma.dim, ma.pol, out)
+    return out
+
+
+def _verify_path(
+    cfg: SuiteConfig,
+    t: np.ndarray,
+    q: np.ndarray,
+    V: np.ndarray,
+    x: np.ndarray,
+    lo: np.ndarray,
+    b0: np.ndarray,
+    b1: np.ndarray,
+    normal: np.ndarray | None,
+) -> tuple[str | None, bool]:
+    """A timed path checked as it will run: at every servo sample |B| at least the floor
+    of its segment (``lo`` per waypoint, a segment's the lower of its ends', to
+    :data:`FIELD_RTOL`) and the field direction within ``direction_tolerance_rad`` of the
+    arc from ``b0`` to ``b1`` (plane ``normal``); the velocity and acceleration limits at
+    the cubic's exact peaks.  Returns (None, False) if it holds, else what failed and
+    whether the failure was the field under its floor alone."""
+    vmax, amax = _limits(cfg)
+    rv, ra = peak_ratios(t, q, V, vmax, amax)
+    if max(rv, ra) > 1.0 + LIMIT_RTOL:
+        words = f"its timing exceeds the limits ({rv:.4f} x velocity, {ra:.4f} x acceleration)"
+        return words, False
+    ts, qs, _, _ = sample(t, q, V, cfg.servo.period_s)
+    B = fields_along(cfg, qs, x)
+    mag = np.linalg.norm(B, axis=1)
+    seg = np.clip(np.searchsorted(t, ts, side="right") - 1, 0, len(t) - 2)
+    floor = np.minimum(lo[seg], lo[seg + 1]) * (1.0 - FIELD_RTOL)
+    u = B / np.maximum(mag, 1e-300)[:, None]
+    if normal is not None:
+        off = off_arc(u, b0, b1, normal)
+    else:  # no turn: the direction stays
+        off = np.arccos(np.clip(u @ b0, -1.0, 1.0))
+    i = int(np.argmax(off))
+    if off[i] > cfg.target.direction_tolerance_rad:
+        return (f"the field would leave the arc by {math.degrees(off[i]):.2f} deg at "
+                f"{ts[i]:.2f} s"), False  # fmt: skip
+    under = mag - floor
+    i = int(np.argmin(under))
+    if under[i] < 0.0:
+        return (f"the field would drop to {mag[i] * 1e3:.3f} mT at {ts[i]:.2f} s, under the "
+                f"{floor[i] * 1e3:.3f} mT it keeps there"), True  # fmt: skip
+    return None, False
 
 
 def _clear_along(cfg: SuiteConfig, t: np.ndarray, q: np.ndarray, V: np.ndarray) -> tuple[bool, str]:
@@ -455,47 +716,45 @@ def _ramp_then_turn(
     cfg: SuiteConfig,
     q_cur: np.ndarray,
     B0: np.ndarray,
-    direction,
-    mag1: float,
-    x: np.ndarray,
+    goal_direct: IKResult,
     step_rad: float,
     offer: bool,
 ) -> FieldPath | None:
     """From a start field weaker than the rotation's minimum but with a direction: raise
-    it along that direction to the minimum (IK waypoints, each from the last), then the
-    turn from there, timed as one path.  None if the ramp does not solve (the caller
+    it along that direction to over the minimum (IK waypoints, each from the last), then
+    the turn from there, timed as one path.  None if the ramp does not solve (the caller
     makes the direct move)."""
     bmin = cfg.target.min_field_during_rotation_T
+    mag1 = goal_direct.magnitude_target_T
     m0 = float(np.linalg.norm(B0))
     b0 = B0 / m0
-    top = min(mag1, RAMP_OVER * bmin)  # a little over: the turn's start is solved to tolerance
-    n = max(2, math.ceil((top - m0) / RAMP_STEP_T))
-    qs, fields = [q_cur], [B0]
-    for mag in np.linspace(m0, top, n + 1)[1:]:
-        res = solve(cfg, b0, float(mag), x, current=qs[-1], restarts=False,
-                    nearest_direction=False)  # fmt: skip
-        if not res.success:
+    for margin in FLOOR_RETRIES:
+        # a little over the minimum (at most at the goal's |B|, but strictly over the
+        # minimum by the margin: review: a 60-63 mT goal aimed the ramp's end at exactly
+        # 60 mT, the IK landed a rounding under it and the turn became a direct move)
+        top = max(min(mag1, RAMP_OVER * bmin), bmin * (1.0 + margin))
+        n = max(2, math.ceil((top - m0) / RAMP_STEP_T))
+        qs, fields = [q_cur], [B0]
+        for mag in np.linspace(m0, top, n + 1)[1:]:
+            res = solve(cfg, b0, float(mag), goal_direct.point_m, current=qs[-1],
+                        restarts=False, nearest_direction=False)  # fmt: skip
+            if not res.success:
+                return None
+            qs.append(res.joints)
+            fields.append(res.field_T)
+        m_top = float(np.linalg.norm(fields[-1]))
+        if m_top < bmin * (1.0 - FIELD_RTOL):  # the IK's magnitude tolerance: not a turn
             return None
-        qs.append(res.joints)
-        fields.append(res.field_T)
-    turn = plan_rotation(cfg, qs[-1], direction, mag1, x, step_rad, offer=offer, ramp=False)
-    if not turn.success:
-        return turn  # what fails is the turn; reported from where the ramp ends
-    q = np.concatenate([np.stack(qs), turn.joints[1:]])
-    fields_T = np.concatenate([np.stack(fields), turn.fields_T[1:]])
-    t, V, q_kept, excess = time_within_bound(cfg, q)
-    if excess > FEASIBILITY_TOL:
-        return FieldPath(False, _bound_words(excess), True, t, q_kept, V, fields_T,
-                         float(t[-1]), turn.goal)  # fmt: skip
-    clear, why = _clear_along(cfg, t, q_kept, V)
-    if not clear:
-        return FieldPath(False, f"between the waypoints: {why}", True, t, q_kept, V, fields_T,
-                         float(t[-1]), turn.goal)  # fmt: skip
-    for w in np.flatnonzero(np.any(q_kept != q, axis=(1, 2))).tolist():
-        fields_T[w] = field_at(cfg, q_kept[w], x)
+        # what fails is the turn; reported from where the ramp ends
+        path, dipped = _turn(cfg, qs[-1], fields[-1], goal_direct, step_rad, offer, margin,
+                             head=(qs, fields))  # fmt: skip
+        if not dipped:
+            break
+    if not path.success:
+        return path
     reason = (f"ok; the start field {m0 * 1e3:.1f} mT is first raised along its direction "
               f"to {top * 1e3:.0f} mT")  # fmt: skip
-    return FieldPath(True, reason, True, t, q_kept, V, fields_T, float(t[-1]), turn.goal)
+    return replace(path, reason=reason)
 
 
 def _dead_end_words(cfg: SuiteConfig, om: float, k: int, n: int, q: np.ndarray, why: str) -> str:
@@ -565,10 +824,12 @@ class PathCheck:
     min_field_T : float
         Smallest |B| over the samples.
     max_off_arc_rad : float
-        Largest angle of the field direction out of the great circle's plane, or beyond
-        its ends.
+        Largest angle of the field direction out of the plane the path turns in
+        (``FieldPath.arc_normal``; without it the ends' plane, or for opposite ends the
+        one through the waypoints), or along it beyond its ends (:func:`off_arc`).
     max_velocity_ratio, max_acceleration_ratio : float
-        Largest |qd| / v_max and |qdd| / a_max over joints and samples.
+        Largest |qd| / v_max and |qdd| / a_max over joints and times: the cubic's exact
+        peaks (:func:`peak_ratios`; samples miss those off their grid).
     zeta_bound_excess_m : float
         Largest zeta - zeta_max(phi) over both manipulators and the samples (<= 0: the
         zeta-phi bound of requirement (vi) holds mid-move).
@@ -592,33 +853,37 @@ def check_path(cfg: SuiteConfig, path: FieldPath, dt: float | None = None) -> Pa
     dt = cfg.servo.period_s if dt is None else dt
     t, q, qd, qdd = sample(path.times_s, path.joints, path.velocities, dt)
     x = path.goal.point_m
-    B = np.array([field_at(cfg, qi, x) for qi in q])
+    B = fields_along(cfg, q, x)
     mag = np.linalg.norm(B, axis=1)
     b0 = path.fields_T[0] / np.linalg.norm(path.fields_T[0])
     b1 = path.fields_T[-1] / np.linalg.norm(path.fields_T[-1])
     u = B / mag[:, None]
-    ax = np.cross(b0, b1)
+    ax = path.arc_normal
+    if ax is None:  # the ends' plane, or for nearly opposite ends the waypoints' one
+        ax = np.cross(b0, b1)
+        if np.linalg.norm(ax) <= PLANE_DEFINED or float(b0 @ b1) < -math.cos(ANTIPODAL_RAD):
+            f = path.fields_T / np.linalg.norm(path.fields_T, axis=1, keepdims=True)
+            c = np.cross(b0, f)
+            ax = c[int(np.argmax(np.linalg.norm(c, axis=1)))]
     off = 0.0
-    if np.linalg.norm(ax) > 1e-9:
-        ax /= np.linalg.norm(ax)
-        out_of_plane = np.abs(np.arcsin(np.clip(u @ ax, -1, 1)))
-        om = math.acos(float(np.clip(b0 @ b1, -1, 1)))
-        proj = u - (u @ ax)[:, None] * ax
-        proj /= np.linalg.norm(proj, axis=1, keepdims=True)
-        a0 = np.arccos(np.clip(proj @ b0, -1, 1))
-        a1 = np.arccos(np.clip(proj @ b1, -1, 1))
-        beyond = np.maximum(0.0, np.maximum(a0, a1) - om)  # outside the arc's ends
-        off = float(np.max(np.maximum(out_of_plane, beyond)))
+    if np.linalg.norm(ax) > PLANE_DEFINED:
+        off = float(np.max(off_arc(u, b0, b1, ax / np.linalg.norm(ax))))
     vmax, amax = _limits(cfg)
     zp = ZetaPhiConstraint(cfg.manipulator.zeta_phi_bound, i_zeta=0, i_phi=2)
     soft = np.array([cfg.manipulator.joints[j].limits.soft for j in JOINTS])  # (3, 2)
+    rv, ra = peak_ratios(path.times_s, path.joints, path.velocities, vmax, amax)
     return PathCheck(
         t,
         B,
         float(np.min(mag)),
         off,
-        float(np.max(np.abs(qd.reshape(-1, 6)) / vmax)),
-        float(np.max(np.abs(qdd.reshape(-1, 6)) / amax)),
+        max(rv, float(np.max(np.abs(qd.reshape(-1, 6)) / vmax))),
+        max(ra, float(np.max(np.abs(qdd.reshape(-1, 6)) / amax))),
         float(np.max(zp.excess(q))),
         float(np.max(np.maximum(soft[:, 0] - q, q - soft[:, 1]))),
     )
+
+
+# numba's cache tracks this file only; the kinematics and the field are compiled into
+# the field kernel
+invalidate_on_change(__name__, [_kinematics.__file__, _magnetics.__file__])

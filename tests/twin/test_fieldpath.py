@@ -228,3 +228,233 @@ def test_a_weak_start_field_is_raised_along_its_direction_before_it_turns(cfg):
     p = plan_rotation(cfg, s.joints, D[46])
     assert p.success, p.reason
     assert _clearance_along(cfg, p) > cfg.envelope.magnet_clearance_m - 0.5e-3
+
+
+def _field_after_reaching_the_minimum(cfg, p):  # type: ignore[no-untyped-def]
+    """|B| at every servo sample from the first at the minimum on (T), and the last."""
+    c = check_path(cfg, p)
+    m = np.linalg.norm(c.field_T, axis=1)
+    bmin = cfg.target.min_field_during_rotation_T
+    i = int(np.argmax(m >= bmin * (1.0 - 1e-9)))
+    assert m[i] >= bmin * (1.0 - 1e-9)
+    return m[i:], c
+
+
+def _assert_on_the_arc_over_the_floor(cfg, p):  # type: ignore[no-untyped-def]
+    assert p.success and p.arc, p.reason
+    m, c = _field_after_reaching_the_minimum(cfg, p)
+    # the floor, or the goal's own |B| (the IK lands it to ~1e-8) where that is under it
+    floor = min(cfg.target.min_field_during_rotation_T, float(m[-1]))
+    assert float(np.min(m)) >= floor * (1.0 - 1e-9), (np.min(m), floor)
+    assert c.max_off_arc_rad <= cfg.target.direction_tolerance_rad, math.degrees(c.max_off_arc_rad)
+
+
+def test_a_ramp_to_a_goal_just_over_the_minimum_keeps_the_floor_and_the_arc(cfg):
+    """Review (HAZARD): from 30 mT to a 60 mT goal the ramp was aimed at exactly 60 mT,
+    its last waypoint landed at 0.05999999999999994 T, the turn from there took the
+    direct joint move (arc False) and the ramp-and-turn reported success, arc True:
+    the field went down to 23.5 mT and 23.9 deg off the arc."""
+    r = solve(cfg, [0.0187, 0.7429, 0.6691], 0.03)
+    assert r.success
+    p = plan_rotation(cfg, r.joints, [-0.6443, -0.3762, -0.6659], 0.06)
+    assert "first raised along its direction" in p.reason, p.reason
+    _assert_on_the_arc_over_the_floor(cfg, p)
+
+
+def test_a_start_solved_at_the_minimum_a_rounding_under_it_turns_along_the_arc(cfg):
+    """Review: a start solved at 60 mT landed at 0.059999999999987265 T; compared exactly
+    it was "below the minimum", and the plan went 24.7 mT and 51.8 deg off the arc."""
+    d0 = [0.018681436816318283, 0.742906754880426, 0.669134184952101]
+    d1 = [-0.6442915638816851, -0.3762033705437209, -0.6658523895747738]
+    r = solve(cfg, d0, 0.06)
+    assert r.success and 0.06 * (1 - 1e-9) < r.magnitude_T < 0.06
+    p = plan_rotation(cfg, r.joints, d1, 0.06)
+    _assert_on_the_arc_over_the_floor(cfg, p)
+    assert "raised" not in p.reason  # the start is at the minimum: the turn itself
+
+
+def test_a_path_whose_field_dips_or_leaves_the_arc_is_refused(cfg, monkeypatch):
+    """The plan checks its own path with the model before it says "ok": waypoints that
+    land under the minimum (here every turn waypoint solved 5 % weaker), or directions
+    that leave the great circle (here a 5 deg bump), are refused, not reported planned."""
+    import twin.fieldpath as fp
+
+    start = solve(cfg, [0.0, 1.0, 0.0], 0.062)
+    real_solve = fp.solve
+
+    def weaker(cfg_, d, mag=None, *a, **k):  # type: ignore[no-untyped-def]
+        if k.get("restarts") is False:  # the waypoints, not the goal's own solve
+            mag = 0.95 * mag
+        return real_solve(cfg_, d, mag, *a, **k)
+
+    with monkeypatch.context() as m:
+        m.setattr(fp, "solve", weaker)
+        p = plan_rotation(cfg, start.joints, [0.0, 0.0, 1.0], 0.062)
+    assert not p.success and "the field would drop to" in p.reason, p.reason
+
+    real_slerp = fp._slerp
+
+    def bumped(b0, b1, n, turn=0.0):  # type: ignore[no-untyped-def]
+        d = real_slerp(b0, b1, n, turn)
+        ax = np.cross(d[0], d[n // 2])
+        ax /= np.linalg.norm(ax)
+        bump = np.sin(np.linspace(0.0, math.pi, n + 1))[:, None] * math.radians(5.0)
+        d = np.cos(bump) * d + np.sin(bump) * ax
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    with monkeypatch.context() as m:
+        m.setattr(fp, "_slerp", bumped)
+        p = plan_rotation(cfg, start.joints, [0.0, 0.0, 1.0], 0.062)
+    assert not p.success and "leave the arc" in p.reason, p.reason
+
+
+def _offset_grid_peaks(cfg, p, phases=10):  # type: ignore[no-untyped-def]
+    """Largest |qd| / v_max and |qdd| / a_max of the path's cubic sampled at the servo
+    period from several phases (the live twin's seam stop shifts the ticks)."""
+    from servo.pvt import hermite_kernel
+    from twin.fieldpath import _limits
+
+    vmax, amax = _limits(cfg)
+    T = p.times_s
+    Q = p.joints.reshape(len(T), 6).copy()
+    V = p.velocities.reshape(len(T), 6).copy()
+    dt = cfg.servo.period_s
+    rv = ra = 0.0
+    for off in np.linspace(0.0, dt, phases + 1)[:-1]:
+        t = np.arange(off, T[-1], dt)
+        r, rd, rdd = (np.empty((t.size, 6)) for _ in range(3))
+        hermite_kernel(T, Q, V, t, r, rd, rdd)
+        rv = max(rv, float(np.max(np.abs(rd) / vmax)))
+        ra = max(ra, float(np.max(np.abs(rdd) / amax)))
+    return rv, ra
+
+
+def test_accelerations_keep_the_limits_at_every_phase_of_the_servo_grid(cfg):
+    """Review: the stretch checked the cubic on the servo grid from t = 0 only; its
+    acceleration peaks at the waypoint times, off that grid, and at other phases (the
+    live twin puts a seam stop first) it reached 1.0158 x a_max in this chain."""
+    rng = np.random.default_rng(5)
+    q = solve(cfg, [0, 1, 0], 0.08).joints
+    worst = 0.0
+    for _ in range(5):
+        d = rng.normal(size=3)
+        p = plan_rotation(cfg, q, d / np.linalg.norm(d), 0.08, offer=False)
+        if not p.success:
+            continue
+        rv, ra = _offset_grid_peaks(cfg, p)
+        worst = max(worst, ra)
+        assert rv <= 1.0 + 1e-9 and ra <= 1.0 + 1e-9, (rv, ra)
+        c = check_path(cfg, p)  # reports the exact peaks
+        assert c.max_acceleration_ratio >= ra - 1e-12 and c.max_acceleration_ratio <= 1.0 + 1e-9
+        q = p.joints[-1]
+    assert worst > 0.99  # the chain does run at the limit
+
+
+def test_time_parametrize_fits_the_peaks_whatever_the_check_period(cfg):
+    """The timing's limits hold at the cubic's peaks (acceleration at the segment ends,
+    velocity where the acceleration crosses zero), not at samples of it: with a coarse
+    check period of 20 ms the sampled stretch left 1.096 x a_max on this path (1.016 x
+    at 5 ms)."""
+    from twin.fieldpath import _limits, time_parametrize
+
+    vmax, amax = _limits(cfg)
+    s = np.linspace(0.0, 3.0, 60)[:, None] * np.arange(1, 7)[None] + np.arange(6)
+    Q = np.sin(s).reshape(60, 2, 3) * np.array([0.05, 1.0, 0.5])
+    for servo_dt in (0.02, 0.005, None):
+        t, V = time_parametrize(cfg, Q, servo_dt)
+        _, _, qd, qdd = sample(t, Q, V, 1e-5)  # finely: the peaks to 1e-4
+        rv = float(np.max(np.abs(qd.reshape(-1, 6)) / vmax))
+        ra = float(np.max(np.abs(qdd.reshape(-1, 6)) / amax))
+        assert rv <= 1.0 + 1e-9 and ra <= 1.0 + 1e-9, (servo_dt, rv, ra)
+        assert max(rv, ra) > 0.999  # and at the limit: not stretched further than needed
+
+
+def test_peak_ratios_are_the_cubics_exact_peaks():
+    from twin.fieldpath import peak_ratios
+
+    rng = np.random.default_rng(4)
+    T = np.array([0.0, 0.3, 0.5, 1.1])
+    Q = rng.normal(size=(4, 2, 3))
+    V = rng.normal(size=(4, 2, 3))
+    rv, ra = peak_ratios(T, Q, V, np.ones(6), np.ones(6))
+    _, _, qd, qdd = sample(T, Q, V, 1e-5)
+    assert rv == pytest.approx(float(np.max(np.abs(qd))), rel=1e-8)
+    assert ra == pytest.approx(float(np.max(np.abs(qdd))), rel=1e-4)
+    assert rv >= float(np.max(np.abs(qd))) and ra >= float(np.max(np.abs(qdd)))
+
+
+def test_a_nearly_antipodal_turn_ends_at_the_requested_direction(cfg):
+    """Review: for ends within 1e-3 rad of opposite the path turned the start by omega
+    toward a perpendicular through the world x axis and never used the goal: it ended up
+    to 2 (pi - omega) (0.1 deg) from the request, while the goal's direction error,
+    solved against that end, said 0."""
+    from twin.fieldpath import _slerp
+    from twin.magnetics import field_at
+
+    s = solve(cfg, [0.0, 1.0, 0.0], 0.08)
+    B0 = field_at(cfg, s.joints, s.point_m)
+    b0 = B0 / np.linalg.norm(B0)
+    e = np.cross(b0, [1.0, 0.0, 0.0])
+    e /= np.linalg.norm(e)
+    f = np.cross(b0, e)
+    gap = 9e-4
+    b1 = -math.cos(gap) * b0 + math.sin(gap) * (math.cos(2.5) * e + math.sin(2.5) * f)
+    p = plan_rotation(cfg, s.joints, b1, 0.08, offer=False)
+    assert p.success, p.reason
+    end = p.fields_T[-1] / np.linalg.norm(p.fields_T[-1])
+    err = math.acos(float(np.clip(end @ b1, -1.0, 1.0)))
+    assert err <= p.goal.direction_error_rad + 1e-9, (math.degrees(err), p.goal.direction_error_rad)
+    assert err < 1e-6, math.degrees(err)  # the IK lands the request itself
+    c = check_path(cfg, p)
+    assert c.max_off_arc_rad <= cfg.target.direction_tolerance_rad
+    # the slerp: ends at b1, and its first circle is the great circle through both ends
+    for turn in (0.0, 1.0):
+        d = _slerp(b0, b1, 180, turn)
+        np.testing.assert_array_equal(d[-1], b1)
+        np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, rtol=1e-12)
+        assert np.max(np.degrees(np.arccos(np.clip(np.sum(d[1:] * d[:-1], 1), -1, 1)))) < 1.01
+    d = _slerp(b0, b1, 180, 0.0)
+    assert np.max(np.abs(d @ p.arc_normal)) < 1e-12
+    assert np.max(np.abs(np.linalg.det(np.stack([np.repeat(b0[None], 181, 0), np.repeat(
+        b1[None], 181, 0), d], axis=1)))) < 1e-12  # fmt: skip
+
+
+def test_check_path_measures_an_exactly_antipodal_turn_against_its_plane(cfg, monkeypatch):
+    """Review: for exactly opposite ends (|b0 x b1| <= 1e-9) check_path never measured
+    the off-arc angle: a half turn bent 5 deg out of its circle read 0.  It measures
+    against the plane the path turns in (``FieldPath.arc_normal``), and the plan refuses
+    the bent path."""
+    import dataclasses
+
+    import twin.fieldpath as fp
+    from twin.magnetics import field_at
+
+    s = solve(cfg, [0.0, 1.0, 0.0], 0.08)
+    B0 = field_at(cfg, s.joints, s.point_m)
+    b1 = -B0 / np.linalg.norm(B0)
+    p = plan_rotation(cfg, s.joints, b1, 0.08, offer=False)
+    assert p.success and np.linalg.norm(np.cross(p.goal.direction, B0)) <= 1e-9 * np.linalg.norm(B0)
+    c = check_path(cfg, p)
+    assert 0.0 < c.max_off_arc_rad <= cfg.target.direction_tolerance_rad  # measured
+    # against the wrong plane (turned 90 deg about the start) the path is far off it
+    n = p.arc_normal
+    assert n is not None
+    wrong = np.cross(B0 / np.linalg.norm(B0), n)
+    assert check_path(cfg, dataclasses.replace(p, arc_normal=wrong)).max_off_arc_rad > 1.0
+    # without the plane, the one the waypoints turn in
+    assert check_path(cfg, dataclasses.replace(p, arc_normal=None)).max_off_arc_rad < 1e-3
+
+    real_slerp = fp._slerp
+
+    def bumped(b0, b1_, n_, turn=0.0):  # type: ignore[no-untyped-def]
+        d = real_slerp(b0, b1_, n_, turn)
+        ax = np.cross(d[0], d[n_ // 2])
+        ax /= np.linalg.norm(ax)
+        bump = np.sin(np.linspace(0.0, math.pi, n_ + 1))[:, None] * math.radians(5.0)
+        d = np.cos(bump) * d + np.sin(bump) * ax
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    monkeypatch.setattr(fp, "_slerp", bumped)
+    bent = plan_rotation(cfg, s.joints, b1, 0.08, offer=False)
+    assert not bent.success and "leave the arc" in bent.reason, bent.reason
+    assert check_path(cfg, bent).max_off_arc_rad > math.radians(4.0)
