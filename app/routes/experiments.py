@@ -8,11 +8,8 @@ lease and runs on the live loop under the supervisor.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import functools
 import math
-import os
-import tempfile
 import time
 from typing import Annotated, Any, Literal
 
@@ -300,17 +297,6 @@ async def _follow_live_identify(worker, job, duration_s: float, argv: list[str],
     job.finished_utc = time.strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
-def _export_csv(db, rec_id: str) -> str:
-    path = recordings.get_path(db, rec_id)
-    if path is None:
-        raise ApiError(422, "invalid", f"no recording {rec_id!r}")
-    fd, out = tempfile.mkstemp(prefix="mns-rec-", suffix=".csv")
-    with os.fdopen(fd, "wb") as f:
-        for block in recordings.iter_csv(path):
-            f.write(block)
-    return out
-
-
 @router.post(
     "/experiments",
     status_code=202,
@@ -378,17 +364,13 @@ async def identify(
         await au.ok(params, {"job": job.id, "live": True, "recording": started["recording"]},
                     status=202)  # fmt: skip
         return job_out(job)
-    cleanup: list[str] = []
     if body.from_recording:
-        csv = await run_in_threadpool(_export_csv, db, body.from_recording)
-        cleanup.append(csv)
-        argv += ["--from-csv", csv]
-    try:
-        job = jobs.submit("identify", user.name, argv, cleanup)
-    except BaseException:  # refused (busy): the exported log is nobody's
-        for path in cleanup:
-            with contextlib.suppress(OSError):
-                os.unlink(path)
-        raise
+        # its float64 rows, read in the job (as the live path reads them): a CSV export
+        # of the whole session ran in the request, gigabytes of text for an hour's
+        path = await run_in_threadpool(recordings.get_path, db, body.from_recording)
+        if path is None:
+            raise ApiError(422, "invalid", f"no recording {body.from_recording!r}")
+        argv += ["--from-recording", str(path)]
+    job = jobs.submit("identify", user.name, argv)
     await au.ok(params, {"job": job.id}, status=202)
     return job_out(job)

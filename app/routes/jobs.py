@@ -34,6 +34,11 @@ from app.routes.models import errors
 router = APIRouter(tags=["jobs"])
 
 MAX_QUEUED = 4
+#: a finished job is kept this long for its poll, s, and at most KEEP_MAX of them (the
+#: oldest go first): a result can be tens of MB (a long sine at the servo rate), and the
+#: web process lives for months
+KEEP_S = 3600.0
+KEEP_MAX = 50
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -90,13 +95,34 @@ class JobManager:
     def __init__(self, timeout_s: float) -> None:
         self.timeout_s = timeout_s
         self.jobs: dict[str, Job] = {}
+        #: when each finished job was first seen finished (monotonic s)
+        self._finished: dict[str, float] = {}
         self._q: queue.Queue[Job | None] = queue.Queue()
         self._thread = threading.Thread(target=self._run, name="mns-jobs", daemon=True)
         self._thread.start()
 
+    def purge(self, now: float | None = None) -> None:
+        """Forget finished jobs older than :data:`KEEP_S`, and the oldest past
+        :data:`KEEP_MAX`; running and queued ones stay."""
+        now = time.monotonic() if now is None else now
+        for job_id, job in list(self.jobs.items()):
+            if job.status in ("done", "failed"):
+                self._finished.setdefault(job_id, now)
+        old = sorted(self._finished, key=self._finished.__getitem__)
+        drop = [j for j in old if now - self._finished[j] > KEEP_S]
+        drop += [j for j in old if j not in drop][: max(0, len(old) - len(drop) - KEEP_MAX)]
+        for job_id in drop:
+            self.jobs.pop(job_id, None)
+            self._finished.pop(job_id, None)
+
+    def get(self, job_id: str) -> Job | None:
+        self.purge()
+        return self.jobs.get(job_id)
+
     def submit(
         self, kind: str, user: str, argv: list[str], cleanup: list[str] | None = None
     ) -> Job:
+        self.purge()
         if self._q.qsize() >= MAX_QUEUED:
             raise ApiError(429, "busy", f"{MAX_QUEUED} jobs are waiting; try again later")
         job = Job(secrets.token_hex(8), kind, user, argv, cleanup=cleanup or [])
@@ -106,6 +132,7 @@ class JobManager:
 
     def track(self, kind: str, user: str) -> Job:
         """A job that something else runs (a live experiment followed by the web side)."""
+        self.purge()
         job = Job(secrets.token_hex(8), kind, user, [], cleanup=[])
         job.status = "running"
         self.jobs[job.id] = job
@@ -160,7 +187,9 @@ Jobs = Annotated[JobManager, Depends(get_jobs)]
 
 @router.get("/jobs/{job_id}", response_model=JobOut, responses=errors(401, 403, 404))
 async def get_job(job_id: str, user: ServiceOrAdmin, jobs: Jobs) -> JobOut:
-    job = jobs.jobs.get(job_id)
+    job = jobs.get(job_id)
     if job is None:
-        raise ApiError(404, "not_found", f"no job {job_id!r}")
+        raise ApiError(
+            404, "not_found", f"no job {job_id!r} (a finished job is kept {KEEP_S / 60:.0f} min)"
+        )
     return job_out(job)

@@ -274,3 +274,28 @@ def test_identify_load_degree_zero_is_refused_as_the_command_line_does(
 
     for ok in (-1, 1, 8, None):  # what the command line takes is still taken
         assert IdentifyIn(experiment="friction", load_degree=ok).load_degree == ok
+
+
+def test_finished_jobs_are_forgotten_after_a_while_and_past_a_count() -> None:
+    """Review: finished jobs (their results tens of MB for a long sine at the servo rate)
+    were kept for the life of the web process."""
+    import time as _time
+
+    from app.routes.jobs import KEEP_MAX, KEEP_S, JobManager
+
+    jm = JobManager(timeout_s=1.0)
+    try:
+        running = jm.track("experiment", "svc")
+        done = [jm.track("experiment", "svc") for _ in range(KEEP_MAX + 5)]
+        for j in done:
+            j.status = "done"
+        now = _time.monotonic()
+        jm.purge(now)
+        assert running.id in jm.jobs
+        assert sum(j.id in jm.jobs for j in done) == KEEP_MAX  # the oldest past the count
+        assert all(j.id in jm.jobs for j in done[-KEEP_MAX:])
+        jm.purge(now + KEEP_S + 1.0)
+        assert not any(j.id in jm.jobs for j in done)  # and every one after KEEP_S
+        assert jm.get(running.id) is running  # a running job is never forgotten
+    finally:
+        jm.close()

@@ -106,8 +106,9 @@ def test_live_pid_is_refused_with_a_reason(live_api):
 def test_live_friction_identification_and_its_recording_agree(live_api):
     """Issue 7 must-show 4 through the API: the live loop runs the large sines under the
     supervisor, the job estimates from the session's recording (its float64 rows); the
-    same recording's CSV, identified with "from_recording" and the answer's window, gives
-    the same values."""
+    same recording identified again with "from_recording" and the answer's window (a job
+    of the simulated side, reading the recording's rows itself) gives the same values.
+    (The CSV of a recording against its rows: tests/app/test_live_identification.py.)"""
     api = live_api
     assert api.post("svc", "/control/acquire", json={}).status_code == 200
     with Heartbeats(api, "svc"):
@@ -125,11 +126,11 @@ def test_live_friction_identification_and_its_recording_agree(live_api):
                 "load_degree": res["live"]["load_degree"]}  # fmt: skip
         r = api.post("svc", "/identify", json=body)
         assert r.status_code == 202, r.text
-        csv = _job(api, "svc", r.json()["id"], 90)
+        again = _job(api, "svc", r.json()["id"], 90)
     api.post("svc", "/control/release", json={})
-    assert csv["status"] == "done", csv
-    c = csv["result"]
-    assert c["source"] == "csv"
+    assert again["status"] == "done", again
+    c = again["result"]
+    assert c["source"] == "recording"
     for d in ("positive", "negative"):
         assert c["coulomb_pct"][d] == pytest.approx(res["coulomb_pct"][d], rel=1e-4)
         assert c["viscous_pct_at_rated_speed"][d] == pytest.approx(
