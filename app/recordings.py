@@ -30,7 +30,7 @@ from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Executor
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -372,21 +372,35 @@ def last_time_s(path: Path) -> float | None:
     return float(row[0]) if row.size == len(COLUMNS) else None
 
 
+def _read_rows(f: BinaryIO, start: int, count: int) -> np.ndarray:
+    """Rows ``start`` .. ``start + count`` (fewer if the file ends sooner), read, not
+    mapped: the recorder cuts a short write back to its last whole row, and a mapped
+    page past a file's new end is SIGBUS, the whole server gone."""
+    width = 8 * len(COLUMNS)
+    f.seek(start * width)
+    raw = f.read(count * width)
+    n = len(raw) // width
+    return np.frombuffer(raw[: n * width], dtype=np.float64).reshape(n, len(COLUMNS))
+
+
 def read_recording(path: Path):  # -> servo.identification.Recording
     """A recording's rows at full precision (the float64 the loop wrote), for the
     estimators: the same columns as its CSV."""
     from servo.identification import recording_from_columns  # noqa: PLC0415
 
-    rows = _rows(path)
-    data = np.memmap(path / DATA_FILE, dtype=np.float64, mode="r", shape=(rows, len(COLUMNS)))
-    return recording_from_columns(COLUMNS, np.array(data), str(path))
+    with open(path / DATA_FILE, "rb") as f:
+        data = _read_rows(f, 0, _rows(path))
+    return recording_from_columns(COLUMNS, data.copy(), str(path))
 
 
 def _duration(path: Path, rows: int) -> float | None:
     if rows == 0:
         return None
-    data = np.memmap(path / DATA_FILE, dtype=np.float64, mode="r", shape=(rows, len(COLUMNS)))
-    return float(data[-1, 0] - data[0, 0])
+    with open(path / DATA_FILE, "rb") as f:
+        first, last = _read_rows(f, 0, 1), _read_rows(f, rows - 1, 1)
+    if first.shape[0] == 0 or last.shape[0] == 0:
+        return None
+    return float(last[0, 0] - first[0, 0])
 
 
 def list_recordings(db: Database, limit: int = 100, before: str | None = None) -> list[dict]:
@@ -431,11 +445,17 @@ def iter_csv(path: Path, decimate: int = 1, block_rows: int = 20000) -> Iterator
     n = _rows(path)
     if n == 0:
         return
-    data = np.memmap(path / DATA_FILE, dtype=np.float64, mode="r", shape=(n, len(COLUMNS)))
     step = block_rows - block_rows % decimate or decimate
-    for start in range(0, n, step):
-        block = np.asarray(data[start : start + step : decimate])
-        buf = io.StringIO()
-        # t_s to the microsecond also after weeks of uptime (%.10g is 1 ms at 1e6 s)
-        np.savetxt(buf, block, fmt=_CSV_FMT, delimiter=",")
-        yield buf.getvalue().encode()
+    with open(path / DATA_FILE, "rb") as f:
+        for start in range(0, n, step):
+            rows = _read_rows(f, start, min(step, n - start))
+            if rows.shape[0] == 0:
+                return  # cut back meanwhile: the rows that stand are served
+            yield _csv_block(rows[::decimate])
+
+
+def _csv_block(block: np.ndarray) -> bytes:
+    buf = io.StringIO()
+    # t_s to the microsecond also after weeks of uptime (%.10g is 1 ms at 1e6 s)
+    np.savetxt(buf, block, fmt=_CSV_FMT, delimiter=",")
+    return buf.getvalue().encode()

@@ -6,6 +6,7 @@ import csv
 import io
 import threading
 
+import pytest
 from conftest import Api
 
 from app.recordings import Recorder
@@ -323,3 +324,30 @@ def test_the_free_space_is_looked_at_once_a_period(tmp_path) -> None:
     assert "less than 2 GiB free" in rec.errors[0]
     rec.stop()
     db.close()
+
+
+def test_a_recording_cut_back_while_served_is_served_to_its_new_end(tmp_path) -> None:
+    """Review: the CSV was served from a memory map of the rows counted when the request
+    came; a short write cut back meanwhile (a full disk) left mapped pages past the
+    file's end, and reading one is SIGBUS: the whole server gone.  Read, not mapped: the
+    rows that stand are served."""
+    import numpy as np
+
+    from app import recordings as R
+
+    d = tmp_path / "rec"
+    d.mkdir()
+    width = len(R.COLUMNS)
+    rows = np.arange(50000 * width, dtype=np.float64).reshape(50000, width)
+    rows[:, 0] = np.arange(50000) * 5e-4
+    (d / R.DATA_FILE).write_bytes(rows.tobytes())
+    blocks = R.iter_csv(d, block_rows=20000)
+    header = next(blocks).decode()
+    first = next(blocks).decode().splitlines()
+    with open(d / R.DATA_FILE, "r+b") as f:  # cut back to 30000 rows meanwhile
+        f.truncate(30000 * width * 8)
+    rest = [b.decode() for b in blocks]
+    lines = first + [ln for b in rest for ln in b.splitlines()]
+    assert header.startswith("t_s,") and len(lines) == 30000
+    assert float(lines[-1].split(",")[0]) == pytest.approx(rows[29999, 0], rel=1e-12)
+    assert R.read_recording(d) is not None and R._duration(d, R._rows(d)) == rows[29999, 0]
