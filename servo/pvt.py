@@ -215,6 +215,16 @@ def _knots(t_start: float, t_end: float, breaks: FloatArray, period: float) -> F
     return kept
 
 
+#: the longest move or jog hold a planner makes, s (an hour: a PVT table of that length
+#: at the servo rate is already 7.2 M knots)
+MAX_MOVE_S = 3600.0
+
+
+def _finite_time(t: float, what: str) -> None:
+    if not math.isfinite(t):
+        raise ValueError(f"{what} must be a finite time, s; got {t!r}")
+
+
 # --------------------------------------------------------------------------------------
 # References
 # --------------------------------------------------------------------------------------
@@ -687,6 +697,9 @@ class Planner:
         self.check_position(g, "goal")
         Ta, Tc, Tmin = self._line_law(a0, g)
         T = Tmin if move_time is None else float(move_time)
+        _finite_time(t0, "t0")
+        if move_time is not None and not (math.isfinite(T) and T <= MAX_MOVE_S):
+            raise ValueError(f"move_time must be finite and at most {MAX_MOVE_S:g} s; got {T}")
         if move_time is not None and not T >= Tmin * (1 - 1e-12):
             raise ValueError(
                 f"move_time must be >= {Tmin:.6g} s, the fastest the joint limits allow; got {T}"
@@ -749,6 +762,7 @@ class Planner:
         """
         g = self._vec(goal, "goal")
         self.check_position(g, "goal")
+        _finite_time(t_now, "t_now")  # a NaN here bisected for ever
         q0, v0 = ref.state(t_now)
         if np.all(v0 == 0.0):
             return _relabel(self.move(q0, g, t_now, move_time), "replan")
@@ -851,6 +865,13 @@ class Planner:
         """
         q = self._vec(q0, "q0")
         v = self._vec(v0, "v0")
+        _finite_time(t0, "t0")
+        if not (isinstance(joint, int | np.integer) and 0 <= joint < self.n):
+            raise ValueError(f"joint must be an index 0..{self.n - 1}; got {joint!r}")
+        if not (math.isfinite(hold_s) and 0.0 <= hold_s <= MAX_MOVE_S):
+            raise ValueError(f"hold_s must be finite, 0..{MAX_MOVE_S:g} s; got {hold_s!r}")
+        if not math.isfinite(velocity):
+            raise ValueError(f"velocity must be finite; got {velocity!r}")
         lim = self.limits[joint]
         amax = self._arr("acceleration_max")
         vj = float(np.clip(velocity, -lim.jog_velocity_max, lim.jog_velocity_max))

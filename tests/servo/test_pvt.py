@@ -264,3 +264,30 @@ def test_replan_that_would_cross_the_bound_is_reshaped():
     assert new.reason.startswith("replan: ")
     np.testing.assert_allclose(new.sample([t_now])[1], tr.sample([t_now])[1], atol=1e-12)
     _assert_within_limits(new, t_from=t_now)
+
+
+def test_times_and_jog_arguments_that_are_not_finite_or_in_range_are_refused():
+    """Review: replan with a NaN time bisected for ever; jog(joint=-1) jogged phi, a NaN
+    hold made a 0.01 s jog, an infinite one overflowed; move_time 1e300 allocated its
+    knots."""
+    p = P3
+    tr = p.move([0.1, 0.0, 0.0], [0.15, 1.0, 0.3])
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="t_now"):
+            p.replan(tr, bad, [0.1, 0.0, 0.0])
+    with pytest.raises(ValueError, match="move_time"):
+        p.move([0.1, 0.0, 0.0], [0.15, 1.0, 0.3], move_time=1e300)
+    with pytest.raises(ValueError, match="move_time"):
+        p.move([0.1, 0.0, 0.0], [0.15, 1.0, 0.3], move_time=float("inf"))
+    q, v = [0.1, 0.0, 0.0], [0.0, 0.0, 0.0]
+    for kw, what in (
+        ({"joint": -1}, "joint"),
+        ({"joint": 3}, "joint"),
+        ({"hold_s": float("nan")}, "hold_s"),
+        ({"hold_s": float("inf")}, "hold_s"),
+        ({"velocity": float("nan")}, "velocity"),
+    ):
+        args = {"joint": 2, "velocity": 0.1, "hold_s": 0.2, **kw}
+        with pytest.raises(ValueError, match=what):
+            p.jog(0.0, q, v, **args)
+    assert p.jog(0.0, q, v, joint=2, velocity=0.1).end > 0.2  # and a good one runs
