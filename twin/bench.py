@@ -25,6 +25,9 @@ from servo.sim import simulator_for
 from twin.config import SuiteConfig
 from twin.live import MagneticCoupling
 
+#: how often the worker takes the recording's columns, s of simulated time (app.worker)
+RECORD_CHUNK_S = 0.25
+
 #: a navigation-like reference: every joint a slow sine (amplitude, frequency)
 AMPLITUDES = np.array([0.02, 0.5, 0.35])  # m, rad, rad
 FREQUENCIES = np.array([0.1, 0.13, 0.17])  # Hz
@@ -43,31 +46,88 @@ def reference(t: np.ndarray) -> np.ndarray:
     return ref
 
 
+def reference_path(cfg: SuiteConfig, seconds: float):
+    """The benchmark's sines as the twin takes a reference: PVT points every planner
+    period, sampled by the compiled cubic Hermite at the servo ticks
+    (:class:`twin.live.PVTPath`, as the live loop samples a field plan)."""
+    from twin.live import PVTPath  # noqa: PLC0415 - the twin is big
+
+    tk = np.arange(0.0, seconds + 2 * cfg.servo.planner_period_s, cfg.servo.planner_period_s)
+    knots = reference(tk)
+    return PVTPath(tk, knots[:, :, :, 0].reshape(-1, 6), knots[:, :, :, 1].reshape(-1, 6))
+
+
+def _block_reference(path, t: np.ndarray, out: np.ndarray) -> np.ndarray:
+    r, rd, rdd = path.sample(t)
+    n = t.size
+    out[:n, :, :, 0] = r.reshape(n, 2, 3)
+    out[:n, :, :, 1] = rd.reshape(n, 2, 3)
+    out[:n, :, :, 2] = rdd.reshape(n, 2, 3)
+    return out[:n]
+
+
 def twin_speed(cfg: SuiteConfig, seconds: float = 20.0) -> dict:
-    """Real-time factor of the compiled twin over ``seconds`` of simulated time."""
+    """Real-time factor of the compiled twin over ``seconds`` of simulated time: the
+    magnetic coupling refreshed and the reference sampled from its PVT points at every
+    planner block, both servos and plants at the servo rate (no logging, no supervision:
+    :func:`live_twin_speed` has those)."""
     sim = simulator_for(cfg, mode="ctc", joints=reference(np.zeros(1))[0, :, :, 0])
     coupling = MagneticCoupling(cfg, sim)
     block = int(round(cfg.servo.planner_period_s / cfg.servo.period_s))
     n_blocks = int(round(seconds / (block * cfg.servo.period_s)))
+    path = reference_path(cfg, seconds)
+    ref = np.empty((block, 2, 3, 3))
     # warm up (numba's compilation is cached on disk, its loading is not timed)
     sim.run(sim.hold_reference(block), log_every=0)
     coupling.refresh(force=True)
-    t_start = sim.time_s
+    _block_reference(path, np.zeros(2), ref)
+    sim.time_s = 0.0
     refreshes = 0
     t0 = time.perf_counter()
     for _ in range(n_blocks):
         refreshes += coupling.refresh()
-        t = sim.time_s - t_start + cfg.servo.period_s * np.arange(1, block + 1)
-        sim.run(reference(t), log_every=0)
+        t = sim.time_s + cfg.servo.period_s * np.arange(1, block + 1)
+        sim.run(_block_reference(path, t, ref), log_every=0)
     wall = time.perf_counter() - t0
     sim_s = n_blocks * block * cfg.servo.period_s
-    err = np.abs(sim.joint_positions - reference(np.array([sim.time_s - t_start]))[0, :, :, 0])
+    err = np.abs(sim.joint_positions - reference(np.array([sim.time_s]))[0, :, :, 0])
     return {
         "simulated_s": sim_s,
         "wall_s": wall,
         "real_time_factor": sim_s / wall,
         "surrogate_refreshes": refreshes,
         "final_tracking_error": err.tolist(),
+    }
+
+
+def live_twin_speed(cfg: SuiteConfig, seconds: float = 20.0) -> dict:
+    """Real-time factor of the live twin as the console's worker steps it
+    (:meth:`twin.live.LiveTwin.advance`, one planner block a call): the same motion as
+    :func:`twin_speed` plus what the live loop adds at each block, the full-rate log
+    and recording columns, the supervision (encoders, following error, hard limits,
+    saturation), the standstill and progress checks."""
+    from twin.live import LiveTwin  # noqa: PLC0415 - the twin is big
+
+    twin = LiveTwin(cfg, joints=reference(np.zeros(1))[0, :, :, 0])
+    twin.warm_up()
+    block = twin.planner_ticks
+    n_blocks = int(round(seconds / (block * cfg.servo.period_s)))
+    path = reference_path(cfg, seconds + twin.time_s)
+    twin.motion, twin.mode = path, "moving"
+    every = max(1, int(round(RECORD_CHUNK_S / cfg.servo.planner_period_s)))
+    t0 = time.perf_counter()
+    for k in range(n_blocks):
+        twin.advance(block)
+        if k % every == every - 1:
+            twin.recording_chunk()  # as often as the worker takes it for the recorder
+    wall = time.perf_counter() - t0
+    sim_s = n_blocks * block * cfg.servo.period_s
+    return {
+        "simulated_s": sim_s,
+        "wall_s": wall,
+        "real_time_factor": sim_s / wall,
+        "mode": twin.mode,
+        "alarms": list(twin.alarms),
     }
 
 
@@ -221,10 +281,12 @@ def peer_speed(cfg: SuiteConfig, seconds: float = 0.2) -> dict:
 def bench(cfg: SuiteConfig, seconds: float = 20.0, peer_seconds: float = 0.2) -> dict:
     """All twin-speed figures with the ratio to the peer."""
     twin = twin_speed(cfg, seconds)
+    live = live_twin_speed(cfg, seconds)
     kern = kernel_speed(cfg, seconds)
     peer = peer_speed(cfg, peer_seconds)
     return {
         "twin": twin,
+        "live_twin": live,
         "coupling_error": coupling_error(cfg),
         "kernel_only": kern,
         "peer_solve_ivp": peer,

@@ -115,7 +115,8 @@ def _human(out: dict) -> str:
         t = out["twin"]
         lines.append(
             f"twin: {t['twin']['real_time_factor']:.0f}x real time "
-            f"(kernel alone {t['kernel_only']['real_time_factor']:.0f}x); "
+            f"(kernel alone {t['kernel_only']['real_time_factor']:.0f}x, "
+            f"the live twin's loop {t['live_twin']['real_time_factor']:.0f}x); "
             f"solve_ivp peer {t['peer_solve_ivp']['real_time_factor']:.3f}x; "
             f"ratio {t['ratio_twin_to_peer']:.0f}"
         )

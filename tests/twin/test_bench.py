@@ -48,3 +48,16 @@ def test_the_retarget_sweep_counts_every_new_target_it_tries():
     assert r["starts"] == 3 and r["tried"] == 3 * 2 * 2
     assert r["made"] + r["refused_seam"] + r["refused_other"] == r["tried"]
     assert len(r["seam_refusals"]) == r["refused_seam"]
+
+
+def test_the_twin_benchmarks_measure_a_loop_that_follows_its_reference():
+    """A faulted or braked loop would run faster and mean nothing: the benchmarks' runs
+    track their reference and the live twin's raises no alarm (no timing asserted)."""
+    from twin.bench import live_twin_speed, twin_speed  # noqa: PLC0415
+
+    cfg = load_suite(DEFAULT_SUITE)
+    t = twin_speed(cfg, 2.0)
+    assert max(max(row) for row in t["final_tracking_error"]) < 1e-2  # of 0.02-0.5 amplitudes
+    assert t["surrogate_refreshes"] > 0 and t["real_time_factor"] > 0
+    live = live_twin_speed(cfg, 2.0)
+    assert live["mode"] == "moving" and live["alarms"] == [], live
