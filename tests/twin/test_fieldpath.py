@@ -292,15 +292,7 @@ def test_a_path_whose_field_dips_or_leaves_the_arc_is_refused(cfg, monkeypatch):
         p = plan_rotation(cfg, start.joints, [0.0, 0.0, 1.0], 0.062)
     assert not p.success and "the field would drop to" in p.reason, p.reason
 
-    real_slerp = fp._slerp
-
-    def bumped(b0, b1, n, turn=0.0):  # type: ignore[no-untyped-def]
-        d = real_slerp(b0, b1, n, turn)
-        ax = np.cross(d[0], d[n // 2])
-        ax /= np.linalg.norm(ax)
-        bump = np.sin(np.linspace(0.0, math.pi, n + 1))[:, None] * math.radians(5.0)
-        d = np.cos(bump) * d + np.sin(bump) * ax
-        return d / np.linalg.norm(d, axis=1, keepdims=True)
+    bumped = _bumped_off_the_arc(fp._slerp)
 
     with monkeypatch.context() as m:
         m.setattr(fp, "_slerp", bumped)
@@ -444,17 +436,24 @@ def test_check_path_measures_an_exactly_antipodal_turn_against_its_plane(cfg, mo
     # without the plane, the one the waypoints turn in
     assert check_path(cfg, dataclasses.replace(p, arc_normal=None)).max_off_arc_rad < 1e-3
 
-    real_slerp = fp._slerp
-
-    def bumped(b0, b1_, n_, turn=0.0):  # type: ignore[no-untyped-def]
-        d = real_slerp(b0, b1_, n_, turn)
-        ax = np.cross(d[0], d[n_ // 2])
-        ax /= np.linalg.norm(ax)
-        bump = np.sin(np.linspace(0.0, math.pi, n_ + 1))[:, None] * math.radians(5.0)
-        d = np.cos(bump) * d + np.sin(bump) * ax
-        return d / np.linalg.norm(d, axis=1, keepdims=True)
+    bumped = _bumped_off_the_arc(fp._slerp)
 
     monkeypatch.setattr(fp, "_slerp", bumped)
     bent = plan_rotation(cfg, s.joints, b1, 0.08, offer=False)
     assert not bent.success and "leave the arc" in bent.reason, bent.reason
     assert check_path(cfg, bent).max_off_arc_rad > math.radians(4.0)
+
+
+def _bumped_off_the_arc(real_slerp, deg: float = 5.0):
+    """``_slerp`` with its waypoints bent up to ``deg`` out of their circle (a half sine
+    along the turn): a path that leaves the arc, for the checks that must see it."""
+
+    def bumped(b0, b1, n, turn=0.0):  # type: ignore[no-untyped-def]
+        d = real_slerp(b0, b1, n, turn)
+        ax = np.cross(d[0], d[n // 2])
+        ax /= np.linalg.norm(ax)
+        bump = np.sin(np.linspace(0.0, math.pi, n + 1))[:, None] * math.radians(deg)
+        d = np.cos(bump) * d + np.sin(bump) * ax
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    return bumped
