@@ -376,11 +376,10 @@ def _read_rows(f: BinaryIO, start: int, count: int) -> np.ndarray:
     """Rows ``start`` .. ``start + count`` (fewer if the file ends sooner), read, not
     mapped: the recorder cuts a short write back to its last whole row, and a mapped
     page past a file's new end is SIGBUS, the whole server gone."""
-    width = 8 * len(COLUMNS)
-    f.seek(start * width)
-    raw = f.read(count * width)
-    n = len(raw) // width
-    return np.frombuffer(raw[: n * width], dtype=np.float64).reshape(n, len(COLUMNS))
+    f.seek(start * 8 * len(COLUMNS))
+    data = np.fromfile(f, dtype=np.float64, count=count * len(COLUMNS))  # no second copy
+    n = data.size // len(COLUMNS)
+    return data[: n * len(COLUMNS)].reshape(n, len(COLUMNS))
 
 
 def read_recording(path: Path):  # -> servo.identification.Recording
@@ -390,7 +389,7 @@ def read_recording(path: Path):  # -> servo.identification.Recording
 
     with open(path / DATA_FILE, "rb") as f:
         data = _read_rows(f, 0, _rows(path))
-    return recording_from_columns(COLUMNS, data.copy(), str(path))
+    return recording_from_columns(COLUMNS, data, str(path))
 
 
 def _duration(path: Path, rows: int) -> float | None:

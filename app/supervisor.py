@@ -767,6 +767,7 @@ class Supervisor:
         self.latched = False
         self.latch_reason = None
         self.fault_reason = None
+        self._escalation_audited = None  # the twin's hold clears its own
         self.alarms.clear()
         self.twin.hold()
         self._supersede()

@@ -1357,6 +1357,9 @@ class LiveTwin:
         n = 0 if ex is None else ex["commanded"].size  # the measured window (not the tail)
         if ex is None or ex["samples"] < n or not ex["chunks"]:
             return None  # running, or ended before its window was whole (interrupted)
+        ft = self.fault_time
+        if ft is not None and ex["t0"] <= ft <= ex["t0"] + n * self.period_s:
+            return None  # a fault inside the window (its last block is recorded first)
         data = np.concatenate(ex["chunks"], axis=1)[:, :n]
         ex["done"] = True
         if ex.get("identify"):
@@ -1389,27 +1392,37 @@ class LiveTwin:
         time, s (from now)."""
         if self.mode == "fault" and category == 2:
             return 0.0
+        if isinstance(self.motion, Stop) and not self.motion.finished(self.time_s):
+            # a stop under way stands (a second STOP, a takeover, a fault during it): a
+            # new one from here would be the tangent's again, off a path stop's path
+            st: Stop = self.motion
+        else:
+            st = self._plan_stop()
+        self.motion = st
+        self._brake_after_stop = category == 1
+        self.eta_end = None
+        self.target = None if category == 1 else self.target
+        self._set_mode("stopping" if st.duration > 0 or not self.at_rest() else "stopped")
+        return st.duration if st.t0 == self.time_s else max(0.0, st.t0 + st.duration - self.time_s)
+
+    def _plan_stop(self) -> Stop:
+        """The stop from the reference's state: the tangent's (:meth:`Stop.plan`), or on
+        the path (:class:`PathStop`) where the tangent would leave the zeta-phi bound
+        further than the start already is past it, per manipulator."""
         bound = self.cfg.manipulator.zeta_phi_bound
-        st: Stop = Stop.plan(
+        st = Stop.plan(
             self.time_s, self.ref_r, self.ref_v, self.a_max, bound,
             limits=(self.soft_lo, self.soft_hi),
         )  # fmt: skip
         if isinstance(self.motion, PVTPath) and st.duration > 0.0:
             zc = ZetaPhiConstraint(bound, 0, 2)
             r, _, _ = st.sample(st.t0 + np.linspace(0.0, st.duration, 129))
-            floor = max(
-                0.0,
-                *(float(self.ref_r[3 * m] - zc.zeta_max(self.ref_r[3 * m + 2])) for m in (0, 1)),
-            )
-            off = max(float(np.max(r[:, 3 * m] - zc.zeta_max(r[:, 3 * m + 2]))) for m in (0, 1))
-            if off > floor + 1e-9:  # the tangent leaves the bound: stop on the path
-                st = PathStop.along(st, self.motion, self.a_max, bound) or st
-        self.motion = st
-        self._brake_after_stop = category == 1
-        self.eta_end = None
-        self.target = None if category == 1 else self.target
-        self._set_mode("stopping" if st.duration > 0 or not self.at_rest() else "stopped")
-        return st.duration
+            for m in (0, 1):
+                floor = max(0.0, float(self.ref_r[3 * m] - zc.zeta_max(self.ref_r[3 * m + 2])))
+                off = float(np.max(r[:, 3 * m] - zc.zeta_max(r[:, 3 * m + 2])))
+                if off > floor + 1e-9:  # the tangent leaves the bound: stop on the path
+                    return PathStop.along(st, self.motion, self.a_max, bound) or st
+        return st
 
     @property
     def fault_stopping(self) -> bool:
@@ -1632,13 +1645,16 @@ class LiveTwin:
                 immediate=True,
             )
             return
-        over = worst > self.fe_max
+        # during a fault stop the error that faulted it stands: twice its bound means the
+        # stop is not being followed either
+        bound = (2.0 if in_stop else 1.0) * self.fe_max
+        over = worst > bound
         if over.any():
-            i = int(np.argmax(over / self.fe_max))
+            i = int(np.argmax(over * worst / self.fe_max))
             unit, scale = ("mm", 1e3) if i % 3 == 0 else ("deg", 180 / math.pi)
             self.fault(
                 f"following error on {self._joint_name(i)}: "
-                f"{worst[i] * scale:.2f} {unit} exceeds {self.fe_max[i] * scale:.2f} {unit}",
+                f"{worst[i] * scale:.2f} {unit} exceeds {bound[i] * scale:.2f} {unit}",
                 immediate=in_stop,
             )
             return

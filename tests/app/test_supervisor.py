@@ -394,6 +394,15 @@ def test_real_twin_a_second_fault_during_a_fault_stop_is_said_and_audited(suite_
     s = sup.state()
     assert any("during the fault stop" in a for a in s["alarms"])
     assert sup.latch_reason == "fault: following error of left.zeta (a jam, for the test)"
+    twin.sim.set_fault(0, 2, K.FAULT_NONE, 0.0)
+    for _ in range(100):  # at rest, then reset: the next episode's words are audited again
+        _run(sup, 0.02)
+        try:
+            sup.handle("reset", {"user": "a"})
+            break
+        except Refused:
+            continue
+    assert not sup.latched and twin.escalation is None and sup._escalation_audited is None
 
 
 def test_previews_queue_at_most_two_and_targets_plan_further_ahead_behind_them(sup) -> None:

@@ -452,6 +452,21 @@ def test_an_interrupted_experiment_records_no_more_and_never_reports_done(twin):
     assert res["samples"]["t_s"][-1] <= T + 1e-9  # its own window only
 
 
+def test_an_experiment_whose_last_block_faults_is_not_done(twin):
+    """Review: the block that completes the window is recorded before its checks run; a
+    fault tripping inside it left a whole window with braked samples, reported done."""
+    from servo import kernel as K
+
+    T = twin.start_experiment("step", "left", "phi", 3 * DEG)
+    n = int(round(T / twin.period_s))
+    twin.advance(n - 10)
+    twin.sim.set_fault(0, 1, K.FAULT_ENC_NAN, 0.0)
+    twin.advance(20)
+    assert twin.mode == "fault"
+    assert twin._experiment["samples"] >= twin._experiment["commanded"].size
+    assert twin.experiment_result() is None
+
+
 def test_experiment_refuses_what_the_limits_forbid(twin):
     with pytest.raises(ValueError, match="limit"):
         twin.start_experiment("sine", "left", "phi", 80 * DEG, frequency=0.5)
@@ -652,8 +667,13 @@ def test_a_stop_where_the_path_rides_the_bound_stops_on_the_path(suite_cfg):
     np.testing.assert_allclose(rd[-1], 0.0, atol=1e-12)
     # the time-optimal braking along the path: within 5 % of |v| / a_max here
     assert st.duration <= 1.05 * float(np.max(np.abs(v0) / t.a_max)) + 0.002, st.duration
+    _seconds(t, 0.02)
+    assert t.stop() == pytest.approx(st.t0 + st.duration - t.time_s)  # a second STOP
+    assert t.motion is st  # the path stop stands (a new one would be the tangent's)
+    t.fault("loop lag 0.150 s exceeds 0.100 s")  # and a fault during it: category 1
+    assert t.motion is st and t.fault_stopping
     _seconds(t, st.duration + 0.5)
-    assert t.mode == "stopped", t.alarms
+    assert t.mode == "fault" and not t.fault_stopping, t.alarms  # braked at its end
 
 
 @pytest.mark.parametrize("second", ["torque_limit", "encoder_freeze"])
@@ -710,3 +730,22 @@ def test_start_plan_refuses_a_plan_that_breaks_what_the_planner_keeps(twin, spoi
     assert type(twin.motion) is before and twin.mode != "moving"
     twin.start_plan(plan)  # the plan as made starts
     assert twin.mode == "moving"
+
+
+def test_a_following_error_fault_stop_is_not_its_own_second_fault(suite_cfg):
+    """Review: the error that faulted a category-1 stop still stands in the next block;
+    taken as a second fault it braked at once, so the following error's controlled stop
+    never ran.  During the stop it escalates only past twice its bound."""
+    from twin.faults import MOVE_GOAL
+
+    t = LiveTwin(suite_cfg)
+    t.move_joints(MOVE_GOAL)
+    _seconds(t, 0.6)
+    fe = np.abs(t._last["following_error"])
+    t.fe_max = np.maximum(0.9 * fe, 1e-9)  # as if the error had just passed its bound
+    t.advance(t.planner_ticks)
+    assert t.mode == "fault" and "following error" in (t.fault_reason or "")
+    assert t.fault_stopping
+    for _ in range(5):
+        t.advance(t.planner_ticks)
+    assert t.escalation is None, t.escalation
