@@ -34,10 +34,12 @@ Plan
 
 A goal magnitude below the minimum is refused (the turning field would go down with it).
 Start and goal magnitudes are compared with the minimum to :data:`FIELD_RTOL` (a pose
-solved at 60 mT lands at 0.05999999999999994 T: that is at the minimum, not under it).
+solved at 60 mT lands up to 7e-8 under it: that is at the minimum, not under it); a
+goal the IK lands further under it (its magnitude tolerance is 5 %) is refused.
 If the start field is below the minimum but has a direction (at least ``RAMP_FROM_T``,
 e.g. after a jog), the path first raises it along that direction to over the minimum,
-then turns.  If there is no start direction to turn from (at home the two magnets cancel at
+then turns; where it cannot be raised, the turn is refused (a direct move would swing
+the field anywhere).  If there is no start direction to turn from (at home the two magnets cancel at
 the target), the plan is the direct joint move to the goal (``arc = False``), checked
 for the clearances along it (a chord between two clear poses need not be clear).
 """
@@ -79,9 +81,11 @@ AT_LIMIT = (1e-3, math.radians(0.5), math.radians(0.5))  # "at a limit": m, rad,
 RAMP_FROM_T = 0.01
 RAMP_STEP_T = 0.004  # |B| added per waypoint of that ramp, T
 RAMP_OVER = 1.05  # the ramp ends this much over the minimum (at most at the goal's |B|)
-#: a start or end |B| this close (relative) under the minimum is at it: rounding (an IK
-#: aimed at 60 mT lands at 0.05999999999999994 T)
-FIELD_RTOL = 1e-9
+#: a start or end |B| this close (relative) under the minimum is at it: the IK's own
+#: convergence (it stops at a residual of 1e-7: goals aimed at 60 mT land 1e-13 to 7e-8
+#: under; review: with 1e-9 most chained 60 mT turns took the ramp, their ETA 20-90 %
+#: longer)
+FIELD_RTOL = 1e-6
 #: a turn's waypoints between its ends, and the ramp's end, are aimed at least this much
 #: (relative) over the minimum: the field of the cubic between two waypoints dips under
 #: theirs (measured: up to 2.5 uT at 60 mT, 64 uT at 63 mT), and a plan must not (the
@@ -506,6 +510,15 @@ def plan_rotation(
         ramped = _ramp_then_turn(cfg, q_cur, B0, goal_direct, step_rad, offer)
         if ramped is not None:
             return ramped
+        # a field with a direction the catheter follows, which cannot be raised along it
+        # here: a direct joint move would swing it anywhere, through zero (review)
+        return FieldPath(
+            False,
+            f"the field here, {m0 * 1e3:.1f} mT, cannot be raised along its direction to the "
+            f"{bmin * 1e3:.0f} mT it keeps while it turns: no turn from this pose (jog the "
+            "magnets to a stronger one)",
+            False, np.zeros(1), q_cur[None], np.zeros((1, 2, 3)), B0[None], 0.0, goal_direct,
+        )  # fmt: skip
     if below:
         # a straight joint-space line, in enough waypoints for the timing to accelerate
         u = np.linspace(0.0, 1.0, DIRECT_WAYPOINTS)[:, None, None]
@@ -551,7 +564,8 @@ def _turn(
     om = math.acos(float(np.clip(b0 @ b1, -1.0, 1.0)))
     n = max(2, math.ceil(om / step_rad))
     mags = np.linspace(m0, mag1, n + 1)
-    mags[1:-1] = np.maximum(mags[1:-1], bmin * (1.0 + margin))
+    if om > 1e-6:  # (a turn of nothing has nothing between its ends to dip: it stays one)
+        mags[1:-1] = np.maximum(mags[1:-1], bmin * (1.0 + margin))
     turns = [0.0]
     if math.pi - om < ANTIPODAL_RAD:
         turns = [2 * math.pi * k / ANTIPODAL_TURNS for k in range(ANTIPODAL_TURNS)]
@@ -598,7 +612,19 @@ def _turn(
     # (the IK's, within its magnitude tolerance) for the last segment; on a ramp the
     # start's |B|
     lo = np.full(n + 1, min(bmin, m0))
-    lo[-1] = min(bmin, float(np.linalg.norm(res.field_T)))
+    m_end = float(np.linalg.norm(res.field_T))
+    if m_end < bmin * (1.0 - FIELD_RTOL):
+        # the IK takes a goal within its magnitude tolerance (5 %): at the workspace's edge
+        # a 60 mT goal landed at 59.86 mT, and the next turn started below the floor
+        # (review); the floor is a bound
+        return FieldPath(
+            False,
+            f"the goal's field here is only {m_end * 1e3:.2f} mT, under the "
+            f"{bmin * 1e3:.0f} mT the field keeps while it turns",
+            True, np.zeros(len(qs)), q, np.zeros_like(q), np.stack(fields), 0.0, res,
+            arc_normal=normal,
+        ), False  # fmt: skip
+    lo[-1] = min(bmin, m_end)
     if head is not None:
         q = np.concatenate([np.stack(head[0]), q[1:]])
         fields = list(head[1]) + fields[1:]

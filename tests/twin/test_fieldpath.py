@@ -11,7 +11,7 @@ import pytest
 from twin.config import DEFAULT_SUITE, load_suite
 from twin.fieldpath import check_path, plan_rotation, sample, time_within_bound
 from twin.ik import solve
-from twin.magnetics import magnets, to_magpylib
+from twin.magnetics import field_at, magnets, to_magpylib
 from twin.survey import preset_pairs
 
 
@@ -283,7 +283,9 @@ def test_a_path_whose_field_dips_or_leaves_the_arc_is_refused(cfg, monkeypatch):
     real_solve = fp.solve
 
     def weaker(cfg_, d, mag=None, *a, **k):  # type: ignore[no-untyped-def]
-        if k.get("restarts") is False:  # the waypoints, not the goal's own solve
+        # the waypoints between the ends, not the goal's own solve nor the last one (a
+        # goal landed under the minimum is refused before the path is checked)
+        if k.get("restarts") is False and not np.allclose(d, [0.0, 0.0, 1.0]):
             mag = 0.95 * mag
         return real_solve(cfg_, d, mag, *a, **k)
 
@@ -291,6 +293,11 @@ def test_a_path_whose_field_dips_or_leaves_the_arc_is_refused(cfg, monkeypatch):
         m.setattr(fp, "solve", weaker)
         p = plan_rotation(cfg, start.joints, [0.0, 0.0, 1.0], 0.062)
     assert not p.success and "the field would drop to" in p.reason, p.reason
+    with monkeypatch.context() as m:  # every waypoint weaker: the goal lands under it
+        m.setattr(fp, "solve", lambda c, d, mag=None, *a, **k: real_solve(
+            c, d, 0.95 * mag if k.get("restarts") is False else mag, *a, **k))  # fmt: skip
+        p = plan_rotation(cfg, start.joints, [0.0, 0.0, 1.0], 0.062)
+    assert not p.success and "the goal's field here is only" in p.reason, p.reason
 
     bumped = _bumped_off_the_arc(fp._slerp)
 
@@ -457,3 +464,27 @@ def _bumped_off_the_arc(real_slerp, deg: float = 5.0):
         return d / np.linalg.norm(d, axis=1, keepdims=True)
 
     return bumped
+
+
+def test_chained_turns_at_the_minimum_turn_as_arcs_and_a_no_op_stays_one(cfg):
+    """Review: goals aimed at 60 mT land up to 7e-8 under it (the IK stops at a residual
+    of 1e-7); compared to 1e-9, the next turn from there took the ramp (ETAs 20-90 %
+    longer).  And a turn of nothing at 60 mT raised its middle waypoint: 0.17 s of
+    motion for a no-op."""
+    rng = np.random.default_rng(11)
+    q = solve(cfg, [0.0, 1.0, 0.0], 0.06).joints
+    planned = 0
+    for _ in range(8):
+        d = rng.normal(size=3)
+        p = plan_rotation(cfg, q, d / np.linalg.norm(d), 0.06, offer=False)
+        if not p.success:
+            continue
+        planned += 1
+        assert p.arc and "raised" not in p.reason, p.reason
+        c = check_path(cfg, p)
+        assert c.min_field_T >= 0.06 * (1 - 1e-6)
+        q = p.joints[-1]
+    assert planned >= 5
+    b = field_at(cfg, q, np.asarray(cfg.target.point_m))
+    same = plan_rotation(cfg, q, b / np.linalg.norm(b), 0.06, offer=False)
+    assert same.success and same.duration_s < 0.01, (same.reason, same.duration_s)
