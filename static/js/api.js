@@ -119,8 +119,55 @@ export function idempotencyKey() {
 }
 
 // STOP: any role, never blocked by the page; keepalive so it leaves even while unloading.
-export async function sendStop() {
-  return api(EP.stop, { method: "POST", body: {}, keepalive: true });
+export async function sendStop(signal) {
+  return api(EP.stop, { method: "POST", body: {}, keepalive: true, signal });
+}
+
+// STOP with the page's word on it (#stop-msg beside the button, which nothing else
+// writes): said the moment it is pressed; each try bounded (the server may wait up to
+// 30 s on a live loop that went silent); sent again on a failure that may pass (no
+// answer, the network, 5xx, 429: STOP is idempotent); and a STOP not confirmed says so,
+// with what to do, until the next one.  Resolves with the answer, rejects if none came.
+export const STOP_TRY_MS = 3000;
+export const STOP_TRIES = 3;
+let stopRun = 0;
+
+function stopWords(e) {
+  if (e && e.name === "AbortError") return `no answer in ${STOP_TRY_MS / 1000} s`;
+  return (e && e.message) || String(e);
+}
+
+export async function stopWithWords() {
+  const run = ++stopRun;
+  const el = document.getElementById("stop-msg");
+  const now = () => new Date().toLocaleTimeString();
+  const show = (text, kind) => { if (el && run === stopRun) say(el, text, kind); };
+  show(`STOP sent at ${now()}…`, "err");
+  let last = null;
+  for (let k = 1; k <= STOP_TRIES; k++) {
+    const ctl = new AbortController();
+    const timer = setTimeout(() => ctl.abort(), STOP_TRY_MS);
+    try {
+      const r = await sendStop(ctl.signal);
+      show(`STOP accepted at ${now()}: at rest within ${fmt(r && r.planned_stopping_time_s, 2)} s.`, "err");
+      return r;
+    } catch (e) {
+      last = e;
+      const passing = (e && e.name === "AbortError") || !e.status || e.status >= 500 || e.status === 429;
+      if (!passing) break;
+      if (k < STOP_TRIES) show(`STOP not confirmed (${stopWords(e)}): sending it again (${k + 1} of ${STOP_TRIES})…`, "err");
+    } finally {
+      clearTimeout(timer);
+    }
+  }
+  show(`STOP NOT CONFIRMED (${stopWords(last)}). Stop the machine another way: from another console, `
+    + "or with the emergency stop at the table.", "stop-failed");
+  throw last;
+}
+
+// A key typed into a field is the field's (Space is STOP everywhere else on the pages).
+export function isTyping(t) {
+  return Boolean(t && ((t.tagName === "INPUT" && t.type !== "radio") || t.tagName === "SELECT" || t.tagName === "TEXTAREA"));
 }
 
 export function say(el, text, kind = "") {

@@ -1,6 +1,6 @@
 // The navigation console (clinician).  Directions in the world frame of CONTRACT.md:
 // +x patient right, +y anterior, +z head.  The API is SI; the page shows deg and mT.
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, idempotencyKey, fieldVector,
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, stopWithWords, isTyping, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, idempotencyKey, fieldVector,
   alarmWords, unit, norm, angleBetween, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -118,11 +118,15 @@ async function preview() {
     const eta = plan.duration_s ?? plan.eta_s;
     $("eta").textContent = fmt(eta, 1);
     const rest = plan.stop_first_s > 0 ? ` The magnets come to rest first (${fmt(plan.stop_first_s, 2)} s), then turn.` : "";
-    say($("plan-msg"), `Planned: ${fmt(eta, 1)} s to ${fmt(body.magnitude_T * 1000, 0)} mT.${rest} Check the pale blue ghost, then Go.`, "ok");
-    api(EP.scenePlan, { method: "POST", body: { plan } }).catch(() => {});
+    const words = `Planned: ${fmt(eta, 1)} s to ${fmt(body.magnitude_T * 1000, 0)} mT.${rest}`;
+    say($("plan-msg"), `${words} Check the pale blue ghost, then Go.`, "ok");
+    api(EP.scenePlan, { method: "POST", body: { plan } }).catch((e) => {
+      if (seq === S.planSeq) say($("plan-msg"), `${words} The 3D ghost could not be shown (${e.message}): the numbers above are the plan.`, "err");
+    });
   } catch (e) {
     if (seq !== S.planSeq) return;
     S.plan = null;
+    api(EP.scenePlan, { method: "POST", body: { plan: null } }).catch(() => {});  // no stale ghost
     showError($("plan-msg"), e);
   }
   refreshControls();
@@ -167,12 +171,7 @@ async function go() {
 }
 
 async function stop() {
-  try {
-    const r = await sendStop();
-    say($("plan-msg"), `STOP sent: stopping in at most ${fmt(r && r.planned_stopping_time_s, 2)} s.`, "err");
-  } catch (e) {
-    showError($("plan-msg"), e);
-  }
+  try { await stopWithWords(); } catch { /* said beside the STOP button (#stop-msg) */ }
 }
 
 // ---------------------------------------------------------------------------- lease
@@ -220,6 +219,21 @@ function jointsMoved(a, b) {
   return false;
 }
 
+// Whether the reference of a state's joints (position + following_error: where the
+// servo holds them; the encoders differ by its steady-state error, up to 0.75 deg) left
+// the one a plan starts from by more than 0.1 mm or 0.1 mrad.
+function movedSince(start, joints) {
+  if (!start || !joints) return false;
+  for (const m of Object.keys(start)) {
+    for (const j of Object.keys(start[m] || {})) {
+      const js = joints[m] && joints[m][j];
+      const ref = js && js.position + js.following_error;
+      if (typeof ref === "number" && isFinite(ref) && Math.abs(ref - start[m][j]) > 1e-4) return true;
+    }
+  }
+  return false;
+}
+
 function render(st) {
   const mode = st.mode || "–";
   const me = $("mode"); me.textContent = mode; me.className = "mode " + mode;
@@ -240,6 +254,10 @@ function render(st) {
   const ul = $("alarms");
   ul.replaceChildren(...(alarms.length ? alarms.map((t) => { const li = document.createElement("li"); li.textContent = t; return li; })
     : [Object.assign(document.createElement("li"), { className: "none", textContent: "None" })]));
+  if (S.plan && !S.move && !S.going && mode !== "moving" && movedSince(S.plan.start_joints, st.joints)) {
+    // Go plans again from where the magnets are: a preview from elsewhere is not it
+    invalidatePlan("The magnets moved since the preview (a jog, or another console): preview again.");
+  }
   const latched = st.stop_latched || mode === "stopped" || mode === "fault";
   $("latched-banner").classList.toggle("hidden", !latched);
   $("latch-reason").textContent = st.latch_reason || (mode === "fault" ? "fault" : "STOP pressed");
@@ -271,13 +289,20 @@ function staleTick() {
   }
 }
 
-async function pollChoice() {
-  if (document.hidden) return;
-  try {
-    const c = await api(EP.sceneChoice);
-    if (S.choiceSeq !== null && c.seq > S.choiceSeq && c.direction) choose(c.direction, { fromGizmo: true, source: "the 3D gizmo" });
-    S.choiceSeq = c.seq;
-  } catch { /* the scene is optional */ }
+// One poll at a time: on a slow link overlapping polls filled the browser's few
+// connections to the host, and a STOP waited behind them (review).
+let choicePoll = null;
+function pollChoice() {
+  if (document.hidden) return Promise.resolve();
+  if (choicePoll) return choicePoll;
+  choicePoll = (async () => {
+    try {
+      const c = await api(EP.sceneChoice);
+      if (S.choiceSeq !== null && c.seq > S.choiceSeq && c.direction) choose(c.direction, { fromGizmo: true, source: "the 3D gizmo" });
+      S.choiceSeq = c.seq;
+    } catch { /* the scene is optional */ } finally { choicePoll = null; }
+  })();
+  return choicePoll;
 }
 
 // ---------------------------------------------------------------------------- vectors
@@ -319,12 +344,11 @@ function recallVector() {
 }
 
 // ---------------------------------------------------------------------------- start
-function isTyping(t) { return t && (t.tagName === "INPUT" && t.type !== "radio") || (t && (t.tagName === "SELECT" || t.tagName === "TEXTAREA")); }
 
 function wire() {
   $("stop").addEventListener("click", stop);
   document.addEventListener("keydown", (ev) => {
-    if (ev.key === "Escape" || (ev.key === " " && !isTyping(ev.target))) { ev.preventDefault(); stop(); return; }
+    if (ev.key === "Escape" || (ev.key === " " && !isTyping(ev.target))) { ev.preventDefault(); if (!ev.repeat) stop(); return; }
     if (isTyping(ev.target)) return;
     const step = { ArrowLeft: [-1, 0], ArrowRight: [1, 0], ArrowUp: [0, 1], ArrowDown: [0, -1] }[ev.key];
     if (step) {

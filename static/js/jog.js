@@ -1,5 +1,5 @@
 // The service jog page.  Joint units: zeta m (shown mm), theta and phi rad (shown deg).
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, sendStop, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, jointValue,
+import { api, EP, DEG, fmt, freshness, requireLogin, logout, stopWithWords, isTyping, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, jointValue,
   ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -258,14 +258,25 @@ function staleTick() {
 }
 
 function wire() {
-  $("stop").addEventListener("click", () => { endJog("STOP"); sendStop().then((r) => say($("jog-msg"), "STOP sent.", "err"), (e) => showError($("jog-msg"), e)); });
-  document.addEventListener("keydown", (ev) => { if (ev.key === "Escape") { ev.preventDefault(); $("stop").click(); } });
+  $("stop").addEventListener("click", () => { endJog("STOP"); stopWithWords().catch(() => { /* said in #stop-msg */ }); });
+  // Escape, and Space as on the console (outside a text field; a jog button jogs on Enter)
+  document.addEventListener("keydown", (ev) => {
+    if (ev.key === "Escape" || (ev.key === " " && !isTyping(ev.target))) {
+      ev.preventDefault();
+      if (!ev.repeat) $("stop").click();
+    }
+  });
   for (const [id, sign] of [["jog-neg", -1], ["jog-pos", 1]]) {
     const b = $(id);
     b.addEventListener("pointerdown", (ev) => { ev.preventDefault(); beginJog(sign, b, ev); });
     for (const e of ["pointerup", "pointerleave", "pointercancel", "lostpointercapture"]) b.addEventListener(e, () => endJog());
-    b.addEventListener("keydown", (ev) => { if ((ev.key === "Enter" || ev.key === " ") && !ev.repeat) { ev.preventDefault(); beginJog(sign, b); } });
-    b.addEventListener("keyup", (ev) => { if (ev.key === "Enter" || ev.key === " ") endJog(); });
+    b.addEventListener("keydown", (ev) => { if (ev.key === "Enter" && !ev.repeat) { ev.preventDefault(); beginJog(sign, b); } });
+    b.addEventListener("keyup", (ev) => { if (ev.key === "Enter") endJog(); });
+    // pointer capture keeps pointerleave from firing while held: leaving is seen here
+    b.addEventListener("pointermove", (ev) => {
+      const r = b.getBoundingClientRect();
+      if (ev.clientX < r.left || ev.clientX > r.right || ev.clientY < r.top || ev.clientY > r.bottom) endJog("pointer left the button");
+    });
     b.addEventListener("blur", () => endJog("focus lost"));
     b.addEventListener("contextmenu", (ev) => ev.preventDefault());
   }

@@ -392,6 +392,36 @@ def test_a_page_whose_login_ends_says_so_and_still_stops(server: Server, login) 
     _ready(server, "clinician")
 
 
+def test_a_stop_says_whether_it_was_accepted_and_retries(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """Review: a STOP said nothing until its answer came (the server may wait 30 s on a
+    silent live loop), a failed one was said once in a line the next render overwrote.
+    Now: "STOP sent" at once beside the button, each try bounded, sent again on a failure
+    that may pass, "STOP NOT CONFIRMED" with what to do when none got through; Space is
+    STOP on the jog page too, as on the console."""
+    page = login("service", "/jog")
+    page.locator("#mode").filter(has_text="–").wait_for(state="detached", timeout=20_000)
+    tries: list[str] = []
+
+    def refuse(route) -> None:  # type: ignore[no-untyped-def]
+        tries.append(route.request.url)
+        route.abort("connectionreset")
+
+    page.route("**/api/v1/stop", refuse)
+    page.click("#stop")
+    msg = page.locator("#stop-msg")
+    page.locator("#stop-msg.stop-failed").wait_for(timeout=20_000)  # (has_text ignores case)
+    assert "STOP NOT CONFIRMED" in msg.inner_text() and "emergency stop" in msg.inner_text()
+    assert len(tries) == 3, tries  # STOP_TRIES
+    page.unroute("**/api/v1/stop")
+    page.evaluate("document.activeElement && document.activeElement.blur()")  # no field
+    with page.expect_response(lambda r: r.url.endswith("/api/v1/stop")) as stop:
+        page.keyboard.press(" ")
+    assert stop.value.status == 200
+    msg.filter(has_text="STOP accepted").wait_for(timeout=10_000)
+    _state_when(server, lambda s: bool(s.get("stop_latched")), "the latched stop")
+    _ready(server, "service")
+
+
 def test_a_user_changes_their_password_on_the_password_page(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     """The console's "password" link: the new password twice, the current one checked;
     every login of the user ends (the old password and the page's session are refused),
