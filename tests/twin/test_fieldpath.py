@@ -332,20 +332,13 @@ def test_accelerations_keep_the_limits_at_every_phase_of_the_servo_grid(cfg):
     """Review: the stretch checked the cubic on the servo grid from t = 0 only; its
     acceleration peaks at the waypoint times, off that grid, and at other phases (the
     live twin puts a seam stop first) it reached 1.0158 x a_max in this chain."""
-    rng = np.random.default_rng(5)
-    q = solve(cfg, [0, 1, 0], 0.08).joints
     worst = 0.0
-    for _ in range(5):
-        d = rng.normal(size=3)
-        p = plan_rotation(cfg, q, d / np.linalg.norm(d), 0.08, offer=False)
-        if not p.success:
-            continue
+    for p in _seeded_chain(cfg, 5, 0.08, 5):
         rv, ra = _offset_grid_peaks(cfg, p)
         worst = max(worst, ra)
         assert rv <= 1.0 + 1e-9 and ra <= 1.0 + 1e-9, (rv, ra)
         c = check_path(cfg, p)  # reports the exact peaks
         assert c.max_acceleration_ratio >= ra - 1e-12 and c.max_acceleration_ratio <= 1.0 + 1e-9
-        q = p.joints[-1]
     assert worst > 0.99  # the chain does run at the limit
 
 
@@ -471,14 +464,8 @@ def test_chained_turns_at_the_minimum_turn_as_arcs_and_a_no_op_stays_one(cfg):
     of 1e-7); compared to 1e-9, the next turn from there took the ramp (ETAs 20-90 %
     longer).  And a turn of nothing at 60 mT raised its middle waypoint: 0.17 s of
     motion for a no-op."""
-    rng = np.random.default_rng(11)
-    q = solve(cfg, [0.0, 1.0, 0.0], 0.06).joints
     planned = 0
-    for _ in range(8):
-        d = rng.normal(size=3)
-        p = plan_rotation(cfg, q, d / np.linalg.norm(d), 0.06, offer=False)
-        if not p.success:
-            continue
+    for p in _seeded_chain(cfg, 11, 0.06, 8):
         planned += 1
         assert p.arc and "raised" not in p.reason, p.reason
         c = check_path(cfg, p)
@@ -488,3 +475,16 @@ def test_chained_turns_at_the_minimum_turn_as_arcs_and_a_no_op_stays_one(cfg):
     b = field_at(cfg, q, np.asarray(cfg.target.point_m))
     same = plan_rotation(cfg, q, b / np.linalg.norm(b), 0.06, offer=False)
     assert same.success and same.duration_s < 0.01, (same.reason, same.duration_s)
+
+
+def _seeded_chain(cfg, seed: int, magnitude_T: float, n: int):  # type: ignore[no-untyped-def]
+    """The successful plans of ``n`` seeded random turns at ``magnitude_T``, each from
+    where the last one ended (from +y first)."""
+    rng = np.random.default_rng(seed)
+    q = solve(cfg, [0.0, 1.0, 0.0], magnitude_T).joints
+    for _ in range(n):
+        d = rng.normal(size=3)
+        p = plan_rotation(cfg, q, d / np.linalg.norm(d), magnitude_T, offer=False)
+        if p.success:
+            yield p
+            q = p.joints[-1]
