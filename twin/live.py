@@ -219,6 +219,13 @@ class PlanningStart:
     v: np.ndarray
 
 
+def zeta_phi_excess(bound: ZetaPhiBound, r: np.ndarray) -> np.ndarray:
+    """zeta - zeta_max(phi) of both manipulators for each row of six joints ``r``
+    (N, 6): (N, 2), positive past the bound."""
+    zc = ZetaPhiConstraint(bound, 0, 2)
+    return np.stack([r[:, 3 * m] - zc.zeta_max(r[:, 3 * m + 2]) for m in (0, 1)], axis=1)
+
+
 # --- motions: reference generators over the six joints -------------------------------------
 @dataclass
 class Hold:
@@ -357,10 +364,9 @@ class Stop:
     def _bound_excess(self, bound: ZetaPhiBound, m: int, decel: np.ndarray) -> float:
         """The largest zeta - zeta_max(phi) of manipulator ``m`` over the stop with
         decelerations ``decel``."""
-        iz, ip = 3 * m, 3 * m + 2
         tau = np.linspace(0.0, self.duration, 129)
         r, _, _ = Stop(0.0, self.r0, self.v0, self.duration, decel).sample(tau)
-        return float(np.max(r[:, iz] - ZetaPhiConstraint(bound, 0, 2).zeta_max(r[:, ip])))
+        return float(np.max(zeta_phi_excess(bound, r)[:, m]))
 
     @property
     def rest(self) -> np.ndarray:
@@ -475,15 +481,11 @@ class PathStop(Stop):
             return False
         if bound is None:
             return True
-        zc = ZetaPhiConstraint(bound, 0, 2)
         rp, _, _ = self.path.sample(
             self.path.t0 + np.linspace(float(self.sig[0]), float(self.sig[-1]), 1025)
         )
-        for m in (0, 1):
-            own = float(np.max(rp[:, 3 * m] - zc.zeta_max(rp[:, 3 * m + 2])))
-            if float(np.max(r[:, 3 * m] - zc.zeta_max(r[:, 3 * m + 2]))) > max(own, 0.0) + 1e-9:
-                return False
-        return True
+        own = np.maximum(zeta_phi_excess(bound, rp).max(axis=0), 0.0)
+        return bool(np.all(zeta_phi_excess(bound, r).max(axis=0) <= own + 1e-9))
 
     def _sigma(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         tau = np.clip(np.asarray(t, dtype=float) - self.t0, 0.0, self.duration)
@@ -1000,11 +1002,10 @@ class LiveTwin:
         if np.any(over > floor + 1e-7):
             k, i = np.unravel_index(int(np.argmax(over - floor)), over.shape)
             raise ValueError(f"the plan takes {self._joint_name(int(i))} past its soft limit")
-        zc = ZetaPhiConstraint(self.cfg.manipulator.zeta_phi_bound, 0, 2)
-        for m in (0, 1):
-            ex = pos[:, 3 * m] - zc.zeta_max(pos[:, 3 * m + 2])
-            if np.any(ex > max(float(ex[0]), 0.0) + 1e-7):
-                raise ValueError(f"the plan takes {MANIPULATORS[m]} past the zeta-phi bound")
+        ex = zeta_phi_excess(self.cfg.manipulator.zeta_phi_bound, pos)
+        past = np.flatnonzero(np.any(ex > np.maximum(ex[0], 0.0) + 1e-7, axis=0))
+        if past.size:
+            raise ValueError(f"the plan takes {MANIPULATORS[int(past[0])]} past the zeta-phi bound")
 
     def move_joints(self, goal: np.ndarray, duration: float | None = None) -> float:
         """Point-to-point move of all six joints to ``goal`` (2, 3) within the velocity and
@@ -1415,13 +1416,11 @@ class LiveTwin:
             limits=(self.soft_lo, self.soft_hi),
         )  # fmt: skip
         if isinstance(self.motion, PVTPath) and st.duration > 0.0:
-            zc = ZetaPhiConstraint(bound, 0, 2)
             r, _, _ = st.sample(st.t0 + np.linspace(0.0, st.duration, 129))
-            for m in (0, 1):
-                floor = max(0.0, float(self.ref_r[3 * m] - zc.zeta_max(self.ref_r[3 * m + 2])))
-                off = float(np.max(r[:, 3 * m] - zc.zeta_max(r[:, 3 * m + 2])))
-                if off > floor + 1e-9:  # the tangent leaves the bound: stop on the path
-                    return PathStop.along(st, self.motion, self.a_max, bound) or st
+            floor = np.maximum(zeta_phi_excess(bound, self.ref_r[None])[0], 0.0)
+            if np.any(zeta_phi_excess(bound, r).max(axis=0) > floor + 1e-9):
+                # the tangent leaves the bound further than the start is past it: on the path
+                return PathStop.along(st, self.motion, self.a_max, bound) or st
         return st
 
     @property
