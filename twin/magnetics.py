@@ -296,27 +296,37 @@ def force_torque_kernel(pT, RT, pS, RS, dim, pol, gx, gw, F, T):
 def joint_torques_kernel(q, base_pos, base_rot, d3, L1, dim, pol, gx, gw, out):
     """Generalized magnetic forces ``out`` (2, 3) on (zeta N, theta N·m, phi N·m) of both
     manipulators at joints ``q`` (2, 3), by virtual work: ``T_j = F . dp/dq_j + tau . w_j``
-    with the force on each magnet's centre and the torque about it."""
+    with the force on each magnet's centre and the torque about it.
+
+    One quadrature, on the right magnet; the left's force and torque follow from the
+    balance of the pair (the magnets are each other's only sources): ``F_L = -F_R`` and
+    ``tau_L = -tau_R - (p_R - p_L) x F_R`` about their centres.  The second quadrature it
+    replaces agreed with that to its own error (1e-8 at 6 points, test_magnetics)."""
     P = np.empty((2, 3))
     RR = np.empty((2, 3, 3))
     for k in range(2):
         pose_kernel(q[k], base_pos[k], base_rot[k], d3, L1, P[k], RR[k])
-    F = np.empty(3)
-    T = np.empty(3)
+    F = np.empty((2, 3))
+    T = np.empty((2, 3))
+    force_torque_kernel(P[1], RR[1], P[0], RR[0], dim, pol, gx, gw, F[1], T[1])
+    dx, dy, dz = P[1, 0] - P[0, 0], P[1, 1] - P[0, 1], P[1, 2] - P[0, 2]
+    fx, fy, fz = F[1, 0], F[1, 1], F[1, 2]
+    F[0, 0], F[0, 1], F[0, 2] = -fx, -fy, -fz
+    T[0, 0] = -T[1, 0] - (dy * fz - dz * fy)
+    T[0, 1] = -T[1, 1] - (dz * fx - dx * fz)
+    T[0, 2] = -T[1, 2] - (dx * fy - dy * fx)
     Jv = np.empty((3, 3))
     Jw = np.empty((3, 3))
     for k in range(2):
-        s = 1 - k
-        force_torque_kernel(P[k], RR[k], P[s], RR[s], dim, pol, gx, gw, F, T)
         pose_jacobian_kernel(q[k], base_rot[k], d3, Jv, Jw)
         for j in range(3):
             out[k, j] = (
-                F[0] * Jv[0, j]
-                + F[1] * Jv[1, j]
-                + F[2] * Jv[2, j]
-                + T[0] * Jw[0, j]
-                + T[1] * Jw[1, j]
-                + T[2] * Jw[2, j]
+                F[k, 0] * Jv[0, j]
+                + F[k, 1] * Jv[1, j]
+                + F[k, 2] * Jv[2, j]
+                + T[k, 0] * Jw[0, j]
+                + T[k, 1] * Jw[1, j]
+                + T[k, 2] * Jw[2, j]
             )
 
 
