@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -36,44 +37,73 @@ JOINTS = ("zeta", "theta", "phi")
 MODES = {"ctc": K.CTC, "pid": K.PID, "torque": K.TORQUE, "brake": K.BRAKE}
 
 
-@dataclass(frozen=True)
 class SimLog:
     """Signals logged by :meth:`Simulator.run`, each shape (N, n_manipulators, 3) except t_s.
 
     ``position_motor`` is the joint position computed from the motor encoders under the
     stiff assumption (what the controller sees); ``position_load`` the true joint
-    position (cable stretch included).
+    position (cable stretch included).  Each signal is a view of the run's own array
+    (never written again), made when first read: a run whose log nobody reads (the
+    benchmark, a block of the live loop) pays nothing for it.
     """
 
-    t_s: np.ndarray
-    reference: np.ndarray
-    velocity_reference: np.ndarray
-    position_motor: np.ndarray
-    position_load: np.ndarray
-    velocity_load: np.ndarray
-    torque_command_Nm: np.ndarray
-    torque_motor_Nm: np.ndarray
-    friction_Nm: np.ndarray
-    status: np.ndarray
+    def __init__(self, t0: float, dt: float, raw: np.ndarray) -> None:
+        self._raw = raw
+        self._t0 = t0
+        self._dt = dt
 
     @staticmethod
     def from_raw(t0: float, dt: float, raw: np.ndarray) -> SimLog:
-        """The log of ``raw`` (n, n_manipulators, 3, NLOG), as views of it: ``raw`` is
-        each run's own array, never written again."""
-        n = raw.shape[0]
-        t = t0 + dt * np.arange(1, n + 1)
-        return SimLog(
-            t_s=t,
-            reference=raw[:, :, :, K.L_REF],
-            velocity_reference=raw[:, :, :, K.L_VEL_REF],
-            position_motor=raw[:, :, :, K.L_POS_MOTOR],
-            position_load=raw[:, :, :, K.L_POS_LOAD],
-            velocity_load=raw[:, :, :, K.L_VEL_LOAD],
-            torque_command_Nm=raw[:, :, :, K.L_TAU_CMD],
-            torque_motor_Nm=raw[:, :, :, K.L_TAU_MOTOR],
-            friction_Nm=raw[:, :, :, K.L_FRICTION],
-            status=raw[:, :, :, K.L_STATUS].astype(np.int64),
-        )
+        """The log of ``raw`` (n, n_manipulators, 3, NLOG), the first sample at t0 + dt."""
+        return SimLog(t0, dt, raw)
+
+    def __len__(self) -> int:
+        return int(self._raw.shape[0])
+
+    @property
+    def raw(self) -> np.ndarray:
+        """The run's own array (n, n_manipulators, 3, servo.kernel.NLOG); read only."""
+        return self._raw
+
+    @cached_property
+    def t_s(self) -> np.ndarray:
+        return self._t0 + self._dt * np.arange(1, self._raw.shape[0] + 1)
+
+    @property
+    def reference(self) -> np.ndarray:
+        return self._raw[:, :, :, K.L_REF]
+
+    @property
+    def velocity_reference(self) -> np.ndarray:
+        return self._raw[:, :, :, K.L_VEL_REF]
+
+    @property
+    def position_motor(self) -> np.ndarray:
+        return self._raw[:, :, :, K.L_POS_MOTOR]
+
+    @property
+    def position_load(self) -> np.ndarray:
+        return self._raw[:, :, :, K.L_POS_LOAD]
+
+    @property
+    def velocity_load(self) -> np.ndarray:
+        return self._raw[:, :, :, K.L_VEL_LOAD]
+
+    @property
+    def torque_command_Nm(self) -> np.ndarray:
+        return self._raw[:, :, :, K.L_TAU_CMD]
+
+    @property
+    def torque_motor_Nm(self) -> np.ndarray:
+        return self._raw[:, :, :, K.L_TAU_MOTOR]
+
+    @property
+    def friction_Nm(self) -> np.ndarray:
+        return self._raw[:, :, :, K.L_FRICTION]
+
+    @cached_property
+    def status(self) -> np.ndarray:
+        return self._raw[:, :, :, K.L_STATUS].astype(np.int64)
 
 
 @dataclass(frozen=True)
