@@ -57,15 +57,6 @@ def reference_path(cfg: SuiteConfig, seconds: float):
     return PVTPath(tk, knots[:, :, :, 0].reshape(-1, 6), knots[:, :, :, 1].reshape(-1, 6))
 
 
-def _block_reference(path, t: np.ndarray, out: np.ndarray) -> np.ndarray:
-    r, rd, rdd = path.sample(t)
-    n = t.size
-    out[:n, :, :, 0] = r.reshape(n, 2, 3)
-    out[:n, :, :, 1] = rd.reshape(n, 2, 3)
-    out[:n, :, :, 2] = rdd.reshape(n, 2, 3)
-    return out[:n]
-
-
 def twin_speed(cfg: SuiteConfig, seconds: float = 20.0) -> dict:
     """Real-time factor of the compiled twin over ``seconds`` of simulated time: the
     magnetic coupling refreshed and the reference sampled from its PVT points at every
@@ -80,14 +71,14 @@ def twin_speed(cfg: SuiteConfig, seconds: float = 20.0) -> dict:
     # warm up (numba's compilation is cached on disk, its loading is not timed)
     sim.run(sim.hold_reference(block), log_every=0)
     coupling.refresh(force=True)
-    _block_reference(path, np.zeros(2), ref)
+    path.fill(0.0, cfg.servo.period_s, ref)
     sim.time_s = 0.0
     refreshes = 0
     t0 = time.perf_counter()
     for _ in range(n_blocks):
         refreshes += coupling.refresh()
-        t = sim.time_s + cfg.servo.period_s * np.arange(1, block + 1)
-        sim.run(_block_reference(path, t, ref), log_every=0)
+        path.fill(sim.time_s, cfg.servo.period_s, ref)
+        sim.run(ref, log_every=0)
     wall = time.perf_counter() - t0
     sim_s = n_blocks * block * cfg.servo.period_s
     err = np.abs(sim.joint_positions - reference(np.array([sim.time_s]))[0, :, :, 0])

@@ -278,8 +278,76 @@ class PVTPath:
         rdd[after] = 0.0
         return r, rd, rdd
 
+    def fill(self, time_s: float, period_s: float, out: np.ndarray) -> None:
+        """The servo block after ``time_s``: :meth:`sample` at ``time_s + k period_s``,
+        k = 1 .. n, written into the simulator's reference ``out`` (n, 2, 3, 3) in one
+        compiled call (sampling and rearranging it in numpy cost the loop 35 us a block)."""
+        pvt_block_kernel(self.times, self.pos, self.vel, self.t0, time_s, period_s, out)
+
     def finished(self, t: float) -> bool:
         return t - self.t0 >= self.times[-1]
+
+
+@njit(cache=True, nogil=True)
+def pvt_block_kernel(T, Q, V, t0, time_s, period, out):  # pragma: no cover - compiled
+    """:meth:`PVTPath.sample` at ``time_s + k period``, k = 1 .. n (the path's times from
+    ``t0``, the same arithmetic), into the reference ``out`` (n, 2, 3, 3): clipped to the
+    path's span, at rest after its end."""
+    n = out.shape[0]
+    ref = out.reshape(n, 6, 3)
+    tau = np.empty(n)
+    tt = np.empty(n)
+    for k in range(n):
+        tau[k] = (time_s + period * (k + 1)) - t0
+        tt[k] = min(max(tau[k], T[0]), T[-1])
+    hermite_kernel(T, Q, V, tt, ref[:, :, 0], ref[:, :, 1], ref[:, :, 2])
+    for k in range(n):
+        if tau[k] >= T[-1]:
+            for j in range(6):
+                ref[k, j, 1] = 0.0
+                ref[k, j, 2] = 0.0
+
+
+#: the recording's columns per joint (CONTRACT.md) and their servo.kernel log channels
+RECORDED_CHANNELS = (
+    ("reference", K.L_REF),
+    ("position_motor", K.L_POS_MOTOR),
+    ("position_load", K.L_POS_LOAD),
+    ("torque_command_Nm", K.L_TAU_CMD),
+    ("torque_motor_Nm", K.L_TAU_MOTOR),
+)
+
+
+@njit(cache=True, nogil=True)
+def block_summary_kernel(raw, q, out):  # pragma: no cover - compiled
+    """What the supervision reads of a block's log ``raw`` (n, 2, 3, NLOG), per joint
+    into ``out`` (4, 6): the largest |reference - position_motor|, the least and the
+    greatest position_motor, and the last tick's following error.  Returns whether the
+    positions, the commanded torques and the plant state ``q`` are all finite."""
+    n = raw.shape[0]
+    finite = True
+    for c in range(6):
+        m, j = c // 3, c % 3
+        worst = 0.0
+        lo = math.inf
+        hi = -math.inf
+        for k in range(n):
+            pos = raw[k, m, j, K.L_POS_MOTOR]
+            if not (math.isfinite(pos) and math.isfinite(raw[k, m, j, K.L_TAU_CMD])):
+                finite = False
+            e = abs(raw[k, m, j, K.L_REF] - pos)
+            worst = max(worst, e)
+            lo = min(lo, pos)
+            hi = max(hi, pos)
+        out[0, c] = worst
+        out[1, c] = lo
+        out[2, c] = hi
+        out[3, c] = raw[n - 1, m, j, K.L_REF] - raw[n - 1, m, j, K.L_POS_MOTOR]
+    for m in range(q.shape[0]):
+        for i in range(q.shape[1]):
+            if not math.isfinite(q[m, i]):
+                finite = False
+    return finite
 
 
 @dataclass
@@ -876,7 +944,7 @@ class LiveTwin:
         self.field_T = np.zeros(3)
         self._last = self._empty_last()
         self._pos_hist = np.empty((0, 6))
-        self._rec: list[dict[str, np.ndarray]] = []
+        self._rec: list[tuple[Any, np.ndarray]] = []
         self._experiment: dict | None = None
         self.coupling = MagneticCoupling(cfg, self.sim)
         self._refresh_magnetics(force=True)
@@ -893,7 +961,8 @@ class LiveTwin:
     # ---- planning --------------------------------------------------------------------------
     def warm_up(self) -> None:
         """Run once what the loop and the planner call, before the clock starts: the
-        magnetics at both depths, the PVT interpolation, the jog and a field plan (30 deg from the
+        magnetics at both depths, the PVT interpolation (and its block fill), the block's
+        summary for the supervision, the jog and a field plan (30 deg from the
         field here; refused or not, it loads the IK and the path planner).  Numba loads
         compiled code from its
         cache under a process-wide lock, so a first plan on the planning thread would
@@ -903,7 +972,10 @@ class LiveTwin:
         self.coupling.warm_up()
         r = self.ref_r.copy()
         Jog(0, 0.0, 0.0, 1.0, r.copy()).sample_with(np.array([self.time_s]), self)
-        PVTPath(np.array([0.0, 1.0]), np.stack([r, r]), np.zeros((2, 6))).sample(np.array([0.5]))
+        warm = PVTPath(np.array([0.0, 1.0]), np.stack([r, r]), np.zeros((2, 6)))
+        warm.sample(np.array([0.5]))
+        warm.fill(0.0, self.period_s, np.empty((1, 2, 3, 3)))
+        block_summary_kernel(np.zeros((1, 2, 3, K.NLOG)), self.sim.q.copy(), np.empty((4, 6)))
         g = np.zeros((3, 6))
         path_brake_kernel(g, g, 0.0, 0.5, 1.0, self.a_max, PathStop.STEP_S, np.empty((4, 4)))
         b = field_at(self.cfg, self.ref_r.reshape(2, 3), np.asarray(self.cfg.target.point_m))
@@ -1492,29 +1564,32 @@ class LiveTwin:
             done += n
 
     def _run_block(self, n: int) -> None:
-        t = self.time_s + self.period_s * np.arange(1, n + 1)
-        if isinstance(self.motion, Jog):
-            r, rd, rdd = self.motion.sample_with(t, self)
-        else:
-            r, rd, rdd = self.motion.sample(t)
         ref = np.empty((n, 2, 3, 3))
-        ref[:, :, :, 0] = r.reshape(n, 2, 3)
-        ref[:, :, :, 1] = rd.reshape(n, 2, 3)
-        ref[:, :, :, 2] = rdd.reshape(n, 2, 3)
+        if isinstance(self.motion, PVTPath):
+            self.motion.fill(self.time_s, self.period_s, ref)
+        else:
+            t = self.time_s + self.period_s * np.arange(1, n + 1)
+            if isinstance(self.motion, Jog):
+                r, rd, rdd = self.motion.sample_with(t, self)
+            else:
+                r, rd, rdd = self.motion.sample(t)
+            ref[:, :, :, 0] = r.reshape(n, 2, 3)
+            ref[:, :, :, 1] = rd.reshape(n, 2, 3)
+            ref[:, :, :, 2] = rdd.reshape(n, 2, 3)
         log = self.sim.run(ref)
-        self.ref_r = r[-1].copy()
-        self.ref_v = rd[-1].copy()
-        pos = log.position_motor[-1].reshape(6)
-        vel = self._window_velocity(log.position_motor.reshape(n, 6))
-        fe = (log.reference - log.position_motor).reshape(n, 6)
+        self.ref_r = ref[-1, :, :, 0].reshape(6).copy()
+        self.ref_v = ref[-1, :, :, 1].reshape(6).copy()
+        summary = np.empty((4, 6))
+        finite = bool(block_summary_kernel(log.raw, self.sim.q, summary))
+        pos = log.position_motor.reshape(n, 6)
         self._last = {
-            "position": pos.copy(),
-            "velocity": vel,
-            "following_error": fe[-1].copy(),
+            "position": pos[-1].copy(),
+            "velocity": self._window_velocity(pos),
+            "following_error": summary[3],
             "motor_torque": log.torque_motor_Nm[-1].reshape(6).copy(),
         }
         self._record(log)
-        self._supervise(log, fe, self.sim.take_status())
+        self._supervise(log, summary, finite, self.sim.take_status())
         self._progress()
 
     def _progress(self) -> None:
@@ -1582,56 +1657,52 @@ class LiveTwin:
         k = int(np.argmax((st & bit) != 0))
         return float(log.t_s[k])
 
-    def _supervise(self, log, fe: np.ndarray, status: np.ndarray) -> None:
+    def _supervise(self, log, summary: np.ndarray, finite: bool, status: np.ndarray) -> None:
         """Machine-level checks after every block of servo ticks.
 
         Sensor and amplifier faults brake at once (the servo cannot be trusted without
         its measurement or its torque); a following error over its bound is a
-        category 1 fault stop; saturation is an alarm."""
+        category 1 fault stop; saturation is an alarm.  ``summary`` and ``finite`` are
+        :func:`block_summary_kernel`'s of the block's log."""
         st = status.reshape(6)
-        pos = log.position_motor.reshape(-1, 6)
+        bits = int(np.bitwise_or.reduce(st))
         for bit, words in (
             (K.ST_ENC_INVALID, "reports an invalid frame"),
             (K.ST_ENC_STALE, "stopped updating (its frame counter is frozen)"),
             (K.ST_ENC_JUMP, "jumped between two samples by more than any motion can"),
         ):
-            bad = (st & bit) != 0
-            if bad.any():
-                i = int(np.argmax(bad))
+            if bits & bit:
+                i = int(np.argmax((st & bit) != 0))
                 self.fault(
                     f"encoder of {self._joint_name(i)} {words}: brakes applied",
                     immediate=True,
                     at=self._trip_time(log, i, bit),
                 )
                 return
-        if not (
-            np.all(np.isfinite(pos))
-            and np.all(np.isfinite(self.sim.q))
-            and np.all(np.isfinite(log.torque_command_Nm))
-        ):
+        if not finite:
             self.fault(
                 "non-finite value in the joint measurements or the servo state: brakes applied",
                 immediate=True,
             )
             return
-        amp = (st & K.ST_AMP_FAULT) != 0
-        if amp.any():
-            i = int(np.argmax(amp))
+        if bits & K.ST_AMP_FAULT:
+            i = int(np.argmax((st & K.ST_AMP_FAULT) != 0))
             self.fault(
                 f"amplifier of {self._joint_name(i)} reports a fault: torque off, brakes applied",
                 immediate=True,
                 at=self._trip_time(log, i, K.ST_AMP_FAULT),
             )
             return
-        sat = (st & K.ST_AMP_SATURATED) != 0
-        self._sat_blocks = np.where(sat, self._sat_blocks + 1, 0)
-        for k in np.flatnonzero(self._sat_blocks == self.SATURATION_ALARM_BLOCKS).tolist():
-            self._alarm(f"amplifier of {self._joint_name(k)} saturated at its peak torque")
+        if bits & K.ST_AMP_SATURATED or self._sat_blocks.any():
+            sat = (st & K.ST_AMP_SATURATED) != 0
+            self._sat_blocks = np.where(sat, self._sat_blocks + 1, 0)
+            for k in np.flatnonzero(self._sat_blocks == self.SATURATION_ALARM_BLOCKS).tolist():
+                self._alarm(f"amplifier of {self._joint_name(k)} saturated at its peak torque")
         if self.mode == "fault" and not self._brake_after_stop:
             return  # braked: nothing follows a reference any more
         # during a fault's controlled stop the checks stand, each one then braking at once
         in_stop = self.mode == "fault"
-        worst = np.max(np.abs(fe), axis=0)
+        worst = summary[0]
         # a joint whose drive is at its torque limit and falling behind cannot follow a
         # controlled stop either: brake at once
         losing = (self._sat_blocks > 0) & (worst > 0.25 * self.fe_max)
@@ -1657,8 +1728,8 @@ class LiveTwin:
                 immediate=in_stop,
             )
             return
-        lo = pos.min(axis=0) < self.hard_lo
-        hi = pos.max(axis=0) > self.hard_hi
+        lo = summary[1] < self.hard_lo
+        hi = summary[2] > self.hard_hi
         if lo.any() or hi.any():
             i = int(np.argmax(lo | hi))
             self.fault(
@@ -1707,18 +1778,9 @@ class LiveTwin:
         }
 
     def _record(self, log) -> None:
-        cols: dict[str, np.ndarray] = {"t_s": log.t_s}
-        for m, name in enumerate(MANIPULATORS):
-            for i, j in enumerate(JOINTS):
-                cols[f"{name}.{j}.reference"] = log.reference[:, m, i]
-                cols[f"{name}.{j}.position_motor"] = log.position_motor[:, m, i]
-                cols[f"{name}.{j}.position_load"] = log.position_load[:, m, i]
-                cols[f"{name}.{j}.torque_command_Nm"] = log.torque_command_Nm[:, m, i]
-                cols[f"{name}.{j}.torque_motor_Nm"] = log.torque_motor_Nm[:, m, i]
-        n = log.t_s.size
-        for a, key in enumerate(("field_x_T", "field_y_T", "field_z_T")):
-            cols[key] = np.full(n, self.field_T[a])
-        self._rec.append(cols)
+        # the block's log and the field as they are; recording_chunk makes the columns
+        # (field_T is replaced at a refresh, never written in place)
+        self._rec.append((log, self.field_T))
         ex = self._experiment
         if ex is not None and not ex["done"] and ex["motion"] is not None:
             if self.motion is not ex["motion"]:
@@ -1740,7 +1802,16 @@ class LiveTwin:
         """Full-rate signals since the last call (CONTRACT recording columns)."""
         if not self._rec:
             return {}
-        out = {k: np.concatenate([c[k] for c in self._rec]) for k in self._rec[0]}
+        logs = [lg for lg, _ in self._rec]
+        raw = np.concatenate([lg.raw for lg in logs])
+        field = np.repeat(np.array([f for _, f in self._rec]), [len(lg) for lg in logs], axis=0)
+        out: dict[str, np.ndarray] = {"t_s": np.concatenate([lg.t_s for lg in logs])}
+        for m, name in enumerate(MANIPULATORS):
+            for i, j in enumerate(JOINTS):
+                for col, ch in RECORDED_CHANNELS:
+                    out[f"{name}.{j}.{col}"] = raw[:, m, i, ch]
+        for a, key in enumerate(("field_x_T", "field_y_T", "field_z_T")):
+            out[key] = field[:, a]
         self._rec.clear()
         return out
 

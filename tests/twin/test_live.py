@@ -536,6 +536,90 @@ def test_the_pvt_path_is_scipys_cubic_hermite_spline_and_holds_at_its_ends():
     assert not np.any(rd[after]) and not np.any(rdd[after])
 
 
+def test_the_block_fill_is_the_sample_rearranged_bit_for_bit():
+    """PVTPath.fill (the loop's compiled block) against PVTPath.sample at the same ticks:
+    before the path's start, across it, past its end (at rest there), in the plan's own
+    time an hour into a session."""
+    from twin.live import PVTPath
+
+    rng = np.random.default_rng(8)
+    T = np.concatenate([[0.0], np.cumsum(rng.uniform(0.005, 0.05, 12))])
+    P, V = rng.normal(size=(T.size, 6)), rng.normal(size=(T.size, 6))
+    t0, Ts = 3600.0 + 0.0123, 0.0005
+    path = PVTPath(T, P, V, t0)
+    for start in (t0 - 0.01, t0 + 0.1, t0 + T[-1] - 0.007):
+        out = np.full((40, 2, 3, 3), np.nan)
+        path.fill(start, Ts, out)
+        r, rd, rdd = path.sample(start + Ts * np.arange(1, 41))
+        np.testing.assert_array_equal(out[:, :, :, 0].reshape(40, 6), r)
+        np.testing.assert_array_equal(out[:, :, :, 1].reshape(40, 6), rd)
+        np.testing.assert_array_equal(out[:, :, :, 2].reshape(40, 6), rdd)
+    assert not np.any(out[-5:, :, :, 1:])  # past its end: at rest
+
+
+def test_the_block_summary_is_what_the_log_says(twin):
+    """block_summary_kernel (what the supervision reads of a block) against numpy over a
+    real block's log, and a NaN in a position, a commanded torque or the plant state
+    seen, each alone."""
+    from servo import kernel as K
+    from twin.live import block_summary_kernel
+
+    twin.start_plan(twin.plan_field([0.0, 1.0, 1.0]))
+    _seconds(twin, 0.3)
+    log = twin.sim.run(twin.sim.hold_reference(40))
+    raw = log.raw.copy()
+    out = np.empty((4, 6))
+    assert block_summary_kernel(raw, twin.sim.q.copy(), out)
+    pos = log.position_motor.reshape(-1, 6)
+    fe = (log.reference - log.position_motor).reshape(-1, 6)
+    np.testing.assert_array_equal(out[0], np.abs(fe).max(axis=0))
+    np.testing.assert_array_equal(out[1], pos.min(axis=0))
+    np.testing.assert_array_equal(out[2], pos.max(axis=0))
+    np.testing.assert_array_equal(out[3], fe[-1])
+    for channel in (K.L_POS_MOTOR, K.L_TAU_CMD):
+        bad = raw.copy()
+        bad[17, 1, 2, channel] = np.nan
+        assert not block_summary_kernel(bad, twin.sim.q.copy(), out)
+    q = twin.sim.q.copy()
+    q[0, 3] = np.inf
+    assert not block_summary_kernel(raw, q, out)
+
+
+def test_the_recording_chunk_is_every_tick_of_the_blocks_in_the_contract_columns(twin):
+    """recording_chunk (built from the blocks' logs at the chunk, not at every block)
+    against the logs themselves: every CONTRACT column, in its order, every tick, the
+    field of each block's refresh."""
+    from app.recordings import COLUMNS
+
+    logs, fields = [], []
+    run = twin.sim.run
+
+    def spy(ref, log_every=1):
+        lg = run(ref, log_every)
+        logs.append(lg)
+        fields.append(twin.field_T.copy())
+        return lg
+
+    twin.sim.run = spy
+    twin.recording_chunk()
+    logs.clear()
+    fields.clear()
+    twin.start_plan(twin.plan_field([0.0, 1.0, 1.0]))
+    _seconds(twin, 0.13)  # a block split at the end
+    chunk = twin.recording_chunk()
+    assert tuple(chunk) == COLUMNS
+    np.testing.assert_array_equal(chunk["t_s"], np.concatenate([lg.t_s for lg in logs]))
+    for m, name in enumerate(("left", "right")):
+        for i, j in enumerate(("zeta", "theta", "phi")):
+            for col in ("reference", "position_motor", "position_load", "torque_command_Nm",
+                        "torque_motor_Nm"):  # fmt: skip
+                want = np.concatenate([getattr(lg, col)[:, m, i] for lg in logs])
+                np.testing.assert_array_equal(chunk[f"{name}.{j}.{col}"], want)
+    want = np.concatenate([np.tile(f, (len(lg), 1)) for lg, f in zip(logs, fields, strict=True)])
+    np.testing.assert_array_equal(np.stack([chunk[f"field_{a}_T"] for a in "xyz"], 1), want)
+    assert twin.recording_chunk() == {}
+
+
 def test_a_microsecond_seam_segment_keeps_its_shape_hours_into_a_session(twin):
     """Two joints of a seam stop coming to rest 1.3 us apart make a PVT segment that
     short, across which a third still runs at 1.5 rad/s.  Kept in the plan's own time
