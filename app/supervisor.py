@@ -66,6 +66,7 @@ class Twin(Protocol):
     def stop(self, category: int = 2) -> float: ...
     def hold(self) -> None: ...
     def fault(self, reason: str) -> None: ...
+    def stop_remaining_s(self) -> float: ...
     def recording_chunk(self) -> dict: ...
     def joints(self) -> dict: ...
 
@@ -350,7 +351,8 @@ class Supervisor:
         return mode != "stopping" or bool(getattr(self.twin, "settling", False))
 
     def _stopping_bound(self) -> float:
-        """Worst case over the joints of v/a_max at the current speed, plus detection."""
+        """Worst case over the joints of v/a_max at the current speed, or the twin's own
+        planned stop if that is longer (a stop on the path), plus detection."""
         worst = 0.0
         joints = self.cfg.manipulator.joints
         for m in MANIPULATORS:
@@ -358,6 +360,12 @@ class Supervisor:
                 v = abs(self._snap.get("joints", {}).get(m, {}).get(j, {}).get("velocity", 0.0))
                 if math.isfinite(v):
                     worst = max(worst, v / joints[j].limits.acceleration_max)
+        try:
+            planned = float(self.twin.stop_remaining_s())
+        except Exception:  # noqa: BLE001 - a broken twin: the speeds' bound stands
+            planned = 0.0
+        if math.isfinite(planned):
+            worst = max(worst, planned)
         return worst + self.safety.stop_detection_s
 
     def _mark_standstill(self) -> None:

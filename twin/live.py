@@ -1478,6 +1478,15 @@ class LiveTwin:
         self._set_mode("stopping" if st.duration > 0 or not self.at_rest() else "stopped")
         return st.duration if st.t0 == self.time_s else max(0.0, st.t0 + st.duration - self.time_s)
 
+    def stop_remaining_s(self) -> float:
+        """Planned time, s, until the stop under way (category 1 or 2) reaches standstill;
+        0 when none runs.  A stop on the path (:class:`PathStop`) can take longer than
+        the speeds over the acceleration limits say."""
+        st = self.motion
+        if not isinstance(st, Stop) or st.finished(self.time_s):
+            return 0.0
+        return max(0.0, st.t0 + st.duration - self.time_s)
+
     def _plan_stop(self) -> Stop:
         """The stop from the reference's state: the tangent's (:meth:`Stop.plan`), or on
         the path (:class:`PathStop`) where the tangent would leave the zeta-phi bound

@@ -159,6 +159,12 @@ class FakeTwin:
         self.stop(1)
         self.mode = "fault"
 
+    #: what stop_remaining_s says (a test sets it: a stop on the path, longer than v/a)
+    planned_stop_s = 0.0
+
+    def stop_remaining_s(self) -> float:
+        return self.planned_stop_s if self.mode in ("stopping", "fault") else 0.0
+
     def clear_alarms(self) -> None:
         self.alarms.clear()
 

@@ -62,6 +62,19 @@ def test_a_twin_that_raises_latches_a_fault_no_reset_clears(suite_cfg) -> None:
     assert sup.handle("stop", {"user": "b"}) is not None  # STOP is still taken
 
 
+def test_a_fault_stops_planned_time_is_never_under_the_twins_own_plan(sup: Supervisor) -> None:
+    """A stop on the path (twin.live.PathStop) can take longer than the speeds over the
+    acceleration limits say: the fault's planned stopping time takes the twin's own."""
+    sup.handle("acquire", {"user": "a", "role": "service"})
+    sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
+    sup.advance(40)
+    sup.twin.planned_stop_s = 2.5
+    sup.twin_failed(RuntimeError("drive 3 stopped answering"))
+    ls = sup.state()["last_stop"]
+    assert ls["category"] == 1
+    assert ls["planned_stopping_time_s"] >= 2.5 + sup.safety.stop_detection_s
+
+
 def test_a_jog_or_an_experiment_starts_from_standstill_only(sup: Supervisor) -> None:
     """Each takes the reference from where it is with the other joints held: from a
     moving machine that would stop them in one tick.  A hold-to-jog's repeats go on."""

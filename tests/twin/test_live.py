@@ -388,6 +388,19 @@ def test_stop_within_v_over_a_plus_detection(twin, suite_cfg):
     assert not any("still moving" in a for a in twin.alarms)
 
 
+def test_the_stop_under_way_says_how_long_it_has_left(twin):
+    assert twin.stop_remaining_s() == 0.0
+    twin.start_plan(twin.plan_field([0.0, 1.0, 1.0]))
+    _seconds(twin, 0.4)
+    planned = twin.stop(2)
+    assert planned > 0.05
+    assert twin.stop_remaining_s() == pytest.approx(planned, abs=1e-12)
+    _seconds(twin, 0.05)
+    assert twin.stop_remaining_s() == pytest.approx(planned - 0.05, abs=1e-9)
+    _seconds(twin, planned)
+    assert twin.stop_remaining_s() == 0.0
+
+
 def test_stopped_is_reported_only_at_rest(twin, suite_cfg):
     """A STOP at speed: every snapshot that says "stopped" has the joints at rest."""
     twin.move_joints(np.array([[0.15, 2.0, 0.8], [0.15, -2.0, -0.8]]))
