@@ -105,28 +105,45 @@ def derive(p: np.ndarray) -> None:
 
 # --- full model ------------------------------------------------------------------------
 @njit(cache=True, nogil=True, inline="always")
-def mass_full(q, p, out):
-    """Mass matrix of eqs. (4)-(7); ``out`` shape (4, 4), filled in place.
-
-    Its only couplings are zeta-phi and theta-alpha.
-    """
+def mass_entries(q, p):
+    """The nonzero entries of the mass matrix of eqs. (4)-(7):
+    (M_zz, M_zp, M_tt, M_ta, M_pp, M_aa), M symmetric, its only couplings zeta-phi and
+    theta-alpha.  As scalars, for the compiled loop (:func:`mass_full` is the matrix)."""
     s = math.sin(q[2])
     c = math.cos(q[2])
-    out[:, :] = 0.0
-    out[0, 0] = p[MZ]
-    out[0, 2] = p[MM] * p[D3] * s
-    out[2, 0] = out[0, 2]
-    out[1, 1] = (
+    m_tt = (
         p[MM] * p[D3] ** 2 * s * s
         + p[JT0]
         + s * s * p[IX]
         + c * c * p[IZ]
         + p[IPT] * (p[NP] - 1.0) ** 2
     )
-    out[1, 3] = p[NP] * (1.0 - p[NP]) * p[IPT]
-    out[3, 1] = out[1, 3]
-    out[2, 2] = p[MM] * p[D3] ** 2 + p[IY]
-    out[3, 3] = p[JA]
+    return (
+        p[MZ],
+        p[MM] * p[D3] * s,
+        m_tt,
+        p[NP] * (1.0 - p[NP]) * p[IPT],
+        p[MM] * p[D3] ** 2 + p[IY],
+        p[JA],
+    )
+
+
+@njit(cache=True, nogil=True, inline="always")
+def mass_full(q, p, out):
+    """Mass matrix of eqs. (4)-(7); ``out`` shape (4, 4), filled in place.
+
+    Its only couplings are zeta-phi and theta-alpha (:func:`mass_entries`).
+    """
+    m_zz, m_zp, m_tt, m_ta, m_pp, m_aa = mass_entries(q, p)
+    out[:, :] = 0.0
+    out[0, 0] = m_zz
+    out[0, 2] = m_zp
+    out[2, 0] = m_zp
+    out[1, 1] = m_tt
+    out[1, 3] = m_ta
+    out[3, 1] = m_ta
+    out[2, 2] = m_pp
+    out[3, 3] = m_aa
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -136,9 +153,9 @@ def spring_torque(q, p):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def bias_full(q, qd, p, out):
+def bias_terms(q, qd, p):
     """Coriolis, centrifugal, gravity and cable terms of eqs. (4)-(7) (left-hand side
-    without M qdd), shape (4,)."""
+    without M qdd) as four scalars, for the compiled loop (:func:`bias_full`)."""
     s = math.sin(q[2])
     c = math.cos(q[2])
     st = math.sin(q[1])
@@ -148,10 +165,19 @@ def bias_full(q, qd, p, out):
     g = p[GRAV]
     mdd = p[MM] * p[D3] ** 2 + p[IX] - p[IZ]
     ks = spring_torque(q, p)
-    out[0] = p[MM] * p[D3] * c * qd[2] ** 2 - (p[MM] + p[MQ] + p[MOC]) * g * sg
-    out[1] = 2.0 * mdd * s * c * qd[1] * qd[2] + ks - p[MM] * g * p[D3] * s * cg * ct
-    out[2] = -c * s * mdd * qd[1] ** 2 + ks * p[RHO] - p[MM] * g * p[D3] * (s * sg + st * c * cg)
-    out[3] = -ks
+    return (
+        p[MM] * p[D3] * c * qd[2] ** 2 - (p[MM] + p[MQ] + p[MOC]) * g * sg,
+        2.0 * mdd * s * c * qd[1] * qd[2] + ks - p[MM] * g * p[D3] * s * cg * ct,
+        -c * s * mdd * qd[1] ** 2 + ks * p[RHO] - p[MM] * g * p[D3] * (s * sg + st * c * cg),
+        -ks,
+    )
+
+
+@njit(cache=True, nogil=True, inline="always")
+def bias_full(q, qd, p, out):
+    """Coriolis, centrifugal, gravity and cable terms of eqs. (4)-(7) (left-hand side
+    without M qdd), shape (4,)."""
+    out[0], out[1], out[2], out[3] = bias_terms(q, qd, p)
 
 
 @njit(cache=True, nogil=True, inline="always")

@@ -34,10 +34,10 @@ from servo.dynamics import (
     RALPHA,
     RHO,
     RPHI,
-    bias_full,
     bias_reduced,
+    bias_terms,
     joints_from_motors,
-    mass_full,
+    mass_entries,
     mass_reduced,
     motor_angles,
     motor_from_gen_force_reduced,
@@ -201,31 +201,33 @@ def _external(m, pm, q_all, tm0, q_lin, jac, n_man, piston_phi, piston_tau, pist
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _accel(q, qd, Q, p, locked, M, b, rhs, out):
-    """qdd of the full model with locked coordinates held (qdd = 0)."""
-    mass_full(q, p, M)
-    bias_full(q, qd, p, b)
-    for i in range(4):
-        rhs[i] = Q[i] - b[i]
+def _block_solve(m_ii, m_ij, m_jj, r_i, r_j, lock_i, lock_j):
+    """One 2x2 block of the mass matrix solved for (qdd_i, qdd_j), a locked coordinate
+    held (qdd = 0)."""
+    if lock_i and lock_j:
+        return 0.0, 0.0
+    if lock_i:
+        return 0.0, r_j / m_jj
+    if lock_j:
+        return r_i / m_ii, 0.0
+    det = m_ii * m_jj - m_ij * m_ij
+    return (m_jj * r_i - m_ij * r_j) / det, (m_ii * r_j - m_ij * r_i) / det
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _accel(q, qd, Q, p, locked, out):
+    """qdd of the full model with locked coordinates held (qdd = 0): the model's
+    scalars (:func:`servo.dynamics.mass_entries`, :func:`servo.dynamics.bias_terms`),
+    no matrix in memory (10 % of the kernel's time against the 4x4 arrays)."""
+    m_zz, m_zp, m_tt, m_ta, m_pp, m_aa = mass_entries(q, p)
+    b0, b1, b2, b3 = bias_terms(q, qd, p)
     # block (zeta, phi) = (0, 2) and block (theta, alpha) = (1, 3)
-    for blk in range(2):
-        i0 = 0 if blk == 0 else 1
-        i1 = 2 if blk == 0 else 3
-        l0 = locked[i0] != 0
-        l1 = locked[i1] != 0
-        if l0 and l1:
-            out[i0] = 0.0
-            out[i1] = 0.0
-        elif l0:
-            out[i0] = 0.0
-            out[i1] = rhs[i1] / M[i1, i1]
-        elif l1:
-            out[i1] = 0.0
-            out[i0] = rhs[i0] / M[i0, i0]
-        else:
-            det = M[i0, i0] * M[i1, i1] - M[i0, i1] * M[i1, i0]
-            out[i0] = (M[i1, i1] * rhs[i0] - M[i0, i1] * rhs[i1]) / det
-            out[i1] = (M[i0, i0] * rhs[i1] - M[i1, i0] * rhs[i0]) / det
+    out[0], out[2] = _block_solve(
+        m_zz, m_zp, m_pp, Q[0] - b0, Q[2] - b2, locked[0] != 0, locked[2] != 0
+    )
+    out[1], out[3] = _block_solve(
+        m_tt, m_ta, m_aa, Q[1] - b1, Q[3] - b3, locked[1] != 0, locked[3] != 0
+    )
 
 
 @njit(cache=True, nogil=True)
@@ -317,9 +319,6 @@ def run(
     if seed >= 0:
         np.random.seed(seed)  # noqa: NPY002 - numba supports only the legacy API
     h = period / substeps
-    M4 = np.empty((4, 4))
-    b4 = np.empty(4)
-    rhs4 = np.empty(4)
     M3 = np.empty((3, 3))
     b3 = np.empty(3)
     rhs3 = np.empty(3)
@@ -518,35 +517,38 @@ def run(
                         pos_dir = v > 0.0 or (v == 0.0 and z[m, j] >= 0.0)
                         backdriven = tau_del[m, j] * v < 0.0
                         bd = fr[F_BACKDRIVE] if backdriven else 1.0
+                        xs = v / fr[F_VS]
+                        xs *= xs
+                        # the Stribeck term is below 1e-7 of (fs - fc) past 4 vs: the
+                        # stiction (its ripple and its load share) only below that
+                        stribeck = xs < 16.0
+                        fs = 0.0
                         if friction_on != 0:
                             fc = (fr[F_FC_POS] if pos_dir else fr[F_FC_NEG]) * bd
                             fv = (fr[F_FV_POS] if pos_dir else fr[F_FV_NEG]) * bd
-                            fs = fr[F_FS_POS] if pos_dir else fr[F_FS_NEG]
-                            if j == 0:
-                                x = p[NZP] * q[m, 0]
-                            elif j == 1:
-                                x = p[NT] * q[m, 1]
-                            else:
-                                x = p[NP] * (q[m, 3] - q[m, 1])
-                            fs *= 1.0 + fr[F_RIPPLE] * math.sin(
-                                2.0 * math.pi * x / fr[F_RIPPLE_PERIOD]
-                            )
-                            if j == 2:
-                                load = abs(ks) / p[NP]
-                            else:
-                                load = abs(tau_del[m, j])
-                            fs += fr[F_LOADCOEF] * load
+                            if stribeck:
+                                fs = fr[F_FS_POS] if pos_dir else fr[F_FS_NEG]
+                                if j == 0:
+                                    x = p[NZP] * q[m, 0]
+                                elif j == 1:
+                                    x = p[NT] * q[m, 1]
+                                else:
+                                    x = p[NP] * (q[m, 3] - q[m, 1])
+                                fs *= 1.0 + fr[F_RIPPLE] * math.sin(
+                                    2.0 * math.pi * x / fr[F_RIPPLE_PERIOD]
+                                )
+                                if j == 2:
+                                    load = abs(ks) / p[NP]
+                                else:
+                                    load = abs(tau_del[m, j])
+                                fs += fr[F_LOADCOEF] * load
                         else:
                             fc = 0.0
                             fv = 0.0
-                            fs = 0.0
                         if braking:
                             fc += fr[F_BRAKE]
                             fs += fr[F_BRAKE]
-                        xs = v / fr[F_VS]
-                        xs *= xs
-                        # the Stribeck term is below 1e-7 of (fs - fc) past 4 vs
-                        gv = fc + (fs - fc) * math.exp(-xs) if xs < 16.0 else fc
+                        gv = fc + (fs - fc) * math.exp(-xs) if stribeck else fc
                         if gv < 1e-9:
                             gv = 1e-9
                         sig0 = fr[F_SIG0]
@@ -582,22 +584,22 @@ def run(
                     Q[3] += fd * p[RALPHA]
                 # RK4 on (q, qd) with Q held over the sub-step
                 lk = locked[m]
-                _accel(q[m], qd[m], Q, p, lk, M4, b4, rhs4, k1v)
+                _accel(q[m], qd[m], Q, p, lk, k1v)
                 for i in range(4):
                     k1q[i] = qd[m, i]
                     qs[i] = q[m, i] + 0.5 * h * k1q[i]
                     vs[i] = qd[m, i] + 0.5 * h * k1v[i]
-                _accel(qs, vs, Q, p, lk, M4, b4, rhs4, k2v)
+                _accel(qs, vs, Q, p, lk, k2v)
                 for i in range(4):
                     k2q[i] = vs[i]
                     qs[i] = q[m, i] + 0.5 * h * k2q[i]
                     vs[i] = qd[m, i] + 0.5 * h * k2v[i]
-                _accel(qs, vs, Q, p, lk, M4, b4, rhs4, k3v)
+                _accel(qs, vs, Q, p, lk, k3v)
                 for i in range(4):
                     k3q[i] = vs[i]
                     qs[i] = q[m, i] + h * k3q[i]
                     vs[i] = qd[m, i] + h * k3v[i]
-                _accel(qs, vs, Q, p, lk, M4, b4, rhs4, k4v)
+                _accel(qs, vs, Q, p, lk, k4v)
                 for i in range(4):
                     k4q[i] = vs[i]
                     if lk[i] != 0:

@@ -178,8 +178,9 @@ def peer_speed(cfg: SuiteConfig, seconds: float = 0.2) -> dict:
     n = sim.n
     Ts = cfg.servo.period_s
     mech, fric, motor, ctrl = sim.mech, sim.fric, sim.motor, sim.ctrl
-    mass = D.mass_full.py_func
-    bias = D.bias_full.py_func
+    # the model's own Python bodies (the kernel compiles the same ones)
+    mass_e = D.mass_entries.py_func
+    bias_t = D.bias_terms.py_func
     mass_r = D.mass_reduced.py_func
     bias_r = D.bias_reduced.py_func
     to_motor = D.motor_from_gen_force_reduced.py_func
@@ -214,10 +215,9 @@ def peer_speed(cfg: SuiteConfig, seconds: float = 0.2) -> dict:
                 ext[m, 2],
                 p[D.NP] * (tau[m, 2] - f[2]),
             ])  # fmt: skip
-            M = np.empty((4, 4))
-            b = np.empty(4)
-            mass(q[m], p, M)
-            bias(q[m], qd[m], p, b)
+            mzz, mzp, mtt, mta, mpp, maa = mass_e(q[m], p)
+            M = np.array([[mzz, 0, mzp, 0], [0, mtt, 0, mta], [mzp, 0, mpp, 0], [0, mta, 0, maa]])
+            b = np.array(bias_t(q[m], qd[m], p))
             dqd[m] = np.linalg.solve(M, Q - b)
         return np.concatenate([dq.reshape(-1), dqd.reshape(-1), dz.reshape(-1)])
 

@@ -212,3 +212,30 @@ def test_the_amplifier_inverse_delivers_the_desired_torque(fixture_cfg, suite_cf
             for x in (1.0, 4.9, 6.0, 8.7):
                 root = brentq(lambda u: u * np.interp(u, t, r) - x, 0.0, 2.0 * x)  # noqa: B023
                 assert K.amp_inverse(x, motor, j, K.M_CTAB_R) == pytest.approx(root, rel=1e-9)
+
+
+def test_the_kernels_accelerations_are_the_models_matrices_solved(suite_cfg):
+    """servo.kernel._accel (the model's scalars, block solves, locked coordinates held)
+    against mass_full and bias_full solved by numpy, free and with each lock pattern the
+    twin uses (the fixture's absent zeta, a locked load)."""
+    from servo.dynamics import bias_full, mass_full
+    from servo.kernel import _accel
+
+    sim = simulator_for(suite_cfg, mode="torque")
+    p = sim.mech[0]
+    rng = np.random.default_rng(21)
+    M, b, out = np.empty((4, 4)), np.empty(4), np.empty(4)
+    for locked in ([0, 0, 0, 0], [1, 0, 0, 0], [0, 0, 1, 1], [1, 1, 1, 1]):
+        lk = np.array(locked, dtype=np.int64)
+        free = np.flatnonzero(lk == 0)
+        for _ in range(20):
+            q = rng.uniform([-0.1, -3.0, -1.2, -3.0], [0.2, 3.0, 1.2, 3.0])
+            qd = rng.uniform(-2.0, 2.0, 4)
+            Q = rng.normal(0.0, 50.0, 4)
+            _accel(q, qd, Q, p, lk, out)
+            mass_full(q, p, M)
+            bias_full(q, qd, p, b)
+            want = np.zeros(4)
+            if free.size:
+                want[free] = np.linalg.solve(M[np.ix_(free, free)], (Q - b)[free])
+            np.testing.assert_allclose(out, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
