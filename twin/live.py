@@ -282,6 +282,8 @@ class PVTPath:
         """The servo block after ``time_s``: :meth:`sample` at ``time_s + k period_s``,
         k = 1 .. n, written into the simulator's reference ``out`` (n, 2, 3, 3) in one
         compiled call (sampling and rearranging it in numpy cost the loop 35 us a block)."""
+        if out.shape[1:] != (2, 3, 3) or not out.flags.c_contiguous:
+            raise ValueError(f"a block reference is (n, 2, 3, 3), C-contiguous; got {out.shape}")
         pvt_block_kernel(self.times, self.pos, self.vel, self.t0, time_s, period_s, out)
 
     def finished(self, t: float) -> bool:
@@ -326,7 +328,7 @@ def block_summary_kernel(raw, q, out):  # pragma: no cover - compiled
     positions, the commanded torques and the plant state ``q`` are all finite."""
     n = raw.shape[0]
     finite = True
-    for c in range(6):
+    for c in range(6 if n > 0 else 0):
         m, j = c // 3, c % 3
         worst = 0.0
         lo = math.inf
@@ -343,6 +345,12 @@ def block_summary_kernel(raw, q, out):  # pragma: no cover - compiled
         out[1, c] = lo
         out[2, c] = hi
         out[3, c] = raw[n - 1, m, j, K.L_REF] - raw[n - 1, m, j, K.L_POS_MOTOR]
+    if n == 0:  # nothing logged: no error, an empty range (no limit passed)
+        for c in range(6):
+            out[0, c] = 0.0
+            out[1, c] = math.inf
+            out[2, c] = -math.inf
+            out[3, c] = 0.0
     for m in range(q.shape[0]):
         for i in range(q.shape[1]):
             if not math.isfinite(q[m, i]):

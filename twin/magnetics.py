@@ -301,7 +301,8 @@ def joint_torques_kernel(q, base_pos, base_rot, d3, L1, dim, pol, gx, gw, out):
     One quadrature, on the right magnet; the left's force and torque follow from the
     balance of the pair (the magnets are each other's only sources): ``F_L = -F_R`` and
     ``tau_L = -tau_R - (p_R - p_L) x F_R`` about their centres.  The second quadrature it
-    replaces agreed with that to its own error (1e-8 at 6 points, test_magnetics)."""
+    replaces agreed with that to its own error (test_magnetics: the forces to 1e-8, the
+    moments to 1e-6 of the force scale, at 6 points)."""
     P = np.empty((2, 3))
     RR = np.empty((2, 3, 3))
     for k in range(2):

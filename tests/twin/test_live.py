@@ -568,6 +568,9 @@ def test_the_block_fill_is_the_sample_rearranged_bit_for_bit():
         np.testing.assert_array_equal(out[:, :, :, 1].reshape(40, 6), rd)
         np.testing.assert_array_equal(out[:, :, :, 2].reshape(40, 6), rdd)
     assert not np.any(out[-5:, :, :, 1:])  # past its end: at rest
+    for wrong in (np.empty((40, 6, 3)), np.empty((40, 2, 3, 3))[:, :, :, ::-1]):
+        with pytest.raises(ValueError, match="a block reference is"):
+            path.fill(start, Ts, wrong)
 
 
 def test_the_block_summary_is_what_the_log_says(twin):
@@ -596,6 +599,10 @@ def test_the_block_summary_is_what_the_log_says(twin):
     q = twin.sim.q.copy()
     q[0, 3] = np.inf
     assert not block_summary_kernel(raw, q, out)
+    # an empty block: no error and an empty range, whatever the array held
+    out[:] = np.nan
+    assert block_summary_kernel(raw[:0], twin.sim.q.copy(), out)
+    np.testing.assert_array_equal(out, [[0.0] * 6, [np.inf] * 6, [-np.inf] * 6, [0.0] * 6])
 
 
 def test_the_recording_chunk_is_every_tick_of_the_blocks_in_the_contract_columns(twin):
