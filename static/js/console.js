@@ -13,7 +13,7 @@ const MOTION_ROLES = ["clinician"];                  // field targets (CONTRACT.
 const LEASE_ROLES = ["clinician", "service", "admin"]; // take control, reset after STOP
 
 const S = {
-  me: null, cfg: null, state: null, fresh: freshness(), stale: null,
+  me: null, cfg: null, state: null, fresh: freshness(), stale: null, latched: null,
   chosen: [0, 1, 0], tiltDeg: 0, axial: "anterior", plan: null, planFor: null,
   move: null, choiceSeq: null, worker: null,
   planSeq: 0, planKey: null, going: false, releasing: false, sceneStops: 0,
@@ -73,7 +73,10 @@ function refreshControls() {
   const blocked = S.stale !== false || !canCommand();
   for (const el of document.querySelectorAll("[data-motion]")) el.disabled = blocked;
   for (const el of document.querySelectorAll("[data-lease]")) el.disabled = S.stale !== false || !canHoldLease();
-  $("go").disabled = blocked || !S.plan || !!S.move || S.going;
+  // latched (a STOP or a fault awaits its reset): the server refuses a move (423), so Go
+  // waits for the reset; a preview may still be looked at
+  $("go").disabled = blocked || !!S.latched || !S.plan || !!S.move || S.going;
+  $("go").title = S.latched ? "The STOP is latched: Reset first (take control first)." : "";
   $("stop").disabled = false; // never
 }
 
@@ -260,6 +263,8 @@ function render(st) {
   }
   const latched = st.stop_latched || mode === "stopped" || mode === "fault";
   $("latched-banner").classList.toggle("hidden", !latched);
+  // what the server refuses a move for (423) until a reset: Go waits for it
+  if (!!st.stop_latched !== S.latched) { S.latched = !!st.stop_latched; refreshControls(); }
   $("latch-reason").textContent = st.latch_reason || (mode === "fault" ? "fault" : "STOP pressed");
   if (S.move) {
     const t0 = S.move.t0, dur = Math.max(S.move.dur, 1e-3);

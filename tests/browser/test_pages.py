@@ -205,8 +205,17 @@ def test_preset_preview_go_moves_the_field_and_stop_stops(server: Server, login,
     )
     _wait(lambda: page.locator("#latched-banner").is_visible(), 5, "the latched banner")
     assert page.locator("#stop").is_enabled()
+    # latched: a preview may be looked at, Go waits for the reset (the server would 423)
+    page.click("#preset-anterior")
+    page.click("#preview")
+    _wait(lambda: page.locator("#eta").inner_text() not in ("–", ""), 30, "a plan while latched")
+    assert page.locator("#go").is_disabled()
+    assert "Reset first" in (page.locator("#go").get_attribute("title") or "")
     page.click("#reset")
     _wait(lambda: not server.state().get("stop_latched"), 5, "the reset")
+    # the reset holds the joints where they settled: a preview from before it is dropped
+    page.click("#preview")
+    _wait(lambda: page.locator("#go").is_enabled(), 30, "Go enabled after the reset")
 
 
 def test_hold_to_jog_moves_and_release_stops(server: Server, login) -> None:  # type: ignore[no-untyped-def]
