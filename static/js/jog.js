@@ -92,9 +92,18 @@ function endJog(why = "") {
   say($("jog-msg"), "Released: stopped" + (why ? ` (${why})` : "") + ".");
 }
 
+// A step is a move at jog speed without a hand on the button: bounded here, so a slip of
+// the keyboard (250 for 2.5) is said and sent nowhere (the server's bound is 10 rad).
+const STEP_MAX = 10;  // ° or mm
+
 async function stepJog(sign) {
   const { m, j } = sel();
-  const delta = sign * Number($("step-size").value) / scale(j);
+  const raw = $("step-size").value.trim(), size = Number(raw);
+  if (raw === "" || !Number.isFinite(size) || size <= 0 || size > STEP_MAX) {
+    say($("jog-msg"), `Step size: give a number above 0 and at most ${STEP_MAX} ${unitOf(j)} (got "${raw}"). Nothing sent.`, "err");
+    return;
+  }
+  const delta = sign * size / scale(j);
   try {
     await ensureLease();
     await api(EP.jog, { method: "POST", body: { manipulator: m, joint: j, delta },

@@ -246,6 +246,30 @@ def test_hold_to_jog_moves_and_release_stops(server: Server, login) -> None:  # 
     shot(page, "jog")
 
 
+def test_a_step_size_out_of_bounds_is_said_and_sent_nowhere(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """A step jog moves without a hand on the button: 250 typed for 2.5, an empty field
+    or a negative size is said beside it and no jog is sent; a good one is sent."""
+    _ready(server, "service")
+    page = login("service", "/jog")
+    _wait(lambda: page.evaluate("window.__mnsJog.stale === false"), 10, "fresh telemetry")
+    page.select_option("#manipulator", "left")
+    page.select_option("#joint", "theta")
+    sent: list[str] = []
+    page.on("request", lambda r: sent.append(r.url) if r.url.endswith("/api/v1/jog") else None)
+    for bad in ("250", "", "-1", "0"):
+        page.fill("#step-size", bad)
+        page.click("#step-pos")
+        page.locator("#jog-msg").filter(has_text="Nothing sent").wait_for(timeout=5_000)
+        assert "at most 10 °" in page.locator("#jog-msg").inner_text(), bad
+    page.wait_for_timeout(300)
+    assert sent == [], sent
+    page.fill("#step-size", "0.5")
+    with page.expect_response(lambda r: r.url.endswith("/api/v1/jog")) as res:
+        page.click("#step-pos")
+    assert res.value.status == 200
+    page.locator("#jog-msg").filter(has_text="Step of 0.50").wait_for(timeout=5_000)
+
+
 def test_another_login_of_the_holder_says_so_and_can_take_over(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     """The lease is bound to the login: a console page of the holder's own account (a
     second login) learns from its refused heartbeat that it is not in control, says so,
