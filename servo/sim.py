@@ -37,6 +37,11 @@ JOINTS = ("zeta", "theta", "phi")
 MODES = {"ctc": K.CTC, "pid": K.PID, "torque": K.TORQUE, "brake": K.BRAKE}
 
 
+def _channel(ch: int) -> property:
+    """A SimLog signal: the view of the run's array at log channel ``ch``."""
+    return property(lambda self: self._raw[:, :, :, ch], doc=f"servo.kernel log channel {ch}")
+
+
 class SimLog:
     """Signals logged by :meth:`Simulator.run`, each shape (N, n_manipulators, 3) except t_s.
 
@@ -69,37 +74,14 @@ class SimLog:
     def t_s(self) -> np.ndarray:
         return self._t0 + self._dt * np.arange(1, self._raw.shape[0] + 1)
 
-    @property
-    def reference(self) -> np.ndarray:
-        return self._raw[:, :, :, K.L_REF]
-
-    @property
-    def velocity_reference(self) -> np.ndarray:
-        return self._raw[:, :, :, K.L_VEL_REF]
-
-    @property
-    def position_motor(self) -> np.ndarray:
-        return self._raw[:, :, :, K.L_POS_MOTOR]
-
-    @property
-    def position_load(self) -> np.ndarray:
-        return self._raw[:, :, :, K.L_POS_LOAD]
-
-    @property
-    def velocity_load(self) -> np.ndarray:
-        return self._raw[:, :, :, K.L_VEL_LOAD]
-
-    @property
-    def torque_command_Nm(self) -> np.ndarray:
-        return self._raw[:, :, :, K.L_TAU_CMD]
-
-    @property
-    def torque_motor_Nm(self) -> np.ndarray:
-        return self._raw[:, :, :, K.L_TAU_MOTOR]
-
-    @property
-    def friction_Nm(self) -> np.ndarray:
-        return self._raw[:, :, :, K.L_FRICTION]
+    reference = _channel(K.L_REF)
+    velocity_reference = _channel(K.L_VEL_REF)
+    position_motor = _channel(K.L_POS_MOTOR)
+    position_load = _channel(K.L_POS_LOAD)
+    velocity_load = _channel(K.L_VEL_LOAD)
+    torque_command_Nm = _channel(K.L_TAU_CMD)
+    torque_motor_Nm = _channel(K.L_TAU_MOTOR)
+    friction_Nm = _channel(K.L_FRICTION)
 
     @cached_property
     def status(self) -> np.ndarray:
