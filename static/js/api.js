@@ -294,6 +294,17 @@ export function alarmWords(a) {
   return (a && (a.message || a.text || a.code)) || JSON.stringify(a);
 }
 
+/** The state's alarms in words into the list ``ul`` ("None" when there are none); redrawn
+ *  only when the words change (a state comes 30 times a second). */
+export function renderAlarms(ul, alarms) {
+  const words = (alarms || []).map(alarmWords);
+  const key = JSON.stringify(words);
+  if (ul.dataset.key === key) return;
+  ul.dataset.key = key;
+  ul.replaceChildren(...(words.length ? words.map((t) => { const li = document.createElement("li"); li.textContent = t; return li; })
+    : [Object.assign(document.createElement("li"), { className: "none", textContent: "None" })]));
+}
+
 export const norm = (v) => Math.hypot(v[0], v[1], v[2]);
 export const unit = (v) => { const n = norm(v); return [v[0] / n, v[1] / n, v[2] / n]; };
 export const angleBetween = (a, b) => {

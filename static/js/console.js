@@ -1,7 +1,7 @@
 // The navigation console (clinician).  Directions in the world frame of CONTRACT.md:
 // +x patient right, +y anterior, +z head.  The API is SI; the page shows deg and mT.
 import { api, EP, DEG, fmt, freshness, requireLogin, logout, stopWithWords, isTyping, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, idempotencyKey, fieldVector,
-  alarmWords, unit, norm, angleBetween, ApiError } from "./api.js";
+  renderAlarms, unit, norm, angleBetween, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
 const AXIAL = {
@@ -253,10 +253,7 @@ function render(st) {
     $("field-dir").textContent = `az ${fmt(az, 0)}°, el ${fmt(el, 0)}°`;
     $("field-error").textContent = tgt ? fmt(angleBetween(b, tgt) * DEG, 2) : "–";
   }
-  const alarms = (st.alarms || []).map(alarmWords);
-  const ul = $("alarms");
-  ul.replaceChildren(...(alarms.length ? alarms.map((t) => { const li = document.createElement("li"); li.textContent = t; return li; })
-    : [Object.assign(document.createElement("li"), { className: "none", textContent: "None" })]));
+  renderAlarms($("alarms"), st.alarms);
   if (S.plan && !S.move && !S.going && mode !== "moving" && movedSince(S.plan.start_joints, st.joints)) {
     // Go plans again from where the magnets are: a preview from elsewhere is not it
     invalidatePlan("The magnets moved since the preview (a jog, or another console): preview again.");

@@ -1,6 +1,6 @@
 // The service jog page.  Joint units: zeta m (shown mm), theta and phi rad (shown deg).
 import { api, EP, DEG, fmt, freshness, requireLogin, logout, stopWithWords, isTyping, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, jointValue,
-  ApiError } from "./api.js";
+  renderAlarms, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
 const JOG_ROLES = ["service"];                          // jog, experiments (CONTRACT.md)
@@ -134,6 +134,7 @@ function onState(st, receivedUnixMs) {
   const held = holdsLease(st, S.me);
   if (!held) S.releasing = false;  // a state from after the release
   S.worker.postMessage({ cmd: "lease", held: held && !S.releasing });
+  renderAlarms($("alarms"), st.alarms);
   const latched = st.stop_latched || mode === "stopped" || mode === "fault";
   $("latched-banner").classList.toggle("hidden", !latched);
   $("latch-reason").textContent = st.latch_reason || (mode === "fault" ? "fault" : "STOP pressed");

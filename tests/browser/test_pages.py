@@ -452,6 +452,8 @@ def test_a_stop_says_whether_it_was_accepted_and_retries(server: Server, login) 
     assert stop.value.status == 200
     msg.filter(has_text="STOP accepted").wait_for(timeout=10_000)
     _state_when(server, lambda s: bool(s.get("stop_latched")), "the latched stop")
+    # the jog page lists the alarms in words, as the console does
+    page.locator("#alarms li").filter(has_text="STOP by").wait_for(timeout=5_000)
     _ready(server, "service")
 
 
