@@ -328,7 +328,10 @@ def block_summary_kernel(raw, q, out):  # pragma: no cover - compiled
     positions, the commanded torques and the plant state ``q`` are all finite."""
     n = raw.shape[0]
     finite = True
-    for c in range(6 if n > 0 else 0):
+    for c in range(6):
+        if n == 0:  # nothing logged: no error, an empty range (no limit passed)
+            out[0, c], out[1, c], out[2, c], out[3, c] = 0.0, math.inf, -math.inf, 0.0
+            continue
         m, j = c // 3, c % 3
         worst = 0.0
         lo = math.inf
@@ -345,12 +348,6 @@ def block_summary_kernel(raw, q, out):  # pragma: no cover - compiled
         out[1, c] = lo
         out[2, c] = hi
         out[3, c] = raw[n - 1, m, j, K.L_REF] - raw[n - 1, m, j, K.L_POS_MOTOR]
-    if n == 0:  # nothing logged: no error, an empty range (no limit passed)
-        for c in range(6):
-            out[0, c] = 0.0
-            out[1, c] = math.inf
-            out[2, c] = -math.inf
-            out[3, c] = 0.0
     for m in range(q.shape[0]):
         for i in range(q.shape[1]):
             if not math.isfinite(q[m, i]):
@@ -1484,15 +1481,18 @@ class LiveTwin:
         self.eta_end = None
         self.target = None if category == 1 else self.target
         self._set_mode("stopping" if st.duration > 0 or not self.at_rest() else "stopped")
-        return st.duration if st.t0 == self.time_s else max(0.0, st.t0 + st.duration - self.time_s)
+        return self.stop_remaining_s()
 
     def stop_remaining_s(self) -> float:
-        """Planned time, s, until the stop under way (category 1 or 2) reaches standstill;
-        0 when none runs.  A stop on the path (:class:`PathStop`) can take longer than
-        the speeds over the acceleration limits say."""
+        """Planned time, s, until the stop under way (category 1 or 2) reaches standstill
+        (its duration exactly when it starts now); 0 when none runs.  A stop on the path
+        (:class:`PathStop`) can take longer than the speeds over the acceleration limits
+        say."""
         st = self.motion
         if not isinstance(st, Stop) or st.finished(self.time_s):
             return 0.0
+        if st.t0 == self.time_s:
+            return st.duration
         return max(0.0, st.t0 + st.duration - self.time_s)
 
     def _plan_stop(self) -> Stop:
