@@ -76,7 +76,8 @@ function refreshControls() {
   // latched (a STOP or a fault awaits its reset): the server refuses a move (423), so Go
   // waits for the reset; a preview may still be looked at
   $("go").disabled = blocked || !!S.latched || !S.plan || !!S.move || S.going;
-  $("go").title = S.latched ? "The STOP is latched: Reset first (take control first)." : "";
+  const why = (S.state && S.state.latch_reason) || "STOP pressed";
+  $("go").title = S.latched && !blocked ? `Latched (${why}): Reset first (take control first).` : "";
   $("stop").disabled = false; // never
 }
 

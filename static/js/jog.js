@@ -94,13 +94,16 @@ function endJog(why = "") {
 
 // A step is a move at jog speed without a hand on the button: bounded here, so a slip of
 // the keyboard (250 for 2.5) is said and sent nowhere (the server's bound is 10 rad).
-const STEP_MAX = 10;  // ° or mm
+const STEP_MIN = 0.1, STEP_MAX = 10;  // ° or mm, as the field's min and max in jog.html
 
 async function stepJog(sign) {
   const { m, j } = sel();
-  const raw = $("step-size").value.trim(), size = Number(raw);
-  if (raw === "" || !Number.isFinite(size) || size <= 0 || size > STEP_MAX) {
-    say($("jog-msg"), `Step size: give a number above 0 and at most ${STEP_MAX} ${unitOf(j)} (got "${raw}"). Nothing sent.`, "err");
+  const field = $("step-size");
+  const raw = field.value.trim(), size = Number(raw);
+  if (field.validity.badInput || raw === "" || !Number.isFinite(size) || size < STEP_MIN || size > STEP_MAX) {
+    // a number the field cannot read (a decimal comma where it takes a point) reads as ""
+    const got = field.validity.badInput ? "not a number as typed: use a decimal point" : `got "${raw}"`;
+    say($("jog-msg"), `Step size: give a number from ${STEP_MIN} to ${STEP_MAX} ${unitOf(j)} (${got}). Nothing sent.`, "err");
     return;
   }
   const delta = sign * size / scale(j);

@@ -208,14 +208,20 @@ def test_preset_preview_go_moves_the_field_and_stop_stops(server: Server, login,
     # latched: a preview may be looked at, Go waits for the reset (the server would 423)
     page.click("#preset-anterior")
     page.click("#preview")
-    _wait(lambda: page.locator("#eta").inner_text() not in ("–", ""), 30, "a plan while latched")
-    assert page.locator("#go").is_disabled()
+    _wait(lambda: page.evaluate("!!window.__mns.plan"), 30, "a plan while latched")
+    # the plan there and Go disabled, read together
+    assert page.evaluate("!!window.__mns.plan && document.getElementById('go').disabled")
     assert "Reset first" in (page.locator("#go").get_attribute("title") or "")
     page.click("#reset")
     _wait(lambda: not server.state().get("stop_latched"), 5, "the reset")
     # the reset holds the joints where they settled: a preview from before it is dropped
     page.click("#preview")
     _wait(lambda: page.locator("#go").is_enabled(), 30, "Go enabled after the reset")
+    with page.expect_response(lambda r: r.url.endswith("/api/v1/field/target")) as target:
+        page.click("#go")
+    assert target.value.status == 200, target.value.text()
+    _wait(lambda: server.state().get("mode") == "moving", 10, "the move after the reset")
+    _wait(lambda: server.state().get("mode") == "ready", 30, "the move after the reset done")
 
 
 def test_hold_to_jog_moves_and_release_stops(server: Server, login) -> None:  # type: ignore[no-untyped-def]
@@ -256,11 +262,12 @@ def test_a_step_size_out_of_bounds_is_said_and_sent_nowhere(server: Server, logi
     page.select_option("#joint", "theta")
     sent: list[str] = []
     page.on("request", lambda r: sent.append(r.url) if r.url.endswith("/api/v1/jog") else None)
-    for bad in ("250", "", "-1", "0"):
+    for bad in ("250", "", "-1", "0", "0.05"):
         page.fill("#step-size", bad)
         page.click("#step-pos")
-        page.locator("#jog-msg").filter(has_text="Nothing sent").wait_for(timeout=5_000)
-        assert "at most 10 °" in page.locator("#jog-msg").inner_text(), bad
+        # each try's own words (the message names what was typed)
+        page.locator("#jog-msg").filter(has_text=f'(got "{bad}")').wait_for(timeout=5_000)
+        assert "from 0.1 to 10 °" in page.locator("#jog-msg").inner_text(), bad
     page.wait_for_timeout(300)
     assert sent == [], sent
     page.fill("#step-size", "0.5")
@@ -453,7 +460,7 @@ def test_a_stop_says_whether_it_was_accepted_and_retries(server: Server, login) 
     msg.filter(has_text="STOP accepted").wait_for(timeout=10_000)
     _state_when(server, lambda s: bool(s.get("stop_latched")), "the latched stop")
     # the jog page lists the alarms in words, as the console does
-    page.locator("#alarms li").filter(has_text="STOP by").wait_for(timeout=5_000)
+    page.locator("#alarms li").filter(has_text="STOP by service").wait_for(timeout=5_000)
     _ready(server, "service")
 
 
