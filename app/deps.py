@@ -224,21 +224,30 @@ CurrentUser = Annotated[User, Depends(current_user)]
 StopUser = Annotated[User, Depends(stop_user)]
 
 
+def check_role(user: User, roles: tuple[str, ...]) -> User:
+    """``user``, or 403 ``forbidden`` naming the roles it needs."""
+    if user.role not in roles:
+        raise ApiError(
+            403, "forbidden", f"this needs the role {' or '.join(roles)}; you are {user.role}"
+        )
+    return user
+
+
 def require(*roles: str):
     async def check(user: CurrentUser) -> User:
-        if user.role not in roles:
-            raise ApiError(
-                403, "forbidden", f"this needs the role {' or '.join(roles)}; you are {user.role}"
-            )
-        return user
+        return check_role(user, roles)
 
     return check
+
+
+#: who may hold the operator lease (and so send its heartbeats)
+OPERATOR_ROLES = ("clinician", "service", "admin")
 
 
 Clinician = Annotated[User, Depends(require("clinician"))]
 Service = Annotated[User, Depends(require("service"))]
 Admin = Annotated[User, Depends(require("admin"))]
-Operator = Annotated[User, Depends(require("clinician", "service", "admin"))]
+Operator = Annotated[User, Depends(require(*OPERATOR_ROLES))]
 ServiceOrAdmin = Annotated[User, Depends(require("service", "admin"))]
 
 

@@ -20,6 +20,7 @@ import json
 import logging
 import sqlite3
 import time
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -125,29 +126,42 @@ async def _audit_refusal(request: Request, status: int, detail: Any) -> int | No
     db = getattr(request.app.state, "db", None)
     if db is None:
         return None
-    from app.audit import now_utc, record_refusal, within
+    from app.audit import now_utc, record_refusal
 
     if not _anonymous_row_allowed(request):
         _refusals["skipped"] += 1
         return None
+
+    params, when = _raw_params(request), now_utc()
+
+    def write(skipped: dict[str, int]) -> int | None:
+        return record_refusal(request, {**params, **skipped}, status, detail, time_utc=when)
+
+    what = f"{request.method} {request.url.path} {status}"
+    return await queue_refusal_row(db, write, what, detail)
+
+
+async def queue_refusal_row(
+    db: Any, write: Callable[[dict[str, int]], int | None], what: str, detail: Any
+) -> int | None:
+    """Queue a refusal's row (``write(extra_params)`` on the database's writing thread)
+    and wait ``REFUSAL_AUDIT_WAIT_S`` at most for its id.  Shared by the HTTP refusals and
+    the telemetry socket's (its refused heartbeats): past ``MAX_QUEUED_REFUSALS`` waiting
+    rows a refusal is logged and counted instead, the count named in the next row."""
+    from app.audit import within
+
     if _refusals["queued"] >= MAX_QUEUED_REFUSALS:
         _refusals["skipped"] += 1
         logging.getLogger("mns.audit").error(
-            "refusal not audited (the disk is not keeping up): %s %s -> %s %s",
-            request.method,
-            request.url.path,
-            status,
-            detail,
+            "refusal not audited (the disk is not keeping up): %s -> %s", what, detail
         )
         return None
-    params = _raw_params(request)
+    skipped: dict[str, int] = {}
     if _refusals["skipped"]:
-        params = {**params, "refusals_not_audited_before": _refusals["skipped"]}
+        skipped = {"refusals_not_audited_before": _refusals["skipped"]}
         _refusals["skipped"] = 0
     _refusals["queued"] += 1
-    fut = asyncio.ensure_future(
-        db.run(record_refusal, request, params, status, detail, time_utc=now_utc())
-    )
+    fut = asyncio.ensure_future(db.run(write, skipped))
     fut.add_done_callback(lambda _: _refusals.__setitem__("queued", _refusals["queued"] - 1))
     done, row = await within(fut, REFUSAL_AUDIT_WAIT_S)
     return row if done else None

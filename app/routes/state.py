@@ -12,10 +12,21 @@ code: ``token_expired``, ``login_ended``, ``not_authenticated``.
 A user has at most ``MAX_SOCKETS_PER_USER`` sockets open, the server ``MAX_SOCKETS``;
 past them a socket is closed 1013 ``busy`` before it is accepted.
 
-The socket is read-only: it carries no commands (the lease heartbeats and every command
-go over HTTP, audited).  Whatever a client sends (text, bytes, JSON of any shape) is
-read and discarded, so a client cannot fill the server's buffers nor hide its own
-disconnect; a dropped socket ends only that client's stream, never a motion.
+The socket takes one message, the operator lease's heartbeat (the console's Web Worker
+sends its heartbeats here once the socket has answered one, and over
+``POST /control/heartbeat`` until then and whenever the socket is down):
+``{"type": "heartbeat"}`` is checked as that POST is (the login, now; the role, operator;
+the lease, the worker's own check) and answered on the socket with
+``{"type": "heartbeat_ack", "lease": ...}`` or ``{"type": "heartbeat_refused",
+"status": 409, "detail": {"code", "message"}}``, a refusal audited (as
+``WS /telemetry heartbeat``, at most one row a second per socket, the rest counted in the
+next) before its answer goes out.  One heartbeat per socket is checked at a time; those
+that arrive meanwhile count as one more.  A message of type heartbeat with any other key
+is refused 422 ``invalid`` (one such refusal at a time: those arriving while one is
+answered are dropped).  Nothing else is a command: whatever else a client sends
+(text, bytes, JSON of any shape) is read and discarded, so a client cannot fill the
+server's buffers nor hide its own disconnect; a dropped socket ends only that client's
+stream (and its heartbeats), never a motion by itself.
 """
 
 from __future__ import annotations
@@ -23,17 +34,33 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import json
+import logging
+import math
 import time
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.deps import SESSION_COOKIE, CurrentUser, Live, resolve_user, watch_login
-from app.errors import ApiError
+from app import audit
+from app.auth import User
+from app.deps import (
+    OPERATOR_ROLES,
+    SESSION_COOKIE,
+    CurrentUser,
+    Live,
+    call_worker,
+    check_role,
+    from_login,
+    resolve_user,
+    watch_login,
+)
+from app.errors import ApiError, queue_refusal_row
 from app.routes.models import errors
 
 router = APIRouter(tags=["state"])
+log = logging.getLogger("mns.telemetry")
 
 
 class JointState(BaseModel):
@@ -102,12 +129,38 @@ async def telemetry(ws: WebSocket) -> None:
         await ws.close(code=1013, reason="busy")  # try again later
         return
     counts[user.name] += 1
+    sock = _Socket(ws, settings, bearer, user)
+    open_sockets(ws.app).add(sock)
     try:
-        await _serve(ws, settings, bearer, claims)
+        await _serve(sock, float(claims["exp"]))
     finally:
+        open_sockets(ws.app).discard(sock)
         counts[user.name] -= 1
         if counts[user.name] <= 0:
             del counts[user.name]
+
+
+def open_sockets(app: Any) -> set[_Socket]:
+    """The telemetry sockets open now (for the fault injection that drops them all)."""
+    found: set[_Socket] | None = getattr(app.state, "telemetry_open", None)
+    if found is None:
+        found = app.state.telemetry_open = set()
+    return found
+
+
+async def drop_all(app: Any) -> int:
+    """Close every open telemetry socket from the server's side (1012, "dropped"), as a
+    restart or a proxy's failure would; returns how many.  Fault injection only."""
+    socks = list(open_sockets(app))
+
+    async def drop(sock: _Socket) -> None:
+        async with sock.send_lock:
+            await sock.ws.close(code=1012, reason="dropped")
+
+    for sock in socks:  # a client that reads nothing holds its send lock: 1 s at most
+        with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError, TimeoutError):
+            await asyncio.wait_for(drop(sock), 1.0)
+    return len(socks)
 
 
 #: open telemetry sockets of one user, and in all: past them a socket is refused (1013
@@ -118,14 +171,147 @@ MAX_SOCKETS_PER_USER = 32
 MAX_SOCKETS = 128
 
 
-async def _serve(ws: WebSocket, settings: Any, bearer: str | None, claims: dict) -> None:
+#: the audit trail's name for a heartbeat refused on the socket
+HEARTBEAT_ACTION = "WS /telemetry heartbeat"
+#: a socket's refused heartbeats are audited at most once in this many seconds; the
+#: refusals in between are counted in the next row (a page sends one each 150 ms)
+REFUSAL_ROW_PERIOD_S = 1.0
+#: the longest text read as a possible heartbeat (the rest is discarded unparsed)
+MAX_HEARTBEAT_TEXT = 256
+
+
+class _Socket:
+    """One telemetry socket: its login, its sends one at a time (the states and the
+    heartbeats' answers come from two tasks), and its heartbeats."""
+
+    def __init__(self, ws: WebSocket, settings: Any, bearer: str | None, user: User) -> None:
+        self.ws, self.settings, self.bearer, self.user = ws, settings, bearer, user
+        self.cookie = ws.cookies.get(SESSION_COOKIE)
+        self.send_lock = asyncio.Lock()
+        self.beating: asyncio.Task | None = None
+        self.refusing: asyncio.Task | None = None
+        self.again = False
+        self.row_at = -math.inf
+        self.rows_skipped = 0
+        self.last_status = 0  # the latest refusal's status
+
+    async def send(self, text: str) -> None:
+        async with self.send_lock:
+            await self.ws.send_text(text)
+
+    def take(self, text: str) -> None:
+        """A text message: a heartbeat is checked (on a task of its own, so the reader
+        goes on reading and sees the client go); anything else is dropped."""
+        if len(text) > MAX_HEARTBEAT_TEXT or "heartbeat" not in text:
+            return
+        try:
+            msg = json.loads(text)
+        except ValueError:
+            return
+        if not isinstance(msg, dict) or msg.get("type") != "heartbeat":
+            return
+        bad = sorted(str(k) for k in msg if k != "type")
+        if bad:  # answered without the loop; one at a time, the rest dropped
+            if self.refusing is None or self.refusing.done():
+                self.refusing = asyncio.create_task(self._beat(bad))
+        elif self.beating is not None and not self.beating.done():
+            self.again = True  # one more once this one is answered
+        else:
+            self.beating = asyncio.create_task(self._beats())
+
+    async def _beats(self) -> None:
+        await self._beat([])
+        while self.again:
+            self.again = False
+            await self._beat([])
+
+    async def _beat(self, bad: list[str]) -> None:
+        try:
+            if bad:
+                raise ApiError(
+                    422,
+                    "invalid",
+                    'a heartbeat is {"type": "heartbeat"} and nothing else; '
+                    f"it had {', '.join(bad)[:100]}",
+                )
+            user, _, _ = await resolve_user(
+                self.settings, self.ws.app.state.db, self.bearer, self.cookie
+            )
+            check_role(user, OPERATOR_ROLES)
+            res = await call_worker(self.ws.app.state.worker, "heartbeat", from_login(user))
+            reply: dict[str, Any] = {"type": "heartbeat_ack", **res}
+        except Exception as exc:  # noqa: BLE001 - every heartbeat gets an answer
+            if not isinstance(exc, ApiError):  # as the HTTP side's 500: logged, answered
+                log.error("a heartbeat on the telemetry socket failed", exc_info=exc)
+                exc = ApiError(
+                    500, "internal", f"internal error ({type(exc).__name__}); it is in the log"
+                )
+            await self._audit(exc, bad)
+            reply = {"type": "heartbeat_refused", "status": exc.status, "detail": exc.detail()}
+        with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError):
+            await self.send(json.dumps(reply, default=str))
+
+    async def _audit(self, exc: ApiError | None, bad: list[str]) -> None:
+        """A refusal's row (``exc``), or with ``None`` (the socket closing) a row that
+        counts the refusals not audited since the last one, if any."""
+        now = time.monotonic()
+        if exc is not None and now - self.row_at < REFUSAL_ROW_PERIOD_S:
+            self.rows_skipped += 1
+            self.last_status = exc.status
+            return
+        if exc is None and not self.rows_skipped:
+            return
+        self.row_at = now
+        params: dict[str, Any] = {"keys": bad} if bad else {}
+        if self.rows_skipped:
+            params["refused_heartbeats_not_audited_before"] = self.rows_skipped
+            self.rows_skipped = 0
+        db, user, when = self.ws.app.state.db, self.user, audit.now_utc()
+        detail: Any
+        if exc is None:
+            status, detail = self.last_status, "the socket closed"
+            result = "refused heartbeats counted when the socket closed (status: the last one's)"
+        else:
+            self.last_status = exc.status
+            status, detail = exc.status, exc.detail()
+            result = f"refused: {json.dumps(detail, default=str)}"
+
+        def write(skipped: dict[str, int]) -> int | None:
+            try:
+                return audit.append(
+                    db,
+                    user=user.name,
+                    role=user.role,
+                    action=HEARTBEAT_ACTION,
+                    params={**params, **skipped},
+                    status=status,
+                    result=result,
+                    time_utc=when,
+                )
+            except audit.AuditFailed:
+                return None
+
+        await queue_refusal_row(db, write, HEARTBEAT_ACTION, detail)
+
+    async def close(self) -> None:
+        for task in (self.beating, self.refusing):
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
+        with contextlib.suppress(Exception):  # the count of refusals not yet on record
+            await self._audit(None, [])
+
+
+async def _serve(sock: _Socket, exp: float) -> None:
+    ws = sock.ws
     await ws.accept()
     tasks = {
-        "drain": asyncio.create_task(_discard_incoming(ws)),
-        "send": asyncio.create_task(_send_states(ws, float(claims["exp"]))),
+        "read": asyncio.create_task(_read_incoming(sock)),
+        "send": asyncio.create_task(_send_states(sock, exp)),
         # on a task of its own: the sender never waits for the database
         "login": asyncio.create_task(
-            watch_login(settings, ws.app.state.db, bearer, ws.cookies.get(SESSION_COOKIE))
+            watch_login(sock.settings, ws.app.state.db, sock.bearer, sock.cookie)
         ),
     }
     try:
@@ -143,29 +329,36 @@ async def _serve(ws: WebSocket, settings: Any, bearer: str | None, claims: dict)
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await task
+        await sock.close()
 
 
-async def _discard_incoming(ws: WebSocket) -> None:
-    """Read and drop what the client sends; return when it goes away."""
+async def _read_incoming(sock: _Socket) -> None:
+    """Read what the client sends: heartbeats to :meth:`_Socket.take`, the rest dropped;
+    return when the client goes away."""
     try:
         while True:
-            msg = await ws.receive()
+            msg = await sock.ws.receive()
             if msg.get("type") == "websocket.disconnect":
                 return
+            text = msg.get("text")
+            if text is not None:
+                sock.take(text)
     except (WebSocketDisconnect, RuntimeError):
         return
 
 
-async def _send_states(ws: WebSocket, exp: float) -> None:
+async def _send_states(sock: _Socket, exp: float) -> None:
+    ws = sock.ws
     hub = ws.app.state.hub
     version = -1
     try:
         while True:
             if time.time() >= exp:
-                await ws.close(code=1008, reason="token_expired")
+                async with sock.send_lock:
+                    await ws.close(code=1008, reason="token_expired")
                 return
             text, version = await hub.next_text(version)
             if text is not None:
-                await ws.send_text(text)
+                await sock.send(text)
     except (WebSocketDisconnect, RuntimeError, OSError):
         return

@@ -1,16 +1,20 @@
 """Hypothesis on ``WS /api/v1/telemetry``: arbitrary text, bytes and JSON sent by an
-authenticated client to a real server (fake twin).  The socket is read-only: whatever
-arrives is discarded, so no message may be an error on the server, end the stream, or
-change the machine (no command accepted: mode, lease, target and the audit trail stay
-as they were).
+authenticated client to a real server (fake twin).  The socket's one command is the
+lease's heartbeat, ``{"type": "heartbeat"}`` exactly: a message of that type with
+anything more is refused on the socket (422), and whatever else arrives is discarded.
+So no message may be an error on the server, end the stream, or change the machine (no
+command accepted but a heartbeat: mode, lease, target stay as they were, and the audit
+trail has nothing but the lease's own rows and refused heartbeats).
 
 ``MNS_FUZZ_EXAMPLES`` sets the number of messages (default 40; ``make fuzz`` 1000).
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import os
+import time
 
 import httpx
 import pytest
@@ -71,12 +75,28 @@ def _audit_top(srv, tokens) -> tuple[int, dict]:
     return row["id"], row
 
 
+def _heartbeat_kind(msg: str | bytes) -> str | None:
+    """ "exact" for {"type": "heartbeat"}, "more" for that type with other keys, else None
+    (what the server takes as a heartbeat: a text message, a JSON object, that type)."""
+    if not isinstance(msg, str) or len(msg) > 256 or "heartbeat" not in msg:
+        return None
+    try:
+        data = json.loads(msg)
+    except ValueError:
+        return None
+    if not isinstance(data, dict) or data.get("type") != "heartbeat":
+        return None
+    return "exact" if data == {"type": "heartbeat"} else "more"
+
+
 def test_arbitrary_messages_are_discarded(ws_server, tokens) -> None:
     url = ws_server.url.replace("http", "ws") + "/api/v1/telemetry"
     h = {"Authorization": f"Bearer {tokens['cli']}"}
     # the clinician is in control: a message that acted as a command could move something
     assert httpx.post(ws_server.url + "/api/v1/control/acquire", headers=h).status_code == 200
     audit0, _ = _audit_top(ws_server, tokens)
+    sent = {"exact": 0, "more": 0}
+    answers: list[dict] = []
     with connect(url, additional_headers=h, open_timeout=10, max_size=2**24) as ws:
         first = json.loads(ws.recv(timeout=10))
 
@@ -90,6 +110,12 @@ def test_arbitrary_messages_are_discarded(ws_server, tokens) -> None:
         def send_one(msg) -> None:
             ws.send(msg)
             s = json.loads(ws.recv(timeout=10))  # the stream goes on
+            kind = _heartbeat_kind(msg)
+            if kind:
+                sent[kind] += 1
+            while s.get("type") in ("heartbeat_ack", "heartbeat_refused"):
+                answers.append(s)  # to this or an earlier message: they answer as they go
+                s = json.loads(ws.recv(timeout=10))
             assert s["mode"] == first["mode"] and s["target"] is None
             assert not s["stop_latched"]
             assert s["lease"] is None or s["lease"]["holder"] == "cli"
@@ -98,8 +124,21 @@ def test_arbitrary_messages_are_discarded(ws_server, tokens) -> None:
                 httpx.post(ws_server.url + "/api/v1/control/acquire", headers=h)
 
         send_one()
-        s = json.loads(ws.recv(timeout=10))
-        assert s["mode"] == first["mode"] and not s["stop_latched"]
+        # the answers still on their way (a refusal waits up to 0.5 s for its audit row)
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:
+            s = json.loads(ws.recv(timeout=10))
+            if s.get("type") in ("heartbeat_ack", "heartbeat_refused"):
+                answers.append(s)
+            else:
+                assert s["mode"] == first["mode"] and not s["stop_latched"]
+    # a heartbeat with more than its type is refused 422 (those that come while one is
+    # being refused are not answered), an exact one acknowledged (or refused 409 once the
+    # lease lapsed between examples); nothing else is answered
+    status = collections.Counter(a.get("status", 200) for a in answers)
+    assert set(status) <= {200, 409, 422}, answers
+    assert min(1, sent["more"]) <= status[422] <= sent["more"], (status, sent)
+    assert status[200] + status[409] <= sent["exact"], (status, sent)
     rows = httpx.get(
         ws_server.url + "/api/v1/audit",
         params={"limit": 1000},
@@ -108,7 +147,12 @@ def test_arbitrary_messages_are_discarded(ws_server, tokens) -> None:
     new = [r for r in rows if r["id"] > audit0]
     # no command but ours was audited, so none ran; the lease may lapse between examples
     # (the heartbeats here follow the messages): the supervisor records it, we retake it
-    ours = {"lease_lost", "POST /control/acquire", "POST /control/heartbeat"}
+    ours = {
+        "lease_lost",
+        "POST /control/acquire",
+        "POST /control/heartbeat",
+        "WS /telemetry heartbeat",
+    }
     assert all(r["action"] in ours for r in new), [r for r in new if r["action"] not in ours]
     log = ws_server.log.read_text()
     assert "Traceback" not in log and "Exception in ASGI" not in log, log[-3000:]
