@@ -221,8 +221,16 @@ function loginEnded(reason) {
 
 export function startTelemetryWorker(cfg, { onState, holds, onOtherLogin, onRefused = null }) {
   const worker = new Worker("/static/js/telemetry-worker.js");
+  // heartbeats answered, by way and outcome ({ws: n, http: n, ws_refused: n, ...}), for
+  // the browser tests and for anyone looking in the console
+  const beats = window.mnsHeartbeats = {};
   worker.onmessage = (ev) => {
     const m = ev.data;
+    if (m.type === "heartbeat" && m.via) {
+      const k = m.via + (m.ok ? "" : "_refused");
+      beats[k] = (beats[k] || 0) + 1;
+      if (m.ms != null) beats.ws_answer_ms_max = Math.max(beats.ws_answer_ms_max || 0, m.ms);
+    }
     if (m.type === "state") onState(m.state, m.t);
     else if (m.type === "ws" && m.status === "closed" && m.code === 1008 && LOGIN_ENDED[m.reason]) loginEnded(m.reason);
     else if (m.type === "heartbeat" && m.status === 409 && holds()) {

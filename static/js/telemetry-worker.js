@@ -7,6 +7,12 @@
 // brings any motion to a controlled stop and frees the lease.  While the console is
 // visible, the page's own thread must say it is alive (`{cmd: "alive"}`, every 200 ms):
 // a page frozen for `pageAliveLimitS` (its STOP button dead) sends no more heartbeats.
+//
+// The heartbeats go over the telemetry WebSocket (`{"type": "heartbeat"}`, answered
+// `heartbeat_ack` or `heartbeat_refused` with the status a POST would have had), one at a
+// time.  Until the socket has answered one, and whenever it is down or has left one
+// unanswered for two heartbeat periods, they also go as POST /control/heartbeat, so a
+// lost socket never costs the lease by itself (the lease lapses after 0.5 s).
 "use strict";
 
 let ws = null;
@@ -20,7 +26,8 @@ let periodMs = 150;
 let hbTimer = null;
 let reconnectTimer = null;
 let lastHbOk = 0;
-let wsHeartbeat = false;
+let wsHeartbeat = false;  // the open socket has answered a heartbeat: it carries them
+let wsSentAt = 0;         // when (now()) the socket's unanswered heartbeat went; 0: none
 let inFlight = 0;
 // the page's liveness and visibility are timed on the worker's monotonic clock (a wall
 // clock step back must not switch the frozen-page rule off)
@@ -39,11 +46,21 @@ function connect() {
   ws.onmessage = (ev) => {
     let data;
     try { data = JSON.parse(ev.data); } catch { return; }
-    if (data && data.type === "heartbeat_ack") { lastHbOk = Date.now(); wsHeartbeat = true; return; }
+    if (data && (data.type === "heartbeat_ack" || data.type === "heartbeat_refused")) {
+      const ok = data.type === "heartbeat_ack";
+      const ms = wsSentAt ? Math.round(now() - wsSentAt) : null;  // null: answered after a fallback
+      wsHeartbeat = true; wsSentAt = 0;
+      if (ok) lastHbOk = Date.now();
+      post({ type: "heartbeat", ok, via: "ws", status: ok ? 200 : data.status, detail: data.detail, ms });
+      return;
+    }
     if (data && data.type && data.type !== "state" && !("joints" in data)) { post({ type: "message", data }); return; }
     post({ type: "state", state: data.state || data, t: Date.now() });
   };
-  ws.onclose = (ev) => { post({ type: "ws", status: "closed", code: ev.code, reason: ev.reason }); ws = null; retry(); };
+  ws.onclose = (ev) => {
+    post({ type: "ws", status: "closed", code: ev.code, reason: ev.reason });
+    ws = null; wsHeartbeat = false; wsSentAt = 0; retry();
+  };
   ws.onerror = () => post({ type: "ws", status: "error" });
 }
 
@@ -62,13 +79,16 @@ async function beat() {
     post({ type: "heartbeat", ok: false, paused: true, why: "page frozen" });
     return;
   }
-  // Over the WebSocket only once the server has shown it takes heartbeats there
-  // (a {"type": "heartbeat_ack"}); else POST /control/heartbeat.
-  if (wsHeartbeat && ws && ws.readyState === WebSocket.OPEN) {
-    ws.send(JSON.stringify({ type: "heartbeat" }));
-    post({ type: "heartbeat", ok: true, via: "ws" });
-    return;
+  const open = ws && ws.readyState === WebSocket.OPEN;
+  if (open && wsSentAt && now() - wsSentAt > Math.max(2 * periodMs, 250)) {
+    wsHeartbeat = false;  // no answer on the socket: over HTTP too until it answers again
+    wsSentAt = 0;
   }
+  if (open && !wsSentAt) {
+    ws.send(JSON.stringify({ type: "heartbeat" }));
+    wsSentAt = now();
+  }
+  if (open && wsHeartbeat) return;
   if (inFlight && Date.now() - inFlight < 1000) return; // one at a time
   inFlight = Date.now();
   try {

@@ -116,6 +116,8 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     # the stale-telemetry test stops the worker (SIGSTOP) for seconds: the hang watchdog
     # would end it (that is tested in tests/app/test_fault_catalogue.py)
     env["MNS_WORKER_HANG_TIMEOUT_S"] = "120"
+    # the socket-drop test closes the pages' telemetry sockets from the server's side
+    env["MNS_FAULT_INJECTION"] = "1"
     passwords = {r: secrets.token_urlsafe(12) for r in ROLES}
     code = (
         "import sys\n"

@@ -322,6 +322,73 @@ def test_a_frozen_console_page_loses_its_lease(server: Server, login) -> None:  
     assert page.locator("#stop").is_enabled()  # and the page runs again
 
 
+def _beats(page) -> dict:  # type: ignore[no-untyped-def]
+    """The page's heartbeats answered so far, by way: {"ws": n, "http": n, ...}."""
+    return dict(page.evaluate("() => ({...(window.mnsHeartbeats || {})})"))
+
+
+def test_the_console_heartbeats_over_its_socket_and_over_http_while_it_is_down(  # type: ignore[no-untyped-def]
+    server: Server, login
+) -> None:
+    """The console's Web Worker sends the lease's heartbeats over the telemetry socket
+    once the socket has answered one, and no longer over HTTP; when the server drops the
+    socket they go over HTTP at once (the lease is kept, nothing stops), and back over the
+    new socket once it answers."""
+    _ready(server, "clinician")
+    page = login("clinician", "/")
+    _wait(lambda: page.evaluate("window.__mns.stale === false"), 10, "fresh telemetry")
+    page.click("#lease-take")
+    _wait(lambda: page.locator("#lease-status").inner_text() == "Control: you", 10, "the lease")
+    _wait(lambda: _beats(page).get("ws", 0) >= 3, 10, "heartbeats over the socket")
+    acquired = (server.state().get("lease") or {}).get("acquired_s")
+    before = _beats(page)
+    time.sleep(1.5)  # three lease timeouts
+    after = _beats(page)
+    assert after.get("http", 0) == before.get("http", 0), (before, after)
+    assert after["ws"] - before["ws"] >= 5 and not after.get("ws_refused"), (before, after)
+    with server.api("service") as c:
+        r = c.post("/control/fault-injection", json={"fault": "drop_telemetry"})
+    assert r.status_code == 200 and r.json()["sockets"] >= 1, r.text
+    ages: list[float] = []
+
+    def age_then(pred):  # type: ignore[no-untyped-def]
+        def check():  # type: ignore[no-untyped-def]
+            lease = server.state().get("lease") or {}
+            ages.append(float(lease.get("heartbeat_age_s", math.inf)))
+            return pred()
+
+        return check
+
+    t0 = time.monotonic()
+    fell = _wait(
+        age_then(lambda: (b := _beats(page)).get("http", 0) > after.get("http", 0) and b),
+        5,
+        "heartbeats over HTTP",
+    )
+    fallback_s = time.monotonic() - t0
+    # the old socket has closed (the fallback's cause): the worker reconnects after 0.5 s
+    # and the new socket carries them again
+    _wait(age_then(lambda: _beats(page)["ws"] > fell["ws"] + 3), 10, "beats on the new socket")
+    print(
+        f"socket dropped: first HTTP heartbeat answered {fallback_s:.3f} s after the drop's "
+        f"answer, back on a socket {time.monotonic() - t0:.3f} s after; lease's heartbeat "
+        f"age at most {max(ages):.3f} s (simulated; {len(ages)} polls)"
+    )
+    assert max(ages) < 0.5, ages
+    again = _beats(page)
+    time.sleep(1.0)
+    last = _beats(page)
+    print("heartbeats (before, after 1.5 s, at the fallback, back on a socket, 1 s on):")
+    print("   ", before, after, fell, again, last)
+    assert last.get("http", 0) == again.get("http", 0), (again, last)
+    lease = server.state().get("lease") or {}
+    # the same lease throughout: one lost and taken again would have a later acquired_s
+    assert lease.get("holder") == "clinician" and lease.get("acquired_s") == acquired, lease
+    assert not last.get("http_refused") and not last.get("ws_refused"), last
+    page.click("#lease-release")
+    _wait(lambda: server.state().get("lease") is None, 5, "the page to release")
+
+
 def _scene_frame(page, new: bool = False):  # type: ignore[no-untyped-def]
     """The scene's frame (with ``new``: only once its document is not the marked old one)."""
     for f in page.frames:
