@@ -18,6 +18,15 @@ the page sends the REST command with its own login, lease and audit):
 - ``POST /api/v1/scene/plan``: show (or, with ``{"plan": null}``, hide) the ghost of a
   planned pose with its ETA.
 
+The scene is one, shared by every page that shows it, so what it shows of a choice (the
+gizmo) and a plan (the ghost) is the operator's: only a clinician (the role that chooses
+the field, CONTRACT.md) may change them, and only while the lease is free or theirs
+(:func:`steering_refusal`).  The two POSTs answer 403 or 409 otherwise, and the proxy
+drops what such a user's scene sends that would steer it (a turn of the gizmo; viser's
+messages of :data:`STEERING` kinds), so an observer's or a second clinician's hand on the
+gizmo can neither change the choice the operator's console reads nor put a ghost in
+front of the operator.
+
 The console page embeds the scene from an origin of its own (:mod:`app.scene_origin`,
 which serves :data:`proxy_router` on a second port); ``/viser/`` stays on the console's
 origin too, for a full-window view and for ``settings.scene_isolated`` off.
@@ -43,13 +52,15 @@ from typing import Any
 from urllib.parse import urlsplit
 
 import httpx
+import msgspec
 from fastapi import APIRouter, HTTPException, Request, WebSocket
 from fastapi.responses import RedirectResponse, Response
 from pydantic import BaseModel, Field
 from starlette.requests import HTTPConnection
 from starlette.websockets import WebSocketDisconnect
 
-from app.deps import CurrentUser
+from app.deps import Clinician, CurrentUser
+from app.errors import ApiError
 
 log = logging.getLogger(__name__)
 
@@ -247,7 +258,10 @@ async def viser_ws(ws: WebSocket, path: str = "") -> None:
             if m["type"] == "websocket.disconnect":
                 return
             if m.get("bytes") is not None:
-                await upstream.send(m["bytes"])
+                raw = m["bytes"]
+                if steering_refusal(ws.app, user) is not None and _steers(raw):
+                    continue  # this user's scene is view-only now
+                await upstream.send(raw)
             elif m.get("text") is not None:
                 await upstream.send(m["text"])
 
@@ -277,6 +291,49 @@ async def viser_ws(ws: WebSocket, path: str = "") -> None:
         code = upstream.close_code if upstream.close_code not in (None, 1005, 1006) else 1000
         with contextlib.suppress(RuntimeError, WebSocketDisconnect):
             await ws.close(code=code, reason=(upstream.close_reason or "")[:120])
+
+
+# -------------------------------------------------------------------- who steers
+#: the kinds of viser's client -> server messages that steer the scene (by the name's
+#: start): the gizmo's turns, the one the scene listens to, and what a scene could add
+#: (GUI values, clicks and drags on nodes, pointer events, uploads)
+STEERING = (
+    "TransformControls",
+    "Gui",
+    "SceneNodeClick",
+    "SceneNodeDrag",
+    "ScenePointer",
+    "FileTransfer",
+)
+
+
+def steering_refusal(app: Any, user: Any) -> ApiError | None:
+    """Why ``user`` may not change what the shared scene shows of a choice or a plan
+    now (403: not a clinician; 409: another user holds the lease), or None."""
+    if user.role != "clinician":
+        return ApiError(
+            403,
+            "forbidden",
+            f"the 3D scene's gizmo and ghost are the clinician's; you are {user.role}",
+        )
+    worker = getattr(app.state, "worker", None)
+    lease = (getattr(worker, "state", None) or {}).get("lease")
+    if lease and lease.get("holder") != user.name:
+        return ApiError(
+            409,
+            "lease_required",
+            f"{lease.get('holder')} is in control: the shared 3D scene shows their choice and plan",
+        )
+    return None
+
+
+def _steers(raw: bytes) -> bool:
+    """A viser message of a steering kind (one that is not a message at all, too)."""
+    try:
+        kind = msgspec.msgpack.decode(raw).get("type", "")
+    except (msgspec.DecodeError, AttributeError):
+        return True
+    return not isinstance(kind, str) or kind.startswith(STEERING)
 
 
 # -------------------------------------------------------------------- scene bridge
@@ -338,8 +395,12 @@ async def get_choice(request: Request, user: CurrentUser) -> ChoiceOut:
 
 
 @router.post("/api/v1/scene/choice", response_model=ChoiceOut, tags=["scene"])
-async def set_choice(body: Choice, request: Request, user: CurrentUser) -> ChoiceOut:
-    """Turn the gizmo to the page's choice; visual only, moves nothing."""
+async def set_choice(body: Choice, request: Request, user: Clinician) -> ChoiceOut:
+    """Turn the gizmo to the page's choice; visual only, moves nothing.  The operator's:
+    a clinician while the lease is free or theirs (else 403, 409)."""
+    refused = steering_refusal(request.app, user)
+    if refused is not None:
+        raise refused
     d = body.direction
     if not all(math.isfinite(x) for x in d) or not any(d):
         raise HTTPException(
@@ -357,8 +418,12 @@ async def set_choice(body: Choice, request: Request, user: CurrentUser) -> Choic
 
 
 @router.post("/api/v1/scene/plan", tags=["scene"])
-async def show_plan(body: PlanIn, request: Request, user: CurrentUser) -> dict[str, bool]:
-    """Show the ghost of a planned pose of both magnets with its ETA; visual only."""
+async def show_plan(body: PlanIn, request: Request, user: Clinician) -> dict[str, bool]:
+    """Show the ghost of a planned pose of both magnets with its ETA; visual only.  The
+    operator's: a clinician while the lease is free or theirs (else 403, 409)."""
+    refused = steering_refusal(request.app, user)
+    if refused is not None:
+        raise refused
     scene = getattr(request.app.state, "scene", None)
     if scene is None:
         return {"shown": False}

@@ -10,11 +10,13 @@ nothing but the scene, and the WebSocket checks the Origin.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import time
 from pathlib import Path
 
 import httpx
+import msgspec
 import pytest
 import viser
 import websockets
@@ -246,7 +248,7 @@ def test_a_scene_port_in_use_fails_the_start_and_ends_the_worker(tmp_path) -> No
 def test_the_gizmo_takes_any_finite_non_zero_direction(srv: Server) -> None:
     """Fuzzing found a 500: a direction whose norm overflows (components near 1e250)
     passed the route's check and the scene refused it; it is a direction like any."""
-    h = {"Authorization": f"Bearer {srv.token('obs')}"}
+    h = {"Authorization": f"Bearer {srv.token('cli')}"}
     url = srv.url + "/api/v1/scene/choice"
     r = httpx.post(url, json={"direction": [1800.0, 8.5e237, -7.2e252]}, headers=h, timeout=20)
     assert r.status_code == 200, r.text
@@ -258,3 +260,92 @@ def test_the_gizmo_takes_any_finite_non_zero_direction(srv: Server) -> None:
             timeout=20,
         )
         assert r.status_code == 422, (bad, r.text)
+
+
+def _bearer(srv: Server, user: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {srv.token(user)}"}
+
+
+def test_the_shared_scene_shows_only_the_operators_choice_and_plan(srv: Server) -> None:
+    """The scene is one for every page: turning its gizmo to a choice and showing a
+    plan's ghost are a clinician's, while the lease is free or theirs.  An observer or a
+    service engineer gets 403, a clinician while another holds the lease 409 naming the
+    holder; reading the choice stays open to any role."""
+    url = srv.url + "/api/v1"
+    choice = {"direction": [0.0, 1.0, 0.0]}
+    for user in ("obs", "svc", "adm"):
+        for path, body in (("/scene/choice", choice), ("/scene/plan", {"plan": None})):
+            r = httpx.post(url + path, json=body, headers=_bearer(srv, user), timeout=20)
+            assert r.status_code == 403 and r.json()["detail"]["code"] == "forbidden", r.text
+    r = httpx.post(url + "/scene/choice", json=choice, headers=_bearer(srv, "cli2"), timeout=20)
+    assert r.status_code == 200, r.text  # the lease is free
+    cli = _bearer(srv, "cli")
+    assert httpx.post(url + "/control/acquire", json={}, headers=cli, timeout=20).is_success
+    try:
+        t_end = time.monotonic() + 5  # the web process's state shows the lease
+        while (httpx.get(url + "/state", headers=cli, timeout=20).json()["lease"] or {}).get(
+            "holder"
+        ) != "cli" and time.monotonic() < t_end:
+            time.sleep(0.05)
+        for path, body in (("/scene/choice", choice), ("/scene/plan", {"plan": None})):
+            r = httpx.post(url + path, json=body, headers=_bearer(srv, "cli2"), timeout=20)
+            assert r.status_code == 409, r.text
+            assert "cli is in control" in r.json()["detail"]["message"], r.text
+            httpx.post(url + "/control/heartbeat", headers=cli, timeout=20)
+            r = httpx.post(url + path, json=body, headers=cli, timeout=20)
+            assert r.status_code == 200, r.text  # the holder's
+        r = httpx.get(url + "/scene/choice", headers=_bearer(srv, "obs"), timeout=20)
+        assert r.status_code == 200, r.text
+    finally:
+        httpx.post(url + "/control/release", headers=cli, timeout=20)
+
+
+def _turn_gizmo_as(srv: Server, user: str) -> int:
+    """Turn the scene's gizmo as viser's client of ``user``'s scene would (a
+    TransformControlsUpdateMessage through the proxy); the choice's seq a second later."""
+    c = httpx.Client(base_url=f"http://127.0.0.1:{srv.port}", timeout=20)
+    r = c.post("/api/v1/auth/login", json={"username": user, "password": password(user)})
+    assert r.status_code == 200, r.text
+    port = c.get("/api/v1/ui/config").json()["scene_port"]
+    cookie = "; ".join(f"{k}={v}" for k, v in c.cookies.items())
+    turn = msgspec.msgpack.encode(
+        {
+            "type": "TransformControlsUpdateMessage",
+            "name": "/choice",
+            "wxyz": [0.7071067811865476, 0.0, 0.0, 0.7071067811865476],  # +x to +y
+            "position": [0.0, 0.0, 0.0],
+            "owner": "",
+        }
+    )
+
+    async def go() -> None:
+        async with connect(
+            f"ws://127.0.0.1:{port}/viser/",
+            origin=f"http://127.0.0.1:{port}",  # type: ignore[arg-type]
+            additional_headers={"Cookie": cookie},
+            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+            open_timeout=20,
+        ) as ws:
+            await asyncio.wait_for(ws.recv(), 20)
+            await ws.send(turn)
+            t_end = time.monotonic() + 1.0
+            with contextlib.suppress(TimeoutError):
+                while time.monotonic() < t_end:  # keep reading: viser answers as it goes
+                    await asyncio.wait_for(ws.recv(), max(0.01, t_end - time.monotonic()))
+
+    asyncio.run(go())
+    return int(c.get("/api/v1/scene/choice").json()["seq"])
+
+
+def test_a_view_only_users_turn_of_the_gizmo_is_dropped_at_the_proxy(srv: Server) -> None:
+    """The gizmo is in viser's page, which sends its turns over the scene's socket: the
+    proxy drops them for a user who may not steer the shared scene (an observer), so the
+    operator's console never reads another user's choice; a clinician's (the lease free)
+    goes through and is the choice."""
+    h = _bearer(srv, "obs")
+    seq0 = int(httpx.get(srv.url + "/api/v1/scene/choice", headers=h, timeout=20).json()["seq"])
+    assert _turn_gizmo_as(srv, "obs") == seq0
+    seq1 = _turn_gizmo_as(srv, "cli")
+    assert seq1 > seq0, (seq0, seq1)
+    d = httpx.get(srv.url + "/api/v1/scene/choice", headers=h, timeout=20).json()["direction"]
+    assert abs(d[1] - 1.0) < 1e-6, d  # the turn's +x to +y
