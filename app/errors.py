@@ -142,16 +142,21 @@ async def _audit_refusal(request: Request, status: int, detail: Any) -> int | No
 
 
 async def queue_refusal_row(
-    db: Any, write: Callable[[dict[str, int]], int | None], what: str, detail: Any
+    db: Any,
+    write: Callable[[dict[str, int]], int | None],
+    what: str,
+    detail: Any,
+    count: int = 1,
 ) -> int | None:
     """Queue a refusal's row (``write(extra_params)`` on the database's writing thread)
     and wait ``REFUSAL_AUDIT_WAIT_S`` at most for its id.  Shared by the HTTP refusals and
     the telemetry socket's (its refused heartbeats): past ``MAX_QUEUED_REFUSALS`` waiting
-    rows a refusal is logged and counted instead, the count named in the next row."""
+    rows a refusal is logged and counted instead (``count``: the refusals the row stood
+    for), the count named in the next row."""
     from app.audit import within
 
     if _refusals["queued"] >= MAX_QUEUED_REFUSALS:
-        _refusals["skipped"] += 1
+        _refusals["skipped"] += count
         logging.getLogger("mns.audit").error(
             "refusal not audited (the disk is not keeping up): %s -> %s", what, detail
         )

@@ -15,7 +15,7 @@ from starlette.concurrency import run_in_threadpool
 from app.deps import Audit, Live, Operator, ServiceOrAdmin, call_worker, from_login
 from app.errors import ApiError
 from app.routes.models import Strict, errors
-from app.routes.state import drop_all
+from app.routes.state import drop_all, mute_heartbeats
 from app.worker import FAULT_INJECTION_ENV, MAX_STALL_S, fault_injection_enabled
 
 router = APIRouter(prefix="/control", tags=["control"])
@@ -70,14 +70,20 @@ async def heartbeat(user: Operator, worker: Live) -> Any:
 
 
 class FaultIn(Strict):
-    fault: Literal["stall", "audit_write_failure", "slow_disk", "slow_reads", "drop_telemetry"] = (
-        Field(
-            description="stall: the live loop does not run for `seconds`; audit_write_failure: "
-            "writes to the audit table fail (web process and worker) while `on`; slow_disk: "
-            "database writes (web process and worker) hang for `seconds`; slow_reads: the web "
-            "process's database reads hang for `seconds`; drop_telemetry: the server closes "
-            "every open telemetry socket (1012) at once"
-        )
+    fault: Literal[
+        "stall",
+        "audit_write_failure",
+        "slow_disk",
+        "slow_reads",
+        "drop_telemetry",
+        "mute_socket_heartbeats",
+    ] = Field(
+        description="stall: the live loop does not run for `seconds`; audit_write_failure: "
+        "writes to the audit table fail (web process and worker) while `on`; slow_disk: "
+        "database writes (web process and worker) hang for `seconds`; slow_reads: the web "
+        "process's database reads hang for `seconds`; drop_telemetry: the server closes "
+        "every open telemetry socket (1012) at once; mute_socket_heartbeats: the telemetry "
+        "sockets stay open but answer no heartbeat for `seconds`"
     )
     seconds: float = Field(default=0.0, ge=0.0, le=MAX_STALL_S, allow_inf_nan=False)
     on: bool = True
@@ -122,8 +128,13 @@ async def fault_injection(
         await au.ok(params, f"fault injection: database reads hang for {body.seconds:.3f} s")
         db.hold_reads(body.seconds)  # the worker does not read: only the web process
         return {"injected": "slow_reads", "seconds": body.seconds}
+    if body.fault == "mute_socket_heartbeats":
+        if not 0.0 < body.seconds:
+            raise ApiError(422, "invalid", "mute_socket_heartbeats needs seconds > 0")
+        mute_heartbeats(body.seconds)
+        await au.ok(params, f"fault injection: socket heartbeats unanswered {body.seconds:.3f} s")
+        return {"injected": "mute_socket_heartbeats", "seconds": body.seconds}
     if body.fault == "drop_telemetry":
-        await au.begin(params)
         n = await drop_all(request.app)
         await au.ok({**params, "sockets": n}, f"fault injection: {n} telemetry sockets dropped")
         return {"injected": "drop_telemetry", "sockets": n}

@@ -14,19 +14,21 @@ past them a socket is closed 1013 ``busy`` before it is accepted.
 
 The socket takes one message, the operator lease's heartbeat (the console's Web Worker
 sends its heartbeats here once the socket has answered one, and over
-``POST /control/heartbeat`` until then and whenever the socket is down):
-``{"type": "heartbeat"}`` is checked as that POST is (the login, now; the role, operator;
-the lease, the worker's own check) and answered on the socket with
-``{"type": "heartbeat_ack", "lease": ...}`` or ``{"type": "heartbeat_refused",
-"status": 409, "detail": {"code", "message"}}``, a refusal audited (as
-``WS /telemetry heartbeat``, at most one row a second per socket, the rest counted in the
-next) before its answer goes out.  One heartbeat per socket is checked at a time; those
-that arrive meanwhile count as one more.  A message of type heartbeat with any other key
-is refused 422 ``invalid`` (one such refusal at a time: those arriving while one is
-answered are dropped).  Nothing else is a command: whatever else a client sends
-(text, bytes, JSON of any shape) is read and discarded, so a client cannot fill the
-server's buffers nor hide its own disconnect; a dropped socket ends only that client's
-stream (and its heartbeats), never a motion by itself.
+``POST /control/heartbeat`` until then and whenever the socket is down or late):
+``{"type": "heartbeat"}`` (with an optional integer ``"seq"``, echoed in the answer) is
+checked as that POST is (the login, now; the role, operator; the lease, the worker's own
+check) and answered on the socket with ``{"type": "heartbeat_ack", "lease": ...}`` or
+``{"type": "heartbeat_refused", "status": 409, "detail": {"code", "message"}}``, a
+refusal audited (as ``WS /telemetry heartbeat``, at most one row a second per socket,
+the rest counted in the next, or in a last row when the socket closes) before its answer
+goes out.  One heartbeat per socket is checked at a time; those that arrive meanwhile
+count as one more.  A message of type heartbeat with any other key is refused 422
+``invalid`` (one such refusal at a time: those arriving while one is answered are
+dropped).  A text of more than 256 characters is no heartbeat.  Nothing else is a
+command: whatever else a client sends (text, bytes, JSON of any shape) is read and
+discarded, so a client cannot fill the server's buffers nor hide its own disconnect; a
+dropped socket ends only that client's stream (and its heartbeats), never a motion by
+itself.
 """
 
 from __future__ import annotations
@@ -130,7 +132,6 @@ async def telemetry(ws: WebSocket) -> None:
         return
     counts[user.name] += 1
     sock = _Socket(ws, settings, bearer, user)
-    open_sockets(ws.app).add(sock)
     try:
         await _serve(sock, float(claims["exp"]))
     finally:
@@ -138,6 +139,16 @@ async def telemetry(ws: WebSocket) -> None:
         counts[user.name] -= 1
         if counts[user.name] <= 0:
             del counts[user.name]
+
+
+#: fault injection (``mute_socket_heartbeats``): until this time.monotonic(), the sockets
+#: read heartbeats and answer none, as a stalled socket or proxy would
+_muted = {"until": 0.0}
+
+
+def mute_heartbeats(seconds: float) -> None:
+    """Fault injection only: the sockets answer no heartbeat for ``seconds``."""
+    _muted["until"] = time.monotonic() + seconds
 
 
 def open_sockets(app: Any) -> set[_Socket]:
@@ -153,13 +164,8 @@ async def drop_all(app: Any) -> int:
     restart or a proxy's failure would; returns how many.  Fault injection only."""
     socks = list(open_sockets(app))
 
-    async def drop(sock: _Socket) -> None:
-        async with sock.send_lock:
-            await sock.ws.close(code=1012, reason="dropped")
-
-    for sock in socks:  # a client that reads nothing holds its send lock: 1 s at most
-        with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError, TimeoutError):
-            await asyncio.wait_for(drop(sock), 1.0)
+    for sock in socks:
+        await sock.close_with(1012, "dropped")
     return len(socks)
 
 
@@ -191,6 +197,7 @@ class _Socket:
         self.beating: asyncio.Task | None = None
         self.refusing: asyncio.Task | None = None
         self.again = False
+        self.again_seq: int | None = None
         self.row_at = -math.inf
         self.rows_skipped = 0
         self.last_status = 0  # the latest refusal's status
@@ -199,10 +206,21 @@ class _Socket:
         async with self.send_lock:
             await self.ws.send_text(text)
 
+    async def close_with(self, code: int, reason: str) -> None:
+        """Close from the server's side, between two sends (a client that reads nothing
+        holds the send lock: then 1 s at most, and the socket is left to its reader)."""
+
+        async def close() -> None:
+            async with self.send_lock:
+                await self.ws.close(code=code, reason=reason)
+
+        with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError, TimeoutError):
+            await asyncio.wait_for(close(), 1.0)
+
     def take(self, text: str) -> None:
         """A text message: a heartbeat is checked (on a task of its own, so the reader
         goes on reading and sees the client go); anything else is dropped."""
-        if len(text) > MAX_HEARTBEAT_TEXT or "heartbeat" not in text:
+        if len(text) > MAX_HEARTBEAT_TEXT:
             return
         try:
             msg = json.loads(text)
@@ -210,28 +228,36 @@ class _Socket:
             return
         if not isinstance(msg, dict) or msg.get("type") != "heartbeat":
             return
-        bad = sorted(str(k) for k in msg if k != "type")
+        if time.monotonic() < _muted["until"]:
+            return  # fault injection: a socket that stays open and answers nothing
+        bad = sorted(str(k) for k in msg if k not in ("type", "seq"))
+        seq = msg.get("seq")
+        if "seq" in msg and not (
+            isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq < 2**53
+        ):
+            bad.append("seq (not an integer from 0 to 2**53)")
         if bad:  # answered without the loop; one at a time, the rest dropped
             if self.refusing is None or self.refusing.done():
-                self.refusing = asyncio.create_task(self._beat(bad))
+                self.refusing = asyncio.create_task(self._beat(bad, None))
         elif self.beating is not None and not self.beating.done():
-            self.again = True  # one more once this one is answered
+            self.again, self.again_seq = True, seq  # one more once this one is answered
         else:
-            self.beating = asyncio.create_task(self._beats())
+            self.beating = asyncio.create_task(self._beats(seq))
 
-    async def _beats(self) -> None:
-        await self._beat([])
+    async def _beats(self, seq: int | None) -> None:
+        await self._beat([], seq)
         while self.again:
             self.again = False
-            await self._beat([])
+            await self._beat([], self.again_seq)
 
-    async def _beat(self, bad: list[str]) -> None:
+    async def _beat(self, bad: list[str], seq: int | None) -> None:
+        user = self.user
         try:
             if bad:
                 raise ApiError(
                     422,
                     "invalid",
-                    'a heartbeat is {"type": "heartbeat"} and nothing else; '
+                    'a heartbeat is {"type": "heartbeat"} with at most an integer "seq"; '
                     f"it had {', '.join(bad)[:100]}",
                 )
             user, _, _ = await resolve_user(
@@ -246,14 +272,20 @@ class _Socket:
                 exc = ApiError(
                     500, "internal", f"internal error ({type(exc).__name__}); it is in the log"
                 )
-            await self._audit(exc, bad)
+            try:
+                await self._audit(exc, bad, user)
+            except Exception:  # noqa: BLE001 - the answer goes out whatever the trail does
+                log.exception("a refused heartbeat's audit row not written")
             reply = {"type": "heartbeat_refused", "status": exc.status, "detail": exc.detail()}
+        if seq is not None:
+            reply["seq"] = seq
         with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError):
             await self.send(json.dumps(reply, default=str))
 
-    async def _audit(self, exc: ApiError | None, bad: list[str]) -> None:
-        """A refusal's row (``exc``), or with ``None`` (the socket closing) a row that
-        counts the refusals not audited since the last one, if any."""
+    async def _audit(self, exc: ApiError | None, bad: list[str], user: User) -> None:
+        """A refusal's row (``exc``; ``user`` as this heartbeat's check found them), or
+        with ``None`` (the socket closing) a row that counts the refusals not audited
+        since the last one, if any."""
         now = time.monotonic()
         if exc is not None and now - self.row_at < REFUSAL_ROW_PERIOD_S:
             self.rows_skipped += 1
@@ -263,10 +295,11 @@ class _Socket:
             return
         self.row_at = now
         params: dict[str, Any] = {"keys": bad} if bad else {}
-        if self.rows_skipped:
-            params["refused_heartbeats_not_audited_before"] = self.rows_skipped
+        carried = self.rows_skipped
+        if carried:
+            params["refused_heartbeats_not_audited_before"] = carried
             self.rows_skipped = 0
-        db, user, when = self.ws.app.state.db, self.user, audit.now_utc()
+        db, when = self.ws.app.state.db, audit.now_utc()
         detail: Any
         if exc is None:
             status, detail = self.last_status, "the socket closed"
@@ -274,7 +307,9 @@ class _Socket:
         else:
             self.last_status = exc.status
             status, detail = exc.status, exc.detail()
-            result = f"refused: {json.dumps(detail, default=str)}"
+            # a heartbeat the live loop had, then died or went silent on, was not refused
+            head = "outcome unknown" if detail.get("outcome_unknown") else "refused"
+            result = f"{head}: {json.dumps(detail, default=str)}"
 
         def write(skipped: dict[str, int]) -> int | None:
             try:
@@ -291,7 +326,8 @@ class _Socket:
             except audit.AuditFailed:
                 return None
 
-        await queue_refusal_row(db, write, HEARTBEAT_ACTION, detail)
+        count = carried + (exc is not None)
+        await queue_refusal_row(db, write, HEARTBEAT_ACTION, detail, count=count)
 
     async def close(self) -> None:
         for task in (self.beating, self.refusing):
@@ -300,12 +336,13 @@ class _Socket:
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await task
         with contextlib.suppress(Exception):  # the count of refusals not yet on record
-            await self._audit(None, [])
+            await self._audit(None, [], self.user)
 
 
 async def _serve(sock: _Socket, exp: float) -> None:
     ws = sock.ws
     await ws.accept()
+    open_sockets(ws.app).add(sock)  # accepted: the drop fault may close it from now on
     tasks = {
         "read": asyncio.create_task(_read_incoming(sock)),
         "send": asyncio.create_task(_send_states(sock, exp)),
@@ -322,8 +359,7 @@ async def _serve(sock: _Socket, exp: float) -> None:
         login = tasks["login"]
         if login in done and not login.cancelled() and login.exception() is None:
             tasks["send"].cancel()
-            with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError):
-                await ws.close(code=1008, reason=login.result())
+            await sock.close_with(1008, str(login.result()))
     finally:
         for task in tasks.values():
             task.cancel()

@@ -221,14 +221,16 @@ function loginEnded(reason) {
 
 export function startTelemetryWorker(cfg, { onState, holds, onOtherLogin, onRefused = null }) {
   const worker = new Worker("/static/js/telemetry-worker.js");
-  // heartbeats answered, by way and outcome ({ws: n, http: n, ws_refused: n, ...}), for
-  // the browser tests and for anyone looking in the console
+  // heartbeats answered, by way and outcome ({ws: n, http: n, ws_refused: n, ...}), and
+  // why a heartbeat went over HTTP ({http_unconfirmed, http_down, http_late}), for the
+  // browser tests and for anyone looking in the browser's console
   const beats = window.mnsHeartbeats = {};
+  const count = (k) => { beats[k] = (beats[k] || 0) + 1; };
   worker.onmessage = (ev) => {
     const m = ev.data;
     if (m.type === "heartbeat" && m.via) {
-      const k = m.via + (m.ok ? "" : "_refused");
-      beats[k] = (beats[k] || 0) + 1;
+      count(m.via + (m.ok ? "" : "_refused"));
+      if (m.why) count(`http_${m.why}`);
       if (m.ms != null) beats.ws_answer_ms_max = Math.max(beats.ws_answer_ms_max || 0, m.ms);
     }
     if (m.type === "state") onState(m.state, m.t);

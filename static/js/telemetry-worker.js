@@ -8,11 +8,13 @@
 // visible, the page's own thread must say it is alive (`{cmd: "alive"}`, every 200 ms):
 // a page frozen for `pageAliveLimitS` (its STOP button dead) sends no more heartbeats.
 //
-// The heartbeats go over the telemetry WebSocket (`{"type": "heartbeat"}`, answered
-// `heartbeat_ack` or `heartbeat_refused` with the status a POST would have had), one at a
-// time.  Until the socket has answered one, and whenever it is down or has left one
-// unanswered for two heartbeat periods, they also go as POST /control/heartbeat, so a
-// lost socket never costs the lease by itself (the lease lapses after 0.5 s).
+// The heartbeats go over the telemetry WebSocket (`{"type": "heartbeat", "seq": n}`,
+// answered `heartbeat_ack` or `heartbeat_refused` with the status a POST would have had
+// and the same seq), one at a time.  A heartbeat goes as POST /control/heartbeat instead
+// whenever the socket is down, has not yet answered one ("unconfirmed"), or has not
+// answered the previous one by the next period ("late"), so a socket that dies or stalls
+// costs at most one period before the heartbeats go over HTTP (the lease lapses after
+// 0.5 s, three periods).  An unanswered socket heartbeat is given up after 1 s.
 "use strict";
 
 let ws = null;
@@ -27,7 +29,10 @@ let hbTimer = null;
 let reconnectTimer = null;
 let lastHbOk = 0;
 let wsHeartbeat = false;  // the open socket has answered a heartbeat: it carries them
-let wsSentAt = 0;         // when (now()) the socket's unanswered heartbeat went; 0: none
+let wsSeq = 0;            // the seq of the last heartbeat sent on the socket
+let wsWaiting = 0;        // the seq of the one it has not answered yet (0: none)
+let wsSentAt = 0;         // when (now()) that one went
+const WS_GIVE_UP_MS = 1000;
 let inFlight = 0;
 // the page's liveness and visibility are timed on the worker's monotonic clock (a wall
 // clock step back must not switch the frozen-page rule off)
@@ -48,8 +53,11 @@ function connect() {
     try { data = JSON.parse(ev.data); } catch { return; }
     if (data && (data.type === "heartbeat_ack" || data.type === "heartbeat_refused")) {
       const ok = data.type === "heartbeat_ack";
-      const ms = wsSentAt ? Math.round(now() - wsSentAt) : null;  // null: answered after a fallback
-      wsHeartbeat = true; wsSentAt = 0;
+      let ms = null;  // null: the answer to one given up on
+      if (wsWaiting && data.seq === wsWaiting) {
+        ms = Math.round(now() - wsSentAt);
+        wsHeartbeat = true; wsWaiting = 0;
+      }
       if (ok) lastHbOk = Date.now();
       post({ type: "heartbeat", ok, via: "ws", status: ok ? 200 : data.status, detail: data.detail, ms });
       return;
@@ -59,7 +67,7 @@ function connect() {
   };
   ws.onclose = (ev) => {
     post({ type: "ws", status: "closed", code: ev.code, reason: ev.reason });
-    ws = null; wsHeartbeat = false; wsSentAt = 0; retry();
+    ws = null; wsHeartbeat = false; wsWaiting = 0; retry();
   };
   ws.onerror = () => post({ type: "ws", status: "error" });
 }
@@ -80,23 +88,25 @@ async function beat() {
     return;
   }
   const open = ws && ws.readyState === WebSocket.OPEN;
-  if (open && wsSentAt && now() - wsSentAt > Math.max(2 * periodMs, 250)) {
-    wsHeartbeat = false;  // no answer on the socket: over HTTP too until it answers again
-    wsSentAt = 0;
+  if (open && wsWaiting && now() - wsSentAt > WS_GIVE_UP_MS) {
+    wsWaiting = 0; wsHeartbeat = false;  // lost: over HTTP until the socket answers again
   }
-  if (open && !wsSentAt) {
-    ws.send(JSON.stringify({ type: "heartbeat" }));
-    wsSentAt = now();
+  let sent = false;
+  if (open && !wsWaiting) {
+    wsSeq += 1;
+    ws.send(JSON.stringify({ type: "heartbeat", seq: wsSeq }));
+    wsWaiting = wsSeq; wsSentAt = now(); sent = true;
   }
-  if (open && wsHeartbeat) return;
-  if (inFlight && Date.now() - inFlight < 1000) return; // one at a time
-  inFlight = Date.now();
+  if (sent && wsHeartbeat) return;  // the socket carries them and answered the last one
+  const why = !open ? "down" : !wsHeartbeat ? "unconfirmed" : "late";
+  if (inFlight && now() - inFlight < 1000) return; // one at a time
+  inFlight = now();
   try {
     const r = await fetch(heartbeatUrl, { method: "POST", credentials: "same-origin",
       headers: { "X-CSRF-Token": csrf, "Content-Type": "application/json" }, body: "{}" });
-    post({ type: "heartbeat", ok: r.ok, via: "http", status: r.status });
+    post({ type: "heartbeat", ok: r.ok, via: "http", why, status: r.status });
   } catch (e) {
-    post({ type: "heartbeat", ok: false, via: "http", error: String(e) });
+    post({ type: "heartbeat", ok: false, via: "http", why, error: String(e) });
   } finally {
     inFlight = 0;
   }

@@ -1,7 +1,8 @@
 """Hypothesis on ``WS /api/v1/telemetry``: arbitrary text, bytes and JSON sent by an
 authenticated client to a real server (fake twin).  The socket's one command is the
-lease's heartbeat, ``{"type": "heartbeat"}`` exactly: a message of that type with
-anything more is refused on the socket (422), and whatever else arrives is discarded.
+lease's heartbeat, ``{"type": "heartbeat"}`` with at most an integer ``seq``: a message
+of that type with anything more is refused on the socket (422), and whatever else
+arrives is discarded.
 So no message may be an error on the server, end the stream, or change the machine (no
 command accepted but a heartbeat: mode, lease, target stay as they were, and the audit
 trail has nothing but the lease's own rows and refused heartbeats).
@@ -37,11 +38,19 @@ commands = st.fixed_dictionaries(
         "user": st.sampled_from(["cli", "adm", "svc"]),
     }
 )
+heartbeats = st.one_of(
+    st.just({"type": "heartbeat"}),
+    st.fixed_dictionaries({"type": st.just("heartbeat"), "seq": json_values}),
+    st.fixed_dictionaries(
+        {"type": st.just("heartbeat")}, optional={"seq": st.integers(), "x": json_values}
+    ),
+)
 messages = st.one_of(
     st.text(max_size=2000),
     st.binary(max_size=4000),
     json_values.map(lambda v: json.dumps(v, allow_nan=True)),
     commands.map(json.dumps),
+    heartbeats.map(json.dumps),
 )
 
 
@@ -76,9 +85,11 @@ def _audit_top(srv, tokens) -> tuple[int, dict]:
 
 
 def _heartbeat_kind(msg: str | bytes) -> str | None:
-    """ "exact" for {"type": "heartbeat"}, "more" for that type with other keys, else None
-    (what the server takes as a heartbeat: a text message, a JSON object, that type)."""
-    if not isinstance(msg, str) or len(msg) > 256 or "heartbeat" not in msg:
+    """What the server takes ``msg`` for (app/routes/state.py): "exact", a heartbeat
+    (its type, and at most an integer seq from 0 to 2**53); "more", a heartbeat it
+    refuses (other keys, another seq); None, no heartbeat (bytes, over 256 characters,
+    not a JSON object of that type)."""
+    if not isinstance(msg, str) or len(msg) > 256:
         return None
     try:
         data = json.loads(msg)
@@ -86,7 +97,9 @@ def _heartbeat_kind(msg: str | bytes) -> str | None:
         return None
     if not isinstance(data, dict) or data.get("type") != "heartbeat":
         return None
-    return "exact" if data == {"type": "heartbeat"} else "more"
+    seq = data.get("seq", 0)
+    seq_ok = isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq < 2**53
+    return "exact" if set(data) <= {"type", "seq"} and seq_ok else "more"
 
 
 def test_arbitrary_messages_are_discarded(ws_server, tokens) -> None:
@@ -138,7 +151,7 @@ def test_arbitrary_messages_are_discarded(ws_server, tokens) -> None:
     status = collections.Counter(a.get("status", 200) for a in answers)
     assert set(status) <= {200, 409, 422}, answers
     assert min(1, sent["more"]) <= status[422] <= sent["more"], (status, sent)
-    assert status[200] + status[409] <= sent["exact"], (status, sent)
+    assert min(1, sent["exact"]) <= status[200] + status[409] <= sent["exact"], (status, sent)
     rows = httpx.get(
         ws_server.url + "/api/v1/audit",
         params={"limit": 1000},

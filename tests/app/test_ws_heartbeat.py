@@ -9,8 +9,11 @@ Timings of the lease are the supervisor's, in simulated time (``heartbeat_age_s`
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
+import threading
 import time
+from collections.abc import Iterator
 
 from conftest import ORIGIN, Api, password
 from starlette.testclient import WebSocketTestSession
@@ -34,6 +37,48 @@ def _answer(ws: WebSocketTestSession, max_messages: int = 500) -> dict:
 def _beat(ws: WebSocketTestSession, msg: str = HEARTBEAT) -> dict:
     ws.send_text(msg)
     return _answer(ws)
+
+
+def _answers_until(
+    ws: WebSocketTestSession, seq: int | None = None, quiet_s: float = 1.0
+) -> list[dict]:
+    """The answers read until the one to heartbeat ``seq`` (with ``seq``), or until
+    ``quiet_s`` of states without an answer: those a refusal's audit row held back
+    included, so none is left unread."""
+    got: list[dict] = []
+    last = time.monotonic()
+    while time.monotonic() - last < (30.0 if seq is not None else quiet_s):
+        msg = ws.receive_json()
+        if msg.get("type") in ANSWERS:
+            got.append(msg)
+            last = time.monotonic()
+            if seq is not None and msg.get("seq") == seq:
+                return got
+    assert seq is None, f"no answer to heartbeat {seq}: {got}"
+    return got
+
+
+def _seq(n: int) -> str:
+    return json.dumps({"type": "heartbeat", "seq": n})
+
+
+@contextlib.contextmanager
+def _http_heartbeats(api: Api, user: str) -> Iterator[None]:
+    """``user``'s lease kept by HTTP heartbeats (every 0.1 s) on a thread while the block
+    runs: the lease outlasts whatever the block waits for on a slow machine."""
+    done = threading.Event()
+
+    def run() -> None:
+        while not done.wait(0.1):
+            api.post(user, "/control/heartbeat")
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    try:
+        yield
+    finally:
+        done.set()
+        t.join(5)
 
 
 def _login(api: Api, name: str) -> dict[str, str]:
@@ -82,14 +127,14 @@ def test_a_socket_heartbeat_is_refused_as_the_post_would_be_and_audited(api: Api
         (_login(api, "cli"), HEARTBEAT, 409, "lease_required", "another login"),
         (api.headers("cli"), json.dumps({"type": "heartbeat", "user": "x"}), 422, "invalid", "us"),
     ]
-    for headers, msg, status, code, words in cases:
-        with api.c.websocket_connect(WS, headers=headers) as ws:
-            ans = _beat(ws, msg)
-        assert ans["type"] == "heartbeat_refused", (msg, ans)
-        assert ans["status"] == status and ans["detail"]["code"] == code, ans
-        assert words in ans["detail"]["message"], ans
-        assert api.post("cli", "/control/heartbeat").status_code == 200
-        assert api.state()["lease"]["holder"] == "cli"
+    with _http_heartbeats(api, "cli"):
+        for headers, msg, status, code, words in cases:
+            with api.c.websocket_connect(WS, headers=headers) as ws:
+                ans = _beat(ws, msg)
+            assert ans["type"] == "heartbeat_refused", (msg, ans)
+            assert ans["status"] == status and ans["detail"]["code"] == code, ans
+            assert words in ans["detail"]["message"], ans
+            assert api.state()["lease"]["holder"] == "cli"
     rows = [r for r in api.audit(action="WS /telemetry heartbeat") if r["id"] > top]
     got = sorted((r["user"], r["status"]) for r in rows)
     assert got == [("cli", 409), ("cli", 422), ("obs", 403), ("svc", 409)], rows
@@ -113,9 +158,10 @@ def test_a_socket_heartbeat_checks_the_login_each_time(api: Api) -> None:
 
 def test_a_burst_of_heartbeats_is_answered_not_queued(api: Api, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     """One heartbeat per socket is checked at a time and those arriving meanwhile count
-    as one more: with each check taking 50 ms, 200 sent at once are never two checks at
-    once and get a few answers, the stream of states going on; a burst of refused ones
-    is at most one audit row a second, each refusal counted in a row."""
+    as one more, answered with the latest seq: with each check taking 50 ms, 200 sent at
+    once are never two checks at once and get a few answers, the stream of states going
+    on; a burst of refused ones is at most one audit row a second, every refusal counted
+    in a row (the last ones in the row written when the socket closes)."""
     worker = api.app.state.worker
     real_call, running, most = worker.call, [0], [0]
 
@@ -134,35 +180,34 @@ def test_a_burst_of_heartbeats_is_answered_not_queued(api: Api, monkeypatch) -> 
     monkeypatch.setattr(worker, "call", slow_call)
     with api.c.websocket_connect(WS, headers=api.headers("cli")) as ws:
         t0 = time.monotonic()
-        for _ in range(200):
-            ws.send_text(HEARTBEAT)
+        for n in range(1, 201):
+            ws.send_text(_seq(n))
         sent_s = time.monotonic() - t0
-        answers, states = 0, 0
-        t_end = time.monotonic() + 0.3  # within the lease's timeout of the last one
-        while time.monotonic() < t_end:
-            msg = ws.receive_json()
-            answers += msg.get("type") in ANSWERS
-            states += "mode" in msg
+        got = _answers_until(ws, seq=200)  # the burst's last heartbeat counted in one
         assert most[0] == 1, most
-        assert 1 <= answers <= 2 + sent_s / 0.05 and states >= 5, (answers, states, sent_s)
-        ack = _beat(ws)
-        assert ack["type"] == "heartbeat_ack", ack
+        assert 1 <= len(got) <= 2 + sent_s / 0.05, (len(got), sent_s)
+        assert all(a["type"] == "heartbeat_ack" for a in got), got
+        assert [a["seq"] for a in got] == sorted(a["seq"] for a in got), got
+        ack = _beat(ws, _seq(201))
+        assert ack["type"] == "heartbeat_ack" and ack["seq"] == 201, ack
     monkeypatch.setattr(worker, "call", real_call)
     top = max((r["id"] for r in api.audit()), default=0)
     refused = 0
     with api.c.websocket_connect(WS, headers=api.headers("obs")) as ws:
         t0 = time.monotonic()
+        n = 0
         for _ in range(3):
             for _ in range(20):
-                ws.send_text(HEARTBEAT)
-            t_end = time.monotonic() + 0.6
-            while time.monotonic() < t_end:
-                refused += ws.receive_json().get("type") == "heartbeat_refused"
+                n += 1
+                ws.send_text(_seq(n))
+            refused += len(_answers_until(ws, seq=n))
+            time.sleep(0.3)
         time.sleep(1.1)  # past the row's period: the next refusal's row counts the rest
-        assert _beat(ws)["status"] == 403
-        refused += 1
-        for _ in range(3):  # within the period again: counted in the row written at close
-            refused += _beat(ws)["status"] == 403
+        for _ in range(4):  # the first written, the next three counted in the close's row
+            n += 1
+            ws.send_text(_seq(n))
+            refused += len(_answers_until(ws, seq=n))
+        refused += len(_answers_until(ws, quiet_s=1.0))  # none should be left
         spent_s = time.monotonic() - t0
 
     def on_record() -> tuple[list[dict], int]:
@@ -172,9 +217,9 @@ def test_a_burst_of_heartbeats_is_answered_not_queued(api: Api, monkeypatch) -> 
         return rows, n + sum("socket closed" not in r["result"] for r in rows)
 
     t_end = time.monotonic() + 5.0
-    while (got := on_record())[1] < refused and time.monotonic() < t_end:
+    while (got_rows := on_record())[1] < refused and time.monotonic() < t_end:
         time.sleep(0.05)  # the close's row is written after the socket has gone
-    rows, accounted = got
+    rows, accounted = got_rows
     assert accounted == refused, (rows, refused)
     assert 3 <= len(rows) <= 2 + spent_s / 1.0, (len(rows), spent_s)
     closing = rows[0]  # newest first

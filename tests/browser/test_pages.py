@@ -331,9 +331,11 @@ def test_the_console_heartbeats_over_its_socket_and_over_http_while_it_is_down( 
     server: Server, login
 ) -> None:
     """The console's Web Worker sends the lease's heartbeats over the telemetry socket
-    once the socket has answered one, and no longer over HTTP; when the server drops the
-    socket they go over HTTP at once (the lease is kept, nothing stops), and back over the
-    new socket once it answers."""
+    once the socket has answered one: then none goes over HTTP for the socket's want
+    (down or unconfirmed; one goes for a socket answer later than a period, "late").
+    When the server drops the socket they go over HTTP at once and back over the new
+    socket once it answers; when the socket stays open but answers nothing, over HTTP
+    from the next period.  The same lease throughout: nothing stops."""
     _ready(server, "clinician")
     page = login("clinician", "/")
     _wait(lambda: page.evaluate("window.__mns.stale === false"), 10, "fresh telemetry")
@@ -341,49 +343,74 @@ def test_the_console_heartbeats_over_its_socket_and_over_http_while_it_is_down( 
     _wait(lambda: page.locator("#lease-status").inner_text() == "Control: you", 10, "the lease")
     _wait(lambda: _beats(page).get("ws", 0) >= 3, 10, "heartbeats over the socket")
     acquired = (server.state().get("lease") or {}).get("acquired_s")
-    before = _beats(page)
-    time.sleep(1.5)  # three lease timeouts
-    after = _beats(page)
-    assert after.get("http", 0) == before.get("http", 0), (before, after)
-    assert after["ws"] - before["ws"] >= 5 and not after.get("ws_refused"), (before, after)
-    with server.api("service") as c:
-        r = c.post("/control/fault-injection", json={"fault": "drop_telemetry"})
-    assert r.status_code == 200 and r.json()["sockets"] >= 1, r.text
     ages: list[float] = []
 
-    def age_then(pred):  # type: ignore[no-untyped-def]
+    def steady(what: str) -> dict:
+        """1.5 s (three lease timeouts) on a socket that answers: no HTTP heartbeat for
+        want of the socket."""
+        a = _beats(page)
+        time.sleep(1.5)
+        b = _beats(page)
+        for why in ("down", "unconfirmed"):
+            assert b.get(f"http_{why}", 0) == a.get(f"http_{why}", 0), (what, a, b)
+        assert b.get("http", 0) - a.get("http", 0) == b.get("http_late", 0) - a.get(
+            "http_late", 0
+        ), (what, a, b)
+        assert b["ws"] - a["ws"] >= 5, (what, a, b)
+        return b
+
+    def until(pred, timeout: float, what: str):  # type: ignore[no-untyped-def]
         def check():  # type: ignore[no-untyped-def]
             lease = server.state().get("lease") or {}
             ages.append(float(lease.get("heartbeat_age_s", math.inf)))
             return pred()
 
-        return check
+        return _wait(check, timeout, what)
 
+    first = steady("the first socket")
+    with server.api("service") as c:
+        r = c.post("/control/fault-injection", json={"fault": "drop_telemetry"})
+    assert r.status_code == 200 and r.json()["sockets"] >= 1, r.text
     t0 = time.monotonic()
-    fell = _wait(
-        age_then(lambda: (b := _beats(page)).get("http", 0) > after.get("http", 0) and b),
+    fell = until(
+        lambda: (b := _beats(page)).get("http_down", 0) > first.get("http_down", 0) and b,
         5,
-        "heartbeats over HTTP",
+        "heartbeats over HTTP for the dropped socket",
     )
     fallback_s = time.monotonic() - t0
-    # the old socket has closed (the fallback's cause): the worker reconnects after 0.5 s
-    # and the new socket carries them again
-    _wait(age_then(lambda: _beats(page)["ws"] > fell["ws"] + 3), 10, "beats on the new socket")
-    print(
-        f"socket dropped: first HTTP heartbeat answered {fallback_s:.3f} s after the drop's "
-        f"answer, back on a socket {time.monotonic() - t0:.3f} s after; lease's heartbeat "
-        f"age at most {max(ages):.3f} s (simulated; {len(ages)} polls)"
+    # the old socket has closed: the worker reconnects after 0.5 s and the new socket
+    # carries them again
+    until(lambda: _beats(page)["ws"] > fell["ws"] + 3, 10, "beats on the new socket")
+    back_s = time.monotonic() - t0
+    second = steady("the new socket")
+    with server.api("service") as c:
+        r = c.post(
+            "/control/fault-injection", json={"fault": "mute_socket_heartbeats", "seconds": 1.5}
+        )
+    assert r.status_code == 200, r.text
+    t1 = time.monotonic()
+    until(
+        lambda: _beats(page).get("http_late", 0) > second.get("http_late", 0) + 3,
+        5,
+        "heartbeats over HTTP for the silent socket",
     )
-    assert max(ages) < 0.5, ages
-    again = _beats(page)
-    time.sleep(1.0)
-    last = _beats(page)
-    print("heartbeats (before, after 1.5 s, at the fallback, back on a socket, 1 s on):")
-    print("   ", before, after, fell, again, last)
-    assert last.get("http", 0) == again.get("http", 0), (again, last)
+    late_s = time.monotonic() - t1
+    until(lambda: time.monotonic() - t1 > 1.6, 5, "the socket's silence to end")
+    # the socket answers again (its heartbeat unanswered for 1 s was given up, so it must
+    # answer one to be confirmed again)
+    muted = _beats(page)
+    until(lambda: _beats(page)["ws"] > muted["ws"] + 1, 5, "the socket to answer again")
+    last = steady("the socket answering again")
+    print(
+        f"socket dropped: first HTTP heartbeat answered {fallback_s:.3f} s after the drop, "
+        f"back on a socket {back_s:.3f} s after; socket silent 1.5 s: four HTTP heartbeats "
+        f"answered {late_s:.3f} s after; lease's heartbeat age at most {max(ages):.3f} s "
+        f"(simulated; {len(ages)} polls); heartbeats {last}"
+    )
     lease = server.state().get("lease") or {}
     # the same lease throughout: one lost and taken again would have a later acquired_s
     assert lease.get("holder") == "clinician" and lease.get("acquired_s") == acquired, lease
+    assert max(ages) < 0.5, ages
     assert not last.get("http_refused") and not last.get("ws_refused"), last
     page.click("#lease-release")
     _wait(lambda: server.state().get("lease") is None, 5, "the page to release")
