@@ -38,6 +38,9 @@ class Lease:
     last_heartbeat_s: float
     #: the holder's login (never published: ``as_dict`` leaves it out)
     login: str = ""
+    #: the longest time between two heartbeats of this lease (from its acquisition), s
+    #: of simulated time: how near it came to lapsing
+    heartbeat_gap_max_s: float = 0.0
 
 
 class LeaseBook:
@@ -64,8 +67,10 @@ class LeaseBook:
                 'an admin takes control only by a takeover ({"takeover": true})',
             )
         if cur is None or (cur.holder == user and cur.login == login):
-            acquired = cur.acquired_s if cur is not None else now_s
-            self.lease = Lease(user, role, acquired, now_s, login)
+            if cur is None:
+                self.lease = Lease(user, role, now_s, now_s, login)
+            else:  # the same login again: a heartbeat
+                self.heartbeat(user, now_s, login)
             return None
         if not takeover:
             who = "another login of " + user if cur.holder == user else cur.holder
@@ -107,7 +112,10 @@ class LeaseBook:
         return self.lease
 
     def heartbeat(self, user: str, now_s: float, login: str = "") -> None:
-        self.require(user, login).last_heartbeat_s = now_s
+        lease = self.require(user, login)
+        gap = now_s - lease.last_heartbeat_s
+        lease.heartbeat_gap_max_s = max(lease.heartbeat_gap_max_s, gap)
+        lease.last_heartbeat_s = now_s
 
     def release(self, user: str, login: str = "") -> None:
         self.require(user, login)

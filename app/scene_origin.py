@@ -182,6 +182,9 @@ class SceneOrigin:
         st.settings = settings
         st.db = console_state.db
         st.own_origin = True
+        # the console's state itself (its worker is set after this is built): the proxy
+        # reads the lease there, to know whose scene may steer (viser_proxy.steering_refusal)
+        st.console = console_state
         self.app = app
         self.port: int | None = None
         self._socks: list[socket.socket] = []

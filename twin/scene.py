@@ -300,6 +300,10 @@ class Scene:
         self._state: SceneState | None = None
         self._choice = np.array([0.0, 1.0, 0.0])
         self._plan_path: np.ndarray | None = None
+        #: who showed the ghost (a user name; None: not known), and whether it is shown:
+        #: the lease passing to another user hides it (it is no longer the operator's plan)
+        self._plan_owner: str | None = None
+        self.plan_shown = False
         self.frames = 0
         sc = server.scene
         sc.set_up_direction("+y")
@@ -711,11 +715,14 @@ class Scene:
             )
             self._contour.visible = True
 
-    def show_plan(self, plan: Mapping[str, Any] | None) -> None:
+    def show_plan(self, plan: Mapping[str, Any] | None, owner: str | None = None) -> None:
         """Show the ghost of a planned pose of both magnets with its ETA (a ``/field/plan``
-        answer), or hide it with None."""
+        answer) for ``owner`` (the user who planned it), or hide it with None.  The ghost
+        is hidden when the lease passes to a user other than its owner (:meth:`update`)."""
         joints = plan_joints(plan) if plan else None
         with self.server.atomic():
+            self._plan_owner = owner
+            self.plan_shown = bool(plan) and joints is not None
             if not plan or joints is None:
                 for g in self.ghosts.values():
                     g.base.visible = False
@@ -770,6 +777,11 @@ class Scene:
 
     def update(self, snapshot: Mapping[str, Any]) -> None:
         """Draw one ``/state`` snapshot (call at 30-60 Hz from a telemetry thread)."""
+        lease = snapshot.get("lease")
+        holder = lease.get("holder") if isinstance(lease, Mapping) else None
+        owner = self._plan_owner
+        if self.plan_shown and owner is not None and holder not in (None, owner):
+            self.show_plan(None)  # another operator's now: not their plan
         with self._lock:
             st = parse_snapshot(snapshot, self._state)
             self._state = st

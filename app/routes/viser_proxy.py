@@ -22,10 +22,11 @@ The scene is one, shared by every page that shows it, so what it shows of a choi
 gizmo) and a plan (the ghost) is the operator's: only a clinician (the role that chooses
 the field, CONTRACT.md) may change them, and only while the lease is free or theirs
 (:func:`steering_refusal`).  The two POSTs answer 403 or 409 otherwise, and the proxy
-drops what such a user's scene sends that would steer it (a turn of the gizmo; viser's
-messages of :data:`STEERING` kinds), so an observer's or a second clinician's hand on the
-gizmo can neither change the choice the operator's console reads nor put a ghost in
-front of the operator.
+passes on from such a user's scene only what does not steer it (:data:`VIEW_ONLY`: its
+camera, answers to viser's requests), so an observer's or a second clinician's hand on
+the gizmo can neither change the choice the operator's console reads nor put a ghost in
+front of the operator; a ghost is hidden when the lease passes to another user.  No one's
+scene may ask for viser's share link (:data:`NEVER`).
 
 The console page embeds the scene from an origin of its own (:mod:`app.scene_origin`,
 which serves :data:`proxy_router` on a second port); ``/viser/`` stays on the console's
@@ -259,8 +260,8 @@ async def viser_ws(ws: WebSocket, path: str = "") -> None:
                 return
             if m.get("bytes") is not None:
                 raw = m["bytes"]
-                if steering_refusal(ws.app, user) is not None and _steers(raw):
-                    continue  # this user's scene is view-only now
+                if not passes(message_kind(raw), steering_refusal(ws.app, user) is None):
+                    continue  # this user's scene is view-only now (or it was a share link)
                 await upstream.send(raw)
             elif m.get("text") is not None:
                 await upstream.send(m["text"])
@@ -294,17 +295,26 @@ async def viser_ws(ws: WebSocket, path: str = "") -> None:
 
 
 # -------------------------------------------------------------------- who steers
-#: the kinds of viser's client -> server messages that steer the scene (by the name's
-#: start): the gizmo's turns, the one the scene listens to, and what a scene could add
-#: (GUI values, clicks and drags on nodes, pointer events, uploads)
-STEERING = (
-    "TransformControls",
-    "Gui",
-    "SceneNodeClick",
-    "SceneNodeDrag",
-    "ScenePointer",
-    "FileTransfer",
+#: the only messages a view-only user's scene sends on (by viser's message type): its own
+#: camera (viser draws each client's view) and the answers to the server's own requests;
+#: everything else a client sends steers the scene (the gizmo's turns, the one the scene
+#: listens to, and GUI values, clicks, drags, pointer events, commands, uploads)
+VIEW_ONLY = frozenset(
+    {"ViewerCameraMessage", "GetRenderResponseMessage", "LocalStorageGetItemResponseMessage"}
 )
+#: never from anyone: viser's share link would open a tunnel to its public relay and
+#: hand every page a URL that reaches viser with no login and no proxy
+NEVER = ("ShareUrl",)
+
+
+def _console_worker(app: Any) -> Any:
+    """The live loop's client: the console's own, also from the scene's origin (whose app
+    holds the console's state, :mod:`app.scene_origin`)."""
+    worker = getattr(app.state, "worker", None)
+    if worker is None:
+        console = getattr(app.state, "console", None)
+        worker = getattr(console, "worker", None)
+    return worker
 
 
 def steering_refusal(app: Any, user: Any) -> ApiError | None:
@@ -316,8 +326,7 @@ def steering_refusal(app: Any, user: Any) -> ApiError | None:
             "forbidden",
             f"the 3D scene's gizmo and ghost are the clinician's; you are {user.role}",
         )
-    worker = getattr(app.state, "worker", None)
-    lease = (getattr(worker, "state", None) or {}).get("lease")
+    lease = (getattr(_console_worker(app), "state", None) or {}).get("lease")
     if lease and lease.get("holder") != user.name:
         return ApiError(
             409,
@@ -327,13 +336,21 @@ def steering_refusal(app: Any, user: Any) -> ApiError | None:
     return None
 
 
-def _steers(raw: bytes) -> bool:
-    """A viser message of a steering kind (one that is not a message at all, too)."""
+def message_kind(raw: bytes) -> str | None:
+    """The viser message type of a client's frame (one message a frame), or None."""
     try:
-        kind = msgspec.msgpack.decode(raw).get("type", "")
-    except (msgspec.DecodeError, AttributeError):
-        return True
-    return not isinstance(kind, str) or kind.startswith(STEERING)
+        mapping = msgspec.msgpack.decode(raw)
+    except msgspec.DecodeError:
+        return None
+    kind = mapping.get("type") if isinstance(mapping, dict) else None
+    return kind if isinstance(kind, str) else None
+
+
+def passes(kind: str | None, may_steer: bool) -> bool:
+    """Whether a client's message of ``kind`` goes on to viser."""
+    if kind is None or kind.startswith(NEVER):
+        return False
+    return may_steer or kind in VIEW_ONLY
 
 
 # -------------------------------------------------------------------- scene bridge
@@ -427,5 +444,5 @@ async def show_plan(body: PlanIn, request: Request, user: Clinician) -> dict[str
     scene = getattr(request.app.state, "scene", None)
     if scene is None:
         return {"shown": False}
-    await asyncio.to_thread(scene.show_plan, body.plan)
+    await asyncio.to_thread(scene.show_plan, body.plan, user.name)
     return {"shown": body.plan is not None}

@@ -11,10 +11,10 @@
 // The heartbeats go over the telemetry WebSocket (`{"type": "heartbeat", "seq": n}`,
 // answered `heartbeat_ack` or `heartbeat_refused` with the status a POST would have had
 // and the same seq), one at a time.  A heartbeat goes as POST /control/heartbeat instead
-// whenever the socket is down, has not yet answered one ("unconfirmed"), or has not
-// answered the previous one by the next period ("late"), so a socket that dies or stalls
-// costs at most one period before the heartbeats go over HTTP (the lease lapses after
-// 0.5 s, three periods).  An unanswered socket heartbeat is given up after 1 s.
+// whenever the socket is down, has not yet answered one ("unconfirmed"), or leaves one
+// unanswered for LATE_MS ("late": then at once, and at every period while it waits), so
+// a socket that dies or stalls costs 80 ms before the heartbeats go over HTTP (the lease
+// lapses after 0.5 s).  An unanswered socket heartbeat is given up after 1 s.
 "use strict";
 
 let ws = null;
@@ -33,6 +33,7 @@ let wsSeq = 0;            // the seq of the last heartbeat sent on the socket
 let wsWaiting = 0;        // the seq of the one it has not answered yet (0: none)
 let wsSentAt = 0;         // when (now()) that one went
 const WS_GIVE_UP_MS = 1000;
+const LATE_MS = 80;  // a socket heartbeat unanswered this long also goes over HTTP
 let inFlight = 0;
 // the page's liveness and visibility are timed on the worker's monotonic clock (a wall
 // clock step back must not switch the frozen-page rule off)
@@ -56,7 +57,8 @@ function connect() {
       let ms = null;  // null: the answer to one given up on
       if (wsWaiting && data.seq === wsWaiting) {
         ms = Math.round(now() - wsSentAt);
-        wsHeartbeat = true; wsWaiting = 0;
+        // a server error on the socket's path is no proof that the socket carries them
+        wsHeartbeat = ok || !(data.status >= 500); wsWaiting = 0;
       }
       if (ok) lastHbOk = Date.now();
       post({ type: "heartbeat", ok, via: "ws", status: ok ? 200 : data.status, detail: data.detail, ms });
@@ -96,9 +98,16 @@ async function beat() {
     wsSeq += 1;
     ws.send(JSON.stringify({ type: "heartbeat", seq: wsSeq }));
     wsWaiting = wsSeq; wsSentAt = now(); sent = true;
+    // not answered within LATE_MS: over HTTP at once, not a period later
+    const seq = wsSeq;
+    setTimeout(() => { if (wsWaiting === seq && wsHeartbeat && leaseHeld) httpBeat("late"); }, LATE_MS);
   }
   if (sent && wsHeartbeat) return;  // the socket carries them and answered the last one
-  const why = !open ? "down" : !wsHeartbeat ? "unconfirmed" : "late";
+  await httpBeat(!open ? "down" : !wsHeartbeat ? "unconfirmed" : "late");
+}
+
+// One POST /control/heartbeat at a time (`why` it went over HTTP, for the page's counts).
+async function httpBeat(why) {
   if (inFlight && now() - inFlight < 1000) return; // one at a time
   inFlight = now();
   try {

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -266,6 +267,36 @@ def _bearer(srv: Server, user: str) -> dict[str, str]:
     return {"Authorization": f"Bearer {srv.token(user)}"}
 
 
+@contextlib.contextmanager
+def _holding(srv: Server, user: str):  # type: ignore[no-untyped-def]
+    """``user`` holds the lease while the block runs (HTTP heartbeats every 0.1 s on a
+    thread: the block may wait longer than the 0.5 s lease on a slow machine), and once
+    the console's own state shows it."""
+    url, h = srv.url + "/api/v1", _bearer(srv, user)
+    assert httpx.post(url + "/control/acquire", json={}, headers=h, timeout=20).is_success
+    done = threading.Event()
+
+    def beat() -> None:
+        while not done.wait(0.1):
+            with contextlib.suppress(httpx.HTTPError):
+                httpx.post(url + "/control/heartbeat", headers=h, timeout=5)
+
+    t = threading.Thread(target=beat, daemon=True)
+    t.start()
+    try:
+        t_end = time.monotonic() + 10
+        while (httpx.get(url + "/state", headers=h, timeout=20).json()["lease"] or {}).get(
+            "holder"
+        ) != user:
+            assert time.monotonic() < t_end, "the lease never showed in the state"
+            time.sleep(0.05)
+        yield
+    finally:
+        done.set()
+        t.join(5)
+        httpx.post(url + "/control/release", headers=h, timeout=20)
+
+
 def test_the_shared_scene_shows_only_the_operators_choice_and_plan(srv: Server) -> None:
     """The scene is one for every page: turning its gizmo to a choice and showing a
     plan's ghost are a clinician's, while the lease is free or theirs.  An observer or a
@@ -279,46 +310,44 @@ def test_the_shared_scene_shows_only_the_operators_choice_and_plan(srv: Server) 
             assert r.status_code == 403 and r.json()["detail"]["code"] == "forbidden", r.text
     r = httpx.post(url + "/scene/choice", json=choice, headers=_bearer(srv, "cli2"), timeout=20)
     assert r.status_code == 200, r.text  # the lease is free
-    cli = _bearer(srv, "cli")
-    assert httpx.post(url + "/control/acquire", json={}, headers=cli, timeout=20).is_success
-    try:
-        t_end = time.monotonic() + 5  # the web process's state shows the lease
-        while (httpx.get(url + "/state", headers=cli, timeout=20).json()["lease"] or {}).get(
-            "holder"
-        ) != "cli" and time.monotonic() < t_end:
-            time.sleep(0.05)
+    with _holding(srv, "cli"):
         for path, body in (("/scene/choice", choice), ("/scene/plan", {"plan": None})):
             r = httpx.post(url + path, json=body, headers=_bearer(srv, "cli2"), timeout=20)
             assert r.status_code == 409, r.text
             assert "cli is in control" in r.json()["detail"]["message"], r.text
-            httpx.post(url + "/control/heartbeat", headers=cli, timeout=20)
-            r = httpx.post(url + path, json=body, headers=cli, timeout=20)
+            r = httpx.post(url + path, json=body, headers=_bearer(srv, "cli"), timeout=20)
             assert r.status_code == 200, r.text  # the holder's
         r = httpx.get(url + "/scene/choice", headers=_bearer(srv, "obs"), timeout=20)
         assert r.status_code == 200, r.text
-    finally:
-        httpx.post(url + "/control/release", headers=cli, timeout=20)
 
 
-def _turn_gizmo_as(srv: Server, user: str) -> int:
-    """Turn the scene's gizmo as viser's client of ``user``'s scene would (a
-    TransformControlsUpdateMessage through the proxy); the choice's seq a second later."""
+#: a turn of the scene's gizmo ("/choice", twin/scene.py) as viser's client sends it:
+#: its +x (the chosen direction) to +y or to +z
+TURN_Y = [0.7071067811865476, 0.0, 0.0, 0.7071067811865476]
+TURN_Z = [0.7071067811865476, 0.0, -0.7071067811865476, 0.0]
+
+
+def _turn_gizmo_as(srv: Server, user: str, wxyz: list[float], expect_taken: bool) -> int:
+    """Turn the scene's gizmo as ``user``'s scene would (a TransformControlsUpdateMessage
+    through the proxy of the scene's own origin, which the console frames); the choice's
+    seq after it: polled until it grows (``expect_taken``), or else after 1.5 s."""
     c = httpx.Client(base_url=f"http://127.0.0.1:{srv.port}", timeout=20)
     r = c.post("/api/v1/auth/login", json={"username": user, "password": password(user)})
     assert r.status_code == 200, r.text
     port = c.get("/api/v1/ui/config").json()["scene_port"]
     cookie = "; ".join(f"{k}={v}" for k, v in c.cookies.items())
+    seq0 = int(c.get("/api/v1/scene/choice").json()["seq"])
     turn = msgspec.msgpack.encode(
         {
             "type": "TransformControlsUpdateMessage",
             "name": "/choice",
-            "wxyz": [0.7071067811865476, 0.0, 0.0, 0.7071067811865476],  # +x to +y
+            "wxyz": wxyz,
             "position": [0.0, 0.0, 0.0],
             "owner": "",
         }
     )
 
-    async def go() -> None:
+    async def go() -> int:
         async with connect(
             f"ws://127.0.0.1:{port}/viser/",
             origin=f"http://127.0.0.1:{port}",  # type: ignore[arg-type]
@@ -328,24 +357,62 @@ def _turn_gizmo_as(srv: Server, user: str) -> int:
         ) as ws:
             await asyncio.wait_for(ws.recv(), 20)
             await ws.send(turn)
-            t_end = time.monotonic() + 1.0
-            with contextlib.suppress(TimeoutError):
-                while time.monotonic() < t_end:  # keep reading: viser answers as it goes
-                    await asyncio.wait_for(ws.recv(), max(0.01, t_end - time.monotonic()))
+            t_end = time.monotonic() + (20.0 if expect_taken else 1.5)
+            seq = seq0
+            while time.monotonic() < t_end:
+                with contextlib.suppress(TimeoutError):  # keep reading: viser answers
+                    await asyncio.wait_for(ws.recv(), 0.1)
+                seq = int((await asyncio.to_thread(c.get, "/api/v1/scene/choice")).json()["seq"])
+                if expect_taken and seq > seq0:
+                    break
+            return seq
 
-    asyncio.run(go())
-    return int(c.get("/api/v1/scene/choice").json()["seq"])
+    return asyncio.run(go())
 
 
 def test_a_view_only_users_turn_of_the_gizmo_is_dropped_at_the_proxy(srv: Server) -> None:
     """The gizmo is in viser's page, which sends its turns over the scene's socket: the
-    proxy drops them for a user who may not steer the shared scene (an observer), so the
-    operator's console never reads another user's choice; a clinician's (the lease free)
-    goes through and is the choice."""
+    proxy drops them for a user who may not steer the shared scene (an observer; a second
+    clinician while another holds the lease), so the operator's console never reads
+    another user's choice; a clinician's while the lease is free, or the holder's, is
+    the choice."""
     h = _bearer(srv, "obs")
     seq0 = int(httpx.get(srv.url + "/api/v1/scene/choice", headers=h, timeout=20).json()["seq"])
-    assert _turn_gizmo_as(srv, "obs") == seq0
-    seq1 = _turn_gizmo_as(srv, "cli")
+    seq1 = _turn_gizmo_as(srv, "cli", TURN_Y, expect_taken=True)
     assert seq1 > seq0, (seq0, seq1)
     d = httpx.get(srv.url + "/api/v1/scene/choice", headers=h, timeout=20).json()["direction"]
     assert abs(d[1] - 1.0) < 1e-6, d  # the turn's +x to +y
+    assert _turn_gizmo_as(srv, "obs", TURN_Z, expect_taken=False) == seq1
+    with _holding(srv, "cli"):
+        assert _turn_gizmo_as(srv, "cli2", TURN_Z, expect_taken=False) == seq1
+        seq2 = _turn_gizmo_as(srv, "cli", TURN_Z, expect_taken=True)
+    assert seq2 > seq1, (seq1, seq2)
+    d = httpx.get(srv.url + "/api/v1/scene/choice", headers=h, timeout=20).json()["direction"]
+    assert abs(d[2] - 1.0) < 1e-6, d  # the holder's turn: +x to +z
+
+
+def test_the_proxy_passes_a_view_only_scene_its_camera_only_and_no_one_a_share_link() -> None:
+    """Every message kind viser's server takes from a client (its handlers, viser's
+    _scene_api/_gui_api/_viser): a view-only user's scene sends on only its camera and
+    the answers to viser's own requests; the operator's everything but the share link
+    (a tunnel to viser's public relay, no login); a frame that is no message, nothing."""
+    from app.routes.viser_proxy import message_kind, passes
+
+    handled = {
+        "CommandTriggerMessage", "FileTransferPart", "FileTransferStartUpload",
+        "GetRenderResponseMessage", "GuiButtonHoldMessage", "GuiFormDirtyMessage",
+        "GuiFormSubmitMessage", "GuiUpdateMessage", "LocalStorageGetItemResponseMessage",
+        "SceneNodeClickMessage", "SceneNodeDragMessage", "ScenePointerMessage",
+        "ShareUrlDisconnect", "ShareUrlRequest", "TransformControlsDragEndMessage",
+        "TransformControlsDragStartMessage", "TransformControlsUpdateMessage",
+        "ViewerCameraMessage",
+    }  # fmt: skip
+    viewing = {"ViewerCameraMessage", "GetRenderResponseMessage",
+               "LocalStorageGetItemResponseMessage"}  # fmt: skip
+    for kind in handled:
+        raw = msgspec.msgpack.encode({"type": kind})
+        assert message_kind(raw) == kind
+        assert passes(message_kind(raw), may_steer=False) == (kind in viewing), kind
+        assert passes(message_kind(raw), may_steer=True) == (not kind.startswith("ShareUrl"))
+    for junk in (b"", b"\xc1", msgspec.msgpack.encode([1, 2]), msgspec.msgpack.encode({"t": 1})):
+        assert message_kind(junk) is None and not passes(message_kind(junk), may_steer=True)

@@ -163,6 +163,26 @@ def test_a_lease_lapses_on_its_deadline_tick_hours_into_a_session() -> None:
     assert not book.stale(d - 0.5e-3)  # one servo tick before: not yet
 
 
+def test_the_lease_keeps_its_longest_gap_between_heartbeats() -> None:
+    """``heartbeat_gap_max_s``: how near a lease came to lapsing, from its acquisition
+    (a re-acquire by the same login counts as a heartbeat; a takeover starts anew)."""
+    from app.lease import LeaseBook
+
+    book = LeaseBook(0.5)
+    book.acquire("a", "clinician", False, 10.0, "s1")
+    for t, gap in ((10.1, 0.1), (10.4, 0.3), (10.5, 0.3), (10.55, 0.3)):
+        book.heartbeat("a", t, "s1")
+        d = book.as_dict(t)
+        assert d is not None and abs(d["heartbeat_gap_max_s"] - gap) < 1e-12, (t, d)
+    book.acquire("a", "clinician", False, 10.99, "s1")
+    d = book.as_dict(11.0)
+    assert d is not None and abs(d["heartbeat_gap_max_s"] - 0.44) < 1e-12, d
+    assert d["acquired_s"] == 10.0 and "login" not in d
+    book.acquire("b", "clinician", True, 11.2, "s2")
+    d = book.as_dict(11.2)
+    assert d is not None and d["holder"] == "b" and d["heartbeat_gap_max_s"] == 0.0, d
+
+
 def test_takeover_stops_a_moving_machine_without_latching(sup: Supervisor) -> None:
     sup.handle("acquire", {"user": "a", "role": "clinician"})
     sup.handle("target", {"user": "a", "direction": [1.0, 0.0, 0.0]})

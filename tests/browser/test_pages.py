@@ -356,7 +356,7 @@ def test_the_console_heartbeats_over_its_socket_and_over_http_while_it_is_down( 
         assert b.get("http", 0) - a.get("http", 0) == b.get("http_late", 0) - a.get(
             "http_late", 0
         ), (what, a, b)
-        assert b["ws"] - a["ws"] >= 5, (what, a, b)
+        assert b["ws"] - a["ws"] >= 4, (what, a, b)
         return b
 
     def until(pred, timeout: float, what: str):  # type: ignore[no-untyped-def]
@@ -389,8 +389,14 @@ def test_the_console_heartbeats_over_its_socket_and_over_http_while_it_is_down( 
         )
     assert r.status_code == 200, r.text
     t1 = time.monotonic()
+
+    def over_http(b: dict) -> int:
+        return int(b.get("http_late", 0) + b.get("http_unconfirmed", 0))
+
+    until(lambda: over_http(_beats(page)) > over_http(second), 5, "a heartbeat over HTTP")
+    first_late_s = time.monotonic() - t1
     until(
-        lambda: _beats(page).get("http_late", 0) > second.get("http_late", 0) + 3,
+        lambda: over_http(_beats(page)) >= over_http(second) + 4,
         5,
         "heartbeats over HTTP for the silent socket",
     )
@@ -401,13 +407,18 @@ def test_the_console_heartbeats_over_its_socket_and_over_http_while_it_is_down( 
     muted = _beats(page)
     until(lambda: _beats(page)["ws"] > muted["ws"] + 1, 5, "the socket to answer again")
     last = steady("the socket answering again")
+    lease = server.state().get("lease") or {}
+    gap = float(lease.get("heartbeat_gap_max_s", math.inf))
     print(
         f"socket dropped: first HTTP heartbeat answered {fallback_s:.3f} s after the drop, "
-        f"back on a socket {back_s:.3f} s after; socket silent 1.5 s: four HTTP heartbeats "
-        f"answered {late_s:.3f} s after; lease's heartbeat age at most {max(ages):.3f} s "
-        f"(simulated; {len(ages)} polls); heartbeats {last}"
+        f"back on a socket {back_s:.3f} s after; socket silent 1.5 s: the first heartbeat "
+        f"over HTTP answered {first_late_s:.3f} s after the fault's answer, the fourth "
+        f"{late_s:.3f} s after; lease's heartbeat age at most {max(ages):.3f} s "
+        f"(simulated; {len(ages)} polls), its longest gap between two heartbeats "
+        f"{gap:.3f} s; heartbeats {last}"
     )
-    lease = server.state().get("lease") or {}
+    # the supervisor's own record: the lease never came within its timeout of lapsing
+    assert lease["heartbeat_gap_max_s"] < lease["timeout_s"], lease
     # the same lease throughout: one lost and taken again would have a later acquired_s
     assert lease.get("holder") == "clinician" and lease.get("acquired_s") == acquired, lease
     assert max(ages) < 0.5, ages

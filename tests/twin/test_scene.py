@@ -1,0 +1,60 @@
+"""The scene's ghost of a planned move belongs to the user who planned it: shown for its
+owner, hidden once the lease passes to another user (the shared scene then shows that
+operator's plans), kept while the lease is free or its owner's."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import pytest
+
+from twin.config import load_suite
+from twin.scene import start_scene
+
+ROOT = Path(__file__).resolve().parents[2]
+PLAN = {
+    "goal_joints": {
+        "left": {"zeta": 0.05, "theta": 0.2, "phi": -0.1},
+        "right": {"zeta": 0.04, "theta": -0.2, "phi": 0.1},
+    },
+    "duration_s": 2.5,
+}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="module")
+def scene():  # type: ignore[no-untyped-def]
+    server, sc, _ = start_scene(load_suite(ROOT / "configs" / "suite.toml"), _free_port())
+    yield sc
+    server.stop()
+
+
+def _lease(holder: str | None) -> dict:
+    return {"mode": "ready", "lease": None if holder is None else {"holder": holder}}
+
+
+def test_the_ghost_is_hidden_when_another_user_takes_the_lease(scene) -> None:  # type: ignore[no-untyped-def]
+    scene.show_plan(PLAN, "cli")
+    assert scene.plan_shown and all(g.base.visible for g in scene.ghosts.values())
+    for state in (_lease(None), _lease("cli"), {"mode": "ready"}):
+        scene.update(state)  # free, the owner's, or not said: still the owner's plan
+        assert scene.plan_shown and scene.ghosts["left"].base.visible, state
+    scene.update(_lease("cli2"))
+    assert not scene.plan_shown
+    assert not any(g.base.visible for g in scene.ghosts.values())
+    assert not scene._eta_label.visible
+
+
+def test_a_ghost_of_no_known_owner_and_a_hidden_one_stay_as_they_are(scene) -> None:  # type: ignore[no-untyped-def]
+    scene.show_plan(PLAN)  # no owner said (a caller of its own): not tied to a lease
+    scene.update(_lease("cli2"))
+    assert scene.plan_shown and scene.ghosts["right"].base.visible
+    scene.show_plan(None, "cli")
+    scene.update(_lease("svc"))
+    assert not scene.plan_shown and not scene.ghosts["right"].base.visible
