@@ -31,6 +31,7 @@ from app import auth  # noqa: E402
 from app.db import Database  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.settings import Settings  # noqa: E402
+from tests.keep import keep_sending  # noqa: E402, F401 - for the tests here
 
 FAKE = "fake_twin:FakeTwin"
 REAL = "twin.live:LiveTwin"

@@ -12,7 +12,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import threading
 import time
 from pathlib import Path
 
@@ -21,7 +20,7 @@ import msgspec
 import pytest
 import viser
 import websockets
-from conftest import FAKE, Server, make_settings, password, seed_users
+from conftest import FAKE, Server, keep_sending, make_settings, password, seed_users
 from websockets.asyncio.client import connect
 
 
@@ -170,23 +169,35 @@ def test_the_scene_websocket_checks_the_origin_and_the_login(srv: Server) -> Non
     assert kind in ("closed", "refused") and what in (1008, 403), (kind, what)
 
 
+def _scene_login(srv: Server, user: str) -> tuple[httpx.Client, str, str, str]:
+    """A browser's login of ``user``: its client, the scene socket's URL on the scene's
+    own origin, the cookie header, the CSRF token."""
+    c = httpx.Client(base_url=f"http://127.0.0.1:{srv.port}", timeout=20)
+    r = c.post("/api/v1/auth/login", json={"username": user, "password": password(user)})
+    assert r.status_code == 200, r.text
+    port = c.get("/api/v1/ui/config").json()["scene_port"]
+    cookie = "; ".join(f"{k}={v}" for k, v in c.cookies.items())
+    return c, f"ws://127.0.0.1:{port}/viser/", cookie, r.json()["csrf_token"]
+
+
+def _scene_socket(url: str, cookie: str):  # type: ignore[no-untyped-def]
+    """The scene's socket as viser's client in the console's frame opens it."""
+    return connect(
+        url,
+        origin=url.replace("ws://", "http://").removesuffix("/viser/"),  # type: ignore[arg-type]
+        additional_headers={"Cookie": cookie},
+        subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+        open_timeout=20,
+    )
+
+
 def test_the_scene_websocket_closes_when_its_login_ends(srv: Server) -> None:
     """Review: the scene's socket was checked at connect only, so a logged-out (or
     password-changed) login kept turning the gizmo the console reads."""
-    c = httpx.Client(base_url=f"http://127.0.0.1:{srv.port}", timeout=20)
-    r = c.post("/api/v1/auth/login", json={"username": "svc", "password": password("svc")})
-    csrf = r.json()["csrf_token"]
-    port = c.get("/api/v1/ui/config").json()["scene_port"]
-    cookie = "; ".join(f"{k}={v}" for k, v in c.cookies.items())
+    c, url, cookie, csrf = _scene_login(srv, "svc")
 
     async def go() -> tuple[int | None, str | None, float]:
-        async with connect(
-            f"ws://127.0.0.1:{port}/viser/",
-            origin=f"http://127.0.0.1:{port}",  # type: ignore[arg-type]
-            additional_headers={"Cookie": cookie},
-            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
-            open_timeout=20,
-        ) as ws:
+        async with _scene_socket(url, cookie) as ws:
             await asyncio.wait_for(ws.recv(), 20)
             r = await asyncio.to_thread(
                 c.post, "/api/v1/auth/logout", headers={"X-CSRF-Token": csrf}
@@ -274,26 +285,16 @@ def _holding(srv: Server, user: str):  # type: ignore[no-untyped-def]
     the console's own state shows it."""
     url, h = srv.url + "/api/v1", _bearer(srv, user)
     assert httpx.post(url + "/control/acquire", json={}, headers=h, timeout=20).is_success
-    done = threading.Event()
-
-    def beat() -> None:
-        while not done.wait(0.1):
-            with contextlib.suppress(httpx.HTTPError):
-                httpx.post(url + "/control/heartbeat", headers=h, timeout=5)
-
-    t = threading.Thread(target=beat, daemon=True)
-    t.start()
     try:
-        t_end = time.monotonic() + 10
-        while (httpx.get(url + "/state", headers=h, timeout=20).json()["lease"] or {}).get(
-            "holder"
-        ) != user:
-            assert time.monotonic() < t_end, "the lease never showed in the state"
-            time.sleep(0.05)
-        yield
+        with keep_sending(lambda: httpx.post(url + "/control/heartbeat", headers=h, timeout=5)):
+            t_end = time.monotonic() + 10
+            while (httpx.get(url + "/state", headers=h, timeout=20).json()["lease"] or {}).get(
+                "holder"
+            ) != user:
+                assert time.monotonic() < t_end, "the lease never showed in the state"
+                time.sleep(0.05)
+            yield
     finally:
-        done.set()
-        t.join(5)
         httpx.post(url + "/control/release", headers=h, timeout=20)
 
 
@@ -331,11 +332,7 @@ def _turn_gizmo_as(srv: Server, user: str, wxyz: list[float], expect_taken: bool
     """Turn the scene's gizmo as ``user``'s scene would (a TransformControlsUpdateMessage
     through the proxy of the scene's own origin, which the console frames); the choice's
     seq after it: polled until it grows (``expect_taken``), or else after 1.5 s."""
-    c = httpx.Client(base_url=f"http://127.0.0.1:{srv.port}", timeout=20)
-    r = c.post("/api/v1/auth/login", json={"username": user, "password": password(user)})
-    assert r.status_code == 200, r.text
-    port = c.get("/api/v1/ui/config").json()["scene_port"]
-    cookie = "; ".join(f"{k}={v}" for k, v in c.cookies.items())
+    c, url, cookie, _ = _scene_login(srv, user)
     seq0 = int(c.get("/api/v1/scene/choice").json()["seq"])
     turn = msgspec.msgpack.encode(
         {
@@ -348,13 +345,7 @@ def _turn_gizmo_as(srv: Server, user: str, wxyz: list[float], expect_taken: bool
     )
 
     async def go() -> int:
-        async with connect(
-            f"ws://127.0.0.1:{port}/viser/",
-            origin=f"http://127.0.0.1:{port}",  # type: ignore[arg-type]
-            additional_headers={"Cookie": cookie},
-            subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
-            open_timeout=20,
-        ) as ws:
+        async with _scene_socket(url, cookie) as ws:
             await asyncio.wait_for(ws.recv(), 20)
             await ws.send(turn)
             t_end = time.monotonic() + (20.0 if expect_taken else 1.5)

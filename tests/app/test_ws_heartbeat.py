@@ -9,13 +9,10 @@ Timings of the lease are the supervisor's, in simulated time (``heartbeat_age_s`
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
-import threading
 import time
-from collections.abc import Iterator
 
-from conftest import ORIGIN, Api, password
+from conftest import ORIGIN, Api, keep_sending, password
 from starlette.testclient import WebSocketTestSession
 
 WS = "/api/v1/telemetry"
@@ -62,23 +59,9 @@ def _seq(n: int) -> str:
     return json.dumps({"type": "heartbeat", "seq": n})
 
 
-@contextlib.contextmanager
-def _http_heartbeats(api: Api, user: str) -> Iterator[None]:
-    """``user``'s lease kept by HTTP heartbeats (every 0.1 s) on a thread while the block
-    runs: the lease outlasts whatever the block waits for on a slow machine."""
-    done = threading.Event()
-
-    def run() -> None:
-        while not done.wait(0.1):
-            api.post(user, "/control/heartbeat")
-
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    try:
-        yield
-    finally:
-        done.set()
-        t.join(5)
+def _http_heartbeats(api: Api, user: str):  # type: ignore[no-untyped-def]
+    """``user``'s lease kept by HTTP heartbeats while the block runs."""
+    return keep_sending(lambda: api.post(user, "/control/heartbeat"))
 
 
 def _login(api: Api, name: str) -> dict[str, str]:

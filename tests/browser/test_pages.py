@@ -10,7 +10,6 @@ import math
 import os
 import signal
 import subprocess
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -20,6 +19,7 @@ import numpy as np
 import pytest
 
 from tests.browser.conftest import ARTIFACTS, Server, shot
+from tests.keep import keep_sending
 
 pytestmark = pytest.mark.browser
 
@@ -56,22 +56,9 @@ def _angle(a, b) -> float:  # type: ignore[no-untyped-def]
 @contextlib.contextmanager
 def _heartbeats(server: Server, role: str, period_s: float = 0.1) -> Iterator[None]:
     """``role``'s lease heartbeats on a thread of their own while the block runs."""
-    done = threading.Event()
-
-    def beat() -> None:
-        with server.api(role) as c:
-            while not done.is_set():
-                with contextlib.suppress(httpx.HTTPError):
-                    c.post("/control/heartbeat", json={})
-                done.wait(period_s)
-
-    t = threading.Thread(target=beat, daemon=True)
-    t.start()
-    try:
-        yield
-    finally:
-        done.set()
-        t.join(5)
+    with server.api(role) as c:
+        with keep_sending(lambda: c.post("/control/heartbeat", json={}), period_s):
+            yield
 
 
 def _ready(server: Server, role: str) -> None:
