@@ -163,7 +163,6 @@ async def drop_all(app: Any) -> int:
     """Close every open telemetry socket from the server's side (1012, "dropped"), as a
     restart or a proxy's failure would; returns how many.  Fault injection only."""
     socks = list(open_sockets(app))
-
     for sock in socks:
         await sock.close_with(1012, "dropped")
     return len(socks)
