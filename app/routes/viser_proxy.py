@@ -49,18 +49,18 @@ import math
 import os
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 from urllib.parse import urlsplit
 
 import httpx
 import msgspec
-from fastapi import APIRouter, HTTPException, Request, WebSocket
+from fastapi import APIRouter, Depends, HTTPException, Request, WebSocket
 from fastapi.responses import RedirectResponse, Response
 from pydantic import BaseModel, Field
 from starlette.requests import HTTPConnection
 from starlette.websockets import WebSocketDisconnect
 
-from app.deps import Clinician, CurrentUser
+from app.deps import CurrentUser
 from app.errors import ApiError
 
 log = logging.getLogger(__name__)
@@ -353,6 +353,17 @@ def passes(kind: str | None, may_steer: bool) -> bool:
     return may_steer or kind in VIEW_ONLY
 
 
+async def _scene_operator(request: Request, user: CurrentUser) -> Any:
+    refused = steering_refusal(request.app, user)
+    if refused is not None:
+        raise refused
+    return user
+
+
+#: a route's user who may steer the shared scene now (:func:`steering_refusal`)
+SceneOperator = Annotated[Any, Depends(_scene_operator)]
+
+
 # -------------------------------------------------------------------- scene bridge
 class _ChoiceBook:
     """The gizmo's latest direction, written from viser's thread, read by requests."""
@@ -412,12 +423,9 @@ async def get_choice(request: Request, user: CurrentUser) -> ChoiceOut:
 
 
 @router.post("/api/v1/scene/choice", response_model=ChoiceOut, tags=["scene"])
-async def set_choice(body: Choice, request: Request, user: Clinician) -> ChoiceOut:
+async def set_choice(body: Choice, request: Request, user: SceneOperator) -> ChoiceOut:
     """Turn the gizmo to the page's choice; visual only, moves nothing.  The operator's:
     a clinician while the lease is free or theirs (else 403, 409)."""
-    refused = steering_refusal(request.app, user)
-    if refused is not None:
-        raise refused
     d = body.direction
     if not all(math.isfinite(x) for x in d) or not any(d):
         raise HTTPException(
@@ -435,12 +443,9 @@ async def set_choice(body: Choice, request: Request, user: Clinician) -> ChoiceO
 
 
 @router.post("/api/v1/scene/plan", tags=["scene"])
-async def show_plan(body: PlanIn, request: Request, user: Clinician) -> dict[str, bool]:
+async def show_plan(body: PlanIn, request: Request, user: SceneOperator) -> dict[str, bool]:
     """Show the ghost of a planned pose of both magnets with its ETA; visual only.  The
     operator's: a clinician while the lease is free or theirs (else 403, 409)."""
-    refused = steering_refusal(request.app, user)
-    if refused is not None:
-        raise refused
     scene = getattr(request.app.state, "scene", None)
     if scene is None:
         return {"shown": False}
