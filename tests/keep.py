@@ -11,13 +11,19 @@ from collections.abc import Callable, Iterator
 def keep_sending(send: Callable[[], object], period_s: float = 0.1) -> Iterator[None]:
     """``send()`` every ``period_s`` on a thread of its own while the block runs (a lease's
     heartbeats: the block may wait longer than the 0.5 s lease on a slow machine); what
-    it raises (a request error) does not end it."""
+    it raises (a request error) does not end it.  The first is sent before the block
+    starts, not a period (or a thread's slow start on a loaded machine) into it."""
     done = threading.Event()
+
+    def one() -> None:
+        with contextlib.suppress(Exception):
+            send()
 
     def run() -> None:
         while not done.wait(period_s):
-            with contextlib.suppress(Exception):
-                send()
+            one()
+
+    one()
 
     t = threading.Thread(target=run, daemon=True)
     t.start()

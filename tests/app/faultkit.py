@@ -36,6 +36,10 @@ class Client:
         self.srv = srv
         self.base = (base_url or srv.url) + "/api/v1"
         self.http = httpx.Client(timeout=30)
+        #: the heartbeat threads' own client, made once: making one costs 50-100 ms (its
+        #: TLS context), several hundred on a loaded machine, which a heartbeat thread
+        #: that made its own spent before its first heartbeat, the lease lapsing meanwhile
+        self.hb_http = httpx.Client(timeout=10)
 
     def h(self, user: str) -> dict[str, str]:
         """``user``'s bearer header: the server's one login of that user (Server.token)."""
@@ -79,6 +83,7 @@ class Client:
 
     def close(self) -> None:
         self.http.close()
+        self.hb_http.close()
 
 
 def top_speed(s: dict) -> float:
@@ -88,7 +93,9 @@ def top_speed(s: dict) -> float:
 @dataclass
 class Heartbeats:
     """Sends ``user``'s heartbeats one at a time every ``period_s`` (as the console's Web
-    Worker does: the next one leaves ``period_s`` after the previous answer)."""
+    Worker does: the next one leaves ``period_s`` after the previous answer).  The first
+    leaves from :meth:`start` itself, before it returns: what the caller does next (a
+    move, a reset) comes after a heartbeat, however late the thread gets going."""
 
     client: Client
     user: str
@@ -101,24 +108,26 @@ class Heartbeats:
 
     def start(self) -> Heartbeats:
         self._stop.clear()
+        self._beat()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
         return self
 
+    def _beat(self) -> None:
+        url = (self.base_url or self.client.srv.url) + "/api/v1/control/heartbeat"
+        t = time.monotonic()
+        try:
+            r = self.client.hb_http.post(url, headers=self.client.h(self.user))
+            code = r.status_code
+            if code == 200:
+                self.last_ok = r.json()
+        except httpx.HTTPError:
+            code = 0
+        self.sent.append((t, code, time.monotonic() - t))
+
     def _run(self) -> None:
-        base = (self.base_url or self.client.srv.url) + "/api/v1/control/heartbeat"
-        with httpx.Client(timeout=10) as c:
-            while not self._stop.is_set():
-                t = time.monotonic()
-                try:
-                    r = c.post(base, headers=self.client.h(self.user))
-                    code = r.status_code
-                    if code == 200:
-                        self.last_ok = r.json()
-                except httpx.HTTPError:
-                    code = 0
-                self.sent.append((t, code, time.monotonic() - t))
-                self._stop.wait(self.period_s)
+        while not self._stop.wait(self.period_s):
+            self._beat()
 
     def stop(self) -> None:
         self._stop.set()
