@@ -178,6 +178,10 @@ class Supervisor:
         self._escalation_audited: str | None = None
         self.last_stop: dict[str, Any] | None = None
         self.lag_s = 0.0
+        #: the simulated time the loop is due at (wall-locked: where it would be if it
+        #: were on time), set by the worker before each command; None where no clock is
+        #: locked (tests driving the supervisor tick by tick).  See :meth:`heard_s`.
+        self.schedule_s: float | None = None
         self.max_lag_s = 0.0
         self.lag_histogram = [0] * (len(self.LAG_BINS_S) + 1)
         self.scheduling = "normal"
@@ -235,6 +239,27 @@ class Supervisor:
     @property
     def now(self) -> float:
         return float(self.twin.time_s)
+
+    def heard_s(self) -> float:
+        """When the command being handled was heard, in simulated time: the loop's
+        schedule, or ``now`` if it is ahead (never before now).  The lease stamps its
+        heartbeats with it, so that it counts the operator's silence, not the loop's own
+        lateness: a heartbeat that waited out a stall (a descheduled process, a slow
+        machine) is heard when the stall ends, and stamped with the wall-locked time of
+        then, not with the stalled instant; the catch-up that follows runs to its deadline
+        0.5 s of schedule later, not at once.  Where the loop is late, the lease lapses as
+        late as the motion is, so the machine stops where it would have on time."""
+        sched = self.schedule_s
+        return self.now if sched is None else max(self.now, sched)
+
+    def relocked(self, lag_s: float) -> None:
+        """The worker re-locked its clock after a lag fault, dropping ``lag_s`` of
+        schedule: the lease's last heartbeat moves back with it, so that what it has not
+        heard is still counted from when it last heard it."""
+        lease = self.lease.lease
+        if lease is not None and lag_s > 0.0:
+            lease.last_heartbeat_s -= lag_s
+        self.schedule_s = None
 
     def _event(self, action: str, params: dict[str, Any], result: str) -> None:
         if self.on_event is not None:
@@ -437,6 +462,24 @@ class Supervisor:
             return None
         return max(1, math.ceil((d - self.now) / self.twin.period_s - 1e-9))
 
+    #: how long past its planned time a stop still gets short chunks, s (a joint that
+    #: will not settle goes back to the ordinary ones; the twin says so within 0.5 s)
+    STOP_CHUNKS_FOR_S = 1.0
+
+    def ticks_until_stop_check(self) -> int | None:
+        """Servo ticks a chunk may run while a stop is on its way to standstill, or None
+        (no limit): the stop detection time (``safety.stop_detection_s``, 2 ms, 4 ticks;
+        such chunks run at ~10x real time).  A fault stop's brakes come on at the end of
+        the chunk its reference ends in, and the standstill is stamped at the end of one,
+        so both are within that time of when they happened, not up to a 20 ms catch-up
+        chunk (a loaded machine's) late."""
+        ls = self.last_stop
+        if ls is None or ls["standstill_time_s"] is not None or self.twin_broken:
+            return None
+        if self.now - ls["time_s"] > ls["planned_stopping_time_s"] + self.STOP_CHUNKS_FOR_S:
+            return None
+        return max(1, int(round(self.safety.stop_detection_s / self.twin.period_s)))
+
     def advance(self, n_ticks: int) -> dict[str, Any]:
         if n_ticks > 0:
             self.twin.advance(n_ticks)
@@ -531,7 +574,7 @@ class Supervisor:
     ) -> dict[str, Any]:
         cur = self.lease.lease
         before = (cur.holder, cur.login) if cur is not None else None
-        previous = self.lease.acquire(user, role, takeover, self.now, login)
+        previous = self.lease.acquire(user, role, takeover, self.heard_s(), login)
         if before != (user, login):
             self._last_seq = None  # a new lease numbers its commands afresh
             self._supersede()
@@ -558,7 +601,7 @@ class Supervisor:
         return {"lease": None}
 
     def cmd_heartbeat(self, user: str, login: str = "") -> dict[str, Any]:
-        self.lease.heartbeat(user, self.now, login)
+        self.lease.heartbeat(user, self.heard_s(), login)
         return {"lease": self.lease.as_dict(self.now)}
 
     def _unreachable(self, exc: BaseException) -> Refused:

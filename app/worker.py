@@ -483,6 +483,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                     return
                 _, cmd_id, kind, payload = msg
                 t0 = time.monotonic()
+                sup.schedule_s = sim0 + (t0 - wall0)  # when it was heard (the lease's stamp)
                 reply = answer(cmd_id, kind, lambda: command(kind, payload))  # noqa: B023
                 dt = time.monotonic() - t0
                 wall0 += dt  # simulated time pauses while a command is handled in line
@@ -524,9 +525,9 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
             if due > 0 and not sup.twin_broken:
                 n = min(due, max(1, int(MAX_CHUNK_S / period)))
                 n = min(n, max(1, math.ceil((next_pub - twin.time_s) / period - 1e-6)))
-                hb = sup.ticks_until_deadline()
-                if hb is not None:
-                    n = min(n, hb)
+                for limit in (sup.ticks_until_deadline(), sup.ticks_until_stop_check()):
+                    if limit is not None:
+                        n = min(n, limit)
                 for _, job, _ in pending:  # stop on a waiting move's start tick
                     if job.kind == "target" and job.join_s > twin.time_s + 1e-9:
                         n = min(n, max(1, round((job.join_s - twin.time_s) / period)))
@@ -539,6 +540,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 sup.note_lag(max(0.0, lag))
                 if lag > sup.lag_fault_s:  # faulted: relock the clock
                     wall0, sim0 = time.monotonic(), float(twin.time_s)
+                    sup.relocked(lag)  # the lease's stamps move with the schedule
             due_pub = twin.time_s >= next_pub - 1e-9
             if sup.twin_broken:  # its time stands: the state (in fault) goes on in wall time
                 due_pub = time.monotonic() >= wall0 + (next_pub - sim0)

@@ -144,6 +144,65 @@ def test_chunks_end_on_the_heartbeat_deadline(sup: Supervisor, suite_cfg) -> Non
     assert sup.state()["lease"] is None
 
 
+def test_a_late_loop_stamps_heartbeats_on_its_schedule(sup: Supervisor, suite_cfg) -> None:
+    """The loop 0.45 s late (a stall) while heartbeats come every 0.1 s of wall time:
+    the one that waited out the stall is stamped with the schedule's time (wall-locked),
+    not the stalled instant, so the catch-up does not run past its deadline; a relock
+    after a lag fault moves the stamp back with the schedule."""
+    period = suite_cfg.servo.period_s
+    timeout = suite_cfg.safety.heartbeat_timeout_s
+    sup.schedule_s = sup.now
+    sup.handle("acquire", {"user": "a", "role": "clinician"})
+    stall = 0.45
+    sup.schedule_s = sup.now + stall  # heard at the stall's end, the loop not yet caught up
+    sup.handle("heartbeat", {"user": "a"})
+    assert sup.lease.lease is not None
+    assert sup.lease.lease.last_heartbeat_s == pytest.approx(sup.now + stall)
+    wall = sup.now + stall
+    next_hb, end = wall + 0.1, wall + 1.0
+    while sup.now < end:  # catch up in 20 ms chunks, heartbeats on in wall time
+        n = min(40, sup.ticks_until_deadline() or 40)
+        sup.advance(n)
+        wall = max(wall + 0.02 / 10, sup.now)  # catching up at 10x, then on time
+        if wall >= next_hb:
+            sup.schedule_s = wall
+            sup.handle("heartbeat", {"user": "a"})
+            next_hb = wall + 0.1
+    assert sup.state()["lease"] is not None, sup.state()["alarms"]
+    gap = sup.lease.lease.heartbeat_gap_max_s
+    assert stall <= gap < timeout
+    # never stamped before now: a schedule behind (a loop ahead by a tick) is now
+    sup.schedule_s = sup.now - 0.01
+    sup.handle("heartbeat", {"user": "a"})
+    assert sup.lease.lease.last_heartbeat_s == sup.now
+    # a relock after a lag fault drops ``lag`` of schedule: the stamp moves back with it
+    sup.schedule_s = sup.now + 0.3
+    sup.handle("heartbeat", {"user": "a"})
+    sup.relocked(0.3)
+    assert sup.lease.lease.last_heartbeat_s == pytest.approx(sup.now)
+    assert sup.ticks_until_deadline() == round(timeout / period)
+
+
+def test_chunks_are_short_while_a_stop_runs(sup: Supervisor, suite_cfg) -> None:
+    """From a stop to its standstill the loop's chunks are at most the stop detection
+    time (2 ms): the standstill and a fault stop's brakes are stamped that close."""
+    assert sup.ticks_until_stop_check() is None
+    sup.handle("acquire", {"user": "a", "role": "service"})
+    sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
+    sup.advance(40)
+    assert sup.ticks_until_stop_check() is None  # moving: no stop
+    sup.handle("stop", {"user": "b"})
+    ticks = round(suite_cfg.safety.stop_detection_s / suite_cfg.servo.period_s)
+    seen = 0
+    while sup.last_stop is not None and sup.last_stop["standstill_time_s"] is None:
+        assert sup.ticks_until_stop_check() == ticks
+        sup.handle("heartbeat", {"user": "a"})
+        sup.advance(ticks)
+        seen += 1
+        assert seen < 10_000
+    assert seen > 0 and sup.ticks_until_stop_check() is None
+
+
 def test_a_lease_lapses_on_its_deadline_tick_hours_into_a_session() -> None:
     """Simulated time is a float sum of 20 ms chunks: at 40 000 s the chunk meant to end
     on the deadline can end an ulp short of it (safety review); the lapse is on it."""
