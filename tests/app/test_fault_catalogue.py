@@ -124,6 +124,21 @@ class Faulted(AssertionError):
     """The loop faulted (or a STOP latched) while a move was being started."""
 
 
+def _why_refused(cl: Client, hb: Heartbeats | None, r: httpx.Response) -> str:
+    """A refused move's answer with what explains a lost lease: the heartbeat thread's
+    last sends (wall s before now, status, answer time), the supervisor's lease rows and
+    the loop's lag."""
+    now = time.monotonic()
+    sent = [(round(t - now, 3), code, round(rtt, 3)) for t, code, rtt in (hb.sent if hb else [])]
+    rows = [
+        (row["sim_time_s"], row["action"], row["result"])
+        for row in cl.audit(limit=30)
+        if row["action"] in ("lease_lost", "/control/acquire", "/control/release", "fault")
+    ]
+    loop = {k: cl.state()["loop"].get(k) for k in ("lag_s", "max_lag_s", "lag_histogram")}
+    return f"{r.text}; heartbeats {sent[-12:]}; audit {rows[:8]}; loop {loop}"
+
+
 def _start_move(
     cl: Client, hb: Heartbeats | None, speed: float = 1.0, min_eta_s: float = 0.0
 ) -> dict:
@@ -139,7 +154,7 @@ def _start_move(
             continue
         if r.status_code == 423:
             raise Faulted(f"latched before the move: {r.text}; {cl.state()['alarms']}")
-        assert r.status_code == 200, r.text
+        assert r.status_code == 200, _why_refused(cl, hb, r)
         t_end = time.monotonic() + 20
         while time.monotonic() < t_end:
             s = cl.state()
@@ -317,6 +332,42 @@ def test_heartbeat_loss_stops_the_move(c: Client, a_max) -> None:
     )
 
 
+@pytest.mark.parametrize("stall_s", [0.4])
+def test_a_late_loop_does_not_cost_the_lease(c: Client, stall_s: float) -> None:
+    """The loop ``stall_s`` late (a stall, as a descheduled process is; this server's lag
+    fault is 5 s) while the holder's heartbeats come every 0.1 s of wall time: the lease
+    holds.  It counts the operator's silence on the loop's schedule (wall-locked simulated
+    time), not the loop's own lateness.  Before, the heartbeat that waited out the stall
+    was stamped with the stalled instant and the catch-up ran past its deadline at once:
+    the lease lapses this suite saw on a loaded machine, with heartbeats coming all along."""
+    hb = Heartbeats(c, "cli").start()
+    try:
+        time.sleep(0.3)
+        lease0 = c.state()["lease"]
+        res = c.inject(fault="stall", seconds=stall_s)
+        time.sleep(1.0)
+        s = c.state()
+    finally:
+        hb.stop()
+    sent = [(round(t - hb.sent[0][0], 3), code, round(rtt, 3)) for t, code, rtt in hb.sent]
+    assert s["lease"] is not None, (s["alarms"], sent[-15:])
+    assert s["lease"]["acquired_s"] == lease0["acquired_s"], (s["lease"], lease0)
+    rows = c.audit(who="supervisor")
+    assert not [r for r in rows if r["action"] == "lease_lost" and r["sim_time_s"] >= res["time_s"]]
+    stall = s["loop"]["injected_stall"]
+    assert stall["seconds"] == stall_s and stall["behind_s"] >= stall_s, stall
+    assert any("loop lag over 20 ms counted" in a for a in s["alarms"]), s["alarms"]
+    gap = s["lease"]["heartbeat_gap_max_s"]
+    # the heartbeat that waited out the stall is heard when it ends: the gap is the stall's
+    assert stall_s <= gap < HEARTBEAT_TIMEOUT_S, s["lease"]
+    report(
+        f"loop late {stall_s * 1e3:.0f} ms, heartbeats on",
+        behind_after_stall_ms=round(stall["behind_s"] * 1e3, 1),
+        heartbeat_gap_max_s=round(gap, 3),
+        lease="kept",
+    )
+
+
 # ---- network latency ---------------------------------------------------------------------
 @pytest.mark.parametrize("latency_s", [0.15, 0.6])
 def test_heartbeats_through_a_slow_network(c: Client, srv, a_max, latency_s: float) -> None:
@@ -328,17 +379,20 @@ def test_heartbeats_through_a_slow_network(c: Client, srv, a_max, latency_s: flo
         # the move is started with heartbeats sent directly (finding a move that gets
         # under way takes longer than a lease on a slow machine); once it is, they go
         # through the proxy only
+        # this test's lease: a stop since it was taken is this test's (the previous
+        # test's holder may have lost theirs, stopping its move, a moment before)
+        since_s = c.state()["lease"]["acquired_s"]
         direct = Heartbeats(c, "cli").start()
         try:
-            m = _start_move(c, direct, 0.2, min_eta_s=1.0)
+            _start_move(c, direct, 0.2, min_eta_s=1.0)
         except BaseException:
             direct.stop()
             raise
+        rec_id = c.state()["recording"]  # the session's, before its lease may lapse
         direct.stop()  # first, so no direct heartbeat comes after a proxied one leaves
         t0 = time.monotonic()
         hb = Heartbeats(c, "cli", period_s=0.15, base_url=proxy.url).start()
         try:
-            rec_id = c.state()["recording"]
             if latency_s < HEARTBEAT_TIMEOUT_S / 2:
                 time.sleep(2.5)
                 s = c.state()
@@ -356,7 +410,7 @@ def test_heartbeats_through_a_slow_network(c: Client, srv, a_max, latency_s: flo
                     mode=s["mode"],
                 )
                 return
-            s = _after_stop(c, m["time_s"] - 0.5)
+            s = _after_stop(c, since_s)
             ls = s["last_stop"]
             assert "lease of cli lost" in ls["reason"], ls
             assert s["lease"] is None and s["stop_latched"]
