@@ -115,7 +115,8 @@ class LeaseBook:
         lease = self.require(user, login)
         gap = now_s - lease.last_heartbeat_s
         lease.heartbeat_gap_max_s = max(lease.heartbeat_gap_max_s, gap)
-        lease.last_heartbeat_s = now_s
+        # two ways in (HTTP, the socket) may hand heartbeats over out of order
+        lease.last_heartbeat_s = max(lease.last_heartbeat_s, now_s)
 
     def release(self, user: str, login: str = "") -> None:
         self.require(user, login)

@@ -241,24 +241,26 @@ class Supervisor:
         return float(self.twin.time_s)
 
     def heard_s(self) -> float:
-        """When the command being handled was heard, in simulated time: the loop's
-        schedule, or ``now`` if it is ahead (never before now).  The lease stamps its
+        """When the command being handled was heard, in simulated time: the instant the
+        web process handed it to the loop, on the loop's schedule (the worker sets
+        ``schedule_s``), or ``now`` where no clock is locked.  The lease stamps its
         heartbeats with it, so that it counts the operator's silence, not the loop's own
-        lateness: a heartbeat that waited out a stall (a descheduled process, a slow
-        machine) is heard when the stall ends, and stamped with the wall-locked time of
-        then, not with the stalled instant; the catch-up that follows runs to its deadline
-        0.5 s of schedule later, not at once.  Where the loop is late, the lease lapses as
-        late as the motion is, so the machine stops where it would have on time."""
+        lateness: a heartbeat that waited out a stall of the loop (a descheduled
+        process, a slow machine) is stamped with when it came, not with the stalled
+        instant, and the catch-up that follows does not run past its deadline at once.
+        A heartbeat heard a timeout or more after the last one lapses the lease
+        (:meth:`cmd_heartbeat`), even where the late loop has not reached the deadline."""
         sched = self.schedule_s
-        return self.now if sched is None else max(self.now, sched)
+        return self.now if sched is None else sched
 
     def relocked(self, lag_s: float) -> None:
         """The worker re-locked its clock after a lag fault, dropping ``lag_s`` of
-        schedule: the lease's last heartbeat moves back with it, so that what it has not
-        heard is still counted from when it last heard it."""
+        schedule: the lease's stamps move back with it, so that what it has not heard is
+        still counted from when it last heard it."""
         lease = self.lease.lease
         if lease is not None and lag_s > 0.0:
             lease.last_heartbeat_s -= lag_s
+            lease.acquired_s -= lag_s
         self.schedule_s = None
 
     def _event(self, action: str, params: dict[str, Any], result: str) -> None:
@@ -468,17 +470,24 @@ class Supervisor:
 
     def ticks_until_stop_check(self) -> int | None:
         """Servo ticks a chunk may run while a stop is on its way to standstill, or None
-        (no limit): the stop detection time (``safety.stop_detection_s``, 2 ms, 4 ticks;
-        such chunks run at ~10x real time).  A fault stop's brakes come on at the end of
-        the chunk its reference ends in, and the standstill is stamped at the end of one,
-        so both are within that time of when they happened, not up to a 20 ms catch-up
-        chunk (a loaded machine's) late."""
+        (no limit).  While the stop's reference runs: to its end, where a fault stop's
+        brakes come on (at the end of the chunk it ends in).  From there to standstill
+        (the servo settling, 10-20 ms): the stop detection time
+        (``safety.stop_detection_s``, 2 ms, 4 ticks), so the standstill is stamped within
+        it, not up to a 20 ms catch-up chunk (a loaded machine's) late."""
         ls = self.last_stop
         if ls is None or ls["standstill_time_s"] is not None or self.twin_broken:
             return None
         if self.now - ls["time_s"] > ls["planned_stopping_time_s"] + self.STOP_CHUNKS_FOR_S:
             return None
-        return max(1, int(round(self.safety.stop_detection_s / self.twin.period_s)))
+        period = self.twin.period_s
+        try:
+            remaining = float(self.twin.stop_remaining_s())
+        except Exception:  # noqa: BLE001 - a twin that cannot say: short chunks
+            remaining = 0.0
+        if math.isfinite(remaining) and remaining > 0.0:
+            return max(1, math.ceil(remaining / period - 1e-9))
+        return max(1, int(round(self.safety.stop_detection_s / period)))
 
     def advance(self, n_ticks: int) -> dict[str, Any]:
         if n_ticks > 0:
@@ -489,7 +498,18 @@ class Supervisor:
 
     def _check(self) -> None:
         self._check_faults()
-        if self.lease.stale(self.now):
+        self._lapse_if_stale(self.now)
+        if self.last_stop is not None:
+            self._mark_standstill()
+        rec = self.recorder
+        if rec is not None and rec.active and self.lease.lease is None:
+            if self._mode() not in MOVING:
+                self._rec_stop()
+
+    def _lapse_if_stale(self, at_s: float) -> None:
+        """Free a lease without a heartbeat for its timeout at ``at_s`` (a moving machine
+        stops, category 2), with an alarm and an audit row."""
+        if self.lease.stale(at_s):
             lease = self.lease.lease
             assert lease is not None
             self.lease.lease = None
@@ -500,12 +520,6 @@ class Supervisor:
                 words += "; controlled stop"
             self.alarms.append(words)
             self._event("lease_lost", {"holder": lease.holder}, words)
-        if self.last_stop is not None:
-            self._mark_standstill()
-        rec = self.recorder
-        if rec is not None and rec.active and self.lease.lease is None:
-            if self._mode() not in MOVING:
-                self._rec_stop()
 
     def _check_faults(self) -> None:
         """Faults; what follows in :meth:`_check` runs whatever they found (a fault that
@@ -572,9 +586,11 @@ class Supervisor:
     def cmd_acquire(
         self, user: str, role: str, takeover: bool = False, login: str = ""
     ) -> dict[str, Any]:
+        heard = self.heard_s()
+        self._lapse_if_stale(heard)  # a lease heard too late is lost first, as the loop says
         cur = self.lease.lease
         before = (cur.holder, cur.login) if cur is not None else None
-        previous = self.lease.acquire(user, role, takeover, self.heard_s(), login)
+        previous = self.lease.acquire(user, role, takeover, heard, login)
         if before != (user, login):
             self._last_seq = None  # a new lease numbers its commands afresh
             self._supersede()
@@ -601,7 +617,9 @@ class Supervisor:
         return {"lease": None}
 
     def cmd_heartbeat(self, user: str, login: str = "") -> dict[str, Any]:
-        self.lease.heartbeat(user, self.heard_s(), login)
+        heard = self.heard_s()
+        self._lapse_if_stale(heard)  # heard too late to keep it: lost, as the loop says
+        self.lease.heartbeat(user, heard, login)
         return {"lease": self.lease.as_dict(self.now)}
 
     def _unreachable(self, exc: BaseException) -> Refused:

@@ -17,7 +17,7 @@ instant, not one chunk later.
 
 The channel is one duplex pipe of tuples:
 
-- web -> worker: ``("cmd", id, kind, payload)`` and ``("shutdown",)``;
+- web -> worker: ``("cmd", id, kind, payload, sent_monotonic_s)`` and ``("shutdown",)``;
 - worker -> web: ``("ready", info)``, ``("state", snapshot)`` at ``state_rate_hz`` of
   simulated time and after every command, ``("ack", id, ok, result_or_error)``.
 
@@ -481,9 +481,10 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 if msg[0] == "shutdown":
                     clean = True
                     return
-                _, cmd_id, kind, payload = msg
+                _, cmd_id, kind, payload, *sent = msg
                 t0 = time.monotonic()
-                sup.schedule_s = sim0 + (t0 - wall0)  # when it was heard (the lease's stamp)
+                # when it was handed over, on the loop's schedule (the lease's stamp)
+                sup.schedule_s = sim0 + (min(sent[0], t0) if sent else t0) - wall0
                 reply = answer(cmd_id, kind, lambda: command(kind, payload))  # noqa: B023
                 dt = time.monotonic() - t0
                 wall0 += dt  # simulated time pauses while a command is handled in line
@@ -801,7 +802,9 @@ class WorkerClient:
                 return fut
             self._pending[cmd_id] = fut
             try:
-                conn.send(("cmd", cmd_id, kind, payload))
+                # when the web process handed it over (CLOCK_MONOTONIC is the machine's,
+                # the same in both processes): the lease's stamp of a heartbeat
+                conn.send(("cmd", cmd_id, kind, payload, time.monotonic()))
             except (OSError, ValueError) as exc:
                 self._pending.pop(cmd_id, None)
                 fut.set_exception(WorkerUnavailable(str(exc)))

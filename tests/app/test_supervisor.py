@@ -146,19 +146,23 @@ def test_chunks_end_on_the_heartbeat_deadline(sup: Supervisor, suite_cfg) -> Non
 
 def test_a_late_loop_stamps_heartbeats_on_its_schedule(sup: Supervisor, suite_cfg) -> None:
     """The loop 0.45 s late (a stall) while heartbeats come every 0.1 s of wall time:
-    the one that waited out the stall is stamped with the schedule's time (wall-locked),
-    not the stalled instant, so the catch-up does not run past its deadline; a relock
-    after a lag fault moves the stamp back with the schedule."""
+    each is stamped with when it was handed over, on the loop's schedule, not with the
+    instant the stalled loop stands at, so the catch-up does not run past the deadline;
+    one heard a timeout after the last lapses the lease, even where the late loop has not
+    reached the deadline yet; a relock after a lag fault moves the stamps back with the
+    schedule."""
     period = suite_cfg.servo.period_s
     timeout = suite_cfg.safety.heartbeat_timeout_s
     sup.schedule_s = sup.now
     sup.handle("acquire", {"user": "a", "role": "clinician"})
-    stall = 0.45
-    sup.schedule_s = sup.now + stall  # heard at the stall's end, the loop not yet caught up
-    sup.handle("heartbeat", {"user": "a"})
+    stall, wall = 0.45, sup.now
+    sent = [wall + 0.1 * k for k in range(1, 5)]  # handed over during the stall
+    wall += stall
+    for t in sent:  # heard when it ends, in order
+        sup.schedule_s = t
+        sup.handle("heartbeat", {"user": "a"})
     assert sup.lease.lease is not None
-    assert sup.lease.lease.last_heartbeat_s == pytest.approx(sup.now + stall)
-    wall = sup.now + stall
+    assert sup.lease.lease.last_heartbeat_s == pytest.approx(sent[-1])
     next_hb, end = wall + 0.1, wall + 1.0
     while sup.now < end:  # catch up in 20 ms chunks, heartbeats on in wall time
         n = min(40, sup.ticks_until_deadline() or 40)
@@ -169,30 +173,43 @@ def test_a_late_loop_stamps_heartbeats_on_its_schedule(sup: Supervisor, suite_cf
             sup.handle("heartbeat", {"user": "a"})
             next_hb = wall + 0.1
     assert sup.state()["lease"] is not None, sup.state()["alarms"]
-    gap = sup.lease.lease.heartbeat_gap_max_s
-    assert stall <= gap < timeout
-    # never stamped before now: a schedule behind (a loop ahead by a tick) is now
-    sup.schedule_s = sup.now - 0.01
-    sup.handle("heartbeat", {"user": "a"})
-    assert sup.lease.lease.last_heartbeat_s == sup.now
-    # a relock after a lag fault drops ``lag`` of schedule: the stamp moves back with it
+    assert sup.lease.lease.heartbeat_gap_max_s < timeout
+    # a relock after a lag fault drops ``lag`` of schedule: the stamps move back with it
     sup.schedule_s = sup.now + 0.3
     sup.handle("heartbeat", {"user": "a"})
+    acquired = sup.lease.lease.acquired_s
     sup.relocked(0.3)
     assert sup.lease.lease.last_heartbeat_s == pytest.approx(sup.now)
+    assert sup.lease.lease.acquired_s == pytest.approx(acquired - 0.3)
     assert sup.ticks_until_deadline() == round(timeout / period)
+    # a late loop (now 0.1 s behind) hears a heartbeat a timeout after the last: lost
+    last = sup.lease.lease.last_heartbeat_s
+    sup.advance(round((timeout - 0.1) / period))
+    assert sup.lease.lease is not None  # the loop alone has not reached the deadline
+    sup.schedule_s = last + timeout + 0.001
+    with pytest.raises(Refused) as e:
+        sup.handle("heartbeat", {"user": "a"})
+    assert e.value.status == 409 and e.value.code == "lease_required"
+    assert sup.lease.lease is None
+    assert any("lease of a lost: no heartbeat for 0.50 s" in a for a in sup.state()["alarms"])
 
 
 def test_chunks_are_short_while_a_stop_runs(sup: Supervisor, suite_cfg) -> None:
-    """From a stop to its standstill the loop's chunks are at most the stop detection
-    time (2 ms): the standstill and a fault stop's brakes are stamped that close."""
+    """From a stop to its standstill the loop's chunks end on the stop reference's end
+    (a fault stop's brakes), then are at most the stop detection time (2 ms) until the
+    standstill, which is so stamped within 2 ms; back to no limit at the standstill, or
+    a second past the planned stop for a joint that will not settle."""
+    period = suite_cfg.servo.period_s
+    ticks = round(suite_cfg.safety.stop_detection_s / period)
     assert sup.ticks_until_stop_check() is None
     sup.handle("acquire", {"user": "a", "role": "service"})
     sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
     sup.advance(40)
     assert sup.ticks_until_stop_check() is None  # moving: no stop
+    sup.twin.planned_stop_s = 0.05  # the reference runs 50 ms more
     sup.handle("stop", {"user": "b"})
-    ticks = round(suite_cfg.safety.stop_detection_s / suite_cfg.servo.period_s)
+    assert sup.ticks_until_stop_check() == round(0.05 / period)
+    sup.twin.planned_stop_s = 0.0  # the reference ended: settling
     seen = 0
     while sup.last_stop is not None and sup.last_stop["standstill_time_s"] is None:
         assert sup.ticks_until_stop_check() == ticks
@@ -201,6 +218,12 @@ def test_chunks_are_short_while_a_stop_runs(sup: Supervisor, suite_cfg) -> None:
         seen += 1
         assert seen < 10_000
     assert seen > 0 and sup.ticks_until_stop_check() is None
+    # a stop that does not come to standstill: short chunks for a second past its plan
+    assert sup.last_stop is not None
+    sup.last_stop["standstill_time_s"] = None
+    planned = sup.last_stop["planned_stopping_time_s"]
+    sup.last_stop["time_s"] = sup.now - planned - sup.STOP_CHUNKS_FOR_S - 0.01
+    assert sup.ticks_until_stop_check() is None
 
 
 def test_a_lease_lapses_on_its_deadline_tick_hours_into_a_session() -> None:
