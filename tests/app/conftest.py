@@ -228,20 +228,22 @@ class Server:
 
     def token(self, user: str) -> str:
         """``user``'s bearer token: one login per user and server, as a script keeps its
-        token (the lease is bound to the login: a second one is a second client)."""
+        token (the lease is bound to the login: a second one is a second client).  A
+        cached one is returned without the lock: a login of another user (argon2, 0.4 s
+        here) held a heartbeat thread's lookup past its lease."""
+        token = self._tokens.get(user)
+        if token is not None:
+            return token
         with self._tokens_lock:  # heartbeat threads ask too: one login, not two
-            return self._token(user)
-
-    def _token(self, user: str) -> str:
-        if user not in self._tokens:
-            r = httpx.post(
-                self.url + "/api/v1/auth/token",
-                data={"username": user, "password": password(user)},
-                timeout=10,
-            )
-            assert r.status_code == 200, r.text
-            self._tokens[user] = r.json()["access_token"]
-        return self._tokens[user]
+            if user not in self._tokens:
+                r = httpx.post(
+                    self.url + "/api/v1/auth/token",
+                    data={"username": user, "password": password(user)},
+                    timeout=10,
+                )
+                assert r.status_code == 200, r.text
+                self._tokens[user] = r.json()["access_token"]
+            return self._tokens[user]
 
 
 @pytest.fixture

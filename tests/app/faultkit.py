@@ -121,7 +121,7 @@ class Heartbeats:
             code = r.status_code
             if code == 200:
                 self.last_ok = r.json()
-        except httpx.HTTPError:
+        except (httpx.HTTPError, RuntimeError):  # RuntimeError: the client closed meanwhile
             code = 0
         self.sent.append((t, code, time.monotonic() - t))
 

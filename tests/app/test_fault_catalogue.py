@@ -332,18 +332,21 @@ def test_heartbeat_loss_stops_the_move(c: Client, a_max) -> None:
     )
 
 
-@pytest.mark.parametrize("stall_s", [0.4])
+@pytest.mark.parametrize("stall_s", [0.3])
 def test_a_late_loop_does_not_cost_the_lease(c: Client, stall_s: float) -> None:
     """The loop ``stall_s`` late (a stall, as a descheduled process is; this server's lag
     fault is 5 s) while the holder's heartbeats come every 0.1 s of wall time: the lease
-    holds.  It counts the operator's silence on the loop's schedule (wall-locked simulated
-    time), not the loop's own lateness.  Before, the heartbeat that waited out the stall
-    was stamped with the stalled instant and the catch-up ran past its deadline at once:
-    the lease lapses this suite saw on a loaded machine, with heartbeats coming all along."""
+    holds, and its longest gap is what the heartbeats' own timing makes it.  Each is
+    stamped with when the web process handed it to the loop, on the loop's schedule.
+    One at a time, the next leaves a period after the answer, which the stall holds up:
+    the gap is at most the stall, a period and an answer's time, so a stall over about
+    0.39 s costs such a client the lease whatever the stamps (the product's lag fault,
+    0.1 s, stops the machine long before).  The stamping itself is proven in
+    tests/app/test_supervisor.py (test_a_late_loop_stamps_heartbeats_on_its_schedule)."""
     hb = Heartbeats(c, "cli").start()
     try:
         time.sleep(0.3)
-        lease0 = c.state()["lease"]
+        s0 = c.state()
         res = c.inject(fault="stall", seconds=stall_s)
         time.sleep(1.0)
         s = c.state()
@@ -351,19 +354,24 @@ def test_a_late_loop_does_not_cost_the_lease(c: Client, stall_s: float) -> None:
         hb.stop()
     sent = [(round(t - hb.sent[0][0], 3), code, round(rtt, 3)) for t, code, rtt in hb.sent]
     assert s["lease"] is not None, (s["alarms"], sent[-15:])
-    assert s["lease"]["acquired_s"] == lease0["acquired_s"], (s["lease"], lease0)
+    assert s["lease"]["acquired_s"] == s0["lease"]["acquired_s"], (s["lease"], s0["lease"])
     rows = c.audit(who="supervisor")
     assert not [r for r in rows if r["action"] == "lease_lost" and r["sim_time_s"] >= res["time_s"]]
     stall = s["loop"]["injected_stall"]
     assert stall["seconds"] == stall_s and stall["behind_s"] >= stall_s, stall
-    assert any("loop lag over 20 ms counted" in a for a in s["alarms"]), s["alarms"]
+    assert s["loop"]["lag_warnings"] > s0["loop"]["lag_warnings"], (s["loop"], s0["loop"])
     gap = s["lease"]["heartbeat_gap_max_s"]
-    # the heartbeat that waited out the stall is heard when it ends: the gap is the stall's
-    assert stall_s <= gap < HEARTBEAT_TIMEOUT_S, s["lease"]
+    # the lease's longest gap is the client's own (between two sends), give or take the
+    # web process's few ms on each; stamped with the stalled instant, the heartbeat that
+    # waited out the stall made it longer by as much as it was sent into the stall
+    client_gap = max(b[0] - a[0] for a, b in zip(hb.sent, hb.sent[1:], strict=False))
+    assert client_gap > stall_s - hb.period_s  # the stall held a heartbeat up
+    assert gap <= client_gap + 0.02, (s["lease"], sent)
     report(
         f"loop late {stall_s * 1e3:.0f} ms, heartbeats on",
         behind_after_stall_ms=round(stall["behind_s"] * 1e3, 1),
         heartbeat_gap_max_s=round(gap, 3),
+        client_gap_max_s=round(client_gap, 3),
         lease="kept",
     )
 

@@ -49,6 +49,11 @@ class Server:
     _tokens_lock: threading.Lock = field(default_factory=threading.Lock)
 
     def token(self, role: str) -> str:
+        # a cached one without the lock: another role's login (argon2, 0.4 s here) must
+        # not hold a heartbeat thread's lookup past its lease
+        cached = self._tokens.get(role)
+        if cached is not None and time.monotonic() < cached[1]:
+            return cached[0]
         with self._tokens_lock:  # heartbeat threads ask too: one login, not two
             return self._token(role)
 
