@@ -178,9 +178,10 @@ class Supervisor:
         self._escalation_audited: str | None = None
         self.last_stop: dict[str, Any] | None = None
         self.lag_s = 0.0
-        #: the simulated time the loop is due at (wall-locked: where it would be if it
-        #: were on time), set by the worker before each command; None where no clock is
-        #: locked (tests driving the supervisor tick by tick).  See :meth:`heard_s`.
+        #: when the command being handled was handed to the loop, on the loop's schedule
+        #: (wall-locked simulated time: where the loop would be if it were on time), set
+        #: by the worker before each command; None where no clock is locked (tests
+        #: driving the supervisor tick by tick).  See :meth:`heard_s`.
         self.schedule_s: float | None = None
         self.max_lag_s = 0.0
         self.lag_histogram = [0] * (len(self.LAG_BINS_S) + 1)
