@@ -1,19 +1,22 @@
 """The live loop's process, and the web process's handle on it.
 
 The worker (:func:`worker_main`, started with the ``spawn`` method) owns the twin and
-the :class:`~app.supervisor.Supervisor`.  Simulated time is locked to wall time: each
+the :class:`~app.supervisor.Supervisor`. Simulated time is locked to wall time: each
 pass advances the twin by the servo ticks that wall time has made due, in chunks that
-end on every telemetry instant and on the lease's heartbeat deadline, so the
-supervisor's checks happen on time in simulated time.  Commands are applied between
-chunks, that is at servo ticks.  Field plans (``plan``, ``target``: 40-70 ms of IK) are
-computed on a planning thread while the loop runs on, STOP and heartbeats included: a
-move is planned to join a moving reference far enough ahead for its plan to be ready,
-and is started at exactly that tick (``app.supervisor.PlanJob``).  While any other
-command is handled in line, simulated time pauses; the pause is reported as
-``loop.paused_s`` and not as lag.  Lag (simulated time behind wall time after a chunk)
-is what the supervisor judges; a pass that starts further behind than the lag fault is
-judged before its chunk runs, so a stalled loop stops the machine at the stalled
-instant, not one chunk later.
+end on every telemetry instant, on the lease's heartbeat deadline and, during a stop, on
+its reference's end and every 2 ms to its standstill, so the supervisor's checks happen
+on time in simulated time.  Each command carries the instant the web process handed it
+over; the lease stamps heartbeats with it, on the loop's schedule
+(``Supervisor.heard_s``), so a late loop does not count its lateness as the operator's.
+Commands are applied between chunks, that is at servo ticks.  Field plans (``plan``,
+``target``: 40-70 ms of IK) are computed on a planning thread while the loop runs on,
+STOP and heartbeats included: a move is planned to join a moving reference far enough
+ahead for its plan to be ready, and is started at exactly that tick
+(``app.supervisor.PlanJob``). While any other command is handled in line, simulated time
+pauses; the pause is reported as ``loop.paused_s`` and not as lag.  Lag (simulated time
+behind wall time after a chunk) is what the supervisor judges; a pass that starts
+further behind than the lag fault is judged before its chunk runs, so a stalled loop
+stops the machine at the stalled instant, not one chunk later.
 
 The channel is one duplex pipe of tuples:
 
