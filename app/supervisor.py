@@ -262,7 +262,6 @@ class Supervisor:
         if lease is not None and lag_s > 0.0:
             lease.last_heartbeat_s -= lag_s
             lease.acquired_s -= lag_s
-        self.schedule_s = None
 
     def _event(self, action: str, params: dict[str, Any], result: str) -> None:
         if self.on_event is not None:

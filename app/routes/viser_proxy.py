@@ -60,6 +60,7 @@ from pydantic import BaseModel, Field
 from starlette.requests import HTTPConnection
 from starlette.websockets import WebSocketDisconnect
 
+from app.auth import User
 from app.deps import CurrentUser
 from app.errors import ApiError
 
@@ -317,7 +318,7 @@ def _console_worker(app: Any) -> Any:
     return worker
 
 
-def steering_refusal(app: Any, user: Any) -> ApiError | None:
+def steering_refusal(app: Any, user: User) -> ApiError | None:
     """Why ``user`` may not change what the shared scene shows of a choice or a plan
     now (403: not a clinician; 409: another user holds the lease), or None."""
     if user.role != "clinician":
@@ -353,7 +354,7 @@ def passes(kind: str | None, may_steer: bool) -> bool:
     return may_steer or kind in VIEW_ONLY
 
 
-async def _scene_operator(request: Request, user: CurrentUser) -> Any:
+async def _scene_operator(request: Request, user: CurrentUser) -> User:
     refused = steering_refusal(request.app, user)
     if refused is not None:
         raise refused
@@ -361,7 +362,7 @@ async def _scene_operator(request: Request, user: CurrentUser) -> Any:
 
 
 #: a route's user who may steer the shared scene now (:func:`steering_refusal`)
-SceneOperator = Annotated[Any, Depends(_scene_operator)]
+SceneOperator = Annotated[User, Depends(_scene_operator)]
 
 
 # -------------------------------------------------------------------- scene bridge
