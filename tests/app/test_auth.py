@@ -14,6 +14,9 @@ from conftest import KEY, REPO, USERS, Api, make_settings, password
 
 from app.auth import User, make_token
 
+#: the product's stored hashes: argon2id at pwdlib's recommended cost
+PRODUCT_HASH = "$argon2id$v=19$m=65536,t=3,p=4$"
+
 
 def test_token_answer_has_the_contract_keys(shared_api: Api) -> None:
     r = shared_api.c.post(
@@ -141,6 +144,8 @@ def test_user_add_reads_the_password_from_stdin(tmp_path) -> None:
     from app.auth import authenticate
     from app.db import Database
 
+    (row,) = Database(s.db_path).query("SELECT password_hash FROM users WHERE name = 'nurse'")
+    assert row["password_hash"].startswith(PRODUCT_HASH)  # the CLI's own process
     assert authenticate(Database(s.db_path), "nurse", "a-long-password") == User(
         "nurse", "clinician"
     )
@@ -151,6 +156,34 @@ def test_user_add_reads_the_password_from_stdin(tmp_path) -> None:
         bad, input="a-long-password\n", capture_output=True, text=True, env=env, cwd=REPO
     )
     assert p.returncode == 2 and "--role" in p.stderr
+
+
+def test_passwords_are_stored_as_argon2id_at_the_recommended_cost(
+    tmp_path, real_password_hashes
+) -> None:
+    """The product's hasher (the tests' in-process servers use a cheaper one: see
+    tests/conftest.py): argon2id, 64 MiB, three passes, four lanes; a stored hash of
+    another cost is replaced at the next login."""
+    from argon2 import PasswordHasher
+
+    from app import auth
+    from app.db import Database
+
+    db = Database(tmp_path / "u.db")
+    auth.add_user(db, "nurse", "clinician", "a-long-password")
+    (row,) = db.query("SELECT password_hash FROM users WHERE name = 'nurse'")
+    assert row["password_hash"].startswith(PRODUCT_HASH)
+    weak = "$argon2id$v=19$m=1024,t=1,p=1$"
+    db.execute(
+        "UPDATE users SET password_hash = ? WHERE name = 'nurse'",
+        (PasswordHasher(time_cost=1, memory_cost=1024, parallelism=1).hash("a-long-password"),),
+    )
+    (row,) = db.query("SELECT password_hash FROM users WHERE name = 'nurse'")
+    assert row["password_hash"].startswith(weak)
+    assert auth.authenticate(db, "nurse", "a-long-password") == User("nurse", "clinician")
+    (row,) = db.query("SELECT password_hash FROM users WHERE name = 'nurse'")
+    assert row["password_hash"].startswith(PRODUCT_HASH)
+    assert auth.authenticate(db, "nurse", "not-the-password") is None
 
 
 def test_the_signing_key_is_generated_once_with_mode_0600(tmp_path) -> None:
