@@ -109,8 +109,13 @@ def mass_entries(q, p):
     """The nonzero entries of the mass matrix of eqs. (4)-(7):
     (M_zz, M_zp, M_tt, M_ta, M_pp, M_aa), M symmetric, its only couplings zeta-phi and
     theta-alpha.  As scalars, for the compiled loop (:func:`mass_full` is the matrix)."""
-    s = math.sin(q[2])
-    c = math.cos(q[2])
+    return mass_entries_trig(math.sin(q[2]), math.cos(q[2]), p)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def mass_entries_trig(s, c, p):
+    """:func:`mass_entries` from s = sin(phi), c = cos(phi) (the compiled loop carries
+    them through an RK4 step, :func:`servo.kernel._trig_step`)."""
     m_tt = (
         p[MM] * p[D3] ** 2 * s * s
         + p[JT0]
@@ -156,10 +161,12 @@ def spring_torque(q, p):
 def bias_terms(q, qd, p):
     """Coriolis, centrifugal, gravity and cable terms of eqs. (4)-(7) (left-hand side
     without M qdd) as four scalars, for the compiled loop (:func:`bias_full`)."""
-    s = math.sin(q[2])
-    c = math.cos(q[2])
-    st = math.sin(q[1])
-    ct = math.cos(q[1])
+    return bias_terms_trig(q, qd, p, math.sin(q[2]), math.cos(q[2]), math.sin(q[1]), math.cos(q[1]))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def bias_terms_trig(q, qd, p, s, c, st, ct):
+    """:func:`bias_terms` from s, c = sin, cos(phi) and st, ct = sin, cos(theta)."""
     sg = p[SG]
     cg = p[CG]
     g = p[GRAV]

@@ -35,9 +35,9 @@ from servo.dynamics import (
     RHO,
     RPHI,
     bias_reduced,
-    bias_terms,
+    bias_terms_trig,
     joints_from_motors,
-    mass_entries,
+    mass_entries_trig,
     mass_reduced,
     motor_angles,
     motor_from_gen_force_reduced,
@@ -215,12 +215,13 @@ def _block_solve(m_ii, m_ij, m_jj, r_i, r_j, lock_i, lock_j):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _accel(q, qd, Q, p, locked, out):
+def _accel(q, qd, Q, p, locked, s, c, st, ct, out):
     """qdd of the full model with locked coordinates held (qdd = 0): the model's
     scalars (:func:`servo.dynamics.mass_entries`, :func:`servo.dynamics.bias_terms`),
-    no matrix in memory (10 % of the kernel's time against the 4x4 arrays)."""
-    m_zz, m_zp, m_tt, m_ta, m_pp, m_aa = mass_entries(q, p)
-    b0, b1, b2, b3 = bias_terms(q, qd, p)
+    no matrix in memory (10 % of the kernel's time against the 4x4 arrays), from
+    s, c = sin, cos(phi) and st, ct = sin, cos(theta) of ``q``."""
+    m_zz, m_zp, m_tt, m_ta, m_pp, m_aa = mass_entries_trig(s, c, p)
+    b0, b1, b2, b3 = bias_terms_trig(q, qd, p, s, c, st, ct)
     # block (zeta, phi) = (0, 2) and block (theta, alpha) = (1, 3)
     out[0], out[2] = _block_solve(
         m_zz, m_zp, m_pp, Q[0] - b0, Q[2] - b2, locked[0] != 0, locked[2] != 0
@@ -230,7 +231,33 @@ def _accel(q, qd, Q, p, locked, out):
     )
 
 
-@njit(cache=True, nogil=True)
+#: largest angle increment within an RK4 step taken by :func:`_trig_step`'s series, rad
+#: (its truncation d^7 / 5040 is then below 2e-18, far under rounding)
+TRIG_STEP_MAX = 0.01
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _trig_step(x0, s0, c0, x):
+    """sin(x), cos(x) from s0, c0 = sin, cos(x0) for x near x0: the angle-sum formula
+    with the series of the increment (an RK4 stage moves an angle by qdot h / 2, about
+    1e-4 rad), exact to rounding; math.sin and math.cos past TRIG_STEP_MAX.  Three of
+    the four stages of each sub-step then need no transcendental call."""
+    d = x - x0
+    if abs(d) > TRIG_STEP_MAX:
+        return math.sin(x), math.cos(x)
+    d2 = d * d
+    sd = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0)))
+    cd = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0))
+    return s0 * cd + c0 * sd, c0 * cd - s0 * sd
+
+
+# the loop's arithmetic: division by zero gives inf or NaN instead of raising (no check
+# at each of its divisions; a config that could divide by zero is refused at load, and a
+# non-finite state or command brakes: twin.live's supervision), products and sums may
+# fuse (FMA) and a division may become a reciprocal's product (1.2x the kernel's speed,
+# measured; the state after 5 s of the benchmark's motion within 4e-9 of the strict
+# arithmetic's).  No assumption that values are finite: the fault checks stay exact.
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract", "arcp"})
 def run(
     n_ticks,
     period,
@@ -584,22 +611,34 @@ def run(
                     Q[3] += fd * p[RALPHA]
                 # RK4 on (q, qd) with Q held over the sub-step
                 lk = locked[m]
-                _accel(q[m], qd[m], Q, p, lk, k1v)
+                th0 = q[m, 1]
+                ph0 = q[m, 2]
+                st0 = math.sin(th0)
+                ct0 = math.cos(th0)
+                sp0 = math.sin(ph0)
+                cp0 = math.cos(ph0)
+                _accel(q[m], qd[m], Q, p, lk, sp0, cp0, st0, ct0, k1v)
                 for i in range(4):
                     k1q[i] = qd[m, i]
                     qs[i] = q[m, i] + 0.5 * h * k1q[i]
                     vs[i] = qd[m, i] + 0.5 * h * k1v[i]
-                _accel(qs, vs, Q, p, lk, k2v)
+                sp, cp = _trig_step(ph0, sp0, cp0, qs[2])
+                st, ct = _trig_step(th0, st0, ct0, qs[1])
+                _accel(qs, vs, Q, p, lk, sp, cp, st, ct, k2v)
                 for i in range(4):
                     k2q[i] = vs[i]
                     qs[i] = q[m, i] + 0.5 * h * k2q[i]
                     vs[i] = qd[m, i] + 0.5 * h * k2v[i]
-                _accel(qs, vs, Q, p, lk, k3v)
+                sp, cp = _trig_step(ph0, sp0, cp0, qs[2])
+                st, ct = _trig_step(th0, st0, ct0, qs[1])
+                _accel(qs, vs, Q, p, lk, sp, cp, st, ct, k3v)
                 for i in range(4):
                     k3q[i] = vs[i]
                     qs[i] = q[m, i] + h * k3q[i]
                     vs[i] = qd[m, i] + h * k3v[i]
-                _accel(qs, vs, Q, p, lk, k4v)
+                sp, cp = _trig_step(ph0, sp0, cp0, qs[2])
+                st, ct = _trig_step(th0, st0, ct0, qs[1])
+                _accel(qs, vs, Q, p, lk, sp, cp, st, ct, k4v)
                 for i in range(4):
                     k4q[i] = vs[i]
                     if lk[i] != 0:

@@ -232,10 +232,30 @@ def test_the_kernels_accelerations_are_the_models_matrices_solved(suite_cfg):
             q = rng.uniform([-0.1, -3.0, -1.2, -3.0], [0.2, 3.0, 1.2, 3.0])
             qd = rng.uniform(-2.0, 2.0, 4)
             Q = rng.normal(0.0, 50.0, 4)
-            _accel(q, qd, Q, p, lk, out)
+            trig = (math.sin(q[2]), math.cos(q[2]), math.sin(q[1]), math.cos(q[1]))
+            _accel(q, qd, Q, p, lk, *trig, out)
             mass_full(q, p, M)
             bias_full(q, qd, p, b)
             want = np.zeros(4)
             if free.size:
                 want[free] = np.linalg.solve(M[np.ix_(free, free)], (Q - b)[free])
             np.testing.assert_allclose(out, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+
+
+def test_the_rk4_stages_trig_increments_are_sin_and_cos():
+    """servo.kernel._trig_step (sin, cos of an RK4 stage from the step's start by the
+    angle-sum formula and the increment's series) against math.sin and math.cos: to
+    rounding within TRIG_STEP_MAX, and math itself past it."""
+    from servo.kernel import TRIG_STEP_MAX, _trig_step
+
+    step = njit(_trig_step.py_func)
+    rng = np.random.default_rng(5)
+    worst = 0.0
+    for x0 in rng.uniform(-7.0, 7.0, 200):
+        s0, c0 = math.sin(x0), math.cos(x0)
+        for d in (*rng.uniform(-TRIG_STEP_MAX, TRIG_STEP_MAX, 20), TRIG_STEP_MAX, 0.0):
+            s, c = step(x0, s0, c0, x0 + d)
+            worst = max(worst, abs(s - math.sin(x0 + d)), abs(c - math.cos(x0 + d)))
+        s, c = step(x0, s0, c0, x0 + 0.5)  # a jump: math's own
+        assert (s, c) == (math.sin(x0 + 0.5), math.cos(x0 + 0.5))
+    assert worst < 4e-16
