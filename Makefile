@@ -49,7 +49,7 @@ OFFLINE := tests/servo tests/twin
 test: $(STAMP) chromium
 	$(MAKE) --no-print-directory -j3 --output-sync lint typecheck warm
 	$(BIN)/python -m pytest -q --timeout=900 -n 2 --dist loadfile $(OFFLINE)
-	$(BIN)/python -m pytest -q --timeout=900 tests/app tests/browser
+	$(BIN)/python -m pytest -q --timeout=900 tests $(OFFLINE:%=--ignore=%)
 
 fuzz: $(STAMP)
 	MNS_FUZZ_EXAMPLES=1000 $(BIN)/python -m pytest -q tests/app/test_schemathesis.py tests/app/test_ws_fuzz.py --timeout=7200
