@@ -853,3 +853,12 @@ def test_a_following_error_fault_stop_is_not_its_own_second_fault(suite_cfg):
     for _ in range(5):
         t.advance(t.planner_ticks)
     assert t.escalation is None, t.escalation
+
+
+def test_the_kernel_ab_tool_refuses_a_missing_file(tmp_path, capsys):
+    """twin.kernel_ab (docs/benchmarks.md's A/B timing): a kernel file that is not there
+    is one line on stderr and exit 2, before anything compiles."""
+    from twin.kernel_ab import main
+
+    assert main([str(tmp_path / "no_kernel.py")]) == 2
+    assert "existing kernel file" in capsys.readouterr().err

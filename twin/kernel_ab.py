@@ -1,0 +1,99 @@
+"""A/B timing of the compiled kernel against another version of it, in one process.
+
+On a shared machine whose speed swings by 2x within minutes, two benchmark runs one after
+the other compare the machine more than the code.  This runs both kernels on the same
+simulator from the same state, alternating, and compares process times::
+
+    git show 389d506:servo/kernel.py > /tmp/kernel_old.py
+    python -m twin.kernel_ab /tmp/kernel_old.py --reps 10
+
+The other file is loaded as its own module (``kernel_other``) and must take the same
+arguments as this checkout's ``servo.kernel.run`` (its imports resolve against this
+checkout's ``servo.dynamics``).  The motion: 5 s of the benchmark's sines
+(:func:`twin.bench.reference`) on the suite, computed torque, magnetic surrogate held.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+import time
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+
+import servo.kernel as current
+import servo.sim as S
+from twin import bench
+from twin.config import load_suite
+
+REPO = Path(__file__).resolve().parent.parent
+STATE = ("q", "qd", "z", "tau_prev", "cstate", "enc_hold", "status")
+
+
+def load_other(path: Path) -> ModuleType:
+    spec = importlib.util.spec_from_file_location("kernel_other", path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"kernel_ab: cannot load {path}")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["kernel_other"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m twin.kernel_ab", description=__doc__.split("\n")[0]
+    )
+    ap.add_argument("other", type=Path, help="another servo/kernel.py")
+    ap.add_argument("--reps", type=int, default=8)
+    ap.add_argument("--config", type=Path, default=REPO / "configs" / "suite.toml")
+    args = ap.parse_args(argv)
+    if not args.other.is_file() or args.reps < 1:
+        print("kernel_ab: give an existing kernel file and --reps >= 1", file=sys.stderr)
+        return 2
+    other = load_other(args.other)
+    cfg = load_suite(args.config)
+    sim = S.simulator_for(cfg, mode="ctc", joints=bench.reference(np.zeros(1))[0, :, :, 0])
+    block = int(round(cfg.servo.planner_period_s / cfg.servo.period_s))
+    n_blocks = int(round(5.0 / (block * cfg.servo.period_s)))
+    dt = cfg.servo.period_s
+    refs = [
+        bench.reference(dt * np.arange(k * block + 1, (k + 1) * block + 1)) for k in range(n_blocks)
+    ]
+    kernels = {"this": current, "other": other}
+    for k in kernels.values():  # compile or load both before timing
+        S.K = k
+        sim.run(sim.hold_reference(block), log_every=0)
+    start = {n: getattr(sim, n).copy() for n in STATE}
+    factors: dict[str, list[float]] = {name: [] for name in kernels}
+    finals: dict[str, np.ndarray] = {}
+    try:
+        for _ in range(args.reps):
+            for name, k in kernels.items():
+                for n in STATE:
+                    getattr(sim, n)[...] = start[n]
+                sim.time_s = 0.0
+                S.K = k
+                t0 = time.process_time()
+                for r in refs:
+                    sim.run(r, log_every=0)
+                factors[name].append(n_blocks * block * dt / (time.process_time() - t0))
+                finals[name] = np.concatenate([sim.q.ravel(), sim.qd.ravel()])
+    finally:
+        S.K = current
+    for name, f in factors.items():
+        print(
+            f"{name:5s} real-time factor median {np.median(f):.0f}, max {max(f):.0f}: "
+            + " ".join(f"{x:.0f}" for x in f)
+        )
+    print(f"this / other (medians): {np.median(factors['this']) / np.median(factors['other']):.3f}")
+    diff = np.abs(finals["this"] - finals["other"]).max()
+    print(f"largest difference of the final states (q, qdot): {diff:.3g}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
