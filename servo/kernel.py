@@ -125,9 +125,12 @@ FAULT_NONE, FAULT_ENC_FREEZE, FAULT_ENC_JUMP, FAULT_ENC_NAN, FAULT_AMP_OFF, FAUL
 # (an absolute encoder's frame counter stops / its frame is invalid; the amplifier's
 # fault output; the commanded torque clipped at the amplifier's peak)
 ST_ENC_STALE, ST_ENC_INVALID, ST_AMP_FAULT, ST_AMP_SATURATED, ST_ENC_JUMP = 1, 2, 4, 8, 16
+#: the controller's torque command was not a number (a corrupt servo state): the drive
+#: got no torque for that tick and trips, as on an invalid encoder frame
+ST_CMD_INVALID = 32
 #: status bits on which the drive itself brakes at once (safe torque off and holding
 #: brakes), as servo drives do on an encoder or power-stage fault
-ST_DRIVE_TRIP = ST_ENC_STALE | ST_ENC_INVALID | ST_AMP_FAULT | ST_ENC_JUMP
+ST_DRIVE_TRIP = ST_ENC_STALE | ST_ENC_INVALID | ST_AMP_FAULT | ST_ENC_JUMP | ST_CMD_INVALID
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -232,15 +235,15 @@ def _accel(q, qd, Q, p, locked, s, c, st, ct, out):
 
 
 #: largest angle increment within an RK4 step taken by :func:`_trig_step`'s series, rad
-#: (its truncation d^7 / 5040 is then below 2e-18, far under rounding)
+#: (its first omitted terms, d^9 / 9! and d^8 / 8!, are then below 3e-21)
 TRIG_STEP_MAX = 0.01
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _trig_step(x0, s0, c0, x):
     """sin(x), cos(x) from s0, c0 = sin, cos(x0) for x near x0: the angle-sum formula
-    with the series of the increment (an RK4 stage moves an angle by qdot h / 2, about
-    1e-4 rad), exact to rounding; math.sin and math.cos past TRIG_STEP_MAX.  Three of
+    with the series of the increment (an RK4 stage moves an angle by qdot h / 2 or
+    qdot h, about 1e-4 rad), exact to rounding; math.sin and math.cos past TRIG_STEP_MAX.  Three of
     the four stages of each sub-step then need no transcendental call."""
     d = x - x0
     if abs(d) > TRIG_STEP_MAX:
@@ -252,11 +255,13 @@ def _trig_step(x0, s0, c0, x):
 
 
 # the loop's arithmetic: division by zero gives inf or NaN instead of raising (no check
-# at each of its divisions; a config that could divide by zero is refused at load, and a
-# non-finite state or command brakes: twin.live's supervision), products and sums may
-# fuse (FMA) and a division may become a reciprocal's product (1.2x the kernel's speed,
-# measured; the state after 5 s of the benchmark's motion within 4e-9 of the strict
-# arithmetic's).  No assumption that values are finite: the fault checks stay exact.
+# at each of its divisions; servo.config refuses at load every value the loop divides by
+# that could be zero, a non-finite torque command trips the drives (ST_CMD_INVALID) and a
+# non-finite plant state brakes in twin.live's supervision); products and sums may fuse
+# (FMA) and a division may become a reciprocal's product (1.2x the kernel's speed,
+# measured; in one run the state after 5 s of the benchmark's motion was within 4e-9 of
+# the strict arithmetic's, rounding that can also move an encoder count at a boundary).
+# No assumption that values are finite: the fault checks stay exact.
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract", "arcp"})
 def run(
     n_ticks,
@@ -513,6 +518,7 @@ def run(
                     status[m, j] |= ST_AMP_SATURATED
                 if not math.isfinite(u):
                     u = 0.0
+                    status[m, j] |= ST_CMD_INVALID
                 tau_cmd[m, j] = u
                 d = u * _table(abs(u), motor[m], j, M_TAB_R)
                 if code == FAULT_AMP_OFF:

@@ -1696,6 +1696,15 @@ class LiveTwin:
                     at=self._trip_time(log, i, bit),
                 )
                 return
+        if bits & K.ST_CMD_INVALID:
+            i = int(np.argmax((st & K.ST_CMD_INVALID) != 0))
+            self.fault(
+                f"servo of {self._joint_name(i)} computed a torque that is not a number "
+                "(its state is corrupt): brakes applied",
+                immediate=True,
+                at=self._trip_time(log, i, K.ST_CMD_INVALID),
+            )
+            return
         if not finite:
             self.fault(
                 "non-finite value in the joint measurements or the servo state: brakes applied",

@@ -862,3 +862,19 @@ def test_the_kernel_ab_tool_refuses_a_missing_file(tmp_path, capsys):
 
     assert main([str(tmp_path / "no_kernel.py")]) == 2
     assert "existing kernel file" in capsys.readouterr().err
+
+
+def test_a_torque_command_that_is_not_a_number_trips_the_drives(twin):
+    """Review of the kernel's arithmetic (no division checks): a NaN in a servo's state
+    gave zero torque with no word, the following error left to notice it.  Now the drive
+    trips at once: every axis brakes and the alarm names the joint (right zeta: the
+    computed torque couples the manipulator's three joints through M(q))."""
+    from servo import kernel as K
+
+    twin.advance(10)
+    assert twin.mode == "ready"
+    twin.sim.cstate[1, 2, K.S_W1] = np.nan  # right phi's C(z) state
+    twin.advance(20)
+    assert twin.mode == "fault"
+    assert "servo of right zeta computed a torque that is not a number" in (twin.fault_reason or "")
+    assert (twin.sim.modes == K.BRAKE).all()
