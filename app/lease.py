@@ -15,6 +15,7 @@ not keep the lease alive; a takeover moves the lease to it.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -138,7 +139,15 @@ class LeaseBook:
         if self.lease is None:
             return None
         d = asdict(self.lease)
-        del d["login"]  # a login's id is the holder's own, not for every observer
+        # a login's id is the holder's own, not for every observer: its tag only, by
+        # which the web process tells the holding login from another of the same user
+        d["login_tag"] = login_tag(d.pop("login"))
         d["heartbeat_age_s"] = max(0.0, now_s - self.lease.last_heartbeat_s)
         d["timeout_s"] = self.timeout_s
         return d
+
+
+def login_tag(login: str) -> str:
+    """A published stand-in for a login's id (the lease's ``login_tag``): its SHA-256,
+    cut to 16 hex digits.  The id itself (a random ``sid``) stays with its holder."""
+    return hashlib.sha256(b"mns-lease-login:" + login.encode()).hexdigest()[:16]

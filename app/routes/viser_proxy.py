@@ -63,6 +63,7 @@ from starlette.websockets import WebSocketDisconnect
 from app.auth import User
 from app.deps import CurrentUser
 from app.errors import ApiError
+from app.lease import login_tag
 
 log = logging.getLogger(__name__)
 
@@ -333,6 +334,13 @@ def steering_refusal(app: Any, user: User) -> ApiError | None:
             409,
             "lease_required",
             f"{lease.get('holder')} is in control: the shared 3D scene shows their choice and plan",
+        )
+    if lease and lease.get("login_tag") != login_tag(user.login):
+        return ApiError(
+            409,
+            "lease_required",
+            f"another login of {user.name} is in control: the shared 3D scene shows its "
+            "choice and plan; take over to steer from here",
         )
     return None
 

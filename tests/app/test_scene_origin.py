@@ -275,34 +275,54 @@ def test_the_gizmo_takes_any_finite_non_zero_direction(srv: Server) -> None:
 
 
 def _bearer(srv: Server, user: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {srv.token(user)}"}
+    return _auth(srv.token(user))
+
+
+def _auth(token: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"}
 
 
 @contextlib.contextmanager
-def _holding(srv: Server, user: str):  # type: ignore[no-untyped-def]
+def _holding(srv: Server, user: str, login=None):  # type: ignore[no-untyped-def]
     """``user`` holds the lease while the block runs (HTTP heartbeats every 0.1 s on a
     thread: the block may wait longer than the 0.5 s lease on a slow machine), and once
-    the console's own state shows it."""
-    url, h = srv.url + "/api/v1", _bearer(srv, user)
-    assert httpx.post(url + "/control/acquire", json={}, headers=h, timeout=20).is_success
+    the console's own state shows it.  The lease is the login's: the user's bearer
+    token's, or ``login``'s (a browser's, from :func:`_scene_login`)."""
+    if login is None:
+        url, h = srv.url + "/api/v1", _bearer(srv, user)
+
+        def post(path: str, **kw):  # type: ignore[no-untyped-def]
+            return httpx.post(url + path, headers=h, timeout=20, **kw)
+
+        def get(path: str):  # type: ignore[no-untyped-def]
+            return httpx.get(url + path, headers=h, timeout=20)
+    else:
+        c, csrf = login[0], login[3]
+
+        def post(path: str, **kw):  # type: ignore[no-untyped-def]
+            return c.post("/api/v1" + path, headers={"X-CSRF-Token": csrf}, **kw)
+
+        def get(path: str):  # type: ignore[no-untyped-def]
+            return c.get("/api/v1" + path)
+
+    assert post("/control/acquire", json={}).is_success
     try:
-        with keep_sending(lambda: httpx.post(url + "/control/heartbeat", headers=h, timeout=5)):
+        with keep_sending(lambda: post("/control/heartbeat")):
             t_end = time.monotonic() + 10
-            while (httpx.get(url + "/state", headers=h, timeout=20).json()["lease"] or {}).get(
-                "holder"
-            ) != user:
+            while (get("/state").json()["lease"] or {}).get("holder") != user:
                 assert time.monotonic() < t_end, "the lease never showed in the state"
                 time.sleep(0.05)
             yield
     finally:
-        httpx.post(url + "/control/release", headers=h, timeout=20)
+        post("/control/release")
 
 
 def test_the_shared_scene_shows_only_the_operators_choice_and_plan(srv: Server) -> None:
     """The scene is one for every page: turning its gizmo to a choice and showing a
     plan's ghost are a clinician's, while the lease is free or theirs.  An observer or a
     service engineer gets 403, a clinician while another holds the lease 409 naming the
-    holder; reading the choice stays open to any role."""
+    holder, and so does another login of the holder; reading the choice stays open to
+    any role."""
     url = srv.url + "/api/v1"
     choice = {"direction": [0.0, 1.0, 0.0]}
     for user in ("obs", "svc", "adm"):
@@ -318,6 +338,14 @@ def test_the_shared_scene_shows_only_the_operators_choice_and_plan(srv: Server) 
             assert "cli is in control" in r.json()["detail"]["message"], r.text
             r = httpx.post(url + path, json=body, headers=_bearer(srv, "cli"), timeout=20)
             assert r.status_code == 200, r.text  # the holder's
+        # the lease is the login's, not the name's: the same user logged in elsewhere
+        again = httpx.post(
+            url + "/auth/token", data={"username": "cli", "password": password("cli")}, timeout=20
+        ).json()["access_token"]
+        for path, body in (("/scene/choice", choice), ("/scene/plan", {"plan": None})):
+            r = httpx.post(url + path, json=body, headers=_auth(again), timeout=20)
+            assert r.status_code == 409, r.text
+            assert "another login of cli is in control" in r.json()["detail"]["message"], r.text
         r = httpx.get(url + "/scene/choice", headers=_bearer(srv, "obs"), timeout=20)
         assert r.status_code == 200, r.text
 
@@ -328,11 +356,14 @@ TURN_Y = [0.7071067811865476, 0.0, 0.0, 0.7071067811865476]
 TURN_Z = [0.7071067811865476, 0.0, -0.7071067811865476, 0.0]
 
 
-def _turn_gizmo_as(srv: Server, user: str, wxyz: list[float], expect_taken: bool) -> int:
+def _turn_gizmo_as(
+    srv: Server, user: str, wxyz: list[float], expect_taken: bool, login=None
+) -> int:  # type: ignore[no-untyped-def]
     """Turn the scene's gizmo as ``user``'s scene would (a TransformControlsUpdateMessage
-    through the proxy of the scene's own origin, which the console frames); the choice's
-    seq after it: polled until it grows (``expect_taken``), or else after 1.5 s."""
-    c, url, cookie, _ = _scene_login(srv, user)
+    through the proxy of the scene's own origin, which the console frames), in a new
+    browser login or in ``login`` (:func:`_scene_login`'s); the choice's seq after it:
+    polled until it grows (``expect_taken``), or else after 1.5 s."""
+    c, url, cookie, _ = login or _scene_login(srv, user)
     seq0 = int(c.get("/api/v1/scene/choice").json()["seq"])
     turn = msgspec.msgpack.encode(
         {
@@ -364,9 +395,9 @@ def _turn_gizmo_as(srv: Server, user: str, wxyz: list[float], expect_taken: bool
 def test_a_view_only_users_turn_of_the_gizmo_is_dropped_at_the_proxy(srv: Server) -> None:
     """The gizmo is in viser's page, which sends its turns over the scene's socket: the
     proxy drops them for a user who may not steer the shared scene (an observer; a second
-    clinician while another holds the lease), so the operator's console never reads
-    another user's choice; a clinician's while the lease is free, or the holder's, is
-    the choice."""
+    clinician while another holds the lease; the holder's name in another login), so the
+    operator's console never reads another client's choice; a clinician's while the
+    lease is free, or the holding login's, is the choice."""
     h = _bearer(srv, "obs")
     seq0 = int(httpx.get(srv.url + "/api/v1/scene/choice", headers=h, timeout=20).json()["seq"])
     seq1 = _turn_gizmo_as(srv, "cli", TURN_Y, expect_taken=True)
@@ -376,7 +407,11 @@ def test_a_view_only_users_turn_of_the_gizmo_is_dropped_at_the_proxy(srv: Server
     assert _turn_gizmo_as(srv, "obs", TURN_Z, expect_taken=False) == seq1
     with _holding(srv, "cli"):
         assert _turn_gizmo_as(srv, "cli2", TURN_Z, expect_taken=False) == seq1
-        seq2 = _turn_gizmo_as(srv, "cli", TURN_Z, expect_taken=True)
+        # the lease is the login's: the holder's name in another browser is view-only
+        assert _turn_gizmo_as(srv, "cli", TURN_Z, expect_taken=False) == seq1
+    mine = _scene_login(srv, "cli")  # a console page's login, its scene in its frame
+    with _holding(srv, "cli", login=mine):
+        seq2 = _turn_gizmo_as(srv, "cli", TURN_Z, expect_taken=True, login=mine)
     assert seq2 > seq1, (seq1, seq2)
     d = httpx.get(srv.url + "/api/v1/scene/choice", headers=h, timeout=20).json()["direction"]
     assert abs(d[2] - 1.0) < 1e-6, d  # the holder's turn: +x to +z
