@@ -42,14 +42,17 @@ browser: $(STAMP) chromium
 warm: $(STAMP)
 	$(BIN)/python -m twin.soak --minutes 0.5 --seed 3 >/dev/null 2>&1
 
-# The offline physics (servo/, twin/: no clock, no server) on both cores, a module per
-# worker; then the servers and the browser, whose leases and stops run on wall time, one
-# at a time with nothing beside them.
+# The offline physics (servo/, twin/: no wall clock, no console server) on both cores, a
+# module per worker; then the servers and the browser, whose leases and stops run on wall
+# time, one at a time with nothing beside them.  Both runs report; either failing fails.
+# (--output-sync: GNU make 4, as Debian's.)
 OFFLINE := tests/servo tests/twin
 test: $(STAMP) chromium
 	$(MAKE) --no-print-directory -j3 --output-sync lint typecheck warm
-	$(BIN)/python -m pytest -q --timeout=900 -n 2 --dist loadfile $(OFFLINE)
-	$(BIN)/python -m pytest -q --timeout=900 tests $(OFFLINE:%=--ignore=%)
+	rc=0; \
+	$(BIN)/python -m pytest -q --timeout=900 -n 2 --dist loadfile $(OFFLINE) || rc=$$?; \
+	$(BIN)/python -m pytest -q --timeout=900 tests $(OFFLINE:%=--ignore=%) || rc=$$?; \
+	exit $$rc
 
 fuzz: $(STAMP)
 	MNS_FUZZ_EXAMPLES=1000 $(BIN)/python -m pytest -q tests/app/test_schemathesis.py tests/app/test_ws_fuzz.py --timeout=7200

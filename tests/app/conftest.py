@@ -47,6 +47,35 @@ USERS = {
 ORIGIN = "http://testserver"
 
 
+@pytest.fixture(autouse=True, scope="session")
+def cheap_password_hashes() -> Iterator[tuple[object, str]]:
+    """Passwords hashed at a test's cost in this process: argon2id still, at 1 MiB and
+    one pass (2 ms) instead of the product's 64 MiB, three passes (0.2 s here).  This
+    directory's in-process servers seed six users and log them in up front, 2.4 s of
+    argon2 a test at the product's cost, and a login's hash held the harness's heartbeat
+    threads up on a loaded day.  Servers in a child process verify with the product's hasher (a
+    cheap stored hash is rehashed there at its first login, as in production after a
+    cost change).  ``real_password_hashes`` restores the product's for a test.
+    Yields the product's (hasher, dummy hash)."""
+    from pwdlib import PasswordHash  # noqa: PLC0415
+    from pwdlib.hashers.argon2 import Argon2Hasher  # noqa: PLC0415
+
+    product = (auth._hasher, auth._DUMMY_HASH)
+    cheap = PasswordHash((Argon2Hasher(time_cost=1, memory_cost=1024, parallelism=1),))
+    auth._hasher, auth._DUMMY_HASH = cheap, cheap.hash("a dummy for unknown names")
+    yield product
+    auth._hasher, auth._DUMMY_HASH = product
+
+
+@pytest.fixture
+def real_password_hashes(
+    cheap_password_hashes: tuple[object, str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The product's password hasher (argon2id at pwdlib's recommended cost) for a test."""
+    monkeypatch.setattr(auth, "_hasher", cheap_password_hashes[0])
+    monkeypatch.setattr(auth, "_DUMMY_HASH", cheap_password_hashes[1])
+
+
 def password(name: str) -> str:
     return f"pw-{name}-0123456789"
 

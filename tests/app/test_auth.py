@@ -162,7 +162,7 @@ def test_passwords_are_stored_as_argon2id_at_the_recommended_cost(
     tmp_path, real_password_hashes
 ) -> None:
     """The product's hasher (the tests' in-process servers use a cheaper one: see
-    tests/conftest.py): argon2id, 64 MiB, three passes, four lanes; a stored hash of
+    tests/app/conftest.py): argon2id, 64 MiB, three passes, four lanes; a stored hash of
     another cost is replaced at the next login."""
     from argon2 import PasswordHasher
 
@@ -173,6 +173,7 @@ def test_passwords_are_stored_as_argon2id_at_the_recommended_cost(
     auth.add_user(db, "nurse", "clinician", "a-long-password")
     (row,) = db.query("SELECT password_hash FROM users WHERE name = 'nurse'")
     assert row["password_hash"].startswith(PRODUCT_HASH)
+    assert auth._DUMMY_HASH.startswith(PRODUCT_HASH)  # unknown names cost as much
     weak = "$argon2id$v=19$m=1024,t=1,p=1$"
     db.execute(
         "UPDATE users SET password_hash = ? WHERE name = 'nurse'",
