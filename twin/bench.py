@@ -179,8 +179,16 @@ def peer_speed(cfg: SuiteConfig, seconds: float = 0.2) -> dict:
     Ts = cfg.servo.period_s
     mech, fric, motor, ctrl = sim.mech, sim.fric, sim.motor, sim.ctrl
     # the model's own Python bodies (the kernel compiles the same ones)
-    mass_e = D.mass_entries.py_func
-    bias_t = D.bias_terms.py_func
+    mass_t = D.mass_entries_trig.py_func
+    bias_tt = D.bias_terms_trig.py_func
+
+    def mass_e(q, p):  # D.mass_entries, whose own body calls the compiled one
+        return mass_t(math.sin(q[2]), math.cos(q[2]), p)
+
+    def bias_t(q, qd, p):  # D.bias_terms, the same
+        trig = (math.sin(q[2]), math.cos(q[2]), math.sin(q[1]), math.cos(q[1]))
+        return bias_tt(q, qd, p, *trig)
+
     mass_r = D.mass_reduced.py_func
     bias_r = D.bias_reduced.py_func
     to_motor = D.motor_from_gen_force_reduced.py_func

@@ -30,7 +30,7 @@ from twin import bench
 from twin.config import load_suite
 
 REPO = Path(__file__).resolve().parent.parent
-STATE = ("q", "qd", "z", "tau_prev", "cstate", "enc_hold", "status")
+STATE = ("q", "qd", "z", "tau_prev", "cstate", "enc_hold", "status", "modes")
 
 
 def load_other(path: Path) -> ModuleType:
@@ -64,15 +64,16 @@ def main(argv: list[str] | None = None) -> int:
         bench.reference(dt * np.arange(k * block + 1, (k + 1) * block + 1)) for k in range(n_blocks)
     ]
     kernels = {"this": current, "other": other}
-    for k in kernels.values():  # compile or load both before timing
-        S.K = k
-        sim.run(sim.hold_reference(block), log_every=0)
-    start = {n: getattr(sim, n).copy() for n in STATE}
     factors: dict[str, list[float]] = {name: [] for name in kernels}
     finals: dict[str, np.ndarray] = {}
     try:
-        for _ in range(args.reps):
-            for name, k in kernels.items():
+        for k in kernels.values():  # compile or load both before timing
+            S.K = k
+            sim.run(sim.hold_reference(block), log_every=0)
+        start = {n: getattr(sim, n).copy() for n in STATE}
+        for rep in range(args.reps):
+            order = list(kernels.items())
+            for name, k in order if rep % 2 == 0 else order[::-1]:  # ABBA: no first's bias
                 for n in STATE:
                     getattr(sim, n)[...] = start[n]
                 sim.time_s = 0.0
