@@ -243,8 +243,9 @@ TRIG_STEP_MAX = 0.01
 def _trig_step(x0, s0, c0, x):
     """sin(x), cos(x) from s0, c0 = sin, cos(x0) for x near x0: the angle-sum formula
     with the series of the increment (an RK4 stage moves an angle by qdot h / 2 or
-    qdot h, about 1e-4 rad), exact to rounding; math.sin and math.cos past TRIG_STEP_MAX.  Three of
-    the four stages of each sub-step then need no transcendental call."""
+    qdot h, about 1e-4 rad), exact to rounding; math.sin and math.cos past
+    TRIG_STEP_MAX.  Three of the four stages of each sub-step then need no
+    transcendental call."""
     d = x - x0
     if abs(d) > TRIG_STEP_MAX:
         return math.sin(x), math.cos(x)

@@ -1684,27 +1684,20 @@ class LiveTwin:
         st = status.reshape(6)
         bits = int(np.bitwise_or.reduce(st))
         for bit, words in (
-            (K.ST_ENC_INVALID, "reports an invalid frame"),
-            (K.ST_ENC_STALE, "stopped updating (its frame counter is frozen)"),
-            (K.ST_ENC_JUMP, "jumped between two samples by more than any motion can"),
-        ):
+            (K.ST_ENC_INVALID, "encoder of {} reports an invalid frame"),
+            (K.ST_ENC_STALE, "encoder of {} stopped updating (its frame counter is frozen)"),
+            (K.ST_ENC_JUMP, "encoder of {} jumped between two samples by more than any motion can"),
+            (K.ST_CMD_INVALID, "servo of {} computed a torque that is not a number "
+                               "(its state is corrupt)"),
+        ):  # fmt: skip
             if bits & bit:
                 i = int(np.argmax((st & bit) != 0))
                 self.fault(
-                    f"encoder of {self._joint_name(i)} {words}: brakes applied",
+                    words.format(self._joint_name(i)) + ": brakes applied",
                     immediate=True,
                     at=self._trip_time(log, i, bit),
                 )
                 return
-        if bits & K.ST_CMD_INVALID:
-            i = int(np.argmax((st & K.ST_CMD_INVALID) != 0))
-            self.fault(
-                f"servo of {self._joint_name(i)} computed a torque that is not a number "
-                "(its state is corrupt): brakes applied",
-                immediate=True,
-                at=self._trip_time(log, i, K.ST_CMD_INVALID),
-            )
-            return
         if not finite:
             self.fault(
                 "non-finite value in the joint measurements or the servo state: brakes applied",
