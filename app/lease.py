@@ -37,7 +37,7 @@ class Lease:
     role: str
     acquired_s: float
     last_heartbeat_s: float
-    #: the holder's login (never published: ``as_dict`` leaves it out)
+    #: the holder's login (never published: ``as_dict`` gives its ``login_tag`` only)
     login: str = ""
     #: the longest time between two heartbeats of this lease (from its acquisition), s
     #: of simulated time: how near it came to lapsing

@@ -511,15 +511,15 @@ def run(
                 code = int(fault[m, j, 0])
                 if code == FAULT_AMP_SAT:
                     peak = min(peak, fault[m, j, 1])
-                if u > peak:
+                if not math.isfinite(u):  # NaN or +-inf (not clipped to the peak)
+                    u = 0.0
+                    status[m, j] |= ST_CMD_INVALID
+                elif u > peak:
                     u = peak
                     status[m, j] |= ST_AMP_SATURATED
                 elif u < -peak:
                     u = -peak
                     status[m, j] |= ST_AMP_SATURATED
-                if not math.isfinite(u):
-                    u = 0.0
-                    status[m, j] |= ST_CMD_INVALID
                 tau_cmd[m, j] = u
                 d = u * _table(abs(u), motor[m], j, M_TAB_R)
                 if code == FAULT_AMP_OFF:

@@ -1687,8 +1687,6 @@ class LiveTwin:
             (K.ST_ENC_INVALID, "encoder of {} reports an invalid frame"),
             (K.ST_ENC_STALE, "encoder of {} stopped updating (its frame counter is frozen)"),
             (K.ST_ENC_JUMP, "encoder of {} jumped between two samples by more than any motion can"),
-            (K.ST_CMD_INVALID, "servo of {} computed a torque that is not a number "
-                               "(its state is corrupt)"),
         ):  # fmt: skip
             if bits & bit:
                 i = int(np.argmax((st & bit) != 0))
@@ -1702,6 +1700,16 @@ class LiveTwin:
             self.fault(
                 "non-finite value in the joint measurements or the servo state: brakes applied",
                 immediate=True,
+            )
+            return
+        if bits & K.ST_CMD_INVALID:
+            # the computed torque couples a manipulator's joints: its manipulator, not a joint
+            i = int(np.argmax((st & K.ST_CMD_INVALID) != 0))
+            self.fault(
+                f"servo of the {MANIPULATORS[i // 3]} manipulator computed a torque that is "
+                "not a number (a non-finite reference or servo state): brakes applied",
+                immediate=True,
+                at=self._trip_time(log, i, K.ST_CMD_INVALID),
             )
             return
         if bits & K.ST_AMP_FAULT:

@@ -31,7 +31,8 @@ class LeaseOut(BaseModel):
     lease: dict[str, Any] | None = Field(
         description="holder, role, acquired_s and last_heartbeat_s (simulated s), "
         "heartbeat_age_s, heartbeat_gap_max_s (the longest time between two of its "
-        "heartbeats), timeout_s; null when free"
+        "heartbeats), timeout_s, login_tag (a hash standing for the holding login: the "
+        "shared 3D scene steers for that login only); null when free"
     )
     took_over_from: str | None = Field(
         default=None, description="the previous holder on a takeover"

@@ -867,8 +867,9 @@ def test_the_kernel_ab_tool_refuses_a_missing_file(tmp_path, capsys):
 def test_a_torque_command_that_is_not_a_number_trips_the_drives(twin):
     """Review of the kernel's arithmetic (no division checks): a NaN in a servo's state
     gave zero torque with no word, the following error left to notice it.  Now the drive
-    trips at once: every axis brakes and the alarm names the joint (right zeta: the
-    computed torque couples the manipulator's three joints through M(q))."""
+    trips at once: every axis brakes and the alarm names the manipulator (the computed
+    torque couples its three joints through M(q)).  An infinite command is not clipped
+    to the peak torque either."""
     from servo import kernel as K
 
     twin.advance(10)
@@ -876,5 +877,20 @@ def test_a_torque_command_that_is_not_a_number_trips_the_drives(twin):
     twin.sim.cstate[1, 2, K.S_W1] = np.nan  # right phi's C(z) state
     twin.advance(20)
     assert twin.mode == "fault"
-    assert "servo of right zeta computed a torque that is not a number" in (twin.fault_reason or "")
+    reason = twin.fault_reason or ""
+    assert "servo of the right manipulator computed a torque that is not a number" in reason
     assert (twin.sim.modes == K.BRAKE).all()
+
+
+def test_an_infinite_torque_command_trips_instead_of_the_peak(suite_cfg):
+    """Review: +-inf was clipped to the peak torque before the finiteness check."""
+    from servo import kernel as K
+    from servo.sim import simulator_for
+
+    sim = simulator_for(suite_cfg, mode="torque")
+    ref = sim.hold_reference(4)
+    ref[:, 0, 1, 0] = np.inf  # left theta, a torque reference
+    sim.run(ref, log_every=0)
+    st = sim.take_status()
+    assert st[0, 1] & K.ST_CMD_INVALID and not st[0, 1] & K.ST_AMP_SATURATED
+    assert (sim.modes == K.BRAKE).all()
