@@ -303,6 +303,7 @@ class Scene:
         #: who showed the ghost (a user name; None: not known), and whether it is shown:
         #: the lease passing to another user hides it (it is no longer the operator's plan)
         self._plan_owner: str | None = None
+        self._plan_owner_login: str | None = None
         self.plan_shown = False
         self.frames = 0
         sc = server.scene
@@ -715,13 +716,21 @@ class Scene:
             )
             self._contour.visible = True
 
-    def show_plan(self, plan: Mapping[str, Any] | None, owner: str | None = None) -> None:
+    def show_plan(
+        self,
+        plan: Mapping[str, Any] | None,
+        owner: str | None = None,
+        owner_login: str | None = None,
+    ) -> None:
         """Show the ghost of a planned pose of both magnets with its ETA (a ``/field/plan``
-        answer) for ``owner`` (the user who planned it), or hide it with None.  The ghost
-        is hidden when the lease passes to a user other than its owner (:meth:`update`)."""
+        answer) for ``owner`` (the user who planned it) in their login ``owner_login``
+        (the lease's ``login_tag`` for it), or hide it with None.  The ghost is hidden
+        when the lease passes to another user, or to another login of its owner
+        (:meth:`update`)."""
         joints = plan_joints(plan) if plan else None
         with self.server.atomic():
             self._plan_owner = owner
+            self._plan_owner_login = owner_login
             self.plan_shown = bool(plan) and joints is not None
             if not plan or joints is None:
                 for g in self.ghosts.values():
@@ -779,9 +788,12 @@ class Scene:
         """Draw one ``/state`` snapshot (call at 30-60 Hz from a telemetry thread)."""
         lease = snapshot.get("lease")
         holder = lease.get("holder") if isinstance(lease, Mapping) else None
-        owner = self._plan_owner
-        if self.plan_shown and owner is not None and holder not in (None, owner):
-            self.show_plan(None)  # another operator's now: not their plan
+        tag = lease.get("login_tag") if isinstance(lease, Mapping) else None
+        owner, owner_login = self._plan_owner, self._plan_owner_login
+        if self.plan_shown and owner is not None and holder is not None:
+            other_login = None not in (tag, owner_login) and tag != owner_login
+            if holder != owner or other_login:
+                self.show_plan(None)  # another operator's now: not their plan
         with self._lock:
             st = parse_snapshot(snapshot, self._state)
             self._state = st

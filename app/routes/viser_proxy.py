@@ -458,5 +458,5 @@ async def show_plan(body: PlanIn, request: Request, user: SceneOperator) -> dict
     scene = getattr(request.app.state, "scene", None)
     if scene is None:
         return {"shown": False}
-    await asyncio.to_thread(scene.show_plan, body.plan, user.name)
+    await asyncio.to_thread(scene.show_plan, body.plan, user.name, login_tag(user.login))
     return {"shown": body.plan is not None}

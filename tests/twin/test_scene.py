@@ -35,8 +35,11 @@ def scene():  # type: ignore[no-untyped-def]
     server.stop()
 
 
-def _lease(holder: str | None) -> dict:
-    return {"mode": "ready", "lease": None if holder is None else {"holder": holder}}
+def _lease(holder: str | None, login_tag: str | None = None) -> dict:
+    lease = None if holder is None else {"holder": holder}
+    if lease is not None and login_tag is not None:
+        lease["login_tag"] = login_tag
+    return {"mode": "ready", "lease": lease}
 
 
 def test_the_ghost_is_hidden_when_another_user_takes_the_lease(scene) -> None:  # type: ignore[no-untyped-def]
@@ -49,6 +52,17 @@ def test_the_ghost_is_hidden_when_another_user_takes_the_lease(scene) -> None:  
     assert not scene.plan_shown
     assert not any(g.base.visible for g in scene.ghosts.values())
     assert not scene._eta_label.visible
+
+
+def test_the_ghost_is_hidden_when_another_login_of_its_owner_takes_the_lease(scene) -> None:  # type: ignore[no-untyped-def]
+    """The lease is a login's: the owner's other browser taking it over is another
+    operator for the ghost too."""
+    scene.show_plan(PLAN, "cli", "tag-a")
+    for state in (_lease(None), _lease("cli", "tag-a"), _lease("cli")):
+        scene.update(state)  # free, the owning login's, or no tag said
+        assert scene.plan_shown, state
+    scene.update(_lease("cli", "tag-b"))
+    assert not scene.plan_shown and not scene.ghosts["left"].base.visible
 
 
 def test_a_ghost_of_no_known_owner_and_a_hidden_one_stay_as_they_are(scene) -> None:  # type: ignore[no-untyped-def]
