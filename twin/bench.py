@@ -122,21 +122,25 @@ def live_twin_speed(cfg: SuiteConfig, seconds: float = 20.0) -> dict:
     }
 
 
+def reference_blocks(cfg: SuiteConfig, seconds: float) -> list[np.ndarray]:
+    """The benchmark's sines as the kernel takes them: one array per planner block of
+    servo ticks (:func:`reference` at each tick), ``seconds`` of them."""
+    block = int(round(cfg.servo.planner_period_s / cfg.servo.period_s))
+    n_blocks = int(round(seconds / (block * cfg.servo.period_s)))
+    ticks = cfg.servo.period_s * np.arange(1, n_blocks * block + 1)
+    return [reference(ticks[k * block : (k + 1) * block]) for k in range(n_blocks)]
+
+
 def kernel_speed(cfg: SuiteConfig, seconds: float = 20.0) -> dict:
     """Real-time factor of the kernel alone (magnetic surrogate held)."""
     sim = simulator_for(cfg, mode="ctc", joints=reference(np.zeros(1))[0, :, :, 0])
-    block = int(round(cfg.servo.planner_period_s / cfg.servo.period_s))
-    n_blocks = int(round(seconds / (block * cfg.servo.period_s)))
-    refs = [
-        reference(cfg.servo.period_s * np.arange(k * block + 1, (k + 1) * block + 1))
-        for k in range(n_blocks)
-    ]
-    sim.run(sim.hold_reference(block), log_every=0)
+    refs = reference_blocks(cfg, seconds)
+    sim.run(sim.hold_reference(refs[0].shape[0]), log_every=0)
     t0 = time.perf_counter()
     for r in refs:
         sim.run(r, log_every=0)
     wall = time.perf_counter() - t0
-    sim_s = n_blocks * block * cfg.servo.period_s
+    sim_s = sum(r.shape[0] for r in refs) * cfg.servo.period_s
     return {"simulated_s": sim_s, "wall_s": wall, "real_time_factor": sim_s / wall}
 
 

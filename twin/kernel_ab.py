@@ -57,12 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     other = load_other(args.other)
     cfg = load_suite(args.config)
     sim = S.simulator_for(cfg, mode="ctc", joints=bench.reference(np.zeros(1))[0, :, :, 0])
-    block = int(round(cfg.servo.planner_period_s / cfg.servo.period_s))
-    n_blocks = int(round(5.0 / (block * cfg.servo.period_s)))
-    dt = cfg.servo.period_s
-    refs = [
-        bench.reference(dt * np.arange(k * block + 1, (k + 1) * block + 1)) for k in range(n_blocks)
-    ]
+    refs = bench.reference_blocks(cfg, 5.0)
+    block = refs[0].shape[0]
+    sim_s = sum(r.shape[0] for r in refs) * cfg.servo.period_s
     kernels = {"this": current, "other": other}
     factors: dict[str, list[float]] = {name: [] for name in kernels}
     finals: dict[str, np.ndarray] = {}
@@ -81,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
                 t0 = time.process_time()
                 for r in refs:
                     sim.run(r, log_every=0)
-                factors[name].append(n_blocks * block * dt / (time.process_time() - t0))
+                factors[name].append(sim_s / (time.process_time() - t0))
                 finals[name] = np.concatenate([sim.q.ravel(), sim.qd.ravel()])
     finally:
         S.K = current

@@ -300,8 +300,9 @@ class Scene:
         self._state: SceneState | None = None
         self._choice = np.array([0.0, 1.0, 0.0])
         self._plan_path: np.ndarray | None = None
-        #: who showed the ghost (a user name; None: not known), and whether it is shown:
-        #: the lease passing to another user hides it (it is no longer the operator's plan)
+        #: who showed the ghost (a user name, and the lease's login_tag of their login;
+        #: None: not known), and whether it is shown: the lease passing to another user
+        #: or login hides it (it is no longer the operator's plan)
         self._plan_owner: str | None = None
         self._plan_owner_login: str | None = None
         self.plan_shown = False
