@@ -296,6 +296,8 @@ class Scene:
         self.server = server
         self.cfg = cfg
         self._lock = threading.Lock()
+        #: the gizmo's orientation as the scene sets it (a preset, a restatement)
+        self._choice_lock = threading.Lock()
         self._callbacks: list[Callable[[np.ndarray], None]] = []
         self._state: SceneState | None = None
         self._choice = np.array([0.0, 1.0, 0.0])
@@ -701,8 +703,22 @@ class Scene:
         if not (scale > 0 and math.isfinite(scale)):
             raise ValueError(f"direction must be a finite non-zero vector; got {d.tolist()}")
         d = d / scale  # its norm cannot overflow (a norm of 1e200s is inf, d / inf is 0)
-        self._choice = d / float(np.linalg.norm(d))
-        self.gizmo.wxyz = _wxyz(rotation_x_to(self._choice))
+        with self._choice_lock:
+            self._choice = d / float(np.linalg.norm(d))
+            self.gizmo.wxyz = _wxyz(rotation_x_to(self._choice))
+
+    def restate_choice(self) -> None:
+        """Send the gizmo's orientation to every scene again, unchanged; fires no callback.
+
+        A view-only user's browser turns its own gizmo while the proxy drops the turn
+        (:mod:`app.routes.viser_proxy`): this turns it back to the operator's choice, so
+        no page shows a direction the console never took.  Viser sends an orientation
+        only when it changes: this sends the quaternion's negative, the same rotation.
+        Two users turning the gizmo at the same instant may each see the other's
+        orientation until the next turn; the choice the console reads is the steering
+        user's (the gizmo's callbacks)."""
+        with self._choice_lock:
+            self.gizmo.wxyz = -np.asarray(self.gizmo.wxyz, dtype=float)
 
     def set_contour(self, points_m: np.ndarray | None) -> None:
         """Show the 0.5 mT line as points (m, shape (N, 3)); None hides it."""

@@ -25,7 +25,8 @@ the field, CONTRACT.md) may change them, and only while the lease is free or the
 passes on from such a user's scene only what does not steer it (:data:`VIEW_ONLY`: its
 camera, answers to viser's requests), so an observer's or a second clinician's hand on
 the gizmo can neither change the choice the operator's console reads nor put a ghost in
-front of the operator; a ghost is hidden when the lease passes to another user.  No one's
+front of the operator (their browser's gizmo, which turns under their hand, is turned
+back to the operator's choice); a ghost is hidden when the lease passes to another user.  No one's
 scene may ask for viser's share link (:data:`NEVER`).
 
 The console page embeds the scene from an origin of its own (:mod:`app.scene_origin`,
@@ -48,6 +49,7 @@ import logging
 import math
 import os
 import threading
+import time
 from pathlib import Path
 from typing import Annotated, Any
 from urllib.parse import urlsplit
@@ -255,15 +257,27 @@ async def viser_ws(ws: WebSocket, path: str = "") -> None:
             else:
                 await ws.send_text(msg)
 
+    restated = -math.inf  # when this scene's gizmo was last turned back, monotonic s
+
     async def up() -> None:
+        nonlocal restated
         while True:
             m = await ws.receive()
             if m["type"] == "websocket.disconnect":
                 return
             if m.get("bytes") is not None:
                 raw = m["bytes"]
-                if not passes(message_kind(raw), steering_refusal(ws.app, user) is None):
-                    continue  # this user's scene is view-only now (or it was a share link)
+                kind = message_kind(raw)
+                if not passes(kind, steering_refusal(ws.app, user) is None):
+                    # this user's scene is view-only now (or it was a share link); a
+                    # gizmo it turned in the browser is turned back to the operator's
+                    now = time.monotonic()
+                    if kind in GIZMO_TURN and (
+                        kind == GIZMO_TURN_END or now - restated >= RESTATE_EVERY_S
+                    ):
+                        restated = now
+                        _restate_choice(ws.app)
+                    continue
                 await upstream.send(raw)
             elif m.get("text") is not None:
                 await upstream.send(m["text"])
@@ -304,6 +318,12 @@ async def viser_ws(ws: WebSocket, path: str = "") -> None:
 VIEW_ONLY = frozenset(
     {"ViewerCameraMessage", "GetRenderResponseMessage", "LocalStorageGetItemResponseMessage"}
 )
+#: a scene's turns of the gizmo: while the proxy drops them, the browser's gizmo is turned
+#: back (:func:`_restate_choice`) at the end of the drag and at most every
+#: RESTATE_EVERY_S during it (each restatement goes to every scene)
+GIZMO_TURN_END = "TransformControlsDragEndMessage"
+GIZMO_TURN = frozenset({"TransformControlsUpdateMessage", GIZMO_TURN_END})
+RESTATE_EVERY_S = 0.25
 #: never from anyone: viser's share link would open a tunnel to its public relay and
 #: hand every page a URL that reaches viser with no login and no proxy
 NEVER = ("ShareUrl",)
@@ -317,6 +337,16 @@ def _console_worker(app: Any) -> Any:
         console = getattr(app.state, "console", None)
         worker = getattr(console, "worker", None)
     return worker
+
+
+def _restate_choice(app: Any) -> None:
+    """Turn every scene's gizmo back to the shared scene's choice (twin.scene.Scene)."""
+    scene = getattr(app.state, "scene", None)
+    if scene is None:
+        scene = getattr(getattr(app.state, "console", None), "scene", None)
+    restate = getattr(scene, "restate_choice", None)
+    if restate is not None:
+        restate()
 
 
 def steering_refusal(app: Any, user: User) -> ApiError | None:

@@ -417,6 +417,68 @@ def test_a_view_only_users_turn_of_the_gizmo_is_dropped_at_the_proxy(srv: Server
     assert abs(d[2] - 1.0) < 1e-6, d  # the holder's turn: +x to +z
 
 
+def _viser_messages(frame: bytes) -> list[dict]:
+    """The messages of one frame viser sends a browser (infra._infra's wire format: the
+    sizes of the msgpack, zstd-compressed, then the binary buffers)."""
+    import zstandard
+
+    size = int.from_bytes(frame[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(frame[16 : 16 + size])
+    return list(msgspec.msgpack.decode(inner)["messages"])
+
+
+def test_a_view_only_users_gizmo_is_turned_back_in_their_browser(srv: Server) -> None:
+    """Review: the proxy dropped an observer's turn, but the gizmo had turned under their
+    hand in their browser and stayed there, showing a direction the console never took.
+    Now the scene sends that browser the gizmo's orientation again: the operator's
+    choice, unchanged for everyone else."""
+    import numpy as np
+    import viser.transforms as vtf
+
+    shown = np.array([1.0, -2.0, 0.5])  # the operator's preset, what the gizmo shows
+    r = httpx.post(
+        srv.url + "/api/v1/scene/choice",
+        headers=_bearer(srv, "cli"),
+        json={"direction": shown.tolist()},
+        timeout=20,
+    )
+    assert r.status_code == 200, r.text
+    h = _bearer(srv, "obs")
+    before = httpx.get(srv.url + "/api/v1/scene/choice", headers=h, timeout=20).json()
+    _, url, cookie, _ = _scene_login(srv, "obs")
+    kinds = ("TransformControlsUpdateMessage", "TransformControlsDragEndMessage")
+
+    async def go() -> list[list[float]]:
+        async with _scene_socket(url, cookie) as ws:
+            await asyncio.wait_for(ws.recv(), 20)
+            with contextlib.suppress(TimeoutError):  # the scene as it is, first
+                while True:
+                    await asyncio.wait_for(ws.recv(), 1.0)
+            for kind in kinds:
+                turn = {"type": kind, "name": "/choice", "owner": ""}
+                if kind == kinds[0]:
+                    turn |= {"wxyz": TURN_Z, "position": [0.0, 0.0, 0.0]}
+                await ws.send(msgspec.msgpack.encode(turn))
+            got: list[list[float]] = []
+            t_end = time.monotonic() + 10.0
+            while not got and time.monotonic() < t_end:
+                with contextlib.suppress(TimeoutError):
+                    frame = await asyncio.wait_for(ws.recv(), 0.5)
+                    got += [
+                        m["wxyz"]
+                        for m in _viser_messages(frame)  # type: ignore[arg-type]
+                        if m.get("type") == "SetOrientationMessage" and m.get("name") == "/choice"
+                    ]
+            return got
+
+    got = asyncio.run(go())
+    assert got, "the observer's scene got no orientation of the gizmo back"
+    x_axis = vtf.SO3(np.asarray(got[-1], dtype=float)).as_matrix()[:, 0]
+    assert np.allclose(x_axis, shown / np.linalg.norm(shown), atol=1e-6), (x_axis, shown)
+    after = httpx.get(srv.url + "/api/v1/scene/choice", headers=h, timeout=20).json()
+    assert after == before  # the choice the console reads is untouched
+
+
 def test_the_proxy_passes_a_view_only_scene_its_camera_only_and_no_one_a_share_link() -> None:
     """Every message kind viser's server takes from a client (its handlers, viser's
     _scene_api/_gui_api/_viser): a view-only user's scene sends on only its camera and

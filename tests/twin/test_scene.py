@@ -72,3 +72,26 @@ def test_a_ghost_of_no_known_owner_and_a_hidden_one_stay_as_they_are(scene) -> N
     scene.show_plan(None, "cli")
     scene.update(_lease("svc"))
     assert not scene.plan_shown and not scene.ghosts["right"].base.visible
+
+
+def test_restating_the_choice_keeps_the_rotation_and_fires_no_callback(scene) -> None:  # type: ignore[no-untyped-def]
+    """The gizmo's orientation sent again (a view-only browser's gizmo turned back): the
+    same rotation (viser sends only a changed value, so it goes as the negated
+    quaternion), the same choice, no callback (the console's choice is not retaken)."""
+    import numpy as np
+    import viser.transforms as vtf
+
+    calls: list[object] = []
+    scene.on_direction(calls.append)
+    scene.set_choice([1.0, -2.0, 0.5])
+    before = np.array(scene.gizmo.wxyz, dtype=float)  # a copy: viser writes in place
+    choice = scene.choice
+    scene.restate_choice()
+    after = np.array(scene.gizmo.wxyz, dtype=float)
+    assert np.allclose(after, -before)  # a changed value: viser sends it
+    r = vtf.SO3(after).as_matrix()
+    assert np.allclose(r, vtf.SO3(before).as_matrix(), atol=1e-12)
+    assert np.allclose(r[:, 0], choice) and np.allclose(scene.choice, choice)
+    scene.restate_choice()
+    assert np.allclose(np.asarray(scene.gizmo.wxyz, dtype=float), before)
+    assert calls == []
