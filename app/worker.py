@@ -527,14 +527,13 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 # judged before the late chunk runs, so the fault stop starts at once
                 sup.note_lag(behind)
             if due > 0 and not sup.twin_broken:
-                n = min(due, max(1, int(MAX_CHUNK_S / period)))
-                n = min(n, max(1, math.ceil((next_pub - twin.time_s) / period - 1e-6)))
-                for limit in (sup.ticks_until_deadline(), sup.ticks_until_stop_check()):
-                    if limit is not None:
-                        n = min(n, limit)
-                for _, job, _ in pending:  # stop on a waiting move's start tick
-                    if job.kind == "target" and job.join_s > twin.time_s + 1e-9:
-                        n = min(n, max(1, round((job.join_s - twin.time_s) / period)))
+                n = chunk_ticks(
+                    due,
+                    period,
+                    next_pub - twin.time_s,
+                    (sup.ticks_until_deadline(), sup.ticks_until_stop_check()),
+                    [job.join_s - twin.time_s for _, job, _ in pending if job.kind == "target"],
+                )
                 try:
                     sup.advance(n)
                 except Exception as exc:  # noqa: BLE001 - a broken twin is a fault
@@ -599,6 +598,29 @@ class WorkerUnavailable(Exception):
 
 class WorkerRefused(Refused):
     """The live loop's refusal of a command, as the web side receives it."""
+
+
+def chunk_ticks(
+    due: int,
+    period: float,
+    to_publish_s: float,
+    limits: tuple[int | None, ...],
+    to_starts_s: list[float],
+) -> int:
+    """Servo ticks the loop's next chunk runs, at least 1: what is ``due`` (the ticks
+    behind wall time), at most MAX_CHUNK_S of them, ending on the next state publication
+    (``to_publish_s`` ahead), on each of the supervisor's ``limits`` (ticks to the
+    lease's deadline, to a stop's next check; None: no limit) and on the start tick of
+    each waiting move (``to_starts_s`` ahead, s; one already due limits nothing)."""
+    n = min(due, max(1, int(MAX_CHUNK_S / period)))
+    n = min(n, max(1, math.ceil(to_publish_s / period - 1e-6)))
+    for limit in limits:
+        if limit is not None:
+            n = min(n, limit)
+    for ahead in to_starts_s:  # stop on a waiting move's start tick
+        if ahead > 1e-9:
+            n = min(n, max(1, round(ahead / period)))
+    return max(1, n)
 
 
 def _settle(fut: Future, result: Any = None, exc: BaseException | None = None) -> None:

@@ -13,6 +13,7 @@ from fake_twin import FakeTwin
 
 from app.lease import Refused
 from app.supervisor import Replan, Supervisor
+from app.worker import MAX_CHUNK_S, chunk_ticks
 
 
 @pytest.fixture
@@ -214,7 +215,16 @@ def test_chunks_are_short_while_a_stop_runs(sup: Supervisor, suite_cfg) -> None:
     while sup.last_stop is not None and sup.last_stop["standstill_time_s"] is None:
         assert sup.ticks_until_stop_check() == ticks
         sup.handle("heartbeat", {"user": "a"})
-        sup.advance(ticks)
+        # the loop's chunk, 20 ms behind wall time (a loaded machine's catch-up)
+        n = chunk_ticks(
+            round(0.02 / period),
+            period,
+            1.0,
+            (sup.ticks_until_deadline(), sup.ticks_until_stop_check()),
+            [],
+        )
+        assert n == ticks
+        sup.advance(n)
         seen += 1
         assert seen < 10_000
     assert seen > 0 and sup.ticks_until_stop_check() is None
@@ -224,6 +234,23 @@ def test_chunks_are_short_while_a_stop_runs(sup: Supervisor, suite_cfg) -> None:
     planned = sup.last_stop["planned_stopping_time_s"]
     sup.last_stop["time_s"] = sup.now - planned - sup.STOP_CHUNKS_FOR_S - 0.01
     assert sup.ticks_until_stop_check() is None
+
+
+def test_a_chunk_ends_on_whatever_comes_first() -> None:
+    """The loop's chunk (app.worker.chunk_ticks): what is due, at most MAX_CHUNK_S, and
+    ending on the next publication, the supervisor's limits and a waiting move's start."""
+    period = 0.0005
+    most = round(MAX_CHUNK_S / period)
+    assert chunk_ticks(10_000, period, 1.0, (None, None), []) == most  # catch-up, bounded
+    assert chunk_ticks(3, period, 1.0, (None, None), []) == 3  # what is due
+    assert chunk_ticks(100, period, 0.0026, (None,), []) == 6  # on (just past) publication
+    assert chunk_ticks(100, period, 0.0025, (None,), []) == 5  # on it exactly
+    assert chunk_ticks(100, period, -0.01, (None,), []) == 1  # a late one: one tick
+    assert chunk_ticks(100, period, 1.0, (None, 4), []) == 4  # a stop's check
+    assert chunk_ticks(100, period, 1.0, (7, 9), []) == 7  # the lease's deadline
+    assert chunk_ticks(100, period, 1.0, (), [0.0035, 0.009]) == 7  # a move's start tick
+    assert chunk_ticks(100, period, 1.0, (), [0.0, -0.3]) == most  # starts already due
+    assert chunk_ticks(100, period, 1.0, (), [1e-5]) == 1  # a start within the tick
 
 
 def test_a_lease_lapses_on_its_deadline_tick_hours_into_a_session() -> None:
