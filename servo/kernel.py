@@ -12,7 +12,8 @@ tick and manipulator:
 5. the full plant of eqs. (4)-(7) (cable stretch included) advances ``substeps`` RK4
    steps, with LuGre friction at each motor shaft updated exactly for the bristle state
    (exponential update at frozen velocity) and held over the sub-step, and with the
-   magnetic joint torques of a first-order surrogate ``T0 + J (q_all - q_lin)``.
+   magnetic joint torques of a first-order surrogate ``T0 + J (q_all - q_lin)`` at the
+   joints of the tick's start (held over its sub-steps, as the torque command is).
 
 Everything is preallocated; nothing in the loop allocates or calls Python.  Array layouts
 are given by the index constants below; :mod:`servo.sim` builds them from configs.
@@ -178,7 +179,7 @@ def _smooth_sign(v, eps):
     return math.tanh(v / eps)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _external(m, pm, q_all, tm0, q_lin, jac, n_man, piston_phi, piston_tau, piston_n, out):
     """Magnetic (and air-piston) generalized forces on manipulator m, shape (3,); the
     piston's from table row ``pm`` (m: the plant's, n_man + m: its controller's estimate)."""
@@ -534,8 +535,9 @@ def run(
         for m in range(n):
             p = mech[m]
             braking = mode[m] == BRAKE
+            # the magnetic (and piston) forces at the tick's joints, held over its sub-steps
+            _external(m, m, q_all, tm0, q_lin, jac, n, piston_phi, piston_tau, piston_n, ext)
             for _ in range(substeps):
-                _external(m, m, q_all, tm0, q_lin, jac, n, piston_phi, piston_tau, piston_n, ext)
                 # friction at the contacts (velocities referred to the motor shafts)
                 if friction_on != 0 or braking:
                     cv[0] = p[NZP] * qd[m, 0]

@@ -72,7 +72,7 @@ class MagneticCoupling:
 
     Refreshed at the planner period, at two depths: the value ``T0`` (one evaluation of
     the magnet-magnet model) when any joint has left the neighbourhood ``T0_RADIUS`` of
-    ``q_lin``, and the Jacobian ``J`` too (13 evaluations, central differences) when any
+    ``q_lin``, and the Jacobian ``J`` too (7 evaluations, forward differences) when any
     joint has left ``J_RADIUS`` of the Jacobian's point or it is older than
     ``MAX_AGE_S``.  The surrogate's error is second order in the distance from the
     Jacobian's point and first order in the Jacobian's own change; with these radii it

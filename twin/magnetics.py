@@ -536,21 +536,23 @@ def _surrogate_kernel(q, base_pos, base_rot, d3, L1, dim, pol, gx, gw, steps, T0
     joint_torques_kernel(q, base_pos, base_rot, d3, L1, dim, pol, gx, gw, T0)
     qp = q.copy()
     tp = np.empty((2, 3))
-    tm = np.empty((2, 3))
     for c in range(6):
         k, j = c // 3, c % 3
         h = steps[j]
         qp[k, j] = q[k, j] + h
         joint_torques_kernel(qp, base_pos, base_rot, d3, L1, dim, pol, gx, gw, tp)
-        qp[k, j] = q[k, j] - h
-        joint_torques_kernel(qp, base_pos, base_rot, d3, L1, dim, pol, gx, gw, tm)
         qp[k, j] = q[k, j]
         for a in range(2):
             for b in range(3):
-                J[a, b, c] = (tp[a, b] - tm[a, b]) / (2.0 * h)
+                J[a, b, c] = (tp[a, b] - T0[a, b]) / h
 
 
-SURROGATE_STEPS = np.array([1e-3, 1e-3, 1e-3])  # m, rad, rad: central-difference steps
+#: forward-difference steps of the surrogate's Jacobian (m, rad, rad): 7 evaluations of
+#: the model, not the 13 of central differences.  The model is smooth in the joints (a
+#: fixed quadrature), so the step can be small: over 30 random poses the Jacobian is
+#: within 0.0044 (N/m, N·m/rad; entries up to 1445) of central differences at 1e-4, closer
+#: than central differences at 1e-3 came (0.0086; tests/twin/test_magnetics.py).
+SURROGATE_STEPS = np.array([1e-6, 1e-6, 1e-6])
 
 
 def magnetic_surrogate(
@@ -575,8 +577,9 @@ def magnetic_surrogate(
 
     Notes
     -----
-    ``T_m(q) ~= T0 + J @ (q_all - q_lin)``; ``J`` by central differences of the full
-    quadrature model (steps :data:`SURROGATE_STEPS`).  Cost about 1 ms (13 evaluations);
+    ``T_m(q) ~= T0 + J @ (q_all - q_lin)``; ``J`` by forward differences of the full
+    quadrature model (steps :data:`SURROGATE_STEPS`).  Cost about 0.7 ms (7 evaluations at the
+    default 6 Gauss points, and the set-up of their arrays);
     its error over one planner period of motion is in docs/magnetics.md.
     """
     q = as_joints(joints_all)

@@ -148,6 +148,25 @@ def test_surrogate_first_order(cfg):
     assert np.max(np.abs(lin - exact)) < 0.01 * np.abs(exact - T0).max() + 1e-3
 
 
+def test_surrogate_jacobian_matches_central_differences(cfg):
+    """The Jacobian's forward differences at 1e-6 (7 evaluations) against central
+    differences at 1e-4 of the full model (second order, their own error far smaller):
+    at random poses within 0.01 (N/m, N·m/rad) of entries up to about 1500."""
+    rng = np.random.default_rng(21)
+    for _ in range(4):
+        q = _random_q(rng)
+        _, _, J = magnetic_surrogate(cfg, q)
+        ref = np.empty_like(J)
+        for c in range(6):
+            dq = np.zeros(6)
+            dq[c] = 1e-4
+            tp = joint_torques(cfg, (q.ravel() + dq).reshape(2, 3))
+            tm = joint_torques(cfg, (q.ravel() - dq).reshape(2, 3))
+            ref[:, :, c] = (tp - tm) / 2e-4
+        assert np.abs(ref).max() > 10.0  # a real coupling at the pose
+        np.testing.assert_allclose(J, ref, rtol=0, atol=0.01)
+
+
 def test_contour_is_the_half_millitesla_line(cfg):
     q = np.array([[0.2, -1.5, -0.3], [0.2, -1.5, -0.3]])
     c = field_contour(cfg, q, half_extent_m=4.0, n=161)
