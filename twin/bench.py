@@ -281,11 +281,30 @@ def peer_speed(cfg: SuiteConfig, seconds: float = 0.2) -> dict:
     }
 
 
-def bench(cfg: SuiteConfig, seconds: float = 20.0, peer_seconds: float = 0.2) -> dict:
-    """All twin-speed figures with the ratio to the peer."""
-    twin = twin_speed(cfg, seconds)
-    live = live_twin_speed(cfg, seconds)
-    kern = kernel_speed(cfg, seconds)
+def median_run(runs: list[dict]) -> dict:
+    """The run of median real-time factor (the lower middle one of an even number), with
+    every run's factor (``repeats``, in the order run) and their range."""
+    rtf = [r["real_time_factor"] for r in runs]
+    mid = sorted(range(len(runs)), key=rtf.__getitem__)[(len(runs) - 1) // 2]
+    return dict(runs[mid], repeats=rtf, real_time_factor_range=[min(rtf), max(rtf)])
+
+
+def bench(
+    cfg: SuiteConfig, seconds: float = 20.0, peer_seconds: float = 0.2, repeats: int = 5
+) -> dict:
+    """All twin-speed figures with the ratio to the peer.
+
+    The twin, the live twin's loop and the kernel alone are each timed ``repeats``
+    times, one of each in turn (so a slow spell of a shared machine meets all three),
+    and reported as the run of median factor with the range: one run of 20 simulated
+    seconds is 0.1 s of wall time, which one hiccup of the machine can halve.  The
+    peer, at about 0.3x, takes long enough to be timed once."""
+    runs: dict[str, list[dict]] = {"twin": [], "live_twin": [], "kernel_only": []}
+    for _ in range(max(1, int(repeats))):
+        runs["twin"].append(twin_speed(cfg, seconds))
+        runs["live_twin"].append(live_twin_speed(cfg, seconds))
+        runs["kernel_only"].append(kernel_speed(cfg, seconds))
+    twin, live, kern = (median_run(runs[k]) for k in ("twin", "live_twin", "kernel_only"))
     peer = peer_speed(cfg, peer_seconds)
     return {
         "twin": twin,

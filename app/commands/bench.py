@@ -42,6 +42,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="simulated seconds of the twin benchmark (default 20)",
     )
     p.add_argument(
+        "--repeats",
+        type=int,
+        default=5,
+        help="timed runs of each twin figure, the median reported (default 5)",
+    )
+    p.add_argument(
         "--live-seconds",
         type=float,
         default=60.0,
@@ -67,6 +73,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"mns bench: error: {opt} must be in (0, {MAX_SECONDS:g}]; got {v!r}",
                   file=sys.stderr)  # fmt: skip
             return 2
+    if not 1 <= args.repeats <= 100:
+        print(f"mns bench: error: --repeats must be in 1..100; got {args.repeats}",
+              file=sys.stderr)  # fmt: skip
+        return 2
     if not 0 <= args.clients <= 200 or not (math.isfinite(args.rps) and 0 < args.rps <= 1000):
         print("mns bench: error: --clients must be in 0..200 and --rps in (0, 1000]; got "
               f"{args.clients}, {args.rps!r}", file=sys.stderr)  # fmt: skip
@@ -78,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         from twin.bench import bench  # noqa: PLC0415
 
         _say("bench: twin speed (and the solve_ivp peer) ...")
-        out["twin"] = bench(cfg, seconds=args.seconds)
+        out["twin"] = bench(cfg, seconds=args.seconds, repeats=args.repeats)
     if "ik" in only:
         from twin.ik import bench_ik  # noqa: PLC0415
 
@@ -113,10 +123,15 @@ def _human(out: dict) -> str:
     lines = []
     if "twin" in out:
         t = out["twin"]
+
+        def rtf(k: str) -> str:
+            lo, hi = t[k]["real_time_factor_range"]
+            return f"{t[k]['real_time_factor']:.0f}x ({lo:.0f}-{hi:.0f})"
+
         lines.append(
-            f"twin: {t['twin']['real_time_factor']:.0f}x real time "
-            f"(kernel alone {t['kernel_only']['real_time_factor']:.0f}x, "
-            f"the live twin's loop {t['live_twin']['real_time_factor']:.0f}x); "
+            f"twin: {rtf('twin')} real time (kernel alone {rtf('kernel_only')}, "
+            f"the live twin's loop {rtf('live_twin')}; medians of "
+            f"{len(t['twin']['repeats'])} runs, their range); "
             f"solve_ivp peer {t['peer_solve_ivp']['real_time_factor']:.3f}x; "
             f"ratio {t['ratio_twin_to_peer']:.0f}"
         )

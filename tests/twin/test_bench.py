@@ -32,6 +32,7 @@ def test_the_plan_benchmark_plans_every_target_from_rest_and_while_moving():
         (["--seconds", "nan"], "--seconds must be in (0, 86400]; got nan"),
         (["--live-seconds", "inf"], "--live-seconds must be in (0, 86400]; got inf"),
         (["--rps", "0"], "--rps in (0, 1000]"),
+        (["--repeats", "0"], "--repeats must be in 1..100; got 0"),
     ],
 )
 def test_mns_bench_refuses_bad_options_with_exit_2(argv, needle):
@@ -61,3 +62,14 @@ def test_the_twin_benchmarks_measure_a_loop_that_follows_its_reference():
     assert t["surrogate_refreshes"] > 0 and t["real_time_factor"] > 0
     live = live_twin_speed(cfg, 2.0)
     assert live["mode"] == "moving" and live["alarms"] == [], live
+
+
+def test_a_benchmark_reports_its_median_run_and_the_range():
+    from twin.bench import median_run  # noqa: PLC0415
+
+    runs = [{"real_time_factor": f, "wall_s": 1.0 / f} for f in (210.0, 120.0, 250.0, 190.0)]
+    m = median_run(runs)
+    assert m["real_time_factor"] == 190.0 and m["wall_s"] == 1.0 / 190.0  # lower middle
+    assert m["repeats"] == [210.0, 120.0, 250.0, 190.0]
+    assert m["real_time_factor_range"] == [120.0, 250.0]
+    assert median_run(runs[:3])["real_time_factor"] == 210.0
