@@ -44,13 +44,16 @@ warm: $(STAMP)
 
 # The offline physics (servo/, twin/: no wall clock, no console server) on both cores, a
 # module per worker; then the servers and the browser, whose leases and stops run on wall
-# time, one at a time with nothing beside them.  Both runs report; either failing fails.
+# time, one at a time with nothing beside them.  Both runs report; either failing fails;
+# a Ctrl-C in the first ends it there (pytest's exit 2: interrupted, or tests that could
+# not be collected).
 # (--output-sync: GNU make 4, as Debian's.)
 OFFLINE := tests/servo tests/twin
 test: $(STAMP) chromium
 	$(MAKE) --no-print-directory -j3 --output-sync lint typecheck warm
 	rc=0; \
 	$(BIN)/python -m pytest -q --timeout=900 -n 2 --dist loadfile $(OFFLINE) || rc=$$?; \
+	if [ $$rc -eq 2 ]; then exit 2; fi; \
 	$(BIN)/python -m pytest -q --timeout=900 tests $(OFFLINE:%=--ignore=%) || rc=$$?; \
 	exit $$rc
 
