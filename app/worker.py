@@ -611,7 +611,7 @@ def chunk_ticks(
     behind wall time), at most MAX_CHUNK_S of them, ending on the next state publication
     (``to_publish_s`` ahead), on each of the supervisor's ``limits`` (ticks to the
     lease's deadline, to a stop's next check; None: no limit) and on the start tick of
-    each waiting move (``to_starts_s`` ahead, s; one already due limits nothing)."""
+    each waiting move (``to_starts_s`` ahead, s; one due within 1e-9 s limits nothing)."""
     n = min(due, max(1, int(MAX_CHUNK_S / period)))
     n = min(n, max(1, math.ceil(to_publish_s / period - 1e-6)))
     for limit in limits:

@@ -283,10 +283,10 @@ def peer_speed(cfg: SuiteConfig, seconds: float = 0.2) -> dict:
 
 def median_run(runs: list[dict]) -> dict:
     """The run of median real-time factor (the lower middle one of an even number), with
-    every run's factor (``repeats``, in the order run) and their range."""
+    every run's factor (``real_time_factors``, in the order run) and their range."""
     rtf = [r["real_time_factor"] for r in runs]
     mid = sorted(range(len(runs)), key=rtf.__getitem__)[(len(runs) - 1) // 2]
-    return dict(runs[mid], repeats=rtf, real_time_factor_range=[min(rtf), max(rtf)])
+    return dict(runs[mid], real_time_factors=rtf, real_time_factor_range=[min(rtf), max(rtf)])
 
 
 def bench(

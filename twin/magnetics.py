@@ -549,9 +549,10 @@ def _surrogate_kernel(q, base_pos, base_rot, d3, L1, dim, pol, gx, gw, steps, T0
 
 #: forward-difference steps of the surrogate's Jacobian (m, rad, rad): 7 evaluations of
 #: the model, not the 13 of central differences.  The model is smooth in the joints (a
-#: fixed quadrature), so the step can be small: over 30 random poses the Jacobian is
-#: within 0.0044 (N/m, N·m/rad; entries up to 1445) of central differences at 1e-4, closer
-#: than central differences at 1e-3 came (0.0086; tests/twin/test_magnetics.py).
+#: fixed quadrature), so the step can be small: against central differences at 1e-4 it is
+#: about half as far off as central differences at 1e-3 (the steps before), e.g. 0.0044
+#: against 0.0086 (N/m, N·m/rad; entries up to 1445) over 30 random poses at 3 Gauss
+#: points (docs/benchmarks.md); tests/twin/test_magnetics.py checks 4 poses to 0.01.
 SURROGATE_STEPS = np.array([1e-6, 1e-6, 1e-6])
 
 

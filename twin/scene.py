@@ -22,6 +22,8 @@ nested frames, so a frame costs three pose assignments per manipulator)::
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
 import math
 import threading
 import time
@@ -296,8 +298,6 @@ class Scene:
         self.server = server
         self.cfg = cfg
         self._lock = threading.Lock()
-        #: the gizmo's orientation as the scene sets it (a preset, a restatement)
-        self._choice_lock = threading.Lock()
         self._callbacks: list[Callable[[np.ndarray], None]] = []
         self._state: SceneState | None = None
         self._choice = np.array([0.0, 1.0, 0.0])
@@ -703,22 +703,24 @@ class Scene:
         if not (scale > 0 and math.isfinite(scale)):
             raise ValueError(f"direction must be a finite non-zero vector; got {d.tolist()}")
         d = d / scale  # its norm cannot overflow (a norm of 1e200s is inf, d / inf is 0)
-        with self._choice_lock:
-            self._choice = d / float(np.linalg.norm(d))
-            self.gizmo.wxyz = _wxyz(rotation_x_to(self._choice))
+        self._choice = d / float(np.linalg.norm(d))
+        self.gizmo.wxyz = _wxyz(rotation_x_to(self._choice))
 
-    def restate_choice(self) -> None:
+    def restate_choice(self) -> concurrent.futures.Future:
         """Send the gizmo's orientation to every scene again, unchanged; fires no callback.
 
         A view-only user's browser turns its own gizmo while the proxy drops the turn
         (:mod:`app.routes.viser_proxy`): this turns it back to the operator's choice, so
         no page shows a direction the console never took.  Viser sends an orientation
         only when it changes: this sends the quaternion's negative, the same rotation.
-        Two users turning the gizmo at the same instant may each see the other's
-        orientation until the next turn; the choice the console reads is the steering
-        user's (the gizmo's callbacks)."""
-        with self._choice_lock:
+        It runs on viser's event loop, where viser applies the gizmo's turns, so a turn
+        the steering user makes at that moment is not overwritten; that user's browser,
+        if dragging then, gets the orientation it last sent.  Returns the future of it."""
+
+        async def restate() -> None:
             self.gizmo.wxyz = -np.asarray(self.gizmo.wxyz, dtype=float)
+
+        return asyncio.run_coroutine_threadsafe(restate(), self.server.get_event_loop())
 
     def set_contour(self, points_m: np.ndarray | None) -> None:
         """Show the 0.5 mT line as points (m, shape (N, 3)); None hides it."""

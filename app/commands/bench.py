@@ -131,7 +131,7 @@ def _human(out: dict) -> str:
         lines.append(
             f"twin: {rtf('twin')} real time (kernel alone {rtf('kernel_only')}, "
             f"the live twin's loop {rtf('live_twin')}; medians of "
-            f"{len(t['twin']['repeats'])} runs, their range); "
+            f"{len(t['twin']['real_time_factors'])} runs, their range); "
             f"solve_ivp peer {t['peer_solve_ivp']['real_time_factor']:.3f}x; "
             f"ratio {t['ratio_twin_to_peer']:.0f}"
         )

@@ -26,8 +26,8 @@ passes on from such a user's scene only what does not steer it (:data:`VIEW_ONLY
 camera, answers to viser's requests), so an observer's or a second clinician's hand on
 the gizmo can neither change the choice the operator's console reads nor put a ghost in
 front of the operator (their browser's gizmo, which turns under their hand, is turned
-back to the operator's choice); a ghost is hidden when the lease passes to another user.  No one's
-scene may ask for viser's share link (:data:`NEVER`).
+back to the operator's choice when they let go); a ghost is hidden when the lease
+passes to another user.  No one's scene may ask for viser's share link (:data:`NEVER`).
 
 The console page embeds the scene from an origin of its own (:mod:`app.scene_origin`,
 which serves :data:`proxy_router` on a second port); ``/viser/`` stays on the console's
@@ -49,7 +49,6 @@ import logging
 import math
 import os
 import threading
-import time
 from pathlib import Path
 from typing import Annotated, Any
 from urllib.parse import urlsplit
@@ -257,10 +256,7 @@ async def viser_ws(ws: WebSocket, path: str = "") -> None:
             else:
                 await ws.send_text(msg)
 
-    restated = -math.inf  # when this scene's gizmo was last turned back, monotonic s
-
     async def up() -> None:
-        nonlocal restated
         while True:
             m = await ws.receive()
             if m["type"] == "websocket.disconnect":
@@ -270,12 +266,8 @@ async def viser_ws(ws: WebSocket, path: str = "") -> None:
                 kind = message_kind(raw)
                 if not passes(kind, steering_refusal(ws.app, user) is None):
                     # this user's scene is view-only now (or it was a share link); a
-                    # gizmo it turned in the browser is turned back to the operator's
-                    now = time.monotonic()
-                    if kind in GIZMO_TURN and (
-                        kind == GIZMO_TURN_END or now - restated >= RESTATE_EVERY_S
-                    ):
-                        restated = now
+                    # gizmo it turned in the browser is turned back when let go
+                    if kind == GIZMO_TURN_END:
                         _restate_choice(ws.app)
                     continue
                 await upstream.send(raw)
@@ -318,12 +310,10 @@ async def viser_ws(ws: WebSocket, path: str = "") -> None:
 VIEW_ONLY = frozenset(
     {"ViewerCameraMessage", "GetRenderResponseMessage", "LocalStorageGetItemResponseMessage"}
 )
-#: a scene's turns of the gizmo: while the proxy drops them, the browser's gizmo is turned
-#: back (:func:`_restate_choice`) at the end of the drag and at most every
-#: RESTATE_EVERY_S during it (each restatement goes to every scene)
+#: the end of a drag of the gizmo: when the proxy dropped the drag's turns, the browser's
+#: gizmo is turned back then (:func:`_restate_choice`; it goes to every scene, so once a
+#: drag, not at each of its turns, which would jostle the operator's own drag)
 GIZMO_TURN_END = "TransformControlsDragEndMessage"
-GIZMO_TURN = frozenset({"TransformControlsUpdateMessage", GIZMO_TURN_END})
-RESTATE_EVERY_S = 0.25
 #: never from anyone: viser's share link would open a tunnel to its public relay and
 #: hand every page a URL that reaches viser with no login and no proxy
 NEVER = ("ShareUrl",)

@@ -430,8 +430,9 @@ def _viser_messages(frame: bytes) -> list[dict]:
 def test_a_view_only_users_gizmo_is_turned_back_in_their_browser(srv: Server) -> None:
     """Review: the proxy dropped an observer's turn, but the gizmo had turned under their
     hand in their browser and stayed there, showing a direction the console never took.
-    Now the scene sends that browser the gizmo's orientation again: the operator's
-    choice, unchanged for everyone else."""
+    Now, when they let go, the scene sends the gizmo's orientation again: the operator's
+    choice.  A user who may steer gets none back (their turn is the choice; viser
+    sends it to the others)."""
     import numpy as np
     import viser.transforms as vtf
 
@@ -445,25 +446,28 @@ def test_a_view_only_users_gizmo_is_turned_back_in_their_browser(srv: Server) ->
     assert r.status_code == 200, r.text
     h = _bearer(srv, "obs")
     before = httpx.get(srv.url + "/api/v1/scene/choice", headers=h, timeout=20).json()
-    _, url, cookie, _ = _scene_login(srv, "obs")
-    kinds = ("TransformControlsUpdateMessage", "TransformControlsDragEndMessage")
 
-    async def go() -> list[list[float]]:
+    async def drag(user: str, wait_s: float) -> list[list[float]]:
+        """Turn the gizmo and let go as ``user``'s scene; the orientations of the gizmo
+        it is sent back within ``wait_s`` (the first one ends the wait)."""
+        _, url, cookie, _ = await asyncio.to_thread(_scene_login, srv, user)
         async with _scene_socket(url, cookie) as ws:
             await asyncio.wait_for(ws.recv(), 20)
             with contextlib.suppress(TimeoutError):  # the scene as it is, first
                 while True:
                     await asyncio.wait_for(ws.recv(), 1.0)
-            for kind in kinds:
-                turn = {"type": kind, "name": "/choice", "owner": ""}
-                if kind == kinds[0]:
-                    turn |= {"wxyz": TURN_Z, "position": [0.0, 0.0, 0.0]}
+            for turn in (
+                {"type": "TransformControlsDragStartMessage", "name": "/choice", "owner": ""},
+                {"type": "TransformControlsUpdateMessage", "name": "/choice", "owner": "",
+                 "wxyz": TURN_Z, "position": [0.0, 0.0, 0.0]},
+                {"type": "TransformControlsDragEndMessage", "name": "/choice", "owner": ""},
+            ):  # fmt: skip
                 await ws.send(msgspec.msgpack.encode(turn))
             got: list[list[float]] = []
-            t_end = time.monotonic() + 10.0
+            t_end = time.monotonic() + wait_s
             while not got and time.monotonic() < t_end:
                 with contextlib.suppress(TimeoutError):
-                    frame = await asyncio.wait_for(ws.recv(), 0.5)
+                    frame = await asyncio.wait_for(ws.recv(), 0.25)
                     got += [
                         m["wxyz"]
                         for m in _viser_messages(frame)  # type: ignore[arg-type]
@@ -471,12 +475,15 @@ def test_a_view_only_users_gizmo_is_turned_back_in_their_browser(srv: Server) ->
                     ]
             return got
 
-    got = asyncio.run(go())
+    got = asyncio.run(drag("obs", 10.0))
     assert got, "the observer's scene got no orientation of the gizmo back"
     x_axis = vtf.SO3(np.asarray(got[-1], dtype=float)).as_matrix()[:, 0]
     assert np.allclose(x_axis, shown / np.linalg.norm(shown), atol=1e-6), (x_axis, shown)
     after = httpx.get(srv.url + "/api/v1/scene/choice", headers=h, timeout=20).json()
-    assert after == before  # the choice the console reads is untouched
+    assert after == before  # and the observer's turn was not taken
+    assert asyncio.run(drag("cli", 2.0)) == []  # the lease is free: the clinician steers
+    taken = httpx.get(srv.url + "/api/v1/scene/choice", headers=h, timeout=20).json()
+    assert taken["seq"] > before["seq"] and abs(taken["direction"][2] - 1.0) < 1e-6, taken
 
 
 def test_the_proxy_passes_a_view_only_scene_its_camera_only_and_no_one_a_share_link() -> None:

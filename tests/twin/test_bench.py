@@ -70,6 +70,6 @@ def test_a_benchmark_reports_its_median_run_and_the_range():
     runs = [{"real_time_factor": f, "wall_s": 1.0 / f} for f in (210.0, 120.0, 250.0, 190.0)]
     m = median_run(runs)
     assert m["real_time_factor"] == 190.0 and m["wall_s"] == 1.0 / 190.0  # lower middle
-    assert m["repeats"] == [210.0, 120.0, 250.0, 190.0]
+    assert m["real_time_factors"] == [210.0, 120.0, 250.0, 190.0]
     assert m["real_time_factor_range"] == [120.0, 250.0]
     assert median_run(runs[:3])["real_time_factor"] == 210.0

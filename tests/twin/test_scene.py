@@ -86,12 +86,12 @@ def test_restating_the_choice_keeps_the_rotation_and_fires_no_callback(scene) ->
     scene.set_choice([1.0, -2.0, 0.5])
     before = np.array(scene.gizmo.wxyz, dtype=float)  # a copy: viser writes in place
     choice = scene.choice
-    scene.restate_choice()
+    scene.restate_choice().result(timeout=10)  # on viser's event loop
     after = np.array(scene.gizmo.wxyz, dtype=float)
     assert np.allclose(after, -before)  # a changed value: viser sends it
     r = vtf.SO3(after).as_matrix()
     assert np.allclose(r, vtf.SO3(before).as_matrix(), atol=1e-12)
     assert np.allclose(r[:, 0], choice) and np.allclose(scene.choice, choice)
-    scene.restate_choice()
+    scene.restate_choice().result(timeout=10)
     assert np.allclose(np.asarray(scene.gizmo.wxyz, dtype=float), before)
     assert calls == []
