@@ -351,3 +351,21 @@ def test_a_recording_cut_back_while_served_is_served_to_its_new_end(tmp_path) ->
     assert header.startswith("t_s,") and len(lines) == 30000
     assert float(lines[-1].split(",")[0]) == pytest.approx(rows[29999, 0], rel=1e-12)
     assert R.read_recording(d) is not None and R._duration(d, R._rows(d)) == rows[29999, 0]
+
+
+def test_the_twins_chunk_fills_every_column_of_the_recording(suite_cfg) -> None:
+    """The recording takes the twin's chunk by column name (CONTRACT.md's columns), and a
+    name it does not find is written as NaN without an error: the real twin's chunk
+    names every column, no more, each a finite full-rate signal."""
+    import numpy as np
+
+    from app.recordings import COLUMNS
+    from twin.live import LiveTwin
+
+    twin = LiveTwin(suite_cfg)
+    twin.advance(100)
+    chunk = twin.recording_chunk()
+    assert set(chunk) == set(COLUMNS)
+    assert all(np.asarray(chunk[c]).shape == (100,) for c in COLUMNS)
+    assert all(np.isfinite(np.asarray(chunk[c])).all() for c in COLUMNS)
+    np.testing.assert_allclose(np.diff(chunk["t_s"]), suite_cfg.servo.period_s)
