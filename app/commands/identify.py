@@ -112,6 +112,20 @@ def _fail(msg: str, code: int = 2) -> int:
     return code
 
 
+def _finite(x: Any) -> Any:
+    """``x`` with every number that is not finite as None, in lists and dicts too (what a
+    failed estimate left half-made)."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _finite(x.tolist())
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(float(x)) else None
+    return x
+
+
 def _progress(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
@@ -372,7 +386,11 @@ def _identify(args: argparse.Namespace, cfg: Any, ds: Any, jl: Any) -> int:
         frag_kw["friction"] = fr_res
         plot = ("friction", (fr_res, ds))
     if not ok:
+        if args.json:  # exactly one JSON object, a failed run's too (CONTRACT.md)
+            failed = _finite({**out, "success": False, "reason": str(reason)})
+            print(json.dumps(failed, allow_nan=False, default=X.json_number))
         return _fail(f"{kind}: {reason}", 1)
+    out["success"] = True
     if args.save_csv is not None and log_for_csv is not None:
         log_for_csv.write_csv(args.save_csv, args.manipulator, args.joint)
     if args.fragment is not None:

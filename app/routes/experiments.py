@@ -68,6 +68,11 @@ def _config_path(request: Request, name: str) -> str:
 class ExperimentIn(Strict):
     kind: Literal["step", "sine"] = Field(description="a step or a sine reference")
     joint: JointName
+    amplitude: Annotated[float, Field(allow_inf_nan=False, ge=-math.pi, le=math.pi)] | None = Field(
+        default=None,
+        description="step size or sine peak in SI: m (zeta, within 0.3) or rad; or give "
+        "the CLI's amplitude_deg or amplitude_mm instead (exactly one of the three)",
+    )
     amplitude_deg: Annotated[float, Field(allow_inf_nan=False, ge=-180, le=180)] | None = Field(
         default=None, description="theta, phi: step size or sine peak, deg (as the CLI's option)"
     )
@@ -94,12 +99,20 @@ class ExperimentIn(Strict):
 
     @model_validator(mode="after")
     def _check(self) -> ExperimentIn:
-        if (self.amplitude_deg is None) == (self.amplitude_mm is None):
-            raise ValueError("give exactly one of amplitude_deg and amplitude_mm")
+        given = [self.amplitude, self.amplitude_deg, self.amplitude_mm]
+        if sum(a is not None for a in given) != 1:
+            raise ValueError("give one of amplitude (m or rad), amplitude_deg, amplitude_mm")
+        if self.amplitude is not None:  # as the CLI's option, for the run and its audit
+            if self.joint == "zeta":
+                if abs(self.amplitude) > 0.3:
+                    raise ValueError("zeta's amplitude is in m: within 0.3")
+                self.amplitude_mm = self.amplitude * 1e3
+            else:
+                self.amplitude_deg = math.degrees(self.amplitude)
         if self.joint == "zeta" and self.amplitude_mm is None:
-            raise ValueError("zeta is linear: give amplitude_mm")
+            raise ValueError("zeta is linear: give amplitude (m) or amplitude_mm")
         if self.joint != "zeta" and self.amplitude_deg is None:
-            raise ValueError(f"{self.joint} is rotary: give amplitude_deg")
+            raise ValueError(f"{self.joint} is rotary: give amplitude (rad) or amplitude_deg")
         if self.kind == "sine" and self.frequency_hz is None:
             raise ValueError("a sine needs frequency_hz")
         if self.config == "fixture" and (self.joint == "zeta" or self.manipulator == "right"):
@@ -113,6 +126,8 @@ class ExperimentIn(Strict):
     @property
     def amplitude_si(self) -> float:
         """The amplitude in m (zeta) or rad, as the CLI's option gives it to the run."""
+        if self.amplitude is not None:
+            return self.amplitude
         if self.joint == "zeta":
             assert self.amplitude_mm is not None
             return self.amplitude_mm * 1e-3

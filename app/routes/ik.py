@@ -94,7 +94,8 @@ async def _solve(body: IKIn) -> Any:
     if res.returncode == 2:
         raise ApiError(422, "invalid", res.error or "invalid input")
     if res.returncode not in (0, 1) or res.result is None:
-        raise ApiError(500, "failed", f"mns ik failed: {res.error}")
+        # the solver's process timed out or crashed: the server's trouble, not the input's
+        raise ApiError(503, "unavailable", f"the inverse solver did not answer: {res.error}")
     return res.result  # exit 1: a target not reached, said in its success and reason
 
 

@@ -86,6 +86,9 @@ def test_experiment_options_are_checked(shared_api: Api) -> None:
             "manipulator": "right",
         },
         {"kind": "step", "joint": "phi", "amplitude_deg": 1000},
+        {"kind": "step", "joint": "phi", "amplitude": 0.05, "amplitude_deg": 3},
+        {"kind": "step", "joint": "phi", "amplitude": 4.0},  # rad: past pi
+        {"kind": "step", "joint": "zeta", "amplitude": 0.5},  # m: past 0.3
         # what the run itself refuses is refused before a job is queued, not a failed job
         {"kind": "step", "joint": "phi", "amplitude_deg": 0},
         {"kind": "sine", "joint": "phi", "amplitude_deg": 10, "frequency_hz": 0.001},
@@ -110,6 +113,24 @@ def test_experiment_options_are_checked(shared_api: Api) -> None:
     rows = shared_api.audit(action="/experiments")
     assert len(rows) >= len(before) + len(bad)
     assert all(row["status"] == 422 for row in rows[: len(bad)]), rows[: len(bad)]
+
+
+def test_an_experiments_amplitude_may_be_given_in_si() -> None:
+    """Review: every machine interface is SI (CONTRACT.md), but the body took only the
+    CLI's amplitude_deg and amplitude_mm.  ``amplitude`` (m or rad) runs the same run."""
+    import math
+
+    from app.routes.experiments import ExperimentIn
+
+    for joint, si, opt, cli in (("phi", math.radians(3), "--amplitude-deg", 3.0),
+                                ("zeta", 0.005, "--amplitude-mm", 5.0)):  # fmt: skip
+        body = ExperimentIn(kind="step", joint=joint, amplitude=si)
+        assert body.amplitude_si == si
+        argv = body.argv("suite.toml")
+        assert math.isclose(float(argv[argv.index(opt) + 1]), cli, rel_tol=1e-12), argv
+        same = ExperimentIn(kind="step", joint=joint, **{opt[2:].replace("-", "_"): cli})
+        assert math.isclose(same.amplitude_si, si, rel_tol=1e-12)
+        assert same.argv("suite.toml")[:5] == argv[:5]
 
 
 def test_identify_options_are_checked(shared_api: Api) -> None:
@@ -148,6 +169,20 @@ def test_a_body_over_the_bound_is_refused_unread(shared_api: Api) -> None:
     # a body within the bound is read as before
     r = shared_api.post("cli", "/field/plan", {"direction": [0, 1, 0]})
     assert r.status_code == 200, r.text
+
+
+def test_an_ik_solver_that_does_not_answer_is_a_503(shared_api: Api, monkeypatch) -> None:
+    """Review: a solver process that timed out or crashed answered 500 ``failed``, a code
+    the route does not declare; it is the server's trouble: 503 with what happened."""
+    from app.routes import ik
+    from app.routes.jobs import ToolResult
+
+    for res in (ToolResult(-1, None, "timed out after 120 s"), ToolResult(-9, None, "exit -9")):
+        monkeypatch.setattr(ik, "run_tool", lambda argv, timeout_s, res=res: res)
+        r = shared_api.post("obs", "/ik", {"direction": [0, 1, 0]})
+        assert r.status_code == 503, r.text
+        assert r.json()["detail"]["code"] == "unavailable", r.text
+        assert res.error in r.json()["detail"]["message"], r.text
 
 
 def test_ik_solves_at_once_are_bounded(shared_api: Api, monkeypatch) -> None:

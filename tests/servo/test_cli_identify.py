@@ -136,14 +136,22 @@ def _log(path, t):
 def test_a_log_no_estimate_fits_exits_2_with_one_line(capsys, tmp_path, kind, t, needle):
     """A CSV in the recordings layout that no estimate can use: one line on stderr naming
     why, nothing on stdout (no traceback, no LAPACK message), exit 2 -- or, for a log the
-    estimator takes but finds nothing in, its own failed-run exit 1 with its reason."""
+    estimator takes but finds nothing in, its own failed-run exit 1 with its reason, and
+    with --json its one JSON object (``success`` false, the ``reason``; review: a failed
+    run printed none)."""
     rc, out, err = run_cli(capsys, kind, "--from-csv", _log(tmp_path / "x.csv", t), "--json")
     lines = err.strip().splitlines()
-    assert len(lines) == 1 and out == "", (rc, out, err)
+    assert len(lines) == 1, (rc, out, err)
     if needle is not None:
-        assert rc == 2 and needle in lines[0], (rc, lines)
+        assert rc == 2 and needle in lines[0] and out == "", (rc, lines, out)
     else:  # the estimator's own reason (exit 1), or the fit's failure named (exit 2)
         assert rc in (1, 2) and lines[0].startswith(f"mns identify: error: {kind}"), (rc, lines)
+        if rc == 2:
+            assert out == "", out
+        else:
+            doc = json.loads(out, parse_constant=lambda w: pytest.fail(f"{w} in the JSON"))
+            assert doc["success"] is False and doc["kind"] == kind, doc
+            assert doc["reason"] and doc["reason"] in lines[0], (doc, lines)
 
 
 _T = [0.0005 * k for k in range(400)]  # a log's time at the servo rate
