@@ -273,10 +273,13 @@ def from_login(user: User) -> dict[str, str]:
     return {"user": user.name, "login": user.login}
 
 
-async def call_worker(worker: WorkerClient, kind: str, payload: dict[str, Any]) -> Any:
-    """Hand a command to the live loop; its refusals become ApiErrors."""
+async def call_worker(
+    worker: WorkerClient, kind: str, payload: dict[str, Any], heard_s: float | None = None
+) -> Any:
+    """Hand a command to the live loop; its refusals become ApiErrors.  ``heard_s``: when
+    it was received (monotonic s; :func:`arrival_s`), the stamp of a heartbeat."""
     try:
-        return await worker.call(kind, payload)
+        return await worker.call(kind, payload, heard_s=heard_s)
     except WorkerRefused as exc:
         raise ApiError(exc.status, exc.code, exc.message, **exc.extra) from exc
     except WorkerUnavailable as exc:
@@ -519,3 +522,27 @@ Commands = Annotated[CommandIds, Depends(CommandIds)]
 
 def now_s() -> float:
     return time.time()
+
+
+# -------------------------------------------------------------------- arrival
+ARRIVED = "mns.arrived_s"
+
+
+class StampArrival:
+    """Stamps each request and WebSocket with when it reached the server (monotonic s),
+    before anything reads the database: a heartbeat is the lease's evidence of the
+    operator at that instant, not after its login's check (:func:`arrival_s`)."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] in ("http", "websocket"):
+            scope[ARRIVED] = time.monotonic()
+        await self.app(scope, receive, send)
+
+
+def arrival_s(request: Request) -> float | None:
+    """When ``request`` reached the server (:class:`StampArrival`), or None."""
+    v = request.scope.get(ARRIVED)
+    return float(v) if isinstance(v, int | float) else None

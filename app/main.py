@@ -16,7 +16,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from app import audit as audit_trail
-from app import errors, limits
+from app import deps, errors, limits
 from app.db import Database
 from app.routes import (
     audit,
@@ -177,6 +177,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.scene_port = None
     errors.install(app)
     limits.install(app)  # bodies over 1 MiB refused before they are read whole
+    app.add_middleware(deps.StampArrival)  # outermost: when each request came (heartbeats)
     for r in ROUTERS:
         app.include_router(r.router, prefix=API)
     # the pages (/, /jog, /login, /static/...), the scene bridge (/api/v1/scene/...) and

@@ -92,13 +92,21 @@ class PlanJob:
     #: CPU time the planning thread spent on it, s (wall_s minus this: waiting for the
     #: GIL or a core)
     cpu_s: float = field(default=0.0, compare=False)
+    #: when the loop accepted it, monotonic s (a target planned too late is refused)
+    accepted_s: float = field(default_factory=time.monotonic, compare=False)
 
     @property
     def join_s(self) -> float:
         """Simulated time at which a move starts (its plan joins the reference there)."""
         return float(self.start.time_s)
 
-    def compute(self) -> dict:
+    def compute(self, epoch_now: Callable[[], int] | None = None) -> dict | None:
+        """The plan; None, at once, for a target already superseded when its turn on the
+        planning thread came (``epoch_now``: the supervisor's motion epoch, read as a
+        hint; the commit checks it again and refuses it), so a burst of targets leaves
+        no backlog of plans nobody will start ahead of the newest."""
+        if self.kind == "target" and epoch_now is not None and epoch_now() != self.epoch:
+            return None
         t0, c0 = time.monotonic(), time.thread_time()
         try:
             return self.planner.plan(
@@ -211,6 +219,9 @@ class Supervisor:
         self._snap: dict[str, Any] = twin.snapshot()
         self.restored = restored
         self._last_seq: int | None = None
+        #: the newest command number of each login that held the lease (the last
+        #: SEQ_LOGINS of them): a login taking the lease again goes on from it
+        self._seq_of: dict[tuple[str, str], int] = {}
         self.crash_words = ""
         if restored:
             self.alarms.append(
@@ -309,12 +320,22 @@ class Supervisor:
         self._take_seq(seq)
         self._supersede()
 
+    #: logins whose newest command number is kept (a login past them starts afresh)
+    SEQ_LOGINS = 64
+
     def _take_seq(self, seq: int | None) -> None:
         """``seq`` is the newest number of the lease: a command numbered at or below it
         is stale from now on (a target takes its number when it goes to be planned, so
         an older one arriving during the plan is refused, not started in its place)."""
         if seq is not None:
             self._last_seq = int(seq) if self._last_seq is None else max(self._last_seq, int(seq))
+            cur = self.lease.lease
+            if cur is not None:
+                key = (cur.holder, cur.login)
+                self._seq_of.pop(key, None)  # to the end: the least recent goes first
+                self._seq_of[key] = self._last_seq
+                while len(self._seq_of) > self.SEQ_LOGINS:
+                    del self._seq_of[next(iter(self._seq_of))]
 
     def _supersede(self) -> None:
         """What the machine is told changed: a target still being planned won't start."""
@@ -329,14 +350,28 @@ class Supervisor:
 
     def _begin_stop(self, reason: str, category: int, latch: bool = True) -> float:
         self._supersede()
-        if category == 1:
-            self.twin.fault(reason)
-            planned = self._stopping_bound()
-        else:
-            planned = float(self.twin.stop(2))
-        if latch:
+        if latch:  # first: whatever the twin does next, no motion command is taken now
             self.latched = True
             self.latch_reason = reason
+        try:
+            if category == 1:
+                self.twin.fault(reason)
+                planned = self._stopping_bound()
+            else:
+                planned = float(self.twin.stop(2))
+        except Exception as exc:  # noqa: BLE001 - a STOP is always taken (its answer, audit)
+            # a twin that cannot be told to stop is broken: its time stands from here
+            # (the loop steps it no more), a fault no reset clears, as twin_failed's
+            log.exception("the twin could not be told to stop")
+            words = f"the twin could not be told to stop: {exc}"
+            self.twin_broken = self.twin_broken or words
+            self.latched = True
+            if self.fault_reason is None:
+                self.fault_reason = words
+                self.latch_reason = f"fault: {words}"
+                self.alarms.append(f"fault: {words}")
+                self._event("fault", {}, words)
+            planned = self._stopping_bound()
         self.last_stop = {
             "reason": reason,
             "category": category,
@@ -346,7 +381,10 @@ class Supervisor:
             "stopping_time_s": None,
             "at_rest_time_s": None,
         }
-        self._snap = self.twin.snapshot()
+        try:
+            self._snap = self.twin.snapshot()
+        except Exception:  # noqa: BLE001 - the last snapshot stands
+            log.exception("the twin gave no snapshot after the stop")
         self._mark_standstill()
         return planned
 
@@ -455,6 +493,40 @@ class Supervisor:
                 self.recorder.stop()
             except Exception as exc:  # noqa: BLE001 - storage must not stop the loop
                 self.alarm(f"the recording could not be closed: {exc}")
+
+    #: the longest a stop at shutdown may run in simulated time before the loop ends, s
+    SHUTDOWN_STOP_MAX_S = 10.0
+
+    def stop_for_shutdown(self) -> bool:
+        """The console shuts down while the machine moves: a controlled stop (category
+        2), run to standstill in simulated time at once (the loop ends after it), and
+        latched, so the next start waits for a person's reset.  The lease ends with the
+        console (released, not lost).  Returns whether a stop was run; at rest, or with
+        a broken twin, nothing is done."""
+        mode = self._mode()
+        if mode not in MOVING or self.twin_broken is not None:
+            return False
+        reason = "the console shut down while the machine moved"
+        if mode == "moving":
+            self._begin_stop(f"{reason}: controlled stop", category=2)
+        else:  # a stop on its way: run to its end, latched whatever it was
+            self.latched = True
+            self.latch_reason = self.latch_reason or reason
+        self._event("stop", {}, f"{reason}: stopped before the live loop ended")
+        cur = self.lease.lease
+        if cur is not None:
+            self.lease.release(cur.holder, cur.login)
+        n = max(1, round(0.02 / self.twin.period_s))  # the loop's chunks, 20 ms
+        end = self.now + self.SHUTDOWN_STOP_MAX_S
+        while self.now < end and self.twin_broken is None:
+            ls = self.last_stop
+            if ls is not None and ls["standstill_time_s"] is not None:
+                break
+            try:
+                self.advance(n)
+            except Exception as exc:  # noqa: BLE001 - a broken twin: the latch holds
+                self.twin_failed(exc)
+        return True
 
     # ---- the loop -----------------------------------------------------------------
     def ticks_until_deadline(self) -> int | None:
@@ -592,7 +664,10 @@ class Supervisor:
         before = (cur.holder, cur.login) if cur is not None else None
         previous = self.lease.acquire(user, role, takeover, heard, login)
         if before != (user, login):
-            self._last_seq = None  # a new lease numbers its commands afresh
+            # another login numbers its commands afresh; the same login again goes on
+            # from its own newest (a command of its last lease held up on the way, e.g.
+            # by the audit write, is still older than one already accepted then)
+            self._last_seq = self._seq_of.get((user, login))
             self._supersede()
         if previous is not None:
             whom = f"another login of {user}" if previous == user else previous
@@ -710,6 +785,10 @@ class Supervisor:
         planner = self.twin.planner  # type: ignore[attr-defined]
         return PlanJob(kind, args, start, planner, attempt, self.motion_epoch)
 
+    #: the oldest a target's plan may be when it is committed, s of wall time (less than
+    #: the 30 s the web process waits for an answer, app.worker.WorkerClient.call)
+    TARGET_MAX_AGE_S = 20.0
+
     def finish_plan_job(self, job: PlanJob, outcome: Callable[[], dict[str, Any]]) -> Any:
         """Commit a computed plan at its start tick (the loop calls this there, or later
         if the plan came late).  ``outcome`` returns the plan or raises what computing it
@@ -739,6 +818,17 @@ class Supervisor:
                 "superseded: a newer motion command, a stop, a reset or a change of the "
                 "lease came while this target was being planned; nothing was started",
             )
+        age = time.monotonic() - job.accepted_s
+        if age > self.TARGET_MAX_AGE_S:
+            # the web process waits 30 s for an answer: past this one the sender may
+            # have been told the outcome is unknown; a move must not start after that
+            raise Refused(
+                503,
+                "unavailable",
+                f"the target's plan came {age:.1f} s after it was sent (the planning "
+                "thread was held up); nothing was started: send the target again",
+            )
+        assert plan is not None  # only a superseded target is not planned
         try:
             return self._start(plan, seq)
         except ValueError as exc:
@@ -753,6 +843,7 @@ class Supervisor:
                 ) from exc
             self.plans_replanned += 1
             again = self._job("target", args, job.attempt + 1)  # the same epoch
+            again.accepted_s = job.accepted_s  # and the same age
             self.plans_queued["target"] += 1
             raise Replan(again) from exc
 

@@ -25,11 +25,13 @@ The channel is one duplex pipe of tuples:
   simulated time and after every command, ``("ack", id, ok, result_or_error)``.
 
 The worker persists the joints to ``last_pose.json`` every ``persist_period_s`` and at
-shutdown; a new worker starts the twin there, stopped.  If the worker dies, the client
-notices at once (the pipe's end of file), reports ``mode: fault``, writes the last pose
-it was told (at most one state period old, newer than the worker's own file) and starts
-a new worker, which comes up latched in a fault ("the live loop crashed ..."), audits
-the crash and never resumes a motion; the lease holder resets it.
+shutdown (a shutdown while moving stops the machine to standstill first, latched:
+``Supervisor.stop_for_shutdown``); a new worker starts the twin there, stopped.  If the
+worker dies, the client notices at once (the pipe's end of file), reports ``mode:
+fault``, writes the last pose it was told (at most one state period old, newer than the
+worker's own file) and starts a new worker, which comes up latched in a fault ("the
+live loop crashed ..."), audits the crash and never resumes a motion; the lease holder
+resets it.
 
 Fault injection (docs/reliability.md) is accepted only when the server was started
 with ``MNS_FAULT_INJECTION=1`` in its environment (never by default): the command
@@ -103,7 +105,9 @@ class WorkerConfig:
 
 
 def plain(x: Any) -> Any:
-    """numpy values to plain Python, so everything that leaves is JSON-able."""
+    """numpy values to plain Python, so everything that leaves is JSON-able: a number
+    that is not finite (a failed encoder's NaN) leaves as None (JSON's null; JSON has no
+    NaN, and a state with one was a 500 at GET /state and a frame no page could parse)."""
     if isinstance(x, dict):
         return {str(k): plain(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
@@ -111,7 +115,9 @@ def plain(x: Any) -> Any:
     if isinstance(x, np.ndarray):
         return plain(x.tolist())
     if isinstance(x, np.generic):
-        return x.item()
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
     return x
 
 
@@ -448,16 +454,19 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     )
     pending: list[tuple[int, PlanJob, Future]] = []
 
+    def epoch_now() -> int:  # read on the planning thread: a hint (PlanJob.compute)
+        return int(sup.motion_epoch)
+
     def answer(cmd_id: int, kind: str, fn: Callable[[], Any]) -> tuple | None:
         """The ack of a command, or None if it went to the planner."""
         try:
             value = fn()
             if isinstance(value, PlanJob):
-                pending.append((cmd_id, value, planner.submit(value.compute)))
+                pending.append((cmd_id, value, planner.submit(value.compute, epoch_now)))
                 return None
             return ("ack", cmd_id, True, plain(value))
         except Replan as again:
-            pending.append((cmd_id, again.job, planner.submit(again.job.compute)))
+            pending.append((cmd_id, again.job, planner.submit(again.job.compute, epoch_now)))
             return None
         except Refused as exc:
             err = {"status": exc.status, "code": exc.code, "message": exc.message}
@@ -483,6 +492,12 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 msg = conn.recv()
                 if msg[0] == "shutdown":
                     clean = True
+                    try:  # moving: stopped to standstill first, and latched
+                        sup.stop_for_shutdown()
+                    except Exception:  # noqa: BLE001 - the pose and the latch are written
+                        log.exception("the stop at shutdown failed")
+                        sup.latched = True
+                        sup.latch_reason = sup.latch_reason or "shut down while moving"
                     return
                 _, cmd_id, kind, payload, *sent = msg
                 t0 = time.monotonic()
@@ -817,7 +832,11 @@ class WorkerClient:
                 log.exception("worker restart failed; retrying in 1 s")
                 time.sleep(1.0)
 
-    def submit(self, kind: str, payload: dict[str, Any]) -> concurrent.futures.Future:
+    def submit(
+        self, kind: str, payload: dict[str, Any], heard_s: float | None = None
+    ) -> concurrent.futures.Future:
+        """Hand a command over.  ``heard_s``: when the web process received it (monotonic
+        s, before its login was checked); the handover's instant if None."""
         fut: concurrent.futures.Future = concurrent.futures.Future()
         cmd_id = next(self._ids)
         with self._lock:
@@ -827,17 +846,26 @@ class WorkerClient:
                 return fut
             self._pending[cmd_id] = fut
             try:
-                # when the web process handed it over (CLOCK_MONOTONIC is the machine's,
-                # the same in both processes): the lease's stamp of a heartbeat
-                conn.send(("cmd", cmd_id, kind, payload, time.monotonic()))
+                # when the web process received it, else handed it over (CLOCK_MONOTONIC
+                # is the machine's, the same in both processes): the lease's stamp of a
+                # heartbeat, not held back by the login's check (a slow database read)
+                now = time.monotonic()
+                sent = now if heard_s is None else min(float(heard_s), now)
+                conn.send(("cmd", cmd_id, kind, payload, sent))
             except (OSError, ValueError) as exc:
                 self._pending.pop(cmd_id, None)
                 fut.set_exception(WorkerUnavailable(str(exc)))
         return fut
 
-    async def call(self, kind: str, payload: dict[str, Any], timeout_s: float = 30.0) -> Any:
+    async def call(
+        self,
+        kind: str,
+        payload: dict[str, Any],
+        timeout_s: float = 30.0,
+        heard_s: float | None = None,
+    ) -> Any:
         """Send a command; the result, or raises WorkerRefused / WorkerUnavailable."""
-        fut = self.submit(kind, payload)
+        fut = self.submit(kind, payload, heard_s)
         try:
             ok, result = await asyncio.wait_for(asyncio.wrap_future(fut), timeout_s)
         except TimeoutError as exc:

@@ -12,7 +12,15 @@ from fastapi import APIRouter, Request
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
-from app.deps import Audit, Live, Operator, ServiceOrAdmin, call_worker, from_login
+from app.deps import (
+    Audit,
+    Live,
+    Operator,
+    ServiceOrAdmin,
+    arrival_s,
+    call_worker,
+    from_login,
+)
 from app.errors import ApiError
 from app.routes.models import Strict, errors
 from app.routes.state import drop_all, mute_heartbeats
@@ -65,10 +73,11 @@ async def release(user: Operator, worker: Live, au: Audit) -> Any:
 
 
 @router.post("/heartbeat", response_model=LeaseOut, responses=errors(401, 403, 409))
-async def heartbeat(user: Operator, worker: Live) -> Any:
-    """Keeps the lease.  Accepted heartbeats are not audited (a keep-alive, not a
-    command, several a second); refused ones are."""
-    return await call_worker(worker, "heartbeat", from_login(user))
+async def heartbeat(request: Request, user: Operator, worker: Live) -> Any:
+    """Keeps the lease, stamped with when the request came (not after its login was
+    checked).  Accepted heartbeats are not audited (a keep-alive, not a command, several
+    a second); refused ones are."""
+    return await call_worker(worker, "heartbeat", from_login(user), heard_s=arrival_s(request))
 
 
 class FaultIn(Strict):

@@ -197,6 +197,7 @@ class _Socket:
         self.refusing: asyncio.Task | None = None
         self.again = False
         self.again_seq: int | None = None
+        self.again_heard: float | None = None
         self.row_at = -math.inf
         self.rows_skipped = 0
         self.last_status = 0  # the latest refusal's status
@@ -219,6 +220,7 @@ class _Socket:
     def take(self, text: str) -> None:
         """A text message: a heartbeat is checked (on a task of its own, so the reader
         goes on reading and sees the client go); anything else is dropped."""
+        heard = time.monotonic()  # the lease's stamp: when it came, not when it was checked
         if len(text) > MAX_HEARTBEAT_TEXT:
             return
         try:
@@ -239,17 +241,18 @@ class _Socket:
             if self.refusing is None or self.refusing.done():
                 self.refusing = asyncio.create_task(self._beat(bad, None))
         elif self.beating is not None and not self.beating.done():
-            self.again, self.again_seq = True, seq  # one more once this one is answered
+            # one more once this one is answered, stamped with when the newest came
+            self.again, self.again_seq, self.again_heard = True, seq, heard
         else:
-            self.beating = asyncio.create_task(self._beats(seq))
+            self.beating = asyncio.create_task(self._beats(seq, heard))
 
-    async def _beats(self, seq: int | None) -> None:
-        await self._beat([], seq)
+    async def _beats(self, seq: int | None, heard: float | None) -> None:
+        await self._beat([], seq, heard)
         while self.again:
             self.again = False
-            await self._beat([], self.again_seq)
+            await self._beat([], self.again_seq, self.again_heard)
 
-    async def _beat(self, bad: list[str], seq: int | None) -> None:
+    async def _beat(self, bad: list[str], seq: int | None, heard: float | None = None) -> None:
         user = self.user
         try:
             if bad:
@@ -263,7 +266,9 @@ class _Socket:
                 self.settings, self.ws.app.state.db, self.bearer, self.cookie
             )
             check_role(user, OPERATOR_ROLES)
-            res = await call_worker(self.ws.app.state.worker, "heartbeat", from_login(user))
+            res = await call_worker(
+                self.ws.app.state.worker, "heartbeat", from_login(user), heard_s=heard
+            )
             reply: dict[str, Any] = {"type": "heartbeat_ack", **res}
         except Exception as exc:  # noqa: BLE001 - every heartbeat gets an answer
             if not isinstance(exc, ApiError):  # as the HTTP side's 500: logged, answered

@@ -103,10 +103,14 @@ export async function logout() {
 // A motion command's number (X-Command-Seq): increasing across this origin's tabs and
 // reloads (one login may hold the lease over a reload), so a request that arrives late,
 // after a newer one, is refused by the server as stale instead of executed.
+// The page's own last number too: where localStorage cannot be used (a private window),
+// two commands within a millisecond (a jog's repeat and its release) stay in order.
+let lastSeq = 0;
 export function commandSeq() {
-  let last = 0;
-  try { last = Number(localStorage.getItem("mns_seq")) || 0; } catch { /* private mode */ }
+  let last = lastSeq;
+  try { last = Math.max(last, Number(localStorage.getItem("mns_seq")) || 0); } catch { /* private mode */ }
   const seq = Math.max(Date.now() * 1000, last + 1);
+  lastSeq = seq;
   try { localStorage.setItem("mns_seq", String(seq)); } catch { /* private mode */ }
   return seq;
 }

@@ -252,3 +252,20 @@ class FailingTwin(FakeTwin):
         if self.time_s >= self.fails_at_s:
             raise RuntimeError("injected: the step raised")
         super().advance(n_ticks)
+
+
+class NanEncoderTwin(FakeTwin):
+    """A :class:`FakeTwin` whose right Phi encoder reads NaN from
+    ``MNS_TEST_TWIN_NAN_AT_S`` seconds of simulated time on (an encoder that failed and
+    stays failed)."""
+
+    def __init__(self, cfg, joints: dict | None = None) -> None:
+        super().__init__(cfg, joints)
+        self.nan_at_s = float(os.environ.get("MNS_TEST_TWIN_NAN_AT_S", "inf"))
+
+    def snapshot(self) -> dict:
+        snap = super().snapshot()
+        if self.time_s >= self.nan_at_s:
+            snap["joints"]["right"]["phi"]["position"] = math.nan
+            snap["joints"]["right"]["phi"]["following_error"] = math.nan
+        return snap

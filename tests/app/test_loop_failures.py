@@ -52,6 +52,36 @@ def test_telemetry_goes_on_after_the_twin_failed(tmp_path, monkeypatch) -> None:
         assert n >= 30, f"{n} states in 1 s after the twin failed"
 
 
+def test_a_failed_encoder_faults_and_the_state_still_reaches_every_page(
+    tmp_path, monkeypatch
+) -> None:
+    """Review: a joint reading NaN (a failed encoder) faulted the loop, but the state it
+    published kept the NaN, which JSON cannot carry: GET /state answered 500 and every
+    telemetry frame was unparsable (a bare NaN), so the pages lost the machine just when
+    it faulted.  A value that is not finite goes out as null."""
+    monkeypatch.setenv("MNS_TEST_TWIN_NAN_AT_S", "1.0")
+    settings = make_settings(tmp_path / "data", twin="fake_twin:NanEncoderTwin")
+    with running_app(settings) as api:
+        s = api.wait(lambda s: s["mode"] == "fault", timeout_s=30.0)  # each /state a 200
+        assert s["joints"]["right"]["phi"]["position"] is None, s["joints"]["right"]
+        assert s["joints"]["right"]["phi"]["following_error"] is None
+        assert isinstance(s["joints"]["left"]["phi"]["position"], float)
+        assert s["stop_latched"] and any("right.phi" in a for a in s["alarms"]), s["alarms"]
+        r = api.c.post("/api/v1/auth/login", json={"username": "obs", "password": password("obs")})
+        assert r.status_code == 200
+
+        def strict(text: str) -> dict:
+            def refuse(word: str) -> None:
+                raise AssertionError(f"{word} in a telemetry frame")
+
+            return json.loads(text, parse_constant=refuse)
+
+        with api.c.websocket_connect("/api/v1/telemetry", headers={"Origin": ORIGIN}) as ws:
+            frames = [strict(ws.receive_text()) for _ in range(5)]
+        assert all(f["joints"]["right"]["phi"]["position"] is None for f in frames)
+        assert api.post("obs", "/stop").status_code == 200
+
+
 def test_a_pose_that_is_not_finite_is_never_written(tmp_path) -> None:
     path = tmp_path / "last_pose.json"
     good = {m: {j: 0.1 for j in ("zeta", "theta", "phi")} for m in ("left", "right")}
@@ -95,7 +125,7 @@ def test_a_command_the_loop_had_when_it_went_silent_is_not_audited_as_refused(
     assert api.post("cli", "/control/acquire", {}).status_code == 200
     worker = api.app.state.worker
 
-    async def silent(kind, payload, timeout_s=30.0):  # type: ignore[no-untyped-def]
+    async def silent(kind, payload, timeout_s=30.0, heard_s=None):  # type: ignore[no-untyped-def]
         raise WorkerUnavailable(f"the live loop did not answer {kind} in 30 s", sent=True)
 
     monkeypatch.setattr(worker, "call", silent)
@@ -107,7 +137,7 @@ def test_a_command_the_loop_had_when_it_went_silent_is_not_audited_as_refused(
     row = api.audit(action="/field/target", who="cli")[0]
     assert row["status"] == 503 and row["result"].startswith("outcome unknown"), row
 
-    async def gone(kind, payload, timeout_s=30.0):  # type: ignore[no-untyped-def]
+    async def gone(kind, payload, timeout_s=30.0, heard_s=None):  # type: ignore[no-untyped-def]
         raise WorkerUnavailable("the live loop is restarting")  # never sent: refused
 
     monkeypatch.setattr(worker, "call", gone)

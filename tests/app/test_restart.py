@@ -85,6 +85,30 @@ def test_server_restart_comes_up_stopped_where_it_was_and_latched_if_it_was(tmp_
         assert not s["stop_latched"] and s["mode"] in ("stopped", "ready"), s
 
 
+def test_a_shutdown_while_moving_stops_first_and_the_next_start_is_latched(tmp_path) -> None:
+    """Safety review: a shutdown mid-move ended the loop where it was, and the next start
+    came up unlatched at a pose taken mid-move.  The loop now stops the machine to
+    standstill before it ends (a controlled stop, audited) and the next start is
+    latched until the lease holder resets."""
+    from app.worker import read_pose
+
+    settings = make_settings(tmp_path / "data")
+    with running_app(settings) as api:
+        _start_move(api)
+    pose = read_pose(settings.pose_path)
+    assert pose is not None and "shut down while the machine moved" in (pose["latched"] or "")
+    with running_app(settings) as api:
+        s = api.state()
+        assert s["stop_latched"] and "shut down while the machine moved" in s["latch_reason"], s
+        assert s["mode"] == "stopped" and s["lease"] is None, s
+        assert all(abs(js["velocity"]) < 1e-9 for m in s["joints"].values() for js in m.values())
+        rows = api.audit(action="stop")
+        assert any("stopped before the live loop ended" in r["result"] for r in rows), rows[:3]
+        assert api.post("cli", "/control/acquire", {}).status_code == 200
+        assert api.post("cli", "/field/target", MOVE).status_code == 423
+        assert api.post("cli", "/reset").status_code == 200
+
+
 def test_a_start_after_an_end_that_was_no_shutdown_is_latched(tmp_path) -> None:
     """Safety review: a server that crashed or was killed (or lost power) left a pose the
     next start took as a clean restart, unlatched.  The live loop's pose says "running"

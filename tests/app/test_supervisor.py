@@ -195,6 +195,76 @@ def test_a_late_loop_stamps_heartbeats_on_its_schedule(sup: Supervisor, suite_cf
     assert any("lease of a lost: no heartbeat for 0.50 s" in a for a in sup.state()["alarms"])
 
 
+def test_a_stop_the_twin_cannot_take_is_still_answered_latched_and_a_fault(suite_cfg) -> None:
+    """Review: a twin that raised when told to stop made STOP raise (a 500, no audit row,
+    no latch).  The latch comes first; the twin is broken from then on (its time stands),
+    a fault in words and in the audit; every STOP after it is answered too."""
+    events: list[tuple[str, str]] = []
+    sup = Supervisor(
+        FakeTwin(suite_cfg), suite_cfg, on_event=lambda a, p, r, t: events.append((a, r))
+    )
+    sup.handle("acquire", {"user": "a", "role": "service"})
+    sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
+    sup.advance(40)
+
+    def boom(*_a: object) -> float:
+        raise RuntimeError("drive 5 does not answer")
+
+    sup.twin.stop = boom  # type: ignore[method-assign]
+    sup.twin.fault = boom  # type: ignore[method-assign]
+    for _ in range(2):
+        r = sup.handle("stop", {"user": "b"})
+        assert r["latched"] is True and math.isfinite(r["planned_stopping_time_s"]), r
+    s = sup.state()
+    assert s["mode"] == "fault" and s["stop_latched"], s
+    assert sup.twin_broken and "could not be told to stop: drive 5" in sup.twin_broken
+    assert events == [("fault", "the twin could not be told to stop: drive 5 does not answer")]
+    with pytest.raises(Refused) as e:
+        sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
+    assert e.value.status == 423
+    with pytest.raises(Refused) as e:
+        sup.handle("reset", {"user": "a"})
+    assert e.value.status == 423 and "restart the console" in e.value.message
+
+
+def test_a_shutdown_while_moving_stops_to_standstill_latched(suite_cfg) -> None:
+    events: list[tuple[str, str]] = []
+    sup = Supervisor(
+        FakeTwin(suite_cfg), suite_cfg, on_event=lambda a, p, r, t: events.append((a, r))
+    )
+    assert sup.stop_for_shutdown() is False and not sup.latched  # at rest: nothing
+    sup.handle("acquire", {"user": "a", "role": "service"})
+    sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
+    sup.advance(40)
+    assert sup.state()["mode"] == "moving"
+    assert sup.stop_for_shutdown() is True
+    s = sup.state()
+    assert s["mode"] == "stopped" and s["stop_latched"] and s["lease"] is None, s
+    assert sup.last_stop is not None and sup.last_stop["standstill_time_s"] is not None
+    assert "shut down while the machine moved" in (sup.latched_for() or "")
+    assert [a for a, _ in events] == ["stop"]  # released with the console, not lost
+
+
+def test_a_login_taking_the_lease_again_goes_on_from_its_newest_command(sup) -> None:
+    """Review: the newest command number was forgotten whenever the lease changed hands,
+    also from a login to no one and back to the same login, so a command of its last
+    lease held up on the way (an older number) was accepted after a newer one had been.
+    The same login goes on from its own newest; another login numbers afresh."""
+    jog = {"manipulator": "left", "joint": "phi", "velocity": 0.05}
+    sup.handle("acquire", {"user": "a", "role": "service", "login": "L1"})
+    sup.handle("jog", {"user": "a", "login": "L1", "seq": 5, **jog})
+    sup.advance(2000)  # the jog's 200 ms and its stop; no heartbeat: the lease lapses
+    assert sup.lease.lease is None
+    sup.handle("acquire", {"user": "a", "role": "service", "login": "L1"})
+    with pytest.raises(Refused) as e:
+        sup.handle("jog", {"user": "a", "login": "L1", "seq": 4, **jog})
+    assert e.value.status == 409 and e.value.code == "stale_command", e.value.message
+    sup.handle("release", {"user": "a", "login": "L1"})
+    sup.handle("acquire", {"user": "a", "role": "service", "login": "L2"})
+    sup.handle("jog", {"user": "a", "login": "L2", "seq": 1, **jog})  # its own numbers
+    assert sup._last_seq == 1
+
+
 def test_chunks_are_short_while_a_stop_runs(sup: Supervisor, suite_cfg) -> None:
     """From a stop to its standstill the loop's chunks end on the stop reference's end
     (a fault stop's brakes), then are at most the stop detection time (2 ms) until the
@@ -465,6 +535,32 @@ def test_real_twin_what_comes_while_a_target_is_planned_supersedes_it(suite_cfg,
         later = newer.compute()
         sup.finish_plan_job(newer, lambda: later)
         assert twin.mode == "moving"
+
+
+def test_real_twin_a_superseded_target_is_not_planned_and_an_old_one_not_started(
+    suite_cfg,
+) -> None:
+    """Safety review: every target of a burst was planned in turn on the one planning
+    thread, and the newest committed whenever its turn came, also after the web process
+    had stopped waiting (30 s) and told the sender the outcome was unknown.  A target
+    superseded before its turn is not planned; one committed over TARGET_MAX_AGE_S after
+    it was accepted is refused and starts nothing."""
+    twin, sup = _planning(suite_cfg)
+    older = sup.plan_job("target", {"user": "a", "direction": [0.0, 0.0, 1.0]})
+    newer = sup.plan_job("target", {"user": "a", "direction": [1.0, 0.0, 0.0]})
+    assert older.compute(lambda: sup.motion_epoch) is None and older.wall_s == 0.0
+    with pytest.raises(Refused) as e:
+        sup.finish_plan_job(older, lambda: None)
+    assert e.value.status == 409 and "superseded" in e.value.message
+    plan = newer.compute(lambda: sup.motion_epoch)
+    assert plan is not None
+    newer.accepted_s -= sup.TARGET_MAX_AGE_S + 1.0  # as if the thread had been held up
+    _to(sup, newer.join_s)
+    with pytest.raises(Refused) as e:
+        sup.finish_plan_job(newer, lambda: plan)
+    assert e.value.status == 503 and "nothing was started" in e.value.message, e.value.message
+    assert twin.target is None or twin.target["direction"] != pytest.approx([1.0, 0.0, 0.0])
+    assert sup.state()["loop"]["plans_queued"]["target"] == 0
 
 
 @pytest.mark.parametrize("late", ["target", "jog"])

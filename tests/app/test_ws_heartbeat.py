@@ -148,14 +148,14 @@ def test_a_burst_of_heartbeats_is_answered_not_queued(api: Api, monkeypatch) -> 
     worker = api.app.state.worker
     real_call, running, most = worker.call, [0], [0]
 
-    async def slow_call(kind, payload):  # type: ignore[no-untyped-def]
+    async def slow_call(kind, payload, **kw):  # type: ignore[no-untyped-def]
         if kind != "heartbeat":
-            return await real_call(kind, payload)
+            return await real_call(kind, payload, **kw)
         running[0] += 1
         most[0] = max(most[0], running[0])
         try:
             await asyncio.sleep(0.05)
-            return await real_call(kind, payload)
+            return await real_call(kind, payload, **kw)
         finally:
             running[0] -= 1
 
@@ -221,3 +221,26 @@ def test_a_browser_socket_heartbeat_needs_no_csrf_token_but_its_origin(api: Api)
     with api.c.websocket_connect(WS, headers={"Origin": ORIGIN}) as ws:
         ans = _beat(ws)
     assert ans["type"] == "heartbeat_ack" and ans["lease"]["holder"] == "cli", ans
+
+
+def test_a_heartbeat_is_stamped_with_when_it_came_not_after_its_login_check(api: Api) -> None:
+    """Safety review: a heartbeat was stamped when the web process handed it to the loop,
+    after its login's check, which a slow user table holds up to 0.5 s: a page that froze
+    right after sending one kept the lease (and the motion) that much longer.  Now it is
+    stamped when it came, over HTTP and over the socket alike: with reads held 0.3 s,
+    its answer's heartbeat_age_s is the 0.3 s it waited, not about 0."""
+    db = api.app.state.db
+    with api.c.websocket_connect(WS, headers=api.headers("cli")) as ws:
+        ws.receive_json()  # a state: the socket is up (its own login check is done)
+        assert api.post("cli", "/control/acquire", {}).status_code == 200
+        db.hold_reads(0.3)
+        r = api.post("cli", "/control/heartbeat")
+        assert r.status_code == 200, r.text
+        age = r.json()["lease"]["heartbeat_age_s"]
+        assert 0.2 <= age < HEARTBEAT_TIMEOUT_S, age
+        fresh = api.post("cli", "/control/heartbeat").json()["lease"]["heartbeat_age_s"]
+        assert fresh < 0.1, fresh  # reads not held: stamped about when handed over
+        db.hold_reads(0.3)
+        ack = _beat(ws)
+    assert ack["type"] == "heartbeat_ack", ack
+    assert 0.2 <= ack["lease"]["heartbeat_age_s"] < HEARTBEAT_TIMEOUT_S, ack
