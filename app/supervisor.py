@@ -371,6 +371,8 @@ class Supervisor:
                 self.latch_reason = f"fault: {words}"
                 self.alarms.append(f"fault: {words}")
                 self._event("fault", {}, words)
+            else:  # a fault's own stop: that fault is latched; this is said beside it
+                self.alarm(words)
             planned = self._stopping_bound()
         self.last_stop = {
             "reason": reason,
@@ -504,7 +506,9 @@ class Supervisor:
         console (released, not lost).  Returns whether a stop was run; at rest, or with
         a broken twin, nothing is done."""
         mode = self._mode()
-        if mode not in MOVING or self.twin_broken is not None:
+        ls = self.last_stop
+        stopping = ls is not None and ls["standstill_time_s"] is None  # a fault's stop too
+        if self.twin_broken is not None or (mode not in MOVING and not stopping):
             return False
         reason = "the console shut down while the machine moved"
         if mode == "moving":
@@ -753,8 +757,10 @@ class Supervisor:
 
     def plan_lead_s(self, attempt: int = 1) -> float:
         """How far ahead of a moving reference a target is joined, s: the recent plans'
-        wall time x 1.5 for each plan queued before it and itself, doubled per try."""
-        ahead = 1 + self.plans_queued["target"] + self.plans_queued["plan"]
+        wall time x 1.5 for each plan queued before it and itself, doubled per try.  Of
+        the targets queued before it one at most is planned (the others are superseded,
+        and skipped when their turn comes: PlanJob.compute); the previews all are."""
+        ahead = 1 + min(1, self.plans_queued["target"]) + self.plans_queued["plan"]
         lead = 1.5 * self.plan_wall_s * ahead * 2 ** (attempt - 1) + self.PLAN_LEAD_MARGIN_S
         return min(self.PLAN_LEAD_MAX_S, max(self.PLAN_LEAD_MIN_S, lead))
 

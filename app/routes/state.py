@@ -82,7 +82,9 @@ class StateOut(BaseModel):
     joints: dict[str, dict[str, JointState]] = Field(
         description="per manipulator (left, right) and joint (zeta, theta, phi)"
     )
-    field_T: list[float] | None = Field(default=None, description="field at the target, T")
+    field_T: list[float | None] | None = Field(
+        default=None, description="field at the target, T (null where not finite)"
+    )
     target: dict[str, Any] | None = Field(default=None, description="the active field target")
     alarms: list[str] = Field(default_factory=list, description="alarms in words")
     eta_s: float | None = Field(default=None, description="time to the end of the move, s")

@@ -300,7 +300,8 @@ export function jointValue(state, m, j, key = "position") {
 export function fieldVector(state) {
   if (!state) return null;
   const f = state.field_T || (state.field && (state.field.field_T || state.field.B_T || state.field.vector_T)) || state.field;
-  return Array.isArray(f) && f.length === 3 ? f : null;
+  // a vector with a null (a value that was not finite) is no field to show
+  return Array.isArray(f) && f.length === 3 && f.every(Number.isFinite) ? f : null;
 }
 
 export function alarmWords(a) {

@@ -217,8 +217,10 @@ function onState(st, receivedUnixMs) {
 function jointsMoved(a, b) {
   for (const m of ["left", "right"]) for (const j of ["zeta", "theta", "phi"]) {
     const va = a.joints?.[m]?.[j], vb = b.joints?.[m]?.[j];
-    const pa = typeof va === "object" ? va.position : va, pb = typeof vb === "object" ? vb.position : vb;
-    if (Math.abs((pb ?? 0) - (pa ?? 0)) > 1e-5) return true;
+    const pa = va !== null && typeof va === "object" ? va.position : va;
+    const pb = vb !== null && typeof vb === "object" ? vb.position : vb;
+    // a position that is not known (null: a failed encoder) says nothing of a motion
+    if (Number.isFinite(pa) && Number.isFinite(pb) && Math.abs(pb - pa) > 1e-5) return true;
   }
   return false;
 }
@@ -231,8 +233,9 @@ function movedSince(start, joints) {
   for (const m of Object.keys(start)) {
     for (const j of Object.keys(start[m] || {})) {
       const js = joints[m] && joints[m][j];
-      const ref = js && js.position + js.following_error;
-      if (typeof ref === "number" && isFinite(ref) && Math.abs(ref - start[m][j]) > 1e-4) return true;
+      if (!js || !Number.isFinite(js.position) || !Number.isFinite(js.following_error)) continue;
+      const ref = js.position + js.following_error;
+      if (Math.abs(ref - start[m][j]) > 1e-4) return true;
     }
   }
   return false;

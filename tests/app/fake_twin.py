@@ -257,7 +257,7 @@ class FailingTwin(FakeTwin):
 class NanEncoderTwin(FakeTwin):
     """A :class:`FakeTwin` whose right Phi encoder reads NaN from
     ``MNS_TEST_TWIN_NAN_AT_S`` seconds of simulated time on (an encoder that failed and
-    stays failed)."""
+    stays failed), and so the field at the target too."""
 
     def __init__(self, cfg, joints: dict | None = None) -> None:
         super().__init__(cfg, joints)
@@ -268,4 +268,5 @@ class NanEncoderTwin(FakeTwin):
         if self.time_s >= self.nan_at_s:
             snap["joints"]["right"]["phi"]["position"] = math.nan
             snap["joints"]["right"]["phi"]["following_error"] = math.nan
+            snap["field_T"] = [math.nan] * 3  # the field computed from its pose
         return snap

@@ -66,6 +66,7 @@ def test_a_failed_encoder_faults_and_the_state_still_reaches_every_page(
         assert s["joints"]["right"]["phi"]["position"] is None, s["joints"]["right"]
         assert s["joints"]["right"]["phi"]["following_error"] is None
         assert isinstance(s["joints"]["left"]["phi"]["position"], float)
+        assert s["field_T"] == [None, None, None], s["field_T"]
         assert s["stop_latched"] and any("right.phi" in a for a in s["alarms"]), s["alarms"]
         r = api.c.post("/api/v1/auth/login", json={"username": "obs", "password": password("obs")})
         assert r.status_code == 200

@@ -245,6 +245,32 @@ def test_a_shutdown_while_moving_stops_to_standstill_latched(suite_cfg) -> None:
     assert [a for a, _ in events] == ["stop"]  # released with the console, not lost
 
 
+def test_a_shutdown_during_a_faults_stop_runs_it_to_standstill(sup) -> None:
+    """Review: a shutdown during a fault's stop (mode "fault", not "moving") ended the
+    loop mid-deceleration; the stop on its way is run to standstill as a STOP's is."""
+    sup.handle("acquire", {"user": "a", "role": "service"})
+    sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
+    sup.advance(40)
+    sup._fault("a test fault")
+    assert sup.state()["mode"] == "fault" and sup.last_stop is not None
+    assert sup.last_stop["standstill_time_s"] is None
+    assert sup.stop_for_shutdown() is True
+    assert sup.last_stop["standstill_time_s"] is not None and sup.latched
+
+
+def test_a_targets_lead_counts_one_target_before_it_at_most(sup) -> None:
+    """Review: the targets a burst superseded are skipped when their turn comes, but the
+    lead of the newest counted each of them as a plan to wait for (up to 1 s later)."""
+    sup.handle("acquire", {"user": "a", "role": "clinician"})
+    sup.plan_wall_s = 0.05
+    one = sup.plan_lead_s()
+    for d in ([1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]):
+        sup.plan_job("target", {"user": "a", "direction": d})
+    assert sup.plans_queued["target"] == 3
+    two = sup.plan_lead_s()
+    assert two == pytest.approx(one + 1.5 * sup.plan_wall_s), (one, two)
+
+
 def test_a_login_taking_the_lease_again_goes_on_from_its_newest_command(sup) -> None:
     """Review: the newest command number was forgotten whenever the lease changed hands,
     also from a login to no one and back to the same login, so a command of its last
