@@ -397,11 +397,17 @@ def _disk_run(
     return acc_ref, ang, cmd, acc_true
 
 
+#: the twin's gain test: the inertia disk on the motor shaft, kg m^2 (assumed: a steel
+#: disk 0.2 m across of 10 kg, I = m r^2 / 2; at 10 N·m a 0.2 s segment reaches 40 rad/s,
+#: well within the motor's speed)
+GAIN_DISK_INERTIA_KG_M2 = 0.05
+
+
 def run_gain(
     cfg: FixtureConfig,
     joint: str = "phi",
     levels_Nm: Sequence[float] | None = None,
-    disk_inertia_kg_m2: float = 0.05,
+    disk_inertia_kg_m2: float = GAIN_DISK_INERTIA_KG_M2,
     segment_s: float = 0.2,
     noise_counts: float = 1.0,
     seed: int = 0,
@@ -1034,6 +1040,9 @@ def friction_json(res: ident.FrictionResult) -> dict[str, Any]:
         "backdrive_factor": n(res.backdrive_factor),
         "inertia_kg_m2": n(res.inertia_kg_m2),
         "residual_rms_Nm": n(res.residual_rms_Nm),
+        # false: a load was fitted beside it, whose constant is in the split (their
+        # mean is the Coulomb level; a fragment writes it to both directions)
+        "directions_split": bool(res.directions_split),
     }
 
 

@@ -131,7 +131,11 @@ def fragment_from_results(
     if friction is not None and friction.ok:
         src = source_text("friction", joint, config_name, date)
         c, v = friction.coulomb_pct, friction.viscous_pct_at_rated_speed
-        e[f"{fp}.coulomb_pct"] = ([max(0.0, c["positive"]), max(0.0, c["negative"])], src)
+        cp, cn = c["positive"], c["negative"]
+        if not friction.directions_split:  # a fitted load's constant is in the split
+            cp = cn = 0.5 * (cp + cn)
+            src += "; the mean of both directions (a load fitted beside it)"
+        e[f"{fp}.coulomb_pct"] = ([max(0.0, cp), max(0.0, cn)], src)
         e[f"{fp}.viscous_pct_at_rated_speed"] = (
             [max(0.0, v["positive"]), max(0.0, v["negative"])],
             src,

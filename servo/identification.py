@@ -703,6 +703,11 @@ def estimate_load_dependence(
 REGIMES = ("positive", "negative", "positive_backdriven", "negative_backdriven")
 
 
+#: a driving regime's viscous friction below minus this (% of rated torque at rated speed)
+#: is no fit (a small negative one is the fit's noise about 0, written as 0)
+VISCOUS_NEGATIVE_PCT = 1.0
+
+
 @dataclass(frozen=True)
 class FrictionResult:
     """Coulomb and viscous friction per direction of motion and of power flow.
@@ -724,6 +729,11 @@ class FrictionResult:
     velocity_motor_rad_s: tuple[float, ...] = field(default=(), repr=False)
     friction_Nm: tuple[float, ...] = field(default=(), repr=False)
     regime: tuple[int, ...] = field(default=(), repr=False)
+    #: whether the Coulomb values per direction are each direction's own: not where a
+    #: load in position was fitted beside them (``load_degree`` >= 1, a live joint's
+    #: gravity and magnetics), whose constant goes into the split (+L one way, -L the
+    #: other); their mean is the Coulomb level then, and a fragment writes it to both
+    directions_split: bool = True
     ok: bool = True
     reason: str = ""
 
@@ -854,6 +864,25 @@ def estimate_friction(
         load_fit = B[:, 9:] @ c[9:]
     fr = tq - J * a - load_fit
     step = max(1, int(v.size // keep_samples))
+    fit_ok, why = True, ""
+    split = load_degree < 1  # else the load's constant is in the split (module notes)
+    mean_c = 0.5 * (coul["positive"] + coul["negative"])
+    for rg in ("positive", "negative"):  # the motor driving the load: what the model needs
+        c_r = coul[rg] if split else mean_c
+        if not (math.isfinite(coul[rg]) and math.isfinite(visc[rg])):
+            fit_ok, why = False, f"no samples of {rg} motion driven by the motor"
+        elif c_r <= 0.0 or visc[rg] < -VISCOUS_NEGATIVE_PCT:
+            # friction opposes the motion: a negative value is a log whose torque and
+            # encoder signs disagree, or no friction fit at all (it was written as 0)
+            fit_ok, why = (
+                False,
+                (
+                    f"{rg} motion: Coulomb {c_r:.3g} %, viscous {visc[rg]:.3g} % of rated "
+                    "torque; friction cannot be negative (the torque's sign against the encoder's?)"
+                ),
+            )
+        if not fit_ok:
+            break
     return FrictionResult(
         coulomb_pct=coul,
         viscous_pct_at_rated_speed=visc,
@@ -863,6 +892,9 @@ def estimate_friction(
         velocity_motor_rad_s=tuple(v[::step].tolist()),
         friction_Nm=tuple(fr[::step].tolist()),
         regime=tuple(reg[::step].astype(int).tolist()),
+        directions_split=split,
+        ok=fit_ok,
+        reason=why,
     )
 
 
@@ -1063,7 +1095,10 @@ def read_recording_csv(path: str | Path) -> Recording:
         column or line.
     """
     with open(path, newline="", encoding="utf-8") as fh:
-        rows = list(csv.reader(fh))
+        try:
+            rows = list(csv.reader(fh))
+        except csv.Error as exc:  # e.g. a field past the csv module's limit
+            raise ValueError(f"{path}: not a CSV log ({exc})") from None
     if not rows:
         raise ValueError(f"{path}: empty file")
     head = [h.strip() for h in rows[0]]

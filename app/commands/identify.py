@@ -81,6 +81,14 @@ def register(subparsers: Any) -> None:
         help="load: the joint's friction, as mns identify friction --fragment wrote it "
         "(vented); needed from a log, optional on the twin (which otherwise identifies it)",
     )
+    p.add_argument(
+        "--disk-inertia",
+        type=float,
+        default=None,
+        metavar="KG_M2",
+        help="gain from a log: the inertia of the disk on the motor shaft, kg m^2 (default "
+        "the twin's test disk, 0.05); the ratio found scales with it",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", type=plot_path, default=None, metavar="PNG")
     p.add_argument(
@@ -152,6 +160,18 @@ def run(args: argparse.Namespace) -> int:
         return _fail(f"--load-degree must be -1 or 1..8; got {args.load_degree}")
     if args.kind == "load" and args.joint != "phi":
         return _fail("load: the air piston acts on Phi; use --joint phi")
+    if args.kind == "compliance" and args.joint != "phi":
+        # Sec. III: "the total compliance on Phi"; Theta's motor drives it rigidly, so a
+        # locked-load test there measures the encoder's quantization (review)
+        return _fail("compliance: the cable's compliance is Phi's (Sec. III); use --joint phi")
+    if args.disk_inertia is not None and not (
+        args.kind == "gain" and (args.from_csv is not None or args.from_recording is not None)
+    ):
+        return _fail("--disk-inertia applies to gain from a log only (the twin's disk is known)")
+    if args.disk_inertia is not None and not (
+        math.isfinite(args.disk_inertia) and 0.0 < args.disk_inertia <= 100.0
+    ):
+        return _fail(f"--disk-inertia must be in (0, 100] kg m^2; got {args.disk_inertia}")
     if args.friction_fragment is not None and args.kind != "load":
         return _fail("--friction-fragment applies to load only")
     if (
@@ -193,6 +213,12 @@ def run(args: argparse.Namespace) -> int:
             jl = X.JointLog.from_recording(rec, args.manipulator, args.joint)
             if args.window is not None:
                 t0, t1 = args.window
+                back = np.flatnonzero(np.diff(jl.t_s) <= 0)
+                if back.size:  # a log of several runs, each from t = 0 again
+                    return _fail(
+                        f"--window {t0:g} {t1:g}: t_s goes back at row {int(back[0]) + 1} (a "
+                        "log of several runs): a window needs one run's time; cut it first"
+                    )
                 keep = np.flatnonzero((jl.t_s >= t0) & (jl.t_s <= t1))
                 if keep.size < 10:
                     return _fail(f"--window {t0:g} {t1:g}: no rows in it")
@@ -239,7 +265,8 @@ def _identify(args: argparse.Namespace, cfg: Any, ds: Any, jl: Any) -> int:
                 jl.t_s,
                 jl.position_motor * ds.gear_ratio,
                 jl.torque_command_Nm,
-                ds.rotor_inertia_kg_m2 + 0.05,
+                ds.rotor_inertia_kg_m2
+                + (X.GAIN_DISK_INERTIA_KG_M2 if args.disk_inertia is None else args.disk_inertia),
                 grid_Nm=cfg.manipulator.joints[args.joint].motor.gain_table_torque_Nm,
             )
             extra: dict[str, Any] = {}

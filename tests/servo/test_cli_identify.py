@@ -72,6 +72,9 @@ def test_gain_json(capsys):
         (["friction", "--config", "/nonexistent.toml"], "does not exist"),
         (["nothing"], "invalid choice"),
         (["load", "--joint", "theta"], "Phi"),
+        (["compliance", "--joint", "theta"], "Phi"),
+        (["gain", "--disk-inertia", "0.1"], "gain from a log only"),
+        (["gain", "--from-csv", "/x.csv", "--disk-inertia", "-1"], "--disk-inertia must be"),
         (["load", "--from-csv", "/nonexistent.csv"], "--friction-fragment"),
         (["friction", "--friction-fragment", "/x.toml"], "load only"),
         (["friction", "--seed", "-1"], "--seed"),
@@ -202,3 +205,74 @@ def test_from_recording_names_what_the_directory_lacks(capsys, tmp_path):
     assert "no data.f64 in it" in lines[0] and "does not exist" not in lines[0], lines
     rc, out, err = run_cli(capsys, "friction", "--from-recording", str(tmp_path / "nowhere"))
     assert rc == 2 and "does not exist" in err, err
+
+
+def test_a_log_the_csv_reader_refuses_is_one_line_exit_2(capsys, tmp_path):
+    """Review: a field past the csv module's limit raised csv.Error, no ValueError: a
+    traceback instead of one line."""
+    p = tmp_path / "huge.csv"
+    p.write_text("t_s,left.phi.reference\n" + "1" * 200_000 + ",0\n")
+    rc, out, err = run_cli(capsys, "friction", "--from-csv", str(p))
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and "not a CSV log" in lines[0], (rc, err)
+
+
+def test_friction_of_a_log_whose_torque_sign_is_flipped_fails_with_its_reason(capsys, tmp_path):
+    """Review: a log whose torque sign disagrees with its encoder's fits a negative
+    friction, which the fragment wrote as 0 without a word; now the run fails (exit 1)
+    and says why, with its JSON."""
+    import csv
+
+    good = tmp_path / "fr.csv"
+    rc, _, err = run_cli(capsys, "friction", "--joint", "theta", "--save-csv", str(good))
+    assert rc == 0, err
+    rows = list(csv.reader(good.open()))
+    torques = ("torque_command_Nm", "torque_motor_Nm")
+    flip = [i for i, h in enumerate(rows[0]) if h.endswith(torques)]
+    for r in rows[1:]:
+        for i in flip:
+            r[i] = repr(-float(r[i]))
+    bad = tmp_path / "flipped.csv"
+    with bad.open("w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    frag = tmp_path / "f.toml"
+    rc, out, err = run_cli(capsys, "friction", "--joint", "theta", "--from-csv", str(bad),
+                           "--json", "--fragment", str(frag))  # fmt: skip
+    assert rc == 1 and "cannot be negative" in err, (rc, err)
+    assert json.loads(out)["success"] is False and not frag.exists()
+
+
+def test_a_window_on_a_log_of_several_runs_is_refused(capsys, tmp_path):
+    """Review: --window on a log whose time starts again (several runs, as the twin's
+    frequency response writes it) took the rows of the runs between in."""
+    csvp = tmp_path / "fr.csv"
+    rc, _, err = run_cli(capsys, "frequency-response", "--save-csv", str(csvp))
+    assert rc == 0, err
+    rc, out, err = run_cli(capsys, "frequency-response", "--from-csv", str(csvp),
+                           "--window", "0.1", "0.5")  # fmt: skip
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and "goes back" in lines[0], (rc, err)
+
+
+def test_gain_from_a_log_takes_the_disk_it_was_run_with(capsys, tmp_path):
+    """Review: the gain from a log assumed the twin's 0.05 kg m^2 disk; the ratio found
+    is J a / u, so a rig's other disk gave a table off in proportion.  --disk-inertia
+    names it: the ratios scale with the inertia, the twin's log with its own disk gives
+    the twin run's table."""
+    csvp = tmp_path / "gain.csv"
+    rc, out, err = run_cli(capsys, "gain", "--json", "--save-csv", str(csvp))
+    assert rc == 0, err
+    twin = json.loads(out)
+    rc, out, err = run_cli(capsys, "gain", "--from-csv", str(csvp), "--json")
+    assert rc == 0, err
+    same = json.loads(out)
+    rc, out, err = run_cli(capsys, "gain", "--from-csv", str(csvp), "--json",
+                           "--disk-inertia", "0.1")  # fmt: skip
+    assert rc == 0, err
+    heavier = json.loads(out)
+    for a, b in zip(same["ratio"], twin["ratio"], strict=True):
+        assert abs(a - b) < 0.01 * abs(b), (same["ratio"], twin["ratio"])
+    scale = [h / s for h, s in zip(heavier["ratio"], same["ratio"], strict=True)]
+    # (J_rotor + 0.1) / (J_rotor + 0.05), the same at every level
+    assert twin["disk_inertia_kg_m2"] == 0.05
+    assert max(scale) - min(scale) < 1e-9 and 1.5 < scale[0] < 2.0, scale

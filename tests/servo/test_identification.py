@@ -272,3 +272,19 @@ def test_load_estimate_tables_are_validated(suite_cfg):
         type(suite_cfg).model_validate({**suite_cfg.model_dump(), "controller": ctl.model_dump()})
     with pytest.raises(ValidationError, match="friction as a fragment"):
         IdentifyIn(experiment="load", from_recording="abc")
+
+
+def test_a_friction_fitted_beside_a_load_writes_the_mean_to_both_directions():
+    """Review: with a load in position fitted beside the friction (a live joint), the
+    load's constant goes into the Coulomb split (+L one way, -L the other), yet the
+    fragment wrote the split: a controller compensating 30 % off each way.  It writes
+    the mean then; a split of its own (the load vented) is written as it is."""
+    coul = {"positive": 7.75, "negative": 14.24, "positive_backdriven": 5.0,
+            "negative_backdriven": 9.0}  # fmt: skip
+    visc = dict.fromkeys(coul, 10.0)
+    for split, want in ((False, [10.995, 10.995]), (True, [7.75, 14.24])):
+        fr = ident.FrictionResult(coul, visc, 0.01, 0.9, 0.01, directions_split=split)
+        e = F.fragment_from_results("phi", "suite.toml", friction=fr).entries
+        got = e["manipulator.joints.phi.friction.coulomb_pct"]
+        assert got[0] == pytest.approx(want), got
+        assert ("mean of both directions" in got[1]) == (not split), got[1]
