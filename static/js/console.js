@@ -44,7 +44,28 @@ function choose(d, { fromGizmo = false, source = "" } = {}) {
   $("elevation").value = Math.round(el);
   $("chosen").textContent = `az ${fmt(az, 0)}°, el ${fmt(el, 0)}°  (x ${fmt(S.chosen[0], 2)}, y ${fmt(S.chosen[1], 2)}, z ${fmt(S.chosen[2], 2)})`;
   invalidatePlan(source ? `Direction from ${source}; preview it before Go.` : "");
-  if (!fromGizmo) api(EP.sceneChoice, { method: "POST", body: { direction: S.chosen } }).catch(() => {});
+  if (!fromGizmo) sceneSend(EP.sceneChoice, { direction: S.chosen });
+}
+
+// The scene's posts (the gizmo's direction, the ghost): one at a time per endpoint, the
+// newest waiting (latest wins, in order). A held arrow key makes about 30 choices a
+// second; unbounded, their posts filled the browser's six connections to the console on
+// a slow link and a STOP queued behind them (review). The ghost's posts in order also
+// keep an old plan from being shown after its null.
+const sceneSlots = {};
+function sceneSend(ep, body, onError = null) {
+  const slot = sceneSlots[ep] || (sceneSlots[ep] = { busy: false, next: null });
+  slot.next = { body, onError };
+  if (slot.busy) return;
+  slot.busy = true;
+  (async () => {
+    while (slot.next) {
+      const { body: b, onError: f } = slot.next;
+      slot.next = null;
+      try { await api(ep, { method: "POST", body: b }); } catch (e) { if (f) f(e); }
+    }
+    slot.busy = false;
+  })();
 }
 
 function presetDirection(name) {
@@ -56,7 +77,7 @@ function presetDirection(name) {
 }
 
 function invalidatePlan(text = "") {
-  if (S.plan) api(EP.scenePlan, { method: "POST", body: { plan: null } }).catch(() => {});
+  if (S.plan) sceneSend(EP.scenePlan, { plan: null });
   S.planSeq += 1;  // a preview still on its way is for the old choice: it is dropped
   S.plan = null; S.planFor = null; S.planKey = null;
   $("eta").textContent = "–";
@@ -124,13 +145,14 @@ async function preview() {
     const rest = plan.stop_first_s > 0 ? ` The magnets come to rest first (${fmt(plan.stop_first_s, 2)} s), then turn.` : "";
     const words = `Planned: ${fmt(eta, 1)} s to ${fmt(body.magnitude_T * 1000, 0)} mT.${rest}`;
     say($("plan-msg"), `${words} Check the pale blue ghost, then Go.`, "ok");
-    api(EP.scenePlan, { method: "POST", body: { plan } }).catch((e) => {
+    sceneSend(EP.scenePlan, { plan }, (e) => {
       if (seq === S.planSeq) say($("plan-msg"), `${words} The 3D ghost could not be shown (${e.message}): the numbers above are the plan.`, "err");
     });
   } catch (e) {
     if (seq !== S.planSeq) return;
     S.plan = null;
-    api(EP.scenePlan, { method: "POST", body: { plan: null } }).catch(() => {});  // no stale ghost
+    sceneSend(EP.scenePlan, { plan: null });  // no stale ghost
+    $("eta").textContent = "–";
     showError($("plan-msg"), e);
   }
   refreshControls();
@@ -150,10 +172,14 @@ async function ensureLease() {
 // meanwhile (while control is being taken) sends nothing.
 async function go() {
   if (!S.plan || S.going) return;
+  const clickAt = performance.now();
+  await pollChoice();  // a gizmo turn not yet polled changes the choice: then no Go (review)
+  if (S.going) return;  // a second click while the poll was on its way
+  if (!S.plan) { say($("plan-msg"), "The choice changed: preview it again.", "err"); return; }
   const planFor = S.planFor, key = S.planKey;
   S.going = true;
   refreshControls();
-  S.metrics.goClickAt = performance.now();
+  S.metrics.goClickAt = clickAt;
   try {
     await ensureLease();
     if (S.planFor !== planFor || S.stale !== false) {
@@ -256,6 +282,10 @@ function render(st) {
     const [az, el] = toAngles(b);
     $("field-dir").textContent = `az ${fmt(az, 0)}°, el ${fmt(el, 0)}°`;
     $("field-error").textContent = tgt ? fmt(angleBetween(b, tgt) * DEG, 2) : "–";
+  } else {  // not known (a failed sensor sends null): no old numbers left as if current
+    $("field-magnitude").textContent = "–";
+    $("field-dir").textContent = "field not measured";
+    $("field-error").textContent = "–";
   }
   renderAlarms($("alarms"), st.alarms);
   if (S.plan && !S.move && !S.going && mode !== "moving" && movedSince(S.plan.start_joints, st.joints)) {
@@ -287,7 +317,8 @@ function staleTick() {
   const limit = ((S.cfg && S.cfg.safety && S.cfg.safety.stale_telemetry_s) || 0.25) * 1000;
   const stale = !(age <= limit);
   $("telemetry-age").textContent = isFinite(age) ? fmt(age, 0) : "–";
-  $("stale-age").textContent = isFinite(age) ? `${fmt(age, 0)} ms` : "not yet received";
+  $("stale-age").textContent = isFinite(age) ? `is ${fmt(age, 0)} ms old`
+    : S.startError ? `not received: the page could not start (${S.startError}); reload it` : "not received yet";
   if (stale !== S.stale) {
     S.stale = stale;
     $("stale-banner").classList.toggle("hidden", !stale);
@@ -419,6 +450,7 @@ function wireSceneStop() {
 
 async function main() {
   wire();
+  setInterval(staleTick, 50);  // from the start: no telemetry yet is stale, banner up (review)
   wireSceneStop();
   refreshControls();
   S.me = await requireLogin();
@@ -440,10 +472,9 @@ async function main() {
     },
     onRefused: (status) => say($("lease-msg"), `Heartbeat refused (HTTP ${status}).`, "err"),
   });
-  setInterval(staleTick, 50);
   setInterval(pollChoice, 300);
   choose(S.chosen);
   loadVectors();
 }
 
-main().catch((e) => console.error(e));
+main().catch((e) => { S.startError = String((e && e.message) || e); console.error(e); });

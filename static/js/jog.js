@@ -230,9 +230,19 @@ async function runExperiment() {
     const r = await runJob(EP.experiments, body, $("exp-msg"));
     say($("exp-msg"), `${r.kind || kind} on ${m} ${j} done.`, "ok");
     const met = r.metrics || {};
-    $("exp-metrics").textContent = Object.entries(met).map(([k, v]) => `${k}: ${v === null ? "n/a" : fmt(v, 4)}`).join(" · ");
     const s = r.samples || {};
     const k = r.unit === "m" || j === "zeta" ? 1000 : DEG, u = k === 1000 ? "mm" : "°";
+    // in the page's units, as the spec states them (SI in the answer): the errors in mm
+    // or deg, the times in ms, the torques in N·m, the overshoot in %
+    const shown = (name, v) => {
+      if (v === null || v === undefined || !isFinite(v)) return "n/a";
+      if (/error/.test(name)) return `${Number(v * k).toPrecision(3)} ${u}`;
+      if (name.endsWith("_s")) return `${fmt(v * 1000, 1)} ms`;
+      if (name.endsWith("_Nm")) return `${Number(v).toPrecision(3)} N·m`;
+      if (name.endsWith("_pct")) return `${fmt(v, 2)} %`;
+      return Number(v).toPrecision(4);
+    };
+    $("exp-metrics").textContent = Object.entries(met).map(([n, v]) => `${n}: ${shown(n, v)}`).join(" · ");
     const cv = (a) => (a || []).map((x) => x * k);
     makePlot("exp-plot", `${r.kind || kind}: position (${u})`, ["reference", "planned", "load", "motor"],
       [s.t_s || [], cv(s.reference), cv(s.reference_planned), cv(s.position_load), cv(s.position_motor)], { ylabel: u });
@@ -266,7 +276,8 @@ function staleTick() {
   const age = S.fresh.ageMs();
   const limit = ((S.cfg && S.cfg.safety && S.cfg.safety.stale_telemetry_s) || 0.25) * 1000;
   const stale = !(age <= limit);
-  $("stale-age").textContent = isFinite(age) ? `${fmt(age, 0)} ms` : "not yet received";
+  $("stale-age").textContent = isFinite(age) ? `is ${fmt(age, 0)} ms old`
+    : S.startError ? `not received: the page could not start (${S.startError}); reload it` : "not received yet";
   if (stale !== S.stale) { S.stale = stale; $("stale-banner").classList.toggle("hidden", !stale); refreshControls(); }
 }
 
@@ -328,6 +339,7 @@ function wire() {
 
 async function main() {
   wire();
+  setInterval(staleTick, 50);  // from the start: no telemetry yet is stale, banner up (review)
   refreshControls();
   S.me = await requireLogin();
   $("user-name").textContent = `${S.me.name} (${S.me.role})`;
@@ -346,9 +358,8 @@ async function main() {
       $("lease-takeover").classList.remove("hidden");
     },
   });
-  setInterval(staleTick, 50);
   setInterval(refreshPlots, 100);
   refreshControls();
 }
 
-main().catch((e) => console.error(e));
+main().catch((e) => { S.startError = String((e && e.message) || e); console.error(e); });
