@@ -44,6 +44,10 @@ function choose(d, { fromGizmo = false, source = "" } = {}) {
   $("elevation").value = Math.round(el);
   $("chosen").textContent = `az ${fmt(az, 0)}°, el ${fmt(el, 0)}°  (x ${fmt(S.chosen[0], 2)}, y ${fmt(S.chosen[1], 2)}, z ${fmt(S.chosen[2], 2)})`;
   invalidatePlan(source ? `Direction from ${source}; preview it before Go.` : "");
+  // a preset's button shows its direction only while it is the choice (review)
+  if (!source.startsWith("preset") && source !== "the tilt") {
+    for (const o of document.querySelectorAll("[data-preset]")) o.setAttribute("aria-pressed", "false");
+  }
   if (!fromGizmo) sceneSend(EP.sceneChoice, { direction: S.chosen });
 }
 
@@ -317,8 +321,14 @@ function staleTick() {
   const limit = ((S.cfg && S.cfg.safety && S.cfg.safety.stale_telemetry_s) || 0.25) * 1000;
   const stale = !(age <= limit);
   $("telemetry-age").textContent = isFinite(age) ? fmt(age, 0) : "–";
-  $("stale-age").textContent = isFinite(age) ? `is ${fmt(age, 0)} ms old`
-    : S.startError ? `not received: the page could not start (${S.startError}); reload it` : "not received yet";
+  // in an alert: rewritten once a second at most, or a screen reader reads it 20 times a
+  // second (review); the age beside the readouts is every tick's
+  const now = performance.now();
+  if (stale !== S.stale || !(now - (S.staleWordsAt || 0) < 1000)) {
+    S.staleWordsAt = now;
+    $("stale-age").textContent = isFinite(age) ? `is ${fmt(age, 0)} ms old`
+      : S.startError ? `not received: the page could not start (${S.startError}); reload it` : "not received yet";
+  }
   if (stale !== S.stale) {
     S.stale = stale;
     $("stale-banner").classList.toggle("hidden", !stale);
@@ -387,6 +397,7 @@ function wire() {
   document.addEventListener("keydown", (ev) => {
     if (ev.key === "Escape" || (ev.key === " " && !isTyping(ev.target))) { ev.preventDefault(); if (!ev.repeat) stop(); return; }
     if (isTyping(ev.target)) return;
+    if (ev.target && ev.target.type === "radio") return;  // its arrows choose the strength
     const step = { ArrowLeft: [-1, 0], ArrowRight: [1, 0], ArrowUp: [0, 1], ArrowDown: [0, -1] }[ev.key];
     if (step) {
       ev.preventDefault();

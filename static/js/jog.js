@@ -152,7 +152,9 @@ function drawLimitBar(j, q) {
   const soft = bar.querySelector(".soft");
   soft.style.left = `${(100 * (s0 - h0)) / span}%`;
   soft.style.width = `${(100 * (s1 - s0)) / span}%`;
-  if (isFinite(q)) bar.querySelector(".pos").style.left = `${Math.max(0, Math.min(100, (100 * (q - h0)) / span))}%`;
+  const pos = bar.querySelector(".pos");
+  pos.classList.toggle("hidden", !isFinite(q));  // not known (a failed encoder): no marker
+  if (isFinite(q)) pos.style.left = `${Math.max(0, Math.min(100, (100 * (q - h0)) / span))}%`;
 }
 
 function onJointChange() {
@@ -276,8 +278,14 @@ function staleTick() {
   const age = S.fresh.ageMs();
   const limit = ((S.cfg && S.cfg.safety && S.cfg.safety.stale_telemetry_s) || 0.25) * 1000;
   const stale = !(age <= limit);
-  $("stale-age").textContent = isFinite(age) ? `is ${fmt(age, 0)} ms old`
-    : S.startError ? `not received: the page could not start (${S.startError}); reload it` : "not received yet";
+  // in an alert: rewritten once a second at most, or a screen reader reads it 20 times a
+  // second (review); the age beside the readouts is every tick's
+  const now = performance.now();
+  if (stale !== S.stale || !(now - (S.staleWordsAt || 0) < 1000)) {
+    S.staleWordsAt = now;
+    $("stale-age").textContent = isFinite(age) ? `is ${fmt(age, 0)} ms old`
+      : S.startError ? `not received: the page could not start (${S.startError}); reload it` : "not received yet";
+  }
   if (stale !== S.stale) { S.stale = stale; $("stale-banner").classList.toggle("hidden", !stale); refreshControls(); }
 }
 
