@@ -529,15 +529,16 @@ ARRIVED = "mns.arrived_s"
 
 
 class StampArrival:
-    """Stamps each request and WebSocket with when it reached the server (monotonic s),
-    before anything reads the database: a heartbeat is the lease's evidence of the
-    operator at that instant, not after its login's check (:func:`arrival_s`)."""
+    """Stamps each HTTP request with when it reached the server (monotonic s), before
+    anything reads the database: a heartbeat is the lease's evidence of the operator at
+    that instant, not after its login's check (:func:`arrival_s`).  The telemetry
+    socket's heartbeats are stamped as each frame comes (``routes.state``)."""
 
     def __init__(self, app: Any) -> None:
         self.app = app
 
     async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
-        if scope["type"] in ("http", "websocket"):
+        if scope["type"] == "http":
             scope[ARRIVED] = time.monotonic()
         await self.app(scope, receive, send)
 

@@ -43,6 +43,9 @@ log = logging.getLogger(__name__)
 JOINTS = ("zeta", "theta", "phi")
 MANIPULATORS = ("left", "right")
 MOVING = ("moving", "stopping")
+#: how long the web process waits for the live loop's answer to a command, s
+#: (app.worker.WorkerClient.call); past it the sender is told the outcome is unknown
+WEB_WAIT_S = 30.0
 #: below this fraction of its velocity_max on every joint the machine stands still (a
 #: drive's usual zero-speed detection: 1 % of the maximum speed)
 STANDSTILL_FRACTION = 0.01
@@ -367,10 +370,7 @@ class Supervisor:
             self.twin_broken = self.twin_broken or words
             self.latched = True
             if self.fault_reason is None:
-                self.fault_reason = words
-                self.latch_reason = f"fault: {words}"
-                self.alarms.append(f"fault: {words}")
-                self._event("fault", {}, words)
+                self._fault(words, stopped=True)  # latched, said and audited; no stop again
             else:  # a fault's own stop: that fault is latched; this is said beside it
                 self.alarm(words)
             planned = self._stopping_bound()
@@ -499,12 +499,13 @@ class Supervisor:
     #: the longest a stop at shutdown may run in simulated time before the loop ends, s
     SHUTDOWN_STOP_MAX_S = 10.0
 
-    def stop_for_shutdown(self) -> bool:
+    def stop_for_shutdown(self, chunk_ticks: int) -> bool:
         """The console shuts down while the machine moves: a controlled stop (category
         2), run to standstill in simulated time at once (the loop ends after it), and
         latched, so the next start waits for a person's reset.  The lease ends with the
         console (released, not lost).  Returns whether a stop was run; at rest, or with
-        a broken twin, nothing is done."""
+        a broken twin, nothing is done.  ``chunk_ticks``: the loop's chunk, cut short as
+        the loop's are while a stop runs (:meth:`ticks_until_stop_check`)."""
         mode = self._mode()
         ls = self.last_stop
         stopping = ls is not None and ls["standstill_time_s"] is None  # a fault's stop too
@@ -520,14 +521,14 @@ class Supervisor:
         cur = self.lease.lease
         if cur is not None:
             self.lease.release(cur.holder, cur.login)
-        n = max(1, round(0.02 / self.twin.period_s))  # the loop's chunks, 20 ms
         end = self.now + self.SHUTDOWN_STOP_MAX_S
         while self.now < end and self.twin_broken is None:
             ls = self.last_stop
             if ls is not None and ls["standstill_time_s"] is not None:
                 break
+            limit = self.ticks_until_stop_check()
             try:
-                self.advance(n)
+                self.advance(max(1, chunk_ticks if limit is None else min(chunk_ticks, limit)))
             except Exception as exc:  # noqa: BLE001 - a broken twin: the latch holds
                 self.twin_failed(exc)
         return True
@@ -791,9 +792,9 @@ class Supervisor:
         planner = self.twin.planner  # type: ignore[attr-defined]
         return PlanJob(kind, args, start, planner, attempt, self.motion_epoch)
 
-    #: the oldest a target's plan may be when it is committed, s of wall time (less than
-    #: the 30 s the web process waits for an answer, app.worker.WorkerClient.call)
-    TARGET_MAX_AGE_S = 20.0
+    #: the oldest a target's plan may be when it is committed, s of wall time: less than
+    #: the web process waits for an answer (WEB_WAIT_S), so that answer is a refusal
+    TARGET_MAX_AGE_S = WEB_WAIT_S - 10.0
 
     def finish_plan_job(self, job: PlanJob, outcome: Callable[[], dict[str, Any]]) -> Any:
         """Commit a computed plan at its start tick (the loop calls this there, or later
@@ -826,8 +827,8 @@ class Supervisor:
             )
         age = time.monotonic() - job.accepted_s
         if age > self.TARGET_MAX_AGE_S:
-            # the web process waits 30 s for an answer: past this one the sender may
-            # have been told the outcome is unknown; a move must not start after that
+            # the web process waits WEB_WAIT_S for an answer: past it the sender is told
+            # the outcome is unknown; a move must not start after that
             raise Refused(
                 503,
                 "unavailable",

@@ -70,6 +70,7 @@ from typing import Any
 import numpy as np
 
 from app.lease import Refused
+from app.supervisor import WEB_WAIT_S
 
 log = logging.getLogger("mns.worker")
 
@@ -493,7 +494,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 if msg[0] == "shutdown":
                     clean = True
                     try:  # moving: stopped to standstill first, and latched
-                        sup.stop_for_shutdown()
+                        sup.stop_for_shutdown(max(1, int(MAX_CHUNK_S / period)))
                     except Exception:  # noqa: BLE001 - the pose and the latch are written
                         log.exception("the stop at shutdown failed")
                         sup.latched = True
@@ -622,7 +623,7 @@ def chunk_ticks(
     limits: tuple[int | None, ...],
     to_starts_s: list[float],
 ) -> int:
-    """Servo ticks the loop's next chunk runs, at least 1: what is ``due`` (the ticks
+    """Servo ticks the loop's next chunk runs, at least 1: what is ``due`` (>= 1, the ticks
     behind wall time), at most MAX_CHUNK_S of them, ending on the next state publication
     (``to_publish_s`` ahead), on each of the supervisor's ``limits`` (ticks to the
     lease's deadline, to a stop's next check; None: no limit) and on the start tick of
@@ -635,7 +636,7 @@ def chunk_ticks(
     for ahead in to_starts_s:  # stop on a waiting move's start tick
         if ahead > 1e-9:
             n = min(n, max(1, round(ahead / period)))
-    return max(1, n)
+    return n
 
 
 def _settle(fut: Future, result: Any = None, exc: BaseException | None = None) -> None:
@@ -861,7 +862,7 @@ class WorkerClient:
         self,
         kind: str,
         payload: dict[str, Any],
-        timeout_s: float = 30.0,
+        timeout_s: float = WEB_WAIT_S,
         heard_s: float | None = None,
     ) -> Any:
         """Send a command; the result, or raises WorkerRefused / WorkerUnavailable."""

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from app.commands import output_path, plot_path
+from app.worker import plain
 from servo.sources import ConfigError
 
 KINDS = ("gain", "compliance", "frequency-response", "stiction", "friction", "load")
@@ -118,20 +119,6 @@ def register(subparsers: Any) -> None:
 def _fail(msg: str, code: int = 2) -> int:
     print(f"mns identify: error: {msg}", file=sys.stderr)
     return code
-
-
-def _finite(x: Any) -> Any:
-    """``x`` with every number that is not finite as None, in lists and dicts too (what a
-    failed estimate left half-made)."""
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_finite(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _finite(x.tolist())
-    if isinstance(x, float | np.floating):
-        return float(x) if math.isfinite(float(x)) else None
-    return x
 
 
 def _progress(msg: str) -> None:
@@ -414,8 +401,8 @@ def _identify(args: argparse.Namespace, cfg: Any, ds: Any, jl: Any) -> int:
         plot = ("friction", (fr_res, ds))
     if not ok:
         if args.json:  # exactly one JSON object, a failed run's too (CONTRACT.md)
-            failed = _finite({**out, "success": False, "reason": str(reason)})
-            print(json.dumps(failed, allow_nan=False, default=X.json_number))
+            failed = plain({**out, "success": False, "reason": str(reason)})
+            print(json.dumps(failed, allow_nan=False))
         return _fail(f"{kind}: {reason}", 1)
     out["success"] = True
     if args.save_csv is not None and log_for_csv is not None:
@@ -427,7 +414,7 @@ def _identify(args: argparse.Namespace, cfg: Any, ds: Any, jl: Any) -> int:
     if args.plot is not None:
         _plot(plot, args.plot, args.joint)
     if args.json:
-        print(json.dumps(out, allow_nan=False, default=X.json_number))
+        print(json.dumps(plain(out), allow_nan=False))  # not finite: null, numpy: plain
     else:
         _print_human(out)
     return 0

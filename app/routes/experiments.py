@@ -65,6 +65,10 @@ def _config_path(request: Request, name: str) -> str:
     return str(request.app.state.settings.config_path())
 
 
+#: the largest zeta step or sine peak a body may ask, mm
+ZETA_AMPLITUDE_MAX_MM = 300.0
+
+
 class ExperimentIn(Strict):
     kind: Literal["step", "sine"] = Field(description="a step or a sine reference")
     joint: JointName
@@ -76,9 +80,12 @@ class ExperimentIn(Strict):
     amplitude_deg: Annotated[float, Field(allow_inf_nan=False, ge=-180, le=180)] | None = Field(
         default=None, description="theta, phi: step size or sine peak, deg (as the CLI's option)"
     )
-    amplitude_mm: Annotated[float, Field(allow_inf_nan=False, ge=-300, le=300)] | None = Field(
-        default=None, description="zeta: step size or sine peak, mm (as the CLI's option)"
-    )
+    amplitude_mm: (
+        Annotated[
+            float, Field(allow_inf_nan=False, ge=-ZETA_AMPLITUDE_MAX_MM, le=ZETA_AMPLITUDE_MAX_MM)
+        ]
+        | None
+    ) = Field(default=None, description="zeta: step size or sine peak, mm (as the CLI's option)")
     frequency_hz: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] | None = Field(
         default=None, description="sine frequency, Hz (sine only)"
     )
@@ -104,8 +111,10 @@ class ExperimentIn(Strict):
             raise ValueError("give one of amplitude (m or rad), amplitude_deg, amplitude_mm")
         if self.amplitude is not None:  # as the CLI's option, for the run and its audit
             if self.joint == "zeta":
-                if abs(self.amplitude) > 0.3:
-                    raise ValueError("zeta's amplitude is in m: within 0.3")
+                if abs(self.amplitude) > ZETA_AMPLITUDE_MAX_MM * 1e-3:
+                    raise ValueError(
+                        f"zeta's amplitude is in m: within {ZETA_AMPLITUDE_MAX_MM * 1e-3:g}"
+                    )
                 self.amplitude_mm = self.amplitude * 1e3
             else:
                 self.amplitude_deg = math.degrees(self.amplitude)

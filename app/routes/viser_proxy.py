@@ -319,22 +319,23 @@ GIZMO_TURN_END = "TransformControlsDragEndMessage"
 NEVER = ("ShareUrl",)
 
 
+def _console_attr(app: Any, name: str) -> Any:
+    """The console's ``name`` (its live loop's client, its scene): the app's own, also
+    from the scene's origin (whose app holds the console's state, :mod:`app.scene_origin`)."""
+    value = getattr(app.state, name, None)
+    if value is None:
+        value = getattr(getattr(app.state, "console", None), name, None)
+    return value
+
+
 def _console_worker(app: Any) -> Any:
-    """The live loop's client: the console's own, also from the scene's origin (whose app
-    holds the console's state, :mod:`app.scene_origin`)."""
-    worker = getattr(app.state, "worker", None)
-    if worker is None:
-        console = getattr(app.state, "console", None)
-        worker = getattr(console, "worker", None)
-    return worker
+    """The live loop's client (:func:`_console_attr`)."""
+    return _console_attr(app, "worker")
 
 
 def _restate_choice(app: Any) -> None:
     """Turn every scene's gizmo back to the shared scene's choice (twin.scene.Scene)."""
-    scene = getattr(app.state, "scene", None)
-    if scene is None:
-        scene = getattr(getattr(app.state, "console", None), "scene", None)
-    restate = getattr(scene, "restate_choice", None)
+    restate = getattr(_console_attr(app, "scene"), "restate_choice", None)
     if restate is not None:
         restate()
 

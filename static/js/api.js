@@ -169,6 +169,17 @@ export async function stopWithWords() {
   throw last;
 }
 
+// The stale banner's words (in an alert): rewritten once a second at most, or when the
+// staleness changes, or a screen reader reads them 20 times a second (review); ``S`` is
+// the page's state (its startError, the time of the last words).
+export function staleWords(S, age, stale) {
+  const now = performance.now();
+  if (stale === S.stale && now - (S.staleWordsAt || 0) < 1000) return;
+  S.staleWordsAt = now;
+  document.getElementById("stale-age").textContent = isFinite(age) ? `is ${fmt(age, 0)} ms old`
+    : S.startError ? `not received: the page could not start (${S.startError}); reload it` : "not received yet";
+}
+
 // A key typed into a field is the field's (Space is STOP everywhere else on the pages).
 export function isTyping(t) {
   return Boolean(t && ((t.tagName === "INPUT" && t.type !== "radio") || t.tagName === "SELECT" || t.tagName === "TEXTAREA"));

@@ -1,6 +1,6 @@
 // The navigation console (clinician).  Directions in the world frame of CONTRACT.md:
 // +x patient right, +y anterior, +z head.  The API is SI; the page shows deg and mT.
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, stopWithWords, isTyping, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, idempotencyKey, fieldVector,
+import { api, EP, DEG, fmt, freshness, staleWords, requireLogin, logout, stopWithWords, isTyping, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, idempotencyKey, fieldVector,
   renderAlarms, unit, norm, angleBetween, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -36,7 +36,7 @@ const magnitude = () => {
   return Number(r.value);
 };
 
-function choose(d, { fromGizmo = false, source = "" } = {}) {
+function choose(d, { fromGizmo = false, source = "", keepPreset = false } = {}) {
   if (!d || !(norm(d) > 0)) return;
   S.chosen = unit(d);
   const [az, el] = toAngles(S.chosen);
@@ -45,7 +45,7 @@ function choose(d, { fromGizmo = false, source = "" } = {}) {
   $("chosen").textContent = `az ${fmt(az, 0)}°, el ${fmt(el, 0)}°  (x ${fmt(S.chosen[0], 2)}, y ${fmt(S.chosen[1], 2)}, z ${fmt(S.chosen[2], 2)})`;
   invalidatePlan(source ? `Direction from ${source}; preview it before Go.` : "");
   // a preset's button shows its direction only while it is the choice (review)
-  if (!source.startsWith("preset") && source !== "the tilt") {
+  if (!keepPreset) {
     for (const o of document.querySelectorAll("[data-preset]")) o.setAttribute("aria-pressed", "false");
   }
   if (!fromGizmo) sceneSend(EP.sceneChoice, { direction: S.chosen });
@@ -321,14 +321,7 @@ function staleTick() {
   const limit = ((S.cfg && S.cfg.safety && S.cfg.safety.stale_telemetry_s) || 0.25) * 1000;
   const stale = !(age <= limit);
   $("telemetry-age").textContent = isFinite(age) ? fmt(age, 0) : "–";
-  // in an alert: rewritten once a second at most, or a screen reader reads it 20 times a
-  // second (review); the age beside the readouts is every tick's
-  const now = performance.now();
-  if (stale !== S.stale || !(now - (S.staleWordsAt || 0) < 1000)) {
-    S.staleWordsAt = now;
-    $("stale-age").textContent = isFinite(age) ? `is ${fmt(age, 0)} ms old`
-      : S.startError ? `not received: the page could not start (${S.startError}); reload it` : "not received yet";
-  }
+  staleWords(S, age, stale);
   if (stale !== S.stale) {
     S.stale = stale;
     $("stale-banner").classList.toggle("hidden", !stale);
@@ -409,7 +402,7 @@ function wire() {
     b.addEventListener("click", () => {
       S.metrics = { presetClickAt: performance.now(), previewAt: null, goClickAt: null, goAnsweredAt: null, firstMotionAt: null };
       if (AXIAL[b.dataset.preset]) S.axial = b.dataset.preset;
-      choose(presetDirection(b.dataset.preset), { source: `preset ${b.textContent.trim()}` });
+      choose(presetDirection(b.dataset.preset), { source: `preset ${b.textContent.trim()}`, keepPreset: true });
       for (const o of document.querySelectorAll("[data-preset]")) o.setAttribute("aria-pressed", String(o === b));
     });
   }
@@ -417,7 +410,7 @@ function wire() {
     b.addEventListener("click", () => {
       S.tiltDeg = Number(b.dataset.tilt);
       for (const o of document.querySelectorAll("[data-tilt]")) o.setAttribute("aria-pressed", String(o === b));
-      choose(presetDirection(S.axial), { source: "the tilt" });
+      choose(presetDirection(S.axial), { source: "the tilt", keepPreset: true });
     });
   }
   const fromInputs = () => choose(fromAngles(Number($("azimuth").value), Number($("elevation").value)), { source: "azimuth/elevation" });

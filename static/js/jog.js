@@ -1,5 +1,5 @@
 // The service jog page.  Joint units: zeta m (shown mm), theta and phi rad (shown deg).
-import { api, EP, DEG, fmt, freshness, requireLogin, logout, stopWithWords, isTyping, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, jointValue,
+import { api, EP, DEG, fmt, freshness, staleWords, requireLogin, logout, stopWithWords, isTyping, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, jointValue,
   renderAlarms, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -278,14 +278,7 @@ function staleTick() {
   const age = S.fresh.ageMs();
   const limit = ((S.cfg && S.cfg.safety && S.cfg.safety.stale_telemetry_s) || 0.25) * 1000;
   const stale = !(age <= limit);
-  // in an alert: rewritten once a second at most, or a screen reader reads it 20 times a
-  // second (review); the age beside the readouts is every tick's
-  const now = performance.now();
-  if (stale !== S.stale || !(now - (S.staleWordsAt || 0) < 1000)) {
-    S.staleWordsAt = now;
-    $("stale-age").textContent = isFinite(age) ? `is ${fmt(age, 0)} ms old`
-      : S.startError ? `not received: the page could not start (${S.startError}); reload it` : "not received yet";
-  }
+  staleWords(S, age, stale);
   if (stale !== S.stale) { S.stale = stale; $("stale-banner").classList.toggle("hidden", !stale); refreshControls(); }
 }
 

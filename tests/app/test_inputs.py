@@ -125,7 +125,6 @@ def test_an_experiments_amplitude_may_be_given_in_si() -> None:
     for joint, si, opt, cli in (("phi", math.radians(3), "--amplitude-deg", 3.0),
                                 ("zeta", 0.005, "--amplitude-mm", 5.0)):  # fmt: skip
         body = ExperimentIn(kind="step", joint=joint, amplitude=si)
-        assert body.amplitude_si == si
         argv = body.argv("suite.toml")
         assert math.isclose(float(argv[argv.index(opt) + 1]), cli, rel_tol=1e-12), argv
         same = ExperimentIn(kind="step", joint=joint, **{opt[2:].replace("-", "_"): cli})

@@ -21,6 +21,13 @@ def sup(suite_cfg) -> Supervisor:
     return Supervisor(FakeTwin(suite_cfg), suite_cfg)
 
 
+def _heard(cfg) -> tuple[Supervisor, list[tuple[str, str]]]:
+    """A supervisor of the fake twin and the (action, result) of each event it audits."""
+    events: list[tuple[str, str]] = []
+    sup = Supervisor(FakeTwin(cfg), cfg, on_event=lambda a, p, r, t: events.append((a, r)))
+    return sup, events
+
+
 def test_non_finite_state_faults_with_words(sup: Supervisor) -> None:
     sup.twin.inject_nan = True
     sup.advance(1)
@@ -38,10 +45,7 @@ def test_non_finite_state_faults_with_words(sup: Supervisor) -> None:
 
 
 def test_a_twin_that_raises_latches_a_fault_no_reset_clears(suite_cfg) -> None:
-    events: list[tuple[str, str]] = []
-    sup = Supervisor(
-        FakeTwin(suite_cfg), suite_cfg, on_event=lambda a, p, r, t: events.append((a, r))
-    )
+    sup, events = _heard(suite_cfg)
     sup.handle("acquire", {"user": "a", "role": "service"})
     sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
     sup.advance(40)
@@ -199,10 +203,7 @@ def test_a_stop_the_twin_cannot_take_is_still_answered_latched_and_a_fault(suite
     """Review: a twin that raised when told to stop made STOP raise (a 500, no audit row,
     no latch).  The latch comes first; the twin is broken from then on (its time stands),
     a fault in words and in the audit; every STOP after it is answered too."""
-    events: list[tuple[str, str]] = []
-    sup = Supervisor(
-        FakeTwin(suite_cfg), suite_cfg, on_event=lambda a, p, r, t: events.append((a, r))
-    )
+    sup, events = _heard(suite_cfg)
     sup.handle("acquire", {"user": "a", "role": "service"})
     sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
     sup.advance(40)
@@ -228,16 +229,14 @@ def test_a_stop_the_twin_cannot_take_is_still_answered_latched_and_a_fault(suite
 
 
 def test_a_shutdown_while_moving_stops_to_standstill_latched(suite_cfg) -> None:
-    events: list[tuple[str, str]] = []
-    sup = Supervisor(
-        FakeTwin(suite_cfg), suite_cfg, on_event=lambda a, p, r, t: events.append((a, r))
-    )
-    assert sup.stop_for_shutdown() is False and not sup.latched  # at rest: nothing
+    sup, events = _heard(suite_cfg)
+    chunk = round(MAX_CHUNK_S / sup.twin.period_s)
+    assert sup.stop_for_shutdown(chunk) is False and not sup.latched  # at rest: nothing
     sup.handle("acquire", {"user": "a", "role": "service"})
     sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
     sup.advance(40)
     assert sup.state()["mode"] == "moving"
-    assert sup.stop_for_shutdown() is True
+    assert sup.stop_for_shutdown(chunk) is True
     s = sup.state()
     assert s["mode"] == "stopped" and s["stop_latched"] and s["lease"] is None, s
     assert sup.last_stop is not None and sup.last_stop["standstill_time_s"] is not None
@@ -254,7 +253,7 @@ def test_a_shutdown_during_a_faults_stop_runs_it_to_standstill(sup) -> None:
     sup._fault("a test fault")
     assert sup.state()["mode"] == "fault" and sup.last_stop is not None
     assert sup.last_stop["standstill_time_s"] is None
-    assert sup.stop_for_shutdown() is True
+    assert sup.stop_for_shutdown(round(MAX_CHUNK_S / sup.twin.period_s)) is True
     assert sup.last_stop["standstill_time_s"] is not None and sup.latched
 
 
@@ -313,7 +312,7 @@ def test_chunks_are_short_while_a_stop_runs(sup: Supervisor, suite_cfg) -> None:
         sup.handle("heartbeat", {"user": "a"})
         # the loop's chunk, 20 ms behind wall time (a loaded machine's catch-up)
         n = chunk_ticks(
-            round(0.02 / period),
+            round(MAX_CHUNK_S / period),
             period,
             1.0,
             (sup.ticks_until_deadline(), sup.ticks_until_stop_check()),
