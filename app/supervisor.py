@@ -221,7 +221,6 @@ class Supervisor:
         self._jogging: tuple[str, str] | None = None
         self._snap: dict[str, Any] = twin.snapshot()
         self.restored = restored
-        self._last_seq: int | None = None
         #: the newest command number of each login that held the lease (the last
         #: SEQ_LOGINS of them): a login taking the lease again goes on from it
         self._seq_of: dict[tuple[str, str], int] = {}
@@ -326,19 +325,26 @@ class Supervisor:
     #: logins whose newest command number is kept (a login past them starts afresh)
     SEQ_LOGINS = 64
 
+    @property
+    def _last_seq(self) -> int | None:
+        """The newest command number the lease's login had accepted, or None: another
+        login numbers afresh, the same login again goes on from its own newest."""
+        cur = self.lease.lease
+        return None if cur is None else self._seq_of.get((cur.holder, cur.login))
+
     def _take_seq(self, seq: int | None) -> None:
         """``seq`` is the newest number of the lease: a command numbered at or below it
         is stale from now on (a target takes its number when it goes to be planned, so
         an older one arriving during the plan is refused, not started in its place)."""
-        if seq is not None:
-            self._last_seq = int(seq) if self._last_seq is None else max(self._last_seq, int(seq))
-            cur = self.lease.lease
-            if cur is not None:
-                key = (cur.holder, cur.login)
-                self._seq_of.pop(key, None)  # to the end: the least recent goes first
-                self._seq_of[key] = self._last_seq
-                while len(self._seq_of) > self.SEQ_LOGINS:
-                    del self._seq_of[next(iter(self._seq_of))]
+        cur = self.lease.lease
+        if seq is None or cur is None:  # a motion command is the lease holder's
+            return
+        last = self._last_seq
+        key = (cur.holder, cur.login)
+        self._seq_of.pop(key, None)  # to the end: the least recent goes first
+        self._seq_of[key] = int(seq) if last is None else max(last, int(seq))
+        while len(self._seq_of) > self.SEQ_LOGINS:
+            del self._seq_of[next(iter(self._seq_of))]
 
     def _supersede(self) -> None:
         """What the machine is told changed: a target still being planned won't start."""
@@ -669,10 +675,9 @@ class Supervisor:
         before = (cur.holder, cur.login) if cur is not None else None
         previous = self.lease.acquire(user, role, takeover, heard, login)
         if before != (user, login):
-            # another login numbers its commands afresh; the same login again goes on
-            # from its own newest (a command of its last lease held up on the way, e.g.
-            # by the audit write, is still older than one already accepted then)
-            self._last_seq = self._seq_of.get((user, login))
+            # the lease's command numbers are now this login's (_last_seq): a command
+            # of its last lease held up on the way (e.g. by the audit write) is still
+            # older than one already accepted then
             self._supersede()
         if previous is not None:
             whom = f"another login of {user}" if previous == user else previous
