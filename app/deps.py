@@ -195,6 +195,7 @@ async def _authenticate(
         for_stop=for_stop,
     )
     request.state.user = user
+    request.state.claims = claims  # GET /auth/me tells the page when its login expires
     if via == "cookie" and csrf and request.method not in SAFE_METHODS:
         if not csrf_ok(request, claims):
             raise ApiError(403, "csrf", f"the {CSRF_HEADER} header is missing or wrong")

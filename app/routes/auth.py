@@ -82,6 +82,12 @@ class SessionOut(BaseModel):
 class MeOut(BaseModel):
     user: str
     role: str
+    expires_in: int = Field(
+        description="seconds until the credential of this request expires (the session "
+        "cookie, or the bearer token); a browser renews its session by logging in again "
+        "(POST /auth/login: the same login goes on, a lease it holds stays held), a script "
+        "its token by POST /auth/refresh"
+    )
 
 
 #: password checks at once: argon2id takes 64 MiB and a core's tens of milliseconds each,
@@ -339,5 +345,6 @@ async def change_password(
 
 
 @router.get("/me", response_model=MeOut, responses=errors(401))
-async def me(user: CurrentUser) -> MeOut:
-    return MeOut(user=user.name, role=user.role)
+async def me(request: Request, user: CurrentUser) -> MeOut:
+    left = float(request.state.claims.get("exp", 0)) - time.time()
+    return MeOut(user=user.name, role=user.role, expires_in=max(0, int(left)))

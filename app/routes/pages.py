@@ -152,8 +152,13 @@ def ui_config(cfg: Any) -> dict[str, Any]:
         },
         "hidden_heartbeat_limit_s": HIDDEN_HEARTBEAT_LIMIT_S,
         "page_alive_limit_s": PAGE_ALIVE_LIMIT_S,
+        "login_warning_s": LOGIN_WARNING_S,
     }
 
+
+# How long before a login expires the pages say so and offer to renew it (assumed: a
+# quarter of an hour, time to bring a move to its end or to type a password).
+LOGIN_WARNING_S = 900.0
 
 # How long the console keeps its lease while its tab is hidden (the page says so).
 HIDDEN_HEARTBEAT_LIMIT_S = 60.0

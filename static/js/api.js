@@ -5,7 +5,7 @@ export const EP = {
   password: API + "/auth/password",  // POST {old_password, new_password}: every login of the user ends
   login: API + "/auth/login",        // POST {username, password} -> HttpOnly cookie + csrf_token
   logout: API + "/auth/logout",
-  me: API + "/auth/me",              // {user, role}
+  me: API + "/auth/me",              // {user, role, expires_in}
   state: API + "/state",
   telemetry: API + "/telemetry",     // WebSocket
   acquire: API + "/control/acquire",
@@ -226,30 +226,144 @@ const LOGIN_ENDED = {
   not_authenticated: "the user no longer exists",
 };
 
+// The two login banners of both pages, in the sticky header before the stale banner:
+// the login's end coming (with the password field that renews it) and the login ended.
+const LOGIN_BANNERS = `
+  <div id="login-ending" class="banner warn hidden" role="alert">
+    Your login ends <span id="login-ending-when">–</span>. From then on this page cannot move anything:
+    your control is given up and any motion comes to a controlled stop.
+    <form id="login-renew" class="renew">
+      <input id="login-renew-user" type="text" autocomplete="username" readonly hidden>
+      <label>To stay logged in, your password <input id="login-renew-password" type="password"
+        autocomplete="current-password" required></label>
+      <button type="submit">Stay logged in</button>
+      <span id="login-renew-msg" class="msg" role="status"></span>
+    </form>
+  </div>
+  <div id="login-ended" class="banner latched hidden" role="alert">
+    Your login no longer stands: <span id="login-ended-why">–</span>. The picture is no longer updated
+    and nothing can be moved from this page. Its STOP is accepted only for a while (not after a log out
+    in this browser: the page then says "STOP NOT CONFIRMED"): <a id="login-again" href="/login">log in again</a>.
+  </div>`;
+
+function mountLoginBanners() {
+  if (document.getElementById("login-ended")) return;
+  const header = document.querySelector("header.top");
+  const tpl = document.createElement("template");
+  tpl.innerHTML = LOGIN_BANNERS;
+  header.insertBefore(tpl.content, document.getElementById("stale-banner"));
+}
+
 function loginEnded(reason) {
   const box = document.getElementById("login-ended");
   if (!box) return;
+  document.getElementById("login-ending").classList.add("hidden");
   document.getElementById("login-ended-why").textContent = LOGIN_ENDED[reason];
   document.getElementById("login-again").href = "/login?next=" + encodeURIComponent(location.pathname);
   box.classList.remove("hidden");
 }
 
-export function startTelemetryWorker(cfg, { onState, holds, onOtherLogin, onRefused = null }) {
+// The login's end, said before it comes: `warnS` before the end (/ui/config
+// login_warning_s) the banner says when, and that control is then lost; the password
+// renews it in place (POST /auth/login in this browser continues the same login, so the
+// lease stays held; the worker then moves the telemetry socket to the new cookie).  Every
+// tab of the browser shares the cookie: a tab that sees its end near asks the server
+// (GET /auth/me, once a minute at most) whether another tab renewed it, and a socket
+// closed as expired is taken for an ended login only when the server confirms it.
+export const LOGIN_WARNING_S = 900;
+function loginClock(me, cfg, worker) {
+  const warnS = cfg && Number.isFinite(cfg.login_warning_s) ? cfg.login_warning_s : LOGIN_WARNING_S;
+  const box = document.getElementById("login-ending");
+  const when = document.getElementById("login-ending-when");
+  const msg = document.getElementById("login-renew-msg");
+  const pw = document.getElementById("login-renew-password");
+  document.getElementById("login-renew-user").value = me.name;
+  let endsAt = Infinity;  // performance.now() of the end (a wall clock step does not move it)
+  let askedAt = -Infinity;
+  let words = "";
+  const learn = (expiresIn) => {
+    if (!Number.isFinite(expiresIn)) return false;
+    const at = performance.now() + 1000 * expiresIn;
+    const later = at > endsAt + 5000;  // renewed (not the same end read again)
+    endsAt = at;
+    return later;
+  };
+  learn(me.expires_in);
+  const renewed = () => {  // this login goes on: the socket moves to the new cookie
+    worker.postMessage({ cmd: "csrf", csrf: csrfToken() });
+    worker.postMessage({ cmd: "reconnect" });
+    box.classList.add("hidden");
+    document.getElementById("login-ended").classList.add("hidden");
+    words = "";
+  };
+  const ask = async () => {
+    askedAt = performance.now();
+    const m = await whoami().catch(() => undefined);
+    if (m && learn(m.expires_in)) renewed();
+    return m;
+  };
+  const tick = () => {
+    const left = (endsAt - performance.now()) / 1000;
+    if (!(left <= warnS)) { box.classList.add("hidden"); return; }
+    if (left <= 0) {  // past its end: said as ended once the server confirms it
+      if (performance.now() - askedAt > 5000) ask().then((m) => { if (m === null) loginEnded("token_expired"); });
+      return;
+    }
+    if (performance.now() - askedAt > 60_000) ask();
+    const end = new Date(Date.now() + 1000 * left).toLocaleTimeString([], { hour: "2-digit", minute: "2-digit" });
+    const min = Math.floor(left / 60);
+    // rewritten when the minute changes, not every second (a screen reader reads it out)
+    const w = min >= 1 ? `in ${min} min (at ${end})` : `in less than a minute (at ${end})`;
+    if (w !== words) { words = w; when.textContent = w; }
+    box.classList.remove("hidden");
+  };
+  document.getElementById("login-renew").addEventListener("submit", async (ev) => {
+    ev.preventDefault();
+    const password = pw.value;
+    pw.value = "";
+    say(msg, "Checking…");
+    try {
+      const r = await api(EP.login, { method: "POST", body: { username: me.name, password } });
+      setCsrf(r.csrf_token);
+      learn(r.expires_in);
+      renewed();
+      say(msg, "");
+    } catch (e) {
+      say(msg, e.status === 401 ? "Wrong password: the login still ends as said." : `Not renewed: ${e.message}`, "err");
+    }
+  });
+  setInterval(tick, 1000);
+  tick();
+  return {
+    // the socket closed as expired or ended: so it is, unless this browser's cookie holds
+    // a login that stands (renewed in another tab)
+    async ended(reason) {
+      const m = await ask();
+      if (!m) loginEnded(reason);
+    },
+  };
+}
+
+export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, onRefused = null }) {
+  mountLoginBanners();
   const worker = new Worker("/static/js/telemetry-worker.js");
+  const clock = loginClock(me, cfg, worker);
   // heartbeats answered, by way and outcome ({ws: n, http: n, ws_refused: n, ...}), and
   // why a heartbeat went over HTTP ({http_unconfirmed, http_down, http_late}), for the
   // browser tests and for anyone looking in the browser's console
   const beats = window.mnsHeartbeats = {};
   const count = (k) => { beats[k] = (beats[k] || 0) + 1; };
+  const sockets = window.mnsSockets = {};  // the socket's events by status ({open: n, ...})
   worker.onmessage = (ev) => {
     const m = ev.data;
+    if (m.type === "ws") sockets[m.status] = (sockets[m.status] || 0) + 1;
     if (m.type === "heartbeat" && m.via) {
       count(m.via + (m.ok ? "" : "_refused"));
       if (m.why) count(`http_${m.why}`);
       if (m.ms != null) beats.ws_answer_ms_max = Math.max(beats.ws_answer_ms_max || 0, m.ms);
     }
     if (m.type === "state") onState(m.state, m.t);
-    else if (m.type === "ws" && m.status === "closed" && m.code === 1008 && LOGIN_ENDED[m.reason]) loginEnded(m.reason);
+    else if (m.type === "ws" && m.status === "closed" && m.code === 1008 && LOGIN_ENDED[m.reason]) clock.ended(m.reason);
     else if (m.type === "heartbeat" && m.status === 409 && holds()) {
       loginLease.other = true;  // the name holds it, not this login: stop claiming it
       worker.postMessage({ cmd: "lease", held: false });

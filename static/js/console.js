@@ -468,6 +468,7 @@ async function main() {
     $("alive-limit").textContent = fmt(S.cfg.page_alive_limit_s, 0);
   }
   S.worker = startTelemetryWorker(S.cfg, {
+    me: S.me,
     onState,
     holds: holdLease,
     onOtherLogin: () => {

@@ -352,6 +352,7 @@ async function main() {
   }
   onJointChange();
   S.worker = startTelemetryWorker(S.cfg, {
+    me: S.me,
     onState,
     holds: () => holdsLease(S.state, S.me),
     onOtherLogin: () => {

@@ -45,11 +45,28 @@ let maxAliveGapHeldMs = 0;  // the same, while the lease is held (where the limi
 
 function post(msg) { self.postMessage(msg); }
 
-function connect() {
+// Open the telemetry socket.  Each socket's handlers act only while it is the current one
+// (`ws`).  A successor (`replace`: the login was renewed, and the current socket's
+// credential expires with the old login) waits in `pending` until it is open, then takes
+// over and the old one is closed: the states go on without a gap that would read as stale.
+let pending = null;
+function connect(replace = false) {
   if (!wsUrl) return;
-  try { ws = new WebSocket(wsUrl); } catch (e) { post({ type: "ws", status: "error", error: String(e) }); retry(); return; }
-  ws.onopen = () => post({ type: "ws", status: "open" });
-  ws.onmessage = (ev) => {
+  let sock;
+  try { sock = new WebSocket(wsUrl); } catch (e) { post({ type: "ws", status: "error", error: String(e) }); if (!replace) retry(); return; }
+  if (replace) { if (pending) pending.close(1000, "replaced"); pending = sock; } else ws = sock;
+  sock.onopen = () => {
+    if (sock === pending) {  // the successor takes over
+      const old = ws;
+      ws = sock; pending = null;
+      // a heartbeat waiting on the old socket is given up: over HTTP until this one answers
+      wsHeartbeat = false; wsWaiting = 0;
+      if (old) old.close(1000, "renewed");
+    }
+    if (sock === ws) post({ type: "ws", status: "open" });
+  };
+  sock.onmessage = (ev) => {
+    if (sock !== ws) return;
     let data;
     try { data = JSON.parse(ev.data); } catch { return; }
     if (data && (data.type === "heartbeat_ack" || data.type === "heartbeat_refused")) {
@@ -67,11 +84,13 @@ function connect() {
     if (data && data.type && data.type !== "state" && !("joints" in data)) { post({ type: "message", data }); return; }
     post({ type: "state", state: data.state || data, t: Date.now() });
   };
-  ws.onclose = (ev) => {
+  sock.onclose = (ev) => {
+    if (sock === pending) { pending = null; post({ type: "ws", status: "replace_failed", code: ev.code }); return; }
+    if (sock !== ws) return;  // a replaced socket: its successor is already there
     post({ type: "ws", status: "closed", code: ev.code, reason: ev.reason });
     ws = null; wsHeartbeat = false; wsWaiting = 0; retry();
   };
-  ws.onerror = () => post({ type: "ws", status: "error" });
+  sock.onerror = () => { if (sock === ws) post({ type: "ws", status: "error" }); };
 }
 
 function retry() {
@@ -137,6 +156,10 @@ self.onmessage = (ev) => {
     if (leaseHeld && !was) beat();
   } else if (m.cmd === "csrf") {
     csrf = m.csrf || "";
+  } else if (m.cmd === "reconnect") {
+    // a socket down now reconnects by itself (on the cookie of the moment); an open one
+    // is replaced by one on the renewed login's cookie
+    if (ws && ws.readyState === WebSocket.OPEN) connect(true);
   } else if (m.cmd === "alive") {
     const t = now();
     if (hiddenSince === null) {

@@ -12,7 +12,7 @@ import jwt
 import pytest
 from conftest import KEY, REPO, USERS, Api, make_settings, password
 
-from app.auth import User, make_token
+from app.auth import User, login_state, make_token
 
 #: the product's stored hashes: argon2id at pwdlib's recommended cost
 PRODUCT_HASH = "$argon2id$v=19$m=65536,t=3,p=4$"
@@ -109,6 +109,20 @@ def test_stop_accepts_a_token_expired_less_than_ten_minutes_ago(shared_api: Api)
     assert r.status_code == 401
 
 
+def test_me_says_when_the_credential_of_the_request_expires(shared_api: Api) -> None:
+    """GET /auth/me answers the seconds left of the credential it was sent with, so a
+    page can say its login's end before it comes (static/js/api.js loginClock)."""
+    c = shared_api.c
+    gen = login_state(shared_api.app.state.db, "cli", "x").gen
+    for lifetime in (900, 120, 3):
+        tok, _ = make_token(KEY, User("cli", "clinician"), "access", lifetime, gen=gen)
+        r = c.get("/api/v1/auth/me", headers={"Authorization": f"Bearer {tok}"})
+        assert r.status_code == 200, r.text
+        assert lifetime - 2 <= r.json()["expires_in"] <= lifetime, (lifetime, r.json())
+    tok, _ = make_token(KEY, User("cli", "clinician"), "access", -1, gen=gen)
+    assert c.get("/api/v1/auth/me", headers={"Authorization": f"Bearer {tok}"}).status_code == 401
+
+
 def test_browser_session_cookie_with_csrf(api: Api) -> None:
     c = api.c
     r = c.post("/api/v1/auth/login", json={"username": "cli", "password": password("cli")})
@@ -117,7 +131,9 @@ def test_browser_session_cookie_with_csrf(api: Api) -> None:
     cookie = r.headers.get_list("set-cookie")
     session = next(h for h in cookie if h.startswith("mns_session="))
     assert "HttpOnly" in session and "SameSite=strict" in session.replace("Strict", "strict")
-    assert c.get("/api/v1/auth/me").json() == {"user": "cli", "role": "clinician"}
+    me = c.get("/api/v1/auth/me").json()
+    assert {k: me[k] for k in ("user", "role")} == {"user": "cli", "role": "clinician"}
+    assert 8 * 3600 - 5 <= me["expires_in"] <= 8 * 3600  # MNS_SESSION_EXPIRE_S
     # a state-changing request with the cookie but without the header: refused
     r = c.post("/api/v1/control/acquire", json={})
     assert r.status_code == 403 and r.json()["detail"]["code"] == "csrf"

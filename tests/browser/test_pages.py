@@ -524,6 +524,57 @@ def test_a_page_whose_login_ends_says_so_and_still_stops(server: Server, login) 
     _ready(server, "clinician")
 
 
+def test_a_login_near_its_end_says_so_and_is_renewed_in_place(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """A session ends after 8 h (MNS_SESSION_EXPIRE_S), mid-procedure perhaps: a quarter
+    of an hour before (/ui/config login_warning_s) the page says when, and what then
+    happens, and takes the password to go on.  The renewal is the same login (the lease
+    stays held, its heartbeats are not refused) and the telemetry moves to the new cookie
+    without going stale.  The page is told that its login ends in 10 min (GET /auth/me
+    answers so until the renewal): the server's part, expires_in, is in tests/app."""
+    page = login("service", "/jog")
+    told: list[int] = []
+    ends_soon = [True]
+
+    def soon(route) -> None:  # type: ignore[no-untyped-def]
+        r = route.fetch()
+        body = r.json()
+        told.append(body["expires_in"])
+        if ends_soon[0]:
+            body["expires_in"] = 600 - 1 * (len(told) - 1)
+        route.fulfill(response=r, json=body)
+
+    page.route("**/api/v1/auth/me", soon)
+    page.reload()
+    page.locator("#mode").filter(has_text="–").wait_for(state="detached", timeout=20_000)
+    page.click("#lease-take")
+    _wait(lambda: (server.state().get("lease") or {}).get("holder") == "service", 5, "the lease")
+    box = page.locator("#login-ending")
+    box.wait_for(state="visible", timeout=5_000)
+    words = box.inner_text()
+    assert "ends in 9 min" in words or "ends in 10 min" in words, words
+    assert "controlled stop" in words
+    shot(page, "jog_login_ending")
+    page.fill("#login-renew-password", "not-the-password")
+    page.click("#login-renew button[type=submit]")
+    page.locator("#login-renew-msg").filter(has_text="Wrong password").wait_for(timeout=10_000)
+    assert box.is_visible()
+    opened = page.evaluate("window.mnsSockets.open")
+    ends_soon[0] = False
+    page.fill("#login-renew-password", server.passwords["service"])
+    page.click("#login-renew button[type=submit]")
+    box.wait_for(state="hidden", timeout=10_000)
+    _wait(lambda: page.evaluate("window.mnsSockets.open") > opened, 5, "a socket on the new cookie")
+    refused = {k: v for k, v in _beats(page).items() if "refused" in k}
+    time.sleep(1.5)  # heartbeats over the new socket, the lease still this login's
+    assert (server.state().get("lease") or {}).get("holder") == "service"
+    assert {k: v for k, v in _beats(page).items() if "refused" in k} == refused
+    assert page.locator("#stale-banner").is_hidden()
+    assert page.locator("#login-ended").is_hidden()
+    assert page.evaluate("window.mnsSockets.closed || 0") == 0  # replaced, never lost
+    assert told and told[0] > 8 * 3600 - 120  # the real session had nearly 8 h
+    page.click("#lease-release")
+
+
 def test_a_stop_says_whether_it_was_accepted_and_retries(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     """Review: a STOP said nothing until its answer came (the server may wait 30 s on a
     silent live loop), a failed one was said once in a line the next render overwrote.
