@@ -344,7 +344,18 @@ function loginClock(me, cfg, worker) {
   };
 }
 
-export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, onRefused = null }) {
+// Why this page's heartbeats stopped while it held the lease (the worker's policy,
+// telemetry-worker.js): the words the page shows, once, when they stop.
+function lapseWords(why, at, cfg) {
+  const when = new Date(at || Date.now()).toLocaleTimeString();
+  const cause = why === "hidden"
+    ? `this page was hidden for more than ${fmt(cfg ? cfg.hidden_heartbeat_limit_s : 60, 0)} s`
+    : `this page did not respond for more than ${fmt(cfg ? cfg.page_alive_limit_s : 3, 0)} s`;
+  return `Control given up at ${when}: ${cause}, so it stopped sending heartbeats, and any motion `
+    + "was brought to a controlled stop. Take control again to go on.";
+}
+
+export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, onRefused = null, onLapse = null }) {
   mountLoginBanners();
   const worker = new Worker("/static/js/telemetry-worker.js");
   const clock = loginClock(me, cfg, worker);
@@ -354,9 +365,18 @@ export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, on
   const beats = window.mnsHeartbeats = {};
   const count = (k) => { beats[k] = (beats[k] || 0) + 1; };
   const sockets = window.mnsSockets = {};  // the socket's events by status ({open: n, ...})
+  let lapsed = false;  // the heartbeats stopped while the lease was held (said once)
   worker.onmessage = (ev) => {
     const m = ev.data;
     if (m.type === "ws") sockets[m.status] = (sockets[m.status] || 0) + 1;
+    if (m.type === "heartbeat" && m.paused) {
+      if (!lapsed && onLapse) onLapse(lapseWords(m.why, m.at, cfg));
+      lapsed = true;
+      return;
+    }
+    if (m.type === "heartbeat" && m.ok) lapsed = false;
+    // the heartbeats of a lapsed lease are refused once they resume: said already
+    if (m.type === "heartbeat" && !m.ok && lapsed) return;
     if (m.type === "heartbeat" && m.via) {
       count(m.via + (m.ok ? "" : "_refused"));
       if (m.why) count(`http_${m.why}`);

@@ -470,6 +470,7 @@ async function main() {
   S.worker = startTelemetryWorker(S.cfg, {
     me: S.me,
     onState,
+    onLapse: (words) => say($("lease-msg"), words, "err"),
     holds: holdLease,
     onOtherLogin: () => {
       say($("lease-msg"), "Another login of yours is in control; take over to move control here.", "err");

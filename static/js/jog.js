@@ -354,6 +354,7 @@ async function main() {
   S.worker = startTelemetryWorker(S.cfg, {
     me: S.me,
     onState,
+    onLapse: (words) => say($("jog-msg"), words, "err"),
     holds: () => holdsLease(S.state, S.me),
     onOtherLogin: () => {
       say($("jog-msg"), "Another login of yours is in control; take over to move control here.", "err");

@@ -101,11 +101,11 @@ function retry() {
 async function beat() {
   if (!leaseHeld) return;
   if (hiddenSince !== null && (now() - hiddenSince) / 1000 > hiddenLimitS) {
-    post({ type: "heartbeat", ok: false, paused: true, why: "hidden" });
+    post({ type: "heartbeat", ok: false, paused: true, why: "hidden", at: Date.now() });
     return;
   }
   if (hiddenSince === null && (now() - lastAlive) / 1000 > pageAliveLimitS) {
-    post({ type: "heartbeat", ok: false, paused: true, why: "page frozen" });
+    post({ type: "heartbeat", ok: false, paused: true, why: "page frozen", at: Date.now() });
     return;
   }
   const open = ws && ws.readyState === WebSocket.OPEN;

@@ -307,6 +307,11 @@ def test_a_frozen_console_page_loses_its_lease(server: Server, login) -> None:  
     s = _wait(lambda: (st := server.state()).get("lease") is None and st, 5, "the lease to lapse")
     assert any("lease of clinician lost" in a for a in s["alarms"]), s["alarms"]
     assert page.locator("#stop").is_enabled()  # and the page runs again
+    # and says why control went, once (the refused heartbeats after it do not hide it)
+    msg = page.locator("#lease-msg")
+    msg.filter(has_text="did not respond for more than 3 s").wait_for(timeout=5_000)
+    time.sleep(1.0)
+    assert "Control given up at" in msg.inner_text() and "controlled stop" in msg.inner_text()
 
 
 def _beats(page) -> dict:  # type: ignore[no-untyped-def]
