@@ -94,7 +94,7 @@ class FaultIn(Strict):
         "database writes (web process and worker) hang for `seconds`; slow_reads: the web "
         "process's database reads hang for `seconds`; drop_telemetry: the server closes "
         "every open telemetry socket (1012) at once; mute_socket_heartbeats: the telemetry "
-        "sockets stay open but answer no heartbeat for `seconds`"
+        "sockets stay open but answer no heartbeat and no STOP for `seconds`"
     )
     seconds: float = Field(default=0.0, ge=0.0, le=MAX_STALL_S, allow_inf_nan=False)
     on: bool = True

@@ -12,23 +12,30 @@ code: ``token_expired``, ``login_ended``, ``not_authenticated``.
 A user has at most ``MAX_SOCKETS_PER_USER`` sockets open, the server ``MAX_SOCKETS``;
 past them a socket is closed 1013 ``busy`` before it is accepted.
 
-The socket takes one message, the operator lease's heartbeat (the console's Web Worker
-sends its heartbeats here once the socket has answered one, and over
-``POST /control/heartbeat`` until then and whenever the socket is down or late):
+The socket takes two messages. The first is the operator lease's heartbeat (the
+console's Web Worker sends its heartbeats here once the socket has answered one, and
+over ``POST /control/heartbeat`` until then and whenever the socket is down or late):
 ``{"type": "heartbeat"}`` (with an optional integer ``"seq"``, echoed in the answer) is
 checked as that POST is (the login, now; the role, operator; the lease, the worker's own
 check) and answered on the socket with ``{"type": "heartbeat_ack", "lease": ...}`` or
 ``{"type": "heartbeat_refused", "status": 409, "detail": {"code", "message"}}``, a
 refusal audited (as ``WS /telemetry heartbeat``, at most one row a second per socket,
 the rest counted in the next, or in a last row when the socket closes) before its answer
-goes out.  One heartbeat per socket is checked at a time; those that arrive meanwhile
-count as one more.  A message of type heartbeat with any other key is refused 422
+goes out. One heartbeat per socket is checked at a time; those that arrive meanwhile
+count as one more. A message of type heartbeat with any other key is refused 422
 ``invalid`` (one such refusal at a time: those arriving while one is answered are
-dropped).  A text of more than 256 characters is no heartbeat.  Nothing else is a
-command: whatever else a client sends (text, bytes, JSON of any shape) is read and
-discarded, so a client cannot fill the server's buffers nor hide its own disconnect; a
-dropped socket ends only that client's stream (and its heartbeats), never a motion by
-itself.
+dropped). The second is STOP, ``{"type": "stop"}`` (with an optional integer ``"seq"``),
+the pages' second way for it beside ``POST /stop``: taken as that POST is (any role, a
+login that expired less than ``stop_grace_s`` ago or ended), executed, answered
+``{"type": "stop_ack", "latched", "time_s", "planned_stopping_time_s", "mode"}`` or
+``{"type": "stop_refused", "status", "detail"}`` with its seq, then audited as ``WS
+/telemetry stop`` (an alarm if the row cannot be written). A STOP that comes while one
+is executed is executed once more after it (the newest seq answered), never dropped; one
+with any other key is refused 422 as a heartbeat's would be. A text of more than 256
+characters is neither. Nothing else is a command: whatever else a client sends (text,
+bytes, JSON of any shape) is read and discarded, so a client cannot fill the server's
+buffers nor hide its own disconnect; a dropped socket ends only that client's stream
+(and its heartbeats), never a motion by itself.
 """
 
 from __future__ import annotations
@@ -60,6 +67,7 @@ from app.deps import (
 )
 from app.errors import ApiError, queue_refusal_row
 from app.routes.models import errors
+from app.routes.stop import raise_unaudited_alarm, stop_words
 
 router = APIRouter(tags=["state"])
 log = logging.getLogger("mns.telemetry")
@@ -144,12 +152,12 @@ async def telemetry(ws: WebSocket) -> None:
 
 
 #: fault injection (``mute_socket_heartbeats``): until this time.monotonic(), the sockets
-#: read heartbeats and answer none, as a stalled socket or proxy would
+#: read heartbeats and STOPs and answer none, as a stalled socket or proxy would
 _muted = {"until": 0.0}
 
 
 def mute_heartbeats(seconds: float) -> None:
-    """Fault injection only: the sockets answer no heartbeat for ``seconds``."""
+    """Fault injection only: the sockets answer no heartbeat and no STOP for ``seconds``."""
     _muted["until"] = time.monotonic() + seconds
 
 
@@ -180,6 +188,8 @@ MAX_SOCKETS = 128
 
 #: the audit trail's name for a heartbeat refused on the socket
 HEARTBEAT_ACTION = "WS /telemetry heartbeat"
+#: the audit trail's name for a STOP sent on the socket (executed or refused)
+STOP_ACTION = "WS /telemetry stop"
 #: a socket's refused heartbeats are audited at most once in this many seconds; the
 #: refusals in between are counted in the next row (a page sends one each 150 ms)
 REFUSAL_ROW_PERIOD_S = 1.0
@@ -200,6 +210,9 @@ class _Socket:
         self.again = False
         self.again_seq: int | None = None
         self.again_heard: float | None = None
+        self.stopping: asyncio.Task | None = None
+        self.stop_again = False
+        self.stop_again_seq: int | None = None
         self.row_at = -math.inf
         self.rows_skipped = 0
         self.last_status = 0  # the latest refusal's status
@@ -220,8 +233,8 @@ class _Socket:
             await asyncio.wait_for(close(), 1.0)
 
     def take(self, text: str) -> None:
-        """A text message: a heartbeat is checked (on a task of its own, so the reader
-        goes on reading and sees the client go); anything else is dropped."""
+        """A text message: a heartbeat or a STOP is checked (on a task of its own, so
+        the reader goes on reading and sees the client go); anything else is dropped."""
         heard = time.monotonic()  # the lease's stamp: when it came, not when it was checked
         if len(text) > MAX_HEARTBEAT_TEXT:
             return
@@ -229,7 +242,8 @@ class _Socket:
             msg = json.loads(text)
         except ValueError:
             return
-        if not isinstance(msg, dict) or msg.get("type") != "heartbeat":
+        kind = msg.get("type") if isinstance(msg, dict) else None
+        if kind not in ("heartbeat", "stop"):
             return
         if time.monotonic() < _muted["until"]:
             return  # fault injection: a socket that stays open and answers nothing
@@ -239,9 +253,11 @@ class _Socket:
             isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq < 2**53
         ):
             bad.append("seq (not an integer from 0 to 2**53)")
-        if bad:  # answered without the loop; one at a time, the rest dropped
+        if kind == "stop" and not bad:
+            self._take_stop(seq)
+        elif bad:  # answered without the loop; one at a time, the rest dropped
             if self.refusing is None or self.refusing.done():
-                self.refusing = asyncio.create_task(self._beat(bad, None))
+                self.refusing = asyncio.create_task(self._beat(bad, None, kind=str(kind)))
         elif self.beating is not None and not self.beating.done():
             # one more once this one is answered, stamped with when the newest came
             self.again, self.again_seq, self.again_heard = True, seq, heard
@@ -254,14 +270,112 @@ class _Socket:
             self.again = False
             await self._beat([], self.again_seq, self.again_heard)
 
-    async def _beat(self, bad: list[str], seq: int | None, heard: float | None = None) -> None:
+    def _take_stop(self, seq: int | None) -> None:
+        """A STOP: executed at once, or, while one is executed, once more after it (STOP
+        is idempotent; the newest seq is answered), never dropped."""
+        if self.stopping is not None and not self.stopping.done():
+            self.stop_again, self.stop_again_seq = True, seq
+        else:
+            self.stopping = asyncio.create_task(self._stops(seq))
+
+    async def _stops(self, seq: int | None) -> None:
+        await self._stop(seq)
+        while self.stop_again:
+            self.stop_again = False
+            await self._stop(self.stop_again_seq)
+
+    async def _stop(self, seq: int | None) -> None:
+        """As ``POST /stop``: any role, a login that expired less than ``stop_grace_s``
+        ago or ended, executed first and audited after (``STOP_ACTION``; an alarm if the
+        row cannot be written); the answer goes out before the row."""
+        app, user = self.ws.app, self.user
+        res: dict[str, Any] | None = None
+        refused: ApiError | None = None
+        try:
+            user, _, _ = await resolve_user(
+                self.settings,
+                app.state.db,
+                self.bearer,
+                self.cookie,
+                leeway_s=self.settings.stop_grace_s,
+                for_stop=True,
+            )
+            res = await call_worker(
+                app.state.worker, "stop", {"user": user.name, "role": user.role}
+            )
+            reply: dict[str, Any] = {"type": "stop_ack", **res}
+        except Exception as exc:  # noqa: BLE001 - every STOP gets an answer
+            if not isinstance(exc, ApiError):
+                log.error("a STOP on the telemetry socket failed", exc_info=exc)
+                exc = ApiError(
+                    500, "internal", f"internal error ({type(exc).__name__}); it is in the log"
+                )
+            reply = {"type": "stop_refused", "status": exc.status, "detail": exc.detail()}
+            refused = exc
+        if seq is not None:
+            reply["seq"] = seq
+        with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError):
+            await self.send(json.dumps(reply, default=str))
+        try:
+            await self._stop_row(user, res, refused)
+        except Exception:  # noqa: BLE001 - the STOP stands whatever the trail does
+            log.exception("a STOP's audit row (telemetry socket) not written")
+
+    async def _stop_row(self, user: User, res: dict[str, Any] | None, exc: ApiError | None) -> None:
+        app = self.ws.app
+        db, when = app.state.db, audit.now_utc()
+        state = app.state.worker.state if app.state.worker else None
+        sim = state.get("time_s") if state else None
+        if exc is not None:  # a refused STOP: one at a time per socket, each on record
+            detail = exc.detail()
+            head = "outcome unknown" if detail.get("outcome_unknown") else "refused"
+
+            def refusal(skipped: dict[str, int]) -> int | None:
+                try:
+                    return audit.append(
+                        db,
+                        user=user.name,
+                        role=user.role,
+                        action=STOP_ACTION,
+                        params=skipped,
+                        status=exc.status,
+                        result=f"{head}: {json.dumps(detail, default=str)}",
+                        sim_time_s=sim,
+                        time_utc=when,
+                    )
+                except audit.AuditFailed:
+                    return None
+
+            await queue_refusal_row(db, refusal, STOP_ACTION, detail)
+            return
+        assert res is not None
+        try:
+            await db.run(
+                audit.append,
+                db,
+                user=user.name,
+                role=user.role,
+                action=STOP_ACTION,
+                params={},
+                status=200,
+                result=stop_words(res),
+                sim_time_s=sim,
+                time_utc=when,
+                defer_on_failure=True,
+            )
+        except audit.AuditFailed:
+            raise_unaudited_alarm(app.state.worker, user.name)
+
+    async def _beat(
+        self, bad: list[str], seq: int | None, heard: float | None = None, kind: str = "heartbeat"
+    ) -> None:
         user = self.user
         try:
             if bad:
                 raise ApiError(
                     422,
                     "invalid",
-                    'a heartbeat is {"type": "heartbeat"} with at most an integer "seq"; '
+                    f'a {kind} is {{"type": "{kind}"}} with at most an integer "seq"; '
                     f"it had {', '.join(bad)[:100]}",
                 )
             user, _, _ = await resolve_user(
@@ -279,16 +393,20 @@ class _Socket:
                     500, "internal", f"internal error ({type(exc).__name__}); it is in the log"
                 )
             try:
-                await self._audit(exc, bad, user)
+                await self._audit(
+                    exc, bad, user, HEARTBEAT_ACTION if kind == "heartbeat" else STOP_ACTION
+                )
             except Exception:  # noqa: BLE001 - the answer goes out whatever the trail does
                 log.exception("a refused heartbeat's audit row not written")
-            reply = {"type": "heartbeat_refused", "status": exc.status, "detail": exc.detail()}
+            reply = {"type": f"{kind}_refused", "status": exc.status, "detail": exc.detail()}
         if seq is not None:
             reply["seq"] = seq
         with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError):
             await self.send(json.dumps(reply, default=str))
 
-    async def _audit(self, exc: ApiError | None, bad: list[str], user: User) -> None:
+    async def _audit(
+        self, exc: ApiError | None, bad: list[str], user: User, action: str = HEARTBEAT_ACTION
+    ) -> None:
         """A refusal's row (``exc``; ``user`` as this heartbeat's check found them), or
         with ``None`` (the socket closing) a row that counts the refusals not audited
         since the last one, if any."""
@@ -323,7 +441,7 @@ class _Socket:
                     db,
                     user=user.name,
                     role=user.role,
-                    action=HEARTBEAT_ACTION,
+                    action=action,
                     params={**params, **skipped},
                     status=status,
                     result=result,
@@ -333,10 +451,10 @@ class _Socket:
                 return None
 
         count = carried + (exc is not None)
-        await queue_refusal_row(db, write, HEARTBEAT_ACTION, detail, count=count)
+        await queue_refusal_row(db, write, action, detail, count=count)
 
     async def close(self) -> None:
-        for task in (self.beating, self.refusing):
+        for task in (self.beating, self.refusing, self.stopping):
             if task is not None:
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError, Exception):

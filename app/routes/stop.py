@@ -55,14 +55,11 @@ async def stop(user: StopUser, worker: Live, au: Audit) -> Any:
     """Executed first, audited after: a STOP is never refused because the audit trail
     cannot be written (docs/reliability.md); ``audited`` says whether it was."""
     res = await call_worker(worker, "stop", {"user": user.name, "role": user.role})
-    words = f"STOP latched; planned stopping time {res['planned_stopping_time_s']:.3f} s"
-    writing = asyncio.ensure_future(au.ok({}, words, required=False, defer=True))
+    writing = asyncio.ensure_future(au.ok({}, stop_words(res), required=False, defer=True))
 
     def late(f: asyncio.Future) -> None:  # the row, once the disk answered
         if not f.cancelled() and f.exception() is None and f.result() is None:
-            alarm = asyncio.ensure_future(_unaudited_alarm(worker, user.name))
-            _ALARMS.add(alarm)
-            alarm.add_done_callback(_ALARMS.discard)
+            raise_unaudited_alarm(worker, user.name)
 
     # the answer waits for the row a while, not for a disk that hangs
     done, row = await within(writing, STOP_AUDIT_WAIT_S, late)
@@ -78,6 +75,18 @@ async def stop(user: StopUser, worker: Live, au: Audit) -> Any:
         au.response.headers["X-Audit-Failed"] = "true"
         await _unaudited_alarm(worker, user.name)
     return {**res, "audited": row is not None}
+
+
+def stop_words(res: dict[str, Any]) -> str:
+    """An executed STOP's audit result."""
+    return f"STOP latched; planned stopping time {res['planned_stopping_time_s']:.3f} s"
+
+
+def raise_unaudited_alarm(worker: Live, name: str) -> None:
+    """The alarm of a STOP executed but not on record, raised on a task of its own."""
+    alarm = asyncio.ensure_future(_unaudited_alarm(worker, name))
+    _ALARMS.add(alarm)
+    alarm.add_done_callback(_ALARMS.discard)
 
 
 async def _unaudited_alarm(worker: Live, name: str) -> None:

@@ -141,32 +141,69 @@ function stopWords(e) {
   return (e && e.message) || String(e);
 }
 
+// The STOP also goes over the telemetry socket (the page's Web Worker holds it), at the
+// same time as the first POST: the first of the two answers confirms it, and the POST
+// is not sent again once the socket has confirmed it.
 export async function stopWithWords() {
   const run = ++stopRun;
   const el = document.getElementById("stop-msg");
   const now = () => new Date().toLocaleTimeString();
   const show = (text, kind) => { if (el && run === stopRun) say(el, text, kind); };
   show(`STOP sent at ${now()}…`, "err");
+  let confirmed = null;
+  const accepted = (r, way) => {
+    if (confirmed) return;
+    confirmed = r;
+    show(`STOP accepted at ${now()}${way}: at rest within ${fmt(r && r.planned_stopping_time_s, 2)} s.`, "err");
+  };
+  const socket = stopOverSocket(STOP_TRY_MS).then((r) => { if (r) accepted(r, " (over the telemetry socket)"); return r; });
   let last = null;
-  for (let k = 1; k <= STOP_TRIES; k++) {
+  for (let k = 1; k <= STOP_TRIES && !confirmed; k++) {
     const ctl = new AbortController();
     const timer = setTimeout(() => ctl.abort(), STOP_TRY_MS);
     try {
       const r = await sendStop(ctl.signal);
-      show(`STOP accepted at ${now()}: at rest within ${fmt(r && r.planned_stopping_time_s, 2)} s.`, "err");
+      accepted(r, "");
       return r;
     } catch (e) {
       last = e;
       const passing = (e && e.name === "AbortError") || !e.status || e.status >= 500 || e.status === 429;
       if (!passing) break;
-      if (k < STOP_TRIES) show(`STOP not confirmed (${stopWords(e)}): sending it again (${k + 1} of ${STOP_TRIES})…`, "err");
+      if (k < STOP_TRIES && !confirmed) show(`STOP not confirmed (${stopWords(e)}): sending it again (${k + 1} of ${STOP_TRIES})…`, "err");
     } finally {
       clearTimeout(timer);
     }
   }
+  const r = confirmed || await socket;  // the socket's answer may still be on its way
+  if (r) return r;
   show(`STOP NOT CONFIRMED (${stopWords(last)}). Stop the machine another way: from another console, `
     + "or with the emergency stop at the table.", "stop-failed");
   throw last;
+}
+
+// STOP over the telemetry socket: resolves with its answer, or null (no page worker, no
+// socket open, refused, or no answer within `ms`).  The server executes a STOP that
+// comes while one is executed once more after it and answers the newest seq: an answer
+// settles every STOP sent before it.
+let telemetryWorker = null;
+let stopSeq = 0;
+const stopWaiters = new Map();
+function stopOverSocket(ms) {
+  if (!telemetryWorker) return Promise.resolve(null);
+  const seq = ++stopSeq;
+  return new Promise((resolve) => {
+    const timer = setTimeout(() => { stopWaiters.delete(seq); resolve(null); }, ms);
+    stopWaiters.set(seq, (answer) => { clearTimeout(timer); resolve(answer); });
+    telemetryWorker.postMessage({ cmd: "stop", seq });
+  });
+}
+
+function stopAnswered(m) {
+  for (const [seq, settle] of [...stopWaiters]) {
+    if (m.why ? seq !== m.seq : seq > m.seq) continue;  // "no socket": that STOP only
+    stopWaiters.delete(seq);
+    settle(m.ok ? m.answer : null);
+  }
 }
 
 // The stale banner's words (in an alert): rewritten once a second at most, or when the
@@ -357,7 +394,7 @@ function lapseWords(why, at, cfg) {
 
 export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, onRefused = null, onLapse = null }) {
   mountLoginBanners();
-  const worker = new Worker("/static/js/telemetry-worker.js");
+  const worker = telemetryWorker = new Worker("/static/js/telemetry-worker.js");
   const clock = loginClock(me, cfg, worker);
   // heartbeats answered, by way and outcome ({ws: n, http: n, ws_refused: n, ...}), and
   // why a heartbeat went over HTTP ({http_unconfirmed, http_down, http_late}), for the
@@ -369,6 +406,7 @@ export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, on
   worker.onmessage = (ev) => {
     const m = ev.data;
     if (m.type === "ws") sockets[m.status] = (sockets[m.status] || 0) + 1;
+    if (m.type === "stop") { stopAnswered(m); return; }
     if (m.type === "heartbeat" && m.paused) {
       if (!lapsed && onLapse) onLapse(lapseWords(m.why, m.at, cfg));
       lapsed = true;

@@ -15,6 +15,10 @@
 // unanswered for LATE_MS ("late": then at once, and at every period while it waits), so
 // a socket that dies or stalls costs 80 ms before the heartbeats go over HTTP (the lease
 // lapses after 0.5 s).  An unanswered socket heartbeat is given up after 1 s.
+//
+// A STOP pressed on the page also goes on the socket ({cmd: "stop", seq}: `{"type":
+// "stop", "seq": n}`), beside its POST /stop, and its answer comes back as
+// {type: "stop", ok, seq, answer}: two ways, so a STOP gets through when one is held up.
 "use strict";
 
 let ws = null;
@@ -66,9 +70,14 @@ function connect(replace = false) {
     if (sock === ws) post({ type: "ws", status: "open" });
   };
   sock.onmessage = (ev) => {
-    if (sock !== ws) return;
     let data;
     try { data = JSON.parse(ev.data); } catch { return; }
+    // a STOP's answer counts from whichever socket it went on (one being replaced too)
+    if (data && (data.type === "stop_ack" || data.type === "stop_refused")) {
+      post({ type: "stop", ok: data.type === "stop_ack", seq: data.seq, answer: data });
+      return;
+    }
+    if (sock !== ws) return;
     if (data && (data.type === "heartbeat_ack" || data.type === "heartbeat_refused")) {
       const ok = data.type === "heartbeat_ack";
       let ms = null;  // null: the answer to one given up on
@@ -171,6 +180,10 @@ self.onmessage = (ev) => {
   } else if (m.cmd === "visibility") {
     hiddenSince = m.hidden ? now() : null;
     lastAlive = now();  // the page's thread just ran
+  } else if (m.cmd === "stop") {
+    // STOP's second way, beside the page's POST /stop: on the socket if it is open
+    if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify({ type: "stop", seq: m.seq }));
+    else post({ type: "stop", ok: false, seq: m.seq, why: "no socket" });
   } else if (m.cmd === "send" && ws && ws.readyState === WebSocket.OPEN) {
     ws.send(JSON.stringify(m.data));
   }

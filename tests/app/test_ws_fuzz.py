@@ -1,8 +1,8 @@
 """Hypothesis on ``WS /api/v1/telemetry``: arbitrary text, bytes and JSON sent by an
-authenticated client to a real server (fake twin).  The socket's one command is the
-lease's heartbeat, ``{"type": "heartbeat"}`` with at most an integer ``seq``: a message
-of that type with anything more is refused on the socket (422), and whatever else
-arrives is discarded.
+authenticated client to a real server (fake twin).  The socket's commands are the
+lease's heartbeat, ``{"type": "heartbeat"}`` with at most an integer ``seq``, and STOP
+(the same form; never sent here, it would stop): a message of either type with anything
+more is refused on the socket (422), and whatever else arrives is discarded.
 So no message may be an error on the server, end the stream, or change the machine (no
 command accepted but a heartbeat: mode, lease, target stay as they were, and the audit
 trail has nothing but the lease's own rows and refused heartbeats).
@@ -20,7 +20,7 @@ import time
 import httpx
 import pytest
 from conftest import Server, make_settings, password, seed_users
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from websockets.sync.client import connect
 
@@ -84,22 +84,26 @@ def _audit_top(srv, tokens) -> tuple[int, dict]:
     return row["id"], row
 
 
-def _heartbeat_kind(msg: str | bytes) -> str | None:
-    """What the server takes ``msg`` for (app/routes/state.py): "exact", a heartbeat
-    (its type, and at most an integer seq from 0 to 2**53); "more", a heartbeat it
-    refuses (other keys, another seq); None, no heartbeat (bytes, over 256 characters,
-    not a JSON object of that type)."""
+def _command_kind(msg: str | bytes) -> tuple[str, str] | None:
+    """What the server takes ``msg`` for (app/routes/state.py): (type, "exact"), a
+    heartbeat or a STOP (its type, and at most an integer seq from 0 to 2**53); (type,
+    "more"), one it refuses (other keys, another seq); None, neither (bytes, over 256
+    characters, not a JSON object of either type)."""
     if not isinstance(msg, str) or len(msg) > 256:
         return None
     try:
         data = json.loads(msg)
     except ValueError:
         return None
-    if not isinstance(data, dict) or data.get("type") != "heartbeat":
+    if not isinstance(data, dict) or data.get("type") not in ("heartbeat", "stop"):
         return None
     seq = data.get("seq", 0)
     seq_ok = isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq < 2**53
-    return "exact" if set(data) <= {"type", "seq"} and seq_ok else "more"
+    return str(data["type"]), "exact" if set(data) <= {"type", "seq"} and seq_ok else "more"
+
+
+#: the socket's answers to commands (the rest of what it sends is states)
+ANSWERS = ("heartbeat_ack", "heartbeat_refused", "stop_ack", "stop_refused")
 
 
 def test_arbitrary_messages_are_discarded(ws_server, tokens) -> None:
@@ -121,12 +125,14 @@ def test_arbitrary_messages_are_discarded(ws_server, tokens) -> None:
         )
         @given(msg=messages)
         def send_one(msg) -> None:
+            kind = _command_kind(msg)
+            # a real STOP would stop: that is the point of tests/app/test_ws_heartbeat.py
+            assume(kind != ("stop", "exact"))
             ws.send(msg)
             s = json.loads(ws.recv(timeout=10))  # the stream goes on
-            kind = _heartbeat_kind(msg)
             if kind:
-                sent[kind] += 1
-            while s.get("type") in ("heartbeat_ack", "heartbeat_refused"):
+                sent[kind[1]] += 1
+            while s.get("type") in ANSWERS:
                 answers.append(s)  # to this or an earlier message: they answer as they go
                 s = json.loads(ws.recv(timeout=10))
             assert s["mode"] == first["mode"] and s["target"] is None
@@ -141,13 +147,14 @@ def test_arbitrary_messages_are_discarded(ws_server, tokens) -> None:
         t_end = time.monotonic() + 1.0
         while time.monotonic() < t_end:
             s = json.loads(ws.recv(timeout=10))
-            if s.get("type") in ("heartbeat_ack", "heartbeat_refused"):
+            if s.get("type") in ANSWERS:
                 answers.append(s)
             else:
                 assert s["mode"] == first["mode"] and not s["stop_latched"]
-    # a heartbeat with more than its type is refused 422 (those that come while one is
-    # being refused are not answered), an exact one acknowledged (or refused 409 once the
-    # lease lapsed between examples); nothing else is answered
+    # a heartbeat or STOP with more than its type is refused 422 (those that come while
+    # one is being refused are not answered), an exact heartbeat acknowledged (or refused
+    # 409 once the lease lapsed between examples); nothing else is answered
+    assert not [a for a in answers if a["type"] == "stop_ack"], answers
     status = collections.Counter(a.get("status", 200) for a in answers)
     assert set(status) <= {200, 409, 422}, answers
     assert min(1, sent["more"]) <= status[422] <= sent["more"], (status, sent)
@@ -166,6 +173,8 @@ def test_arbitrary_messages_are_discarded(ws_server, tokens) -> None:
         "POST /control/heartbeat",
         "WS /telemetry heartbeat",
     }
+    # and the STOPs refused for their keys
+    new = [r for r in new if not (r["action"] == "WS /telemetry stop" and r["status"] == 422)]
     assert all(r["action"] in ours for r in new), [r for r in new if r["action"] not in ours]
     log = ws_server.log.read_text()
     assert "Traceback" not in log and "Exception in ASGI" not in log, log[-3000:]

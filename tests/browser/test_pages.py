@@ -585,9 +585,12 @@ def test_a_stop_says_whether_it_was_accepted_and_retries(server: Server, login) 
     silent live loop), a failed one was said once in a line the next render overwrote.
     Now: "STOP sent" at once beside the button, each try bounded, sent again on a failure
     that may pass, "STOP NOT CONFIRMED" with what to do when none got through; Space is
-    STOP on the jog page too, as on the console."""
+    STOP on the jog page too, as on the console.  The STOP goes over the telemetry socket
+    as well: with POST /stop refused it is accepted that way; only when the socket does
+    not answer either is it not confirmed."""
     page = login("service", "/jog")
     page.locator("#mode").filter(has_text="–").wait_for(state="detached", timeout=20_000)
+    _wait(lambda: page.evaluate("window.mnsSockets.open >= 1"), 10, "the telemetry socket")
     tries: list[str] = []
 
     def refuse(route) -> None:  # type: ignore[no-untyped-def]
@@ -597,9 +600,27 @@ def test_a_stop_says_whether_it_was_accepted_and_retries(server: Server, login) 
     page.route("**/api/v1/stop", refuse)
     page.click("#stop")
     msg = page.locator("#stop-msg")
-    page.locator("#stop-msg.stop-failed").wait_for(timeout=20_000)  # (has_text ignores case)
+    msg.filter(has_text="over the telemetry socket").wait_for(timeout=10_000)
+    assert "STOP accepted" in msg.inner_text(), msg.inner_text()
+    _state_when(server, lambda s: bool(s.get("stop_latched")), "the socket's latched stop")
+    assert 1 <= len(tries) <= 2, tries  # not sent again once the socket confirmed it
+    _ready(server, "service")
+    tries.clear()
+
+    def mute(seconds: float) -> None:  # the socket stays open and answers nothing
+        with server.api("admin") as c:
+            body = {"fault": "mute_socket_heartbeats", "seconds": seconds}
+            assert c.post("/control/fault-injection", json=body).status_code == 200
+
+    mute(5.0)  # the socket's STOP waits 3 s (STOP_TRY_MS), the three POSTs fail at once
+    try:
+        page.click("#stop")
+        page.locator("#stop-msg.stop-failed").wait_for(timeout=20_000)  # (has_text ignores case)
+    finally:
+        mute(0.001)
     assert "STOP NOT CONFIRMED" in msg.inner_text() and "emergency stop" in msg.inner_text()
     assert len(tries) == 3, tries  # STOP_TRIES
+    assert not server.state().get("stop_latched")
     page.unroute("**/api/v1/stop")
     page.evaluate("document.activeElement && document.activeElement.blur()")  # no field
     with page.expect_response(lambda r: r.url.endswith("/api/v1/stop")) as stop:
