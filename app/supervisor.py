@@ -906,7 +906,15 @@ class Supervisor:
 
     def cmd_stop(self, user: str, role: str = "") -> dict[str, Any]:
         reason = f"STOP by {user}"
-        planned = self._begin_stop(reason, category=2)
+        if self.latched and self.last_stop is not None:
+            # latched already (a STOP, a fault): the stop under way stands (the twin keeps
+            # it) and so does its record; a second copy of one press (the pages send it
+            # both ways) or a later press must not restart its timing, nor turn a fault's
+            # category 1 stop into a category 2 one on record
+            at_rest = self.last_stop["standstill_time_s"] is not None
+            planned = 0.0 if at_rest else self._stopping_bound()
+        else:
+            planned = self._begin_stop(reason, category=2)
         if reason not in self.alarms:
             self.alarms.append(reason)
         return {

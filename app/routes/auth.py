@@ -70,6 +70,13 @@ class TokenOut(BaseModel):
 class LoginIn(Strict):
     username: str = Field(min_length=1, max_length=64)
     password: str = Field(min_length=1, max_length=1024)
+    continue_login: bool = Field(
+        default=False,
+        description="renew this browser's login (the pages' \"stay logged in\"): go on "
+        "with the login of its session cookie, or be refused (409 login_not_continued; "
+        "503 storage_unavailable when the server cannot tell) and change nothing, never "
+        "start a new login, which would lose a lease the old one holds",
+    )
 
 
 class SessionOut(BaseModel):
@@ -77,6 +84,11 @@ class SessionOut(BaseModel):
     role: str
     csrf_token: str = Field(description="send it back in X-CSRF-Token on POST/PUT/DELETE")
     expires_in: int = Field(description="lifetime of the session, s")
+    continued: bool = Field(
+        default=False,
+        description="true: the login of this browser's session cookie goes on (a lease "
+        "it holds stays held); false: a new login",
+    )
 
 
 class MeOut(BaseModel):
@@ -225,7 +237,7 @@ def _same_browser_login(request: Request, settings: Any, name: str, gen: str) ->
     return str(sid) if same and sid else None
 
 
-@router.post("/login", response_model=SessionOut, responses=errors(401, 429))
+@router.post("/login", response_model=SessionOut, responses=errors(401, 409, 429, 503))
 async def login(
     request: Request, body: LoginIn, response: Response, db: Db, settings: AppSettings, au: Audit
 ) -> SessionOut:
@@ -235,13 +247,28 @@ async def login(
     request.state.user = user
     csrf = secrets.token_urlsafe(24)
     sid = _same_browser_login(request, settings, user.name, gen)
+    unknown = False
     if sid is not None:
         try:
             state = await db.read(auth.login_state, db, user.name, sid, wait_s=USER_READ_WAIT_S)
         except (sqlite3.Error, TimeoutError):
-            state = None  # cannot tell whether it was logged out: a new login
+            state, unknown = None, True  # cannot tell whether it was logged out: a new login
         if state is None or state.ended:
             sid = None  # a login that was logged out is not taken up again
+    if body.continue_login and sid is None:
+        if unknown:
+            raise ApiError(
+                503,
+                "storage_unavailable",
+                "the user database cannot tell whether this browser's login still stands; "
+                "try again (nothing was changed)",
+            )
+        raise ApiError(
+            409,
+            "login_not_continued",
+            f"this browser has no login of {user.name} that still stands to go on with; "
+            "log in again (a lease the old login held is lost)",
+        )
     tok, exp = auth.make_token(
         settings.signing_key(), user, "session", settings.session_expire_s, csrf, sid=sid, gen=gen
     )
@@ -251,7 +278,9 @@ async def login(
     response.set_cookie(SESSION_COOKIE, tok, max_age=max_age, httponly=True, **common)  # type: ignore[arg-type]
     response.set_cookie(CSRF_COOKIE, csrf, max_age=max_age, httponly=False, **common)  # type: ignore[arg-type]
     await au.ok({"username": user.name}, "session opened")
-    return SessionOut(user=user.name, role=user.role, csrf_token=csrf, expires_in=exp)
+    return SessionOut(
+        user=user.name, role=user.role, csrf_token=csrf, expires_in=exp, continued=sid is not None
+    )
 
 
 @router.post("/logout", status_code=204, responses=errors(503))

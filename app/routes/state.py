@@ -26,16 +26,18 @@ count as one more. A message of type heartbeat with any other key is refused 422
 ``invalid`` (one such refusal at a time: those arriving while one is answered are
 dropped). The second is STOP, ``{"type": "stop"}`` (with an optional integer ``"seq"``),
 the pages' second way for it beside ``POST /stop``: taken as that POST is (any role, a
-login that expired less than ``stop_grace_s`` ago or ended), executed, answered
+login ended a moment ago: the socket closes within about 2 s of it), executed, answered
 ``{"type": "stop_ack", "latched", "time_s", "planned_stopping_time_s", "mode"}`` or
 ``{"type": "stop_refused", "status", "detail"}`` with its seq, then audited as ``WS
 /telemetry stop`` (an alarm if the row cannot be written). A STOP that comes while one
-is executed is executed once more after it (the newest seq answered), never dropped; one
-with any other key is refused 422 as a heartbeat's would be. A text of more than 256
-characters is neither. Nothing else is a command: whatever else a client sends (text,
-bytes, JSON of any shape) is read and discarded, so a client cannot fill the server's
-buffers nor hide its own disconnect; a dropped socket ends only that client's stream
-(and its heartbeats), never a motion by itself.
+is executed is executed once more after it (the newest seq answered), never dropped (nor
+cancelled by the socket's close, nor held up by the previous one's audit row); one with
+any other key is refused 422 as a heartbeat's would be, and refusals are audited as a
+heartbeat's are, on a count of their own. A text of more than 256 characters is neither.
+Nothing else is a command: whatever else a client sends (text, bytes, JSON of any shape)
+is read and discarded, so a client cannot fill the server's buffers nor hide its own
+disconnect; a dropped socket ends only that client's stream (and its heartbeats), never
+a motion by itself.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ import json
 import logging
 import math
 import time
+from dataclasses import dataclass
 from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
@@ -197,6 +200,30 @@ REFUSAL_ROW_PERIOD_S = 1.0
 MAX_HEARTBEAT_TEXT = 256
 
 
+@dataclass
+class _Refusals:
+    """One kind of refusal on a socket: when its last row was written, how many since."""
+
+    row_at: float = -math.inf
+    skipped: int = 0
+    last_status: int = 0  # the latest refusal's status
+
+
+#: STOPs taken on the sockets and their audit rows, still running: kept here, not by their
+#: socket, so that a socket that closes cancels neither (a STOP taken is executed,
+#: answered while its socket lasts, and on record)
+_STOPS: set[asyncio.Future] = set()
+#: how long a STOP's answer may wait for the socket's send lock (a client that reads
+#: nothing holds it), s
+SEND_WAIT_S = 1.0
+
+
+def _keep(fut: asyncio.Future) -> asyncio.Future:
+    _STOPS.add(fut)
+    fut.add_done_callback(_STOPS.discard)
+    return fut
+
+
 class _Socket:
     """One telemetry socket: its login, its sends one at a time (the states and the
     heartbeats' answers come from two tasks), and its heartbeats."""
@@ -210,12 +237,11 @@ class _Socket:
         self.again = False
         self.again_seq: int | None = None
         self.again_heard: float | None = None
-        self.stopping: asyncio.Task | None = None
+        self.stopping: asyncio.Future | None = None
         self.stop_again = False
         self.stop_again_seq: int | None = None
-        self.row_at = -math.inf
-        self.rows_skipped = 0
-        self.last_status = 0  # the latest refusal's status
+        #: per audit action (heartbeat, stop): the refusals' rows, one a second at most
+        self.refusals = {HEARTBEAT_ACTION: _Refusals(), STOP_ACTION: _Refusals()}
 
     async def send(self, text: str) -> None:
         async with self.send_lock:
@@ -272,11 +298,12 @@ class _Socket:
 
     def _take_stop(self, seq: int | None) -> None:
         """A STOP: executed at once, or, while one is executed, once more after it (STOP
-        is idempotent; the newest seq is answered), never dropped."""
+        is idempotent; the newest seq is answered), never dropped.  The task is not the
+        socket's: a socket that closes does not cancel it (``_STOPS``)."""
         if self.stopping is not None and not self.stopping.done():
             self.stop_again, self.stop_again_seq = True, seq
         else:
-            self.stopping = asyncio.create_task(self._stops(seq))
+            self.stopping = _keep(asyncio.ensure_future(self._stops(seq)))
 
     async def _stops(self, seq: int | None) -> None:
         await self._stop(seq)
@@ -285,9 +312,11 @@ class _Socket:
             await self._stop(self.stop_again_seq)
 
     async def _stop(self, seq: int | None) -> None:
-        """As ``POST /stop``: any role, a login that expired less than ``stop_grace_s``
-        ago or ended, executed first and audited after (``STOP_ACTION``; an alarm if the
-        row cannot be written); the answer goes out before the row."""
+        """As ``POST /stop``: any role, an ended login too, executed first and audited
+        after (``STOP_ACTION``; an alarm if the row cannot be written).  The answer goes
+        out first, within ``SEND_WAIT_S`` (a client that reads nothing does not hold the
+        next STOP up); the row is written on a task of its own, so neither a slow disk
+        nor the socket's end holds up the next STOP or loses the row."""
         app, user = self.ws.app, self.user
         res: dict[str, Any] | None = None
         refused: ApiError | None = None
@@ -312,43 +341,19 @@ class _Socket:
                 )
             reply = {"type": "stop_refused", "status": exc.status, "detail": exc.detail()}
             refused = exc
+        if res is not None:
+            _keep(asyncio.ensure_future(self._stop_row(user, res, audit.now_utc())))
+        elif refused is not None:  # as a refused heartbeat's: one row a second at most
+            _keep(asyncio.ensure_future(self._audit(refused, [], user, STOP_ACTION)))
         if seq is not None:
             reply["seq"] = seq
-        with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError):
-            await self.send(json.dumps(reply, default=str))
-        try:
-            await self._stop_row(user, res, refused)
-        except Exception:  # noqa: BLE001 - the STOP stands whatever the trail does
-            log.exception("a STOP's audit row (telemetry socket) not written")
+        with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError, TimeoutError):
+            await asyncio.wait_for(self.send(json.dumps(reply, default=str)), SEND_WAIT_S)
 
-    async def _stop_row(self, user: User, res: dict[str, Any] | None, exc: ApiError | None) -> None:
+    async def _stop_row(self, user: User, res: dict[str, Any], when: str) -> None:
+        """An executed STOP's row (its time ``when``); an alarm if it cannot be written."""
         app = self.ws.app
-        db, when = app.state.db, audit.now_utc()
-        state = app.state.worker.state if app.state.worker else None
-        sim = state.get("time_s") if state else None
-        if exc is not None:  # a refused STOP: one at a time per socket, each on record
-            detail = exc.detail()
-            head = "outcome unknown" if detail.get("outcome_unknown") else "refused"
-
-            def refusal(skipped: dict[str, int]) -> int | None:
-                try:
-                    return audit.append(
-                        db,
-                        user=user.name,
-                        role=user.role,
-                        action=STOP_ACTION,
-                        params=skipped,
-                        status=exc.status,
-                        result=f"{head}: {json.dumps(detail, default=str)}",
-                        sim_time_s=sim,
-                        time_utc=when,
-                    )
-                except audit.AuditFailed:
-                    return None
-
-            await queue_refusal_row(db, refusal, STOP_ACTION, detail)
-            return
-        assert res is not None
+        db = app.state.db
         try:
             await db.run(
                 audit.append,
@@ -359,11 +364,14 @@ class _Socket:
                 params={},
                 status=200,
                 result=stop_words(res),
-                sim_time_s=sim,
+                sim_time_s=res.get("time_s"),
                 time_utc=when,
                 defer_on_failure=True,
             )
         except audit.AuditFailed:
+            raise_unaudited_alarm(app.state.worker, user.name)
+        except Exception:  # noqa: BLE001 - the STOP stands whatever the trail does
+            log.exception("a STOP's audit row (telemetry socket) not written")
             raise_unaudited_alarm(app.state.worker, user.name)
 
     async def _beat(
@@ -411,25 +419,27 @@ class _Socket:
         with ``None`` (the socket closing) a row that counts the refusals not audited
         since the last one, if any."""
         now = time.monotonic()
-        if exc is not None and now - self.row_at < REFUSAL_ROW_PERIOD_S:
-            self.rows_skipped += 1
-            self.last_status = exc.status
+        rec = self.refusals[action]
+        what = "heartbeats" if action == HEARTBEAT_ACTION else "stops"
+        if exc is not None and now - rec.row_at < REFUSAL_ROW_PERIOD_S:
+            rec.skipped += 1
+            rec.last_status = exc.status
             return
-        if exc is None and not self.rows_skipped:
+        if exc is None and not rec.skipped:
             return
-        self.row_at = now
+        rec.row_at = now
         params: dict[str, Any] = {"keys": bad} if bad else {}
-        carried = self.rows_skipped
+        carried = rec.skipped
         if carried:
-            params["refused_heartbeats_not_audited_before"] = carried
-            self.rows_skipped = 0
+            params[f"refused_{what}_not_audited_before"] = carried
+            rec.skipped = 0
         db, when = self.ws.app.state.db, audit.now_utc()
         detail: Any
         if exc is None:
-            status, detail = self.last_status, "the socket closed"
-            result = "refused heartbeats counted when the socket closed (status: the last one's)"
+            status, detail = rec.last_status, "the socket closed"
+            result = f"refused {what} counted when the socket closed (status: the last one's)"
         else:
-            self.last_status = exc.status
+            rec.last_status = exc.status
             status, detail = exc.status, exc.detail()
             # a heartbeat the live loop had, then died or went silent on, was not refused
             head = "outcome unknown" if detail.get("outcome_unknown") else "refused"
@@ -454,13 +464,15 @@ class _Socket:
         await queue_refusal_row(db, write, action, detail, count=count)
 
     async def close(self) -> None:
-        for task in (self.beating, self.refusing, self.stopping):
+        # a STOP being executed is not cancelled: it runs on, and its row is written
+        for task in (self.beating, self.refusing):
             if task is not None:
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await task
-        with contextlib.suppress(Exception):  # the count of refusals not yet on record
-            await self._audit(None, [], self.user)
+        for action in self.refusals:
+            with contextlib.suppress(Exception):  # the count of refusals not yet on record
+                await self._audit(None, [], self.user, action)
 
 
 async def _serve(sock: _Socket, exp: float) -> None:

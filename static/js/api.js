@@ -261,14 +261,17 @@ const LOGIN_ENDED = {
   token_expired: "it has expired",
   login_ended: "it was ended: logged out, or the password was changed",
   not_authenticated: "the user no longer exists",
+  other_user: "another user logged in in this browser",
 };
 
 // The two login banners of both pages, in the sticky header before the stale banner:
 // the login's end coming (with the password field that renews it) and the login ended.
+// Only the words are alerts: the form's answers ("Checking…") are a status of their own,
+// not a reason to read the whole banner out again.
 const LOGIN_BANNERS = `
-  <div id="login-ending" class="banner warn hidden" role="alert">
-    Your login ends <span id="login-ending-when">–</span>. From then on this page cannot move anything:
-    your control is given up and any motion comes to a controlled stop.
+  <div id="login-ending" class="banner warn hidden">
+    <span role="alert">Your login ends <span id="login-ending-when">–</span>. From then on this page
+    cannot move anything: your control is given up and any motion comes to a controlled stop.</span>
     <form id="login-renew" class="renew">
       <input id="login-renew-user" type="text" autocomplete="username" readonly hidden>
       <label>To stay logged in, your password <input id="login-renew-password" type="password"
@@ -291,22 +294,15 @@ function mountLoginBanners() {
   header.insertBefore(tpl.content, document.getElementById("stale-banner"));
 }
 
-function loginEnded(reason) {
-  const box = document.getElementById("login-ended");
-  if (!box) return;
-  document.getElementById("login-ending").classList.add("hidden");
-  document.getElementById("login-ended-why").textContent = LOGIN_ENDED[reason];
-  document.getElementById("login-again").href = "/login?next=" + encodeURIComponent(location.pathname);
-  box.classList.remove("hidden");
-}
-
 // The login's end, said before it comes: `warnS` before the end (/ui/config
 // login_warning_s) the banner says when, and that control is then lost; the password
-// renews it in place (POST /auth/login in this browser continues the same login, so the
-// lease stays held; the worker then moves the telemetry socket to the new cookie).  Every
-// tab of the browser shares the cookie: a tab that sees its end near asks the server
-// (GET /auth/me, once a minute at most) whether another tab renewed it, and a socket
-// closed as expired is taken for an ended login only when the server confirms it.
+// renews it in place (POST /auth/login with continue_login: the same login goes on, so
+// the lease stays held, or nothing changes; the worker then moves the telemetry socket
+// to the new cookie).  Every tab of the browser shares the cookie: the tab that renewed
+// tells the others at once (a BroadcastChannel), and a tab whose end is near asks the
+// server (GET /auth/me: once a minute, every 10 s in the last minute) whether its login
+// was renewed.  A socket closed as expired or ended is said to be so unless /auth/me
+// shows this user's login standing; a cookie of another user is no renewal.
 export const LOGIN_WARNING_S = 900;
 function loginClock(me, cfg, worker) {
   const warnS = cfg && Number.isFinite(cfg.login_warning_s) ? cfg.login_warning_s : LOGIN_WARNING_S;
@@ -314,10 +310,13 @@ function loginClock(me, cfg, worker) {
   const when = document.getElementById("login-ending-when");
   const msg = document.getElementById("login-renew-msg");
   const pw = document.getElementById("login-renew-password");
+  const endedBox = document.getElementById("login-ended");
   document.getElementById("login-renew-user").value = me.name;
   let endsAt = Infinity;  // performance.now() of the end (a wall clock step does not move it)
   let askedAt = -Infinity;
   let words = "";
+  let ended = null;  // why the login ended, once said (the clock then stops asking)
+  const tabs = typeof BroadcastChannel === "function" ? new BroadcastChannel("mns-login") : null;
   const learn = (expiresIn) => {
     if (!Number.isFinite(expiresIn)) return false;
     const at = performance.now() + 1000 * expiresIn;
@@ -326,31 +325,51 @@ function loginClock(me, cfg, worker) {
     return later;
   };
   learn(me.expires_in);
+  const end = (reason) => {
+    if (ended === reason) return;  // said once: the alert is not rewritten
+    ended = reason;
+    box.classList.add("hidden");
+    document.getElementById("login-ended-why").textContent = LOGIN_ENDED[reason];
+    document.getElementById("login-again").href = "/login?next=" + encodeURIComponent(location.pathname);
+    endedBox.classList.remove("hidden");
+  };
   const renewed = () => {  // this login goes on: the socket moves to the new cookie
+    ended = null;
     worker.postMessage({ cmd: "csrf", csrf: csrfToken() });
     worker.postMessage({ cmd: "reconnect" });
     box.classList.add("hidden");
-    document.getElementById("login-ended").classList.add("hidden");
+    endedBox.classList.add("hidden");
     words = "";
   };
+  // what the server says of this browser's cookie: this user's login, standing (then
+  // its end is learned), or null (none, or another user's: `other` set), or undefined
+  // (no answer)
   const ask = async () => {
     askedAt = performance.now();
     const m = await whoami().catch(() => undefined);
+    if (m && m.name !== me.name) { end("other_user"); return null; }
     if (m && learn(m.expires_in)) renewed();
     return m;
   };
+  if (tabs) {
+    tabs.onmessage = (ev) => {
+      const d = ev.data || {};
+      if (d.type === "renewed" && d.user === me.name && learn(d.expires_in)) renewed();
+    };
+  }
   const tick = () => {
+    if (ended) return;
     const left = (endsAt - performance.now()) / 1000;
     if (!(left <= warnS)) { box.classList.add("hidden"); return; }
     if (left <= 0) {  // past its end: said as ended once the server confirms it
-      if (performance.now() - askedAt > 5000) ask().then((m) => { if (m === null) loginEnded("token_expired"); });
+      if (performance.now() - askedAt > 5000) ask().then((m) => { if (m === null && !ended) end("token_expired"); });
       return;
     }
-    if (performance.now() - askedAt > 60_000) ask();
-    const end = new Date(Date.now() + 1000 * left).toLocaleTimeString([], { hour: "2-digit", minute: "2-digit" });
+    if (performance.now() - askedAt > (left < 60 ? 10_000 : 60_000)) ask();
+    const at = new Date(Date.now() + 1000 * left).toLocaleTimeString([], { hour: "2-digit", minute: "2-digit" });
     const min = Math.floor(left / 60);
     // rewritten when the minute changes, not every second (a screen reader reads it out)
-    const w = min >= 1 ? `in ${min} min (at ${end})` : `in less than a minute (at ${end})`;
+    const w = min >= 1 ? `in ${min} min (at ${at})` : `in less than a minute (at ${at})`;
     if (w !== words) { words = w; when.textContent = w; }
     box.classList.remove("hidden");
   };
@@ -360,23 +379,25 @@ function loginClock(me, cfg, worker) {
     pw.value = "";
     say(msg, "Checking…");
     try {
-      const r = await api(EP.login, { method: "POST", body: { username: me.name, password } });
+      const r = await api(EP.login, { method: "POST", body: { username: me.name, password, continue_login: true } });
       setCsrf(r.csrf_token);
       learn(r.expires_in);
       renewed();
+      if (tabs) tabs.postMessage({ type: "renewed", user: me.name, expires_in: r.expires_in });
       say(msg, "");
     } catch (e) {
-      say(msg, e.status === 401 ? "Wrong password: the login still ends as said." : `Not renewed: ${e.message}`, "err");
+      say(msg, e.status === 401 ? "Wrong password: the login still ends as said."
+        : `Not renewed (${e.message}); the login still ends as said.`, "err");
     }
   });
   setInterval(tick, 1000);
   tick();
   return {
-    // the socket closed as expired or ended: so it is, unless this browser's cookie holds
-    // a login that stands (renewed in another tab)
+    // the socket closed as expired or ended: so it is, unless the server shows this
+    // user's login standing in this browser's cookie (renewed in another tab)
     async ended(reason) {
       const m = await ask();
-      if (!m) loginEnded(reason);
+      if (!m && !ended) end(reason);
     },
   };
 }
@@ -402,34 +423,48 @@ export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, on
   const beats = window.mnsHeartbeats = {};
   const count = (k) => { beats[k] = (beats[k] || 0) + 1; };
   const sockets = window.mnsSockets = {};  // the socket's events by status ({open: n, ...})
-  let lapsed = false;  // the heartbeats stopped while the lease was held (said once)
+  // The heartbeats stopped while the lease was held (the worker's policy: hidden too
+  // long, or this page's thread frozen): `paused` keeps why until the lease is seen gone
+  // (a state without it, or a refused heartbeat: then said once, `lapsed`) or a heartbeat
+  // is answered (the lease held: nothing to say).  While lapsed the refusals that follow
+  // are not said again; a refusal that asks for something (another login of this user
+  // in control, a newer CSRF token) is still handled.
+  let paused = null;
+  let lapsed = false;
+  const sayLapse = () => {
+    if (paused && !lapsed) {
+      lapsed = true;
+      if (onLapse) onLapse(lapseWords(paused.why, paused.at, cfg));
+    }
+    paused = null;
+  };
   worker.onmessage = (ev) => {
     const m = ev.data;
     if (m.type === "ws") sockets[m.status] = (sockets[m.status] || 0) + 1;
     if (m.type === "stop") { stopAnswered(m); return; }
     if (m.type === "heartbeat" && m.paused) {
-      if (!lapsed && onLapse) onLapse(lapseWords(m.why, m.at, cfg));
-      lapsed = true;
+      if (!paused && !lapsed) paused = { why: m.why, at: m.at };
       return;
     }
-    if (m.type === "heartbeat" && m.ok) lapsed = false;
-    // the heartbeats of a lapsed lease are refused once they resume: said already
-    if (m.type === "heartbeat" && !m.ok && lapsed) return;
+    if (m.type === "heartbeat" && m.ok) { paused = null; lapsed = false; }
+    if (m.type === "heartbeat" && !m.ok && m.status && paused) sayLapse();
     if (m.type === "heartbeat" && m.via) {
       count(m.via + (m.ok ? "" : "_refused"));
       if (m.why) count(`http_${m.why}`);
       if (m.ms != null) beats.ws_answer_ms_max = Math.max(beats.ws_answer_ms_max || 0, m.ms);
     }
-    if (m.type === "state") onState(m.state, m.t);
-    else if (m.type === "ws" && m.status === "closed" && m.code === 1008 && LOGIN_ENDED[m.reason]) clock.ended(m.reason);
+    if (m.type === "state") {
+      if (paused && leaseHolder(m.state) !== me.name) sayLapse();
+      onState(m.state, m.t);
+    } else if (m.type === "ws" && m.status === "closed" && m.code === 1008 && LOGIN_ENDED[m.reason]) clock.ended(m.reason);
     else if (m.type === "heartbeat" && m.status === 409 && holds()) {
       loginLease.other = true;  // the name holds it, not this login: stop claiming it
       worker.postMessage({ cmd: "lease", held: false });
       onOtherLogin();
     } else if (m.type === "heartbeat" && m.status === 403) {
       worker.postMessage({ cmd: "csrf", csrf: csrfToken() });  // a newer login's token
-      if (onRefused) onRefused(m.status);
-    } else if (m.type === "heartbeat" && !m.ok && m.status && m.status !== 200 && !loginLease.other && onRefused) onRefused(m.status);
+      if (onRefused && !lapsed) onRefused(m.status);
+    } else if (m.type === "heartbeat" && !m.ok && m.status && m.status !== 200 && !loginLease.other && !lapsed && onRefused) onRefused(m.status);
   };
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   worker.postMessage({ cmd: "start", wsUrl: `${proto}//${location.host}${EP.telemetry}`, heartbeatUrl: EP.heartbeat,

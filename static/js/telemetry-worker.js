@@ -54,15 +54,24 @@ function post(msg) { self.postMessage(msg); }
 // credential expires with the old login) waits in `pending` until it is open, then takes
 // over and the old one is closed: the states go on without a gap that would read as stale.
 let pending = null;
+let replaceTries = 0;
 function connect(replace = false) {
   if (!wsUrl) return;
   let sock;
   try { sock = new WebSocket(wsUrl); } catch (e) { post({ type: "ws", status: "error", error: String(e) }); if (!replace) retry(); return; }
-  if (replace) { if (pending) pending.close(1000, "replaced"); pending = sock; } else ws = sock;
+  if (replace) {
+    if (pending) pending.close(1000, "replaced");
+    pending = sock;
+  } else {
+    if (ws && ws !== sock) ws.close(1000, "replaced");  // never two current sockets
+    ws = sock;
+  }
   sock.onopen = () => {
     if (sock === pending) {  // the successor takes over
       const old = ws;
-      ws = sock; pending = null;
+      ws = sock; pending = null; replaceTries = 0;
+      // the old one's retry, if it closed meanwhile, would open a third socket
+      if (reconnectTimer) { clearTimeout(reconnectTimer); reconnectTimer = null; }
       // a heartbeat waiting on the old socket is given up: over HTTP until this one answers
       wsHeartbeat = false; wsWaiting = 0;
       if (old) old.close(1000, "renewed");
@@ -94,7 +103,14 @@ function connect(replace = false) {
     post({ type: "state", state: data.state || data, t: Date.now() });
   };
   sock.onclose = (ev) => {
-    if (sock === pending) { pending = null; post({ type: "ws", status: "replace_failed", code: ev.code }); return; }
+    if (sock === pending) {
+      // the old socket goes on until its login's end, when it closes and the socket is
+      // opened again anyway; meanwhile the replacement is tried again, three times
+      pending = null;
+      post({ type: "ws", status: "replace_failed", code: ev.code });
+      if (++replaceTries < 3) setTimeout(() => { if (ws && ws.readyState === WebSocket.OPEN && !pending) connect(true); }, 1000);
+      return;
+    }
     if (sock !== ws) return;  // a replaced socket: its successor is already there
     post({ type: "ws", status: "closed", code: ev.code, reason: ev.reason });
     ws = null; wsHeartbeat = false; wsWaiting = 0; retry();
@@ -168,7 +184,7 @@ self.onmessage = (ev) => {
   } else if (m.cmd === "reconnect") {
     // a socket down now reconnects by itself (on the cookie of the moment); an open one
     // is replaced by one on the renewed login's cookie
-    if (ws && ws.readyState === WebSocket.OPEN) connect(true);
+    if (ws && ws.readyState === WebSocket.OPEN) { replaceTries = 0; connect(true); }
   } else if (m.cmd === "alive") {
     const t = now();
     if (hiddenSince === null) {

@@ -83,6 +83,35 @@ def test_logging_in_again_in_the_same_browser_keeps_its_login(api: Api) -> None:
     assert r.status_code == 409 and "another login of cli" in r.json()["detail"]["message"]
 
 
+def test_a_renewal_goes_on_with_the_same_login_or_changes_nothing(api: Api) -> None:
+    """Review: the pages' "stay logged in" posted a plain login, which starts a new login
+    when the old one cannot be taken up (another browser, a database that does not
+    answer), so the lease was lost where the banner promised it would not be.  With
+    ``continue_login`` the answer says ``continued``, or the request is refused and the
+    cookies stay as they were."""
+
+    def login(**more: object):  # type: ignore[no-untyped-def]
+        body = {"username": "cli", "password": password("cli"), **more}
+        return api.c.post("/api/v1/auth/login", json=body)
+
+    r = login()
+    assert r.status_code == 200 and r.json()["continued"] is False, r.text
+    h = {"X-CSRF-Token": r.json()["csrf_token"]}
+    assert api.c.post("/api/v1/control/acquire", json={}, headers=h).status_code == 200
+    r = login(continue_login=True)
+    assert r.status_code == 200 and r.json()["continued"] is True, r.text
+    h = {"X-CSRF-Token": r.json()["csrf_token"]}
+    assert api.c.post("/api/v1/control/heartbeat", json={}, headers=h).status_code == 200
+    cookie = api.c.cookies.get("mns_session")
+    api.c.cookies.clear()  # another browser
+    r = login(continue_login=True)
+    assert r.status_code == 409 and r.json()["detail"]["code"] == "login_not_continued", r.text
+    assert "set-cookie" not in r.headers
+    api.c.cookies.set("mns_session", cookie or "")
+    r = login(continue_login=True, username="svc", password=password("svc"))
+    assert r.status_code == 409, r.text  # not another user's login either
+
+
 def test_takeover_same_role_or_admin_audited_with_both_names(api: Api) -> None:
     api.post("cli", "/control/acquire", {})
     r = api.post("svc", "/control/acquire", {"takeover": True})

@@ -398,6 +398,50 @@ def test_takeover_stops_a_moving_machine_without_latching(sup: Supervisor) -> No
     assert s["mode"] == "stopping" and not s["stop_latched"]
 
 
+def test_a_stop_while_latched_keeps_the_stop_under_way_and_its_record(sup: Supervisor) -> None:
+    """Review: the pages send each STOP both ways (POST and the telemetry socket), so a
+    press usually arrives twice; a STOP while one (or a fault) is latched restarted the
+    record, so the stopping time was measured from the copy (about 0 when it came after
+    standstill) and a fault's category 1 stop went on record as a category 2 STOP.  Now
+    the record stands; the answer says the time left of the stop under way."""
+    sup.handle("acquire", {"user": "a", "role": "clinician"})
+    sup.handle("target", {"user": "a", "direction": [1.0, 0.0, 0.0]})
+    sup.advance(100)
+    assert sup.state()["mode"] == "moving"
+    first = sup.handle("stop", {"user": "b"})
+    record = dict(sup.last_stop or {})
+    sup.advance(10)
+    second = sup.handle("stop", {"user": "c"})
+    assert sup.last_stop is not None and sup.last_stop["time_s"] == record["time_s"]
+    assert sup.last_stop["reason"] == "STOP by b", sup.last_stop
+    assert second["latched"] and 0.0 < second["planned_stopping_time_s"]
+    # the time left (with the detection time), not a new stop's
+    detect = sup.cfg.safety.stop_detection_s
+    assert second["planned_stopping_time_s"] <= first["planned_stopping_time_s"] + detect
+    assert "STOP by c" in sup.state()["alarms"]
+    for _ in range(200):
+        sup.advance(20)
+        if sup.last_stop["standstill_time_s"] is not None:
+            break
+    stopping = sup.last_stop["stopping_time_s"]
+    assert stopping is not None and stopping > 0.05, sup.last_stop
+    late = sup.handle("stop", {"user": "b"})  # after standstill: nothing restarts
+    assert late["planned_stopping_time_s"] == 0.0
+    assert sup.last_stop["stopping_time_s"] == stopping
+
+
+def test_a_stop_during_a_faults_stop_keeps_it_category_1(sup: Supervisor) -> None:
+    sup.handle("acquire", {"user": "a", "role": "service"})
+    sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
+    sup.advance(40)
+    sup.twin_failed(RuntimeError("drive 3 stopped answering"))
+    assert sup.last_stop is not None and sup.last_stop["category"] == 1
+    sup.handle("stop", {"user": "b"})
+    ls = sup.last_stop
+    assert ls["category"] == 1 and "twin failed" in ls["reason"], ls
+    assert sup.state()["mode"] == "fault"
+
+
 # ---- needs the real twin (twin.live.LiveTwin) ------------------------------------------
 def _worst_stop_s(cfg) -> float:
     """max over the joints of v_max / a_max, plus the detection time.

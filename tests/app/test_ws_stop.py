@@ -7,6 +7,7 @@ is executed, never dropped; a STOP with more than its type is refused and stops 
 from __future__ import annotations
 
 import json
+import threading
 import time
 
 from conftest import Api, password
@@ -134,5 +135,45 @@ def test_a_stop_on_the_socket_that_cannot_be_audited_stops_and_says_so(api: Api)
     finally:
         db.fail_audit_writes = False
     time.sleep(0.1)
+    assert api.post("cli", "/control/acquire", {}).status_code == 200
+    assert api.post("cli", "/reset").status_code == 200
+
+
+def test_a_stop_on_the_socket_is_on_record_when_the_socket_closes_before_its_row(
+    api: Api,
+) -> None:
+    """Review: the row of a socket's STOP waited on the socket's task, which its close
+    cancelled (a reload, a tab closed): with the disk slow the STOP was executed and
+    never on record, and a second STOP waited behind the first one's row.  Now the rows
+    are written on tasks of their own: a second STOP is answered while the disk still
+    hangs, and both rows are written once it answers, after the socket closed."""
+    db = api.app.state.db
+    top = _top(api)
+    held, release = threading.Event(), threading.Event()
+
+    def hang() -> None:  # a write stuck in fsync holds the writing connection
+        with db._lock:
+            held.set()
+            release.wait(10.0)
+
+    disk = threading.Thread(target=hang)
+    disk.start()
+    try:
+        assert held.wait(5.0)
+        with api.c.websocket_connect(WS, headers=api.headers("obs")) as ws:
+            ws.send_text(_stop(1))
+            assert _answer(ws)["type"] == "stop_ack"
+            t0 = time.monotonic()
+            ws.send_text(_stop(2))
+            second = _answer(ws)
+            second_s = time.monotonic() - t0
+        time.sleep(0.5)  # the socket closed; the disk hangs on
+        assert not _rows(api, top)
+    finally:
+        release.set()
+        disk.join()
+    assert second["type"] == "stop_ack" and second["seq"] == 2, second
+    assert second_s < 1.0, second_s  # not behind the first one's row
+    api.wait(lambda s: len(_rows(api, top)) == 2, timeout_s=5.0)
     assert api.post("cli", "/control/acquire", {}).status_code == 200
     assert api.post("cli", "/reset").status_code == 200

@@ -548,9 +548,12 @@ def test_a_login_near_its_end_says_so_and_is_renewed_in_place(server: Server, lo
             body["expires_in"] = 600 - 1 * (len(told) - 1)
         route.fulfill(response=r, json=body)
 
-    page.route("**/api/v1/auth/me", soon)
+    page.context.route("**/api/v1/auth/me", soon)
     page.reload()
     page.locator("#mode").filter(has_text="–").wait_for(state="detached", timeout=20_000)
+    other = page.context.new_page()  # a second tab of the same browser: the same cookie
+    other.goto(server.base + "/jog")
+    other.locator("#login-ending").wait_for(state="visible", timeout=20_000)
     page.click("#lease-take")
     _wait(lambda: (server.state().get("lease") or {}).get("holder") == "service", 5, "the lease")
     box = page.locator("#login-ending")
@@ -569,6 +572,9 @@ def test_a_login_near_its_end_says_so_and_is_renewed_in_place(server: Server, lo
     page.click("#login-renew button[type=submit]")
     box.wait_for(state="hidden", timeout=10_000)
     _wait(lambda: page.evaluate("window.mnsSockets.open") > opened, 5, "a socket on the new cookie")
+    # the other tab is told at once, not at its next question to the server (a minute)
+    other.locator("#login-ending").wait_for(state="hidden", timeout=3_000)
+    other.close()
     refused = {k: v for k, v in _beats(page).items() if "refused" in k}
     time.sleep(1.5)  # heartbeats over the new socket, the lease still this login's
     assert (server.state().get("lease") or {}).get("holder") == "service"
@@ -603,7 +609,9 @@ def test_a_stop_says_whether_it_was_accepted_and_retries(server: Server, login) 
     msg.filter(has_text="over the telemetry socket").wait_for(timeout=10_000)
     assert "STOP accepted" in msg.inner_text(), msg.inner_text()
     _state_when(server, lambda s: bool(s.get("stop_latched")), "the socket's latched stop")
-    assert 1 <= len(tries) <= 2, tries  # not sent again once the socket confirmed it
+    # the POSTs fail at once here, so all three may have failed before the socket's
+    # answer came (the page then waits for it): only that the socket's way confirmed it
+    assert 1 <= len(tries) <= 3, tries
     _ready(server, "service")
     tries.clear()
 
