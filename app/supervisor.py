@@ -360,8 +360,9 @@ class Supervisor:
     def _begin_stop(self, reason: str, category: int, latch: bool = True) -> float:
         self._supersede()
         if latch:  # first: whatever the twin does next, no motion command is taken now
+            # a latch already there keeps its reason (a crash's, a restored one's)
+            self.latch_reason = self.latch_reason if self.latched and self.latch_reason else reason
             self.latched = True
-            self.latch_reason = reason
         try:
             if category == 1:
                 self.twin.fault(reason)
@@ -682,7 +683,8 @@ class Supervisor:
         if previous is not None:
             whom = f"another login of {user}" if previous == user else previous
             words = f"{user} ({role}) took over control from {whom}"
-            if self._mode() in MOVING:
+            if self._mode() in MOVING and not self.latched:
+                # (a latched STOP's or fault's stop under way stands, with its record)
                 self._begin_stop(words + "; controlled stop", category=2, latch=False)
             self.alarms.append(words)
             self._rec_stop()

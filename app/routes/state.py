@@ -216,6 +216,10 @@ _STOPS: set[asyncio.Future] = set()
 #: how long a STOP's answer may wait for the socket's send lock (a client that reads
 #: nothing holds it), s
 SEND_WAIT_S = 1.0
+#: STOP tasks and rows waiting at most (a disk that hangs under a flood of STOPs from
+#: every socket); past it an executed STOP's row is counted, the count in the next row
+MAX_STOP_ROWS = 1000
+_unwritten = {"stops": 0}
 
 
 def _keep(fut: asyncio.Future) -> asyncio.Future:
@@ -242,6 +246,7 @@ class _Socket:
         self.stop_again_seq: int | None = None
         #: per audit action (heartbeat, stop): the refusals' rows, one a second at most
         self.refusals = {HEARTBEAT_ACTION: _Refusals(), STOP_ACTION: _Refusals()}
+        self.closed = False  # its last count written: a later refusal has a row of its own
 
     async def send(self, text: str) -> None:
         async with self.send_lock:
@@ -342,7 +347,7 @@ class _Socket:
             reply = {"type": "stop_refused", "status": exc.status, "detail": exc.detail()}
             refused = exc
         if res is not None:
-            _keep(asyncio.ensure_future(self._stop_row(user, res, audit.now_utc())))
+            self._queue_stop_row(user, res)
         elif refused is not None:  # as a refused heartbeat's: one row a second at most
             _keep(asyncio.ensure_future(self._audit(refused, [], user, STOP_ACTION)))
         if seq is not None:
@@ -350,10 +355,23 @@ class _Socket:
         with contextlib.suppress(RuntimeError, WebSocketDisconnect, OSError, TimeoutError):
             await asyncio.wait_for(self.send(json.dumps(reply, default=str)), SEND_WAIT_S)
 
+    def _queue_stop_row(self, user: User, res: dict[str, Any]) -> None:
+        """An executed STOP's row on a task of its own; past ``MAX_STOP_ROWS`` waiting (a
+        disk that hangs under a flood of STOPs) it is counted, the count in the next row."""
+        if len(_STOPS) >= MAX_STOP_ROWS:
+            _unwritten["stops"] += 1
+            log.error("a STOP by %s executed; its row not queued (%d wait)", user.name, len(_STOPS))
+            return
+        _keep(asyncio.ensure_future(self._stop_row(user, res, audit.now_utc())))
+
     async def _stop_row(self, user: User, res: dict[str, Any], when: str) -> None:
         """An executed STOP's row (its time ``when``); an alarm if it cannot be written."""
         app = self.ws.app
         db = app.state.db
+        params: dict[str, Any] = {}
+        if _unwritten["stops"]:
+            params["stops_not_audited_before"] = _unwritten["stops"]
+            _unwritten["stops"] = 0
         try:
             await db.run(
                 audit.append,
@@ -361,7 +379,7 @@ class _Socket:
                 user=user.name,
                 role=user.role,
                 action=STOP_ACTION,
-                params={},
+                params=params,
                 status=200,
                 result=stop_words(res),
                 sim_time_s=res.get("time_s"),
@@ -421,7 +439,11 @@ class _Socket:
         now = time.monotonic()
         rec = self.refusals[action]
         what = "heartbeats" if action == HEARTBEAT_ACTION else "stops"
-        if exc is not None and now - rec.row_at < REFUSAL_ROW_PERIOD_S:
+        # one row a second, the rest counted in the next; but not after the socket's last
+        # count (a STOP refused after its socket closed) nor for a command the loop had and
+        # may have carried out (outcome unknown): those have a row each
+        limited = not self.closed and not (exc is not None and exc.detail().get("outcome_unknown"))
+        if exc is not None and limited and now - rec.row_at < REFUSAL_ROW_PERIOD_S:
             rec.skipped += 1
             rec.last_status = exc.status
             return
@@ -473,6 +495,7 @@ class _Socket:
         for action in self.refusals:
             with contextlib.suppress(Exception):  # the count of refusals not yet on record
                 await self._audit(None, [], self.user, action)
+        self.closed = True
 
 
 async def _serve(sock: _Socket, exp: float) -> None:

@@ -328,12 +328,18 @@ function loginClock(me, cfg, worker) {
   const end = (reason) => {
     if (ended === reason) return;  // said once: the alert is not rewritten
     ended = reason;
+    // as the banner says, nothing is moved from here: the page stops claiming the lease
+    // (its socket may still carry this login's heartbeats, e.g. when another user's
+    // login replaced the cookie), so a lease it holds lapses and any motion stops
+    loginLease.other = true;
+    worker.postMessage({ cmd: "lease", held: false });
     box.classList.add("hidden");
     document.getElementById("login-ended-why").textContent = LOGIN_ENDED[reason];
     document.getElementById("login-again").href = "/login?next=" + encodeURIComponent(location.pathname);
     endedBox.classList.remove("hidden");
   };
   const renewed = () => {  // this login goes on: the socket moves to the new cookie
+    if (ended) loginLease.other = false;  // it may hold the lease again (take control)
     ended = null;
     worker.postMessage({ cmd: "csrf", csrf: csrfToken() });
     worker.postMessage({ cmd: "reconnect" });
@@ -431,6 +437,7 @@ export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, on
   // in control, a newer CSRF token) is still handled.
   let paused = null;
   let lapsed = false;
+  const leaseTimeoutS = cfg && cfg.safety ? cfg.safety.heartbeat_timeout_s : 0.5;
   const sayLapse = () => {
     if (paused && !lapsed) {
       lapsed = true;
@@ -447,7 +454,8 @@ export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, on
       return;
     }
     if (m.type === "heartbeat" && m.ok) { paused = null; lapsed = false; }
-    if (m.type === "heartbeat" && !m.ok && m.status && paused) sayLapse();
+    let justSaid = false;  // this refusal said the lapse: nothing more is made of it
+    if (m.type === "heartbeat" && m.status === 409 && paused) { sayLapse(); justSaid = true; }
     if (m.type === "heartbeat" && m.via) {
       count(m.via + (m.ok ? "" : "_refused"));
       if (m.why) count(`http_${m.why}`);
@@ -455,8 +463,12 @@ export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, on
     }
     if (m.type === "state") {
       if (paused && leaseHolder(m.state) !== me.name) sayLapse();
+      // still this user's well past a lease timeout after the pause: another page of the
+      // login keeps it (a second tab), so this page's pause lost nothing
+      else if (paused && m.t - paused.at > 1000 * (leaseTimeoutS + 1)) paused = null;
       onState(m.state, m.t);
-    } else if (m.type === "ws" && m.status === "closed" && m.code === 1008 && LOGIN_ENDED[m.reason]) clock.ended(m.reason);
+    } else if (justSaid) return;
+    else if (m.type === "ws" && m.status === "closed" && m.code === 1008 && LOGIN_ENDED[m.reason]) clock.ended(m.reason);
     else if (m.type === "heartbeat" && m.status === 409 && holds()) {
       loginLease.other = true;  // the name holds it, not this login: stop claiming it
       worker.postMessage({ cmd: "lease", held: false });

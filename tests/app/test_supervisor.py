@@ -419,6 +419,9 @@ def test_a_stop_while_latched_keeps_the_stop_under_way_and_its_record(sup: Super
     detect = sup.cfg.safety.stop_detection_s
     assert second["planned_stopping_time_s"] <= first["planned_stopping_time_s"] + detect
     assert "STOP by c" in sup.state()["alarms"]
+    # a takeover to reset it, while it still decelerates: the record stands too
+    sup.handle("acquire", {"user": "d", "role": "clinician", "takeover": True})
+    assert sup.last_stop["reason"] == "STOP by b" and sup.last_stop["time_s"] == record["time_s"]
     for _ in range(200):
         sup.advance(20)
         if sup.last_stop["standstill_time_s"] is not None:
