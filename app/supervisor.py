@@ -360,8 +360,10 @@ class Supervisor:
     def _begin_stop(self, reason: str, category: int, latch: bool = True) -> float:
         self._supersede()
         if latch:  # first: whatever the twin does next, no motion command is taken now
-            # a latch already there keeps its reason (a crash's, a restored one's)
-            self.latch_reason = self.latch_reason if self.latched and self.latch_reason else reason
+            # a latch already there keeps its reason (a crash's, a restored one's) for a
+            # STOP; a fault (category 1) says itself
+            keep = self.latched and self.latch_reason and category != 1
+            self.latch_reason = self.latch_reason if keep else reason
             self.latched = True
         try:
             if category == 1:

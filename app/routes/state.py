@@ -361,6 +361,8 @@ class _Socket:
         if len(_STOPS) >= MAX_STOP_ROWS:
             _unwritten["stops"] += 1
             log.error("a STOP by %s executed; its row not queued (%d wait)", user.name, len(_STOPS))
+            if _unwritten["stops"] == 1:  # once a burst: the alarm says a STOP is not on record
+                raise_unaudited_alarm(self.ws.app.state.worker, user.name)
             return
         _keep(asyncio.ensure_future(self._stop_row(user, res, audit.now_utc())))
 
@@ -442,7 +444,8 @@ class _Socket:
         # one row a second, the rest counted in the next; but not after the socket's last
         # count (a STOP refused after its socket closed) nor for a command the loop had and
         # may have carried out (outcome unknown): those have a row each
-        limited = not self.closed and not (exc is not None and exc.detail().get("outcome_unknown"))
+        unknown = exc is not None and bool(exc.detail().get("outcome_unknown"))
+        limited = not self.closed and not (action == STOP_ACTION and unknown)
         if exc is not None and limited and now - rec.row_at < REFUSAL_ROW_PERIOD_S:
             rec.skipped += 1
             rec.last_status = exc.status
@@ -486,6 +489,7 @@ class _Socket:
         await queue_refusal_row(db, write, action, detail, count=count)
 
     async def close(self) -> None:
+        self.closed = True  # from here every refusal has a row of its own
         # a STOP being executed is not cancelled: it runs on, and its row is written
         for task in (self.beating, self.refusing):
             if task is not None:
@@ -495,7 +499,6 @@ class _Socket:
         for action in self.refusals:
             with contextlib.suppress(Exception):  # the count of refusals not yet on record
                 await self._audit(None, [], self.user, action)
-        self.closed = True
 
 
 async def _serve(sock: _Socket, exp: float) -> None:

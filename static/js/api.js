@@ -239,7 +239,9 @@ export function leaseHolder(state) {
 // of the holder's own account that is not that login learns so from a refused heartbeat
 // (409), stops claiming the lease (its heartbeats would not count), and offers the
 // takeover.  `other` is cleared by a successful acquire, or once the name no longer holds.
-export const loginLease = { other: false };
+// `ended`: this page's login no longer stands (loginClock): the page claims no lease and
+// commands nothing until the login is renewed, whatever the states say.
+export const loginLease = { other: false, ended: false };
 
 // The body of POST /control/acquire: an admin takes control only by a takeover
 // (CONTRACT.md: the lease is the clinician's and the service engineer's; app/lease.py),
@@ -304,7 +306,7 @@ function mountLoginBanners() {
 // was renewed.  A socket closed as expired or ended is said to be so unless /auth/me
 // shows this user's login standing; a cookie of another user is no renewal.
 export const LOGIN_WARNING_S = 900;
-function loginClock(me, cfg, worker) {
+function loginClock(me, cfg, worker, onChange) {
   const warnS = cfg && Number.isFinite(cfg.login_warning_s) ? cfg.login_warning_s : LOGIN_WARNING_S;
   const box = document.getElementById("login-ending");
   const when = document.getElementById("login-ending-when");
@@ -331,16 +333,19 @@ function loginClock(me, cfg, worker) {
     // as the banner says, nothing is moved from here: the page stops claiming the lease
     // (its socket may still carry this login's heartbeats, e.g. when another user's
     // login replaced the cookie), so a lease it holds lapses and any motion stops
-    loginLease.other = true;
+    loginLease.ended = true;
     worker.postMessage({ cmd: "lease", held: false });
+    if (onChange) onChange();
     box.classList.add("hidden");
     document.getElementById("login-ended-why").textContent = LOGIN_ENDED[reason];
     document.getElementById("login-again").href = "/login?next=" + encodeURIComponent(location.pathname);
     endedBox.classList.remove("hidden");
   };
   const renewed = () => {  // this login goes on: the socket moves to the new cookie
-    if (ended) loginLease.other = false;  // it may hold the lease again (take control)
+    const was = loginLease.ended;
+    loginLease.ended = false;  // it may hold the lease again (take control)
     ended = null;
+    if (was && onChange) onChange();
     worker.postMessage({ cmd: "csrf", csrf: csrfToken() });
     worker.postMessage({ cmd: "reconnect" });
     box.classList.add("hidden");
@@ -419,10 +424,10 @@ function lapseWords(why, at, cfg) {
     + "was brought to a controlled stop. Take control again to go on.";
 }
 
-export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, onRefused = null, onLapse = null }) {
+export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, onRefused = null, onLapse = null, onLoginChange = null }) {
   mountLoginBanners();
   const worker = telemetryWorker = new Worker("/static/js/telemetry-worker.js");
-  const clock = loginClock(me, cfg, worker);
+  const clock = loginClock(me, cfg, worker, onLoginChange);
   // heartbeats answered, by way and outcome ({ws: n, http: n, ws_refused: n, ...}), and
   // why a heartbeat went over HTTP ({http_unconfirmed, http_down, http_late}), for the
   // browser tests and for anyone looking in the browser's console
@@ -438,10 +443,12 @@ export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, on
   let paused = null;
   let lapsed = false;
   const leaseTimeoutS = cfg && cfg.safety ? cfg.safety.heartbeat_timeout_s : 0.5;
+  let kept = false;  // the lease stayed this user's through the pause: another tab kept it
   const sayLapse = () => {
     if (paused && !lapsed) {
       lapsed = true;
       if (onLapse) onLapse(lapseWords(paused.why, paused.at, cfg));
+      worker.postMessage({ cmd: "lease", held: false });  // gone: its heartbeats stop
     }
     paused = null;
   };
@@ -450,22 +457,25 @@ export function startTelemetryWorker(cfg, { me, onState, holds, onOtherLogin, on
     if (m.type === "ws") sockets[m.status] = (sockets[m.status] || 0) + 1;
     if (m.type === "stop") { stopAnswered(m); return; }
     if (m.type === "heartbeat" && m.paused) {
-      if (!paused && !lapsed) paused = { why: m.why, at: m.at };
+      if (!paused && !lapsed && !kept) paused = { why: m.why, at: m.at };
       return;
     }
-    if (m.type === "heartbeat" && m.ok) { paused = null; lapsed = false; }
+    if (m.type === "heartbeat" && m.ok) { paused = null; lapsed = false; kept = false; }
     let justSaid = false;  // this refusal said the lapse: nothing more is made of it
-    if (m.type === "heartbeat" && m.status === 409 && paused) { sayLapse(); justSaid = true; }
+    if (m.type === "heartbeat" && (m.status === 409 || m.status === 401) && paused) { sayLapse(); justSaid = true; }
     if (m.type === "heartbeat" && m.via) {
       count(m.via + (m.ok ? "" : "_refused"));
       if (m.why) count(`http_${m.why}`);
       if (m.ms != null) beats.ws_answer_ms_max = Math.max(beats.ws_answer_ms_max || 0, m.ms);
     }
     if (m.type === "state") {
-      if (paused && leaseHolder(m.state) !== me.name) sayLapse();
+      const mine = leaseHolder(m.state) === me.name;
+      if (paused && !mine) sayLapse();
       // still this user's well past a lease timeout after the pause: another page of the
-      // login keeps it (a second tab), so this page's pause lost nothing
-      else if (paused && m.t - paused.at > 1000 * (leaseTimeoutS + 1)) paused = null;
+      // login keeps it (a second tab), so this page's pause lost nothing, and the pauses
+      // that follow are not this page's to say (until it beats again or the lease goes)
+      else if (paused && m.t - paused.at > 1000 * (leaseTimeoutS + 1)) { paused = null; kept = true; }
+      if (kept && !mine) kept = false;
       onState(m.state, m.t);
     } else if (justSaid) return;
     else if (m.type === "ws" && m.status === "closed" && m.code === 1008 && LOGIN_ENDED[m.reason]) clock.ended(m.reason);
@@ -504,13 +514,14 @@ function keepPageAlive(worker) {
 export function holdsLease(state, me) {
   const h = leaseHolder(state);
   if (!h || !me || h !== me.name) { loginLease.other = false; return false; }
-  return !loginLease.other;
+  return !loginLease.other && !loginLease.ended;
 }
 
 export function leaseWords(state, me) {
   const h = leaseHolder(state);
   if (!h) return "Control: free";
   if (!me || h !== me.name) return `Control: ${h}`;
+  if (loginLease.ended) return "Control: you, but this page's login ended (log in again)";
   return loginLease.other ? "Control: you, in another login (take over to move it here)" : "Control: you";
 }
 

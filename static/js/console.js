@@ -90,8 +90,8 @@ function invalidatePlan(text = "") {
 }
 
 // ---------------------------------------------------------------------------- controls
-function canCommand() { return S.me && MOTION_ROLES.includes(S.me.role); }
-function canHoldLease() { return S.me && LEASE_ROLES.includes(S.me.role); }
+function canCommand() { return S.me && MOTION_ROLES.includes(S.me.role) && !loginLease.ended; }
+function canHoldLease() { return S.me && LEASE_ROLES.includes(S.me.role) && !loginLease.ended; }
 function holdLease() { return holdsLease(S.state, S.me); }
 
 function refreshControls() {
@@ -469,6 +469,7 @@ async function main() {
   }
   S.worker = startTelemetryWorker(S.cfg, {
     me: S.me,
+    onLoginChange: refreshControls,
     onState,
     onLapse: (words) => say($("lease-msg"), words, "err"),
     holds: holdLease,

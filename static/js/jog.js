@@ -18,8 +18,8 @@ window.__mnsJog = S;
 const sel = () => ({ m: $("manipulator").value, j: $("joint").value });
 const scale = (j) => (j === "zeta" ? 1000 : DEG);           // SI -> display
 const unitOf = (j) => (j === "zeta" ? "mm" : "°");
-const canJog = () => S.me && JOG_ROLES.includes(S.me.role);
-const canHoldLease = () => S.me && LEASE_ROLES.includes(S.me.role);
+const canJog = () => S.me && JOG_ROLES.includes(S.me.role) && !loginLease.ended;
+const canHoldLease = () => S.me && LEASE_ROLES.includes(S.me.role) && !loginLease.ended;
 const jcfg = (j) => S.cfg && S.cfg.joints && S.cfg.joints[j];
 
 // The buttons whose job runs: one job per button at a time (a second click would start
@@ -353,6 +353,7 @@ async function main() {
   onJointChange();
   S.worker = startTelemetryWorker(S.cfg, {
     me: S.me,
+    onLoginChange: refreshControls,
     onState,
     onLapse: (words) => say($("jog-msg"), words, "err"),
     holds: () => holdsLease(S.state, S.me),

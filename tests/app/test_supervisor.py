@@ -445,6 +445,19 @@ def test_a_stop_during_a_faults_stop_keeps_it_category_1(sup: Supervisor) -> Non
     assert sup.state()["mode"] == "fault"
 
 
+def test_a_fault_during_a_latched_stop_says_itself(sup: Supervisor) -> None:
+    """A latch keeps its reason when a STOP comes, but a fault during a STOP's stop is
+    the latch's reason from then on (the 423s, the banner and the saved pose say it)."""
+    sup.handle("acquire", {"user": "a", "role": "clinician"})
+    sup.handle("target", {"user": "a", "direction": [1.0, 0.0, 0.0]})
+    sup.advance(100)
+    sup.handle("stop", {"user": "b"})
+    assert sup.latch_reason == "STOP by b"
+    sup._fault("following error of left phi over its bound")
+    assert sup.latch_reason == "fault: following error of left phi over its bound"
+    assert sup.last_stop is not None and sup.last_stop["category"] == 1
+
+
 # ---- needs the real twin (twin.live.LiveTwin) ------------------------------------------
 def _worst_stop_s(cfg) -> float:
     """max over the joints of v_max / a_max, plus the detection time.

@@ -177,3 +177,45 @@ def test_a_stop_on_the_socket_is_on_record_when_the_socket_closes_before_its_row
     api.wait(lambda s: len(_rows(api, top)) == 2, timeout_s=5.0)
     assert api.post("cli", "/control/acquire", {}).status_code == 200
     assert api.post("cli", "/reset").status_code == 200
+
+
+def test_stop_rows_past_the_cap_are_counted_and_alarmed(api: Api, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """With the disk hanging and STOP rows waiting at the cap (MAX_STOP_ROWS, 1000; 2
+    here: the socket's STOP task and one row), a further STOP is executed and answered,
+    its row counted, an alarm says a STOP is not on record, and the next row names the
+    count."""
+    import app.routes.state as state_mod
+
+    monkeypatch.setattr(state_mod, "MAX_STOP_ROWS", 2)
+    db = api.app.state.db
+    top = _top(api)
+    held, release = threading.Event(), threading.Event()
+
+    def hang() -> None:
+        with db._lock:
+            held.set()
+            release.wait(10.0)
+
+    disk = threading.Thread(target=hang)
+    disk.start()
+    try:
+        assert held.wait(5.0)
+        with api.c.websocket_connect(WS, headers=api.headers("obs")) as ws:
+            for n in (1, 2):
+                ws.send_text(_stop(n))
+                assert _answer(ws)["type"] == "stop_ack"
+        s = api.wait(lambda s: any("not yet recorded" in a for a in s["alarms"]))
+        assert any("STOP by obs executed" in a for a in s["alarms"]), s["alarms"]
+    finally:
+        release.set()
+        disk.join()
+    api.wait(lambda s: len(_rows(api, top)) == 1, timeout_s=5.0)
+    monkeypatch.setattr(state_mod, "MAX_STOP_ROWS", 1000)
+    with api.c.websocket_connect(WS, headers=api.headers("obs")) as ws:
+        ws.send_text(_stop(3))
+        assert _answer(ws)["type"] == "stop_ack"
+    api.wait(lambda s: len(_rows(api, top)) == 2, timeout_s=5.0)
+    newest = _rows(api, top)[0]
+    assert newest["params"] == {"stops_not_audited_before": 1}, newest
+    assert api.post("cli", "/control/acquire", {}).status_code == 200
+    assert api.post("cli", "/reset").status_code == 200
