@@ -289,3 +289,19 @@ def server_factory(tmp_path: Path) -> Iterator:
     yield make
     for s in made:
         s.stop()
+
+
+def disk_hangs(db) -> tuple[threading.Event, threading.Thread]:  # type: ignore[no-untyped-def]
+    """Hold the writing connection, as a write stuck in fsync holds it, until the event
+    is set (10 s at most); returns once it is held."""
+    held, release = threading.Event(), threading.Event()
+
+    def hang() -> None:
+        with db._lock:
+            held.set()
+            release.wait(10.0)
+
+    disk = threading.Thread(target=hang)
+    disk.start()
+    held.wait(5.0)
+    return release, disk

@@ -11,7 +11,7 @@ import threading
 import time
 from datetime import UTC, datetime
 
-from conftest import Api, password
+from conftest import Api, disk_hangs, password
 
 FIELD = {"direction": [1.0, 0.0, 0.0]}
 HEARTBEAT_TIMEOUT_S = 0.5  # configs/suite.toml [safety] heartbeat_timeout_s
@@ -178,22 +178,6 @@ def test_stop_is_never_rate_limited(api: Api) -> None:
     api.wait(lambda s: len(api.audit(who="obs", action="/stop")) == 100)
 
 
-def _disk_hangs(db) -> tuple[threading.Event, threading.Thread]:  # type: ignore[no-untyped-def]
-    """Hold the writing connection, as a write stuck in fsync holds it, until the event
-    is set (10 s at most); returns once it is held."""
-    held, release = threading.Event(), threading.Event()
-
-    def hang() -> None:
-        with db._lock:
-            held.set()
-            release.wait(10.0)
-
-    disk = threading.Thread(target=hang)
-    disk.start()
-    held.wait(5.0)
-    return release, disk
-
-
 def test_stop_does_not_wait_behind_a_slow_audit_write(api: Api) -> None:
     """An audit row's fsync on a slow disk holds the writing connection: the login check
     of a STOP (and of everything else) reads on its own connection, so the event loop
@@ -201,7 +185,7 @@ def test_stop_does_not_wait_behind_a_slow_audit_write(api: Api) -> None:
     0.5 s at most (``audited: false``, ``X-Audit-Pending``) and the row comes later."""
     db = api.app.state.db
     api.state()  # warm
-    release, disk = _disk_hangs(db)
+    release, disk = disk_hangs(db)
     db.writes.submit(db.execute, "SELECT 1")  # a write ahead of the STOP's waits too
     answers: list = []
     sender = threading.Thread(target=lambda: answers.append(api.post("obs", "/stop")))
@@ -325,7 +309,7 @@ def test_a_refusal_on_a_slow_disk_holds_up_neither_stop_nor_its_answer(api: Api)
     event loop for the STOP sent after it."""
     db = api.app.state.db
     api.state()
-    release, disk = _disk_hangs(db)
+    release, disk = disk_hangs(db)
     refusals: list = []
     refused = threading.Thread(
         target=lambda: refusals.append(api.post("obs", "/control/acquire", {}))

@@ -126,7 +126,8 @@ def test_arbitrary_messages_are_discarded(ws_server, tokens) -> None:
         @given(msg=messages)
         def send_one(msg) -> None:
             kind = _command_kind(msg)
-            # a real STOP would stop: that is the point of tests/app/test_ws_heartbeat.py
+            # a real STOP would stop (what it must do: tests/app/test_ws_stop.py), and this
+            # test asserts that nothing here changes the machine
             assume(kind != ("stop", "exact"))
             ws.send(msg)
             s = json.loads(ws.recv(timeout=10))  # the stream goes on

@@ -7,10 +7,9 @@ is executed, never dropped; a STOP with more than its type is refused and stops 
 from __future__ import annotations
 
 import json
-import threading
 import time
 
-from conftest import Api, password
+from conftest import Api, disk_hangs, password
 from starlette.testclient import WebSocketTestSession
 
 WS = "/api/v1/telemetry"
@@ -149,17 +148,8 @@ def test_a_stop_on_the_socket_is_on_record_when_the_socket_closes_before_its_row
     hangs, and both rows are written once it answers, after the socket closed."""
     db = api.app.state.db
     top = _top(api)
-    held, release = threading.Event(), threading.Event()
-
-    def hang() -> None:  # a write stuck in fsync holds the writing connection
-        with db._lock:
-            held.set()
-            release.wait(10.0)
-
-    disk = threading.Thread(target=hang)
-    disk.start()
+    release, disk = disk_hangs(db)
     try:
-        assert held.wait(5.0)
         with api.c.websocket_connect(WS, headers=api.headers("obs")) as ws:
             ws.send_text(_stop(1))
             assert _answer(ws)["type"] == "stop_ack"
@@ -189,17 +179,8 @@ def test_stop_rows_past_the_cap_are_counted_and_alarmed(api: Api, monkeypatch) -
     monkeypatch.setattr(state_mod, "MAX_STOP_ROWS", 2)
     db = api.app.state.db
     top = _top(api)
-    held, release = threading.Event(), threading.Event()
-
-    def hang() -> None:
-        with db._lock:
-            held.set()
-            release.wait(10.0)
-
-    disk = threading.Thread(target=hang)
-    disk.start()
+    release, disk = disk_hangs(db)
     try:
-        assert held.wait(5.0)
         with api.c.websocket_connect(WS, headers=api.headers("obs")) as ws:
             for n in (1, 2):
                 ws.send_text(_stop(n))
