@@ -865,13 +865,32 @@ def test_stop_keys_work_while_the_scene_has_the_focus(server: Server, login) -> 
     page = login("clinician", "/")
     _twin_ready(page)
     frame = page.frame_locator("#twin")
+    # the scene's first load done: its frame's thread answers at once (on this 2-core
+    # machine its software WebGL and the first scene messages held it for seconds, and a
+    # key pressed then waited as long: the CI run of 690d8fe missed the 5 s below)
+    body = frame.locator("body")
+    quick = 0
+    deadline = time.monotonic() + 30
+    while quick < 3 and time.monotonic() < deadline:
+        t0 = time.monotonic()
+        body.evaluate("b => 0")
+        quick = quick + 1 if time.monotonic() - t0 < 0.15 else 0
+        time.sleep(0.1)
     before = (server.state().get("last_stop") or {}).get("time_s")
     # the focus in the scene's document (as after a drag there): its keys go there, and
     # the console's own key handler never sees them
-    frame.locator("body").evaluate("b => { b.tabIndex = -1; b.focus(); }")
+    body.evaluate("b => { b.tabIndex = -1; b.focus(); }")
     assert page.evaluate("document.activeElement && document.activeElement.id") == "twin"
     page.keyboard.press("Escape")
-    _wait(lambda: page.evaluate("window.__mns.sceneStops") >= 1, 5, "the scene's STOP message")
+    try:
+        _wait(lambda: page.evaluate("window.__mns.sceneStops") >= 1, 5, "the scene's STOP message")
+    except AssertionError as exc:  # where the key went, for the next one reading this
+        where = {
+            "focus_on_page": page.evaluate("document.activeElement && document.activeElement.id"),
+            "frame_has_focus": body.evaluate("b => document.hasFocus()"),
+            "stopped_anyway": (server.state().get("last_stop") or {}).get("time_s") != before,
+        }
+        raise AssertionError(f"{exc}; {where}") from None
     s = _wait(
         lambda: (
             (st := server.state()).get("stop_latched")
