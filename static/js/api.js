@@ -305,7 +305,7 @@ function mountLoginBanners() {
 // server (GET /auth/me: once a minute, every 10 s in the last minute) whether its login
 // was renewed.  A socket closed as expired or ended is said to be so unless /auth/me
 // shows this user's login standing; a cookie of another user is no renewal.
-export const LOGIN_WARNING_S = 900;
+const LOGIN_WARNING_S = 900;  // if /ui/config did not answer (app/routes/pages.py)
 function loginClock(me, cfg, worker, onChange) {
   const warnS = cfg && Number.isFinite(cfg.login_warning_s) ? cfg.login_warning_s : LOGIN_WARNING_S;
   const box = document.getElementById("login-ending");
@@ -353,8 +353,8 @@ function loginClock(me, cfg, worker, onChange) {
     words = "";
   };
   // what the server says of this browser's cookie: this user's login, standing (then
-  // its end is learned), or null (none, or another user's: `other` set), or undefined
-  // (no answer)
+  // its end is learned), or null (none; or another user's, said as this login's end),
+  // or undefined (no answer)
   const ask = async () => {
     askedAt = performance.now();
     const m = await whoami().catch(() => undefined);
