@@ -314,6 +314,59 @@ def test_a_frozen_console_page_loses_its_lease(server: Server, login) -> None:  
     assert "Control given up at" in msg.inner_text() and "controlled stop" in msg.inner_text()
 
 
+_HIDE = """hidden => {
+  Object.defineProperty(document, "hidden", { configurable: true, get: () => hidden });
+  Object.defineProperty(document, "visibilityState", { configurable: true,
+    get: () => (hidden ? "hidden" : "visible") });
+  document.dispatchEvent(new Event("visibilitychange"));
+}"""
+
+
+def test_a_console_hidden_past_its_limit_loses_its_lease_and_says_why(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """A hidden console keeps its lease for hidden_heartbeat_limit_s (60 s; here the
+    page's config says 2 s, so the test takes seconds), then its worker stops the
+    heartbeats, the lease lapses, and the page says why once it is shown again.  Hidden
+    for less, nothing is lost.  Headless Chromium never hides a page by itself: the test
+    says it is hidden the way the browser would (document.hidden and its event)."""
+    limit_s = 2.0
+
+    def short_limit(route) -> None:  # type: ignore[no-untyped-def]
+        r = route.fetch()
+        body = r.json()
+        body["hidden_heartbeat_limit_s"] = limit_s
+        route.fulfill(response=r, json=body)
+
+    _ready(server, "clinician")
+    page = login("clinician", "/jog")  # any page: then the console, its config shortened
+    page.route("**/api/v1/ui/config", short_limit)
+    page.goto(server.base + "/")
+    _wait(lambda: page.evaluate("window.__mns.stale === false"), 10, "fresh telemetry")
+    assert page.locator("#hidden-limit").inner_text() == "2"  # the page says its limit
+    page.click("#lease-take")
+    _wait(lambda: page.locator("#lease-status").inner_text() == "Control: you", 10, "the lease")
+    # hidden for half the limit: the worker's heartbeats keep the lease
+    page.evaluate(_HIDE, True)
+    time.sleep(limit_s / 2)
+    page.evaluate(_HIDE, False)
+    time.sleep(1.0)
+    assert (server.state().get("lease") or {}).get("holder") == "clinician"
+    assert "Control given up" not in page.locator("#lease-msg").inner_text()
+    # hidden past the limit: the heartbeats stop and the lease lapses while hidden
+    t0 = time.monotonic()
+    page.evaluate(_HIDE, True)
+    s = _wait(lambda: (st := server.state()).get("lease") is None and st, limit_s + 5, "the lease to lapse")
+    assert time.monotonic() - t0 > limit_s  # not before the limit
+    assert any("lease of clinician lost" in a for a in s["alarms"]), s["alarms"]
+    page.evaluate(_HIDE, False)
+    msg = page.locator("#lease-msg")
+    msg.filter(has_text="was hidden for more than 2 s").wait_for(timeout=5_000)
+    assert "Control given up at" in msg.inner_text() and "Take control again" in msg.inner_text()
+    # and shown again, it claims nothing: the lease stays free
+    time.sleep(1.0)
+    assert server.state().get("lease") is None
+    assert page.locator("#lease-status").inner_text() != "Control: you"
+
+
 def _beats(page) -> dict:  # type: ignore[no-untyped-def]
     """The page's heartbeats answered so far, by way: {"ws": n, "http": n, ...}."""
     return dict(page.evaluate("() => ({...(window.mnsHeartbeats || {})})"))
