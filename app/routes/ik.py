@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body
@@ -66,14 +67,16 @@ async def ik(body: Annotated[IKIn, Body()], user: CurrentUser, settings: AppSett
         raise ApiError(429, "busy", f"{MAX_IK_RUNS} IK solves are running; try again shortly")
     _running["ik"] += 1  # the event loop's thread only: no lock needed
     try:
-        return await _solve(body)
+        return await _solve(body, settings.config_path())
     finally:
         _running["ik"] -= 1
 
 
-async def _solve(body: IKIn) -> Any:
+async def _solve(body: IKIn, config: Path) -> Any:
     files: list[str] = []
-    argv = ["ik"]
+    # the server's own suite (mns serve --config, MNS_CONFIG): the one /field/plan and the
+    # live loop move, not mns ik's default (review 2026-12-21: it solved on configs/suite.toml)
+    argv = ["ik", "--config", str(config)]
     try:
         if body.direction is not None:
             argv += ["--direction", *map(repr, body.direction)]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import Api
+from conftest import Api, make_settings, running_app
 
 
 def _raw(api: Api, user: str, path: str, text: str):
@@ -228,6 +228,26 @@ def test_validation_errors_do_not_echo_passwords(shared_api: Api) -> None:
 def test_ik_rejects_before_running_the_solver(shared_api: Api, body) -> None:
     r = shared_api.post("obs", "/ik", body)
     assert r.status_code == 422, r.text
+
+
+def test_ik_solves_on_the_servers_own_suite(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Contract review: ``POST /ik`` ran ``mns ik`` on its default configs/suite.toml,
+    whatever suite the server was started on (``mns serve --config``, ``MNS_CONFIG``), so
+    a script checking a target with /ik before /field/target got another suite's joints
+    and field.  A suite whose default strength is 100 mT answers 100 mT."""
+    from pathlib import Path
+
+    text = Path("configs/suite.toml").read_text()
+    old = "field_magnitude_T = { value = 0.08,"
+    assert old in text
+    cfg = tmp_path / "suite100.toml"
+    cfg.write_text(text.replace(old, "field_magnitude_T = { value = 0.10,"))
+    with running_app(make_settings(tmp_path / "data", config=cfg)) as a:
+        r = a.post("obs", "/ik", {"direction": [1, 0, 0]})
+    assert r.status_code == 200, r.text
+    res = r.json()
+    assert res["success"] is True, res
+    assert abs(sum(b * b for b in res["field_T"]) ** 0.5 - 0.10) < 1e-3, res["field_T"]
 
 
 def test_ik_an_unreachable_target_is_answered_with_its_reason(shared_api: Api) -> None:
