@@ -5,7 +5,8 @@ Plan
 1. The start field ``B0`` is the field at the point at the current joints.  The path
    turns its direction along the great circle to the goal direction (slerp) in steps of
    at most ``step_rad`` while its magnitude goes linearly from ``|B0|`` to the goal
-   magnitude (the waypoints between the ends aimed at least :data:`FLOOR_MARGIN` over
+   magnitude, in steps of at most ``step_rad`` relative to the weaker end (the
+   waypoints between the ends aimed at least :data:`FLOOR_MARGIN` over
    ``cfg.target.min_field_during_rotation_T``: both ends are at or above it).  Each
    intermediate field is solved by :func:`twin.ik.solve` warm-started from the previous
    waypoint's joints (no restarts), so the joint path is continuous.  For nearly
@@ -562,7 +563,12 @@ def _turn(
     m0 = float(np.linalg.norm(B0))
     b0 = B0 / m0
     om = math.acos(float(np.clip(b0 @ b1, -1.0, 1.0)))
-    n = max(2, math.ceil(om / step_rad))
+    # steps of at most step_rad in direction and as much in |B| (relative to the weaker
+    # end; a 1 deg turn changes the field vector by 1.7 %): an 80 -> 100 mT change of
+    # strength alone was two waypoints 10 mT apart, and the cubic between the two distant
+    # IK solutions cut into the envelope's margin, so the change was refused (review
+    # 2026-12-21)
+    n = max(2, math.ceil(om / step_rad), math.ceil(abs(mag1 - m0) / min(m0, mag1) / step_rad))
     mags = np.linspace(m0, mag1, n + 1)
     if om > 1e-6:  # (a turn of nothing has nothing between its ends to dip: it stays one)
         mags[1:-1] = np.maximum(mags[1:-1], bmin * (1.0 + margin))

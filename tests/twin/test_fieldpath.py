@@ -488,3 +488,35 @@ def _seeded_chain(cfg, seed: int, magnitude_T: float, n: int):  # type: ignore[n
         if p.success:
             yield p
             q = p.joints[-1]
+
+
+def test_a_change_of_strength_alone_is_planned_in_small_steps(cfg):
+    """Review 2026-12-21: 80 -> 100 mT in the same direction (the console's strength
+    choice) was planned through two waypoints 10 mT apart; the cubic between the two
+    distant IK solutions cut into the envelope's margin ("right magnet 9.5 mm from the
+    envelope"), so a reachable change was refused.  The waypoints now change |B| by at
+    most as much as a step of the turn changes the field (1.7 %), and every seeded
+    change whose 100 mT goal solves is planned, and back down again."""
+    rng = np.random.default_rng(5)
+    home = np.array([[0.076935, -2.821746, -0.612857], [0.158588, -0.151654, 0.805965]])
+    x = np.asarray(cfg.target.point_m)
+    tried = 0
+    for _ in range(12):
+        v = rng.normal(size=3)
+        v /= np.linalg.norm(v)
+        start = solve(cfg, v, 0.08, current=home)
+        if not (start.success and solve(cfg, v, 0.10, current=start.joints).success):
+            continue
+        tried += 1
+        up = plan_rotation(cfg, start.joints, v, 0.10)
+        assert up.success, (v, up.reason)
+        mags = np.linalg.norm(up.fields_T, axis=1)
+        assert np.max(np.abs(np.diff(mags)) / mags[:-1]) <= math.radians(1.0), mags
+        c = check_path(cfg, up)
+        assert c.min_field_T >= 0.08 * (1 - 0.05)
+        assert c.max_off_arc_rad <= cfg.target.direction_tolerance_rad
+        down = plan_rotation(cfg, up.joints[-1], v, 0.08)
+        assert down.success, (v, down.reason)
+        b = field_at(cfg, down.joints[-1], x)
+        assert abs(np.linalg.norm(b) - 0.08) <= 0.08 * cfg.target.magnitude_tolerance
+    assert tried >= 3  # measured: 3 of the 12 (most directions reach under 100 mT)
