@@ -212,6 +212,10 @@ class IdentifyIn(Strict):
     def _check_options(self) -> IdentifyIn:
         if self.joint == "zeta":
             raise ValueError("the identification experiments are Theta's and Phi's (Sec. III)")
+        if self.experiment == "compliance" and self.joint == "theta":
+            # the command line's rule (contract review 2026-12-21: answered 202, then the
+            # job failed): Sec. III measures "the total compliance on Phi"
+            raise ValueError("compliance: the cable's compliance is Phi's (Sec. III); joint phi")
         if self.target == "sim" and self.from_recording is None and self.manipulator == "right":
             raise ValueError("a simulated identification runs on the fixture: manipulator left")
         if self.window_s is not None and (

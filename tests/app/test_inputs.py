@@ -136,6 +136,8 @@ def test_identify_options_are_checked(shared_api: Api) -> None:
     bad = [
         {"experiment": "friction", "joint": "zeta"},  # Sec. III: Theta and Phi only
         {"experiment": "gain", "manipulator": "right"},  # the fixture is the left one
+        # the command line's exit 2; it was a 202 and a job that failed (contract review)
+        {"experiment": "compliance", "joint": "theta"},
     ]
     for body in bad:
         r = shared_api.post("svc", "/identify", body)
