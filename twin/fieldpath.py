@@ -731,8 +731,14 @@ def _clear_along(cfg: SuiteConfig, t: np.ndarray, q: np.ndarray, V: np.ndarray) 
     :data:`PATH_CLEARANCE_TOL_M` of its margin, and from each other) every
     :data:`CLEARANCE_DT_S`: (True, "ok") or (False, what failed where).  The limits and
     the zeta-phi bound between waypoints are :func:`time_within_bound`'s."""
-    margin = cfg.envelope.magnet_clearance_m - PATH_CLEARANCE_TOL_M
     ts, qs, _, _ = sample(t, q, V, CLEARANCE_DT_S)
+    return clear_at(cfg, ts, qs)
+
+
+def clear_at(cfg: SuiteConfig, ts: np.ndarray, qs: np.ndarray) -> tuple[bool, str]:
+    """The clearances of the poses ``qs`` (n, 2, 3) at the times ``ts`` (n,), as a
+    path's are judged (:func:`_clear_along`): (True, "ok") or (False, what failed where)."""
+    margin = cfg.envelope.magnet_clearance_m - PATH_CLEARANCE_TOL_M
     for ti, qi in zip(ts, qs, strict=True):
         c = clearance(cfg, qi)
         for k, m in enumerate(("left", "right")):

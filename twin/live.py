@@ -56,7 +56,8 @@ class Unreachable(ValueError):
 
 class SeamUnreachable(Unreachable):
     """The target may be reachable, but not from this motion: the stop that would join
-    the new path leaves the soft limits or the zeta-phi bound (stop, then choose it)."""
+    the new path leaves the soft limits or the zeta-phi bound, or brings a magnet nearer
+    the envelope or the other magnet than a path may (stop, then choose it)."""
 
 
 class StalePlan(ValueError):
@@ -868,8 +869,9 @@ class FieldPlanner:
         tangent within ``acceleration_max``, a joint decelerating harder where the
         synchronized stop would pass a limit (the synchronized one alone refused 21 of
         600 mid-move retargets of the suite, measured).  Returns the stop, or None at
-        rest; raises :class:`Unreachable` if even that stop would leave the soft limits or
-        the zeta-phi bound.
+        rest; raises :class:`SeamUnreachable` if even that stop would leave the soft
+        limits or the zeta-phi bound, or come nearer the envelope or the other magnet than
+        a path may (:func:`twin.fieldpath.clear_at`).
         """
         bound = self.cfg.manipulator.zeta_phi_bound
         stop = Stop.plan(start.time_s, start.r, start.v, self.a_max, bound,
@@ -884,6 +886,18 @@ class FieldPlanner:
             raise SeamUnreachable(
                 "a new target now would need a stop that leaves the limits on the way: "
                 "stop, then choose the target again"
+            )
+        # and the clearances, as a path's are kept (review 2026-12-21: the seam was the
+        # one stretch of a plan whose magnets nobody checked against the envelope)
+        from twin.fieldpath import CLEARANCE_DT_S, clear_at  # noqa: PLC0415 - heavy, on demand
+
+        n = max(2, math.ceil(stop.duration / CLEARANCE_DT_S) + 1)
+        t = start.time_s + np.linspace(0.0, stop.duration, n)
+        clear, why = clear_at(self.cfg, t - start.time_s, stop.sample(t)[0].reshape(-1, 2, 3))
+        if not clear:
+            raise SeamUnreachable(
+                f"a new target now would need a stop that comes too near on the way ({why} "
+                "into it): stop, then choose the target again"
             )
         return stop
 

@@ -284,6 +284,35 @@ def test_new_target_where_the_tangent_stop_would_pass_a_limit_is_accepted(twin):
     assert np.max(np.abs(rdd) / twin.a_max) <= 1 + 1e-9
 
 
+def test_a_new_target_whose_joining_stop_nears_the_envelope_is_refused(twin):
+    """Review 2026-12-21: the seam's stop was the one stretch of a plan whose magnets
+    were never checked against the envelope (retargets every 50 ms of 20 plans came to
+    9.73 mm of it).  A reference at a pose on the envelope's 10 mm margin (the IK's
+    solution for a seeded direction), zeta running at 0.05 m/s toward the patient: its
+    stop would come to 9.2 mm, past the paths' own 0.5 mm tolerance, so the new target
+    is refused with the words of a joining stop, and the stop itself is what it says."""
+    from twin.fieldpath import PATH_CLEARANCE_TOL_M
+    from twin.ik import clearance
+    from twin.live import PlanningStart, SeamUnreachable, Stop
+
+    r0 = np.array([0.17077998806956926, -2.924606970712743, 0.3094857930212486,
+                   0.2070094255876238, -0.0881346191089672, -0.3233829488303757])  # fmt: skip
+    v0 = np.array([0.0, 0.0, 0.0, 0.05, 0.0, -0.006497044549393617])
+    margin = twin.cfg.envelope.magnet_clearance_m
+    assert clearance(twin.cfg, r0.reshape(2, 3)).envelope_m[1] == pytest.approx(margin, abs=1e-6)
+    with pytest.raises(SeamUnreachable, match="from the envelope") as exc:
+        twin.planner.plan([0, 0, 1], start=PlanningStart(1.0, r0, v0))
+    assert "stop, then choose the target again" in str(exc.value)
+    # the stop it judged: the STOP's own from that state, nearer than the tolerance
+    stop = Stop.plan(1.0, r0, v0, twin.a_max, twin.cfg.manipulator.zeta_phi_bound,
+                     limits=(twin.soft_lo, twin.soft_hi))  # fmt: skip
+    r = stop.sample(1.0 + np.linspace(0.0, stop.duration, 50))[0]
+    gap = min(clearance(twin.cfg, q.reshape(2, 3)).envelope_m[1] for q in r)
+    assert gap < margin - PATH_CLEARANCE_TOL_M
+    # at rest there, nothing to join: planned
+    assert twin.planner.seam_stop(PlanningStart(1.0, r0, np.zeros(6))) is None
+
+
 def test_unreachable_plan_raises_with_what_reaches(twin):
     with pytest.raises(Unreachable) as exc:
         twin.plan_field([0.0, 1.0, 0.0], magnitude_T=0.1)  # 100 mT along y: > 83.7 mT reachable
