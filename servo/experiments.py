@@ -130,6 +130,9 @@ class ExperimentResult:
             "joint": self.joint,
             "controller": self.controller,
             "unit": self.unit,
+            # the rate of the samples as taken: the servo rate over a whole number, the
+            # nearest to --sample-rate (300 Hz at 2 kHz is 2000 / 7 = 285.7 Hz)
+            "sample_rate_hz": self.sample_rate_hz,
             "metrics": self.metrics.to_dict(),
             "samples": {
                 "t_s": _floats(self.t_s),

@@ -71,7 +71,8 @@ def _add_common(p: argparse.ArgumentParser) -> None:
         "--sample-rate",
         type=float,
         metavar="HZ",
-        help="rate of the reported samples, Hz (default the servo rate)",
+        help="rate of the reported samples, Hz (default the servo rate); taken as the "
+        "servo rate over the nearest whole number, which the JSON's sample_rate_hz says",
     )
     p.add_argument(
         "--json", action="store_true", help="print one JSON object (CONTRACT.md) on stdout"

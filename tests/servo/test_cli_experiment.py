@@ -53,6 +53,7 @@ def test_step_json(capsys, tmp_path):
     }
     t = d["samples"]["t_s"]
     assert t[1] - t[0] == pytest.approx(1 / 500, rel=1e-9)
+    assert d["sample_rate_hz"] == pytest.approx(500, rel=1e-12)  # the rate as taken
     assert d["samples"]["reference"][-1] == pytest.approx(math.radians(3), rel=1e-12)
     assert png.stat().st_size > 1000
 
@@ -130,3 +131,18 @@ def test_suite_run_has_the_magnetic_surrogate(capsys):
     without = run_experiment(cfg, **kw)
     assert got == pytest.approx(with_mag.metrics.steady_state_error, rel=1e-12)
     assert abs(got - without.metrics.steady_state_error) > 1e-6
+
+
+def test_a_sample_rate_off_the_servo_grid_is_said_as_taken(capsys):
+    """Contract review: 300 Hz on the 2 kHz servo takes every 7th sample (285.7 Hz), and
+    the JSON said nothing of it; it says the rate as taken now."""
+    rc, out, _ = _run(
+        ["experiment", "step", "--joint", "phi", "--amplitude-deg", "3", "--duration", "0.5",
+         "--sample-rate", "300", "--json"],
+        capsys,
+    )  # fmt: skip
+    assert rc == 0
+    d = json.loads(out)
+    assert d["sample_rate_hz"] == pytest.approx(2000 / 7, rel=1e-12)
+    t = d["samples"]["t_s"]
+    assert t[1] - t[0] == pytest.approx(1 / d["sample_rate_hz"], rel=1e-9)

@@ -90,6 +90,7 @@ def test_phi_step_3deg(fixture_cfg):
         "joint",
         "controller",
         "unit",
+        "sample_rate_hz",
         "metrics",
         "samples",
     }
