@@ -322,7 +322,7 @@ _HIDE = """hidden => {
 }"""
 
 
-def test_a_console_hidden_past_its_limit_loses_its_lease_and_says_why(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+def test_a_console_hidden_too_long_loses_its_lease_and_says_why(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     """A hidden console keeps its lease for hidden_heartbeat_limit_s (60 s; here the
     page's config says 2 s, so the test takes seconds), then its worker stops the
     heartbeats, the lease lapses, and the page says why once it is shown again.  Hidden
@@ -354,7 +354,7 @@ def test_a_console_hidden_past_its_limit_loses_its_lease_and_says_why(server: Se
     # hidden past the limit: the heartbeats stop and the lease lapses while hidden
     t0 = time.monotonic()
     page.evaluate(_HIDE, True)
-    s = _wait(lambda: (st := server.state()).get("lease") is None and st, limit_s + 5, "the lease to lapse")
+    s = _wait(lambda: (st := server.state()).get("lease") is None and st, limit_s + 5, "a lapse")
     assert time.monotonic() - t0 > limit_s  # not before the limit
     assert any("lease of clinician lost" in a for a in s["alarms"]), s["alarms"]
     page.evaluate(_HIDE, False)
