@@ -196,6 +196,15 @@ def packed(cfg: SuiteConfig) -> Packed:
 
 # --- the SQP kernel ---------------------------------------------------------------------
 MAX_ROWS = 3 + 12 + 2 + 16
+#: Gauss-Newton iterations past ``max_iter`` to meet the field where the search for the
+#: nearest solution used the budget up, for as long as every POLISH_WINDOW of them cut
+#: the residual to at most POLISH_GAIN (review 2026-12-21: with the budget's last three
+#: alone, a solve at the edge of reach reported success 0.45 deg and 0.7 % off a target
+#: it meets exactly after 26 more, converging linearly and unevenly; a target out of
+#: reach stalls at its best and stops after one window)
+POLISH_ITER = 200
+POLISH_WINDOW = 10
+POLISH_GAIN = 0.9
 #: how far (m, rad) a solved pose may be past a limit or clearance and still count as within
 FEASIBILITY_TOL = 1e-6
 
@@ -377,11 +386,15 @@ def sqp_kernel(
     _constraints(q, base_pos, base_rot, d3, L1, lb, ub, zp, env_n, env_r, corners, A, g)
     tol_switch = 1e-3 * bscale
     polish = False
-    while it < max_iter:
+    rn_mark = rn
+    while it < max_iter or (polish and it < max_iter + POLISH_ITER):
         it += 1
         # phase 1 (far from the solution set): minimum-norm Gauss-Newton toward B*;
-        # phase 2 (on it): SQP toward the point nearest to q0
-        feas = rn > tol_switch or it > max_iter - 4 or polish
+        # phase 2 (on it): SQP toward the point nearest to q0; the last iterations of the
+        # budget, and up to POLISH_ITER more until the field is met, Gauss-Newton again
+        if it > max_iter - 4:
+            polish = True
+        feas = rn > tol_switch or polish
         for i in range(6):
             grad[i] = 0.0 if feas else w2[i] * (q[i] - q0[i])
         lam = _qp_step(JB, r, grad, w2, A, g, dq, 1e-12, 8, mu)
@@ -443,6 +456,10 @@ def sqp_kernel(
         rn = rn_new
         if rn <= tol_r and _violation(g) <= 1e-9 and (step <= tol_step or polish):
             break
+        if it >= max_iter and (it - max_iter) % POLISH_WINDOW == 0:
+            if it > max_iter and rn > POLISH_GAIN * rn_mark:
+                break  # past the budget and no longer closing in: out of reach from here
+            rn_mark = rn
         if not feas and step <= tol_step:
             polish = True  # converged toward q0: drive the residual to tol_r
     # B, JB hold the field at q (the last residual evaluation was at qn == q)
@@ -617,7 +634,7 @@ def _check_inputs(
     if d.shape != (3,) or not np.all(np.isfinite(d)):
         raise ValueError(f"direction must be 3 finite numbers; got {d.tolist()}")
     scale = float(np.max(np.abs(d)))
-    if scale < 1e-12:
+    if scale == 0.0:  # any other length is a direction (review: 1e-13 was taken for zero)
         raise ValueError("direction must not be the zero vector")
     d = d / scale  # its norm cannot overflow (1e200 would make it inf, and d / inf = 0)
     nd = float(np.linalg.norm(d))

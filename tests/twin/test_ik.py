@@ -97,6 +97,9 @@ def test_bad_input_rejected(cfg):
         solve(cfg, [0, 1, 0], point_m=[0, 0, 0.2])
     with pytest.raises(ValueError, match="magnitude_T"):
         solve(cfg, [0, 1, 0], magnitude_T=-0.1)
+    # a direction of any length but none is one (review: 1e-13 was taken for zero)
+    tiny = solve(cfg, [0, 1e-13, 0])
+    assert tiny.success and np.allclose(tiny.direction, [0, 1, 0]), tiny.reason
 
 
 def test_unreachable_reports_nearest_feasible_direction(cfg):
@@ -248,3 +251,23 @@ def test_the_compiled_separating_axis_test_matches_a_linear_program():
         assert sep == (t < 0), (t, sep)
         seen[sep] += 1
     assert min(seen.values()) >= 50, seen  # both outcomes well represented
+
+
+def test_a_target_at_the_edge_of_reach_is_met_not_left_near(cfg):
+    """Review 2026-12-21: the search for the nearest solution used the 60 iterations up
+    and the last three (Gauss-Newton toward the field) left the pose 0.45 deg and 0.7 %
+    off a 100 mT target that it meets exactly; within the 0.5 deg tolerance, so reported
+    as a success.  The solve now polishes on past the budget while the residual keeps
+    falling, and gives up as soon as it stalls (a target out of reach)."""
+    from twin.ik import POLISH_WINDOW
+
+    current = [[0.171126, -1.132629, -0.692105], [0.172738, -1.937092, 0.667266]]
+    d = np.array([-0.73026, -0.54754, -0.40856])
+    r = solve(cfg, d, 0.1, current=current, restarts=False, nearest_direction=False)
+    assert r.success, r.reason
+    assert r.direction_error_rad < 1e-5 and abs(r.magnitude_T - 0.1) < 1e-6, (
+        math.degrees(r.direction_error_rad), r.magnitude_T)  # fmt: skip
+    _check(cfg, r, d / np.linalg.norm(d), 0.1)
+    # out of reach: one window past the budget, not the whole polish
+    far = solve(cfg, [1, 0, 0], 0.2, restarts=False, nearest_direction=False)
+    assert not far.success and far.iterations <= 60 + 2 * POLISH_WINDOW, far.iterations
