@@ -101,7 +101,11 @@ class ExperimentIn(Strict):
     sample_rate_hz: Annotated[float, Field(gt=0, le=2000, allow_inf_nan=False)] | None = Field(
         default=None, description="output sample rate, Hz (default: the servo rate)"
     )
-    config: ConfigName = Field(default="suite", description="the server's suite or the fixture")
+    config: ConfigName = Field(
+        default="suite",
+        description="the server's suite (default: the machine this server runs) or the "
+        "fixture (mns experiment's default; give \"fixture\" for the same run as the CLI's)",
+    )
     target: Target = "sim"
 
     @model_validator(mode="after")
