@@ -202,6 +202,13 @@ def csrf_hash(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
+def login_id(sid: str) -> str:
+    """The login ``sid`` as the pages may know it (GET /auth/me ``login``): the same for
+    every token of one login (a refresh, a renewal) and for no other; not the sid itself,
+    which logout and the lease take from the signed token only."""
+    return hashlib.sha256(b"mns-login:" + sid.encode()).hexdigest()[:16]
+
+
 def make_token(
     key: str,
     user: User,

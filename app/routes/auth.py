@@ -79,6 +79,12 @@ class LoginIn(Strict):
     )
 
 
+LOGIN_DESCRIPTION = (
+    "an opaque name of the login (one per password login; the same after a refresh or a "
+    "renewal): a page tells its own login from a newer one in the same cookie"
+)
+
+
 class SessionOut(BaseModel):
     user: str
     role: str
@@ -89,6 +95,7 @@ class SessionOut(BaseModel):
         description="true: the login of this browser's session cookie goes on (a lease "
         "it holds stays held); false: a new login",
     )
+    login: str = Field(default="", description=LOGIN_DESCRIPTION)
 
 
 class MeOut(BaseModel):
@@ -100,6 +107,7 @@ class MeOut(BaseModel):
         "(POST /auth/login: the same login goes on, a lease it holds stays held), a script "
         "its token by POST /auth/refresh"
     )
+    login: str = Field(default="", description=LOGIN_DESCRIPTION)
 
 
 #: password checks at once: argon2id takes 64 MiB and a core's tens of milliseconds each,
@@ -269,6 +277,8 @@ async def login(
             f"this browser has no login of {user.name} that still stands to go on with; "
             "log in again (a lease the old login held is lost)",
         )
+    continued = sid is not None
+    sid = sid or secrets.token_hex(8)
     tok, exp = auth.make_token(
         settings.signing_key(), user, "session", settings.session_expire_s, csrf, sid=sid, gen=gen
     )
@@ -279,8 +289,9 @@ async def login(
     response.set_cookie(CSRF_COOKIE, csrf, max_age=max_age, httponly=False, **common)  # type: ignore[arg-type]
     await au.ok({"username": user.name}, "session opened")
     return SessionOut(
-        user=user.name, role=user.role, csrf_token=csrf, expires_in=exp, continued=sid is not None
-    )
+        user=user.name, role=user.role, csrf_token=csrf, expires_in=exp, continued=continued,
+        login=auth.login_id(sid),
+    )  # fmt: skip
 
 
 @router.post("/logout", status_code=204, responses=errors(503))
@@ -375,5 +386,10 @@ async def change_password(
 
 @router.get("/me", response_model=MeOut, responses=errors(401))
 async def me(request: Request, user: CurrentUser) -> MeOut:
-    left = float(request.state.claims.get("exp", 0)) - time.time()
-    return MeOut(user=user.name, role=user.role, expires_in=max(0, int(left)))
+    claims = request.state.claims
+    left = float(claims.get("exp", 0)) - time.time()
+    sid = str(claims.get("sid") or "")
+    return MeOut(
+        user=user.name, role=user.role, expires_in=max(0, int(left)),
+        login=auth.login_id(sid) if sid else "",
+    )  # fmt: skip

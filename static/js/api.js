@@ -304,7 +304,9 @@ function mountLoginBanners() {
 // tells the others at once (a BroadcastChannel), and a tab whose end is near asks the
 // server (GET /auth/me: once a minute, every 10 s in the last minute) whether its login
 // was renewed.  A socket closed as expired or ended is said to be so unless /auth/me
-// shows this user's login standing; a cookie of another user is no renewal.
+// shows this user's login standing; a cookie of another user is no renewal, nor is a
+// newer login of this user (another `login` in /auth/me: this one was logged out and
+// another made in this browser), whose longer end is not this page's.
 const LOGIN_WARNING_S = 900;  // if /ui/config did not answer (app/routes/pages.py)
 function loginClock(me, cfg, worker, onChange) {
   const warnS = cfg && Number.isFinite(cfg.login_warning_s) ? cfg.login_warning_s : LOGIN_WARNING_S;
@@ -355,17 +357,19 @@ function loginClock(me, cfg, worker, onChange) {
   // what the server says of this browser's cookie: this user's login, standing (then
   // its end is learned), or null (none; or another user's, said as this login's end),
   // or undefined (no answer)
+  const mine = (login) => !me.login || !login || login === me.login;
   const ask = async () => {
     askedAt = performance.now();
     const m = await whoami().catch(() => undefined);
     if (m && m.name !== me.name) { end("other_user"); return null; }
+    if (m && !mine(m.login)) return null;  // a newer login in the cookie: not this one
     if (m && learn(m.expires_in)) renewed();
     return m;
   };
   if (tabs) {
     tabs.onmessage = (ev) => {
       const d = ev.data || {};
-      if (d.type === "renewed" && d.user === me.name && learn(d.expires_in)) renewed();
+      if (d.type === "renewed" && d.user === me.name && mine(d.login) && learn(d.expires_in)) renewed();
     };
   }
   const tick = () => {
@@ -392,9 +396,15 @@ function loginClock(me, cfg, worker, onChange) {
     try {
       const r = await api(EP.login, { method: "POST", body: { username: me.name, password, continue_login: true } });
       setCsrf(r.csrf_token);
+      if (tabs) tabs.postMessage({ type: "renewed", user: me.name, login: r.login, expires_in: r.expires_in });
+      if (!mine(r.login)) {  // the cookie's newer login went on, not this page's
+        say(msg, "This browser has a newer login of yours (from another tab), and that one "
+          + "was renewed: this page's own login still ends as said. Reload the page to go on "
+          + "with the newer one.", "err");
+        return;
+      }
       learn(r.expires_in);
       renewed();
-      if (tabs) tabs.postMessage({ type: "renewed", user: me.name, expires_in: r.expires_in });
       say(msg, "");
     } catch (e) {
       say(msg, e.status === 401 ? "Wrong password: the login still ends as said."

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import base64
+import json
 import os
 import stat
 import subprocess
@@ -121,6 +123,32 @@ def test_me_says_when_the_credential_of_the_request_expires(shared_api: Api) -> 
         assert lifetime - 2 <= r.json()["expires_in"] <= lifetime, (lifetime, r.json())
     tok, _ = make_token(KEY, User("cli", "clinician"), "access", -1, gen=gen)
     assert c.get("/api/v1/auth/me", headers={"Authorization": f"Bearer {tok}"}).status_code == 401
+
+
+def test_me_names_the_login_so_a_page_tells_its_own_from_a_newer_one(api: Api) -> None:
+    """GET /auth/me and POST /auth/login answer ``login``, an opaque name of the login:
+    the same while the login goes on (a second password login in the same browser, a
+    renewal), another after a logout and a new login; never the sid itself.  The console
+    keeps its own and takes a newer login's longer end for no renewal of its own."""
+    c = api.c
+    creds = {"username": "cli", "password": password("cli")}
+    first = c.post("/api/v1/auth/login", json=creds).json()
+    me = c.get("/api/v1/auth/me").json()
+    assert len(me["login"]) == 16 and me["login"] == first["login"], (me, first)
+    again = c.post("/api/v1/auth/login", json={**creds, "continue_login": True}).json()
+    assert again["continued"] and again["login"] == first["login"]
+    payload = c.cookies.get("mns_session").split(".")[1]  # the token's claims, its sid
+    sid = json.loads(base64.urlsafe_b64decode(payload + "=" * (-len(payload) % 4)))["sid"]
+    assert sid not in first["login"] and first["login"] not in sid  # not the sid
+    csrf = again["csrf_token"]
+    assert c.post("/api/v1/auth/logout", headers={"X-CSRF-Token": csrf}).status_code == 204
+    new = c.post("/api/v1/auth/login", json=creds).json()
+    assert not new["continued"] and new["login"] != first["login"]
+    assert c.get("/api/v1/auth/me").json()["login"] == new["login"]
+    # a script's token is a login of its own
+    tok = api.headers("cli")["Authorization"]
+    bearer = c.get("/api/v1/auth/me", headers={"Authorization": tok}).json()["login"]
+    assert bearer and bearer not in (first["login"], new["login"])
 
 
 def test_browser_session_cookie_with_csrf(api: Api) -> None:

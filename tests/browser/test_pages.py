@@ -639,6 +639,44 @@ def test_a_login_near_its_end_says_so_and_is_renewed_in_place(server: Server, lo
     page.click("#lease-release")
 
 
+_RELOGIN = """async (password) => {
+  const m = document.cookie.match(/(?:^|; )mns_csrf=([^;]*)/);
+  const csrf = decodeURIComponent((m || [])[1] || "");
+  const out = await fetch("/api/v1/auth/logout",
+    { method: "POST", headers: { "X-CSRF-Token": csrf } });
+  const back = await fetch("/api/v1/auth/login", { method: "POST",
+    headers: { "Content-Type": "application/json" },
+    body: JSON.stringify({ username: "service", password }) });
+  return [out.status, back.status, (await back.json()).continued];
+}"""
+
+
+def test_a_newer_login_in_the_cookie_is_not_taken_for_this_pages(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """Another tab of the browser logs out and in again at once: the page's own login
+    ended (its socket closes so), and the cookie holds a newer login of the same user
+    by the time the page asks /auth/me.  By name alone that was taken for a renewal
+    (the page went on, silently, on the newer login); by /auth/me's ``login`` it is
+    this page's login ended, said so, and the page claims no lease."""
+    _ready(server, "service")
+    page = login("service", "/jog")
+    page.locator("#mode").filter(has_text="–").wait_for(state="detached", timeout=20_000)
+    page.click("#lease-take")
+    _wait(lambda: (server.state().get("lease") or {}).get("holder") == "service", 5, "the lease")
+    other = page.context.new_page()  # a second tab: the same cookie
+    other.goto(server.base + "/jog")
+    out, back, continued = other.evaluate(_RELOGIN, server.passwords["service"])
+    assert (out, back, continued) == (204, 200, False)  # a new login, not the old one
+    ended = page.locator("#login-ended")
+    ended.wait_for(state="visible", timeout=10_000)
+    assert "logged out" in ended.inner_text(), ended.inner_text()
+    _wait(lambda: page.locator("#lease-take").is_disabled(), 5, "the lease controls disabled")
+    # the logout freed the lease, and this page does not take it back
+    _wait(lambda: server.state().get("lease") is None, 5, "the lease freed")
+    time.sleep(1.0)
+    assert server.state().get("lease") is None
+    other.close()
+
+
 def test_a_stop_says_whether_it_was_accepted_and_retries(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     """Review: a STOP said nothing until its answer came (the server may wait 30 s on a
     silent live loop), a failed one was said once in a line the next render overwrote.
