@@ -527,9 +527,17 @@ def compliance_from_log(jl: JointLog, ds: DataSheet) -> ident.ComplianceResult:
 # --------------------------------------------------------------------------------------
 # 3. Frequency response: small sine on a ramp (Fig. 4)
 # --------------------------------------------------------------------------------------
+#: the sweep's lowest point, the reference of the -3 dB bandwidth (CONTRACT.md: "from the
+#: low-frequency gain"): the loop of eq. (13) already peaks at 1 Hz (+0.39 dB), which
+#: put the bandwidth at its -2.6 dB point, 3.4 % low (review 2026-12-21); 0.5 Hz is
+#: +0.07 dB, and two of its periods fit one ramp run (0.25 Hz: 0.01 dB, one period)
+LOW_FREQUENCY_HZ = 0.5
+
+
 def default_frequencies() -> np.ndarray:
-    """1-100 Hz, denser between 20 and 80 Hz where the cable mode lives."""
-    a = np.geomspace(1.0, 20.0, 14)
+    """0.5 Hz (the low-frequency gain), then 1-100 Hz, denser between 20 and 80 Hz
+    where the cable mode lives."""
+    a = np.concatenate([[LOW_FREQUENCY_HZ], np.geomspace(1.0, 20.0, 14)])
     b = np.arange(22.0, 80.0, 2.0)
     c = np.array([85.0, 92.0, 100.0])
     return np.concatenate([a, b, c])
