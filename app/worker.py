@@ -651,6 +651,11 @@ def _settle(fut: Future, result: Any = None, exc: BaseException | None = None) -
         pass
 
 
+#: STOPs kept for the next live loop while none runs (one is enough to latch it; the rest
+#: are its record); more are answered the same and not kept
+MAX_CARRIED_STOPS = 16
+
+
 class WorkerClient:
     """Starts the worker, keeps the latest state, sends commands and awaits their acks."""
 
@@ -685,6 +690,9 @@ class WorkerClient:
         self._conn: Connection | None = None
         self._proc: Any = None
         self._reader: threading.Thread | None = None
+        #: STOPs no live loop could take (it was restarting, or died with them), handed
+        #: to the next one the moment it is up (:meth:`_carry_stop`)
+        self._carried: list[dict[str, Any]] = []
 
     @property
     def pid(self) -> int | None:
@@ -746,7 +754,9 @@ class WorkerClient:
             raise RuntimeError(f"unexpected first message from the worker: {msg[0]!r}")
         self.info = msg[1]
         self._last_msg = time.monotonic()
-        self._proc, self._conn = proc, parent
+        with self._lock:
+            self._proc, self._conn = proc, parent
+        self._hand_over_carried()
 
     def _read_loop(self) -> None:
         while not self._closing:
@@ -868,16 +878,61 @@ class WorkerClient:
         """Send a command; the result, or raises WorkerRefused / WorkerUnavailable."""
         fut = self.submit(kind, payload, heard_s)
         try:
-            ok, result = await asyncio.wait_for(asyncio.wrap_future(fut), timeout_s)
-        except TimeoutError as exc:
-            raise WorkerUnavailable(
-                f"the live loop did not answer {kind} in {timeout_s} s", sent=True
-            ) from exc
+            try:
+                ok, result = await asyncio.wait_for(asyncio.wrap_future(fut), timeout_s)
+            except TimeoutError as exc:
+                raise WorkerUnavailable(
+                    f"the live loop did not answer {kind} in {timeout_s} s", sent=True
+                ) from exc
+        except WorkerUnavailable as exc:
+            if kind != "stop":
+                raise
+            return self._carry_stop(payload, exc)
         if not ok:
             raise WorkerRefused(
                 result["status"], result["code"], result["message"], **result["extra"]
             )
         return result
+
+    def _carry_stop(self, payload: dict[str, Any], why: WorkerUnavailable) -> dict[str, Any]:
+        """A STOP the live loop could not take (restarting) or answer (it died or went
+        silent with it): taken all the same, never refused (worker review 2026-12-21: it
+        was a 503 for the seconds of a restart, and the page's three tries were spent in
+        milliseconds).  No loop runs, and the next comes up latched (a restart never
+        resumes motion); the STOP is handed to it the moment it is up, so its latch holds
+        this STOP too.  The answer says so (``carried_over``)."""
+        with self._lock:
+            if len(self._carried) < MAX_CARRIED_STOPS:
+                self._carried.append(dict(payload))
+        log.warning("STOP by %s taken while the live loop could not (%s): handed to the "
+                    "next live loop", payload.get("user"), why)  # fmt: skip
+        self._hand_over_carried()  # the loop may be back already
+        last = self.state or {}
+        return {
+            "latched": True,
+            "time_s": float(last.get("time_s", 0.0)),
+            "planned_stopping_time_s": 0.0,
+            "mode": "fault",
+            "carried_over": True,
+        }
+
+    def _hand_over_carried(self) -> None:
+        """Send the carried STOPs to the loop now up; one it dies with is carried again."""
+        with self._lock:
+            if self._conn is None or not self._carried:
+                return
+            carried, self._carried = self._carried, []
+        for payload in carried:
+            fut = self.submit("stop", payload)
+
+            def again(f: concurrent.futures.Future, payload: dict[str, Any] = payload) -> None:
+                if isinstance(f.exception(), WorkerUnavailable) and not self._closing:
+                    with self._lock:
+                        if len(self._carried) < MAX_CARRIED_STOPS:
+                            self._carried.append(payload)
+                    # the next loop takes it (_spawn); this one died with it
+
+            fut.add_done_callback(again)
 
     def close(self, timeout_s: float = 10.0) -> None:
         self._closing = True

@@ -42,6 +42,11 @@ class StopOut(BaseModel):
     time_s: float = Field(description="simulated time of the stop command, s")
     planned_stopping_time_s: float = Field(description="planned time to standstill, s")
     mode: str
+    carried_over: bool = Field(
+        default=False,
+        description="true: no live loop could take it (restarting after a crash or a hang): "
+        "none runs, the next comes up latched, and this STOP is handed to it when it is up",
+    )
 
 
 class ResetOut(BaseModel):
@@ -79,6 +84,11 @@ async def stop(user: StopUser, worker: Live, au: Audit) -> Any:
 
 def stop_words(res: dict[str, Any]) -> str:
     """An executed STOP's audit result."""
+    if res.get("carried_over"):
+        return (
+            "STOP taken while the live loop was restarting (none ran; the next comes up "
+            "latched): handed to it when it is up"
+        )
     return f"STOP latched; planned stopping time {res['planned_stopping_time_s']:.3f} s"
 
 

@@ -134,6 +134,8 @@ export async function sendStop(signal) {
 // with what to do, until the next one.  Resolves with the answer, rejects if none came.
 export const STOP_TRY_MS = 3000;
 export const STOP_TRIES = 3;
+// the pauses before the second and the third try of a STOP refused at once, ms
+export const STOP_RETRY_PAUSE_MS = [300, 1000];
 let stopRun = 0;
 
 function stopWords(e) {
@@ -154,6 +156,11 @@ export async function stopWithWords() {
   const accepted = (r, way) => {
     if (confirmed) return;
     confirmed = r;
+    if (r && r.carried_over) {
+      show(`STOP accepted at ${now()}${way}: the live loop is restarting, so nothing runs; `
+        + "it comes up latched, this STOP with it.", "err");
+      return;
+    }
     show(`STOP accepted at ${now()}${way}: at rest within ${fmt(r && r.planned_stopping_time_s, 2)} s.`, "err");
   };
   const socket = stopOverSocket(STOP_TRY_MS).then((r) => { if (r) accepted(r, " (over the telemetry socket)"); return r; });
@@ -169,7 +176,12 @@ export async function stopWithWords() {
       last = e;
       const passing = (e && e.name === "AbortError") || !e.status || e.status >= 500 || e.status === 429;
       if (!passing) break;
-      if (k < STOP_TRIES && !confirmed) show(`STOP not confirmed (${stopWords(e)}): sending it again (${k + 1} of ${STOP_TRIES})…`, "err");
+      if (k < STOP_TRIES && !confirmed) {
+        show(`STOP not confirmed (${stopWords(e)}): sending it again (${k + 1} of ${STOP_TRIES})…`, "err");
+        // a refusal that came back at once is tried again after a pause, so the tries
+        // span a server's moment of trouble, not a few milliseconds of it (review)
+        if (e && e.name !== "AbortError") await new Promise((ok) => setTimeout(ok, STOP_RETRY_PAUSE_MS[k - 1] || 0));
+      }
     } finally {
       clearTimeout(timer);
     }

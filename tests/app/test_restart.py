@@ -56,6 +56,36 @@ def test_worker_killed_mid_move_restarts_stopped_at_the_last_pose(api: Api, tmp_
     assert api.state()["mode"] == "ready"
 
 
+def test_a_stop_while_the_live_loop_restarts_is_taken_and_handed_to_the_next(api: Api) -> None:
+    """Worker review 2026-12-21: while a crashed live loop restarted (seconds), POST /stop
+    answered 503 and the page's three tries were spent in milliseconds ("STOP NOT
+    CONFIRMED").  A STOP is taken now: none runs and the next comes up latched; the
+    answer says ``carried_over``, the audit row says so, and the STOP is handed to the
+    next loop the moment it is up."""
+    _start_move(api)
+    worker = api.app.state.worker
+    pid = worker.pid
+    os.kill(pid, signal.SIGKILL)
+    answers = []
+    t_end = time.monotonic() + 60
+    while worker.pid == pid or not worker.alive:
+        assert time.monotonic() < t_end, "no new worker"
+        r = api.post("obs", "/stop")
+        answers.append((r.status_code, r.json()))
+        time.sleep(0.02)
+    assert all(code == 200 for code, _ in answers), answers[:3]
+    carried = [a for _, a in answers if a.get("carried_over")]
+    assert carried, answers[-3:]  # the restart takes a second or more: some came then
+    assert all(a["latched"] and a["mode"] == "fault" for a in carried)
+    api.wait(lambda s: s["stop_latched"] and s["mode"] == "fault")
+    assert worker._carried == []  # handed over
+    rows = api.audit(action="/stop", who="obs")
+    assert any("while the live loop was restarting" in r["result"] for r in rows), rows[:3]
+    # the new loop took them: no motion, latched; a STOP now is an ordinary one
+    r = api.post("obs", "/stop")
+    assert r.status_code == 200 and not r.json()["carried_over"], r.text
+
+
 def test_server_restart_comes_up_stopped_where_it_was_and_latched_if_it_was(tmp_path) -> None:
     settings = make_settings(tmp_path / "data")
     with running_app(settings) as api:
