@@ -761,7 +761,9 @@ def _tick_map(
                 e = r[m, j] - qm[m, j]
                 integ, df, eprev = cs[m, j]
                 de = (e - eprev) / Ts
-                a_f = Ts / (c[j, K.C_TAUD] + Ts)
+                # the kernel's own filter (pole-zero matched, servo.pid): the backward
+                # form Ts / (tau + Ts) put its pole at 0.667, not 0.607 (review 2026-12-21)
+                a_f = 1.0 - math.exp(-Ts / c[j, K.C_TAUD])
                 df = df + a_f * (de - df)
                 integ = integ + c[j, K.C_KI] * e * Ts
                 cs[m, j] = (integ, df, e)

@@ -32,6 +32,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from servo import identification as ident
 from servo import kernel as K
 from servo.config import FixtureConfig, validate_model
@@ -221,7 +223,14 @@ def apply_to_controller(sim: Simulator, identified: FixtureConfig, manipulator: 
             sim.ctrl[manipulator, j, idx] = row[idx]
         mrow = motor_row(jt)
         n = int(mrow[K.M_NTAB])
-        if n == int(sim.motor[manipulator, j, K.M_NTAB]):
-            sim.motor[manipulator, j, K.M_CTAB_R : K.M_CTAB_R + n] = mrow[
-                K.M_CTAB_R : K.M_CTAB_R + n
-            ]
+        if n != int(sim.motor[manipulator, j, K.M_NTAB]) or not np.array_equal(
+            mrow[K.M_TAB_T : K.M_TAB_T + n], sim.motor[manipulator, j, K.M_TAB_T : K.M_TAB_T + n]
+        ):
+            # the inverse shares the plant's abscissa: another one cannot be written, and
+            # skipping it silently ran the old inverse under the new name (review)
+            raise ValueError(
+                f"{name}: the identified gain table is not over the running one's torques "
+                f"({n} entries against {int(sim.motor[manipulator, j, K.M_NTAB])}): "
+                "identify it at the configuration's gain_table_torque_Nm"
+            )
+        sim.motor[manipulator, j, K.M_CTAB_R : K.M_CTAB_R + n] = mrow[K.M_CTAB_R : K.M_CTAB_R + n]

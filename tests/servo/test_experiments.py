@@ -182,7 +182,7 @@ def test_a_pd_holds_the_piston_on_its_error_alone(fixture_cfg):
     reason="twin: the best PID's torque_hf_rms is 0.42x the CTC's, not >= 5x: 91 % of the "
     "CTC's comes within 60 ms of the velocity reversals, from the 60 % Coulomb compensation "
     "switching sign over its 1 rad/s boundary layer; its C(s) also lags at the 55 Hz cable "
-    "mode (closed-loop damping 1.5 %) where the PID's derivative damps it (6.8 %); the "
+    "mode (closed-loop damping 1.5 %) where the PID's derivative damps it (7.0 %); the "
     "20-bit noiseless encoders give the derivative nothing to chatter on (docs/servo.md)",
 )
 def test_paper_smoothness_finding(fixture_cfg):

@@ -288,3 +288,24 @@ def test_a_friction_fitted_beside_a_load_writes_the_mean_to_both_directions():
         got = e["manipulator.joints.phi.friction.coulomb_pct"]
         assert got[0] == pytest.approx(want), got
         assert ("mean of both directions" in got[1]) == (not split), got[1]
+
+
+def test_an_identified_gain_table_over_other_torques_is_refused_not_skipped(fixture_cfg):
+    """Review 2026-12-21: a gain table of another length than the running one's was
+    skipped without a word (the old inverse ran under the identified name); it is said."""
+    from servo.experiments import simulator_for
+
+    sim = simulator_for(fixture_cfg)
+    F.apply_to_controller(sim, fixture_cfg)  # the same tables: applied
+    joints = dict(fixture_cfg.manipulator.joints)
+    m = joints["phi"].motor
+    short = m.model_copy(update={
+        "gain_table_torque_Nm": m.gain_table_torque_Nm[:-1],
+        "gain_table_ratio": m.gain_table_ratio[:-1],
+    })  # fmt: skip
+    joints["phi"] = joints["phi"].model_copy(update={"motor": short})
+    other = fixture_cfg.model_copy(update={
+        "manipulator": fixture_cfg.manipulator.model_copy(update={"joints": joints}),
+    })  # fmt: skip
+    with pytest.raises(ValueError, match="phi: the identified gain table"):
+        F.apply_to_controller(sim, other)
