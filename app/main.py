@@ -102,6 +102,7 @@ def worker_config(settings: Settings) -> WorkerConfig:
         state_rate_hz=settings.state_rate_hz,
         persist_period_s=settings.persist_period_s,
         lag_fault_s=settings.lag_fault_s,
+        jog_max_age_s=settings.jog_max_age_s,
         recording_reserve_bytes=settings.recording_reserve_bytes,
     )
 

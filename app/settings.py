@@ -118,6 +118,11 @@ class Settings(BaseSettings):
         gt=0,
         description="override of the config's safety.lag_fault_s, s (a loaded test machine)",
     )
+    jog_max_age_s: float | None = Field(
+        default=None,
+        gt=0,
+        description="override of the config's safety.jog_max_age_s, s (a loaded test machine)",
+    )
     job_timeout_s: float = Field(default=1800.0, gt=0, description="experiment/identify job cap, s")
     viser_port: int = Field(
         default=8090, ge=0, le=65535, description="loopback port of the 3D scene (proxied)"

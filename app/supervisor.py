@@ -171,6 +171,7 @@ class Supervisor:
         recorder: RecorderLike | None = None,
         restored: dict[str, Any] | None = None,
         lag_fault_s: float | None = None,
+        jog_max_age_s: float | None = None,
         crash: str | None = None,
     ) -> None:
         self.twin = twin
@@ -180,6 +181,10 @@ class Supervisor:
         self.on_event = on_event
         self.recorder = recorder
         self.lag_fault_s = float(lag_fault_s or self.safety.lag_fault_s)
+        self.jog_max_age_s = float(jog_max_age_s or self.safety.jog_max_age_s)
+        #: wall s from the command's arrival at the server to the loop, set by the worker
+        #: before each command (0 where no worker hands them over)
+        self.command_delay_s = 0.0
         self.lease = LeaseBook(self.safety.heartbeat_timeout_s)
         self.latched = False
         self.latch_reason: str | None = None
@@ -878,6 +883,17 @@ class Supervisor:
         login: str = "",
     ):
         self._require_motion(user, seq, login)
+        if self.command_delay_s > self.jog_max_age_s:
+            # review 2026-12-21: behind a stalled audit write a jog pressed twice (nothing
+            # seemed to happen) ran twice once the disk answered, and hold-to-jog's
+            # repeats moved the joint seconds after its release
+            raise Refused(
+                503,
+                "late",
+                f"the jog reached the live loop {self.command_delay_s:.1f} s after the "
+                f"server received it (more than {self.jog_max_age_s:g} s: the server was "
+                "held up): not executed, so that it does not move late; press again",
+            )
         # hold-to-jog repeats its velocity jog: that one goes on while it moves
         if velocity is None or self._jogging != (manipulator, joint):
             self._require_still(f"a jog of {manipulator}.{joint}")

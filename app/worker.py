@@ -100,6 +100,7 @@ class WorkerConfig:
     state_rate_hz: float = 50.0
     persist_period_s: float = 0.5
     lag_fault_s: float | None = None
+    jog_max_age_s: float | None = None
     recording_reserve_bytes: int = 1 << 30
     #: set on a worker started after its predecessor died: what happened, in words
     crash: str | None = None
@@ -368,6 +369,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         recorder=recorder,
         restored=restored,
         lag_fault_s=wc.lag_fault_s,
+        jog_max_age_s=wc.jog_max_age_s,
         crash=wc.crash,
     )
     injection = fault_injection_enabled()
@@ -504,6 +506,8 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 t0 = time.monotonic()
                 # when it was handed over, on the loop's schedule (the lease's stamp)
                 sup.schedule_s = sim0 + (min(sent[0], t0) if sent else t0) - wall0
+                # how long it took from the server's door to here (a slow audit write)
+                sup.command_delay_s = max(0.0, t0 - sent[0]) if sent else 0.0
                 reply = answer(cmd_id, kind, lambda: command(kind, payload))  # noqa: B023
                 dt = time.monotonic() - t0
                 wall0 += dt  # simulated time pauses while a command is handled in line

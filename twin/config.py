@@ -93,6 +93,10 @@ class Safety(Model):
     following_error_max: tuple[Pos, Pos, Pos] = Field(description="zeta m, theta rad, phi rad")
     lag_warn_s: Pos
     lag_fault_s: Pos
+    jog_max_age_s: Pos = Field(
+        description="a jog that reaches the live loop later than this after the server "
+        "received it is refused (503 late), not executed late, s"
+    )
     stop_detection_s: Pos
     stale_telemetry_s: Pos
     soft_limit_slowdown_zone: tuple[Pos, Pos, Pos] = Field(description="zeta m, theta rad, phi rad")

@@ -4,10 +4,19 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from pydantic import BaseModel, Field, model_validator
 
-from app.deps import Audit, Commands, LeaseHolder, Live, Service, call_worker, from_login
+from app.deps import (
+    Audit,
+    Commands,
+    LeaseHolder,
+    Live,
+    Service,
+    arrival_s,
+    call_worker,
+    from_login,
+)
 from app.routes.models import JointName, Manipulator, Strict, errors
 
 router = APIRouter(tags=["jog"])
@@ -42,14 +51,24 @@ class JogOut(BaseModel):
 
 @router.post("/jog", response_model=JogOut, responses=errors(401, 403, 409, 422, 423, 503))
 async def jog(
-    body: JogIn, user: Service, holder: LeaseHolder, worker: Live, au: Audit, cmd: Commands
+    request: Request,
+    body: JogIn,
+    user: Service,
+    holder: LeaseHolder,
+    worker: Live,
+    au: Audit,
+    cmd: Commands,
 ) -> Any:
-    """Optional ``Idempotency-Key`` and ``X-Command-Seq`` as for ``/field/target``."""
+    """Optional ``Idempotency-Key`` and ``X-Command-Seq`` as for ``/field/target``.  A jog
+    that reaches the live loop more than ``safety.jog_max_age_s`` (1 s) after it reached
+    the server (a slow audit disk) is refused 503 ``late``, not executed late."""
     p = body.model_dump()
+    heard = arrival_s(request)
 
     async def run() -> dict[str, Any]:
         await au.begin({**p, **cmd.payload()})
-        res = await call_worker(worker, "jog", {**from_login(user), **p, **cmd.payload()})
+        payload = {**from_login(user), **p, **cmd.payload()}
+        res = await call_worker(worker, "jog", payload, heard_s=heard)
         await au.ok({**p, **cmd.payload()}, "jog accepted")
         return JogOut.model_validate(res).model_dump()
 

@@ -90,6 +90,8 @@ def make_settings(data_dir: Path, **kw) -> Settings:
         # this machine is shared (load ~8 on 2 cores): a 100 ms scheduling gap would fault
         # the loop; the lag fault itself is tested at unit level (test_supervisor.py)
         "lag_fault_s": 5.0,
+        # the same: the login check and the audit row of a jog may take a second here
+        "jog_max_age_s": 5.0,
         # the same: a worker starved for 2 s is not hung here (tested with 1 s where asked)
         "worker_hang_timeout_s": 20.0,
     }
@@ -214,6 +216,7 @@ class Server:
             MNS_TWIN=self.twin,
             MNS_PERSIST_PERIOD_S="0.1",
             MNS_LAG_FAULT_S="5.0",
+            MNS_JOG_MAX_AGE_S="5.0",
             PYTHONPATH=os.pathsep.join([str(HERE), str(REPO), env.get("PYTHONPATH", "")]),
         )
         env.setdefault("NUMBA_CACHE_DIR", str(REPO / ".numba_cache"))

@@ -378,3 +378,39 @@ def test_jog_velocity_and_delta(api: Api) -> None:
     # a velocity jog lasts 200 ms unless repeated
     s = api.wait(lambda s: s["mode"] == "ready", timeout_s=3, heartbeat="svc")
     assert 0.015 < s["joints"]["left"]["phi"]["position"] < 0.03
+
+
+def test_a_jog_held_up_on_its_way_is_refused_not_run_late(tmp_path) -> None:
+    """Worker review 2026-12-21: a jog waits for its audit row before it reaches the
+    live loop, and nothing bounded how long: behind a disk that hung for 2 s a delta jog
+    pressed twice (nothing seemed to happen) ran twice when the disk answered.  One that
+    reaches the loop more than safety.jog_max_age_s (here 1 s) after it reached the
+    server is refused 503 ``late`` and moves nothing; the next one, on time, runs."""
+    from conftest import keep_sending, make_settings, running_app
+
+    body = {"manipulator": "left", "joint": "phi", "delta": 0.01}
+    with running_app(make_settings(tmp_path / "data", jog_max_age_s=1.0)) as api:
+        assert api.post("svc", "/control/acquire", {}).status_code == 200
+        before = api.state()["joints"]["left"]["phi"]["position"]
+        answers: list = []
+
+        def press() -> None:
+            answers.append(api.post("svc", "/jog", body))
+
+        with keep_sending(lambda: api.post("svc", "/control/heartbeat", {})):
+            release, disk = disk_hangs(api.app.state.db)
+            presser = threading.Thread(target=press)
+            try:
+                presser.start()
+                time.sleep(2.0)  # the disk hangs on
+            finally:
+                release.set()
+                disk.join()
+                presser.join(10.0)
+            r = answers[0]
+            assert r.status_code == 503 and r.json()["detail"]["code"] == "late", r.text
+            assert "press again" in r.json()["detail"]["message"]
+            time.sleep(0.5)
+            assert api.state()["joints"]["left"]["phi"]["position"] == before  # not moved
+            r = api.post("svc", "/jog", body)  # on time: it runs
+            assert r.status_code == 200, r.text

@@ -118,6 +118,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     # renders.  The lag fault itself is tested in tests/app; here it would only stop the
     # machine under test.
     env["MNS_LAG_FAULT_S"] = "5.0"
+    env["MNS_JOG_MAX_AGE_S"] = "5.0"
     # the stale-telemetry test stops the worker (SIGSTOP) for seconds: the hang watchdog
     # would end it (that is tested in tests/app/test_fault_catalogue.py)
     env["MNS_WORKER_HANG_TIMEOUT_S"] = "120"
