@@ -230,7 +230,12 @@ class Supervisor:
         #: SEQ_LOGINS of them): a login taking the lease again goes on from it
         self._seq_of: dict[tuple[str, str], int] = {}
         self.crash_words = ""
-        if restored:
+        if restored and restored.get("joints") is None:
+            restored = None  # unusable (app.worker.read_pose): at home, latched below
+            self.alarms.append(f"latched: {self.restored['latched']}")
+            self.latched = True
+            self.latch_reason = str(self.restored["latched"])
+        elif restored:
             self.alarms.append(
                 f"restarted at the last recorded pose ({restored.get('utc', '?')}); "
                 "stopped, no motion resumed"

@@ -147,20 +147,34 @@ def _finite_joints(joints: Any) -> bool:
 
 
 def read_pose(path: str | Path) -> dict[str, Any] | None:
-    """The last persisted pose, or None if there is none or it cannot be used (unreadable,
-    or not finite joints: never start a twin there, start it at home instead)."""
+    """The last persisted pose, or None if there is none.  One that is there but cannot
+    be used (unreadable, or not finite joints: never start a twin there) is
+    ``{"joints": None, "latched": why}``: the twin starts at home, latched, so a person
+    looks first (worker review 2026-12-21: it started at home unlatched, and the file's
+    "running", which latches an unclean end, was lost with it)."""
     try:
         data = json.loads(Path(path).read_text())
-    except (OSError, ValueError):
+    except FileNotFoundError:
         return None
+    except (OSError, ValueError) as exc:
+        log.error("the persisted pose in %s cannot be read (%s); ignored", path, exc)
+        return _unusable_pose(f"it cannot be read ({type(exc).__name__})")
     if not isinstance(data, dict) or not _finite_joints(data.get("joints")):
         log.error("the persisted pose in %s is not a finite pose; ignored", path)
-        return None
+        return _unusable_pose("it is not a finite pose")
     if not isinstance(data.get("latched"), str | None):
         data["latched"] = str(data["latched"])  # latched all the same, in its words
     if data.get("running") and data.get("latched") is None:
         data["latched"] = UNCLEAN_END  # (a file of before the flag has none: clean)
     return data
+
+
+def _unusable_pose(why: str) -> dict[str, Any]:
+    return {
+        "joints": None,
+        "latched": f"the recorded pose could not be used ({why}): started at home; check "
+        "where the magnets stand before moving",
+    }
 
 
 #: why a start on a pose left "running" is latched: its live loop never shut down
@@ -415,7 +429,8 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     gc.collect()
     gc.freeze()
     if wc.crash:
-        on_event("worker_restart", {"restored": bool(restored)}, sup.crash_words, sup.now)
+        at_pose = bool(restored and restored.get("joints"))
+        on_event("worker_restart", {"restored": at_pose}, sup.crash_words, sup.now)
     period = float(twin.period_s)
     pub_dt = 1.0 / wc.state_rate_hz
     ppid = os.getppid()
@@ -429,25 +444,39 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     next_persist = wall0 + wc.persist_period_s
 
     unfinite = False  # said once per episode of a pose that is not finite
+    #: the writer's last failure to save the pose, which the loop says in an alarm (once
+    #: per episode; worker review 2026-12-21: only logged, so a restart came up at a pose
+    #: hours old without a word before)
+    write_failed: list[str] = []
+    said_write_failure = False
 
     def _write(joints: dict, t: float, latched: str | None, running: bool = True) -> None:
         nonlocal unfinite
         try:
             write_pose(wc.pose_path, joints, t, latched, running=running)
             unfinite = False
+            write_failed.clear()
         except ValueError as exc:  # e.g. an encoder reading NaN: keep the last finite pose
             if not unfinite:
                 log.warning("pose not persisted, the last finite one kept: %s", exc)
             unfinite = True
-        except Exception:  # noqa: BLE001 - persistence must not stop the loop
+        except Exception as exc:  # noqa: BLE001 - persistence must not stop the loop
             log.exception("could not persist the pose")
+            write_failed[:] = [f"{type(exc).__name__}: {exc}"]
 
     pose_write: Future | None = None
 
     def persist() -> None:
         """Queue the pose, unless the last one is still being written (a slow disk): the
         next one carries a newer pose, and the writer's queue does not grow."""
-        nonlocal pose_write
+        nonlocal pose_write, said_write_failure
+        failed = list(write_failed)
+        if failed and not said_write_failure:
+            sup.alarm(
+                f"the machine's pose cannot be saved ({failed[0]}): a restart now would "
+                "start at the pose saved last; check the data disk"
+            )
+        said_write_failure = bool(failed)
         if pose_write is None or pose_write.done():
             pose_write = writer.submit(_write, twin.joints(), float(twin.time_s), sup.latched_for())
 

@@ -103,16 +103,35 @@ def test_a_pose_on_disk_that_is_not_finite_is_not_started_from(tmp_path, value) 
     doc = '{"joints": {"left": ' + left + ', "right": {"zeta": 0.0, "theta": 0.0, "phi": 0.0}}'
     doc += ', "time_s": 5.0}'
     (data / "last_pose.json").write_text(doc)
-    assert read_pose(data / "last_pose.json") is None
+    pose = read_pose(data / "last_pose.json")
+    assert pose is not None and pose["joints"] is None and "not a finite pose" in pose["latched"]
     if value != "NaN":
         return
-    # a console started on it comes up (at home), and can stop and move
+    # a console started on it comes up at home, latched (worker review: unlatched, as if
+    # nothing were amiss), says why, and after a reset can move and stop
     with running_app(make_settings(data)) as api:
         s = api.state()
         assert all(math.isfinite(v["position"]) for js in s["joints"].values() for v in js.values())
+        assert s["stop_latched"] and "recorded pose could not be used" in s["latch_reason"], s
+        assert any("started at home" in a for a in s["alarms"]), s["alarms"]
         assert api.post("svc", "/control/acquire", {}).status_code == 200
+        assert api.post("svc", "/jog", JOG).status_code == 423  # latched
+        assert api.post("svc", "/reset").status_code == 200
         assert api.post("svc", "/jog", JOG).status_code == 200
         assert api.post("svc", "/stop").status_code == 200
+
+
+def test_a_pose_file_that_cannot_be_read_starts_latched_at_home(tmp_path) -> None:
+    """Not JSON (a torn or corrupt file): the same, the file's "running" being lost."""
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "last_pose.json").write_text('{"joints": {"left": {"zeta": 0.0')
+    pose = read_pose(data / "last_pose.json")
+    assert pose is not None and pose["joints"] is None and "cannot be read" in pose["latched"]
+    assert read_pose(data / "nothing.json") is None  # no file: a first start, unlatched
+    with running_app(make_settings(data)) as api:
+        s = api.state()
+        assert s["stop_latched"] and "cannot be read" in s["latch_reason"], s["latch_reason"]
 
 
 def test_a_command_the_loop_had_when_it_went_silent_is_not_audited_as_refused(
@@ -188,3 +207,17 @@ def test_the_reader_of_the_live_loop_survives_a_cancelled_request_and_a_failing_
     client._read_loop()  # returns only once closing: it read every message
     assert client.state == {"mode": "ready"} and len(seen) == 2
     assert later.result(timeout=0) == (True, {"n": 2})
+
+
+def test_a_pose_that_cannot_be_saved_raises_an_alarm(tmp_path) -> None:
+    """Worker review 2026-12-21: a failed pose write (EIO, a read-only or full disk) was
+    only logged, and a later restart came up at a pose that might be hours old.  Here
+    the pose's path is a directory: the start cannot read it (latched at home) and every
+    save fails, which the alarms now say."""
+    data = tmp_path / "data"
+    (data / "last_pose.json").mkdir(parents=True)
+    with running_app(make_settings(data)) as api:
+        s = api.wait(lambda s: any("pose cannot be saved" in a for a in s["alarms"]))
+        assert s["stop_latched"], s
+        said = [a for a in s["alarms"] if "pose cannot be saved" in a]
+        assert len(said) == 1 and "a restart now would start at the pose saved last" in said[0]
