@@ -46,6 +46,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import concurrent.futures
+import contextlib
 import dataclasses
 import gc
 import importlib
@@ -320,6 +321,11 @@ def planning_scheduling() -> None:
 def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     """Entry point of the worker process."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops us with "shutdown"
+    # a SIGTERM (systemctl stop signals the whole process group at once, before the web
+    # process sends "shutdown"; worker review 2026-12-21: it killed the loop mid-move)
+    # is taken as a shutdown: the motion brought to a controlled stop, latched, saved
+    terminated = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: terminated.set())
     logging.basicConfig(level=logging.INFO, format="worker: %(message)s")
     from app import audit
     from app.db import Database
@@ -520,8 +526,8 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     try:
         while True:
             published = False
-            while conn.poll(0):
-                msg = conn.recv()
+            while terminated.is_set() or conn.poll(0):
+                msg = ("shutdown",) if terminated.is_set() else conn.recv()
                 if msg[0] == "shutdown":
                     clean = True
                     try:  # moving: stopped to standstill first, and latched
@@ -788,7 +794,20 @@ class WorkerClient:
         self.info = msg[1]
         self._last_msg = time.monotonic()
         with self._lock:
-            self._proc, self._conn = proc, parent
+            closing = self._closing
+            if not closing:
+                self._proc, self._conn = proc, parent
+        if closing:
+            # the server began to close while this one started (a crash during the
+            # shutdown): shut it down too, never leave a live loop nobody listens to
+            with contextlib.suppress(OSError):
+                parent.send(("shutdown",))
+            proc.join(10.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(5)
+            parent.close()
+            return
         self._hand_over_carried()
 
     def _read_loop(self) -> None:
@@ -844,7 +863,8 @@ class WorkerClient:
             words = f"the live loop crashed (exit {code}) and was restarted"
         self.crashes.append({"exit": code, "detected_monotonic_s": t_detect})
         last = self.state
-        if last is not None and self._fresh:
+        # (exit 0: it shut down by itself, on a SIGTERM, and saved its own pose, clean)
+        if last is not None and self._fresh and code != 0:
             # the pose it last reported (one state period old at most) is newer than
             # the one it persisted (persist_period_s old at most): start the new one there
             try:
@@ -968,8 +988,8 @@ class WorkerClient:
             fut.add_done_callback(again)
 
     def close(self, timeout_s: float = 10.0) -> None:
-        self._closing = True
-        with self._lock:
+        with self._lock:  # with _spawn's check: a worker starting now is shut down there
+            self._closing = True
             conn = self._conn
         if conn is not None:
             try:

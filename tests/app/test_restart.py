@@ -56,6 +56,30 @@ def test_worker_killed_mid_move_restarts_stopped_at_the_last_pose(api: Api, tmp_
     assert api.state()["mode"] == "ready"
 
 
+def test_a_sigterm_to_the_live_loop_is_a_shutdown_not_a_kill(api: Api, tmp_path) -> None:
+    """Worker review 2026-12-21: systemctl stop signals the whole process group; the
+    worker ignored only SIGINT, so a SIGTERM killed the loop mid-move before the web
+    process could send its shutdown.  Now the worker takes it as a shutdown: the motion
+    brought to a controlled stop, latched, its pose saved by itself (exit 0); the web
+    process, not closing, starts a new one, latched, at that pose."""
+    _start_move(api)
+    worker = api.app.state.worker
+    pid = worker.pid
+    os.kill(pid, signal.SIGTERM)
+    t_end = time.monotonic() + 60
+    while worker.pid == pid or not worker.alive:
+        assert time.monotonic() < t_end, "no new worker"
+        time.sleep(0.05)
+    assert worker.crashes[-1]["exit"] == 0  # it ended by itself, not killed by the signal
+    saved = json.loads((tmp_path / "data" / "last_pose.json").read_text())
+    assert "shut down while the machine moved" in (saved["latched"] or ""), saved
+    s = api.wait(lambda s: s["stop_latched"] and s["mode"] == "fault")
+    for m in ("left", "right"):
+        for j in ("zeta", "theta", "phi"):
+            assert s["joints"][m][j]["velocity"] == 0.0
+            assert abs(s["joints"][m][j]["position"] - saved["joints"][m][j]) < 1e-12
+
+
 def test_a_stop_while_the_live_loop_restarts_is_taken_and_handed_to_the_next(api: Api) -> None:
     """Worker review 2026-12-21: while a crashed live loop restarted (seconds), POST /stop
     answered 503 and the page's three tries were spent in milliseconds ("STOP NOT
