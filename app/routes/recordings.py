@@ -58,6 +58,12 @@ async def get_csv(
     path = await run_in_threadpool(recordings.get_path, db, rec_id)
     if path is None:
         raise ApiError(404, "not_found", f"no recording {rec_id!r}")
+    if not await run_in_threadpool(path.is_dir):
+        # listed, but its files were removed from the disk: not an empty recording
+        # (worker review 2026-12-21: served as a CSV of its header alone)
+        raise ApiError(
+            404, "not_found", f"recording {rec_id!r}: its files are no longer on the disk"
+        )
     return StreamingResponse(
         recordings.iter_csv(path, decimate),
         media_type="text/csv",

@@ -68,6 +68,12 @@ def test_a_session_is_recorded_and_served_as_csv(api: Api) -> None:
     assert api.get("svc", "/recordings/../../etc/passwd.csv").status_code == 404
     assert api.get("svc", "/recordings/nope.csv").status_code == 404
     assert api.get("svc", f"/recordings/{rec['id']}.csv", params={"decimate": 0}).status_code == 422
+    # its files removed from the disk: a 404 that says so, not a CSV of the header alone
+    import shutil
+
+    shutil.rmtree(api.app.state.settings.recordings_dir / rec["id"])
+    gone = api.get("svc", f"/recordings/{rec['id']}.csv")
+    assert gone.status_code == 404 and "no longer on the disk" in gone.text, gone.text
 
 
 def test_last_time_is_the_last_complete_row_written(tmp_path) -> None:
