@@ -712,7 +712,11 @@ class Supervisor:
         self.lease.release(user, login)
         self._supersede()
         if self._mode() in MOVING and not self.latched:
-            self._begin_stop(f"{user} released control; controlled stop", 2, latch=False)
+            words = f"{user} released control; controlled stop"
+            self._begin_stop(words, 2, latch=False)
+            # on record from here too: a logout's release is audited by the web process
+            # only if its row can be written (worker review 2026-12-21)
+            self._event("stop", {"user": user}, words)
         return {"lease": None}
 
     def cmd_heartbeat(self, user: str, login: str = "") -> dict[str, Any]:

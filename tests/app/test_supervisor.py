@@ -740,3 +740,20 @@ def test_previews_queue_at_most_two_and_targets_plan_further_ahead_behind_them(s
         sup.finish_plan_job(j, j.compute)
     assert sup.plans_queued == {"target": 0, "plan": 0}
     assert sup.plan_job("plan", {"direction": [1.0, 0.0, 0.0]}) is not None
+
+
+def test_a_release_that_stops_a_motion_is_on_record_from_the_loop(suite_cfg) -> None:
+    """Worker review 2026-12-21: a logout releases the lease, which stops a moving
+    machine; the web process audits that release only if its row can be written, and the
+    loop wrote nothing.  The loop's own record now has the stop."""
+    sup, events = _heard(suite_cfg)
+    sup.handle("acquire", {"user": "a", "role": "service"})
+    sup.handle("release", {"user": "a"})  # at rest: nothing to record
+    assert events == []
+    sup.handle("acquire", {"user": "a", "role": "service"})
+    sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
+    sup.advance(40)
+    assert sup.state()["mode"] == "moving"
+    sup.handle("release", {"user": "a"})
+    assert events == [("stop", "a released control; controlled stop")]
+    assert sup.state()["mode"] == "stopping"
