@@ -738,6 +738,11 @@ class WorkerClient:
         return self._proc.pid if self._proc is not None else None
 
     @property
+    def silent_s(self) -> float:
+        """Wall s since the worker last sent anything (it sends its state at 50 Hz)."""
+        return max(0.0, time.monotonic() - self._last_msg)
+
+    @property
     def alive(self) -> bool:
         return self._proc is not None and self._proc.is_alive() and self._conn is not None
 
