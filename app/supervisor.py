@@ -700,6 +700,11 @@ class Supervisor:
                 self._begin_stop(words + "; controlled stop", category=2, latch=False)
             self.alarms.append(words)
             self._rec_stop()
+        elif before is None:
+            # the lease was free, the last holder's session still recording its stop:
+            # that one ends here, and this session gets a recording of its own (worker
+            # review 2026-12-21: it went on in the last holder's, under their name)
+            self._rec_stop()
         if self.recorder is not None and not self.recorder.active:
             self.twin.recording_chunk()  # what came before the session is not in it
             try:

@@ -757,3 +757,36 @@ def test_a_release_that_stops_a_motion_is_on_record_from_the_loop(suite_cfg) -> 
     sup.handle("release", {"user": "a"})
     assert events == [("stop", "a released control; controlled stop")]
     assert sup.state()["mode"] == "stopping"
+
+
+class _Sessions:
+    """A recorder that keeps who each recording was started for."""
+
+    def __init__(self) -> None:
+        self.started: list[str] = []
+        self.active = False
+        self.current_id: str | None = None
+
+    def start(self, user: str, t: float) -> None:
+        self.started.append(user)
+        self.active, self.current_id = True, f"rec-{len(self.started)}"
+
+    def append(self, chunk) -> None:  # type: ignore[no-untyped-def]
+        pass
+
+    def stop(self) -> None:
+        self.active, self.current_id = False, None
+
+
+def test_a_session_taken_up_during_the_last_ones_stop_is_recorded_as_its_own(suite_cfg) -> None:
+    """Worker review 2026-12-21: a lease taken while the previous holder's release still
+    brought the machine to rest went on in that holder's recording, under their name."""
+    rec = _Sessions()
+    sup = Supervisor(FakeTwin(suite_cfg), suite_cfg, recorder=rec)
+    sup.handle("acquire", {"user": "a", "role": "service"})
+    sup.handle("jog", {"user": "a", "manipulator": "left", "joint": "phi", "velocity": 0.05})
+    sup.advance(40)
+    sup.handle("release", {"user": "a"})
+    assert sup.state()["mode"] == "stopping" and rec.active  # a's stop, still recorded
+    sup.handle("acquire", {"user": "b", "role": "service"})
+    assert rec.started == ["a", "b"] and rec.current_id == "rec-2"
