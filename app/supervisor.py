@@ -231,10 +231,11 @@ class Supervisor:
         self._seq_of: dict[tuple[str, str], int] = {}
         self.crash_words = ""
         if restored and restored.get("joints") is None:
-            restored = None  # unusable (app.worker.read_pose): at home, latched below
-            self.alarms.append(f"latched: {self.restored['latched']}")
+            why = str(restored["latched"])
+            restored = None  # unusable (app.worker.read_pose): at home, latched
+            self.alarms.append(f"latched: {why}")
             self.latched = True
-            self.latch_reason = str(self.restored["latched"])
+            self.latch_reason = why
         elif restored:
             self.alarms.append(
                 f"restarted at the last recorded pose ({restored.get('utc', '?')}); "

@@ -527,7 +527,7 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
         while True:
             published = False
             while terminated.is_set() or conn.poll(0):
-                msg = ("shutdown",) if terminated.is_set() else conn.recv()
+                msg: tuple[Any, ...] = ("shutdown",) if terminated.is_set() else conn.recv()
                 if msg[0] == "shutdown":
                     clean = True
                     try:  # moving: stopped to standstill first, and latched

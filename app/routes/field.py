@@ -6,7 +6,7 @@ import math
 from typing import Annotated, Any
 
 from fastapi import APIRouter
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from app.deps import Audit, Cfg, Clinician, Commands, LeaseHolder, Live, call_worker, from_login
 from app.errors import ApiError
@@ -32,6 +32,45 @@ class FieldIn(Strict):
     )
 
 
+Joints = dict[str, dict[str, float]]
+
+
+class PlanOut(BaseModel):
+    """A field plan as the live loop makes it (documented, not filtered: its keys are the
+    loop's; contract review 2026-12-21: the schema was empty)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    direction: list[float] = Field(description="the goal direction, unit, world frame")
+    magnitude_T: float | None = Field(description="the goal |B|, T")
+    point_m: list[float] = Field(description="where, world frame, m")
+    goal: Joints = Field(description='goal joints, {"left": {"zeta": m, "theta": rad, '
+                         '"phi": rad}, "right": {...}}')  # fmt: skip
+    duration_s: float = Field(description="the ETA: the joining stop (if moving) and the turn, s")
+    field_T: list[float] | None = Field(default=None, description="the field the goal makes, T")
+    direction_error_rad: float | None = Field(default=None, description="the goal's, rad")
+    arc: bool | None = Field(default=None, description="the field turns along the great circle")
+    times_s: list[float] | None = Field(default=None, description="PVT point times, s")
+    joints: list[list[float]] | None = Field(
+        default=None,
+        description="PVT point positions: six joints each, left zeta, theta, phi, then "
+        "right's (m, rad)",
+    )
+    velocities: list[list[float]] | None = Field(
+        default=None, description="PVT point velocities, as joints (m/s, rad/s)"
+    )
+    field_path_T: list[list[float]] | None = Field(
+        default=None, description="the planned field at each PVT point, T"
+    )
+    start_joints: Joints | None = Field(default=None, description="where the plan begins")
+    stop_first_s: float | None = Field(
+        default=None, description="the joining stop of a motion under way, s (0 at rest)"
+    )
+    planned_at_s: float | None = Field(
+        default=None, description="the simulated time the plan joins the reference, s"
+    )
+
+
 def _payload(body: FieldIn, cfg: Any) -> dict[str, Any]:
     n = math.sqrt(sum(x * x for x in body.direction))
     direction = [x / n for x in body.direction]
@@ -52,13 +91,13 @@ def _payload(body: FieldIn, cfg: Any) -> dict[str, Any]:
     }
 
 
-@router.post("/plan", responses=errors(401, 403, 422, 429, 503))
+@router.post("/plan", responses={200: {"model": PlanOut}, **errors(401, 403, 422, 429, 503)})
 async def plan(body: FieldIn, user: Clinician, worker: Live, cfg: Cfg) -> dict[str, Any]:
     """The plan (goal joints of both manipulators, duration, field path); moves nothing."""
     return await call_worker(worker, "plan", _payload(body, cfg))
 
 
-@router.post("/target", responses=errors(401, 403, 409, 422, 423, 503))
+@router.post("/target", responses={200: {"model": PlanOut}, **errors(401, 403, 409, 422, 423, 503)})
 async def target(
     body: FieldIn,
     user: Clinician,

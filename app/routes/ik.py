@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body
-from pydantic import Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from starlette.concurrency import run_in_threadpool
 
 from app.deps import AppSettings, CurrentUser
@@ -59,7 +59,45 @@ class IKIn(Strict):
         return self
 
 
-@router.post("/ik", responses=errors(401, 422, 429, 503))
+class IKOne(BaseModel):
+    """One target's answer, as ``mns ik --json`` prints it (documented, not filtered)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    success: bool = Field(description="reached within the limits and tolerances")
+    reason: str = Field(description='"ok", or why not')
+    direction: list[float] | None = Field(default=None, description="the target, unit")
+    point_m: list[float] | None = Field(default=None, description="where, world frame, m")
+    magnitude_target_T: float | None = Field(default=None, description="the |B| asked, T")
+    joints: Joints | None = Field(
+        default=None, description='{"left": {"zeta": m, "theta": rad, "phi": rad}, "right": ...}'
+    )
+    magnets: list[dict[str, Any]] | None = Field(
+        default=None, description="both magnets as magpylib cuboids (position, rotation, ...)"
+    )
+    field_T: list[float] | None = Field(default=None, description="the field achieved, T")
+    direction_error_rad: float | None = Field(default=None, description="achieved vs asked")
+    nearest_feasible_direction: list[float] | None = Field(
+        default=None, description="when not reached: the nearest direction that is"
+    )
+    solve_time_s: float | None = None
+
+
+class IKMany(BaseModel):
+    """The answer to ``directions``: one IKOne each, in order."""
+
+    model_config = ConfigDict(extra="allow")
+
+    results: list[IKOne]
+
+
+@router.post(
+    "/ik",
+    responses={
+        200: {"model": IKOne | IKMany, "description": "the answer of mns ik"},
+        **errors(401, 422, 429, 503),
+    },
+)
 async def ik(body: Annotated[IKIn, Body()], user: CurrentUser, settings: AppSettings) -> Any:
     if not tool_available("ik"):
         raise ApiError(503, "unavailable", "the IK tool (mns ik) is not installed")
