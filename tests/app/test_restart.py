@@ -24,15 +24,22 @@ def _start_move(api: Api) -> None:
     time.sleep(0.3)  # mid-move, a pose or two persisted (every 0.1 s here)
 
 
-def test_worker_killed_mid_move_restarts_stopped_at_the_last_pose(api: Api, tmp_path) -> None:
+def _signal_mid_move(api: Api, sig: int):  # type: ignore[no-untyped-def]
+    """Start a move, send the live loop's process ``sig``, and return the web side's
+    worker client once a new live loop is up."""
     _start_move(api)
     worker = api.app.state.worker
     pid = worker.pid
-    os.kill(pid, signal.SIGKILL)
+    os.kill(pid, sig)
     t_end = time.monotonic() + 60
     while worker.pid == pid or not worker.alive:
         assert time.monotonic() < t_end, "no new worker"
         time.sleep(0.05)
+    return worker
+
+
+def test_worker_killed_mid_move_restarts_stopped_at_the_last_pose(api: Api, tmp_path) -> None:
+    _signal_mid_move(api, signal.SIGKILL)
     pose = json.loads((tmp_path / "data" / "last_pose.json").read_text())["joints"]
     s = api.wait(lambda s: any("restarted at the last recorded pose" in a for a in s["alarms"]))
     # a crash is a fault: latched until the lease holder resets, never a resumed motion
@@ -62,14 +69,7 @@ def test_a_sigterm_to_the_live_loop_is_a_shutdown_not_a_kill(api: Api, tmp_path)
     process could send its shutdown.  Now the worker takes it as a shutdown: the motion
     brought to a controlled stop, latched, its pose saved by itself (exit 0); the web
     process, not closing, starts a new one, latched, at that pose."""
-    _start_move(api)
-    worker = api.app.state.worker
-    pid = worker.pid
-    os.kill(pid, signal.SIGTERM)
-    t_end = time.monotonic() + 60
-    while worker.pid == pid or not worker.alive:
-        assert time.monotonic() < t_end, "no new worker"
-        time.sleep(0.05)
+    worker = _signal_mid_move(api, signal.SIGTERM)
     assert worker.crashes[-1]["exit"] == 0  # it ended by itself, not killed by the signal
     saved = json.loads((tmp_path / "data" / "last_pose.json").read_text())
     assert "shut down while the machine moved" in (saved["latched"] or ""), saved
