@@ -321,11 +321,6 @@ def planning_scheduling() -> None:
 def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     """Entry point of the worker process."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops us with "shutdown"
-    # a SIGTERM (systemctl stop signals the whole process group at once, before the web
-    # process sends "shutdown"; worker review 2026-12-21: it killed the loop mid-move)
-    # is taken as a shutdown: the motion brought to a controlled stop, latched, saved
-    terminated = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: terminated.set())
     logging.basicConfig(level=logging.INFO, format="worker: %(message)s")
     from app import audit
     from app.db import Database
@@ -523,6 +518,13 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     #: how the loop ends: a shutdown from the web side, or its end unseen (the server
     #: crashed or was killed: the next start is latched, a person looks first)
     clean = False
+    # a SIGTERM while the loop runs (systemctl stop signals the whole process group at
+    # once, before the web process sends "shutdown"; worker review 2026-12-21: it killed
+    # the loop mid-move) is taken as a shutdown: the motion brought to a controlled stop,
+    # latched, saved.  Before the loop (start-up) and after it (the last writes) a
+    # SIGTERM ends the process as it always did: nothing moves then
+    terminated = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: terminated.set())
     try:
         while True:
             published = False
@@ -635,6 +637,8 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
             writer.submit(_write, twin.joints(), float(twin.time_s), sup.latched_for(), not clean)
         except Exception:  # noqa: BLE001
             log.exception("the last pose could not be queued")
+        # the last writes may wait for a disk that hangs: a SIGTERM ends them, as before
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
         writer.shutdown(wait=True)  # what was queued is written
         audit.flush_deferred_quietly(db)  # and what was kept while the trail failed
         outbox.close()
@@ -644,11 +648,14 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
 # ---- the web side ---------------------------------------------------------------------
 class WorkerUnavailable(Exception):
     """The live loop could not take a command, or did not answer it.  ``sent``: it had
-    the command (it died or went silent after): what it did of it is not known."""
+    the command (it died or went silent after): what it did of it is not known.
+    ``gone``: no live loop runs (it is restarting, or died with the command), as opposed
+    to one that runs and did not answer in time."""
 
-    def __init__(self, message: str, sent: bool = False) -> None:
+    def __init__(self, message: str, sent: bool = False, gone: bool = False) -> None:
         super().__init__(message)
         self.sent = sent
+        self.gone = gone
 
 
 class WorkerRefused(Refused):
@@ -848,7 +855,7 @@ class WorkerClient:
             self._conn = None
             pending, self._pending = self._pending, {}
         for fut in pending.values():
-            _settle(fut, exc=WorkerUnavailable("the live loop stopped", sent=True))
+            _settle(fut, exc=WorkerUnavailable("the live loop stopped", sent=True, gone=True))
         if self._proc is not None:
             self._proc.join(5)
             if self._proc.is_alive():
@@ -860,12 +867,22 @@ class WorkerClient:
         if self._closing:
             return
         code = self._proc.exitcode if self._proc is not None else None
-        log.error("the live-loop worker ended (exit %s); starting a new one", code)
         hung, self._hung = self._hung, None
+        if code == 0 and hung is None and self._closing_soon():
+            return  # its SIGTERM was the server's too (systemctl stop): no restart
+        log.error("the live-loop worker ended (exit %s); starting a new one", code)
+        crash: str | None
         if hung is not None:
             words = f"the live loop stopped answering for {hung:.1f} s; it was ended and restarted"
+            crash = words
+        elif code == 0:
+            # it shut itself down on a SIGTERM (a stop to standstill, latched if it moved,
+            # its pose saved): a clean restart from that pose, not a crash (review)
+            words = "the live loop was shut down by a signal (exit 0) and was restarted"
+            crash = None
         else:
             words = f"the live loop crashed (exit {code}) and was restarted"
+            crash = words
         self.crashes.append({"exit": code, "detected_monotonic_s": t_detect})
         last = self.state
         # (exit 0: it shut down by itself, on a SIGTERM, and saved its own pose, clean)
@@ -894,12 +911,24 @@ class WorkerClient:
                 self.on_state(self.state)
         while not self._closing:
             try:
-                self._spawn(dataclasses.replace(self.wc, crash=words))
+                self._spawn(dataclasses.replace(self.wc, crash=crash))
                 self.restarts += 1
                 return
             except Exception:  # noqa: BLE001
                 log.exception("worker restart failed; retrying in 1 s")
                 time.sleep(1.0)
+
+    #: how long a worker that shut itself down (exit 0, a SIGTERM) is given for the
+    #: server's own close to follow before it is restarted: systemctl stop signals both
+    #: processes, and the web process reaches close() after uvicorn closed its connections
+    SIGNALLED_CLOSE_WAIT_S = 5.0
+
+    def _closing_soon(self) -> bool:
+        """Whether the server begins to close within :data:`SIGNALLED_CLOSE_WAIT_S`."""
+        t_end = time.monotonic() + self.SIGNALLED_CLOSE_WAIT_S
+        while not self._closing and time.monotonic() < t_end:
+            time.sleep(0.05)
+        return self._closing
 
     def submit(
         self, kind: str, payload: dict[str, Any], heard_s: float | None = None
@@ -911,7 +940,7 @@ class WorkerClient:
         with self._lock:
             conn = self._conn
             if conn is None:
-                fut.set_exception(WorkerUnavailable("the live loop is restarting"))
+                fut.set_exception(WorkerUnavailable("the live loop is restarting", gone=True))
                 return fut
             self._pending[cmd_id] = fut
             try:
@@ -923,7 +952,7 @@ class WorkerClient:
                 conn.send(("cmd", cmd_id, kind, payload, sent))
             except (OSError, ValueError) as exc:
                 self._pending.pop(cmd_id, None)
-                fut.set_exception(WorkerUnavailable(str(exc)))
+                fut.set_exception(WorkerUnavailable(str(exc), gone=True))  # its pipe broke
         return fut
 
     async def call(
@@ -943,7 +972,9 @@ class WorkerClient:
                     f"the live loop did not answer {kind} in {timeout_s} s", sent=True
                 ) from exc
         except WorkerUnavailable as exc:
-            if kind != "stop":
+            if kind != "stop" or not exc.gone:
+                # (a loop that runs but did not answer in time has the STOP in its pipe:
+                # it is not restarting, and the answer must not say so; review)
                 raise
             return self._carry_stop(payload, exc)
         if not ok:
@@ -953,8 +984,8 @@ class WorkerClient:
         return result
 
     def _carry_stop(self, payload: dict[str, Any], why: WorkerUnavailable) -> dict[str, Any]:
-        """A STOP the live loop could not take (restarting) or answer (it died or went
-        silent with it): taken all the same, never refused (worker review 2026-12-21: it
+        """A STOP no live loop could take (restarting) or answer (it died, or hung and
+        was ended, with it): taken all the same, never refused (worker review 2026-12-21: it
         was a 503 for the seconds of a restart, and the page's three tries were spent in
         milliseconds).  No loop runs, and the next comes up latched (a restart never
         resumes motion); the STOP is handed to it the moment it is up, so its latch holds

@@ -94,8 +94,9 @@ class Safety(Model):
     lag_warn_s: Pos
     lag_fault_s: Pos
     jog_max_age_s: Pos = Field(
+        default=1.0,  # a site's suite file of before 2026-12-21 has none: the suite's value
         description="a jog that reaches the live loop later than this after the server "
-        "received it is refused (503 late), not executed late, s"
+        "received it is refused (503 late), not executed late, s",
     )
     stop_detection_s: Pos
     stale_telemetry_s: Pos

@@ -223,12 +223,21 @@ def test_a_pose_that_cannot_be_saved_raises_an_alarm(tmp_path) -> None:
         assert len(said) == 1 and "a restart now would start at the pose saved last" in said[0]
 
 
-def test_health_is_degraded_while_the_live_loop_is_silent(api, monkeypatch) -> None:
+def test_health_is_degraded_while_the_live_loop_is_silent(api) -> None:
     """Worker review 2026-12-21: /health said "ok" for as long as the worker process was
-    alive, hung included (the watchdog ends a silent one after worker_hang_timeout_s)."""
+    alive, hung included (the watchdog ends a silent one after worker_hang_timeout_s, 20 s
+    in these tests).  The worker stopped (SIGSTOP) for 1.5 s: degraded, then ok again."""
+    import os
+    import signal
+
     h = api.c.get("/api/v1/health").json()
     assert h["status"] == "ok" and h["live_loop"] and h["live_loop_silent_s"] < 1.0, h
-    worker = api.app.state.worker
-    monkeypatch.setattr(type(worker), "silent_s", property(lambda self: 3.0))
-    h = api.c.get("/api/v1/health").json()
-    assert h["status"] == "degraded" and h["live_loop"] and h["live_loop_silent_s"] == 3.0, h
+    pid = api.app.state.worker.pid
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(1.5)
+        h = api.c.get("/api/v1/health").json()
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    assert h["status"] == "degraded" and h["live_loop"] and h["live_loop_silent_s"] > 1.0, h
+    api.wait(lambda s: api.c.get("/api/v1/health").json()["status"] == "ok")

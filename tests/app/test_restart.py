@@ -68,12 +68,17 @@ def test_a_sigterm_to_the_live_loop_is_a_shutdown_not_a_kill(api: Api, tmp_path)
     worker ignored only SIGINT, so a SIGTERM killed the loop mid-move before the web
     process could send its shutdown.  Now the worker takes it as a shutdown: the motion
     brought to a controlled stop, latched, its pose saved by itself (exit 0); the web
-    process, not closing, starts a new one, latched, at that pose."""
+    process, not closing (it waits a few seconds for its own close, which a systemctl
+    stop brings), starts a new one at that pose: a clean restart, latched because it
+    moved, not a crash (review: its restart was a crash's, so a systemctl stop of a
+    machine at rest left a crash latch for the next start)."""
     worker = _signal_mid_move(api, signal.SIGTERM)
     assert worker.crashes[-1]["exit"] == 0  # it ended by itself, not killed by the signal
     saved = json.loads((tmp_path / "data" / "last_pose.json").read_text())
     assert "shut down while the machine moved" in (saved["latched"] or ""), saved
-    s = api.wait(lambda s: s["stop_latched"] and s["mode"] == "fault")
+    s = api.wait(lambda s: s["stop_latched"])
+    assert "shut down while the machine moved" in s["latch_reason"], s["latch_reason"]
+    assert not any("crashed" in a for a in s["alarms"]), s["alarms"]
     for m in ("left", "right"):
         for j in ("zeta", "theta", "phi"):
             assert s["joints"][m][j]["velocity"] == 0.0
@@ -101,8 +106,9 @@ def test_a_stop_while_the_live_loop_restarts_is_taken_and_handed_to_the_next(api
     carried = [a for _, a in answers if a.get("carried_over")]
     assert carried, answers[-3:]  # the restart takes a second or more: some came then
     assert all(a["latched"] and a["mode"] == "fault" for a in carried)
-    api.wait(lambda s: s["stop_latched"] and s["mode"] == "fault")
-    assert worker._carried == []  # handed over
+    # handed over: the new loop itself took the STOP (its own alarms say so)
+    api.wait(lambda s: s["stop_latched"] and "STOP by obs" in s["alarms"])
+    assert worker._carried == []
     rows = api.audit(action="/stop", who="obs")
     assert any("while the live loop was restarting" in r["result"] for r in rows), rows[:3]
     # the new loop took them: no motion, latched; a STOP now is an ordinary one

@@ -130,10 +130,13 @@ def test_nominal_bandwidth_and_cable_mode(fixture_cfg):
     # paper Sec. III: bandwidth about 10 Hz, peak near 50 Hz, theoretical mode 54 Hz.  The
     # twin's loop is eq. (13)'s C(z) on a plant with the cable and friction: its bandwidth
     # lies between the paper's measured one (the band's floor, 10 Hz - 15 %) and the same
-    # C(z)'s on the springless plant, computed here (12.4 Hz).  The band's old ceiling,
-    # 11.5 Hz, held only while the amplifier inverse was inexact (11.4 Hz; exact: 11.5 Hz)
+    # C(z)'s on the springless plant, computed here (12.7 Hz at the sweep's frequencies).
     springless = bandwidth_hz(r.frequency_hz, r.nominal_magnitude_db)
     assert 12.0 < springless < 13.0  # C(z) of eq. (13) with the ZOH double integrator
+    # the -3 dB reference is the low-frequency gain (CONTRACT): the sweep's first point
+    # within 0.1 dB of DC, where the loop does not peak yet (at 1 Hz it is +0.39 dB)
+    assert r.frequency_hz[0] == X.LOW_FREQUENCY_HZ
+    assert abs(r.nominal_magnitude_db[0]) < 0.1 and abs(r.magnitude_db[0]) < 0.1
     assert 8.5 < r.bandwidth_hz < springless
     assert abs(r.resonance_hz - cable_mode_hz(fixture_cfg)) < 3.0
     assert abs(cable_mode_hz(fixture_cfg) - 54.0) < 1.0
