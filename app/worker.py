@@ -901,9 +901,14 @@ class WorkerClient:
             except (KeyError, TypeError, ValueError, OSError):
                 log.exception("could not write the last reported pose")
         if last is not None:
+            # what the next loop comes up with, said now: no lease, latched (review
+            # 2026-12-21: the old holder and "not latched" stood beside mode fault)
             self.state = {
                 **last,
                 "mode": "fault",
+                "lease": None,
+                "stop_latched": True,
+                "latch_reason": f"{words}; restarting it, no motion",
                 "alarms": [*last.get("alarms", []), f"{words}; restarting it, no motion"],
                 "live_loop": {"alive": False, "restarts": self.restarts},
             }

@@ -24,6 +24,17 @@ def _start_move(api: Api) -> None:
     time.sleep(0.3)  # mid-move, a pose or two persisted (every 0.1 s here)
 
 
+def _also(hook, more):  # type: ignore[no-untyped-def]
+    """The worker's state hook, and ``more`` after it."""
+
+    def both(s):  # type: ignore[no-untyped-def]
+        if hook is not None:
+            hook(s)
+        more(s)
+
+    return both
+
+
 def _signal_mid_move(api: Api, sig: int):  # type: ignore[no-untyped-def]
     """Start a move, send the live loop's process ``sig``, and return the web side's
     worker client once a new live loop is up."""
@@ -39,7 +50,14 @@ def _signal_mid_move(api: Api, sig: int):  # type: ignore[no-untyped-def]
 
 
 def test_worker_killed_mid_move_restarts_stopped_at_the_last_pose(api: Api, tmp_path) -> None:
+    seen: list[dict] = []
+    api.app.state.worker.on_state = _also(api.app.state.worker.on_state, seen.append)
     _signal_mid_move(api, signal.SIGKILL)
+    # while it restarted the state said what the next loop comes up with (review: the
+    # old lease holder and "not latched" beside mode fault)
+    between = [s for s in seen if not s.get("live_loop", {}).get("alive", True)]
+    assert between, "no state of the restart"
+    assert all(s["lease"] is None and s["stop_latched"] for s in between), between[0]
     pose = json.loads((tmp_path / "data" / "last_pose.json").read_text())["joints"]
     s = api.wait(lambda s: any("restarted at the last recorded pose" in a for a in s["alarms"]))
     # a crash is a fault: latched until the lease holder resets, never a resumed motion
