@@ -995,9 +995,7 @@ class WorkerClient:
         milliseconds).  No loop runs, and the next comes up latched (a restart never
         resumes motion); the STOP is handed to it the moment it is up, so its latch holds
         this STOP too.  The answer says so (``carried_over``)."""
-        with self._lock:
-            if len(self._carried) < MAX_CARRIED_STOPS:
-                self._carried.append(dict(payload))
+        self._keep_carried(dict(payload))
         log.warning("STOP by %s taken while the live loop could not (%s): handed to the "
                     "next live loop", payload.get("user"), why)  # fmt: skip
         self._hand_over_carried()  # the loop may be back already
@@ -1010,6 +1008,11 @@ class WorkerClient:
             "carried_over": True,
         }
 
+    def _keep_carried(self, payload: dict[str, Any]) -> None:
+        with self._lock:
+            if len(self._carried) < MAX_CARRIED_STOPS:
+                self._carried.append(payload)
+
     def _hand_over_carried(self) -> None:
         """Send the carried STOPs to the loop now up; one it dies with is carried again."""
         with self._lock:
@@ -1021,10 +1024,7 @@ class WorkerClient:
 
             def again(f: concurrent.futures.Future, payload: dict[str, Any] = payload) -> None:
                 if isinstance(f.exception(), WorkerUnavailable) and not self._closing:
-                    with self._lock:
-                        if len(self._carried) < MAX_CARRIED_STOPS:
-                            self._carried.append(payload)
-                    # the next loop takes it (_spawn); this one died with it
+                    self._keep_carried(payload)  # this one died with it: the next takes it
 
             fut.add_done_callback(again)
 
