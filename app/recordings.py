@@ -24,6 +24,7 @@ import logging
 import math
 import os
 import secrets
+import shutil
 import threading
 import time
 from collections import deque
@@ -61,7 +62,7 @@ RESERVE_BYTES = 1 << 30
 FREE_SPACE_PERIOD_S = 1.0
 
 
-def _size(n: float) -> str:
+def human_size(n: float) -> str:
     for unit, k in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
         if n >= k:
             return f"{n / k:.3g} {unit}"
@@ -112,7 +113,7 @@ class Recorder:
         if self._paused is None and free < self.reserve_bytes:
             self._paused = (t0, 0)
             self.errors.append(
-                f"the disk has less than {_size(self.reserve_bytes)} free: the session "
+                f"the disk has less than {human_size(self.reserve_bytes)} free: the session "
                 "recording pauses "
                 f"at t = {t0:.3f} s (that room is kept for the audit trail); free space "
                 "to let it go on"
@@ -433,6 +434,56 @@ def get_path(db: Database, rec_id: str) -> Path | None:
         return None
     rows = db.query("SELECT path FROM recordings WHERE id = ?", (rec_id,))
     return Path(rows[0]["path"]) if rows else None
+
+
+class RecordingOpen(Exception):
+    """The recording is still being written (no end yet): it cannot be deleted."""
+
+
+#: a deleted recording's directory while its files are removed (a leftover, after a
+#: crash mid-removal, is swept by the next deletion; no row lists it)
+TRASH_SUFFIX = ".deleting"
+
+
+def delete_recording(db: Database, root: Path, rec_id: str) -> dict[str, Any] | None:
+    """Delete an ended recording, its row and its files; None if there is no such one.
+
+    Raises :class:`RecordingOpen` for a recording without an end (the live loop writes
+    it, or a killed loop left it open and the next start has not yet ended it).  The
+    directory is first renamed out of the way (atomic), then the row is deleted; if
+    that fails the directory is put back, so a row never lists files half removed.
+    Only a directory inside ``root`` is ever removed, whatever the row says."""
+    if not valid_id(rec_id):
+        return None
+    rows = db.query("SELECT path, ended_utc FROM recordings WHERE id = ?", (rec_id,))
+    if not rows:
+        return None
+    if rows[0]["ended_utc"] is None:
+        raise RecordingOpen(rec_id)
+    root = Path(root).resolve()
+    path = Path(rows[0]["path"])
+    inside = path.resolve().parent == root and path.name == rec_id
+    n_rows = _rows(path) if inside and path.is_dir() else 0
+    size = 0
+    trash: Path | None = None
+    if inside and path.is_dir():
+        size = sum(f.stat().st_size for f in path.iterdir() if f.is_file())
+        trash = path.with_name(f".{rec_id}{TRASH_SUFFIX}")
+        os.replace(path, trash)
+    try:
+        cur = db.execute(
+            "DELETE FROM recordings WHERE id = ? AND ended_utc IS NOT NULL", (rec_id,)
+        )
+    except Exception:
+        if trash is not None:
+            os.replace(trash, path)
+        raise
+    gone = not cur.rowcount  # deleted meanwhile by another request: its files go too
+    for left in root.glob(f".*{TRASH_SUFFIX}"):
+        shutil.rmtree(left, ignore_errors=True)
+    if gone:
+        return None
+    return {"id": rec_id, "rows": n_rows, "bytes": size, "files_removed": trash is not None}
 
 
 _CSV_FMT = ["%.15g"] + ["%.10g"] * (len(COLUMNS) - 1)

@@ -1,16 +1,18 @@
-"""``GET /recordings`` and ``GET /recordings/{id}.csv?decimate=N`` (service, admin)."""
+"""``GET /recordings`` and ``GET /recordings/{id}.csv?decimate=N`` (service, admin);
+``DELETE /recordings/{id}`` (admin: about 2 GB an hour, and a recording pauses at the
+disk's reserve, so the room is made by deleting the ones no longer needed)."""
 
 from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Path, Query
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
 from app import recordings
-from app.deps import Db, ServiceOrAdmin
+from app.deps import Admin, AppSettings, Audit, Db, ServiceOrAdmin
 from app.errors import ApiError
 from app.routes.models import errors
 
@@ -69,3 +71,38 @@ async def get_csv(
         media_type="text/csv",
         headers={"Content-Disposition": f'attachment; filename="{rec_id}.csv"'},
     )
+
+
+class DeletedOut(BaseModel):
+    id: str
+    rows: int = Field(description="samples it held")
+    bytes: int = Field(description="disk space given back, bytes")
+    files_removed: bool = Field(description="false if its files were already gone")
+
+
+@router.delete("/{rec_id}", response_model=DeletedOut, responses=errors(401, 403, 404, 409))
+async def delete_recording(
+    rec_id: Annotated[str, Path(max_length=64)],
+    user: Admin,
+    db: Db,
+    settings: AppSettings,
+    au: Audit,
+) -> DeletedOut:
+    """Delete an ended recording, its files and its row, audited.  One still being
+    written (no ``ended_utc``) is refused with 409 ``conflict``."""
+    await au.begin({"id": rec_id})
+    try:
+        out = await run_in_threadpool(
+            recordings.delete_recording, db, settings.recordings_dir, rec_id
+        )
+    except recordings.RecordingOpen as exc:
+        raise ApiError(
+            409,
+            "conflict",
+            f"recording {rec_id!r} is still being written: it ends when the lease "
+            "session ends and the machine stands still",
+        ) from exc
+    if out is None:
+        raise ApiError(404, "not_found", f"no recording {rec_id!r}")
+    await au.ok(out, f"recording deleted ({recordings.human_size(out['bytes'])})")
+    return DeletedOut(**out)

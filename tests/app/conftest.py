@@ -132,6 +132,9 @@ class Api:
     def post(self, user: str | None, path: str, json=None, **kw) -> httpx.Response:
         return self.c.post("/api/v1" + path, headers=self.headers(user), json=json, **kw)
 
+    def delete(self, user: str | None, path: str, **kw) -> httpx.Response:
+        return self.c.delete("/api/v1" + path, headers=self.headers(user), **kw)
+
     def state(self, user: str = "obs") -> dict:
         r = self.get(user, "/state")
         assert r.status_code == 200, r.text

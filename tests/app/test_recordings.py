@@ -375,3 +375,77 @@ def test_the_twins_chunk_fills_every_column_of_the_recording(suite_cfg) -> None:
     assert all(np.asarray(chunk[c]).shape == (100,) for c in COLUMNS)
     assert all(np.isfinite(np.asarray(chunk[c])).all() for c in COLUMNS)
     np.testing.assert_allclose(np.diff(chunk["t_s"]), suite_cfg.servo.period_s)
+
+
+def _one_session(api: Api) -> dict:
+    api.post("cli", "/control/acquire", {})
+    api.post("cli", "/field/target", {"direction": [1.0, 0.0, 1.0]})
+    api.wait(lambda s: s["mode"] == "ready", heartbeat="cli")
+    api.post("cli", "/control/release")
+    api.wait(lambda s: s["recording"] is None)
+    return api.get("svc", "/recordings").json()["items"][0]
+
+
+def test_an_ended_recording_is_deleted_by_an_admin_and_its_room_given_back(api: Api) -> None:
+    rec = _one_session(api)
+    folder = api.app.state.settings.recordings_dir / rec["id"]
+    size = sum(f.stat().st_size for f in folder.iterdir())
+    assert api.delete("svc", f"/recordings/{rec['id']}").status_code == 403
+    assert folder.is_dir()
+    r = api.delete("adm", f"/recordings/{rec['id']}")
+    assert r.status_code == 200, r.text
+    assert r.json() == {"id": rec["id"], "rows": rec["rows"], "bytes": size, "files_removed": True}
+    assert not folder.exists()
+    assert list(folder.parent.iterdir()) == []  # no trash left behind
+    assert rec["id"] not in [x["id"] for x in api.get("svc", "/recordings").json()["items"]]
+    assert api.get("svc", f"/recordings/{rec['id']}.csv").status_code == 404
+    row = api.audit(action=f"/recordings/{rec['id']}")[0]
+    assert row["user"] == "adm" and row["status"] == 200 and "recording deleted" in row["result"]
+    again = api.delete("adm", f"/recordings/{rec['id']}")
+    assert again.status_code == 404 and again.json()["detail"]["code"] == "not_found"
+    assert api.delete("adm", "/recordings/..%2F..%2Fmns.db").status_code in (404, 422)
+
+
+def test_a_recording_still_being_written_is_not_deleted(api: Api) -> None:
+    api.post("cli", "/control/acquire", {})
+    s = api.wait(lambda s: s["recording"] is not None, heartbeat="cli")
+    folder = api.app.state.settings.recordings_dir / s["recording"]
+    r = api.delete("adm", f"/recordings/{s['recording']}")
+    assert r.status_code == 409 and r.json()["detail"]["code"] == "conflict", r.text
+    assert "still being written" in r.json()["detail"]["message"]
+    assert folder.is_dir()
+    assert s["recording"] in [x["id"] for x in api.get("svc", "/recordings").json()["items"]]
+    api.post("cli", "/control/release")
+
+
+def test_a_deletion_that_cannot_drop_its_row_puts_the_files_back(tmp_path) -> None:
+    from app import recordings
+    from app.db import Database
+
+    db = Database(tmp_path / "mns.sqlite3")
+    root = tmp_path / "recordings"
+    rec = recordings.Recorder(db, root)
+    rec_id = rec.start("svc", 0.0)
+    rec.append({"t_s": [0.0, 0.0005]})
+    rec.stop()
+    real = db.execute
+
+    def failing(sql, params=()):  # type: ignore[no-untyped-def]
+        if sql.startswith("DELETE FROM recordings"):
+            raise __import__("sqlite3").OperationalError("disk I/O error")
+        return real(sql, params)
+
+    db.execute = failing  # type: ignore[method-assign]
+    with pytest.raises(Exception, match="disk I/O"):
+        recordings.delete_recording(db, root, rec_id)
+    db.execute = real  # type: ignore[method-assign]
+    assert (root / rec_id / recordings.DATA_FILE).stat().st_size == 2 * 8 * len(COLUMNS)
+    assert recordings.get_path(db, rec_id) == root / rec_id
+    # a row naming a folder outside the recordings: the row goes, that folder stays
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    db.execute("UPDATE recordings SET path = ? WHERE id = ?", (str(elsewhere), rec_id))
+    out = recordings.delete_recording(db, root, rec_id)
+    assert out is not None and out["files_removed"] is False
+    assert elsewhere.is_dir() and recordings.get_path(db, rec_id) is None
+    db.close()

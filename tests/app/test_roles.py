@@ -32,6 +32,7 @@ MATRIX = [
     ("GET", "/audit", None, {"service", "admin"}),
     ("GET", "/recordings", None, {"service", "admin"}),
     ("GET", "/recordings/nope.csv", None, {"service", "admin"}),
+    ("DELETE", "/recordings/nope", None, {"admin"}),
     ("GET", "/users", None, {"admin"}),
     ("POST", "/users", {"name": "x", "role": "observer", "password": "short"}, {"admin"}),
     ("GET", "/vectors", None, ANY),
