@@ -25,7 +25,7 @@ QP with a diagonal Hessian by its dual (an m x m system, m <= 3 + active constra
 adds the most violated linearized inequality and repeats (a few passes), then backtracks
 on the exact L2 penalty merit ``f + rho ||B - B*||``.  A warm start from the current
 joints converges in 2-4 iterations; a cold solve that fails from the current joints is
-restarted from a dipole-model guess.  Unreachable targets are reported, not raised,
+restarted from a dipole-model guess and its mirrors, the nearest success kept.  Unreachable targets are reported, not raised,
 with the nearest direction found feasible at the requested magnitude.
 
 A plain peer (:func:`solve_peer`: scipy SLSQP over magpylib's object interface) solves
@@ -783,15 +783,22 @@ def solve(
     q = onto_limits(cfg, q)
     B, nB, err, ok, reason = _evaluate(cfg, q, b, mag, x)
     if not ok and restarts:
+        # every start is run and the feasible solution nearest to the current joints
+        # kept: the first to succeed can be a far local minimum (from random current
+        # poses at 80 mT, 1 of the 2 restarted solves of 300 had a later start 0.43
+        # nearer in the range-weighted norm)
+        cost = math.inf
         for qs in _starts(cfg, bt, x):
             q2, it2 = _run(pk, q0, qs.reshape(6), bt, x, max_iter)
             q2 = onto_limits(cfg, q2)
             iters += it2
             r2 = _evaluate(cfg, q2, b, mag, x)
-            if r2[3] or (not r2[3] and r2[2] < err and clearance(cfg, q2).ok(cfg)[0]):
+            c2 = float(np.sum(pk.w2 * (q2.reshape(6) - q0) ** 2))
+            if r2[3]:
+                if c2 < cost:
+                    q, (B, nB, err, ok, reason), cost = q2, r2, c2
+            elif not ok and r2[2] < err and clearance(cfg, q2).ok(cfg)[0]:
                 q, (B, nB, err, ok, reason) = q2, r2
-            if ok:
-                break
     res = IKResult(
         joints=q,
         success=bool(ok),

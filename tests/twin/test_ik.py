@@ -271,3 +271,28 @@ def test_a_target_at_the_edge_of_reach_is_met_not_left_near(cfg):
     # out of reach: one window past the budget, not the whole polish
     far = solve(cfg, [1, 0, 0], 0.2, restarts=False, nearest_direction=False)
     assert not far.success and far.iterations <= 60 + 2 * POLISH_WINDOW, far.iterations
+
+
+def test_a_restarted_solve_keeps_the_feasible_solution_nearest_the_current_joints(cfg):
+    """When the start from the current joints fails, every start is run and the feasible
+    solution with the least range-weighted change is kept, not the first to succeed (a
+    case from random current poses at 80 mT: the first start's solution is 2.4 times as
+    far, in the solver's own objective, as the last start's)."""
+    from twin import ik
+
+    d = np.array([0.937987451, 0.344766572, -0.036270534])
+    q0 = np.array([0.194429876, 2.490613670, 0.426072747, 0.215952768, 0.688645035, 0.257080161])
+    pk = ik.packed(cfg)
+    b, mag, x = ik._check_inputs(cfg, d, None, None)
+    warm = ik.onto_limits(cfg, ik._run(pk, q0, q0, mag * b, x, 60)[0])
+    assert not ik._evaluate(cfg, warm, b, mag, x)[3]  # so it restarts
+    costs = []
+    for qs in ik._starts(cfg, mag * b, x):
+        q2 = ik.onto_limits(cfg, ik._run(pk, q0, qs.reshape(6), mag * b, x, 60)[0])
+        if ik._evaluate(cfg, q2, b, mag, x)[3]:
+            costs.append(float(np.sum(pk.w2 * (q2.reshape(6) - q0) ** 2)))
+    assert len(costs) >= 2 and min(costs) < 0.6 * costs[0], costs
+    r = solve(cfg, d, current=q0.reshape(2, 3))
+    assert r.success, r.reason
+    cost = float(np.sum(pk.w2 * (r.joints.reshape(6) - q0) ** 2))
+    assert cost == pytest.approx(min(costs), rel=1e-9), (cost, costs)
