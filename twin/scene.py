@@ -925,8 +925,17 @@ def start_scene(
     cfg: SuiteConfig, port: int, get_snapshot: Callable[[], Mapping[str, Any] | None] | None = None
 ) -> tuple[viser.ViserServer, Scene, SceneFeeder | None]:
     """Start viser on 127.0.0.1:``port`` (it moves to the next free port if busy: read
-    ``server.get_port()``), build the scene and, with a getter, the feeder thread."""
+    ``server.get_port()``), answering only requests that carry the console proxy's key
+    (:mod:`twin.scene_guard`), build the scene and, with a getter, the feeder thread."""
+    from twin import scene_guard  # noqa: PLC0415
+
+    scene_guard.install()  # viser has no login: only the console's proxy gets in
     server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
+    try:
+        scene_guard.verify(server.get_port())
+    except Exception:
+        server.stop()
+        raise
     scene = Scene(server, cfg)
     feeder = None
     if get_snapshot is not None:

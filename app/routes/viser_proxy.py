@@ -65,6 +65,7 @@ from app.auth import User
 from app.deps import CurrentUser
 from app.errors import ApiError
 from app.lease import login_tag
+from twin import scene_guard
 
 log = logging.getLogger(__name__)
 
@@ -184,7 +185,7 @@ async def viser_http(path: str, request: Request) -> Response:
     page = path in ("", "index.html")
     # the page is rewritten (the STOP keys): plain; the rest as the browser accepts
     enc = "identity" if page else request.headers.get("accept-encoding", "identity")
-    headers = {"accept-encoding": enc}
+    headers = {"accept-encoding": enc, scene_guard.KEY_HEADER: scene_guard.key()}
     try:
         req = _client(request).build_request(
             request.method, url, params=request.query_params, headers=headers
@@ -243,6 +244,7 @@ async def viser_ws(ws: WebSocket, path: str = "") -> None:
             max_size=50 * 1024 * 1024,
             compression=None,
             open_timeout=5,
+            additional_headers={scene_guard.KEY_HEADER: scene_guard.key()},
         )
     except (OSError, websockets.exceptions.WebSocketException, TimeoutError):
         await ws.close(code=1011, reason="the 3D scene does not answer")

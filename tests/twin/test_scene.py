@@ -95,3 +95,37 @@ def test_restating_the_choice_keeps_the_rotation_and_fires_no_callback(scene) ->
     scene.restate_choice().result(timeout=10)
     assert np.allclose(np.asarray(scene.gizmo.wxyz, dtype=float), before)
     assert calls == []
+
+
+def test_viser_answers_only_requests_with_the_consoles_key(scene) -> None:  # type: ignore[no-untyped-def]
+    """Viser has no login and checks no Origin: its port refuses an HTTP request or a
+    WebSocket handshake without the console proxy's key (a local process, or a page in
+    the operator's browser, could otherwise turn the gizmo or ask for a share link)."""
+    import http.client
+
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from twin import scene_guard
+
+    port = scene.server.get_port()
+
+    def get(headers: dict[str, str]) -> int:
+        c = http.client.HTTPConnection("127.0.0.1", port, timeout=5)
+        c.request("GET", "/", headers=headers)
+        return c.getresponse().status
+
+    assert get({}) == 403
+    assert get({scene_guard.KEY_HEADER: "a-guess"}) == 403
+    assert get({scene_guard.KEY_HEADER: scene_guard.key()}) == 200
+    url = f"ws://127.0.0.1:{port}/"
+    for headers in ({"Origin": "http://evil.example"}, {scene_guard.KEY_HEADER: "x"}):
+        with pytest.raises(InvalidStatus) as refused:
+            connect(url, subprotocols=["viser-v1.1.1"], additional_headers=headers).close()  # type: ignore[list-item]
+        assert refused.value.response.status_code == 403
+    with connect(
+        url,
+        subprotocols=["viser-v1.1.1"],  # type: ignore[list-item]
+        additional_headers={scene_guard.KEY_HEADER: scene_guard.key()},
+    ) as ok:
+        assert ok.subprotocol is not None
