@@ -36,6 +36,7 @@ import viser
 import viser.transforms as vtf
 
 from twin import kinematics as kin
+from twin import magnetics
 from twin.config import MANIPULATORS, SuiteConfig
 
 JOINTS = ("zeta", "theta", "phi")
@@ -54,7 +55,15 @@ C_STEEL = (150, 155, 165)
 C_POD = (95, 100, 110)
 
 FIELD_ARROW_M_PER_T = 3.0  # arrow length per tesla: 80 mT draws 24 cm
-FORCE_ARROW_M_PER_N = 1.0e-4  # 1 kN draws 10 cm
+#: the magnet-magnet force: 400-800 N over navigation poses (80 mT), so 1 kN draws 0.5 m,
+#: from 0.25 m off the magnet's centre along the force (clear of its 0.35 m body)
+FORCE_ARROW_M_PER_N = 5.0e-4
+FORCE_ARROW_START_M = 0.25
+#: the 0.5 mT contour: its grid (121^2 per plane, +-4 m: 6.7 cm cells, about 40 ms), and
+#: how far a joint (m or rad) moves before it is drawn again
+CONTOUR_GRID = 121
+CONTOUR_MOVED = 0.01
+CONTOUR_PERIOD_S = 1.0
 
 
 def base_rotation(cfg: SuiteConfig, side: str) -> np.ndarray:
@@ -395,13 +404,16 @@ class Scene:
             receive_shadow=False,
             position=p,
         )
-        self._contour = sc.add_point_cloud(
+        self._contour = sc.add_line_segments(
             "/room/contour_0p5mT",
-            points=np.zeros((1, 3), dtype=np.float32),
+            np.zeros((1, 2, 3), dtype=np.float32),
             colors=(250, 90, 160),
-            point_size=0.01,
+            thickness=2.0,
+            thickness_units="screen",
             visible=False,
         )
+        #: the joints (2, 3) the contour was drawn for (None: not yet)
+        self._contour_q: np.ndarray | None = None
 
     # ------------------------------------------------------------------------------ arm
     def _add_arm(self, side: str, root: str, *, ghost: bool) -> _Arm:
@@ -669,6 +681,7 @@ class Scene:
         self._field_label = sc.add_label(
             "/labels/field", "", position=(0.05, -0.12, 0.12), anchor="top-left"
         )
+        self._force_label = sc.add_label("/labels/magnet_force", "", visible=False)
         self._legend = sc.add_label(
             "/labels/legend",
             "field: orange actual, blue target, white chosen, magenta planned path",
@@ -722,18 +735,39 @@ class Scene:
 
         return asyncio.run_coroutine_threadsafe(restate(), self.server.get_event_loop())
 
-    def set_contour(self, points_m: np.ndarray | None) -> None:
-        """Show the 0.5 mT line as points (m, shape (N, 3)); None hides it."""
-        if points_m is None or len(points_m) == 0:
+    def set_contour(self, lines_m: Sequence[np.ndarray] | None) -> None:
+        """Show the 0.5 mT line as polylines (m, each of shape (K, 3)); None or no line
+        hides it."""
+        segs = [
+            np.stack([ln[:-1], ln[1:]], axis=1)
+            for ln in (np.asarray(x, dtype=np.float32).reshape(-1, 3) for x in lines_m or ())
+            if len(ln) >= 2
+        ]
+        if not segs:
             self._contour.visible = False
             return
-        pts = np.asarray(points_m, dtype=np.float32).reshape(-1, 3)
         with self.server.atomic():
-            self._contour.points = pts
-            self._contour.colors = np.tile(
-                np.array([[250, 90, 160]], dtype=np.uint8), (len(pts), 1)
-            )
+            self._contour.points = np.concatenate(segs)
             self._contour.visible = True
+
+    def refresh_contour(self) -> bool:
+        """Draw the 0.5 mT contour (:func:`twin.magnetics.field_contour`, the planes
+        through the target) for the joints last drawn, if they moved more than
+        ``CONTOUR_MOVED`` since it was last drawn; whether it was.  About 40 ms: run it
+        off the frame thread (:class:`SceneFeeder` does, once a second)."""
+        st = self._state
+        if st is None:
+            return False
+        q = np.array([st.joints[m] for m in MANIPULATORS], dtype=float)
+        if not np.all(np.isfinite(q)):
+            return False
+        last = self._contour_q
+        if last is not None and float(np.max(np.abs(q - last))) < CONTOUR_MOVED:
+            return False
+        c = magnetics.field_contour(self.cfg, q, n=CONTOUR_GRID)
+        self.set_contour([ln for lines in c.planes.values() for ln in lines])
+        self._contour_q = q
+        return True
 
     def show_plan(
         self,
@@ -816,30 +850,35 @@ class Scene:
         with self._lock:
             st = parse_snapshot(snapshot, self._state)
             self._state = st
+            forces = self._forces(st)
             with self.server.atomic():
                 for m, arm in self.arms.items():
                     self._pose_arm(arm, st.joints[m])
                     pos, _ = magnet_pose(self.cfg, m, st.joints[m])
                     self._arm_labels[m].position = tuple(pos + np.array([0.0, 0.3, 0.0]))
                 p = st.point_m
+                # what the state no longer says is not drawn as it was (a fault or a
+                # restart clears the target; review 2026-12-21: the old arrow stayed)
+                self._arrow_actual.visible = st.field_T is not None
                 if st.field_T is not None:
                     self._arrow_actual.points = np.array(
                         [[p, p + st.field_T * FIELD_ARROW_M_PER_T]], dtype=np.float32
                     )
                     b = float(np.linalg.norm(st.field_T))
                     self._field_label.text = f"|B| {b * 1e3:.1f} mT"
-                if st.target_direction is not None:
-                    n = float(np.linalg.norm(st.target_direction))
+                else:
+                    self._field_label.text = "|B| unknown"
+                n = (
+                    0.0
+                    if st.target_direction is None
+                    else float(np.linalg.norm(st.target_direction))
+                )
+                self._arrow_command.visible = n > 0
+                if st.target_direction is not None and n > 0:
                     mag = st.target_magnitude_T or self.cfg.target.field_magnitude_T
-                    if n > 0:
-                        d = st.target_direction / n * mag * FIELD_ARROW_M_PER_T
-                        self._arrow_command.points = np.array([[p, p + d]], dtype=np.float32)
-                if st.magnet_force_N is not None:
-                    pos, _ = magnet_pose(self.cfg, "right", st.joints["right"])
-                    self._force.points = np.array(
-                        [[pos, pos + st.magnet_force_N * FORCE_ARROW_M_PER_N]], dtype=np.float32
-                    )
-                    self._force.visible = True
+                    d = st.target_direction / n * mag * FIELD_ARROW_M_PER_T
+                    self._arrow_command.points = np.array([[p, p + d]], dtype=np.float32)
+                self._draw_force(st, forces)
                 text = " | ".join(st.alarms)
                 if st.mode in ("stopped", "stopping", "fault"):
                     text = (f"{st.mode.upper()}" + (f": {text}" if text else "")).strip()
@@ -847,6 +886,37 @@ class Scene:
                 if st.mode == "moving" and self._plan_path is not None:
                     self._draw_path()
             self.frames += 1
+
+    def _forces(self, st: SceneState) -> np.ndarray | None:
+        """Force on each magnet from the other, N, rows left, right (0.2 ms, magpylib's
+        surface-charge quadrature of :func:`twin.magnetics.force_torque`), or the
+        snapshot's own force on the right magnet; None for unknown joints."""
+        if st.magnet_force_N is not None:
+            return np.stack([-st.magnet_force_N, st.magnet_force_N])
+        q = np.array([st.joints[m] for m in MANIPULATORS], dtype=float)
+        if not np.all(np.isfinite(q)):
+            return None
+        return magnetics.force_torque(self.cfg, q).force_N
+
+    def _draw_force(self, st: SceneState, forces: np.ndarray | None) -> None:
+        if forces is None or not np.all(np.isfinite(forces)):
+            self._force.visible = False
+            self._force_label.visible = False
+            return
+        arrows = []
+        for k, m in enumerate(MANIPULATORS):
+            pos, _ = magnet_pose(self.cfg, m, st.joints[m])
+            f = forces[k]
+            n = float(np.linalg.norm(f))
+            u = f / n if n > 0 else np.zeros(3)
+            start = pos + FORCE_ARROW_START_M * u
+            arrows.append([start, start + f * FORCE_ARROW_M_PER_N])
+        self._force.points = np.array(arrows, dtype=np.float32)
+        self._force.visible = True
+        pull = float(np.linalg.norm(forces[1]))
+        self._force_label.text = f"magnet-magnet force {pull / 1e3:.2f} kN"
+        self._force_label.position = tuple(np.array(arrows[1][1], dtype=float) + (0.0, 0.08, 0.0))
+        self._force_label.visible = True
 
 
 def _circle_segments(r: float, n: int, *, plane: str) -> np.ndarray:
@@ -900,6 +970,24 @@ class SceneFeeder(threading.Thread):
         self.get_snapshot = get_snapshot
         self.period = 1.0 / rate_hz
         self._stop = threading.Event()
+        #: the 0.5 mT contour is drawn again once a second, if the magnets moved, on a
+        #: thread of its own: its 40 ms would hold up a frame
+        self._contours = threading.Thread(
+            target=self._draw_contours, name="scene-contour", daemon=True
+        )
+
+    def start(self) -> None:
+        super().start()
+        self._contours.start()
+
+    def _draw_contours(self) -> None:
+        while not self._stop.wait(CONTOUR_PERIOD_S):
+            try:
+                self.scene.refresh_contour()
+            except Exception:  # noqa: BLE001 - a bad contour must not kill the view
+                import logging
+
+                logging.getLogger(__name__).exception("contour update failed")
 
     def run(self) -> None:
         next_t = time.monotonic()

@@ -7,6 +7,7 @@ from __future__ import annotations
 import socket
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from twin.config import load_suite
@@ -129,3 +130,66 @@ def test_viser_answers_only_requests_with_the_consoles_key(scene) -> None:  # ty
         additional_headers={scene_guard.KEY_HEADER: scene_guard.key()},
     ) as ok:
         assert ok.subprotocol is not None
+
+
+def test_the_contour_and_the_magnet_force_are_drawn_and_follow_the_pose(scene) -> None:  # type: ignore[no-untyped-def]
+    """The 0.5 mT contour (the planes through the target) and the force between the
+    magnets, equal and opposite, as magnetics computes them for the joints drawn."""
+    from twin import magnetics
+
+    home = {
+        "mode": "ready",
+        "joints": {
+            m: {j: {"position": 0.0} for j in ("zeta", "theta", "phi")} for m in ("left", "right")
+        },
+    }
+    scene.update(home)
+    assert scene.refresh_contour()
+    assert scene._contour.visible
+    c = magnetics.field_contour(scene.cfg, np.zeros((2, 3)), n=121)
+    far = max(
+        float(np.max(np.linalg.norm(ln - np.array(scene.cfg.target.point_m), axis=1)))
+        for lines in c.planes.values()
+        for ln in lines
+    )
+    drawn = np.asarray(scene._contour.points).reshape(-1, 3)
+    got = float(np.max(np.linalg.norm(drawn - np.array(scene.cfg.target.point_m), axis=1)))
+    assert got == pytest.approx(far, rel=1e-5)
+    assert not scene.refresh_contour()  # not moved: not drawn again
+    f = magnetics.force_torque(scene.cfg, np.zeros((2, 3))).force_N
+    arrows = np.array(scene._force.points, copy=True)
+    assert scene._force.visible and arrows.shape == (2, 2, 3)
+    drawn_f = (arrows[:, 1] - arrows[:, 0]) / 5.0e-4
+    np.testing.assert_allclose(drawn_f, f, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(drawn_f[0], -drawn_f[1], rtol=1e-6, atol=1e-3)
+    assert f"{np.linalg.norm(f[1]) / 1e3:.2f} kN" in scene._force_label.text
+    moved = {
+        "mode": "ready",
+        "joints": {
+            **home["joints"],
+            "left": {
+                "zeta": {"position": 0.05},
+                "theta": {"position": 0.3},
+                "phi": {"position": 0.0},
+            },
+        },
+    }
+    scene.update(moved)
+    assert scene.refresh_contour()
+    assert not np.allclose(np.asarray(scene._force.points), arrows)
+
+
+def test_arrows_of_what_the_state_no_longer_says_are_hidden(scene) -> None:  # type: ignore[no-untyped-def]
+    """A fault or a restart clears the target: its arrow goes, not left at the old one."""
+    scene.update(
+        {
+            "mode": "ready",
+            "field_T": [0.08, 0.0, 0.0],
+            "target": {"direction": [1.0, 0.0, 0.0], "magnitude_T": 0.08},
+        }
+    )
+    assert scene._arrow_command.visible and scene._arrow_actual.visible
+    scene.update({"mode": "fault", "field_T": [0.08, 0.0, 0.0], "target": None})
+    assert not scene._arrow_command.visible and scene._arrow_actual.visible
+    scene.update({"mode": "fault"})
+    assert not scene._arrow_actual.visible and "unknown" in scene._field_label.text
