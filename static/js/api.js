@@ -229,9 +229,18 @@ export function staleWords(S, age, stale) {
     : S.startError ? `not received: the page could not start (${S.startError}); reload it` : "not received yet";
 }
 
-// A key typed into a field is the field's (Space is STOP everywhere else on the pages).
+// A key typed into a text field is the field's: Space is STOP everywhere else on the
+// pages, on a select or a slider too (review 2026-12-21: a jog held with the mouse after
+// choosing the joint in its select left Space no STOP).
+const NOT_TEXT = new Set(["radio", "checkbox", "range", "button", "submit", "reset", "color", "file", "image"]);
 export function isTyping(t) {
-  return Boolean(t && ((t.tagName === "INPUT" && t.type !== "radio") || t.tagName === "SELECT" || t.tagName === "TEXTAREA"));
+  return Boolean(t && ((t.tagName === "INPUT" && !NOT_TEXT.has(t.type)) || t.tagName === "TEXTAREA" || t.isContentEditable));
+}
+
+// The arrow keys of a control that takes them (a text field, a select, a slider) are its
+// own: the console's nudges leave them alone.
+export function ownsArrows(t) {
+  return isTyping(t) || Boolean(t && (t.tagName === "SELECT" || (t.tagName === "INPUT" && t.type === "range")));
 }
 
 export function say(el, text, kind = "") {
@@ -257,9 +266,13 @@ export const loginLease = { other: false, ended: false };
 
 // The body of POST /control/acquire: an admin takes control only by a takeover
 // (CONTRACT.md: the lease is the clinician's and the service engineer's; app/lease.py),
-// so the admin's page asks for one; the server still answers 409 if another holds it.
-export function acquireBody(me, takeover = false) {
-  return takeover || (me && me.role === "admin") ? { takeover: true } : {};
+// so the admin's page asks for one when the lease is free (as the latest state says);
+// when another holds it, none (the server answers 409 and the page offers the explicit
+// takeover: review 2026-12-21, an admin's "Take control" or Reset silently took a
+// clinician's lease and stopped the move).
+export function acquireBody(me, takeover = false, state = null) {
+  if (takeover) return { takeover: true };
+  return me && me.role === "admin" && !leaseHolder(state) ? { takeover: true } : {};
 }
 
 // Start the page's telemetry and heartbeat worker (telemetry-worker.js) with the limits

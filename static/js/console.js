@@ -1,6 +1,6 @@
 // The navigation console (clinician).  Directions in the world frame of CONTRACT.md:
 // +x patient right, +y anterior, +z head.  The API is SI; the page shows deg and mT.
-import { api, EP, DEG, fmt, freshness, staleWords, requireLogin, logout, stopWithWords, isTyping, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, idempotencyKey, fieldVector,
+import { api, EP, DEG, fmt, freshness, staleWords, requireLogin, logout, stopWithWords, isTyping, ownsArrows, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, idempotencyKey, fieldVector,
   renderAlarms, unit, norm, angleBetween, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -164,7 +164,7 @@ async function preview() {
 
 async function ensureLease() {
   if (holdLease() && !S.releasing) return;
-  const r = await api(EP.acquire, { method: "POST", body: acquireBody(S.me) });
+  const r = await api(EP.acquire, { method: "POST", body: acquireBody(S.me, false, S.state) });
   loginLease.other = false;
   S.releasing = false;
   S.worker.postMessage({ cmd: "lease", held: true });
@@ -212,7 +212,7 @@ async function stop() {
 async function takeLease(takeover = false) {
   S.releasing = false;
   try {
-    await api(EP.acquire, { method: "POST", body: acquireBody(S.me, takeover) });
+    await api(EP.acquire, { method: "POST", body: acquireBody(S.me, takeover, S.state) });
     loginLease.other = false;
     S.worker.postMessage({ cmd: "lease", held: true });
     say($("lease-msg"), "You are in control. Heartbeats go every 150 ms from a background worker.", "ok");
@@ -389,7 +389,7 @@ function wire() {
   $("stop").addEventListener("click", stop);
   document.addEventListener("keydown", (ev) => {
     if (ev.key === "Escape" || (ev.key === " " && !isTyping(ev.target))) { ev.preventDefault(); if (!ev.repeat) stop(); return; }
-    if (isTyping(ev.target)) return;
+    if (ownsArrows(ev.target)) return;
     if (ev.target && ev.target.type === "radio") return;  // its arrows choose the strength
     const step = { ArrowLeft: [-1, 0], ArrowRight: [1, 0], ArrowUp: [0, 1], ArrowDown: [0, -1] }[ev.key];
     if (step) {
@@ -428,7 +428,11 @@ function wire() {
   $("lease-release").addEventListener("click", releaseLease);
   $("vector-save").addEventListener("click", saveVector);
   $("vector-recall").addEventListener("click", recallVector);
-  $("logout").addEventListener("click", (e) => { e.preventDefault(); logout(); });
+  // a ghost is this page's plan: it goes with the page (review 2026-12-21: it stayed in
+  // every scene after a logout or a closed tab, the ETA with it)
+  const dropGhost = () => { if (S.plan) api(EP.scenePlan, { method: "POST", body: { plan: null }, keepalive: true }).catch(() => {}); };
+  window.addEventListener("pagehide", dropGhost);
+  $("logout").addEventListener("click", (e) => { e.preventDefault(); dropGhost(); logout(); });
 }
 
 // The scene from an origin of its own (another port of this host), so that its work runs

@@ -9,6 +9,7 @@ const PERIOD_MS = 100;      // a velocity jog lasts 200 ms unless repeated (CONT
 const WINDOW_S = 10;        // live plot window
 
 const S = {
+  stepping: false,  // a step jog on its way
   me: null, cfg: null, state: null, fresh: freshness(), stale: null,
   jog: null, worker: null, buf: { t: [], pos: [], err: [], tq: [] }, plots: {}, jogsSent: 0, jogsSkipped: 0,
   releasing: false,
@@ -38,13 +39,14 @@ function refreshControls() {
   for (const el of document.querySelectorAll("[data-lease]")) el.disabled = S.stale !== false || !canHoldLease();
   $("stop").disabled = false;
   if (blocked && S.jog) endJog("controls disabled");
+  if (S.jog || S.stepping) holdSelection(true);
 }
 
 function showError(el, e) { say(el, e instanceof ApiError ? `${e.message} (${e.code})` : String(e.message || e), "err"); }
 
 async function ensureLease() {
   if (holdsLease(S.state, S.me) && !S.releasing) return;
-  await api(EP.acquire, { method: "POST", body: acquireBody(S.me) });
+  await api(EP.acquire, { method: "POST", body: acquireBody(S.me, false, S.state) });
   loginLease.other = false;
   S.releasing = false;
   S.worker.postMessage({ cmd: "lease", held: true });
@@ -58,6 +60,7 @@ async function beginJog(sign, btn, ev) {
   const jog = { m, j, v: sign * speedSI(), btn, timer: null, alive: true, inFlight: false, abort: new AbortController() };
   S.jog = jog;
   btn.classList.add("active");
+  holdSelection(true);
   try { await ensureLease(); } catch (e) { showError($("jog-msg"), e); endJog(); return; }
   if (!jog.alive) return;
   // One repeat on its way at a time (a slow server does not get a pile of them, nor the
@@ -79,6 +82,14 @@ async function beginJog(sign, btn, ev) {
   say($("jog-msg"), `Jogging ${m} ${j} at ${fmt(jog.v * scale(j), 1)} ${unitOf(j)}/s.`);
 }
 
+// While a jog runs, the joint it moves is the one the page shows: the manipulator and
+// joint selects are held (review 2026-12-21: ArrowUp on the select, focused before the
+// hold, changed the readouts and plots to zeta while theta went on moving).
+function holdSelection(held) {
+  if (!held) { refreshControls(); return; }  // as the page's state has them
+  for (const id of ["manipulator", "joint"]) $(id).disabled = true;
+}
+
 function endJog(why = "") {
   const jog = S.jog;
   if (!jog) return;
@@ -87,6 +98,7 @@ function endJog(why = "") {
   jog.abort.abort();  // a repeat not yet answered is not waited for
   jog.btn.classList.remove("active");
   S.jog = null;
+  if (!S.stepping) holdSelection(false);
   api(EP.jog, { method: "POST", body: { manipulator: jog.m, joint: jog.j, velocity: 0 }, keepalive: true,
     headers: { "X-Command-Seq": String(commandSeq()) } }).catch(() => {});
   say($("jog-msg"), "Released: stopped" + (why ? ` (${why})` : "") + ".");
@@ -97,6 +109,9 @@ function endJog(why = "") {
 const STEP_MIN = 0.1, STEP_MAX = 10;  // ° or mm, as the field's min and max in jog.html
 
 async function stepJog(sign) {
+  // one step at a time: a held Enter's repeats or quick clicks do not pile steps up (each
+  // adds its delta to the reference: ten 10° steps are 100°)
+  if (S.stepping || S.jog) return;
   const { m, j } = sel();
   const field = $("step-size");
   const raw = field.value.trim(), size = Number(raw);
@@ -107,12 +122,15 @@ async function stepJog(sign) {
     return;
   }
   const delta = sign * size / scale(j);
+  S.stepping = true;
+  holdSelection(true);
   try {
     await ensureLease();
     await api(EP.jog, { method: "POST", body: { manipulator: m, joint: j, delta },
       headers: { "X-Command-Seq": String(commandSeq()) } });
     say($("jog-msg"), `Step of ${fmt(delta * scale(j), 2)} ${unitOf(j)} on ${m} ${j}.`);
   } catch (e) { showError($("jog-msg"), e); }
+  finally { S.stepping = false; if (!S.jog) holdSelection(false); }
 }
 
 // ------------------------------------------------------------------------- telemetry
@@ -293,7 +311,9 @@ function wire() {
   });
   for (const [id, sign] of [["jog-neg", -1], ["jog-pos", 1]]) {
     const b = $(id);
-    b.addEventListener("pointerdown", (ev) => { ev.preventDefault(); beginJog(sign, b, ev); });
+    // the button takes the focus (preventDefault keeps it from doing so by itself): the
+    // select or slider used before keeps no keys during the hold, Space is STOP
+    b.addEventListener("pointerdown", (ev) => { ev.preventDefault(); b.focus({ preventScroll: true }); beginJog(sign, b, ev); });
     for (const e of ["pointerup", "pointerleave", "pointercancel", "lostpointercapture"]) b.addEventListener(e, () => endJog());
     b.addEventListener("keydown", (ev) => { if (ev.key === "Enter" && !ev.repeat) { ev.preventDefault(); beginJog(sign, b); } });
     b.addEventListener("keyup", (ev) => { if (ev.key === "Enter") endJog(); });
@@ -307,8 +327,11 @@ function wire() {
   }
   window.addEventListener("blur", () => endJog("window lost focus"));
   document.addEventListener("visibilitychange", () => { if (document.hidden) endJog("page hidden"); });
-  $("step-neg").addEventListener("click", () => stepJog(-1));
-  $("step-pos").addEventListener("click", () => stepJog(1));
+  for (const [id, sign] of [["step-neg", -1], ["step-pos", 1]]) {
+    $(id).addEventListener("click", () => stepJog(sign));
+    // a held key's repeats are not more steps
+    $(id).addEventListener("keydown", (ev) => { if (ev.repeat && ev.key === "Enter") ev.preventDefault(); });
+  }
   $("speed").addEventListener("input", () => { const { j } = sel(); $("speed-value").textContent = `${fmt(speedSI() * scale(j), 1)} ${unitOf(j)}/s`; });
   $("manipulator").addEventListener("change", onJointChange);
   $("joint").addEventListener("change", onJointChange);
@@ -318,7 +341,7 @@ function wire() {
   });
   $("lease-take").addEventListener("click", async () => {
     S.releasing = false;
-    try { await api(EP.acquire, { method: "POST", body: acquireBody(S.me) }); loginLease.other = false; S.worker.postMessage({ cmd: "lease", held: true }); say($("jog-msg"), "You are in control.", "ok"); }
+    try { await api(EP.acquire, { method: "POST", body: acquireBody(S.me, false, S.state) }); loginLease.other = false; S.worker.postMessage({ cmd: "lease", held: true }); say($("jog-msg"), "You are in control.", "ok"); }
     catch (e) { showError($("jog-msg"), e); if (e.status === 409) $("lease-takeover").classList.remove("hidden"); }
   });
   $("lease-takeover").addEventListener("click", async () => {

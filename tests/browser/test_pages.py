@@ -239,6 +239,82 @@ def test_hold_to_jog_moves_and_release_stops(server: Server, login) -> None:  # 
     shot(page, "jog")
 
 
+def test_space_stops_a_held_jog_after_the_joint_was_chosen_in_its_select(
+    server: Server, login
+) -> None:  # type: ignore[no-untyped-def]
+    """The select used to choose the joint keeps no keys while the jog is held: Space is
+    STOP (it was taken for typing into the select), and ArrowUp does not change the joint
+    the page shows while another one moves (the selects are held during the jog)."""
+    _ready(server, "service")
+    page = login("service", "/jog")
+    _wait(lambda: page.evaluate("window.__mnsJog.stale === false"), 10, "fresh telemetry")
+    page.select_option("#manipulator", "left")
+    page.select_option("#joint", "theta")
+    page.focus("#joint")
+    page.locator("#jog-pos").hover()
+    page.mouse.down()
+    _wait(lambda: (server.state().get("lease") or {}).get("holder") == "service", 10, "the lease")
+    assert page.locator("#joint").is_disabled()
+    page.keyboard.press("ArrowUp")
+    assert page.locator("#joint").input_value() == "theta"
+    page.keyboard.press(" ")
+    s = _state_when(server, lambda s: s.get("stop_latched"), "the STOP of Space")
+    page.mouse.up()
+    assert s["mode"] in ("stopping", "stopped"), s["mode"]
+    _wait(lambda: not page.locator("#joint").is_disabled(), 5, "the selects back")
+
+
+def test_a_held_enter_on_a_step_button_is_one_step(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    """A held key's repeats are not more steps (ten 10 deg steps would be 100 deg)."""
+    _ready(server, "service")
+    page = login("service", "/jog")
+    _wait(lambda: page.evaluate("window.__mnsJog.stale === false"), 10, "fresh telemetry")
+    page.select_option("#manipulator", "left")
+    page.select_option("#joint", "theta")
+    page.fill("#step-size", "0.5")
+    sent: list[str] = []
+    page.on(
+        "request",
+        lambda r: sent.append(r.post_data or "") if r.url.endswith("/api/v1/jog") else None,
+    )
+    page.focus("#step-pos")
+    for _ in range(8):  # the first keydown, then seven with repeat set (Playwright)
+        page.keyboard.down("Enter")
+        page.wait_for_timeout(40)
+    page.keyboard.up("Enter")
+    page.locator("#jog-msg").filter(has_text="Step of 0.50").wait_for(timeout=5_000)
+    page.wait_for_timeout(500)
+    assert len([b for b in sent if '"delta"' in b]) == 1, sent
+
+
+def test_an_admins_take_control_does_not_take_a_held_lease_over_unasked(
+    server: Server, login
+) -> None:  # type: ignore[no-untyped-def]
+    """An admin's page asks for a takeover only when the lease is free: with a clinician
+    in control, "Take control" is refused (409) and offers the explicit takeover."""
+    _ready(server, "clinician")
+    page = login("admin", "/")
+    _wait(lambda: page.evaluate("window.__mns.stale === false"), 20, "fresh telemetry")
+    with _heartbeats(server, "clinician"):
+        with server.api("clinician") as c:
+            c.post("/control/acquire", json={}).raise_for_status()
+        _wait(
+            lambda: (server.state().get("lease") or {}).get("holder") == "clinician",
+            5,
+            "the clinician's lease",
+        )
+        _wait(
+            lambda: page.evaluate("(window.__mns.state?.lease?.holder) === 'clinician'"),
+            5,
+            "the page's state naming the holder",
+        )
+        page.click("#lease-take")
+        page.locator("#lease-takeover").wait_for(state="visible", timeout=5_000)
+        assert (server.state().get("lease") or {}).get("holder") == "clinician"
+    with server.api("clinician") as c:
+        c.post("/control/release", json={})
+
+
 def test_a_step_size_out_of_bounds_is_said_and_sent_nowhere(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     """A step jog moves without a hand on the button: 250 typed for 2.5, an empty field
     or a negative size is said beside it and no jog is sent; a good one is sent."""
