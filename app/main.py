@@ -16,7 +16,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from app import audit as audit_trail
-from app import deps, errors, limits
+from app import deps, errors, hosts, limits
 from app.db import Database
 from app.routes import (
     audit,
@@ -178,6 +178,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.scene_port = None
     errors.install(app)
     limits.install(app)  # bodies over 1 MiB refused before they are read whole
+    hosts.install(app, settings)  # a Host not this server's (DNS rebinding): 400
     app.add_middleware(deps.StampArrival)  # outermost: when each request came (heartbeats)
     for r in ROUTERS:
         app.include_router(r.router, prefix=API)

@@ -98,6 +98,11 @@ class Settings(BaseSettings):
     allowed_origins: list[str] = Field(
         default_factory=list, description="extra Origins allowed besides the server's own"
     )
+    allowed_hosts: list[str] = Field(
+        default_factory=list,
+        description="Host names answered besides loopback's and the bound address "
+        '(DNS rebinding, app/hosts.py); ["*"]: any',
+    )
     cookie_secure: bool = Field(default=False, description="mark cookies Secure (behind TLS)")
     twin: str = Field(default="twin.live:LiveTwin", description="module:Class the worker drives")
     state_rate_hz: float = Field(default=50.0, ge=30.0, le=200.0, description="telemetry rate, Hz")

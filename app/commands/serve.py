@@ -119,6 +119,16 @@ def run(args: argparse.Namespace) -> int:
             "MNS_SCENE_ISOLATED=0 to serve it on the console's port).",
             file=sys.stderr,
         )
+    from app.hosts import allowed_hosts  # noqa: PLC0415
+
+    if allowed_hosts(settings) is None:
+        print(
+            "WARNING: any Host header is answered (every address bound, or "
+            'MNS_ALLOWED_HOSTS=["*"]): set MNS_ALLOWED_HOSTS to the names and addresses '
+            "the console is reached by, so a web page cannot reach it through a name of "
+            "its own (DNS rebinding).",
+            file=sys.stderr,
+        )
     shown = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
     url = f"http://{shown}:{settings.port}"
     print(

@@ -86,6 +86,7 @@ def make_settings(data_dir: Path, **kw) -> Settings:
         "secret_key": KEY,
         "twin": FAKE,
         "persist_period_s": 0.1,
+        "allowed_hosts": ["testserver"],  # TestClient's Host (app/hosts.py)
         "worker_start_timeout_s": 120.0,
         # this machine is shared (load ~8 on 2 cores): a 100 ms scheduling gap would fault
         # the loop; the lag fault itself is tested at unit level (test_supervisor.py)

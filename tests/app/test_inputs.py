@@ -355,3 +355,43 @@ def test_finished_jobs_are_forgotten_after_a_while_and_past_a_count() -> None:
         assert jm.get(running.id) is running  # a running job is never forgotten
     finally:
         jm.close()
+
+
+def test_a_host_that_is_not_the_servers_is_refused_but_a_stop_is_not(shared_api: Api) -> None:
+    """DNS rebinding: a page's own name pointed at 127.0.0.1 names itself in Host; the
+    server answers only to its own names (app/hosts.py), a STOP whatever the Host."""
+    c = shared_api.c
+    r = c.post(
+        "/api/v1/auth/token",
+        data={"username": "cli", "password": "x"},
+        headers={"Host": "evil.example:8000"},
+    )
+    assert r.status_code == 400 and r.json()["detail"]["code"] == "invalid", r.text
+    assert "evil.example" in r.json()["detail"]["message"]
+    for host in ("127.0.0.1:8000", "localhost", "[::1]:8000", "testserver"):
+        ok = c.get("/api/v1/health", headers={"Host": host})
+        assert ok.status_code == 200, (host, ok.text)
+    stop = c.post("/api/v1/stop", headers={**shared_api.headers("obs"), "Host": "evil.example"})
+    assert stop.status_code == 200, stop.text
+    from starlette.websockets import WebSocketDisconnect
+
+    with pytest.raises(WebSocketDisconnect):
+        with c.websocket_connect("/api/v1/telemetry", headers={"Host": "evil.example"}) as ws:
+            ws.receive_text()
+
+
+def test_the_hosts_answered_follow_the_bind_and_the_settings(tmp_path) -> None:
+    from app.hosts import _name, allowed_hosts
+    from app.settings import Settings
+
+    def hosts(**kw):  # type: ignore[no-untyped-def]
+        return allowed_hosts(Settings(secret_key="k", data_dir=tmp_path, **kw))
+
+    assert hosts() == {"127.0.0.1", "localhost", "::1"}
+    assert hosts(host="10.0.0.5") == {"127.0.0.1", "localhost", "::1", "10.0.0.5"}
+    assert hosts(host="0.0.0.0") is None  # cannot know its names: said at mns serve
+    assert "console.ward" in hosts(host="0.0.0.0", allowed_hosts=["Console.Ward"])
+    assert hosts(allowed_hosts=["*"]) is None
+    assert "scene.local" in hosts(allowed_origins=["https://scene.local:8443"])
+    assert _name("[::1]:8000") == "::1" and _name("LocalHost:80") == "localhost"
+    assert _name("::1") == "::1"

@@ -87,15 +87,16 @@ def test_the_scene_names_the_host_the_console_was_reached_by(srv: Server) -> Non
     )
 
 
-@pytest.mark.parametrize("host", ["[::1]", "bad_host"])
-def test_a_host_csp_cannot_name_frames_the_scene_from_the_console(srv: Server, host) -> None:
+def test_a_host_csp_cannot_name_frames_the_scene_from_the_console(srv: Server) -> None:
     """CSP has no syntax for IPv6 literals: reached by one, the console frames /viser/
-    from its own origin (the page does the same by its location)."""
+    from its own origin (the page does the same by its location).  A host that is not
+    the server's is not answered at all (app/hosts.py: DNS rebinding)."""
     c, _ = _session(srv)
-    h = {"host": f"{host}:{srv.port}"}
+    h = {"host": f"[::1]:{srv.port}"}
     assert c.get("/api/v1/ui/config", headers=h).json()["scene_port"] is None
     csp = c.get("/", headers=h).headers["content-security-policy"]
     assert "frame-src 'self';" in csp, csp
+    assert c.get("/", headers={"host": f"bad_host:{srv.port}"}).status_code == 400
 
 
 def test_the_console_still_writes_its_access_log(srv: Server) -> None:
