@@ -98,9 +98,10 @@ _anon = {"tokens": ANON_BURST, "at": 0.0}
 
 
 def _anonymous_row_allowed(request: Request) -> bool:
-    if getattr(request.state, "user", None) is not None or getattr(
-        request.state, "audit_user", None
-    ):
+    # a failed login names its user (audit_user) but is not one: its rows are bounded as
+    # any anonymous refusal's (security review 2026-12-21: 300 wrong passwords wrote 300
+    # fsync'd rows in 1.5 s, holding up the write-ahead rows of real commands)
+    if getattr(request.state, "user", None) is not None:
         return True
     now = time.monotonic()
     _anon["tokens"] = min(ANON_BURST, _anon["tokens"] + (now - _anon["at"]) * ANON_ROWS_PER_S)

@@ -471,9 +471,7 @@ def delete_recording(db: Database, root: Path, rec_id: str) -> dict[str, Any] | 
         trash = path.with_name(f".{rec_id}{TRASH_SUFFIX}")
         os.replace(path, trash)
     try:
-        cur = db.execute(
-            "DELETE FROM recordings WHERE id = ? AND ended_utc IS NOT NULL", (rec_id,)
-        )
+        cur = db.execute("DELETE FROM recordings WHERE id = ? AND ended_utc IS NOT NULL", (rec_id,))
     except Exception:
         if trash is not None:
             os.replace(trash, path)

@@ -44,13 +44,17 @@ router = APIRouter(prefix="/auth", tags=["auth"])
 
 MAX_FAILURES = 5
 LOCKOUT_S = 30.0
-_failures: dict[str, tuple[int, float]] = {}
+#: failures per (user name, client address): a run of wrong passwords from one address
+#: locks the name out there, not everywhere (security review 2026-12-21: five wrong
+#: tries every 30 s from anywhere kept a clinician from logging in with the right one);
+#: behind a proxy every client is the proxy's address, and the lockout is the name's
+_failures: dict[tuple[str, str], tuple[int, float]] = {}
 #: names whose failures are counted at once; past it the lapsed ones are forgotten, then
 #: the oldest (a stream of made-up names must not grow the process without bound)
 MAX_TRACKED_NAMES = 10_000
 
 
-def _count_failure(name: str, n: int) -> None:
+def _count_failure(name: tuple[str, str], n: int) -> None:
     now = time.monotonic()
     _failures.pop(name, None)  # re-inserted last: the dict's order is the failures' age
     _failures[name] = (n, now + LOCKOUT_S)
@@ -151,19 +155,27 @@ class _NameTurns:
 _turns = _NameTurns()
 
 
-async def _check_password(db, name: str, password: str) -> tuple[auth.User, str]:
-    """(user, login generation), or 401 / 429; a run of failures slows the name down."""
+def client_address(request: Request) -> str:
+    return request.client.host if request.client else ""
+
+
+async def _check_password(db, name: str, password: str, client: str = "") -> tuple[auth.User, str]:
+    """(user, login generation), or 401 / 429; a run of failures from ``client`` slows
+    the name down there."""
+    key = (name, client)
     async with _turns.turn(name):
-        n, until = _failures.get(name, (0, 0.0))
+        n, until = _failures.get(key, (0, 0.0))
         if n >= MAX_FAILURES and time.monotonic() < until:
             raise ApiError(
-                429, "busy", f"too many failed logins for {name!r}; wait {LOCKOUT_S:.0f} s"
+                429,
+                "busy",
+                f"too many failed logins for {name!r} from this address; wait {LOCKOUT_S:.0f} s",
             )
         found = await run_in_threadpool(_authenticate, db, name, password)
         if found is None:
-            _count_failure(name, n + 1 if n < MAX_FAILURES else 1)
+            _count_failure(key, n + 1 if n < MAX_FAILURES else 1)
             raise ApiError(401, "not_authenticated", "wrong user name or password")
-        _failures.pop(name, None)
+        _failures.pop(key, None)
         return found
 
 
@@ -187,7 +199,7 @@ async def token(
         )
     request.state.audit_params = {"username": form.username}
     request.state.audit_user = form.username
-    user, gen = await _check_password(db, form.username, form.password)
+    user, gen = await _check_password(db, form.username, form.password, client_address(request))
     request.state.user = user
     tok, exp = auth.make_token(
         settings.signing_key(), user, "access", settings.token_expire_s, gen=gen
@@ -251,7 +263,7 @@ async def login(
 ) -> SessionOut:
     """Browser login: sets the HttpOnly session cookie and the CSRF cookie."""
     request.state.audit_user = body.username
-    user, gen = await _check_password(db, body.username, body.password)
+    user, gen = await _check_password(db, body.username, body.password, client_address(request))
     request.state.user = user
     csrf = secrets.token_urlsafe(24)
     sid = _same_browser_login(request, settings, user.name, gen)
@@ -372,7 +384,7 @@ async def change_password(
     if body.new_password == body.old_password:
         raise ApiError(422, "invalid", "the new password is the old one")
     try:
-        await _check_password(db, user.name, body.old_password)
+        await _check_password(db, user.name, body.old_password, client_address(request))
     except ApiError as exc:
         if exc.status != 401:
             raise

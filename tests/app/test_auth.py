@@ -464,3 +464,46 @@ def test_concurrent_adds_of_one_name_one_wins_the_other_conflicts(tmp_path, monk
     finally:
         db.close()
     assert sorted(outcomes) == ["added", "taken", "taken", "taken"], outcomes
+
+
+def test_a_lockout_is_the_names_at_one_address_not_everywhere(monkeypatch) -> None:
+    """Five wrong passwords from one address lock the name out there; from another the
+    right password still logs in (anyone could otherwise keep a clinician out)."""
+    import asyncio
+
+    from app.auth import User
+    from app.errors import ApiError
+    from app.routes import auth as routes
+
+    def check(db, name, password):  # type: ignore[no-untyped-def]
+        return (User(name, "clinician"), "gen") if password == "right" else None
+
+    monkeypatch.setattr(routes, "_failures", {})
+    monkeypatch.setattr(routes.auth, "check_credentials", check)
+
+    async def tries() -> list:
+        out = []
+        for pw, addr in [("wrong", "10.0.0.9")] * (routes.MAX_FAILURES + 1) + [
+            ("right", "10.0.0.9"),
+            ("right", "10.0.0.8"),
+        ]:
+            try:
+                out.append((await routes._check_password(None, "cli", pw, addr))[0].name)
+            except ApiError as e:
+                out.append(e.status)
+        return out
+
+    got = asyncio.run(tries())
+    assert got == [401] * routes.MAX_FAILURES + [429, 429, "cli"], got
+
+
+def test_failed_logins_write_no_more_audit_rows_than_anonymous_refusals(api) -> None:  # type: ignore[no-untyped-def]
+    """A failed login names a user but is not one: its refusals' rows are bounded as any
+    anonymous request's (a flood of wrong passwords held up real commands' rows)."""
+    from app import errors
+
+    n = 200
+    for _ in range(n):
+        api.c.post("/api/v1/auth/token", data={"username": "cli", "password": "wrong"})
+    rows = api.audit(action="/auth/token")
+    assert len(rows) <= errors.ANON_BURST + 20, len(rows)
