@@ -25,8 +25,9 @@ QP with a diagonal Hessian by its dual (an m x m system, m <= 3 + active constra
 adds the most violated linearized inequality and repeats (a few passes), then backtracks
 on the exact L2 penalty merit ``f + rho ||B - B*||``.  A warm start from the current
 joints converges in 2-4 iterations; a cold solve that fails from the current joints is
-restarted from a dipole-model guess and its mirrors, the nearest success kept.  Unreachable targets are reported, not raised,
-with the nearest direction found feasible at the requested magnitude.
+restarted from a dipole-model guess and its mirrors, the nearest success kept.
+Unreachable targets are reported, not raised, with the nearest direction found feasible
+at the requested magnitude.
 
 A plain peer (:func:`solve_peer`: scipy SLSQP over magpylib's object interface) solves
 the same problem for the benchmark :func:`bench_ik`.
