@@ -746,7 +746,7 @@ def run_stiction(
     log = sim.run(_ref_for(sim, j, prof))
     jl = JointLog.from_sim(log, j)
     res = ident.estimate_breakaway(
-        jl.position_motor, jl.torque_motor_Nm, ds.rated_torque_Nm, amplitude
+        jl.position_motor, jl.torque_motor_Nm, ds.rated_torque_Nm, amplitude, loaded=not vent
     )
     return IdRun("stiction", joint, jl, res, {"amplitude": amplitude, "vented": vent})
 
@@ -778,6 +778,9 @@ def run_stiction_load(
 # 5. Friction: large sines (Fig. 5)
 # --------------------------------------------------------------------------------------
 FRICTION_FREQUENCIES_HZ = (0.05, 0.25, 0.4)
+#: the friction fit's polynomial load in position on a live joint: the suite's joints
+#: carry gravity and the other magnet's torque, which the fixture's vented runs do not
+LIVE_LOAD_DEGREE = 6
 
 
 def default_sine_amplitude(joint: str) -> float:
@@ -1058,6 +1061,8 @@ def stiction_json(st: ident.BreakawayResult, ds: DataSheet) -> dict[str, Any]:
     """``breakaway_pct`` per direction and its values by position (``identify stiction``)."""
     return {
         "breakaway_pct": {k: json_number(v) for k, v in st.breakaway_pct.items()},
+        # false: the joint carried a load, so both directions are their mean
+        "directions_split": bool(st.directions_split),
         "by_position": {
             "position": list(st.position),
             "positive_pct": [100 * x / ds.rated_torque_Nm for x in st.positive_Nm],

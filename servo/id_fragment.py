@@ -146,6 +146,8 @@ def fragment_from_results(
             e[f"{fp}.backdrive_factor"] = (max(1.0, friction.backdrive_factor), src)
     if stiction is not None and stiction.ok:
         src = source_text("stiction", joint, config_name, date)
+        if not stiction.directions_split:
+            src += "; the mean of both directions (the joint carried a load)"
         b = stiction.breakaway_pct
         e[f"{fp}.stiction_pct"] = ([max(0.0, b["positive"]), max(0.0, b["negative"])], src)
     if gain is not None and gain.ok:

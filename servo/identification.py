@@ -500,7 +500,9 @@ class BreakawayResult:
     ``positive_Nm``/``negative_Nm`` are magnitudes, averaged over the half-cycles at each
     position in ``position``; ``offset_Nm`` the midpoint of the two (a load torque, plus
     half the directional asymmetry); ``breakaway_pct`` the means over positions in % of
-    rated torque.
+    rated torque.  ``directions_split`` false: the joint carried an unknown load, which
+    adds to one direction's breakaway what it takes from the other's, so both directions
+    of ``breakaway_pct`` are their mean (the per-position values stay as measured).
     """
 
     position: tuple[float, ...]
@@ -510,6 +512,7 @@ class BreakawayResult:
     breakaway_pct: dict[str, float]
     ok: bool = True
     reason: str = ""
+    directions_split: bool = True
 
 
 def half_cycles(x: ArrayLike, min_travel: float) -> list[tuple[int, int, int]]:
@@ -587,6 +590,7 @@ def estimate_breakaway(
     rated_torque_Nm: float,
     amplitude: float,
     load_Nm: ArrayLike | None = None,
+    loaded: bool = False,
 ) -> BreakawayResult:
     """Breakaway (stiction) torque per direction at each triangle position.
 
@@ -603,6 +607,12 @@ def estimate_breakaway(
         The triangles' peak amplitude (joint units): half-cycles travel about twice it.
     load_Nm : array_like, optional
         A known load torque at the motor shaft to subtract.
+    loaded : bool
+        The joint carried a load not given in ``load_Nm`` (the fixture's air piston under
+        pressure; on the suite gravity off home and the other magnet): a constant load
+        and a directional asymmetry look alike, so the directions are not split and
+        both get their mean (``directions_split`` false; review 2026-12-21: at 36 psi
+        the split read +65.7 / -87.2 % for a truth of 8.0 / 7.5).
 
     Notes
     -----
@@ -648,7 +658,11 @@ def estimate_breakaway(
         "positive": 100 * float(np.mean(P)) / rated_torque_Nm,
         "negative": 100 * float(np.mean(N)) / rated_torque_Nm,
     }
-    return BreakawayResult(tuple(C), tuple(P), tuple(N), tuple(O), pct)
+    split = not (loaded and load_Nm is None)
+    if not split:
+        mean = 0.5 * (pct["positive"] + pct["negative"])
+        pct = {"positive": mean, "negative": mean}
+    return BreakawayResult(tuple(C), tuple(P), tuple(N), tuple(O), pct, directions_split=split)
 
 
 def _nearest(table: dict[float, float], x: float) -> float:

@@ -24,6 +24,7 @@ from numba import njit
 
 from servo import kernel as K
 from servo.config import ZetaPhiBound
+from servo.id_experiments import LIVE_LOAD_DEGREE
 from servo.pvt import ZetaPhiConstraint, hermite_kernel
 from servo.sim import Simulator, simulator_for
 from twin.config import MANIPULATORS, SuiteConfig
@@ -1314,9 +1315,8 @@ class LiveTwin:
     #: the Sec. III experiments the live machine runs (the others need a rig: an inertia
     #: disk on the motor for the gain, the load locked for the compliance)
     LIVE_IDENTIFICATION = ("friction", "stiction")
-    #: the friction fit's polynomial load in position: the suite's joints carry gravity
-    #: and the other magnet's torque, which the fixture's vented runs do not
-    LIVE_LOAD_DEGREE = 6
+    #: the friction fit's polynomial load in position (servo.id_experiments)
+    LIVE_LOAD_DEGREE = LIVE_LOAD_DEGREE
 
     def start_identification(
         self,

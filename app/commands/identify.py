@@ -70,9 +70,18 @@ def register(subparsers: Any) -> None:
     p.add_argument(
         "--load-degree",
         type=int,
-        default=-1,
+        default=None,
         help="friction: a polynomial load in position of this degree is fitted beside the "
-        "friction (-1: none, the load removed; a live suite's gravity and magnetics need one)",
+        "friction (-1: none, the load removed; a live suite's gravity and magnetics need "
+        "one: the default with --from-recording, 6; else -1)",
+    )
+    p.add_argument(
+        "--loaded",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="stiction from a log: the joint carried a load (the piston under pressure; "
+        "gravity and the other magnet on the suite), so the two directions are given their "
+        "mean, not split (default: yes with --from-recording, no with --from-csv)",
     )
     p.add_argument(
         "--friction-fragment",
@@ -143,6 +152,12 @@ def run(args: argparse.Namespace) -> int:
         all(math.isfinite(x) for x in args.window) and args.window[0] < args.window[1]
     ):
         return _fail(f"--window needs finite T0 < T1; got {args.window}")
+    if args.load_degree is None:  # a console recording is of a live suite's joint
+        args.load_degree = X.LIVE_LOAD_DEGREE if args.from_recording is not None else -1
+    if args.loaded is None:
+        args.loaded = args.from_recording is not None
+    elif args.kind != "stiction" or (args.from_csv is None and args.from_recording is None):
+        return _fail("--loaded / --no-loaded apply to stiction from a log only")
     if not -1 <= args.load_degree <= 8 or args.load_degree == 0:
         return _fail(f"--load-degree must be -1 or 1..8; got {args.load_degree}")
     if args.kind == "load" and args.joint != "phi":
@@ -357,8 +372,9 @@ def _identify(args: argparse.Namespace, cfg: Any, ds: Any, jl: Any) -> int:
                 }
         else:
             st = ident.estimate_breakaway(
-                jl.position_motor, jl.torque_motor_Nm, ds.rated_torque_Nm, amp
-            )
+                jl.position_motor, jl.torque_motor_Nm, ds.rated_torque_Nm, amp,
+                loaded=bool(args.loaded),
+            )  # fmt: skip
         out.update(X.stiction_json(st, ds))
         ok, reason = st.ok, st.reason
         frag_kw["stiction"] = st
@@ -464,9 +480,10 @@ def _print_human(out: dict[str, Any]) -> None:
         print(f"load on {j} (joint N m): {pairs} (fit residual {out['residual_rms_Nm']} N m)")
     elif k == "stiction":
         b = out["breakaway_pct"]
+        split = "" if out.get("directions_split", True) else " (both: their mean; loaded)"
         print(
             f"stiction {j}: breakaway +{b['positive']:.2f} % / -{b['negative']:.2f} % "
-            "of rated torque"
+            f"of rated torque{split}"
         )
         if "load_dependence" in out:
             print(f"load dependence: {out['load_dependence']['coefficient']} N m per N m of load")

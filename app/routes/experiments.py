@@ -190,6 +190,11 @@ class IdentifyIn(Strict):
         description="friction: the degree (1..8) of the position-dependent load fitted "
         "beside it (-1 none; a live suite joint needs one: the live answer says which)",
     )
+    loaded: bool | None = Field(
+        default=None,
+        description="stiction from a recording or CSV: the joint carried a load, so the "
+        "two directions get their mean (default: true from a recording, a live joint)",
+    )
     frequencies_hz: (
         Annotated[
             list[Annotated[float, Field(gt=0, le=2, allow_inf_nan=False)]],
@@ -233,6 +238,11 @@ class IdentifyIn(Strict):
             )
         if self.target == "live" and self.from_recording is not None:
             raise ValueError('"target": "live" runs an experiment; from_recording reads one')
+        if self.loaded is not None and (
+            self.experiment != "stiction" or self.from_recording is None
+        ):
+            # the command line's rule: a twin run knows whether its piston was vented
+            raise ValueError("loaded applies to stiction from_recording only")
         if self.target != "live" and (self.frequencies_hz is not None or self.cycles is not None):
             raise ValueError('frequencies_hz and cycles apply to "target": "live"')
         if self.experiment == "load" and (self.from_recording is not None or self.joint == "theta"):
@@ -259,6 +269,8 @@ class IdentifyIn(Strict):
             a += ["--window", repr(float(self.window_s[0])), repr(float(self.window_s[1]))]
         if self.load_degree is not None:
             a += ["--load-degree", str(self.load_degree)]
+        if self.loaded is not None:
+            a += ["--loaded" if self.loaded else "--no-loaded"]
         return a
 
 

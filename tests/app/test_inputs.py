@@ -395,3 +395,14 @@ def test_the_hosts_answered_follow_the_bind_and_the_settings(tmp_path) -> None:
     assert "scene.local" in hosts(allowed_origins=["https://scene.local:8443"])
     assert _name("[::1]:8000") == "::1" and _name("LocalHost:80") == "localhost"
     assert _name("::1") == "::1"
+
+
+def test_identify_loaded_applies_to_stiction_from_a_recording_only(shared_api: Api) -> None:
+    """As the command line's --loaded: a twin run knows whether its piston was vented."""
+    for body in (
+        {"experiment": "stiction", "loaded": True},
+        {"experiment": "friction", "from_recording": "x", "loaded": False},
+    ):
+        r = shared_api.post("svc", "/identify", body)
+        assert r.status_code == 422, r.text
+        assert "loaded applies to stiction from_recording only" in r.text

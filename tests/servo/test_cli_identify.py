@@ -81,6 +81,8 @@ def test_gain_json(capsys):
         (["friction", "--fragment", "/no/such/dir/f.toml"], "does not exist"),
         (["frequency-response", "--save-csv", "/no/such/dir/r.csv"], "does not exist"),
         (["friction", "--plot", "/no/such/dir/p.png"], "does not exist"),
+        (["stiction", "--loaded"], "apply to stiction from a log only"),
+        (["friction", "--from-csv", "/x.csv", "--no-loaded"], "stiction from a log only"),
     ],
 )
 def test_bad_input_exit_2_one_line(capsys, argv, needle):

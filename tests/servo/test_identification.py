@@ -312,3 +312,35 @@ def test_an_identified_gain_table_over_other_torques_is_refused_not_skipped(fixt
     })  # fmt: skip
     with pytest.raises(ValueError, match="phi: the identified gain table"):
         F.apply_to_controller(sim, other)
+
+
+def test_stiction_of_a_loaded_joint_gives_both_directions_their_mean(fixture_cfg):
+    """A constant load adds to one direction's breakaway what it takes from the other's:
+    on a joint that carried one (the piston under pressure, gravity on the suite) the
+    split is not the friction's, so both directions get their mean, said so; unloaded,
+    the directions stand as measured.  Synthetic triangles: breakaway +0.8 / -0.75 N m,
+    a load of 2.0 N m."""
+    amp, rated = 0.01, 10.0
+    t = np.linspace(0.0, 8.0, 8001)
+    ph = (t / 2.0) % 1.0
+    x = amp * (1 - 4 * np.abs(ph - 0.5))  # triangles, period 2 s
+    up = np.gradient(x) > 0
+    for load, loaded in ((0.0, False), (2.0, False), (2.0, True)):
+        tq = np.where(up, 0.8, -0.75) + load
+        r = ident.estimate_breakaway(x, tq, rated, amp, loaded=loaded)
+        assert r.ok, r.reason
+        b = r.breakaway_pct
+        if loaded:
+            assert not r.directions_split
+            assert b["positive"] == b["negative"] == pytest.approx(7.75, rel=1e-6)
+        else:
+            assert r.directions_split
+            assert (b["positive"], b["negative"]) == pytest.approx(
+                (8.0 + 10 * load, 7.5 - 10 * load), rel=1e-6
+            )
+    frag = F.fragment_from_results("phi", "t", stiction=r)
+    value, source = frag.entries["manipulator.joints.phi.friction.stiction_pct"]
+    assert value == pytest.approx([7.75, 7.75]) and "mean of both directions" in source
+    # the twin's run at the fixture's pressure says so too
+    loaded_run = X.run_stiction(fixture_cfg, "phi", positions=[0.0], vent=False)
+    assert not loaded_run.result.directions_split
