@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import datetime as _dt
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -87,13 +88,21 @@ def _toml_value(v: Any) -> str:
 
 
 def source_text(
-    kind: str, joint: str, config_name: str, date: _dt.date | None = None, detail: str = ""
+    kind: str,
+    joint: str,
+    config_name: str,
+    date: _dt.date | None = None,
+    detail: str = "",
+    manipulator: str | None = None,
 ) -> str:
-    """``derived: identified by mns identify KIND --joint J on DATE (config)``."""
+    """``derived: identified by mns identify KIND --joint J [--manipulator M] on DATE
+    (config)``."""
     d = (date or _dt.date.today()).isoformat()
     extra = f"; {detail}" if detail else ""
+    which = f" --manipulator {manipulator}" if manipulator else ""
     return (
-        f"derived: identified by mns identify {kind} --joint {joint} on {d} ({config_name}){extra}"
+        f"derived: identified by mns identify {kind} --joint {joint}{which} on {d} "
+        f"({config_name}){extra}"
     )
 
 
@@ -108,6 +117,7 @@ def fragment_from_results(
     drive: tuple[float, float] | None = None,
     load: ident.LoadResult | None = None,
     date: _dt.date | None = None,
+    manipulator: str | None = None,
 ) -> Fragment:
     """A fragment from the identified results of one joint.
 
@@ -125,13 +135,18 @@ def fragment_from_results(
         into the cable stiffness ``k = N_P^2 / (C r_alpha^2)`` (C in rad/N·m).
     date : datetime.date, optional
         Default today.
+    manipulator : str, optional
+        Which manipulator of a suite was identified (named in the sources; the suite's
+        ``[manipulator]`` table is both's, so the values apply to both).
     """
+    text = functools.partial(source_text, manipulator=manipulator)
+
     if joint not in JOINTS:
         raise ValueError(f"joint must be one of {JOINTS}; got {joint!r}")
     e: dict[str, tuple[Any, str]] = {}
     fp = f"manipulator.joints.{joint}.friction"
     if friction is not None and friction.ok:
-        src = source_text("friction", joint, config_name, date)
+        src = text("friction", joint, config_name, date)
         c, v = friction.coulomb_pct, friction.viscous_pct_at_rated_speed
         cp, cn = c["positive"], c["negative"]
         if not friction.directions_split:  # a fitted load's constant is in the split
@@ -145,18 +160,18 @@ def fragment_from_results(
         if math.isfinite(friction.backdrive_factor):
             e[f"{fp}.backdrive_factor"] = (max(1.0, friction.backdrive_factor), src)
     if stiction is not None and stiction.ok:
-        src = source_text("stiction", joint, config_name, date)
+        src = text("stiction", joint, config_name, date)
         if not stiction.directions_split:
             src += "; the mean of both directions (the joint carried a load)"
         b = stiction.breakaway_pct
         e[f"{fp}.stiction_pct"] = ([max(0.0, b["positive"]), max(0.0, b["negative"])], src)
     if gain is not None and gain.ok:
-        src = source_text("gain", joint, config_name, date)
+        src = text("gain", joint, config_name, date)
         e[f"manipulator.joints.{joint}.motor.gain_table_ratio"] = (list(gain.table_ratio), src)
     if compliance is not None and compliance.ok and drive is not None:
         n_p, r_a = drive
         c_rad = math.radians(compliance.compliance_deg_per_Nm)
-        src = source_text(
+        src = text(
             "compliance",
             joint,
             config_name,
@@ -167,7 +182,7 @@ def fragment_from_results(
     if load is not None and load.ok:
         if joint != "phi":
             raise ValueError(f"a load table is Phi's (the air piston); got joint {joint!r}")
-        src = source_text("load", joint, config_name, date,
+        src = text("load", joint, config_name, date,
                           f"fit residual {load.residual_rms_Nm:.3g} N m at the motor")  # fmt: skip
         e["controller.load_estimate.phi_rad"] = (list(load.position), src)
         e["controller.load_estimate.torque_Nm"] = (list(load.torque_joint_Nm), src)
@@ -189,8 +204,19 @@ def _deep_merge(base: dict[str, Any], over: dict[str, Any], path: str = "") -> d
     return out
 
 
+def merged_data(config_path: str | Path, fragments: Sequence[str | Path]) -> dict[str, Any]:
+    """The configuration's data (with sources) and the fragments laid over it, not yet
+    validated (:func:`merge_fragments`; ``twin.config.load_config`` for either kind)."""
+    base = load_toml_with_sources(config_path)
+    data = copy.deepcopy(base.data)
+    for f in fragments:
+        data = _deep_merge(data, load_toml_with_sources(f).data)
+    return data
+
+
 def merge_fragments(config_path: str | Path, fragments: Sequence[str | Path]) -> FixtureConfig:
-    """The configuration with the fragments laid over it (see the module docstring).
+    """The fixture configuration with the fragments laid over it (see the module
+    docstring); a suite's: ``twin.config.load_config(path, fragments)``.
 
     Raises
     ------
@@ -198,10 +224,7 @@ def merge_fragments(config_path: str | Path, fragments: Sequence[str | Path]) ->
         A fragment that is not TOML, has a number without a source, names a key the config
         does not have, or leaves an invalid configuration.
     """
-    base = load_toml_with_sources(config_path)
-    data = copy.deepcopy(base.data)
-    for f in fragments:
-        data = _deep_merge(data, load_toml_with_sources(f).data)
+    data = merged_data(config_path, fragments)
     cfg = validate_model(FixtureConfig, data, Path(config_path).stem)
     assert isinstance(cfg, FixtureConfig)
     return cfg

@@ -8,6 +8,7 @@ navigation target, the patient envelope and the safety supervisor's bounds.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -23,7 +24,6 @@ from servo.config import (
     Pos,
     Real,
     ServoTiming,
-    load_fixture,
     validate_model,
 )
 from servo.sources import ConfigError, load_toml_with_sources
@@ -165,15 +165,27 @@ def load_suite(path: str | Path) -> SuiteConfig:
     return cfg
 
 
-def load_config(path: str | Path) -> SuiteConfig | FixtureConfig:
-    """Load either kind of configuration, chosen by its ``kind`` key."""
-    src = load_toml_with_sources(path)
-    kind = src.data.get("kind")
-    if kind == "suite":
-        return load_suite(path)
-    if kind == "fixture":
-        return load_fixture(path)
-    raise ConfigError(f"{Path(path).stem}.kind must be 'suite' or 'fixture'; got {kind!r}")
+def load_config(
+    path: str | Path, fragments: Sequence[str | Path] = ()
+) -> SuiteConfig | FixtureConfig:
+    """Load either kind of configuration, chosen by its ``kind`` key, with identified
+    ``fragments`` (``mns identify --fragment``) laid over it (:mod:`servo.id_fragment`).
+
+    The suite's ``[manipulator]`` table is both manipulators' (one build, two copies):
+    a fragment identified on either applies to both."""
+    if fragments:
+        from servo.id_fragment import merged_data  # noqa: PLC0415
+
+        data = merged_data(path, fragments)
+    else:
+        data = load_toml_with_sources(path).data
+    kind = data.get("kind")
+    model = {"suite": SuiteConfig, "fixture": FixtureConfig}.get(str(kind))
+    if model is None:
+        raise ConfigError(f"{Path(path).stem}.kind must be 'suite' or 'fixture'; got {kind!r}")
+    cfg = validate_model(model, data, Path(path).stem)
+    assert isinstance(cfg, SuiteConfig | FixtureConfig)
+    return cfg
 
 
 DEFAULT_SUITE = Path(__file__).resolve().parent.parent / "configs" / "suite.toml"

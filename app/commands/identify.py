@@ -247,6 +247,7 @@ def _identify(args: argparse.Namespace, cfg: Any, ds: Any, jl: Any) -> int:
     from servo import identification as ident
 
     common = dict(noise_counts=args.noise_counts, seed=args.seed, progress=_progress)
+    jl_is_log = jl is not None  # (jl is the twin run's log below otherwise)
     out: dict[str, Any] = {
         "kind": args.kind,
         "config": str(args.config),
@@ -424,7 +425,13 @@ def _identify(args: argparse.Namespace, cfg: Any, ds: Any, jl: Any) -> int:
     if args.save_csv is not None and log_for_csv is not None:
         log_for_csv.write_csv(args.save_csv, args.manipulator, args.joint)
     if args.fragment is not None:
-        frag = F.fragment_from_results(args.joint, Path(args.config).name, **frag_kw)
+        frag = F.fragment_from_results(
+            args.joint,
+            Path(args.config).name,
+            # a suite's log names its manipulator (the twin runs are the fixture's one)
+            manipulator=args.manipulator if jl_is_log else None,
+            **frag_kw,
+        )
         frag.write(args.fragment)
         out["fragment"] = str(args.fragment)
     if args.plot is not None:

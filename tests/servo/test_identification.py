@@ -344,3 +344,26 @@ def test_stiction_of_a_loaded_joint_gives_both_directions_their_mean(fixture_cfg
     # the twin's run at the fixture's pressure says so too
     loaded_run = X.run_stiction(fixture_cfg, "phi", positions=[0.0], vent=False)
     assert not loaded_run.result.directions_split
+
+
+def test_a_fragment_identified_on_a_suite_merges_over_the_suite(suite_path, tmp_path):
+    """The suite is the machine's own configuration: a fragment identified there (a live
+    stiction run of the right manipulator, here a made-up result) merges over it and
+    names its manipulator; it used to be validated as a fixture and refused."""
+    from twin.config import load_config
+
+    st = ident.BreakawayResult(
+        (0.0,), (0.8,), (0.75,), (0.025,), {"positive": 7.0, "negative": 7.0},
+        directions_split=False,
+    )  # fmt: skip
+    frag = F.fragment_from_results("phi", "suite.toml", stiction=st, manipulator="right")
+    path = tmp_path / "phi.toml"
+    frag.write(path)
+    assert "--joint phi --manipulator right on" in path.read_text()
+    merged = load_config(suite_path, [path])
+    assert merged.kind == "suite"
+    assert list(merged.manipulator.joints["phi"].friction.stiction_pct) == [7.0, 7.0]
+    assert list(load_config(suite_path).manipulator.joints["phi"].friction.stiction_pct) != [
+        7.0,
+        7.0,
+    ]
