@@ -166,7 +166,17 @@ def fragment_from_results(
         b = stiction.breakaway_pct
         e[f"{fp}.stiction_pct"] = ([max(0.0, b["positive"]), max(0.0, b["negative"])], src)
     if gain is not None and gain.ok:
-        src = text("gain", joint, config_name, date)
+        lo, hi = min(gain.torque_command_Nm), max(gain.torque_command_Nm)
+        held = [t for t in gain.table_torque_Nm if not lo - 1e-9 <= t <= hi + 1e-9]
+        # the table's ends are rarely reached by the test (0 N m, and past the motor's
+        # peak): they are the nearest measured ratio, and the source says which
+        detail = (
+            f"the entries at {', '.join(f'{t:g}' for t in held)} N m lie outside the "
+            f"measured {lo:.3g}-{hi:.3g} N m and hold the nearest measured ratio"
+            if held
+            else ""
+        )
+        src = text("gain", joint, config_name, date, detail)
         e[f"manipulator.joints.{joint}.motor.gain_table_ratio"] = (list(gain.table_ratio), src)
     if compliance is not None and compliance.ok and drive is not None:
         n_p, r_a = drive

@@ -348,7 +348,8 @@ class FrequencyResponse:
     magnitude first falls 3 dB below its low-frequency value; ``resonance_hz`` the cable
     mode: the peak of the loop's deviation from the nominal springless loop (see
     :func:`estimate_frequency_response`), or of the magnitude itself above the bandwidth
-    when no nominal is given.
+    when no nominal is given; ``peak_db`` the closed loop's own peak near it (within
+    :data:`PEAK_BAND` of it), at ``peak_hz``.
     """
 
     frequency_hz: tuple[float, ...]
@@ -361,6 +362,12 @@ class FrequencyResponse:
     nominal_phase_deg: tuple[float, ...] = ()
     ok: bool = True
     reason: str = ""
+    #: where the closed loop peaks near the resonance (``peak_db`` is its height)
+    peak_hz: float = math.nan
+
+
+#: where the closed-loop peak is looked for, as multiples of the resonance
+PEAK_BAND = (0.7, 1.3)
 
 
 def response_point(
@@ -457,10 +464,17 @@ def estimate_frequency_response(
             reason="too few frequencies above the bandwidth",
         )
     fr, _ = _parabolic_peak(f[sel], score[sel])
-    peak_db = float(np.interp(math.log(fr), np.log(f), mag))
+    # the closed loop's own peak near the mode (Fig. 4's), which the loop shifts a few
+    # Hz off it: its value at the mode read 2.8 dB under it (review 2026-12-21)
+    near = sel & (f >= PEAK_BAND[0] * fr) & (f <= PEAK_BAND[1] * fr)
+    if near.sum() >= 3:
+        peak_hz, peak_db = _parabolic_peak(f[near], mag[near])
+    else:
+        peak_hz, peak_db = fr, float(np.interp(math.log(fr), np.log(f), mag))
     return FrequencyResponse(
-        tuple(f.tolist()), tuple(mag.tolist()), tuple(ph.tolist()), bw, fr, peak_db, nm, npd
-    )
+        tuple(f.tolist()), tuple(mag.tolist()), tuple(ph.tolist()), bw, fr, peak_db, nm, npd,
+        peak_hz=peak_hz,
+    )  # fmt: skip
 
 
 def nominal_closed_loop(

@@ -335,6 +335,7 @@ def _identify(args: argparse.Namespace, cfg: Any, ds: Any, jl: Any) -> int:
             bandwidth_hz=X.json_number(fr.bandwidth_hz),
             resonance_hz=X.json_number(fr.resonance_hz),
             peak_db=X.json_number(fr.peak_db),
+            peak_hz=X.json_number(fr.peak_hz),
             frequency_hz=list(fr.frequency_hz),
             magnitude_db=list(fr.magnitude_db),
             phase_deg=list(fr.phase_deg),

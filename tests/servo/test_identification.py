@@ -82,6 +82,13 @@ def test_gain_table_and_noise_immunity(fixture_cfg):
     # noisy encoder data (rms acceleration error)
     assert g.rms_error_central > 10 * g.rms_error_algebraic
     assert g.relative_error_algebraic < 0.01
+    # the table's ends (0 N m, and 30 N m past the motor's peak) are not measured: the
+    # fragment's source says they hold the nearest measured ratio
+    frag = F.fragment_from_results("phi", "fixture.toml", gain=g.result)
+    _, source = frag.entries["manipulator.joints.phi.motor.gain_table_ratio"]
+    lo, hi = min(g.result.torque_command_Nm), max(g.result.torque_command_Nm)
+    assert lo > 0 and hi < 30
+    assert "the entries at 0, 30 N m lie outside the measured" in source, source
 
 
 # ---- perturbed twins -------------------------------------------------------------------
@@ -140,6 +147,12 @@ def test_nominal_bandwidth_and_cable_mode(fixture_cfg):
     assert 8.5 < r.bandwidth_hz < springless
     assert abs(r.resonance_hz - cable_mode_hz(fixture_cfg)) < 3.0
     assert abs(cable_mode_hz(fixture_cfg) - 54.0) < 1.0
+    # peak_db is the closed loop's own peak near the mode (Fig. 4), not its value at the
+    # mode: the largest sampled magnitude there, within what the parabola adds
+    f, mag = np.asarray(r.frequency_hz), np.asarray(r.magnitude_db)
+    near = (f > 0.7 * r.resonance_hz) & (f < 1.3 * r.resonance_hz)
+    assert max(mag[near]) <= r.peak_db < max(mag[near]) + 0.5
+    assert 0.7 * r.resonance_hz < r.peak_hz < 1.3 * r.resonance_hz
 
 
 def test_phi_stiction_load_dependence(fixture_cfg):
