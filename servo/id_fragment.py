@@ -112,6 +112,7 @@ def fragment_from_results(
     *,
     friction: ident.FrictionResult | None = None,
     stiction: ident.BreakawayResult | None = None,
+    stiction_load: ident.LoadDependence | None = None,
     gain: ident.GainResult | None = None,
     compliance: ident.ComplianceResult | None = None,
     drive: tuple[float, float] | None = None,
@@ -127,6 +128,9 @@ def fragment_from_results(
     config_name : str
         Named in the sources (which machine / config was identified).
     friction, stiction, gain, compliance : results, optional
+    stiction_load : LoadDependence, optional
+        Phi's breakaway against load (``mns identify stiction --joint phi``): the
+        friction's ``load_coefficient``.
     load : LoadResult, optional
         Phi's measured load (``mns identify load``): the controller's T_m-hat table
         ``controller.load_estimate``.
@@ -158,13 +162,26 @@ def fragment_from_results(
             src,
         )
         if math.isfinite(friction.backdrive_factor):
-            e[f"{fp}.backdrive_factor"] = (max(1.0, friction.backdrive_factor), src)
+            bd = friction.backdrive_factor
+            # the model's floor is 1 (back-driven friction at least the driving one):
+            # a measurement below it is written as 1, and the source says what it was
+            note = f"; measured {bd:.3f}, below the model's floor 1: written as 1" if bd < 1 else ""
+            e[f"{fp}.backdrive_factor"] = (max(1.0, bd), src + note)
     if stiction is not None and stiction.ok:
         src = text("stiction", joint, config_name, date)
         if not stiction.directions_split:
             src += "; the mean of both directions (the joint carried a load)"
         b = stiction.breakaway_pct
+        if min(b["positive"], b["negative"]) < 0:
+            src += (f"; measured {b['positive']:+.3f} / {b['negative']:+.3f} %, "
+                    "a negative one written as 0")  # fmt: skip
         e[f"{fp}.stiction_pct"] = ([max(0.0, b["positive"]), max(0.0, b["negative"])], src)
+    if stiction_load is not None and math.isfinite(stiction_load.coefficient):
+        k = stiction_load.coefficient
+        src = text("stiction", joint, config_name, date,
+                   "breakaway against |load|, vented and at pressure"
+                   + (f"; measured {k:.4f}, negative: written as 0" if k < 0 else ""))  # fmt: skip
+        e[f"{fp}.load_coefficient"] = (max(0.0, k), src)
     if gain is not None and gain.ok:
         lo, hi = min(gain.torque_command_Nm), max(gain.torque_command_Nm)
         held = [t for t in gain.table_torque_Nm if not lo - 1e-9 <= t <= hi + 1e-9]

@@ -1381,6 +1381,18 @@ class LiveTwin:
                     f"{joint} sine of {A:.4g} rad at {max(freqs):g} Hz exceeds its velocity "
                     "or acceleration limit"
                 )
+            # the fit takes samples above 2 % of rated motor speed: the fastest sine must
+            # pass it well (2x: 67 % of its cycle), or the run ends in "too few samples"
+            # after minutes (review 2026-12-21: near a soft limit the amplitude shrank to
+            # the room left, without a word)
+            need = 2 * 0.02 * ds.rated_speed_rad_s / (w * ds.gear_ratio)
+            if A < need:
+                raise ValueError(
+                    f"{joint} sine of {math.degrees(A):.3g} deg (the room within the soft "
+                    f"limits) at {max(freqs):g} Hz is too slow for the friction fit: it needs "
+                    f"at least {math.degrees(need):.3g} deg; move the joint toward the middle "
+                    "of its range, or give faster frequencies"
+                )
             v_move, a_move = min(0.5 * lim.velocity_max, A), 0.25 * lim.acceleration_max
             sweep = X.sine_sweep_profile(A, freqs, float(n_cyc), Ts)
             sweep[:, 0] += q0

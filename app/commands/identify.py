@@ -362,6 +362,7 @@ def _identify(args: argparse.Namespace, cfg: Any, ds: Any, jl: Any) -> int:
                     progress=_progress,
                 )
                 ld = ident.estimate_load_dependence([p.result], st)
+                frag_kw["stiction_load"] = ld
                 out["load_dependence"] = {
                     "coefficient": X.json_number(ld.coefficient),
                     "breakaway_at_zero_load_pct": 100

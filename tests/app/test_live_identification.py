@@ -9,6 +9,8 @@ reference is the estimate from the loop's own signals (the twin's in-memory log)
 
 from __future__ import annotations
 
+import math
+
 import json
 import subprocess
 import sys
@@ -125,4 +127,8 @@ def test_live_identification_refuses_what_needs_a_rig(suite_cfg):
         twin.start_identification("friction", "left", "zeta")
     with pytest.raises(ValueError, match="does not fit"):
         twin.start_identification("friction", "left", "phi", amplitude=2.0)
+    # a sine too small for the fit's speed threshold (near a soft limit, the room left)
+    # is refused before it runs, not failed after it with "too few samples"
+    with pytest.raises(ValueError, match="too slow for the friction fit: it needs at least"):
+        twin.start_identification("friction", "left", "phi", amplitude=math.radians(4.0))
     assert twin.mode == "ready"

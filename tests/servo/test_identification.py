@@ -159,6 +159,10 @@ def test_phi_stiction_load_dependence(fixture_cfg):
     v, p, ld = X.run_stiction_load(fixture_cfg)
     coef = fixture_cfg.manipulator.joints.phi.friction.load_coefficient
     assert ld.coefficient == pytest.approx(coef, rel=0.15)
+    # and the fragment writes it (it was measured, printed and dropped)
+    frag = F.fragment_from_results("phi", "fixture.toml", stiction=v.result, stiction_load=ld)
+    value, source = frag.entries["manipulator.joints.phi.friction.load_coefficient"]
+    assert value == pytest.approx(ld.coefficient) and "against |load|" in source
 
 
 # ---- CSV round trip -----------------------------------------------------------------------
@@ -380,3 +384,18 @@ def test_a_fragment_identified_on_a_suite_merges_over_the_suite(suite_path, tmp_
         7.0,
         7.0,
     ]
+
+
+def test_a_fragment_says_what_it_floored():
+    """A backdrive factor under the model's floor of 1 is written as 1, with the measured
+    value in the source, not replaced without a word."""
+    fr = ident.FrictionResult(
+        coulomb_pct={"positive": 10.0, "negative": 10.0},
+        viscous_pct_at_rated_speed={"positive": 9.0, "negative": 9.0},
+        backdrive_factor=0.97,
+        inertia_kg_m2=12.0,
+        residual_rms_Nm=0.1,
+    )
+    frag = F.fragment_from_results("phi", "fixture.toml", friction=fr)
+    value, source = frag.entries["manipulator.joints.phi.friction.backdrive_factor"]
+    assert value == 1.0 and "measured 0.970, below the model's floor 1" in source
