@@ -9,9 +9,8 @@ reference is the estimate from the loop's own signals (the twin's in-memory log)
 
 from __future__ import annotations
 
-import math
-
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
