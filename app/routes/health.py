@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 from fastapi import APIRouter
 from pydantic import BaseModel, Field
 
@@ -22,6 +24,11 @@ class HealthOut(BaseModel):
     live_loop_silent_s: float | None = Field(
         default=None, description="wall s since the live loop last sent anything"
     )
+    server_unix_s: float | None = Field(
+        default=None,
+        description="the server's clock as it answers (the clock of the states' "
+        "published_unix_s): a page bounds its clock offset by it (a round trip)",
+    )
 
 
 @router.get("/health", response_model=HealthOut)
@@ -34,4 +41,5 @@ async def health(worker: Live) -> HealthOut:
         live_loop=alive,
         time_s=state.get("time_s"),
         live_loop_silent_s=round(silent, 3),
+        server_unix_s=time.time(),
     )

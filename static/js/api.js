@@ -616,12 +616,28 @@ export const angleBetween = (a, b) => {
 // telemetry Web Worker took the state off the socket (`receivedUnixMs`, this browser's
 // Date.now()); the worker's thread is not held up by the page's, so a queue behind a long
 // render is measured exactly, however steady it is.  The state's age is the larger of the two.
+//
+// The one thing the minimum cannot follow is the server's clock stepped back (or slewed
+// faster than DRIFT): the offset then rises at once, and every state would look that
+// much older for hours (review 2026-12-21: a 1 s step kept the banner up for 2 h).  A
+// round trip bounds the offset from below whatever the clocks did: a request sent at
+// this clock's b1 and answered with the server's clock s2 (GET /health's server_unix_s)
+// proves offset >= b1 - s2, and the minimum is raised to that bound (bound(), every
+// CLOCK_PROBE_MS by startClockProbe).  It never raises it past the true offset, so no
+// state is taken for fresher than it is.
 export const FRESHNESS_DRIFT = 1e-4;
+export const CLOCK_PROBE_MS = 2000;
 export function freshness() {
   let minSkew = Infinity, minAt = 0;
   let lastTimeS = null, freshAt = 0;
   const clock = () => performance.timeOrigin + performance.now();
   return {
+    clock,
+    bound(floorMs) {
+      if (isFinite(floorMs) && (!isFinite(minSkew) || floorMs > minSkew)) {
+        minSkew = floorMs; minAt = performance.now();
+      }
+    },
     update(st, receivedUnixMs) {
       const now = performance.now();
       const advancing = st.time_s === undefined || st.time_s !== lastTimeS;
@@ -641,4 +657,19 @@ export function freshness() {
     },
     ageMs() { return freshAt ? performance.now() - freshAt : Infinity; },
   };
+}
+
+// Bound the page's clock offset by a round trip to the server every CLOCK_PROBE_MS (see
+// freshness): ``fresh`` is the page's freshness().  A failed probe changes nothing.
+export function startClockProbe(fresh) {
+  const probe = async () => {
+    const b1 = fresh.clock();
+    try {
+      const r = await fetch(API + "/health", { cache: "no-store" });
+      const s2 = Number((await r.json()).server_unix_s);
+      if (r.ok && isFinite(s2) && s2 > 0) fresh.bound(b1 - 1000 * s2);
+    } catch { /* the next one */ }
+  };
+  probe();
+  return setInterval(probe, CLOCK_PROBE_MS);
 }

@@ -1,6 +1,6 @@
 // The navigation console (clinician).  Directions in the world frame of CONTRACT.md:
 // +x patient right, +y anterior, +z head.  The API is SI; the page shows deg and mT.
-import { api, EP, DEG, fmt, freshness, staleWords, requireLogin, logout, stopWithWords, isTyping, ownsArrows, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, idempotencyKey, fieldVector,
+import { api, EP, DEG, fmt, freshness, startClockProbe, staleWords, requireLogin, logout, stopWithWords, isTyping, ownsArrows, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, idempotencyKey, fieldVector,
   renderAlarms, unit, norm, angleBetween, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -459,6 +459,7 @@ function wireSceneStop() {
 async function main() {
   wire();
   setInterval(staleTick, 50);  // from the start: no telemetry yet is stale, banner up (review)
+  startClockProbe(S.fresh);  // a server clock stepped back is not hours of stale banner
   wireSceneStop();
   refreshControls();
   S.me = await requireLogin();

@@ -1,5 +1,5 @@
 // The service jog page.  Joint units: zeta m (shown mm), theta and phi rad (shown deg).
-import { api, EP, DEG, fmt, freshness, staleWords, requireLogin, logout, stopWithWords, isTyping, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, jointValue,
+import { api, EP, DEG, fmt, freshness, startClockProbe, staleWords, requireLogin, logout, stopWithWords, isTyping, say, holdsLease, leaseWords, loginLease, startTelemetryWorker, acquireBody, commandSeq, jointValue,
   renderAlarms, ApiError } from "./api.js";
 
 const $ = (id) => document.getElementById(id);
@@ -364,6 +364,7 @@ function wire() {
 async function main() {
   wire();
   setInterval(staleTick, 50);  // from the start: no telemetry yet is stale, banner up (review)
+  startClockProbe(S.fresh);  // a server clock stepped back is not hours of stale banner
   refreshControls();
   S.me = await requireLogin();
   $("user-name").textContent = `${S.me.name} (${S.me.role})`;

@@ -950,6 +950,47 @@ def test_freshness_counts_the_data_age_not_the_arrival(login) -> None:  # type: 
     assert r["unqueued"] < 50, r
 
 
+def test_a_server_clock_stepped_back_is_not_hours_of_stale_telemetry(login) -> None:  # type: ignore[no-untyped-def]
+    """The server's clock stepped back 1 s: every state's stamp is 1 s older, and the
+    offset's minimum may only rise at 100 ppm (2 h for that second); a round trip to
+    GET /health (its server_unix_s) bounds the offset from below and lifts it at once,
+    and never past the truth (a late state stays late)."""
+    page = login("observer", "/")
+    r = page.evaluate(
+        """async () => {
+        const { freshness } = await import('/static/js/api.js');
+        const f = freshness();
+        let offset = 0;  // the server's clock minus this browser's, s
+        const pub = (ageS) => Date.now() / 1000 + offset - ageS;
+        const out = {};
+        f.update({ time_s: 1.0, published_unix_s: pub(0) });
+        out.before = f.ageMs();
+        const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
+        offset = -1.0;  // the server's clock steps back 1 s: fresh states, old stamps
+        let t = 1.0;
+        for (let i = 0; i < 8; i++) { await sleep(50); t += 0.05; f.update({ time_s: t, published_unix_s: pub(0) }); }
+        out.stepped = f.ageMs();
+        // a round trip: sent at b1, answered with the server's clock (no latency here)
+        const b1 = f.clock();
+        f.bound(b1 - 1000 * (Date.now() / 1000 + offset));
+        t += 0.05; f.update({ time_s: t, published_unix_s: pub(0) });
+        out.bounded = f.ageMs();
+        await sleep(150);
+        t += 0.05; f.update({ time_s: t, published_unix_s: pub(0.4) });  // a late one stays late
+        out.late = f.ageMs();
+        // and the page's own probe reads the server's clock
+        const h = await (await fetch('/api/v1/health')).json();
+        out.server = h.server_unix_s - Date.now() / 1000;
+        return out;
+    }"""
+    )
+    assert r["before"] < 50, r
+    assert r["stepped"] > 350, r  # the step alone: stale from the step on, as before
+    assert r["bounded"] < 50, r
+    assert r["late"] >= 140, r
+    assert abs(r["server"]) < 5, r  # the server's wall clock (the states' stamp clock)
+
+
 def test_a_dead_ended_turn_offers_a_direction_to_aim_at(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     """A turn that dead-ends part way: the console says so, offers the direction it
     reaches, and one click on "Aim there" makes it the target, which then plans.  The
