@@ -184,10 +184,18 @@ class Settings(BaseSettings):
         return v
 
     def ensure_data_dir(self) -> Path:
-        """Make the data directory (0700); raises ConfigError naming it if it cannot be."""
+        """Make the data directory (0700); raises ConfigError naming it if it cannot be.
+
+        One that exists with access for others, and is ours, is made 0700: it holds the
+        password hashes and the audit trail, which SQLite writes with the umask's modes
+        (security review 2026-12-21: mkdir's mode is not applied to a directory that
+        exists)."""
         try:
             self.data_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
             self.recordings_dir.mkdir(exist_ok=True, mode=0o700)
+            st = self.data_dir.stat()
+            if st.st_mode & 0o077 and st.st_uid == os.getuid():
+                self.data_dir.chmod(0o700)
         except OSError as exc:
             raise ConfigError(
                 f"MNS_DATA_DIR {str(self.data_dir)!r}: cannot make it ({exc.strerror})"

@@ -98,7 +98,16 @@ def run(args: argparse.Namespace) -> int:
 
     db = open_database(settings.db_path)  # a file that is not a database: exit 2, named
     try:
-        made = _demo_users(db) if auth.count_users(db) == 0 else None
+        empty = auth.count_users(db) == 0
+        if empty and not settings.loopback_only:
+            # demo users with their passwords on stderr (a journal, under systemd) are for
+            # a start on this machine only (security review 2026-12-21)
+            db.close()
+            raise ConfigError(
+                f"no users yet, and serving on {settings.host}: create them first (mns user "
+                "add NAME --role admin); demo users are made on a loopback start only"
+            )
+        made = _demo_users(db) if empty else None
     except sqlite3.Error as exc:
         db.close()
         raise ConfigError(f"{str(settings.db_path)!r}: the user database failed ({exc})") from exc

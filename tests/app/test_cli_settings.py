@@ -235,3 +235,28 @@ def test_user_add_of_a_taken_name_and_passwd_of_an_unknown_one_exit_2(
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "no user 'nobody'" in err, (rc, err)
     rc, out, err = _mns(monkeypatch, capsys, data, "user", "list", "--json")
     assert rc == 0 and '"name": "nurse", "role": "observer"' in out, (rc, out, err)
+
+
+def test_serve_on_the_network_with_no_users_makes_none_and_says_so(tmp_path) -> None:
+    """Demo users with their passwords on stderr (a journal, under systemd) are for a start
+    on this machine: on a LAN bind with no users the server does not start."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        free = str(s.getsockname()[1])
+    p = _serve(tmp_path, "--host", "0.0.0.0", "--port", free, env={"MNS_SCENE": "0"})
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2, p.stderr
+    assert "no users yet, and serving on 0.0.0.0: create them first" in lines[-1], p.stderr
+    assert "password" not in p.stderr.replace("passwords", "")
+
+
+def test_an_existing_data_dir_open_to_others_is_made_private(tmp_path) -> None:
+    from app.settings import Settings
+
+    d = tmp_path / "data"
+    d.mkdir(mode=0o755)
+    d.chmod(0o755)
+    Settings(secret_key="k", data_dir=d).ensure_data_dir()
+    assert d.stat().st_mode & 0o777 == 0o700
