@@ -214,6 +214,7 @@ async def refresh(
     settings: AppSettings,
     db: Db,
     bearer: Annotated[str | None, Depends(oauth2)],
+    au: Audit,
 ) -> TokenOut:
     """A fresh bearer token for a valid (unexpired) bearer token or session of a login
     that stands (not logged out, no password change since), younger than
@@ -236,6 +237,9 @@ async def refresh(
         gen=str(claims.get("gen", "")),
         auth_time=auth_time,
     )
+    request.state.user = user
+    # a credential issued, as /auth/token's is (security review 2026-12-21: unaudited)
+    await au.ok({"username": user.name}, "token refreshed")
     return TokenOut(access_token=tok, expires_in=exp)
 
 

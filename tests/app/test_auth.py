@@ -89,6 +89,9 @@ def test_refresh_renews_and_expired_tokens_are_refused(shared_api: Api) -> None:
     h = shared_api.headers("obs")
     r = shared_api.c.post("/api/v1/auth/refresh", headers=h)
     assert r.status_code == 200 and r.json()["access_token"] != h["Authorization"][7:]
+    row = shared_api.audit(action="/auth/refresh", who="obs")[0]  # a credential issued
+    assert row["status"] == 200 and row["result"] == "token refreshed"
+    assert r.headers["X-Audit-Id"] == str(row["id"])
     old, _ = make_token(KEY, User("obs", "observer"), "access", -60)
     r = shared_api.c.get("/api/v1/state", headers={"Authorization": f"Bearer {old}"})
     assert r.status_code == 401 and r.json()["detail"]["code"] == "token_expired"
@@ -497,10 +500,13 @@ def test_a_lockout_is_the_names_at_one_address_not_everywhere(monkeypatch) -> No
     assert got == [401] * routes.MAX_FAILURES + [429, 429, "cli"], got
 
 
-def test_failed_logins_write_no_more_audit_rows_than_anonymous_refusals(api) -> None:  # type: ignore[no-untyped-def]
+def test_failed_logins_write_no_more_audit_rows_than_anonymous_refusals(api, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     """A failed login names a user but is not one: its refusals' rows are bounded as any
     anonymous request's (a flood of wrong passwords held up real commands' rows)."""
     from app import errors
+    from app.routes import auth as routes
+
+    monkeypatch.setattr(routes, "_failures", {})  # its lockout is not the next test's
 
     n = 200
     for _ in range(n):
