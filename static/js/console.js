@@ -13,6 +13,7 @@ const MOTION_ROLES = ["clinician"];                  // field targets (CONTRACT.
 const LEASE_ROLES = ["clinician", "service", "admin"]; // take control, reset after STOP
 
 const S = {
+  vectors: null, replaceAsked: null,  // the saved vectors by name; a name asked to replace
   me: null, cfg: null, state: null, fresh: freshness(), stale: null, latched: null,
   chosen: [0, 1, 0], tiltDeg: 0, axial: "anterior", plan: null, planFor: null,
   move: null, choiceSeq: null, worker: null,
@@ -350,6 +351,7 @@ async function loadVectors() {
   try {
     const r = await api(EP.vectors);
     const list = Array.isArray(r) ? r : (r && (r.vectors || r.items)) || [];
+    S.vectors = new Map(list.map((v) => [v.name, v]));
     const sel = $("vector-list");
     sel.replaceChildren(Object.assign(document.createElement("option"), { value: "", textContent: list.length ? "choose…" : "none saved" }));
     for (const v of list) {
@@ -364,6 +366,16 @@ async function loadVectors() {
 async function saveVector() {
   const name = $("vector-name").value.trim();
   if (!name) { say($("vector-msg"), "Give the vector a name.", "err"); return; }
+  // the vectors are everyone's: one of that name is replaced only when asked twice
+  // (review 2026-12-21: another clinician's was overwritten without a word)
+  const old = S.vectors && S.vectors.get(name);
+  if (old && S.replaceAsked !== name) {
+    S.replaceAsked = name;
+    const by = old.created_by ? ` (saved by ${old.created_by})` : "";
+    say($("vector-msg"), `"${name}" exists${by}: press Save again to replace it, or give another name.`, "err");
+    return;
+  }
+  S.replaceAsked = null;
   try {
     await api(EP.vectors + "/" + encodeURIComponent(name), { method: "PUT", body: { direction: S.chosen, magnitude_T: magnitude() } });
     say($("vector-msg"), `Saved "${name}".`, "ok");
@@ -427,6 +439,7 @@ function wire() {
   $("lease-takeover").addEventListener("click", () => takeLease(true));
   $("lease-release").addEventListener("click", releaseLease);
   $("vector-save").addEventListener("click", saveVector);
+  $("vector-name").addEventListener("input", () => { S.replaceAsked = null; });
   $("vector-recall").addEventListener("click", recallVector);
   // a ghost is this page's plan: it goes with the page (review 2026-12-21: it stayed in
   // every scene after a logout or a closed tab, the ETA with it)

@@ -968,7 +968,9 @@ def test_a_server_clock_stepped_back_is_not_hours_of_stale_telemetry(login) -> N
         const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
         offset = -1.0;  // the server's clock steps back 1 s: fresh states, old stamps
         let t = 1.0;
-        for (let i = 0; i < 8; i++) { await sleep(50); t += 0.05; f.update({ time_s: t, published_unix_s: pub(0) }); }
+        for (let i = 0; i < 8; i++) {
+            await sleep(50); t += 0.05; f.update({ time_s: t, published_unix_s: pub(0) });
+        }
         out.stepped = f.ageMs();
         // a round trip: sent at b1, answered with the server's clock (no latency here)
         const b1 = f.clock();
@@ -989,6 +991,59 @@ def test_a_server_clock_stepped_back_is_not_hours_of_stale_telemetry(login) -> N
     assert r["bounded"] < 50, r
     assert r["late"] >= 140, r
     assert abs(r["server"]) < 5, r  # the server's wall clock (the states' stamp clock)
+
+
+def _az_el(az_deg: float, el_deg: float) -> list[float]:
+    """The console's direction of an azimuth and elevation (console.js fromAngles)."""
+    a, e = math.radians(az_deg), math.radians(el_deg)
+    return [-math.cos(e) * math.sin(a), math.cos(e) * math.cos(a), math.sin(e)]
+
+
+def test_a_saved_vector_is_recalled_and_one_of_the_same_name_replaced_only_when_asked_twice(
+    server: Server, login
+) -> None:  # type: ignore[no-untyped-def]
+    """Saved vectors (issue 6): store one by name, recall it (the choice and strength
+    come back); a name that exists, another clinician's too, is replaced only when Save
+    is pressed again after the page asked."""
+    name = "test-vector-" + str(int(time.time() * 1000) % 100000)
+    page = login("clinician", "/")
+    _wait(lambda: page.evaluate("window.__mns.stale === false"), 20, "fresh telemetry")
+    page.fill("#azimuth", "30")
+    page.fill("#elevation", "20")
+    page.dispatch_event("#elevation", "change")
+    page.fill("#vector-name", name)
+    page.click("#vector-save")
+    page.locator("#vector-msg").filter(has_text=f'Saved "{name}"').wait_for(timeout=5_000)
+    with server.api("clinician") as c:
+        saved = {v["name"]: v for v in c.get("/vectors").json()}
+    assert name in saved
+    assert _angle(saved[name]["direction"], _az_el(30, 20)) < math.radians(0.6)
+    # the same name again: asked, not replaced
+    page.fill("#azimuth", "-60")
+    page.dispatch_event("#azimuth", "change")
+    page.fill("#vector-name", name)
+    page.click("#vector-save")
+    page.locator("#vector-msg").filter(has_text="press Save again to replace it").wait_for(
+        timeout=5_000
+    )
+    with server.api("clinician") as c:
+        again = {v["name"]: v for v in c.get("/vectors").json()}
+    assert again[name]["direction"] == saved[name]["direction"]
+    page.click("#vector-save")
+    page.locator("#vector-msg").filter(has_text=f'Saved "{name}"').wait_for(timeout=5_000)
+    with server.api("clinician") as c:
+        replaced = {v["name"]: v for v in c.get("/vectors").json()}
+    assert _angle(replaced[name]["direction"], _az_el(-60, 20)) < math.radians(0.6)
+    # recall: the choice comes back
+    page.fill("#azimuth", "90")
+    page.dispatch_event("#azimuth", "change")
+    page.select_option(
+        "#vector-list", label=page.locator("#vector-list option", has_text=name).inner_text()
+    )
+    page.click("#vector-recall")
+    _wait(lambda: abs(float(page.input_value("#azimuth")) - (-60)) < 0.6, 5, "the recalled azimuth")
+    with server.api("clinician") as c:
+        c.delete(f"/vectors/{name}")
 
 
 def test_a_dead_ended_turn_offers_a_direction_to_aim_at(server: Server, login) -> None:  # type: ignore[no-untyped-def]
