@@ -406,7 +406,9 @@ function wire() {
     const step = { ArrowLeft: [-1, 0], ArrowRight: [1, 0], ArrowUp: [0, 1], ArrowDown: [0, -1] }[ev.key];
     if (step) {
       ev.preventDefault();
-      const az = Number($("azimuth").value) + step[0], el = Math.max(-90, Math.min(90, Number($("elevation").value) + step[1]));
+      // from the choice itself, not its rounded fields: a nudge is 1° from where it points
+      const [az0, el0] = toAngles(S.chosen);
+      const az = az0 + step[0], el = Math.max(-90, Math.min(90, el0 + step[1]));
       choose(fromAngles(((az + 540) % 360) - 180, el), { source: "a 1° nudge" });
     }
   });

@@ -1046,6 +1046,22 @@ def test_a_saved_vector_is_recalled_and_one_of_the_same_name_replaced_only_when_
         c.delete(f"/vectors/{name}")
 
 
+def test_a_keyboard_nudge_is_one_degree_from_where_the_choice_points(login) -> None:  # type: ignore[no-untyped-def]
+    """Arrow keys nudge the chosen direction by 1 deg in azimuth or elevation, from the
+    choice itself (a gizmo's or a saved vector's is not a whole degree): the first
+    nudge used to snap to the rounded fields, 0.7 deg off in both."""
+    page = login("clinician", "/")
+    _wait(lambda: page.evaluate("window.__mns.stale === false"), 20, "fresh telemetry")
+    page.evaluate("(d) => { window.__mns.chosen = d; }", _az_el(30.4, 10.3))
+    page.locator("body").focus()
+    page.keyboard.press("ArrowRight")
+    got = page.evaluate("window.__mns.chosen")
+    assert _angle(got, _az_el(31.4, 10.3)) < math.radians(0.01), got
+    page.keyboard.press("ArrowUp")
+    got = page.evaluate("window.__mns.chosen")
+    assert _angle(got, _az_el(31.4, 11.3)) < math.radians(0.01), got
+
+
 def test_a_dead_ended_turn_offers_a_direction_to_aim_at(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     """A turn that dead-ends part way: the console says so, offers the direction it
     reaches, and one click on "Aim there" makes it the target, which then plans.  The
