@@ -385,6 +385,8 @@ async function main() {
       say($("jog-msg"), "Another login of yours is in control; take over to move control here.", "err");
       $("lease-takeover").classList.remove("hidden");
     },
+    // a refused heartbeat is said here too (the lease then lapses and a jog stops)
+    onRefused: (status) => say($("jog-msg"), `Heartbeat refused (HTTP ${status}): you may lose control.`, "err"),
   });
   setInterval(refreshPlots, 100);
   refreshControls();
