@@ -273,6 +273,28 @@ async function runExperiment() {
 
 // Sec. III's rigs are the fixture's (one manipulator, Theta and Phi): a simulated
 // identification runs there, on the chosen joint.
+// What an identification found, in words and the units the paper uses (the JSON is SI
+// and complete, under "All values"; review 2026-12-21: the page showed it raw).
+function idSummary(kind, j, r) {
+  const pm = (o, d = 2) => o ? `+${fmt(o.positive, d)} / −${fmt(o.negative, d)} %` : "–";
+  const mean = (o) => o && r.directions_split === false ? " (both: their mean; the joint carried a load)" : "";
+  if (kind === "gain") {
+    const t = r.table_ratio || [];
+    return `Amplifier-motor gain (delivered / commanded torque) on ${j}: ${t.map((x) => fmt(x, 3)).join(", ")} over ${fmt(Math.min(...r.torque_command_Nm), 1)}–${fmt(Math.max(...r.torque_command_Nm), 1)} N·m measured.`;
+  }
+  if (kind === "compliance") return `Compliance of ${j}: ${fmt(r.compliance_deg_per_Nm, 4)} °/N·m of motor torque (fit residual ${fmt(r.residual_rms_deg, 4)} °).`;
+  if (kind === "frequency-response") return `Bandwidth ${fmt(r.bandwidth_hz, 1)} Hz; cable resonance ${fmt(r.resonance_hz, 1)} Hz; closed-loop peak ${fmt(r.peak_db, 2)} dB at ${fmt(r.peak_hz, 1)} Hz.`;
+  if (kind === "stiction") {
+    const ld = r.load_dependence ? `; load dependence ${fmt(r.load_dependence.coefficient, 4)} N·m per N·m of load` : "";
+    return `Breakaway torque of ${j}: ${pm(r.breakaway_pct)} of rated torque${mean(r.breakaway_pct)}${ld}.`;
+  }
+  if (kind === "friction") {
+    return `Friction of ${j}: Coulomb ${pm(r.coulomb_pct)}, viscous ${pm(r.viscous_pct_at_rated_speed, 1)} of rated torque at rated speed${mean(r.coulomb_pct)}; back-driven ×${fmt(r.backdrive_factor, 2)}.`;
+  }
+  if (kind === "load") return `Load on ${j}: ${(r.torque_joint_Nm || []).length} points, up to ${fmt(Math.max(...(r.torque_joint_Nm || [0]).map(Math.abs)), 1)} N·m at the joint (fit residual ${fmt(r.residual_rms_Nm, 3)} N·m at the motor).`;
+  return "";
+}
+
 async function runIdentify() {
   const { j } = sel();
   const kind = $("id-kind").value;
@@ -280,10 +302,11 @@ async function runIdentify() {
   try {
     const r = await runJob(EP.identify, { experiment: kind, joint: j, target: "sim" }, $("id-msg"));
     say($("id-msg"), `Identification ${kind} done.`, "ok");
+    $("id-summary").textContent = idSummary(kind, j, r);
     const shown = { ...r };
     for (const key of ["frequency_hz", "magnitude_db", "phase_deg"]) if (Array.isArray(shown[key])) shown[key] = `[${shown[key].length} values]`;
     $("id-result").textContent = JSON.stringify(shown, null, 2);
-    $("id-result").classList.remove("hidden");
+    $("id-details").classList.remove("hidden");
     if (Array.isArray(r.frequency_hz)) {
       makePlot("id-plot", "frequency response: magnitude (dB)", ["magnitude"], [r.frequency_hz, r.magnitude_db],
         { xlog: true, xlabel: "frequency (Hz)", ylabel: "dB" });

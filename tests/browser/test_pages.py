@@ -1259,6 +1259,11 @@ def test_the_jog_page_runs_its_sine_and_identification(server: Server, login) ->
     assert page.locator("#id-run").is_disabled()
     _wait(lambda: "done" in page.locator("#exp-msg").inner_text(), 180, "the experiment's end")
     _wait(lambda: page.locator("#exp-run").is_enabled(), 5, "the button back")
+    # the identification's result in words, its SI values under "All values"
+    _wait(lambda: "done" in page.locator("#id-msg").inner_text(), 180, "the identification's end")
+    words = page.locator("#id-summary").inner_text()
+    assert words.startswith("Compliance of phi: 0.1") and "°/N·m" in words, words
+    assert page.locator("#id-details").is_visible()
 
 
 def test_login_goes_on_only_to_a_page_of_this_origin(server: Server, browser) -> None:  # type: ignore[no-untyped-def]
