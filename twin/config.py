@@ -180,7 +180,8 @@ def load_config(
     else:
         data = load_toml_with_sources(path).data
     kind = data.get("kind")
-    model = {"suite": SuiteConfig, "fixture": FixtureConfig}.get(str(kind))
+    models: dict[str, type[Model]] = {"suite": SuiteConfig, "fixture": FixtureConfig}
+    model = models.get(str(kind))
     if model is None:
         raise ConfigError(f"{Path(path).stem}.kind must be 'suite' or 'fixture'; got {kind!r}")
     cfg = validate_model(model, data, Path(path).stem)
