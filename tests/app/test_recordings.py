@@ -42,7 +42,7 @@ class _GatedDisk(Recorder):
         return super().append(chunk)
 
 
-def test_a_session_is_recorded_and_served_as_csv(api: Api) -> None:
+def _one_session(api: Api) -> dict:
     api.post("cli", "/control/acquire", {})
     api.post("cli", "/field/target", {"direction": [1.0, 0.0, 1.0]})
     api.wait(lambda s: s["mode"] == "ready", heartbeat="cli")
@@ -51,7 +51,11 @@ def test_a_session_is_recorded_and_served_as_csv(api: Api) -> None:
     r = api.get("svc", "/recordings")
     assert r.status_code == 200
     assert r.json()["columns"] == COLUMNS
-    rec = r.json()["items"][0]
+    return r.json()["items"][0]
+
+
+def test_a_session_is_recorded_and_served_as_csv(api: Api) -> None:
+    rec = _one_session(api)
     assert rec["user"] == "cli" and rec["ended_utc"] is not None and rec["rows"] > 100
     full = api.get("svc", f"/recordings/{rec['id']}.csv")
     assert full.status_code == 200 and full.headers["content-type"].startswith("text/csv")
@@ -375,15 +379,6 @@ def test_the_twins_chunk_fills_every_column_of_the_recording(suite_cfg) -> None:
     assert all(np.asarray(chunk[c]).shape == (100,) for c in COLUMNS)
     assert all(np.isfinite(np.asarray(chunk[c])).all() for c in COLUMNS)
     np.testing.assert_allclose(np.diff(chunk["t_s"]), suite_cfg.servo.period_s)
-
-
-def _one_session(api: Api) -> dict:
-    api.post("cli", "/control/acquire", {})
-    api.post("cli", "/field/target", {"direction": [1.0, 0.0, 1.0]})
-    api.wait(lambda s: s["mode"] == "ready", heartbeat="cli")
-    api.post("cli", "/control/release")
-    api.wait(lambda s: s["recording"] is None)
-    return api.get("svc", "/recordings").json()["items"][0]
 
 
 def test_an_ended_recording_is_deleted_by_an_admin_and_its_room_given_back(api: Api) -> None:

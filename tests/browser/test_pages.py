@@ -211,12 +211,19 @@ def test_preset_preview_go_moves_the_field_and_stop_stops(server: Server, login,
     _wait(lambda: server.state().get("mode") == "ready", 30, "the move after the reset done")
 
 
-def test_hold_to_jog_moves_and_release_stops(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+def _jog_page(server: Server, login):  # type: ignore[no-untyped-def]
+    """The jog page of a service login, telemetry fresh, the left Theta chosen (the lease
+    free, no STOP latched)."""
     _ready(server, "service")
     page = login("service", "/jog")
     _wait(lambda: page.evaluate("window.__mnsJog.stale === false"), 10, "fresh telemetry")
     page.select_option("#manipulator", "left")
     page.select_option("#joint", "theta")
+    return page
+
+
+def test_hold_to_jog_moves_and_release_stops(server: Server, login) -> None:  # type: ignore[no-untyped-def]
+    page = _jog_page(server, login)
     q0 = server.state()["joints"]["left"]["theta"]["position"]
     btn = page.locator("#jog-pos")
     btn.hover()
@@ -245,11 +252,7 @@ def test_space_stops_a_held_jog_after_the_joint_was_chosen_in_its_select(
     """The select used to choose the joint keeps no keys while the jog is held: Space is
     STOP (it was taken for typing into the select), and ArrowUp does not change the joint
     the page shows while another one moves (the selects are held during the jog)."""
-    _ready(server, "service")
-    page = login("service", "/jog")
-    _wait(lambda: page.evaluate("window.__mnsJog.stale === false"), 10, "fresh telemetry")
-    page.select_option("#manipulator", "left")
-    page.select_option("#joint", "theta")
+    page = _jog_page(server, login)
     page.focus("#joint")
     page.locator("#jog-pos").hover()
     page.mouse.down()
@@ -266,11 +269,7 @@ def test_space_stops_a_held_jog_after_the_joint_was_chosen_in_its_select(
 
 def test_a_held_enter_on_a_step_button_is_one_step(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     """A held key's repeats are not more steps (ten 10 deg steps would be 100 deg)."""
-    _ready(server, "service")
-    page = login("service", "/jog")
-    _wait(lambda: page.evaluate("window.__mnsJog.stale === false"), 10, "fresh telemetry")
-    page.select_option("#manipulator", "left")
-    page.select_option("#joint", "theta")
+    page = _jog_page(server, login)
     page.fill("#step-size", "0.5")
     sent: list[str] = []
     page.on(
@@ -318,11 +317,7 @@ def test_an_admins_take_control_does_not_take_a_held_lease_over_unasked(
 def test_a_step_size_out_of_bounds_is_said_and_sent_nowhere(server: Server, login) -> None:  # type: ignore[no-untyped-def]
     """A step jog moves without a hand on the button: 250 typed for 2.5, an empty field
     or a negative size is said beside it and no jog is sent; a good one is sent."""
-    _ready(server, "service")
-    page = login("service", "/jog")
-    _wait(lambda: page.evaluate("window.__mnsJog.stale === false"), 10, "fresh telemetry")
-    page.select_option("#manipulator", "left")
-    page.select_option("#joint", "theta")
+    page = _jog_page(server, login)
     sent: list[str] = []
     page.on("request", lambda r: sent.append(r.url) if r.url.endswith("/api/v1/jog") else None)
     for bad in ("250", "", "-1", "0", "0.05"):
