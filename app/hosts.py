@@ -9,8 +9,8 @@ are refused with 400 ``invalid`` before anything else reads them, HTTP and WebSo
 alike.  One path is never refused for its Host: ``POST /api/v1/stop`` (a STOP is never
 turned away for a header; it still needs a login).
 
-On loopback the server answers to ``127.0.0.1``, ``localhost`` and ``::1``; bound to an
-address, also to that address; and always to the hosts of ``allowed_origins`` and to
+The server answers to ``127.0.0.1``, ``localhost`` and ``::1``, and to the address it
+is bound to; and always to the hosts of ``allowed_origins`` and to
 ``allowed_hosts`` (``MNS_ALLOWED_HOSTS``, a JSON list; ``["*"]`` turns the check off).
 Bound to every address (``--host 0.0.0.0``) with no ``allowed_hosts``, any Host is
 answered (the server cannot know its names) and ``mns serve`` says so.
@@ -24,7 +24,7 @@ from urllib.parse import urlsplit
 
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from app.settings import Settings, is_loopback
+from app.settings import Settings
 
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 ALWAYS_PATHS = ("/api/v1/stop",)
@@ -32,24 +32,27 @@ WILDCARD_BINDS = ("0.0.0.0", "::", "")
 
 
 def _name(host_header: str) -> str:
-    """The host of a Host header without its port, lower case (``[::1]:8000`` -> ``::1``)."""
+    """The host of a Host header without its port, lower case, without a final dot
+    (``[::1]:8000`` -> ``::1``, ``LocalHost.:80`` -> ``localhost``)."""
     h = host_header.strip().lower()
     if h.startswith("["):
         return h[1 : h.find("]")] if "]" in h else h
-    return h.rsplit(":", 1)[0] if h.count(":") == 1 else h
+    h = h.rsplit(":", 1)[0] if h.count(":") == 1 else h
+    return h.rstrip(".") if h != "." else h
 
 
 def allowed_hosts(settings: Settings) -> set[str] | None:
     """The host names this server answers to; None: any (the check is off)."""
-    extra = {h.strip().lower().strip("[]") for h in settings.allowed_hosts}
+    # an entry may carry a port ("console.ward:8443"): the Host's port is not compared
+    extra = {_name(h) for h in settings.allowed_hosts if h.strip()}
     if "*" in extra:
         return None
     bind = settings.host.strip().lower()
     if bind in WILDCARD_BINDS and not extra:
         return None
     out = set(LOOPBACK_HOSTS) | extra
-    if not is_loopback(bind) and bind not in WILDCARD_BINDS:
-        out.add(bind.strip("[]"))
+    if bind not in WILDCARD_BINDS:
+        out.add(bind.strip("[]").rstrip("."))  # 127.0.0.2, ::ffff:127.0.0.1 and a LAN IP too
     for o in settings.allowed_origins:
         name = urlsplit(o).hostname
         if name:

@@ -58,6 +58,7 @@ from fastapi import FastAPI
 from starlette.requests import HTTPConnection
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app import hosts
 from app.limits import MAX_BODY_BYTES
 from app.routes import viser_proxy
 from app.settings import Settings
@@ -177,6 +178,7 @@ class SceneOrigin:
         app = FastAPI(openapi_url=None, docs_url=None, redoc_url=None)
         app.include_router(viser_proxy.proxy_router)
         app.add_middleware(_FrameHeaders, settings=settings)
+        hosts.install(app, settings)  # as on the console's port (DNS rebinding)
         st = app.state
         # what the proxy reads (its own httpx client: one per event loop)
         st.settings = settings
@@ -208,6 +210,8 @@ class SceneOrigin:
             access_log=False,
             timeout_graceful_shutdown=2,
             ws_max_size=MAX_BODY_BYTES,  # the scene's client sends clicks and camera moves
+            proxy_headers=bool(self.settings.forwarded_allow_ips),  # as mns serve's
+            forwarded_allow_ips=self.settings.forwarded_allow_ips or None,
         )
         server = uvicorn.Server(config)
         self._server = server

@@ -98,6 +98,11 @@ class Settings(BaseSettings):
     allowed_origins: list[str] = Field(
         default_factory=list, description="extra Origins allowed besides the server's own"
     )
+    forwarded_allow_ips: list[str] = Field(
+        default_factory=list,
+        description="proxies whose X-Forwarded-For is believed (the client address of a "
+        "login's lockout, the access log); none by default: the socket's peer is the client",
+    )
     allowed_hosts: list[str] = Field(
         default_factory=list,
         description="Host names answered besides loopback's and the bound address "

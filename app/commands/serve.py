@@ -130,12 +130,20 @@ def run(args: argparse.Namespace) -> int:
         )
     from app.hosts import allowed_hosts  # noqa: PLC0415
 
-    if allowed_hosts(settings) is None:
+    answered = allowed_hosts(settings)
+    if answered is None:
         print(
             "WARNING: any Host header is answered (every address bound, or "
             'MNS_ALLOWED_HOSTS=["*"]): set MNS_ALLOWED_HOSTS to the names and addresses '
             "the console is reached by, so a web page cannot reach it through a name of "
             "its own (DNS rebinding).",
+            file=sys.stderr,
+        )
+    elif not settings.loopback_only:
+        # reached by a name, the console answers 400 unless the name is listed
+        print(
+            f"mns: answering to the hosts {', '.join(sorted(answered))} (a name the "
+            "console is reached by goes in MNS_ALLOWED_HOSTS)",
             file=sys.stderr,
         )
     shown = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
@@ -155,5 +163,10 @@ def run(args: argparse.Namespace) -> int:
         port=settings.port,
         log_level="info",
         ws_max_size=MAX_BODY_BYTES,  # a client's frames are heartbeats and commands
+        # the client is the socket's peer unless a proxy is named: uvicorn believes the
+        # X-Forwarded-For of 127.0.0.1 by default, and a local process could then name a
+        # new address every five wrong passwords (review 2026-12-21: the lockout bypassed)
+        proxy_headers=bool(settings.forwarded_allow_ips),
+        forwarded_allow_ips=settings.forwarded_allow_ips or None,
     )
     return 0

@@ -47,7 +47,8 @@ LOCKOUT_S = 30.0
 #: failures per (user name, client address): a run of wrong passwords from one address
 #: locks the name out there, not everywhere (security review 2026-12-21: five wrong
 #: tries every 30 s from anywhere kept a clinician from logging in with the right one);
-#: behind a proxy every client is the proxy's address, and the lockout is the name's
+#: the address is the socket's peer unless MNS_FORWARDED_ALLOW_IPS names a proxy (mns
+#: serve), so behind an unnamed proxy every client is the proxy's and the lockout the name's
 _failures: dict[tuple[str, str], tuple[int, float]] = {}
 #: names whose failures are counted at once; past it the lapsed ones are forgotten, then
 #: the oldest (a stream of made-up names must not grow the process without bound)

@@ -357,9 +357,11 @@ def test_finished_jobs_are_forgotten_after_a_while_and_past_a_count() -> None:
         jm.close()
 
 
-def test_a_host_that_is_not_the_servers_is_refused_but_a_stop_is_not(shared_api: Api) -> None:
+def test_a_host_that_is_not_the_servers_is_refused_but_a_stop_is_not(api: Api) -> None:
     """DNS rebinding: a page's own name pointed at 127.0.0.1 names itself in Host; the
-    server answers only to its own names (app/hosts.py), a STOP whatever the Host."""
+    server answers only to its own names (app/hosts.py), a STOP whatever the Host (its
+    own server: the STOP latches)."""
+    shared_api = api
     c = shared_api.c
     r = c.post(
         "/api/v1/auth/token",
@@ -385,10 +387,17 @@ def test_the_hosts_answered_follow_the_bind_and_the_settings(tmp_path) -> None:
     from app.settings import Settings
 
     def hosts(**kw):  # type: ignore[no-untyped-def]
+        # every field given: an MNS_ALLOWED_HOSTS of the environment is not the test's
+        kw = {"allowed_hosts": [], "allowed_origins": [], **kw}
         return allowed_hosts(Settings(secret_key="k", data_dir=tmp_path, **kw))
 
     assert hosts() == {"127.0.0.1", "localhost", "::1"}
     assert hosts(host="10.0.0.5") == {"127.0.0.1", "localhost", "::1", "10.0.0.5"}
+    # another loopback address bound is answered to (it was refused, logins included)
+    assert "127.0.0.2" in hosts(host="127.0.0.2")
+    assert "::ffff:127.0.0.1" in hosts(host="::ffff:127.0.0.1")
+    # an entry with a port, or a final dot, names the host
+    assert {"console.ward", "mns.local"} <= hosts(allowed_hosts=["Console.Ward:8443", "mns.local."])
     assert hosts(host="0.0.0.0") is None  # cannot know its names: said at mns serve
     assert "console.ward" in hosts(host="0.0.0.0", allowed_hosts=["Console.Ward"])
     assert hosts(allowed_hosts=["*"]) is None

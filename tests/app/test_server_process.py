@@ -115,3 +115,29 @@ def test_real_twin_server_jog_and_stop(server_factory) -> None:
         assert s["joints"]["left"]["theta"]["position"] > 0.1
         assert c.post("/reset", headers=h).status_code == 200
         assert c.get("/state", headers=h).json()["mode"] == "ready"
+
+
+def test_a_forwarded_for_header_does_not_make_a_new_client_of_a_local_one(
+    server_factory,
+) -> None:
+    """The lockout is the name's at one client address, the socket's peer: a local
+    process naming a new X-Forwarded-For every five wrong passwords is still locked out
+    (uvicorn believes 127.0.0.1's header by default; mns serve names no proxy unless
+    MNS_FORWARDED_ALLOW_IPS does)."""
+    srv = server_factory()
+    codes = []
+    with httpx.Client(base_url=srv.url + "/api/v1", timeout=30) as c:
+        for i in range(7):
+            r = c.post(
+                "/auth/token",
+                data={"username": "cli", "password": "wrong"},
+                headers={"X-Forwarded-For": f"10.9.8.{i}"},
+            )
+            codes.append(r.status_code)
+        right = c.post(
+            "/auth/token",
+            data={"username": "cli", "password": password("cli")},
+            headers={"X-Forwarded-For": "10.9.8.200"},
+        )
+    assert codes == [401] * 5 + [429, 429], codes
+    assert right.status_code == 429, right.text  # the same client, whatever it says
