@@ -443,6 +443,8 @@ class RecordingOpen(Exception):
 #: a deleted recording's directory while its files are removed (a leftover, after a
 #: crash mid-removal, is swept by the next deletion; no row lists it)
 TRASH_SUFFIX = ".deleting"
+#: s: a leftover is swept once its rename is this old
+TRASH_MIN_AGE_S = 600.0
 
 
 def delete_recording(db: Database, root: Path, rec_id: str) -> dict[str, Any] | None:
@@ -477,8 +479,15 @@ def delete_recording(db: Database, root: Path, rec_id: str) -> dict[str, Any] | 
             os.replace(trash, path)
         raise
     gone = not cur.rowcount  # deleted meanwhile by another request: its files go too
+    if trash is not None:
+        shutil.rmtree(trash, ignore_errors=True)
+    # a crash's leftovers, old enough not to be another deletion's on its way (whose
+    # files it may still put back: review 2026-12-21)
+    now = time.time()
     for left in root.glob(f".*{TRASH_SUFFIX}"):
-        shutil.rmtree(left, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            if now - left.stat().st_ctime > TRASH_MIN_AGE_S:
+                shutil.rmtree(left, ignore_errors=True)
     if gone:
         return None
     return {"id": rec_id, "rows": n_rows, "bytes": size, "files_removed": trash is not None}

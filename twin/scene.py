@@ -781,6 +781,14 @@ class Scene:
         when the lease passes to another user, or to another login of its owner
         (:meth:`update`)."""
         joints = plan_joints(plan) if plan else None
+        cur, cur_login = self._plan_owner, self._plan_owner_login
+        theirs = (
+            cur is not None
+            and owner is not None
+            and (cur != owner or None not in (cur_login, owner_login) and cur_login != owner_login)
+        )
+        if not plan and theirs:
+            return  # a page drops its own ghost, not another operator's newer one
         with self.server.atomic():
             self._plan_owner = owner
             self._plan_owner_login = owner_login

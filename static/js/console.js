@@ -40,6 +40,7 @@ const magnitude = () => {
 function choose(d, { fromGizmo = false, source = "", keepPreset = false } = {}) {
   if (!d || !(norm(d) > 0)) return;
   S.chosen = unit(d);
+  S.replaceAsked = null;  // a replace asked for another choice is not this one's
   const [az, el] = toAngles(S.chosen);
   $("azimuth").value = Math.round(az);
   $("elevation").value = Math.round(el);
@@ -368,6 +369,7 @@ async function saveVector() {
   if (!name) { say($("vector-msg"), "Give the vector a name.", "err"); return; }
   // the vectors are everyone's: one of that name is replaced only when asked twice
   // (review 2026-12-21: another clinician's was overwritten without a word)
+  await loadVectors();  // the list as it stands now (another may have saved one since)
   const old = S.vectors && S.vectors.get(name);
   if (old && S.replaceAsked !== name) {
     S.replaceAsked = name;
@@ -435,7 +437,7 @@ function wire() {
   $("go").addEventListener("click", go);
   $("reset").addEventListener("click", async () => {
     try { await ensureLease(); await api(EP.reset, { method: "POST", body: {} }); say($("plan-msg"), "Reset: ready.", "ok"); }
-    catch (e) { showError($("plan-msg"), e); }
+    catch (e) { showError($("plan-msg"), e); if (e.status === 409) $("lease-takeover").classList.remove("hidden"); }
   });
   $("lease-take").addEventListener("click", () => takeLease(false));
   $("lease-takeover").addEventListener("click", () => takeLease(true));
@@ -445,9 +447,10 @@ function wire() {
   $("vector-recall").addEventListener("click", recallVector);
   // a ghost is this page's plan: it goes with the page (review 2026-12-21: it stayed in
   // every scene after a logout or a closed tab, the ETA with it)
-  const dropGhost = () => { if (S.plan) api(EP.scenePlan, { method: "POST", body: { plan: null }, keepalive: true }).catch(() => {}); };
+  const dropGhost = () => S.plan ? api(EP.scenePlan, { method: "POST", body: { plan: null }, keepalive: true }).catch(() => {}) : Promise.resolve();
   window.addEventListener("pagehide", dropGhost);
-  $("logout").addEventListener("click", (e) => { e.preventDefault(); dropGhost(); logout(); });
+  // the ghost first: once logged out the request would be refused
+  $("logout").addEventListener("click", async (e) => { e.preventDefault(); await dropGhost(); logout(); });
 }
 
 // The scene from an origin of its own (another port of this host), so that its work runs

@@ -277,7 +277,7 @@ async function runExperiment() {
 // and complete, under "All values"; review 2026-12-21: the page showed it raw).
 function idSummary(kind, j, r) {
   const pm = (o, d = 2) => o ? `+${fmt(o.positive, d)} / −${fmt(o.negative, d)} %` : "–";
-  const mean = (o) => o && r.directions_split === false ? " (both: their mean; the joint carried a load)" : "";
+  const mean = () => r.directions_split === false ? " (both: their mean; the joint carried a load)" : "";
   if (kind === "gain") {
     const t = r.table_ratio || [];
     return `Amplifier-motor gain (delivered / commanded torque) on ${j}: ${t.map((x) => fmt(x, 3)).join(", ")} over ${fmt(Math.min(...r.torque_command_Nm), 1)}–${fmt(Math.max(...r.torque_command_Nm), 1)} N·m measured.`;
@@ -286,10 +286,13 @@ function idSummary(kind, j, r) {
   if (kind === "frequency-response") return `Bandwidth ${fmt(r.bandwidth_hz, 1)} Hz; cable resonance ${fmt(r.resonance_hz, 1)} Hz; closed-loop peak ${fmt(r.peak_db, 2)} dB at ${fmt(r.peak_hz, 1)} Hz.`;
   if (kind === "stiction") {
     const ld = r.load_dependence ? `; load dependence ${fmt(r.load_dependence.coefficient, 4)} N·m per N·m of load` : "";
-    return `Breakaway torque of ${j}: ${pm(r.breakaway_pct)} of rated torque${mean(r.breakaway_pct)}${ld}.`;
+    return `Breakaway torque of ${j}: ${pm(r.breakaway_pct)} of rated torque${mean()}${ld}.`;
   }
   if (kind === "friction") {
-    return `Friction of ${j}: Coulomb ${pm(r.coulomb_pct)}, viscous ${pm(r.viscous_pct_at_rated_speed, 1)} of rated torque at rated speed${mean(r.coulomb_pct)}; back-driven ×${fmt(r.backdrive_factor, 2)}.`;
+    // a load fitted beside it: the split carries the load's constant (the fragment
+    // writes their mean; the JSON keeps the split)
+    const loadSplit = r.directions_split === false ? " (a load fitted beside it: the directions' mean is the Coulomb level)" : "";
+    return `Friction of ${j}: Coulomb ${pm(r.coulomb_pct)}, viscous ${pm(r.viscous_pct_at_rated_speed, 1)} of rated torque at rated speed${loadSplit}; back-driven ×${fmt(r.backdrive_factor, 2)}.`;
   }
   if (kind === "load") return `Load on ${j}: ${(r.torque_joint_Nm || []).length} points, up to ${fmt(Math.max(...(r.torque_joint_Nm || [0]).map(Math.abs)), 1)} N·m at the joint (fit residual ${fmt(r.residual_rms_Nm, 3)} N·m at the motor).`;
   return "";
@@ -360,7 +363,7 @@ function wire() {
   $("joint").addEventListener("change", onJointChange);
   $("reset").addEventListener("click", async () => {
     try { await ensureLease(); await api(EP.reset, { method: "POST", body: {} }); say($("jog-msg"), "Reset: ready.", "ok"); }
-    catch (e) { showError($("jog-msg"), e); }
+    catch (e) { showError($("jog-msg"), e); if (e.status === 409) $("lease-takeover").classList.remove("hidden"); }
   });
   $("lease-take").addEventListener("click", async () => {
     S.releasing = false;

@@ -6,8 +6,11 @@
 "use strict";
 (() => {
   if (window.parent === window) return; // the scene on its own: no console to ask
-  const typing = (t) => t && ((t.tagName === "INPUT" && t.type !== "radio" && t.type !== "checkbox")
-    || t.tagName === "SELECT" || t.tagName === "TEXTAREA" || t.isContentEditable);
+  // a text field's Space is its own; on a select or a slider Space is STOP, as on the
+  // console's pages (static/js/api.js isTyping)
+  const NOT_TEXT = new Set(["radio", "checkbox", "range", "button", "submit", "reset", "color", "file", "image"]);
+  const typing = (t) => t && ((t.tagName === "INPUT" && !NOT_TEXT.has(t.type))
+    || t.tagName === "TEXTAREA" || t.isContentEditable);
   window.addEventListener("keydown", (ev) => {
     if (ev.key === "Escape" || (ev.key === " " && !typing(ev.target))) {
       ev.preventDefault();

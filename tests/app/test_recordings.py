@@ -444,3 +444,27 @@ def test_a_deletion_that_cannot_drop_its_row_puts_the_files_back(tmp_path) -> No
     assert out is not None and out["files_removed"] is False
     assert elsewhere.is_dir() and recordings.get_path(db, rec_id) is None
     db.close()
+
+
+def test_a_deletion_sweeps_only_old_leftovers(tmp_path, monkeypatch) -> None:
+    """A crash's leftover trash is swept by a later deletion once it is old; a fresh one
+    may be another deletion's on its way (which may still put it back)."""
+    from app import recordings
+    from app.db import Database
+
+    db = Database(tmp_path / "mns.sqlite3")
+    root = tmp_path / "recordings"
+    rec = recordings.Recorder(db, root)
+    ids = []
+    for _ in range(2):
+        ids.append(rec.start("svc", 0.0, rec.new_id() + str(len(ids))))
+        rec.stop()
+    left = root / f".other{recordings.TRASH_SUFFIX}"
+    left.mkdir()
+    recordings.delete_recording(db, root, ids[0])
+    assert left.is_dir()  # fresh: left alone
+    monkeypatch.setattr(recordings, "TRASH_MIN_AGE_S", -1.0)
+    recordings.delete_recording(db, root, ids[1])
+    assert not left.exists()
+    assert sorted(p.name for p in root.iterdir()) == []
+    db.close()

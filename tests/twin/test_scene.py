@@ -193,3 +193,18 @@ def test_arrows_of_what_the_state_no_longer_says_are_hidden(scene) -> None:  # t
     assert not scene._arrow_command.visible and scene._arrow_actual.visible
     scene.update({"mode": "fault"})
     assert not scene._arrow_actual.visible and "unknown" in scene._field_label.text
+
+
+def test_a_page_drops_its_own_ghost_not_another_operators(scene) -> None:  # type: ignore[no-untyped-def]
+    """A closing tab's "no plan" is for its own ghost: another clinician's newer one
+    stays; its owner's, or one of no known owner, goes."""
+    scene.show_plan(PLAN, "cli2", "tag-b")
+    scene.show_plan(None, "cli", "tag-a")  # cli's tab closes: not its ghost
+    assert scene.plan_shown and scene.ghosts["left"].base.visible
+    scene.show_plan(None, "cli2", "tag-other")  # another login of the owner: not its own
+    assert scene.plan_shown
+    scene.show_plan(None, "cli2", "tag-b")
+    assert not scene.plan_shown and not scene.ghosts["left"].base.visible
+    scene.show_plan(PLAN, "cli2", "tag-b")
+    scene.show_plan(None)  # a caller of its own (no owner said): as before
+    assert not scene.plan_shown
