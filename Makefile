@@ -58,7 +58,7 @@ test: $(STAMP) chromium
 	exit $$rc
 
 fuzz: $(STAMP)
-	MNS_FUZZ_EXAMPLES=1000 $(BIN)/python -m pytest -q tests/app/test_schemathesis.py tests/app/test_ws_fuzz.py --timeout=7200
+	MNS_FUZZ_EXAMPLES=1000 MNS_FUZZ_IK_EXAMPLES=50 $(BIN)/python -m pytest -q tests/app/test_schemathesis.py tests/app/test_ws_fuzz.py --timeout=7200
 
 soak: $(STAMP)
 	$(BIN)/python -m twin.soak --minutes 60

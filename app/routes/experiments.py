@@ -21,7 +21,7 @@ from app import recordings
 from app.deps import Audit, Db, Live, Service, call_worker, from_login
 from app.errors import ApiError
 from app.routes.jobs import JobOut, Jobs, job_out, run_tool
-from app.routes.models import Finite, JointName, Manipulator, Strict, errors
+from app.routes.models import Finite, JointName, Listed, Manipulator, Strict, errors
 
 router = APIRouter(tags=["experiments"])
 #: how long a live identification waits for its window to be on disk, wall s (the
@@ -180,7 +180,7 @@ class IdentifyIn(Strict):
     from_recording: str | None = Field(
         default=None, max_length=64, description="identify from this recording (GET /recordings)"
     )
-    window_s: tuple[Finite, Finite] | None = Field(
+    window_s: Annotated[tuple[Finite, Finite], Listed] | None = Field(
         default=None,
         description="with from_recording: only its rows with t0 <= t_s <= t1 (s; a live "
         "identification's answer gives its window)",

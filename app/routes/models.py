@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field
 
 Manipulator = Literal["left", "right"]
 JointName = Literal["zeta", "theta", "phi"]
@@ -20,12 +20,19 @@ def _nonzero(v: tuple[float, float, float]) -> tuple[float, float, float]:
     return v
 
 
-Vector3 = tuple[Coord, Coord, Coord]
+#: a JSON array is a tuple (FastAPI validates the parsed body in Python, where the strict
+#: mode of the request models takes no list for a tuple)
+Listed = BeforeValidator(lambda v: tuple(v) if isinstance(v, list) else v)
+Vector3 = Annotated[tuple[Coord, Coord, Coord], Listed]
 Direction = Annotated[Vector3, AfterValidator(_nonzero)]
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """A request body: no key it does not name, and no value of another type coerced
+    into its own (``{"takeover": 0}`` was taken for false, ``"1.5"`` for a number; the
+    fuzzing's negative cases, issue 8).  An integer is still a number."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class Detail(BaseModel):

@@ -2,8 +2,11 @@
 against a real server process, once per role: no answer may be a server error.
 
 ``MNS_FUZZ_EXAMPLES`` sets the examples per operation and role (default 8, so the suite
-stays fast; ``make fuzz`` runs 1000).  ``POST /ik`` is left out: each call runs the IK
-solver in a child process (seconds); its validation is tested in test_inputs.py.
+stays fast; ``make fuzz`` runs 1000).  ``POST /ik`` runs on its own with
+``MNS_FUZZ_IK_EXAMPLES`` (default 3; ``make fuzz`` 50): each valid call runs the IK
+solver in a child process (seconds).  Every answer is checked twice: no server error,
+and no schema-violating request accepted (schemathesis' negative cases and its
+``negative_data_rejection`` check).
 
 The operations that end a login do not end the logins the other operations are fuzzed
 with (which would leave them only the 401 path): ``/auth/logout`` is sent with a login
@@ -20,6 +23,7 @@ import pytest
 import schemathesis
 from conftest import FAKE, USERS, Server, make_settings, password, seed_users
 from hypothesis import HealthCheck, Phase, settings
+from schemathesis.specs.openapi.checks import negative_data_rejection
 
 from app import auth
 from app.db import Database
@@ -66,6 +70,9 @@ def tokens(fuzz_server) -> dict[str, dict[str, str]]:
 # schemathesis' lazy fixture loader does not work with this pytest)
 OPENAPI = create_app(Settings(secret_key="unused", twin=FAKE)).openapi()
 schema = schemathesis.openapi.from_dict(OPENAPI).exclude(path="/api/v1/ik")
+#: POST /ik on its own, with fewer examples (each valid call solves in a child process)
+IK_EXAMPLES = int(os.environ.get("MNS_FUZZ_IK_EXAMPLES", "3"))
+ik_schema = schemathesis.openapi.from_dict(OPENAPI).include(path="/api/v1/ik")
 
 
 def test_the_served_document_is_the_fuzzed_one(fuzz_server) -> None:
@@ -82,6 +89,23 @@ def test_the_served_document_is_the_fuzzed_one(fuzz_server) -> None:
 )
 def test_no_server_error(case, tokens, fuzz_server) -> None:
     """Each generated request is sent as every role (and with no login at all)."""
+    _send_as_every_role(case, tokens, fuzz_server)
+
+
+@ik_schema.parametrize()
+@settings(
+    max_examples=IK_EXAMPLES,
+    deadline=None,
+    suppress_health_check=list(HealthCheck),
+    phases=[Phase.explicit, Phase.generate],
+    derandomize=True,
+)
+def test_ik_no_server_error(case, tokens, fuzz_server) -> None:
+    """POST /ik, which the main run leaves out for its solves' time."""
+    _send_as_every_role(case, tokens, fuzz_server)
+
+
+def _send_as_every_role(case, tokens, fuzz_server) -> None:  # type: ignore[no-untyped-def]
     logout = case.path == "/api/v1/auth/logout"
     own = case.path == "/api/v1/auth/password"
     if case.path == "/api/v1/users/{name}/password" and case.path_parameters:
@@ -98,6 +122,11 @@ def test_no_server_error(case, tokens, fuzz_server) -> None:
         assert r.status_code < 500, (
             f"as {user}: {case.method} {case.formatted_path} -> {r.status_code} {r.text}"
         )
+        # no invalid input accepted (issue 8): a request that breaks the schema is refused
+        try:
+            case.validate_response(r, checks=[negative_data_rejection], headers=headers)
+        except AssertionError as exc:
+            raise AssertionError(f"as {user}: {exc}") from None
 
 
 def test_the_fuzzed_logins_stand_at_the_end(tokens, fuzz_server) -> None:
