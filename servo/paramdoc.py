@@ -320,11 +320,14 @@ def _derivations(cfg: FixtureConfig) -> list[str]:
         )
     L += [
         "",
-        "Stiction is at or below Coulomb on every joint, as in all the paper's tests.  The",
-        "direction of power flow multiplies Coulomb and viscous loss by `backdrive_factor`",
-        "while the load back-drives the motor (Fig. 5's loops); Phi's stiction and Coulomb",
-        "grow by `load_coefficient` × the load torque at the motor (Sec. III: load dependent",
-        "on Phi).  The percentages are checked by simulated tests (issue #2, item 6).",
+        "Stiction is at or below Coulomb on every joint unloaded, as in all the paper's",
+        "tests.  The direction of power flow multiplies Coulomb and viscous loss by",
+        "`backdrive_factor` while the load back-drives the motor (Fig. 5's loops;",
+        "`tests/servo/test_identification.py::test_the_plants_friction_has_fig5s_power_flow_hysteresis`);",
+        "Phi's stiction (not its Coulomb level) grows by `load_coefficient` × the load torque",
+        "at the motor (Sec. III: load dependent on Phi), so at 36 psi its breakaway can pass",
+        "the Coulomb level (8 + 3.0 = 11.0 % at the piston's peak).  The percentages are",
+        "checked by simulated tests (issue #2, item 6).",
     ]
     return L
 

@@ -399,3 +399,22 @@ def test_a_fragment_says_what_it_floored():
     frag = F.fragment_from_results("phi", "fixture.toml", friction=fr)
     value, source = frag.entries["manipulator.joints.phi.friction.backdrive_factor"]
     assert value == 1.0 and "measured 0.970, below the model's floor 1" in source
+
+
+@pytest.mark.parametrize("joint", ["phi", "theta"])
+def test_the_plants_friction_has_fig5s_power_flow_hysteresis(fixture_cfg, joint):
+    """Fig. 5: the friction is higher when the load back-drives the motor than when the
+    motor drives (the loop of the friction-velocity plot).  Measured on the twin's plant
+    by the large sines: the back-driven friction over the driving one is the configured
+    factor (a plant without the hysteresis gives 1.0)."""
+    r = X.run_friction(fixture_cfg, joint).result
+    assert r.ok, r.reason
+    f = fixture_cfg.manipulator.joints[joint].friction
+    c = r.coulomb_pct
+    drive = 0.5 * (c["positive"] + c["negative"])
+    back = 0.5 * (c["positive_backdriven"] + c["negative_backdriven"])
+    # the fit's factor (Coulomb and viscous together) is the configured one; the
+    # back-driven Coulomb alone reads it within 10 % (Theta's few back-driven samples)
+    assert r.backdrive_factor == pytest.approx(f.backdrive_factor, rel=0.05)
+    assert back / drive == pytest.approx(f.backdrive_factor, rel=0.1), (back, drive)
+    assert back / drive > 1.1
