@@ -14,7 +14,19 @@
     along the path and, for a turn that dead-ends, whether a reachable direction was
     offered.
 
-Both print JSON.
+``python -m twin.survey loads [--config FILE] [--n N] [--seed S]``
+    :func:`magnetic_loads`: the force between the magnets at home (the kernel's against
+    magpylib's getFT), the largest magnetic joint loads and motor torques over N solved
+    80 mT poses (default 200, seed 11), and the first-order surrogate's error at N/2 of
+    them with every joint moved by one planner period at full speed, random signs.
+
+``python -m twin.survey rotation [--config FILE]``
+    :func:`rotation_90`: the 90 deg turn of Item 3, +y to +z at 80 mT, from the solved
+    +y pose: its ETA, waypoints and servo samples, the smallest |B| and the largest
+    angle off the arc along them, and the peak velocity and acceleration over the
+    limits.
+
+All print JSON.
 """
 
 from __future__ import annotations
@@ -29,6 +41,8 @@ import numpy as np
 from twin.config import DEFAULT_SUITE, SuiteConfig, load_suite
 from twin.fieldpath import check_path, plan_rotation
 from twin.ik import random_directions, solve
+
+JOINTS = ("zeta", "theta", "phi")
 
 #: The console's presets (static/js/console.js's AXIAL, head and feet; a test keeps the
 #: two the same), world frame of CONTRACT.md.
@@ -173,13 +187,77 @@ def ik_continuity(cfg: SuiteConfig) -> dict:
     }
 
 
+def magnetic_loads(cfg: SuiteConfig, n: int = 200, seed: int = 11) -> dict:
+    """The magnetic loads of docs/magnetics.md ("Against the motors", the surrogate)."""
+    import magpylib as magpy  # noqa: PLC0415
+
+    from twin import magnetics as mg  # noqa: PLC0415
+
+    home = np.zeros((2, 3))
+    left, right = mg.to_magpylib(mg.magnets(cfg, home))
+    f_ref, _ = magpy.getFT(left, right, meshing=(30, 30, 28))  # on the right magnet
+    ft = mg.force_torque(cfg, home)
+    rated = np.array([cfg.manipulator.joints[j].motor.rated_torque_Nm for j in JOINTS])
+    poses = []
+    for d in random_directions(n, seed):
+        r = solve(cfg, d, nearest_direction=False)
+        if r.success:
+            poses.append(r.joints)
+    loads = np.array([np.abs(mg.joint_torques(cfg, q)).max(axis=0) for q in poses])
+    motors = np.array([np.abs(mg.motor_torques(cfg, mg.joint_torques(cfg, q))).max(axis=0)
+                       for q in poses])  # fmt: skip
+    # one planner period at full speed on every joint, random signs (20 ms x v_max)
+    period = cfg.servo.planner_period_s
+    step = np.array([cfg.manipulator.joints[j].limits.velocity_max for j in JOINTS]) * period
+    rng = np.random.default_rng(seed + 1)
+    errs = []
+    for q in poses[: max(1, len(poses) // 2)]:
+        t0, q_lin, jac = mg.magnetic_surrogate(cfg, q)
+        dq = np.tile(step, 2) * rng.choice([-1.0, 1.0], size=6)
+        exact = mg.joint_torques(cfg, (q_lin + dq).reshape(2, 3))
+        errs.append(np.abs(t0 + jac @ dq - exact).max(axis=0))
+    e = np.array(errs)
+    return {
+        "home_force_on_right_N": {"kernel": ft.force_N[1].tolist(), "getFT": list(f_ref)},
+        "poses_solved": len(poses),
+        "largest_joint_load": dict(zip(JOINTS, loads.max(axis=0).tolist(), strict=True)),
+        "largest_motor_torque_Nm": dict(zip(JOINTS, motors.max(axis=0).tolist(), strict=True)),
+        "rated_motor_torque_Nm": dict(zip(JOINTS, rated.tolist(), strict=True)),
+        "surrogate_step": dict(zip(JOINTS, step.tolist(), strict=True)),
+        "surrogate_error": {
+            "poses": len(errs),
+            "largest": dict(zip(JOINTS, e.max(axis=0).tolist(), strict=True)),
+            "p95": dict(zip(JOINTS, np.percentile(e, 95, axis=0).tolist(), strict=True)),
+        },
+    }
+
+
+def rotation_90(cfg: SuiteConfig) -> dict:
+    """Item 3's turn, +y to +z at the default magnitude, measured along its samples."""
+    start = solve(cfg, [0, 1, 0])
+    p = plan_rotation(cfg, start.joints, [0, 0, 1])
+    if not p.success:
+        return {"success": False, "reason": p.reason}
+    c = check_path(cfg, p)
+    return {
+        "success": True,
+        "eta_s": p.duration_s,
+        "waypoints": len(p.times_s),
+        "servo_samples": len(c.t_s),
+        "min_field_T": c.min_field_T,
+        "max_off_arc_deg": math.degrees(c.max_off_arc_rad),
+        "max_velocity_ratio": c.max_velocity_ratio,
+        "max_acceleration_ratio": c.max_acceleration_ratio,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m twin.survey",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ap.add_argument("what", choices=("ik", "turns"))
+    ap.add_argument("what", choices=("ik", "turns", "loads", "rotation"))
     ap.add_argument("--config", default=str(DEFAULT_SUITE))
     ap.add_argument("--n", type=int, default=None, help="directions (ik: 1000) or turns (100)")
     ap.add_argument("--seed", type=int, default=None, help="the seed (ik 2024, turns 7)")
@@ -190,7 +268,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.angle_deg is not None and not (0.0 < args.angle_deg <= 180.0):
         ap.error(f"--angle-deg must be in (0, 180]; got {args.angle_deg}")
     cfg = load_suite(args.config)
-    if args.what == "ik":
+    if args.what == "loads":
+        out = magnetic_loads(cfg, args.n or 200, 11 if args.seed is None else args.seed)
+    elif args.what == "rotation":
+        out = rotation_90(cfg)
+    elif args.what == "ik":
         n, seed = args.n or 1000, 2024 if args.seed is None else args.seed
         out = {"directions": ik_directions(cfg, n, seed), "continuity": ik_continuity(cfg)}
     else:

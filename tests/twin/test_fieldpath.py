@@ -520,3 +520,22 @@ def test_a_change_of_strength_alone_is_planned_in_small_steps(cfg):
         b = field_at(cfg, down.joints[-1], x)
         assert abs(np.linalg.norm(b) - 0.08) <= 0.08 * cfg.target.magnitude_tolerance
     assert tried >= 3  # measured: 3 of the 12 (most directions reach under 100 mT)
+
+
+def test_the_survey_commands_of_the_docs_figures_run(cfg):
+    """`python -m twin.survey loads` and `rotation` print the figures docs/magnetics.md
+    cites (here with few poses): the home force as magpylib's getFT has it, the loads
+    within the rated motor torques, the turn's field kept."""
+    from twin.survey import magnetic_loads, rotation_90
+
+    loads = magnetic_loads(cfg, n=6)
+    f = loads["home_force_on_right_N"]
+    np.testing.assert_allclose(f["kernel"], f["getFT"], rtol=0, atol=1e-3)
+    assert loads["poses_solved"] == 6
+    for j, t in loads["largest_motor_torque_Nm"].items():
+        assert 0 < t < loads["rated_motor_torque_Nm"][j], j
+    assert loads["surrogate_error"]["poses"] == 3
+    r = rotation_90(cfg)
+    assert r["success"] and 0.5 < r["eta_s"] < 1.5
+    assert r["min_field_T"] >= cfg.target.min_field_during_rotation_T
+    assert r["max_velocity_ratio"] <= 1.0 + 1e-9 and r["max_acceleration_ratio"] <= 1.0 + 1e-9
