@@ -390,7 +390,9 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     injection = fault_injection_enabled()
     stall_s = 0.0
 
-    def inject(fault: str = "", seconds: float = 0.0, on: bool = True) -> dict[str, Any]:
+    def inject(
+        fault: str = "", seconds: float = 0.0, on: bool = True, drive: str | None = None
+    ) -> dict[str, Any]:
         nonlocal stall_s
         if not injection:
             raise Refused(
@@ -410,6 +412,16 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
             db.hold_writes(float(seconds), wait=False)  # the writer thread waits, not the loop
             log.warning("fault injection: database writes hang for %.3f s", seconds)
             return {"fault": fault, "seconds": float(seconds), "time_s": sup.now}
+        if fault == "drive":
+            hit = getattr(sup.twin, "inject_drive_fault", None)
+            if hit is None:
+                raise Refused(422, "unsupported", "this twin has no drive faults to inject")
+            try:
+                res = hit(str(drive))
+            except KeyError as exc:
+                raise Refused(422, "invalid", f"unknown drive fault {drive!r}") from exc
+            log.warning("fault injection: drive fault %s", drive)
+            return {"fault": fault, **res}
         if fault == "audit_write_failure":
             db.fail_audit_writes = bool(on)
             log.warning("fault injection: audit writes %s", "fail" if on else "work again")

@@ -25,7 +25,10 @@ from twin.live import LiveTwin
 #: (name, manipulator, joint, kernel fault code, value, what it models)
 CASES = {
     "encoder_freeze": (0, 2, K.FAULT_ENC_FREEZE, 0.0, "left Phi encoder frame counter stops"),
-    "encoder_jump": (0, 1, K.FAULT_ENC_JUMP, 0.5, "left Theta encoder jumps 0.5 rad at the motor"),
+    # twice the jump check's bound (3 servo periods at Theta's velocity limit, 0.495 rad at
+    # the motor): 0.5 rad sat on it, and a joint moving the other way hid it (found through
+    # the console, 2026-12-21); a smaller jump is motion to the check, see docs/reliability.md
+    "encoder_jump": (0, 1, K.FAULT_ENC_JUMP, 1.0, "left Theta encoder jumps 1.0 rad at the motor"),
     "encoder_nan": (1, 2, K.FAULT_ENC_NAN, 0.0, "right Phi encoder delivers a non-finite value"),
     "amplifier_saturation": (0, 2, K.FAULT_AMP_SAT, 1.0, "left Phi amplifier limited to 1 N m"),
     "amplifier_fault": (1, 1, K.FAULT_AMP_OFF, 0.0, "right Theta amplifier drops its torque"),

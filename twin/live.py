@@ -1567,6 +1567,22 @@ class LiveTwin:
         self.motion = Hold(r)
         self._set_mode("ready")
 
+    def inject_drive_fault(self, name: str) -> dict[str, Any]:
+        """Test servers only (the console's fault injection): give the drives one fault
+        of the twin-level catalogue (:data:`twin.faults.CASES`: an encoder that freezes,
+        jumps or gives a non-finite value, an amplifier that saturates or drops its
+        torque), which the loop then detects as it would a real one; ``"clear"`` takes
+        them all away.  ``KeyError`` for another name."""
+        from twin.faults import CASES  # noqa: PLC0415 - the catalogue imports this module
+
+        if name == "clear":  # the drives repaired (a test's next case)
+            self.sim.fault[:] = 0.0
+            return {"drive": name, "what": "every drive fault cleared", "time_s": self.time_s}
+        m, j, code, value, what = CASES[name]
+        self.sim.set_fault(m, j, code, value)
+        return {"drive": name, "what": what, "manipulator": MANIPULATORS[m],
+                "joint": JOINTS[j], "time_s": self.time_s}  # fmt: skip
+
     def fault(self, reason: str, immediate: bool = False, at: float | None = None) -> None:
         """Fault stop (category 1): controlled stop, then brakes and torque off; with
         ``immediate`` (the servo's measurement cannot be trusted) brakes at once."""

@@ -80,6 +80,18 @@ async def heartbeat(request: Request, user: Operator, worker: Live) -> Any:
     return await call_worker(worker, "heartbeat", from_login(user), heard_s=arrival_s(request))
 
 
+#: the drive faults of the twin-level catalogue (twin.faults.CASES; not imported here:
+#: the web process does not load the twin)
+DRIVE_FAULTS = (
+    "encoder_freeze",
+    "encoder_jump",
+    "encoder_nan",
+    "amplifier_saturation",
+    "amplifier_fault",
+    "clear",  # every drive fault taken away again
+)
+
+
 class FaultIn(Strict):
     fault: Literal[
         "stall",
@@ -88,13 +100,19 @@ class FaultIn(Strict):
         "slow_reads",
         "drop_telemetry",
         "mute_socket_heartbeats",
+        "drive",
     ] = Field(
         description="stall: the live loop does not run for `seconds`; audit_write_failure: "
         "writes to the audit table fail (web process and worker) while `on`; slow_disk: "
         "database writes (web process and worker) hang for `seconds`; slow_reads: the web "
         "process's database reads hang for `seconds`; drop_telemetry: the server closes "
         "every open telemetry socket (1012) at once; mute_socket_heartbeats: the telemetry "
-        "sockets stay open but answer no heartbeat and no STOP for `seconds`"
+        "sockets stay open but answer no heartbeat and no STOP for `seconds`; drive: the "
+        "twin's drives get the fault `drive` (an encoder that freezes, jumps or gives a "
+        "non-finite value, an amplifier that saturates or drops its torque)"
+    )
+    drive: Literal[DRIVE_FAULTS] | None = Field(  # type: ignore[valid-type]
+        default=None, description="with fault drive: which (twin.faults.CASES)"
     )
     seconds: float = Field(default=0.0, ge=0.0, le=MAX_STALL_S, allow_inf_nan=False)
     on: bool = True
@@ -145,6 +163,13 @@ async def fault_injection(
         mute_heartbeats(body.seconds)
         await au.ok(params, f"fault injection: socket heartbeats unanswered {body.seconds:.3f} s")
         return {"injected": "mute_socket_heartbeats", "seconds": body.seconds}
+    if body.fault == "drive":
+        if body.drive is None:
+            raise ApiError(422, "invalid", f"drive needs drive: one of {', '.join(DRIVE_FAULTS)}")
+        await au.begin(params)
+        res = await call_worker(worker, "inject", params)
+        await au.ok(params, f"fault injection: drive fault {body.drive}")
+        return res
     if body.fault == "drop_telemetry":
         n = await drop_all(request.app)
         await au.ok({**params, "sockets": n}, f"fault injection: {n} telemetry sockets dropped")

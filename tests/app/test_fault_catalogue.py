@@ -24,6 +24,7 @@ import time
 import uuid
 
 import httpx
+import numpy as np
 import pytest
 from conftest import REAL, Server, make_settings, seed_users
 from faultkit import Client, DelayProxy, Heartbeats, recording, stop_deviation, top_speed
@@ -294,6 +295,69 @@ def test_200ms_stall_is_a_fault_stop(cs: Client, a_max) -> None:
         )
     finally:
         hb.stop()
+
+
+# ---- drive faults (the twin-level catalogue, through the console) -------------------------
+#: per drive fault: what the alarm names, and the detection bound in simulated time
+#: (tests/twin/test_faults.py; saturation is found by the torque staying at the limit)
+DRIVE = {
+    "encoder_freeze": ("left phi", 0.0005),
+    "encoder_jump": ("left theta", 0.0005),
+    "encoder_nan": ("right phi", 0.0005),
+    "amplifier_saturation": ("left phi", 0.25),
+    "amplifier_fault": ("right theta", 0.0005),
+}
+
+
+@pytest.mark.parametrize("name", sorted(DRIVE))
+def test_a_drive_fault_is_detected_braked_said_and_audited(c: Client, name: str) -> None:
+    """Issue 8's catalogue through the console, for the drives' faults: injected in a
+    move, detected within its bound (simulated time), the brakes on at standstill, an
+    alarm in words naming the joint, a supervisor's audit row, and the joints' motion
+    after the detection at most 0.05 rad / 5 mm (from the session's recording)."""
+    joint, bound_s = DRIVE[name]
+    hb = Heartbeats(c, "cli").start()
+    try:
+        _start_move(c, hb, 0.5)
+        res = c.inject(fault="drive", drive=name)
+        s = c.wait(lambda s: s["mode"] == "fault", 10, 0.005)
+        # a non-finite encoder's joint reports no velocity (null): the others stand still
+        s = c.wait(
+            lambda s: max(
+                abs(v["velocity"]) for m in s["joints"].values() for v in m.values()
+                if v["velocity"] is not None
+            ) < 1e-3,
+            10,
+            0.02,
+        )  # fmt: skip
+        time.sleep(0.8)  # the recorder writes every 0.25 s of simulated time
+        s = c.state()
+    finally:
+        hb.stop()
+        c.inject(fault="drive", drive="clear")  # the drives repaired for the next case
+    ls = s["last_stop"]
+    detected_after = ls["time_s"] - res["time_s"]
+    assert 0.0 <= detected_after <= bound_s + MAX_CHUNK_S + 1e-9, (ls, res)
+    assert ls["category"] == 1 and s["stop_latched"], ls
+    words = " | ".join(s["alarms"])
+    assert "fault:" in words and joint in words, words
+    row = next(r for r in c.audit(who="supervisor") if r["action"] == "fault")
+    assert joint in row["result"], row
+    rec = recording(c, s["recording"])
+    t = rec["t_s"]
+    k0 = int(np.searchsorted(t, ls["time_s"]))
+    moved = {
+        j: max(float(np.ptp(rec[f"{m}.{j}.position_load"][k0:])) for m in ("left", "right"))
+        for j in JOINTS
+    }
+    assert max(moved["theta"], moved["phi"]) <= DEV_RAD and moved["zeta"] <= DEV_M, moved
+    report(
+        f"drive {name}",
+        detected_sim_s=round(detected_after, 4),
+        motion_after_detection_rad=round(max(moved["theta"], moved["phi"]), 5),
+        motion_after_detection_m=round(moved["zeta"], 6),
+        alarm=s["alarms"][-1],
+    )
 
 
 # ---- heartbeat loss ----------------------------------------------------------------------
