@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 from fake_twin import FakeTwin
 
@@ -468,6 +469,18 @@ def _worst_stop_s(cfg) -> float:
     return max(x.velocity_max / x.acceleration_max for x in lim) + cfg.safety.stop_detection_s
 
 
+#: s: how long after the stop's reference the joints are still (the twin's stop test)
+SETTLE_S = 0.015
+
+
+def _stop_bound_at(cfg, ref_v) -> float:
+    """max over the six joints of |v| / a_max at the reference speeds ``ref_v`` (6,),
+    plus the detection time: the stopping time a stop at that speed may take."""
+    a = [cfg.manipulator.joints[j].limits.acceleration_max for j in ("zeta", "theta", "phi")]
+    v = np.abs(np.asarray(ref_v, float)).reshape(2, 3)
+    return float(np.max(v / np.array(a))) + cfg.safety.stop_detection_s
+
+
 def _real(cfg):
     from twin.live import LiveTwin
 
@@ -486,6 +499,7 @@ def test_real_twin_stop_at_speed_within_the_stopping_time(suite_cfg) -> None:
         sup.advance(20)
     speeds = [abs(v["velocity"]) for m in sup.state()["joints"].values() for v in m.values()]
     assert max(speeds) > 1.0
+    bound_now = _stop_bound_at(suite_cfg, twin.ref_v)
     res = sup.handle("stop", {"user": "a"})
     assert res["planned_stopping_time_s"] <= _worst_stop_s(suite_cfg)
     for _ in range(100):
@@ -494,6 +508,12 @@ def test_real_twin_stop_at_speed_within_the_stopping_time(suite_cfg) -> None:
     ls = sup.state()["last_stop"]
     assert ls["standstill_time_s"] is not None
     assert ls["stopping_time_s"] <= _worst_stop_s(suite_cfg), ls
+    # and within the bound at the speed it had (a stop several times slower than its
+    # joints' v / a_max would pass the full-speed bound): the reference stops within it,
+    # the joints stand still SETTLE_S later at most (measured 12 ms: the load's settling
+    # below 1 % of v_max, seen at the end of the test's 5 ms chunks)
+    assert ls["planned_stopping_time_s"] <= bound_now + 1e-9, (ls, bound_now)
+    assert ls["stopping_time_s"] <= bound_now + SETTLE_S, (ls, bound_now)
 
 
 def test_real_twin_heartbeat_loss_to_standstill(suite_cfg) -> None:
@@ -502,16 +522,22 @@ def test_real_twin_heartbeat_loss_to_standstill(suite_cfg) -> None:
     sup.handle("acquire", {"user": "a", "role": "service"})
     t_hb = sup.now
     twin.move_joints([[0.1, 2.5, 0.9], [0.1, -2.5, -0.9]])
+    v_before = twin.ref_v.copy()
     while sup.state()["lease"] is not None:
+        v_before = twin.ref_v.copy()  # the speed in the chunk that ends at the deadline
         n = sup.ticks_until_deadline()
         sup.advance(min(20, n))
     ls = sup.state()["last_stop"]
     assert ls is not None and "lease of a lost" in ls["reason"]
     assert abs(ls["time_s"] - (t_hb + suite_cfg.safety.heartbeat_timeout_s)) < 1e-9
+    assert float(np.max(np.abs(v_before))) > 1.0  # lost in the move, not at rest
+    bound_now = _stop_bound_at(suite_cfg, np.maximum(np.abs(v_before), np.abs(twin.ref_v)))
     for _ in range(100):
         sup.advance(10)
     ls = sup.state()["last_stop"]
     assert ls["stopping_time_s"] <= _worst_stop_s(suite_cfg), ls
+    assert ls["planned_stopping_time_s"] <= bound_now + 1e-9, (ls, bound_now)
+    assert ls["stopping_time_s"] <= bound_now + SETTLE_S, (ls, bound_now)
     assert sup.state()["stop_latched"]
 
 
