@@ -1054,6 +1054,28 @@ def friction_json(res: ident.FrictionResult) -> dict[str, Any]:
         # false: a load was fitted beside it, whose constant is in the split (their
         # mean is the Coulomb level; a fragment writes it to both directions)
         "directions_split": bool(res.directions_split),
+        # Fig. 5's points, at most FIG5_POINTS of them (every k-th): friction against
+        # motor speed, and whether the load back-drove the motor there
+        "samples": _fig5_samples(res),
+    }
+
+
+#: the most friction samples an answer carries for Fig. 5's plot
+FIG5_POINTS = 600
+
+
+def _fig5_samples(res: ident.FrictionResult) -> dict[str, list]:
+    v = np.asarray(res.velocity_motor_rad_s, float)
+    f = np.asarray(res.friction_Nm, float)
+    g = np.asarray(res.regime, int)
+    if v.size == 0 or f.size != v.size or g.size != v.size:
+        return {"velocity_motor_rad_s": [], "friction_Nm": [], "backdriven": []}
+    k = max(1, -(-v.size // FIG5_POINTS))
+    back = [bool(ident.REGIMES[i].endswith("backdriven")) for i in g[::k]]
+    return {
+        "velocity_motor_rad_s": v[::k].tolist(),
+        "friction_Nm": f[::k].tolist(),
+        "backdriven": back,
     }
 
 

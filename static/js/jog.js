@@ -298,6 +298,51 @@ function idSummary(kind, j, r) {
   return "";
 }
 
+// Points of y over x, sorted by x (uPlot draws its series over an ordered x); each of
+// ``ys`` a series, null where it has no point; markers only unless ``lines``.
+function pointsPlot(id, title, x, ys, labels, xlabel, ylabel, lines = false) {
+  const order = x.map((_, i) => i).sort((a, b) => x[a] - x[b]);
+  const data = [order.map((i) => x[i]), ...ys.map((y) => order.map((i) => y[i]))];
+  const el = $(id);
+  el.replaceChildren();
+  const colors = ["#0b5fd6", "#ff8c00", "#1c7c3c", "#c83cc8"];
+  return new uPlot({
+    title, width: plotWidth(id), height: 200,
+    scales: { x: { time: false } },
+    axes: [{ label: xlabel }, { label: ylabel }],
+    series: [{}, ...labels.map((l, i) => ({
+      label: l, stroke: colors[i % 4], width: lines ? 2 : 0, spanGaps: false,
+      ...(lines ? {} : { paths: () => null }), points: { show: true, size: 4, fill: colors[i % 4] },
+    }))],
+  }, data, el);
+}
+
+// The identification's own figure (the paper's Figs. 4 and 5, and the rest's points).
+function idPlot(kind, j, r) {
+  const deg = 180 / Math.PI, el = $("id-plot");
+  el.replaceChildren();
+  if (kind === "frequency-response" && Array.isArray(r.frequency_hz)) {
+    makePlot("id-plot", "frequency response: magnitude (dB)", ["measured", "nominal (springless)"],
+      [r.frequency_hz, r.magnitude_db, (r.nominal && r.nominal.magnitude_db) || []],
+      { xlog: true, xlabel: "frequency (Hz)", ylabel: "dB" });
+  } else if (kind === "friction" && r.samples && r.samples.velocity_motor_rad_s.length) {
+    const sm = r.samples, v = sm.velocity_motor_rad_s;
+    pointsPlot("id-plot", `friction of ${j} against motor speed (Fig. 5)`, v,
+      [sm.friction_Nm.map((f, i) => sm.backdriven[i] ? null : f), sm.friction_Nm.map((f, i) => sm.backdriven[i] ? f : null)],
+      ["motor driving", "load back-driving"], "motor speed (rad/s)", "friction (N·m)");
+  } else if (kind === "stiction" && r.by_position) {
+    const b = r.by_position;
+    pointsPlot("id-plot", `breakaway of ${j} by position`, b.position.map((x) => x * deg),
+      [b.positive_pct, b.negative_pct], ["positive", "negative"], `${j} (°)`, "% of rated torque", true);
+  } else if (kind === "compliance" && r.points) {
+    pointsPlot("id-plot", `${j} motor angle against torque, load locked`, r.points.torque_Nm,
+      [r.points.angle_motor_deg], ["settled steps"], "motor torque (N·m)", "motor angle (°)");
+  } else if (kind === "gain" && Array.isArray(r.torque_command_Nm)) {
+    pointsPlot("id-plot", "amplifier-motor gain", r.torque_command_Nm, [r.ratio],
+      ["delivered / commanded"], "commanded torque (N·m)", "ratio", true);
+  }
+}
+
 async function runIdentify() {
   const { j } = sel();
   const kind = $("id-kind").value;
@@ -310,10 +355,7 @@ async function runIdentify() {
     for (const key of ["frequency_hz", "magnitude_db", "phase_deg"]) if (Array.isArray(shown[key])) shown[key] = `[${shown[key].length} values]`;
     $("id-result").textContent = JSON.stringify(shown, null, 2);
     $("id-details").classList.remove("hidden");
-    if (Array.isArray(r.frequency_hz)) {
-      makePlot("id-plot", "frequency response: magnitude (dB)", ["magnitude"], [r.frequency_hz, r.magnitude_db],
-        { xlog: true, xlabel: "frequency (Hz)", ylabel: "dB" });
-    }
+    idPlot(kind, j, r);
   } catch (e) { showError($("id-msg"), e); }
 }
 

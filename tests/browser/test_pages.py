@@ -1262,6 +1262,9 @@ def test_the_jog_page_runs_its_sine_and_identification(server: Server, login) ->
     words = page.locator("#id-summary").inner_text()
     assert words.startswith("Compliance of phi: 0.1") and "°/N·m" in words, words
     assert page.locator("#id-details").is_visible()
+    # and its figure: the settled steps, motor angle against torque
+    assert page.locator("#id-plot canvas").count() >= 1
+    assert "load locked" in page.locator("#id-plot").inner_text()
 
 
 def test_login_goes_on_only_to_a_page_of_this_origin(server: Server, browser) -> None:  # type: ignore[no-untyped-def]

@@ -33,6 +33,11 @@ def test_json_keys_theta_and_phi(capsys, kind, keys):
         assert k in obj
     if kind != "compliance":
         assert set(obj[keys[0]]) >= {"positive", "negative"}
+    if kind == "friction":  # Fig. 5's points for a plot, bounded, both power flows
+        sm = obj["samples"]
+        n = len(sm["velocity_motor_rad_s"])
+        assert 100 < n <= 600 and len(sm["friction_Nm"]) == len(sm["backdriven"]) == n
+        assert any(sm["backdriven"]) and not all(sm["backdriven"])
 
 
 def test_frequency_response_json_plot_and_csv(capsys, tmp_path):
