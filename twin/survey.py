@@ -41,8 +41,7 @@ import numpy as np
 from twin.config import DEFAULT_SUITE, SuiteConfig, load_suite
 from twin.fieldpath import check_path, plan_rotation
 from twin.ik import random_directions, solve
-
-JOINTS = ("zeta", "theta", "phi")
+from twin.kinematics import JOINTS
 
 #: The console's presets (static/js/console.js's AXIAL, head and feet; a test keeps the
 #: two the same), world frame of CONTRACT.md.
@@ -218,7 +217,7 @@ def magnetic_loads(cfg: SuiteConfig, n: int = 200, seed: int = 11) -> dict:
         errs.append(np.abs(t0 + jac @ dq - exact).max(axis=0))
     e = np.array(errs)
     return {
-        "home_force_on_right_N": {"kernel": ft.force_N[1].tolist(), "getFT": list(f_ref)},
+        "home_force_on_right_N": {"kernel": ft.force_N[1].tolist(), "getFT": np.asarray(f_ref).tolist()},
         "poses_solved": len(poses),
         "largest_joint_load": dict(zip(JOINTS, loads.max(axis=0).tolist(), strict=True)),
         "largest_motor_torque_Nm": dict(zip(JOINTS, motors.max(axis=0).tolist(), strict=True)),

@@ -79,27 +79,26 @@ def test_the_served_document_is_the_fuzzed_one(fuzz_server) -> None:
     assert httpx.get(fuzz_server.url + "/openapi.json").json() == OPENAPI
 
 
+def _fuzzed(examples: int):  # type: ignore[no-untyped-def]
+    """hypothesis' settings of a fuzzed operation: ``examples`` per operation, seeded."""
+    return settings(
+        max_examples=examples,
+        deadline=None,
+        suppress_health_check=list(HealthCheck),
+        phases=[Phase.explicit, Phase.generate],
+        derandomize=True,
+    )
+
+
 @schema.parametrize()
-@settings(
-    max_examples=EXAMPLES,
-    deadline=None,
-    suppress_health_check=list(HealthCheck),
-    phases=[Phase.explicit, Phase.generate],
-    derandomize=True,
-)
+@_fuzzed(EXAMPLES)
 def test_no_server_error(case, tokens, fuzz_server) -> None:
     """Each generated request is sent as every role (and with no login at all)."""
     _send_as_every_role(case, tokens, fuzz_server)
 
 
 @ik_schema.parametrize()
-@settings(
-    max_examples=IK_EXAMPLES,
-    deadline=None,
-    suppress_health_check=list(HealthCheck),
-    phases=[Phase.explicit, Phase.generate],
-    derandomize=True,
-)
+@_fuzzed(IK_EXAMPLES)
 def test_ik_no_server_error(case, tokens, fuzz_server) -> None:
     """POST /ik, which the main run leaves out for its solves' time."""
     _send_as_every_role(case, tokens, fuzz_server)

@@ -987,8 +987,10 @@ def test_a_server_clock_stepped_back_is_not_hours_of_stale_telemetry(login) -> N
     assert r["late"] >= 140, r
     assert abs(r["server"]) < 5, r  # the server's wall clock (the states' stamp clock)
     # and the page probes it by itself, every CLOCK_PROBE_MS (2 s)
-    with page.expect_request(lambda q: q.url.endswith("/api/v1/health"), timeout=5_000):
-        pass
+    probe = page.wait_for_event(
+        "request", predicate=lambda q: q.url.endswith("/api/v1/health"), timeout=5_000
+    )
+    assert probe.method == "GET"
 
 
 def _az_el(az_deg: float, el_deg: float) -> list[float]:
