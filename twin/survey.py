@@ -217,7 +217,10 @@ def magnetic_loads(cfg: SuiteConfig, n: int = 200, seed: int = 11) -> dict:
         errs.append(np.abs(t0 + jac @ dq - exact).max(axis=0))
     e = np.array(errs)
     return {
-        "home_force_on_right_N": {"kernel": ft.force_N[1].tolist(), "getFT": np.asarray(f_ref).tolist()},
+        "home_force_on_right_N": {
+            "kernel": ft.force_N[1].tolist(),
+            "getFT": np.asarray(f_ref).tolist(),
+        },
         "poses_solved": len(poses),
         "largest_joint_load": dict(zip(JOINTS, loads.max(axis=0).tolist(), strict=True)),
         "largest_motor_torque_Nm": dict(zip(JOINTS, motors.max(axis=0).tolist(), strict=True)),
