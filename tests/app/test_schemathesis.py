@@ -38,7 +38,9 @@ ROLES = ["obs", "cli", "svc", "adm"]
 def fuzz_server(tmp_path_factory):
     d = tmp_path_factory.mktemp("fuzz") / "data"
     seed_users(make_settings(d))
-    srv = Server(d).start()
+    # the logins fuzzed with outlive the run (`make fuzz` takes longer than the 15 min
+    # of a token: its later operations saw only 401, caught by the last test)
+    srv = Server(d, extra_env={"MNS_TOKEN_EXPIRE_S": "14400"}).start()
     yield srv
     srv.stop()
 

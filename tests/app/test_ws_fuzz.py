@@ -130,15 +130,26 @@ def test_arbitrary_messages_are_discarded(ws_server, tokens) -> None:
             # test asserts that nothing here changes the machine
             assume(kind != ("stop", "exact"))
             ws.send(msg)
-            s = json.loads(ws.recv(timeout=10))  # the stream goes on
             if kind:
                 sent[kind[1]] += 1
-            while s.get("type") in ANSWERS:
-                answers.append(s)  # to this or an earlier message: they answer as they go
-                s = json.loads(ws.recv(timeout=10))
-            assert s["mode"] == first["mode"] and s["target"] is None
-            assert not s["stop_latched"]
-            assert s["lease"] is None or s["lease"]["holder"] == "cli"
+            # every message that has come, read (states come at 50 Hz: a client that reads
+            # one per example falls behind, its queue fills, its keepalive pong is not read
+            # and the connection is closed 20 s later, as a 1000-example run found), and at
+            # least one state after this message: the stream goes on
+            states = 0
+            while True:
+                try:
+                    s = json.loads(ws.recv(timeout=0 if states else 10))
+                except TimeoutError:
+                    break
+                if s.get("type") in ANSWERS:
+                    answers.append(s)  # to this or an earlier message: they answer as they go
+                    continue
+                states += 1
+                assert s["mode"] == first["mode"] and s["target"] is None
+                assert not s["stop_latched"]
+                assert s["lease"] is None or s["lease"]["holder"] == "cli"
+            assert states >= 1
             hb = httpx.post(ws_server.url + "/api/v1/control/heartbeat", headers=h)
             if hb.status_code == 409:  # lapsed while hypothesis was generating: take it again
                 httpx.post(ws_server.url + "/api/v1/control/acquire", headers=h)
