@@ -315,9 +315,7 @@ DRIVE = {
 
 
 @pytest.mark.parametrize("name", sorted(DRIVE))
-def test_a_drive_fault_is_detected_braked_said_and_audited(
-    c: Client, name: str, suite_cfg
-) -> None:
+def test_a_drive_fault_is_detected_braked_said_and_audited(c: Client, name: str, suite_cfg) -> None:
     """Issue 8's catalogue through the console, for the drives' faults: injected in a
     move, detected within its bound (simulated time), the brakes on at standstill, an
     alarm in words naming the joint, a supervisor's audit row, and the joints' motion
