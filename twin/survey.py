@@ -202,9 +202,9 @@ def magnetic_loads(cfg: SuiteConfig, n: int = 200, seed: int = 11) -> dict:
         r = solve(cfg, d, nearest_direction=False)
         if r.success:
             poses.append(r.joints)
-    loads = np.array([np.abs(mg.joint_torques(cfg, q)).max(axis=0) for q in poses])
-    motors = np.array([np.abs(mg.motor_torques(cfg, mg.joint_torques(cfg, q))).max(axis=0)
-                       for q in poses])  # fmt: skip
+    torques = [mg.joint_torques(cfg, q) for q in poses]  # (2, 3) each, solved once
+    loads = np.array([np.abs(t).max(axis=0) for t in torques])
+    motors = np.array([np.abs(mg.motor_torques(cfg, t)).max(axis=0) for t in torques])
     # one planner period at full speed on every joint, random signs (20 ms x v_max)
     period = cfg.servo.planner_period_s
     step = np.array([cfg.manipulator.joints[j].limits.velocity_max for j in JOINTS]) * period

@@ -31,3 +31,11 @@ def test_fault_detected_and_stopped(name, suite_cfg):
     assert r.deviation_rad <= 0.05, r
     assert r.deviation_m <= 0.005, r
     assert r.speed_at_fault > 0.3  # the fault came in a real move, not at rest
+
+
+def test_the_consoles_drive_faults_are_the_catalogues():
+    """The fault-injection endpoint names the catalogue's cases itself (the web process
+    does not load the twin): the two lists stay the same."""
+    from app.routes.control import DRIVE_FAULTS
+
+    assert set(DRIVE_FAULTS) - {"clear"} == set(CASES)
