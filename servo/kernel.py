@@ -119,6 +119,14 @@ NCSTATE = 6
 ) = range(9)
 NLOG = 9
 
+# the stages of a tick (``stages`` of :func:`run`, OR-ed): the drives' encoders (the
+# plant), the servo, the drives' amplifiers and the mechanism (the plant).  They meet
+# only in ``enc_io`` (encoder readings, motor rad) and the drives' ``status`` (plant to
+# servo), and ``u_io`` (torque commands, N·m) and ``brake_io`` (servo to plant): the
+# Plant boundary of :mod:`servo.plant`.  ALL is the embedded twin, fused in one loop.
+STAGE_SENSE, STAGE_SERVO, STAGE_ACTUATE = 1, 2, 4
+STAGE_ALL = STAGE_SENSE | STAGE_SERVO | STAGE_ACTUATE
+
 # faults, fault[m, j, :]: code and value
 FAULT_NONE, FAULT_ENC_FREEZE, FAULT_ENC_JUMP, FAULT_ENC_NAN, FAULT_AMP_OFF, FAULT_AMP_SAT = range(6)
 
@@ -295,8 +303,13 @@ def run(
     noise_counts,
     seed,
     status,
+    stages,
+    enc_io,
+    u_io,
+    brake_io,
 ):
-    """Advance all manipulators by ``n_ticks`` servo periods.
+    """Advance all manipulators by ``n_ticks`` servo periods: the servo and the
+    embedded plant (``stages`` = STAGE_ALL), or one side of the Plant boundary.
 
     Parameters
     ----------
@@ -344,6 +357,18 @@ def run(
         Seed of the encoder noise (deterministic runs); < 0 leaves the generator as is.
     status : ndarray of int64, shape (n, 3)
         Drive status bits (ST_*), OR-ed in place.
+    stages : int
+        The stages to run (STAGE_*, OR-ed): STAGE_ALL for the twin; STAGE_SENSE or
+        STAGE_ACTUATE alone for the embedded plant behind the boundary, STAGE_SERVO alone
+        for the servo in front of it (one tick per call, :mod:`servo.plant`).  A stage
+        run alone logs its own channels only.
+    enc_io : ndarray, shape (n, 3)
+        Encoder readings, motor rad: written by SENSE, read by SERVO.
+    u_io : ndarray, shape (n, 3)
+        Motor torque commands, N·m: written by SERVO, read by ACTUATE.
+    brake_io : ndarray of int64, shape (n,)
+        Brake requests (nonzero: torque off, holding brakes on): written by SERVO (its
+        BRAKE mode), read by ACTUATE.
 
     Returns
     -------
@@ -360,7 +385,6 @@ def run(
     u3 = np.empty(3)
     qm = np.empty(3)
     ang = np.empty(3)
-    enc = np.empty(3)
     v3 = np.empty(3)
     ext = np.empty(3)
     ext_est = np.empty(3)
@@ -384,9 +408,12 @@ def run(
     qd_start = np.empty((n, 3))
     cv = np.empty(3)
     n_logged = 0
+    sensing = (stages & STAGE_SENSE) != 0
+    serving = (stages & STAGE_SERVO) != 0
+    actuating = (stages & STAGE_ACTUATE) != 0
     for k in range(n_ticks):
-        # ---- 1-2: encoders and stiff joint estimates --------------------------------
-        for m in range(n):
+        # ---- 1: the drives' encoders (plant) ----------------------------------------------
+        for m in range(n if sensing else 0):
             p = mech[m]
             motor_angles(q[m], p, ang)
             for j in range(3):
@@ -409,19 +436,20 @@ def run(
                     if math.isfinite(last) and abs(e - last) > motor[m, j, M_JUMP]:
                         status[m, j] |= ST_ENC_JUMP
                     enc_hold[m, j] = e
-                enc[j] = e
+                enc_io[m, j] = e
+        # ---- 2: stiff joint estimates (servo) ---------------------------------------------
+        for m in range(n if serving else 0):
+            for j in range(3):
                 if status[m, j] & ST_DRIVE_TRIP:
                     # the drives share one safety chain: every axis brakes
                     for mm in range(n):
                         mode[mm] = BRAKE
-            joints_from_motors(enc, p, qm)
+            joints_from_motors(enc_io[m], mech[m], qm)
             for j in range(3):
                 qm_all[m, j] = qm[j]
                 q_meas_all[3 * m + j] = qm[j]
-                q_all[3 * m + j] = q[m, j]
-                qd_start[m, j] = qd[m, j]
-        # ---- 3-4: controllers and amplifiers ------------------------------------------
-        for m in range(n):
+        # ---- 3: controllers (servo) -----------------------------------------------------------
+        for m in range(n if serving else 0):
             p = mech[m]
             md = mode[m]
             for j in range(3):
@@ -508,6 +536,17 @@ def run(
                     # torque, by the controller's table, is u
                     u_amp = amp_inverse(abs(u), motor[m], j, M_CTAB_R)
                     u = u_amp if u >= 0.0 else -u_amp
+                u_io[m, j] = u
+            brake_io[m] = 1 if md == BRAKE else 0
+        # ---- 4: amplifiers (plant) ------------------------------------------------------------
+        # an amplifier off opens the shared safety chain: no drive delivers torque, every
+        # axis brakes (the servo brakes too at its next tick, from the drive's status)
+        chain = False
+        for m in range(n if actuating else 0):
+            for j in range(3):
+                q_all[3 * m + j] = q[m, j]
+                qd_start[m, j] = qd[m, j]
+                u = u_io[m, j]
                 peak = motor[m, j, M_PEAK]
                 code = int(fault[m, j, 0])
                 if code == FAULT_AMP_SAT:
@@ -522,19 +561,18 @@ def run(
                     u = -peak
                     status[m, j] |= ST_AMP_SATURATED
                 tau_cmd[m, j] = u
-                d = u * _table(abs(u), motor[m], j, M_TAB_R)
                 if code == FAULT_AMP_OFF:
                     status[m, j] |= ST_AMP_FAULT
-                    for mm in range(n):
-                        mode[mm] = BRAKE
-                    d = 0.0
-                elif md == BRAKE:
-                    d = 0.0
-                tau_del[m, j] = d
-        # ---- 5: plants ------------------------------------------------------------------
-        for m in range(n):
+                    chain = True
+        for m in range(n if actuating else 0):
+            for j in range(3):
+                u = tau_cmd[m, j]
+                d = u * _table(abs(u), motor[m], j, M_TAB_R)
+                tau_del[m, j] = 0.0 if chain or brake_io[m] != 0 else d
+        # ---- 5: the mechanism (plant) ---------------------------------------------------------
+        for m in range(n if actuating else 0):
             p = mech[m]
-            braking = mode[m] == BRAKE
+            braking = chain or brake_io[m] != 0
             # the magnetic (and piston) forces at the tick's joints, held over its sub-steps
             _external(m, m, q_all, tm0, q_lin, jac, n, piston_phi, piston_tau, piston_n, ext)
             for _ in range(substeps):
@@ -662,16 +700,19 @@ def run(
             for m in range(n):
                 for j in range(3):
                     lg = log[n_logged, m, j]
-                    lg[L_REF] = ref[k, m, j, 0]
-                    lg[L_VEL_REF] = ref[k, m, j, 1]
-                    lg[L_POS_MOTOR] = qm_all[m, j]
-                    # the load at the instant the encoders were read
-                    lg[L_POS_LOAD] = q_all[3 * m + j]
-                    lg[L_VEL_LOAD] = qd_start[m, j]
-                    lg[L_TAU_CMD] = tau_cmd[m, j]
-                    lg[L_TAU_MOTOR] = tau_del[m, j]
-                    lg[L_FRICTION] = ffric[m, j]
-                    lg[L_STATUS] = status[m, j]
+                    if serving:
+                        lg[L_REF] = ref[k, m, j, 0]
+                        lg[L_VEL_REF] = ref[k, m, j, 1]
+                        lg[L_POS_MOTOR] = qm_all[m, j]
+                    if actuating:
+                        # the load at the instant the encoders were read (the mechanism
+                        # does not move between sensing and actuation)
+                        lg[L_POS_LOAD] = q_all[3 * m + j]
+                        lg[L_VEL_LOAD] = qd_start[m, j]
+                        lg[L_TAU_CMD] = tau_cmd[m, j]
+                        lg[L_TAU_MOTOR] = tau_del[m, j]
+                        lg[L_FRICTION] = ffric[m, j]
+                        lg[L_STATUS] = status[m, j]
             n_logged += 1
     return n_logged
 

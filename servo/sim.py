@@ -32,6 +32,7 @@ from servo.dynamics import (
     pack_mechanism,
 )
 from servo.linear import discretize
+from servo.plant import Plant, check_plant
 
 JOINTS = ("zeta", "theta", "phi")
 MODES = {"ctc": K.CTC, "pid": K.PID, "torque": K.TORQUE, "brake": K.BRAKE}
@@ -223,6 +224,13 @@ class Simulator:
         self.tau_prev = np.zeros((n, 3))
         self.cstate = np.zeros((n, 3, K.NCSTATE))
         self.enc_hold = np.zeros((n, 3))
+        # the exchanges across the Plant boundary (servo.plant), also the fused loop's
+        self.enc_io = np.zeros((n, 3))
+        self.u_io = np.zeros((n, 3))
+        self.brake_io = np.zeros(n, dtype=np.int64)
+        #: the plant driven through the boundary; None: the embedded plant, fused
+        self.plant: Plant | None = None
+        self._spare_log = np.zeros((1, n, 3, K.NLOG))
         self._seeded = False
         j0 = (
             np.zeros((n, 3))
@@ -377,24 +385,21 @@ class Simulator:
             self.locked[manipulator, c] = 0
 
     # ---- running -------------------------------------------------------------------------
-    def run(self, ref: np.ndarray, log_every: int = 1) -> SimLog:
-        """Advance by ``ref.shape[0]`` servo ticks following ``ref`` (n_ticks, n, 3, 3)."""
-        ref = np.ascontiguousarray(ref, dtype=float)
-        if ref.ndim != 4 or ref.shape[1:] != (self.n, 3, 3):
-            raise ValueError(f"ref must have shape (n_ticks, {self.n}, 3, 3); got {ref.shape}")
-        n_ticks = ref.shape[0]
-        n_log = n_ticks // log_every if log_every > 0 else 0
-        raw = np.zeros((n_log, self.n, 3, K.NLOG))
-        seed = -1 if self._seeded else int(self.seed)
-        self._seeded = True
-        t0 = self.time_s
+    def attach(self, plant: Plant | None) -> None:
+        """Drive ``plant`` through the Plant boundary (:mod:`servo.plant`) from the next
+        :meth:`run` on, the same compiled servo tick by tick; None: the embedded plant,
+        fused with the servo in one loop (the default).  A plant of another manipulator
+        count or servo period is refused (ValueError)."""
+        self.plant = None if plant is None else check_plant(plant, self.n, self.period_s)
+
+    def _kernel(self, n_ticks: int, ref, log, log_every: int, seed: int, stages: int) -> None:
         K.run(
             n_ticks,
             self.period_s,
             int(self.timing.substeps),
             self.modes,
             ref,
-            raw,
+            log,
             log_every,
             self.q,
             self.qd,
@@ -418,9 +423,40 @@ class Simulator:
             self.noise_counts,
             seed,
             self.status,
+            stages,
+            self.enc_io,
+            self.u_io,
+            self.brake_io,
         )
+
+    def run(self, ref: np.ndarray, log_every: int = 1) -> SimLog:
+        """Advance by ``ref.shape[0]`` servo ticks following ``ref`` (n_ticks, n, 3, 3)."""
+        ref = np.ascontiguousarray(ref, dtype=float)
+        if ref.ndim != 4 or ref.shape[1:] != (self.n, 3, 3):
+            raise ValueError(f"ref must have shape (n_ticks, {self.n}, 3, 3); got {ref.shape}")
+        n_ticks = ref.shape[0]
+        n_log = n_ticks // log_every if log_every > 0 else 0
+        raw = np.zeros((n_log, self.n, 3, K.NLOG))
+        t0 = self.time_s
+        if self.plant is None:
+            seed = -1 if self._seeded else int(self.seed)
+            self._seeded = True
+            self._kernel(n_ticks, ref, raw, log_every, seed, K.STAGE_ALL)
+        else:
+            self._run_through(self.plant, ref, raw, log_every)
         self.time_s = t0 + n_ticks * self.period_s
         return SimLog.from_raw(t0, self.period_s * log_every, raw)
+
+    def _run_through(self, plant: Plant, ref: np.ndarray, raw: np.ndarray, log_every: int) -> None:
+        """The servo's stages alone, one tick per call, between the plant's two exchanges."""
+        for k in range(ref.shape[0]):
+            i = (k + 1) // log_every - 1 if log_every > 0 and (k + 1) % log_every == 0 else -1
+            row = raw[i] if 0 <= i < raw.shape[0] else None
+            plant.sense(self.enc_io, self.status, row)
+            log = self._spare_log if row is None else row[None]
+            self._kernel(1, ref[k : k + 1], log, 0 if row is None else 1, -1, K.STAGE_SERVO)
+            plant.actuate(self.u_io, self.brake_io, row)
+        plant.joint_state(self.q, self.qd)
 
     def hold_reference(self, n_ticks: int) -> np.ndarray:
         """A reference that holds the current joint positions for ``n_ticks``."""

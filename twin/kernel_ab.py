@@ -40,6 +40,18 @@ def load_other(path: Path) -> ModuleType:
     mod = importlib.util.module_from_spec(spec)
     sys.modules["kernel_other"] = mod
     spec.loader.exec_module(mod)
+    if not hasattr(mod, "STAGE_ALL"):
+        # a kernel from before the Plant boundary: no stages, no exchange arrays
+        fused = mod.run
+
+        def run(*args):
+            return fused(*args[:-4])
+
+        shim = ModuleType("kernel_other_shim")
+        shim.__dict__.update(mod.__dict__)
+        shim.run = run  # type: ignore[attr-defined]
+        shim.STAGE_ALL = 7  # type: ignore[attr-defined]
+        return shim
     return mod
 
 
