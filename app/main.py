@@ -104,6 +104,7 @@ def worker_config(settings: Settings) -> WorkerConfig:
         lag_fault_s=settings.lag_fault_s,
         jog_max_age_s=settings.jog_max_age_s,
         recording_reserve_bytes=settings.recording_reserve_bytes,
+        plant=settings.plant,
     )
 
 

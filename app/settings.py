@@ -110,6 +110,14 @@ class Settings(BaseSettings):
     )
     cookie_secure: bool = Field(default=False, description="mark cookies Secure (behind TLS)")
     twin: str = Field(default="twin.live:LiveTwin", description="module:Class the worker drives")
+    plant: str = Field(
+        default="embedded",
+        pattern=r"^(embedded|boundary|[A-Za-z_][\w.]*:[A-Za-z_]\w*)$",
+        description="the plant the live servo drives (servo.plant): embedded (the twin, "
+        "servo and plant fused), boundary (the twin's plant through the Plant boundary, "
+        "tick by tick, as a real drive's adapter is driven), or module:factory "
+        "(factory(simulator) -> servo.plant.Plant)",
+    )
     state_rate_hz: float = Field(default=50.0, ge=30.0, le=200.0, description="telemetry rate, Hz")
     persist_period_s: float = Field(
         default=0.5, gt=0, description="last-pose persistence period, s"

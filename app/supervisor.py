@@ -1100,6 +1100,8 @@ class Supervisor:
             "lag_histogram": list(self.lag_histogram),
             "scheduling": self.scheduling,
             "injected_stall": self.injected_stall,
+            # the plant the servo drives (servo.plant; MNS_PLANT)
+            "plant": str(getattr(self.twin, "plant", "embedded")),
         }
         s["recording"] = getattr(self.recorder, "current_id", None)
         s["live_loop"] = {"alive": True, "crash": self.crash_words or None, "pid": os.getpid()}

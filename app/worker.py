@@ -103,6 +103,8 @@ class WorkerConfig:
     lag_fault_s: float | None = None
     jog_max_age_s: float | None = None
     recording_reserve_bytes: int = 1 << 30
+    #: the plant the servo drives (servo.plant.plant_for); only a LiveTwin takes another
+    plant: str = "embedded"
     #: set on a worker started after its predecessor died: what happened, in words
     crash: str | None = None
 
@@ -337,7 +339,9 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
     cfg = load_suite(wc.config_path)
     cls, unreachable = load_twin_class(wc.twin)
     restored = read_pose(wc.pose_path)
-    twin = cls(cfg, joints=restored["joints"] if restored else None)
+    joints = restored["joints"] if restored else None
+    twin = cls(cfg, joints=joints) if wc.plant == "embedded" else cls(cfg, joints, plant=wc.plant)
+    log.info("live loop plant: %s", wc.plant)
     db = Database(wc.db_path)
     # the disk is written off the loop's thread (the pose with fsync, the recording, the
     # supervisor's audit rows): a slow disk must not make the live loop lag; one writer

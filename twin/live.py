@@ -25,6 +25,7 @@ from numba import njit
 from servo import kernel as K
 from servo.config import ZetaPhiBound
 from servo.id_experiments import LIVE_LOAD_DEGREE
+from servo.plant import EMBEDDED, plant_for
 from servo.pvt import ZetaPhiConstraint, hermite_kernel
 from servo.sim import Simulator, simulator_for
 from twin.config import MANIPULATORS, SuiteConfig
@@ -917,14 +918,22 @@ class LiveTwin:
     cfg : SuiteConfig
     joints : dict or ndarray (2, 3), optional
         Initial joints (the last recorded pose after a restart); home by default.
+    plant : str
+        The plant the servo drives (:func:`servo.plant.plant_for`): ``embedded`` (the
+        twin, servo and plant fused: the default), ``boundary`` (the twin's plant through
+        the Plant boundary), or ``module:factory``.
     """
 
-    def __init__(self, cfg: SuiteConfig, joints: dict | np.ndarray | None = None) -> None:
+    def __init__(
+        self, cfg: SuiteConfig, joints: dict | np.ndarray | None = None, plant: str = EMBEDDED
+    ) -> None:
         self.cfg = cfg
         q0 = np.zeros((2, 3)) if joints is None else as_joints(joints)
         if not np.all(np.isfinite(q0)):
             raise ValueError("initial joints must be finite")
         self.sim: Simulator = simulator_for(cfg, mode="ctc", joints=q0)
+        self.plant = plant
+        self.sim.attach(plant_for(plant, self.sim))
         #: plans field rotations; holds no running state (safe off the loop)
         self.planner = FieldPlanner(cfg)
         self.period_s = cfg.servo.period_s

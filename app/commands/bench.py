@@ -4,6 +4,8 @@ Sections (``--only`` picks some):
 
 - ``twin``: the dual-manipulator twin (full plants, friction, magnetics, both servos at
   2 kHz) as a real-time factor on one core, against a hand-written ``solve_ivp`` loop;
+  with the kernel alone, the live twin's loop, and the servo through the Plant boundary
+  (servo.plant, tick by tick from Python: a drive adapter's path);
 - ``ik``: warm and cold inverse solves against scipy.optimize + magpylib objects;
 - ``plan``: field plans (the live benchmark's targets) alone, from rest and while
   moving: what the console's planning thread needs before a move can start;
@@ -130,7 +132,8 @@ def _human(out: dict) -> str:
 
         lines.append(
             f"twin: {rtf('twin')} real time (kernel alone {rtf('kernel_only')}, "
-            f"the live twin's loop {rtf('live_twin')}; medians of "
+            f"the live twin's loop {rtf('live_twin')}, through the Plant boundary "
+            f"{rtf('through_boundary')}; medians of "
             f"{len(t['twin']['real_time_factors'])} runs, their range); "
             f"solve_ivp peer {t['peer_solve_ivp']['real_time_factor']:.3f}x; "
             f"ratio {t['ratio_twin_to_peer']:.0f}"

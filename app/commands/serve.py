@@ -56,6 +56,25 @@ def _can_listen(host: str, port: int) -> None:
             raise ConfigError(f"cannot listen on {host} port {port}: {exc.strerror}") from exc
 
 
+def _check_plant(spec: str) -> None:
+    """A ``module:factory`` plant (MNS_PLANT) whose factory cannot be found: one line,
+    exit 2, before the worker starts (the factory itself runs in the worker only: it may
+    open a connection to the drives)."""
+    import importlib
+
+    from servo.plant import BOUNDARY, EMBEDDED
+
+    if spec in (EMBEDDED, BOUNDARY):
+        return
+    mod_name, _, attr = spec.partition(":")
+    try:
+        factory = getattr(importlib.import_module(mod_name), attr)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"MNS_PLANT {spec}: cannot be loaded ({exc})") from exc
+    if not callable(factory):
+        raise ConfigError(f"MNS_PLANT {spec}: not a factory (a callable of the simulator)")
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -80,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
     if not settings.config_path().is_file():
         raise ConfigError(f"--config {settings.config_path()}: no such file")
     load_suite(settings.config_path())  # exit 2 with the reason before anything starts
+    _check_plant(settings.plant)
     _can_listen(settings.host, settings.port)  # before demo users are made and shown
     if settings.scene and settings.scene_isolated and settings.scene_port:
         for other, name in ((settings.port, "the console's own port"),

@@ -52,6 +52,17 @@ def _serve(tmp_path: Path, *args: str, env: dict | None = None) -> subprocess.Co
         (["--port", "0"], None, "--port must be in 1..65535; got 0"),
         ([], {"MNS_HOST": "999.0.0.1"}, "MNS_HOST='999.0.0.1'"),
         ([], {"MNS_PORT": "70000"}, "MNS_PORT='70000'"),
+        ([], {"MNS_PLANT": "drives"}, "MNS_PLANT='drives'"),
+        (
+            [],
+            {"MNS_PLANT": "no_such_mod:connect"},
+            "MNS_PLANT no_such_mod:connect: cannot be loaded",
+        ),
+        (
+            [],
+            {"MNS_PLANT": "servo.plant:EMBEDDED"},
+            "MNS_PLANT servo.plant:EMBEDDED: not a factory",
+        ),
     ],
 )
 def test_serve_with_a_bad_address_exits_2_with_one_line(tmp_path, args, env, needle) -> None:

@@ -923,3 +923,33 @@ def test_an_infinite_torque_command_trips_instead_of_the_peak(suite_cfg):
     st = sim.take_status()
     assert st[0, 1] & K.ST_CMD_INVALID and not st[0, 1] & K.ST_AMP_SATURATED
     assert (sim.modes == K.BRAKE).all()
+
+
+def test_the_live_twin_through_the_plant_boundary_is_the_embedded_one(suite_cfg):
+    """MNS_PLANT=boundary: the live loop's servo drives the twin's plant tick by tick
+    through servo.plant's boundary; a move, a STOP and a new move give the embedded
+    (fused) twin's states and telemetry exactly."""
+    twins = [LiveTwin(suite_cfg), LiveTwin(suite_cfg, plant="boundary")]
+    assert twins[0].sim.plant is None and twins[1].sim.plant is not None
+    for t in twins:
+        t.advance(t.planner_ticks)
+        t.hold()
+        t.move_joints(np.array([[0.1, 1.0, 0.4], [0.1, -1.0, -0.4]]))
+        _seconds(t, 0.4)
+        t.stop()
+        _seconds(t, 0.5)
+        t.hold()
+        t.move_joints(np.array([[0.08, 0.5, 0.2], [0.08, -0.5, -0.2]]))
+        _seconds(t, 0.3)
+    a, b = twins
+    assert np.array_equal(a.sim.q, b.sim.q) and np.array_equal(a.sim.qd, b.sim.qd)
+    sa, sb = a.snapshot(), b.snapshot()
+    assert sa == sb
+    assert np.abs(a.sim.qd).max() > 0.1  # it was moving
+
+
+def test_an_unknown_plant_is_refused_with_its_name(suite_cfg):
+    with pytest.raises(ValueError, match="'module:factory'; got 'drives'"):
+        LiveTwin(suite_cfg, plant="drives")
+    with pytest.raises(ValueError, match="cannot be loaded"):
+        LiveTwin(suite_cfg, plant="no_such_module_x:connect")
