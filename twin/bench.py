@@ -144,6 +144,34 @@ def kernel_speed(cfg: SuiteConfig, seconds: float = 20.0) -> dict:
     return {"simulated_s": sim_s, "wall_s": wall, "real_time_factor": sim_s / wall}
 
 
+def boundary_speed(cfg: SuiteConfig, seconds: float = 2.0) -> dict:
+    """Real-time factor of the servo driving the twin's plant through the Plant boundary
+    (servo.plant.EmbeddedPlant, one exchange per tick from Python: the path of a real
+    drive's adapter, MNS_PLANT=boundary), on the kernel benchmark's motion; with the
+    largest difference from the fused kernel's final state (0: the same run)."""
+    from servo.plant import EmbeddedPlant  # noqa: PLC0415
+
+    q0 = reference(np.zeros(1))[0, :, :, 0]
+    fused = simulator_for(cfg, mode="ctc", joints=q0)
+    sim = simulator_for(cfg, mode="ctc", joints=q0)
+    sim.attach(EmbeddedPlant(sim))
+    refs = reference_blocks(cfg, seconds)
+    for r in refs:
+        fused.run(r, log_every=0)
+    t0 = time.perf_counter()
+    for r in refs:
+        sim.run(r, log_every=0)
+    wall = time.perf_counter() - t0
+    sim_s = sum(r.shape[0] for r in refs) * cfg.servo.period_s
+    return {
+        "simulated_s": sim_s,
+        "wall_s": wall,
+        "real_time_factor": sim_s / wall,
+        "tick_us": wall / sum(r.shape[0] for r in refs) * 1e6,
+        "difference_from_fused": float(np.abs(sim.q - fused.q).max()),
+    }
+
+
 def coupling_error(cfg: SuiteConfig, seconds: float = 10.0) -> dict:
     """Largest error of the magnetic torques the kernel used (the refreshed surrogate)
     against the full model (6 Gauss points), after every planner block of the benchmark's
@@ -299,18 +327,24 @@ def bench(
     and reported as the run of median factor with the range: one run of 20 simulated
     seconds is 0.1 s of wall time, which one hiccup of the machine can halve.  The
     peer, at about 0.3x, takes long enough to be timed once."""
-    runs: dict[str, list[dict]] = {"twin": [], "live_twin": [], "kernel_only": []}
+    runs: dict[str, list[dict]] = {
+        "twin": [], "live_twin": [], "kernel_only": [], "through_boundary": []
+    }  # fmt: skip
     for _ in range(max(1, int(repeats))):
         runs["twin"].append(twin_speed(cfg, seconds))
         runs["live_twin"].append(live_twin_speed(cfg, seconds))
         runs["kernel_only"].append(kernel_speed(cfg, seconds))
-    twin, live, kern = (median_run(runs[k]) for k in ("twin", "live_twin", "kernel_only"))
+        runs["through_boundary"].append(boundary_speed(cfg, min(seconds, 2.0)))
+    twin, live, kern, bnd = (
+        median_run(runs[k]) for k in ("twin", "live_twin", "kernel_only", "through_boundary")
+    )
     peer = peer_speed(cfg, peer_seconds)
     return {
         "twin": twin,
         "live_twin": live,
         "coupling_error": coupling_error(cfg),
         "kernel_only": kern,
+        "through_boundary": bnd,
         "peer_solve_ivp": peer,
         "ratio_twin_to_peer": twin["real_time_factor"] / peer["real_time_factor"],
     }
