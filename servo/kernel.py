@@ -440,6 +440,8 @@ def run(
         # ---- 2: stiff joint estimates (servo) ---------------------------------------------
         for m in range(n if serving else 0):
             for j in range(3):
+                if not math.isfinite(enc_io[m, j]):  # a frame no drive flagged: invalid
+                    status[m, j] |= ST_ENC_INVALID
                 if status[m, j] & ST_DRIVE_TRIP:
                     # the drives share one safety chain: every axis brakes
                     for mm in range(n):
@@ -449,6 +451,7 @@ def run(
                 qm_all[m, j] = qm[j]
                 q_meas_all[3 * m + j] = qm[j]
         # ---- 3: controllers (servo) -----------------------------------------------------------
+        corrupt = False
         for m in range(n if serving else 0):
             p = mech[m]
             md = mode[m]
@@ -536,24 +539,41 @@ def run(
                     # torque, by the controller's table, is u
                     u_amp = amp_inverse(abs(u), motor[m], j, M_CTAB_R)
                     u = u_amp if u >= 0.0 else -u_amp
+                if not math.isfinite(u):
+                    # a corrupt servo state (a NaN reading, a reference that is not a
+                    # number): nothing is sent, and every axis brakes, now
+                    u = 0.0
+                    status[m, j] |= ST_CMD_INVALID
+                    corrupt = True
                 u_io[m, j] = u
             brake_io[m] = 1 if md == BRAKE else 0
+        if corrupt:
+            for m in range(n):
+                mode[m] = BRAKE
+                brake_io[m] = 1
         # ---- 4: amplifiers (plant) ------------------------------------------------------------
-        # an amplifier off opens the shared safety chain: no drive delivers torque, every
-        # axis brakes (the servo brakes too at its next tick, from the drive's status)
+        # one safety chain: a tripped drive (an encoder fault, an amplifier off, a command
+        # that is not a number) and no drive delivers torque, every axis brakes (the
+        # servo brakes too, at once or at its next tick, from the drives' status)
         chain = False
         for m in range(n if actuating else 0):
             for j in range(3):
                 q_all[3 * m + j] = q[m, j]
                 qd_start[m, j] = qd[m, j]
+                if not math.isfinite(u_io[m, j]):  # NaN or +-inf: never sent on
+                    status[m, j] |= ST_CMD_INVALID
+                if int(fault[m, j, 0]) == FAULT_AMP_OFF:
+                    status[m, j] |= ST_AMP_FAULT
+                if status[m, j] & ST_DRIVE_TRIP:
+                    chain = True
+        for m in range(n if actuating else 0):
+            for j in range(3):
                 u = u_io[m, j]
                 peak = motor[m, j, M_PEAK]
-                code = int(fault[m, j, 0])
-                if code == FAULT_AMP_SAT:
+                if int(fault[m, j, 0]) == FAULT_AMP_SAT:
                     peak = min(peak, fault[m, j, 1])
-                if not math.isfinite(u):  # NaN or +-inf (not clipped to the peak)
+                if not math.isfinite(u) or chain:
                     u = 0.0
-                    status[m, j] |= ST_CMD_INVALID
                 elif u > peak:
                     u = peak
                     status[m, j] |= ST_AMP_SATURATED
@@ -561,14 +581,8 @@ def run(
                     u = -peak
                     status[m, j] |= ST_AMP_SATURATED
                 tau_cmd[m, j] = u
-                if code == FAULT_AMP_OFF:
-                    status[m, j] |= ST_AMP_FAULT
-                    chain = True
-        for m in range(n if actuating else 0):
-            for j in range(3):
-                u = tau_cmd[m, j]
                 d = u * _table(abs(u), motor[m], j, M_TAB_R)
-                tau_del[m, j] = 0.0 if chain or brake_io[m] != 0 else d
+                tau_del[m, j] = 0.0 if brake_io[m] != 0 else d
         # ---- 5: the mechanism (plant) ---------------------------------------------------------
         for m in range(n if actuating else 0):
             p = mech[m]
@@ -704,6 +718,7 @@ def run(
                         lg[L_REF] = ref[k, m, j, 0]
                         lg[L_VEL_REF] = ref[k, m, j, 1]
                         lg[L_POS_MOTOR] = qm_all[m, j]
+                        lg[L_TAU_CMD] = u_io[m, j]  # what was sent (the drive's, clipped, below)
                     if actuating:
                         # the load at the instant the encoders were read (the mechanism
                         # does not move between sensing and actuation)

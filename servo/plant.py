@@ -15,7 +15,7 @@ the embedded default: :meth:`servo.sim.Simulator.run` without a plant fuses serv
 plant in one compiled loop (the benchmark's speed); with a plant attached
 (:meth:`servo.sim.Simulator.attach`) it runs the same compiled servo, tick by tick,
 against that plant.  :class:`EmbeddedPlant` is the twin's own plant behind the boundary:
-a run through it is the fused run to the bit (``tests/servo/test_plant.py``), which is
+a run through it is the fused run to the bit (``tests/servo/test_plant_boundary.py``), which is
 what makes the boundary's servo the twin's servo.  A real drive's adapter implements
 :class:`Plant` the same way (its :meth:`~Plant.actuate` waits for the bus cycle).
 
@@ -42,9 +42,12 @@ class Plant(Protocol):
     """The drives and the mechanism of n manipulators, three joints each (zeta, theta,
     phi), as the servo sees them.
 
-    Log rows: ``log_row`` (n, 3, servo.kernel.NLOG) or None; a plant fills the channels
-    it knows (L_POS_LOAD, L_VEL_LOAD, L_TAU_CMD, L_TAU_MOTOR, L_FRICTION, L_STATUS) and
-    leaves NaN in those it cannot measure (a real machine has no load encoder).
+    Log rows: ``log_row`` (n, 3, servo.kernel.NLOG) or None.  The servo fills its own
+    channels (reference, joint estimate, L_TAU_CMD: the command it sent); a plant fills
+    what it knows: L_TAU_CMD (the command as its drives took it, clipped), L_TAU_MOTOR,
+    L_FRICTION, L_STATUS, and L_POS_LOAD, L_VEL_LOAD, which the live loop's supervision
+    reads (the limits, the standstill): a machine without load encoders gives the stiff
+    estimate from its motor encoders there.  Every value written must be finite.
     """
 
     n_manipulators: int
@@ -59,8 +62,11 @@ class Plant(Protocol):
         """Command the motor torques ``torque_Nm`` (n, 3), N·m, for one servo period;
         where ``brake`` (n,) is nonzero that manipulator's drives deliver no torque and
         hold their brakes.  A drive's own trip (an encoder or power-stage fault) brakes
-        every axis whatever the command (one safety chain).  Returns at the next
-        period's start."""
+        every axis whatever the command (one safety chain).  A command that is not a
+        finite number (the servo's state corrupt, e.g. from a NaN encoder reading) is
+        such a trip: no torque, brakes on, ST_CMD_INVALID reported, never sent on to
+        an amplifier.  Returns at the next period's start; should it raise instead, the
+        live loop faults (the drives' own bus watchdog must then stop them)."""
         ...
 
     def joint_state(self, q: np.ndarray, qd: np.ndarray) -> None:
@@ -150,7 +156,11 @@ def check_plant(plant: object, n: int, period_s: float) -> Plant:
         )
     if plant.n_manipulators != n:
         raise ValueError(f"the plant has {plant.n_manipulators} manipulators; the servo {n}")
-    if not np.isclose(plant.period_s, period_s, rtol=0.0, atol=1e-12):
+    try:
+        same = abs(float(plant.period_s) - period_s) <= 1e-12
+    except (TypeError, ValueError):
+        same = False
+    if not same:
         raise ValueError(f"the plant's period is {plant.period_s} s; the servo's {period_s} s")
     return plant
 
@@ -176,6 +186,10 @@ def plant_for(spec: str, sim: Simulator) -> Plant | None:
         )
     try:
         factory = getattr(importlib.import_module(mod_name), attr)
-    except (ImportError, AttributeError) as exc:
+    except Exception as exc:  # noqa: BLE001 - whatever its import raised, in one line
         raise ValueError(f"plant {spec!r} cannot be loaded: {exc}") from exc
-    return check_plant(factory(sim), sim.n, sim.period_s)
+    try:
+        plant = factory(sim)
+    except Exception as exc:  # noqa: BLE001 - a drive that does not answer, say
+        raise ValueError(f"plant {spec!r}: its factory failed: {exc}") from exc
+    return check_plant(plant, sim.n, sim.period_s)

@@ -443,20 +443,36 @@ class Simulator:
             self._seeded = True
             self._kernel(n_ticks, ref, raw, log_every, seed, K.STAGE_ALL)
         else:
-            self._run_through(self.plant, ref, raw, log_every)
+            self._run_through(self.plant, ref, raw, log_every, t0)
         self.time_s = t0 + n_ticks * self.period_s
         return SimLog.from_raw(t0, self.period_s * log_every, raw)
 
-    def _run_through(self, plant: Plant, ref: np.ndarray, raw: np.ndarray, log_every: int) -> None:
-        """The servo's stages alone, one tick per call, between the plant's two exchanges."""
-        for k in range(ref.shape[0]):
-            i = (k + 1) // log_every - 1 if log_every > 0 and (k + 1) % log_every == 0 else -1
-            row = raw[i] if 0 <= i < raw.shape[0] else None
-            plant.sense(self.enc_io, self.status, row)
-            log = self._spare_log if row is None else row[None]
-            self._kernel(1, ref[k : k + 1], log, 0 if row is None else 1, -1, K.STAGE_SERVO)
-            plant.actuate(self.u_io, self.brake_io, row)
-        plant.joint_state(self.q, self.qd)
+    def _run_through(
+        self, plant: Plant, ref: np.ndarray, raw: np.ndarray, log_every: int, t0: float
+    ) -> None:
+        """The servo's stages alone, one tick per call, between the plant's two exchanges.
+        A plant that raises is sent torque off and brakes on (if it still listens), the
+        clock stands at the ticks it did, and the exception goes on to the caller."""
+        k = 0
+        try:
+            for k in range(ref.shape[0]):
+                i = (k + 1) // log_every - 1 if log_every > 0 and (k + 1) % log_every == 0 else -1
+                row = raw[i] if 0 <= i < raw.shape[0] else None
+                plant.sense(self.enc_io, self.status, row)
+                log = self._spare_log if row is None else row[None]
+                self._kernel(1, ref[k : k + 1], log, 0 if row is None else 1, -1, K.STAGE_SERVO)
+                plant.actuate(self.u_io, self.brake_io, row)
+            plant.joint_state(self.q, self.qd)
+        except BaseException:
+            self.time_s = t0 + k * self.period_s
+            self.modes[:] = K.BRAKE
+            self.brake_io[:] = 1
+            self.u_io[:] = 0.0
+            try:
+                plant.actuate(self.u_io, self.brake_io, None)
+            except Exception:  # noqa: BLE001, S110 - the first exception is the one to report
+                pass
+            raise
 
     def hold_reference(self, n_ticks: int) -> np.ndarray:
         """A reference that holds the current joint positions for ``n_ticks``."""

@@ -9,7 +9,9 @@ numpy) is driven by the same servo to the tracking spec.
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -77,15 +79,25 @@ def test_drive_faults_through_the_boundary_are_the_fused_runs(suite_cfg, code, v
     q0 = bench.reference(np.zeros(1))[0, :, :, 0]
     a, b = _pair(suite_cfg, "ctc", joints=q0)
     refs = bench.reference_blocks(suite_cfg, 0.3)
+    logs = []
     for k, r in enumerate(refs):
         if k == 3:
             for s in (a, b):
                 s.set_fault(1, 2, code, value)
-        assert np.array_equal(a.run(r).raw, b.run(r).raw, equal_nan=True)
+        la, lb = a.run(r), b.run(r)
+        assert np.array_equal(la.raw, lb.raw, equal_nan=True)
+        logs.append(la.raw)
     _same(a, b)
     tripped = code != K.FAULT_AMP_SAT
     assert (a.modes == K.BRAKE).all() == tripped
     assert bool(a.status[1, 2] & K.ST_DRIVE_TRIP) == tripped
+    if tripped:  # one safety chain: from the tick of the trip on, no axis has torque
+        raw = np.concatenate(logs)
+        status = raw[:, :, :, K.L_STATUS].astype(np.int64)
+        first = int(np.argmax((status & K.ST_DRIVE_TRIP).any(axis=(1, 2))))
+        assert first > 0
+        assert (raw[first:, :, :, K.L_TAU_MOTOR] == 0.0).all()
+        assert (raw[: first - 1, :, :, K.L_TAU_MOTOR] != 0.0).any()
 
 
 class RigidPlant:
@@ -186,6 +198,64 @@ def test_a_trip_reported_by_another_plant_brakes_every_axis(suite_cfg):
     assert (log.torque_motor_Nm == 0.0).all()
 
 
+class FailingPlant(RigidPlant):
+    """A rigid plant whose link breaks after ``ticks`` exchanges, or whose phi encoder of
+    the right manipulator reads NaN with no status bit from then on."""
+
+    def __init__(self, sim, ticks: int, how: str) -> None:
+        super().__init__(sim, np.zeros((sim.n, 3)))
+        self.left, self.how = ticks, how
+        self.commands: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def sense(self, enc, status, log_row) -> None:
+        super().sense(enc, status, log_row)
+        self.left -= 1
+        if self.left < 0 and self.how == "raise":
+            raise ConnectionError("the drives stopped answering")
+        if self.left < 0 and self.how == "nan":
+            enc[1, 2] = math.nan
+
+    def actuate(self, torque_Nm, brake, log_row) -> None:
+        self.commands.append((np.array(torque_Nm), np.array(brake)))
+        super().actuate(torque_Nm, brake, log_row)
+
+
+def test_a_plant_that_raises_is_sent_brakes_and_the_clock_stands_where_it_was(suite_cfg):
+    sim = simulator_for(suite_cfg, mode="ctc")
+    plant = FailingPlant(sim, 25, "raise")
+    sim.attach(plant)
+    with pytest.raises(ConnectionError, match="stopped answering"):
+        sim.run(sim.hold_reference(40))
+    assert sim.time_s == pytest.approx(25 * sim.period_s)
+    torque, brake = plant.commands[-1]
+    assert len(plant.commands) == 26 and (brake == 1).all() and (torque == 0.0).all()
+    assert (sim.modes == K.BRAKE).all()
+
+
+def test_a_nan_reading_no_drive_flagged_brakes_and_no_nan_is_sent(suite_cfg):
+    """The servo never sends a command that is not a number to a plant: a NaN encoder
+    reading is an invalid frame (every axis brakes); a NaN reference is a corrupt servo
+    state (the same)."""
+    sim = simulator_for(suite_cfg, mode="ctc")
+    plant = FailingPlant(sim, 10, "nan")
+    sim.attach(plant)
+    sim.run(sim.hold_reference(20))
+    assert all(np.isfinite(t).all() for t, _ in plant.commands)
+    assert (plant.commands[-1][1] == 1).all() and (sim.modes == K.BRAKE).all()
+    assert sim.status[1, 2] & K.ST_ENC_INVALID
+    # a reference that is not a number
+    sim = simulator_for(suite_cfg, mode="ctc")
+    plant = FailingPlant(sim, 10**6, "none")
+    sim.attach(plant)
+    ref = sim.hold_reference(20)
+    ref[10:, 0, 1, 2] = math.nan
+    log = sim.run(ref)
+    assert all(np.isfinite(t).all() for t, _ in plant.commands)
+    assert (plant.commands[10][1] == 1).all() and not plant.commands[9][1].any()
+    assert sim.status[0, 1] & K.ST_CMD_INVALID and (sim.modes == K.BRAKE).all()
+    assert (log.torque_motor_Nm[10:] == 0.0).all()
+
+
 def test_a_plant_of_another_shape_is_refused(suite_cfg, fixture_cfg):
     sim = simulator_for(suite_cfg, mode="ctc")
     with pytest.raises(ValueError, match="sense, actuate, joint_state"):
@@ -199,3 +269,16 @@ def test_a_plant_of_another_shape_is_refused(suite_cfg, fixture_cfg):
     assert sim.plant is None
     sim.attach(None)
     assert sim.plant is None
+
+
+def test_the_fused_loop_is_the_one_from_before_the_boundary(suite_cfg):
+    """The fused loop's state after 1 s of the benchmark's motion, against the values the
+    loop of commit 994194d (one monolithic tick, before the stages) gave: the same to
+    the bit here; 1e-8 allows a CPU whose compiled code fuses other products (FMA)."""
+    gold = json.loads((Path(__file__).parent / "data" / "fused_golden.json").read_text())
+    sim = simulator_for(suite_cfg, mode="ctc", joints=bench.reference(np.zeros(1))[0, :, :, 0])
+    for r in bench.reference_blocks(suite_cfg, 1.0):
+        log = sim.run(r)
+    for name, got in (("q", sim.q), ("qd", sim.qd), ("z", sim.z)):
+        np.testing.assert_allclose(got, gold[name], rtol=0, atol=1e-8, err_msg=name)
+    np.testing.assert_allclose(log.torque_motor_Nm[-1], gold["torque_motor_Nm"], rtol=0, atol=1e-6)
