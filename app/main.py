@@ -172,6 +172,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="1.0",
         description="Console and scripting API of the live digital twin. SI units throughout.",
         lifespan=lifespan,
+        # served by app/routes/pages.py behind a login (every endpoint but /health and
+        # /auth/token needs one), the reference page without a CDN's scripts
+        openapi_url=None,
+        docs_url=None,
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.worker = None

@@ -424,6 +424,8 @@ def worker_main(conn: Connection, wc: WorkerConfig) -> None:
                 res = hit(str(drive))
             except KeyError as exc:
                 raise Refused(422, "invalid", f"unknown drive fault {drive!r}") from exc
+            except ValueError as exc:
+                raise Refused(422, "unsupported", str(exc)) from exc
             log.warning("fault injection: drive fault %s", drive)
             return {"fault": fault, **res}
         if fault == "audit_write_failure":

@@ -25,7 +25,7 @@ from numba import njit
 from servo import kernel as K
 from servo.config import ZetaPhiBound
 from servo.id_experiments import LIVE_LOAD_DEGREE
-from servo.plant import EMBEDDED, plant_for
+from servo.plant import EMBEDDED, EmbeddedPlant, plant_for
 from servo.pvt import ZetaPhiConstraint, hermite_kernel
 from servo.sim import Simulator, simulator_for
 from twin.config import MANIPULATORS, SuiteConfig
@@ -1581,8 +1581,12 @@ class LiveTwin:
         of the twin-level catalogue (:data:`twin.faults.CASES`: an encoder that freezes,
         jumps or gives a non-finite value, an amplifier that saturates or drops its
         torque), which the loop then detects as it would a real one; ``"clear"`` takes
-        them all away.  ``KeyError`` for another name."""
+        them all away.  ``KeyError`` for another name; ValueError when the servo drives
+        a plant other than the twin's (its drives' faults are their own)."""
         from twin.faults import CASES  # noqa: PLC0415 - the catalogue imports this module
+
+        if self.sim.plant is not None and not isinstance(self.sim.plant, EmbeddedPlant):
+            raise ValueError(f"the servo drives the plant {self.plant}: no twin drive to fault")
 
         if name == "clear":  # the drives repaired (a test's next case)
             self.sim.fault[:] = 0.0

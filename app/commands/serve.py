@@ -56,20 +56,25 @@ def _can_listen(host: str, port: int) -> None:
             raise ConfigError(f"cannot listen on {host} port {port}: {exc.strerror}") from exc
 
 
-def _check_plant(spec: str) -> None:
+def _check_plant(spec: str, twin: str) -> None:
     """A ``module:factory`` plant (MNS_PLANT) whose factory cannot be found: one line,
     exit 2, before the worker starts (the factory itself runs in the worker only: it may
     open a connection to the drives)."""
     import importlib
 
+    from app.settings import Settings
     from servo.plant import BOUNDARY, EMBEDDED
 
-    if spec in (EMBEDDED, BOUNDARY):
+    if spec == EMBEDDED:
+        return
+    if twin != Settings.model_fields["twin"].default:
+        raise ConfigError(f"MNS_PLANT {spec}: the live twin's (MNS_TWIN twin.live:LiveTwin) only")
+    if spec == BOUNDARY:
         return
     mod_name, _, attr = spec.partition(":")
     try:
         factory = getattr(importlib.import_module(mod_name), attr)
-    except (ImportError, AttributeError) as exc:
+    except Exception as exc:  # noqa: BLE001 - whatever its import raised, in one line
         raise ConfigError(f"MNS_PLANT {spec}: cannot be loaded ({exc})") from exc
     if not callable(factory):
         raise ConfigError(f"MNS_PLANT {spec}: not a factory (a callable of the simulator)")
@@ -99,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     if not settings.config_path().is_file():
         raise ConfigError(f"--config {settings.config_path()}: no such file")
     load_suite(settings.config_path())  # exit 2 with the reason before anything starts
-    _check_plant(settings.plant)
+    _check_plant(settings.plant, settings.twin)
     _can_listen(settings.host, settings.port)  # before demo users are made and shown
     if settings.scene and settings.scene_isolated and settings.scene_port:
         for other, name in ((settings.port, "the console's own port"),

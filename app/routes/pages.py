@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request
-from fastapi.responses import FileResponse, RedirectResponse, Response
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 
 from app.deps import CurrentUser
 from app.scene_origin import scene_port_for, scene_source
@@ -73,6 +73,19 @@ async def console_alias() -> RedirectResponse:
 @router.get("/jog", include_in_schema=False)
 async def jog_page(request: Request) -> Response:
     return _page("jog.html", request)
+
+
+@router.get("/openapi.json", include_in_schema=False)
+async def openapi_document(request: Request, user: CurrentUser) -> JSONResponse:
+    """The OpenAPI document (CONTRACT.md), for any login (bearer or session cookie)."""
+    return JSONResponse(request.app.openapi(), headers={"cache-control": "no-cache"})
+
+
+@router.get("/docs", include_in_schema=False)
+async def docs_page(request: Request) -> Response:
+    """The API reference: /openapi.json rendered by static/js/docs.js (a page, like the
+    others: it holds no data and sends a visitor without a login to /login)."""
+    return _page("docs.html", request)
 
 
 @router.get("/login", include_in_schema=False)

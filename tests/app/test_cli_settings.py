@@ -63,6 +63,11 @@ def _serve(tmp_path: Path, *args: str, env: dict | None = None) -> subprocess.Co
             {"MNS_PLANT": "servo.plant:EMBEDDED"},
             "MNS_PLANT servo.plant:EMBEDDED: not a factory",
         ),
+        (
+            [],
+            {"MNS_PLANT": "boundary", "MNS_TWIN": "fake_twin:FakeTwin"},
+            "MNS_PLANT boundary: the live twin's (MNS_TWIN twin.live:LiveTwin) only",
+        ),
     ],
 )
 def test_serve_with_a_bad_address_exits_2_with_one_line(tmp_path, args, env, needle) -> None:

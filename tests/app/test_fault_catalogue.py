@@ -853,5 +853,5 @@ def test_fault_injection_is_off_by_default(server_factory) -> None:
     assert rows[0]["action"] == "POST /control/fault-injection" and rows[0]["status"] == 403
     assert (
         "/api/v1/control/fault-injection"
-        not in httpx.get(srv.url + "/openapi.json").json()["paths"]
+        not in httpx.get(srv.url + "/openapi.json", headers=ha).json()["paths"]
     )

@@ -181,7 +181,7 @@ def test_identify_with_the_default_body_runs_on_the_fixture(live_api):
 def test_the_live_loop_through_the_plant_boundary_meets_the_step_spec(tmp_path):
     """MNS_PLANT=boundary: the worker's servo drives the twin's plant through servo.plant's
     boundary, tick by tick from Python, at real time; the paper's step spec holds and
-    the loop keeps up (no lag past its warning bound)."""
+    the loop keeps up (no lag fault; the bound is this shared test machine's, 5 s)."""
     settings = make_settings(tmp_path / "data", twin=REAL, plant="boundary")
     with running_app(settings) as api:
         assert api.state()["loop"]["plant"] == "boundary"

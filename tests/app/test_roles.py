@@ -60,3 +60,31 @@ def test_refusals_are_in_the_audit(shared_api: Api) -> None:
     row = shared_api.audit(who="obs", action="/field/target")[0]
     assert row["status"] == 403 and row["role"] == "observer"
     assert row["params"] == FIELD and row["result"].startswith("refused")
+
+
+#: the pages and their files hold no data (app/routes/pages.py); the rest needs a login
+PUBLIC_PAGES = {"/", "/console", "/jog", "/docs", "/login", "/password", "/static/{path:path}"}
+# /auth/login is the browser's /auth/token (it sets the session cookie)
+# and /auth/logout clears a session cookie that may have ended already (no data)
+NO_LOGIN = {"/api/v1/health", "/api/v1/auth/token", "/api/v1/auth/login", "/api/v1/auth/logout"}
+
+
+def test_every_endpoint_but_health_and_token_needs_a_login(shared_api: Api) -> None:
+    """Walks the app's own routes (the OpenAPI document included, and routes left out of
+    it): a request without a login is 401, whatever the method."""
+    from fastapi.routing import APIRoute, iter_route_contexts  # noqa: PLC0415
+
+    checked = []
+    for ctx in iter_route_contexts(shared_api.app.routes):  # included routers' effective paths
+        if not isinstance(ctx.route, APIRoute) or ctx.path in PUBLIC_PAGES | NO_LOGIN:
+            continue
+        if ctx.path.startswith("/viser"):
+            continue  # the scene proxy: its own cookie check (test_scene.py)
+        path = ctx.path.replace(":path", "").replace("{", "").replace("}", "")
+        for method in set(ctx.methods or ()) - {"HEAD", "OPTIONS"}:
+            r = shared_api.c.request(method, path, json={} if method != "GET" else None)
+            assert r.status_code == 401, (method, ctx.path, r.status_code, r.text[:200])
+            checked.append(f"{method} {ctx.path}")
+    assert "GET /openapi.json" in checked and len(checked) > 25, checked
+    # the pages themselves are served without one (they send a visitor to /login)
+    assert shared_api.c.get("/docs").status_code == 200

@@ -77,8 +77,11 @@ IK_EXAMPLES = int(os.environ.get("MNS_FUZZ_IK_EXAMPLES", "3"))
 ik_schema = schemathesis.openapi.from_dict(OPENAPI).include(path="/api/v1/ik")
 
 
-def test_the_served_document_is_the_fuzzed_one(fuzz_server) -> None:
-    assert httpx.get(fuzz_server.url + "/openapi.json").json() == OPENAPI
+def test_the_served_document_is_the_fuzzed_one(fuzz_server, tokens) -> None:
+    # a login is needed for the document too (every endpoint but /health and /auth/token)
+    assert httpx.get(fuzz_server.url + "/openapi.json").status_code == 401
+    r = httpx.get(fuzz_server.url + "/openapi.json", headers=tokens["obs"])
+    assert r.status_code == 200 and r.json() == OPENAPI
 
 
 def _fuzzed(examples: int):  # type: ignore[no-untyped-def]

@@ -1283,3 +1283,30 @@ def test_login_goes_on_only_to_a_page_of_this_origin(server: Server, browser) ->
         assert page.url == server.base + "/", page.url
     finally:
         ctx.close()
+
+
+def test_the_api_reference_needs_a_login_and_shows_every_operation(  # type: ignore[no-untyped-def]
+    server: Server, login, browser
+) -> None:
+    """/docs renders /openapi.json (which needs a login) with the console's own script, no
+    CDN; a visitor without a login is sent to the login page."""
+    ctx = browser.new_context()
+    try:
+        anon = ctx.new_page()
+        anon.goto(server.base + "/docs")
+        anon.wait_for_url(server.base + "/login?next=%2Fdocs", timeout=10_000)
+    finally:
+        ctx.close()
+    page = login("observer", "/docs")
+    outside: list[str] = []
+    page.on("request", lambda r: None if r.url.startswith(server.base) else outside.append(r.url))
+    page.locator("details.op").first.wait_for(timeout=10_000)
+    bearer = {"Authorization": f"Bearer {server.token('observer')}"}
+    doc = httpx.get(server.base + "/openapi.json", headers=bearer, timeout=30).json()
+    n_ops = sum(len(item) for item in doc["paths"].values())
+    assert page.locator("details.op").count() == n_ops
+    page.fill("#filter", "/api/v1/stop")
+    assert page.locator("details.op:not(.hidden)").count() == 1
+    page.locator("details.op:not(.hidden) > summary").click()
+    assert "POST" in page.locator("details.op:not(.hidden)").inner_text()
+    assert outside == [], outside

@@ -953,3 +953,16 @@ def test_an_unknown_plant_is_refused_with_its_name(suite_cfg):
         LiveTwin(suite_cfg, plant="drives")
     with pytest.raises(ValueError, match="cannot be loaded"):
         LiveTwin(suite_cfg, plant="no_such_module_x:connect")
+    # a factory that fails (a drive that does not answer) or gives something else
+    with pytest.raises(ValueError, match="its factory failed: object of type 'Simulator'"):
+        LiveTwin(suite_cfg, plant="builtins:len")
+    with pytest.raises(ValueError, match="a plant needs sense, actuate"):
+        LiveTwin(suite_cfg, plant="builtins:repr")
+
+
+def test_drive_faults_are_the_twins_only(suite_cfg):
+    t = LiveTwin(suite_cfg, plant="boundary")  # the twin's plant: its drives can fault
+    assert t.inject_drive_fault("clear")["drive"] == "clear"
+    t.sim.plant = type("Drives", (), {})()  # type: ignore[assignment]  # another machine's
+    with pytest.raises(ValueError, match="no twin drive to fault"):
+        t.inject_drive_fault("clear")
