@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 
 from conftest import REAL, make_settings, running_app
-from test_live_experiment import Heartbeats, _job
+from test_live_experiment import live_step
 
 DEG = math.pi / 180
 
@@ -19,15 +19,7 @@ def test_the_live_loop_through_the_plant_boundary_meets_the_step_spec(tmp_path):
     settings = make_settings(tmp_path / "data", twin=REAL, plant="boundary")
     with running_app(settings) as api:
         assert api.state()["loop"]["plant"] == "boundary"
-        assert api.post("svc", "/control/acquire", json={}).status_code == 200
-        with Heartbeats(api, "svc"):
-            api.post("svc", "/reset", json={})
-            body = {"kind": "step", "joint": "theta", "amplitude_deg": 3.0, "target": "live"}
-            r = api.post("svc", "/experiments", json=body)
-            assert r.status_code == 202, r.text
-            j = _job(api, "svc", r.json()["id"], 30)
-        assert j["status"] == "done", j
-        m = j["result"]["metrics"]
+        m = live_step(api, "theta")["result"]["metrics"]
         assert m["rise_time_s"] <= 0.100 and m["settling_time_s"] <= 0.300
         assert m["steady_state_error"] <= 0.375 * DEG
         loop = api.state()["loop"]

@@ -51,16 +51,23 @@ def live_api(tmp_path_factory):
         yield a
 
 
-def test_live_step_meets_the_spec(live_api):
-    api = live_api
+def live_step(api, joint: str) -> dict:
+    """A 3 deg live step of ``joint`` by the service user, the lease taken and held: its
+    finished job."""
     assert api.post("svc", "/control/acquire", json={}).status_code == 200
     with Heartbeats(api, "svc"):
         api.post("svc", "/reset", json={})
-        body = {"kind": "step", "joint": "phi", "amplitude_deg": 3.0, "target": "live"}
+        body = {"kind": "step", "joint": joint, "amplitude_deg": 3.0, "target": "live"}
         r = api.post("svc", "/experiments", json=body)
         assert r.status_code == 202, r.text
         j = _job(api, "svc", r.json()["id"], 30)
     assert j["status"] == "done", j
+    return j
+
+
+def test_live_step_meets_the_spec(live_api):
+    api = live_api
+    j = live_step(api, "phi")
     res = j["result"]
     assert res["kind"] == "step" and res["config"] == "live" and res["unit"] == "rad"
     m = res["metrics"]
