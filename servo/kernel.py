@@ -15,6 +15,10 @@ tick and manipulator:
    magnetic joint torques of a first-order surrogate ``T0 + J (q_all - q_lin)`` at the
    joints of the tick's start (held over its sub-steps, as the torque command is).
 
+Steps 1, 4 and 5 are the plant's (the drives and the mechanism), 2 and 3 the servo's;
+they meet only at the Plant boundary (:mod:`servo.plant`), and each side can run alone
+(``stages``), so that the servo that drives the twin can drive another plant.
+
 Everything is preallocated; nothing in the loop allocates or calls Python.  Array layouts
 are given by the index constants below; :mod:`servo.sim` builds them from configs.
 """
