@@ -275,7 +275,7 @@ def test_the_fused_loop_is_the_one_from_before_the_boundary(suite_cfg):
     """The fused loop's state after 1 s of the benchmark's motion, against the values the
     loop of commit 994194d (one monolithic tick, before the stages) gave: the same to
     the bit here; 1e-8 allows a CPU whose compiled code fuses other products (FMA)."""
-    gold = json.loads((Path(__file__).parent / "data" / "fused_golden.json").read_text())
+    gold = json.loads((Path(__file__).parent / "golden" / "fused_golden.json").read_text())
     sim = simulator_for(suite_cfg, mode="ctc", joints=bench.reference(np.zeros(1))[0, :, :, 0])
     for r in bench.reference_blocks(suite_cfg, 1.0):
         log = sim.run(r)
