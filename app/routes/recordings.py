@@ -4,9 +4,17 @@ disk's reserve, so the room is made by deleting the ones no longer needed)."""
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import logging
+import os
+import sys
+import weakref
+from collections.abc import AsyncIterator
+from pathlib import Path as FsPath
 from typing import Annotated
 
-from fastapi import APIRouter, Path, Query
+from fastapi import APIRouter, Path, Query, Request
 from fastapi.responses import StreamingResponse
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
@@ -17,6 +25,30 @@ from app.errors import ApiError
 from app.routes.models import errors
 
 router = APIRouter(prefix="/recordings", tags=["recordings"])
+log = logging.getLogger("mns.recordings")
+
+#: CSV downloads formatted at once, each by a child process (app/csv_export.py) on one of
+#: the machine's two cores; more are refused 429 ``busy``
+CSV_DOWNLOADS_MAX = 2
+ROOT = FsPath(__file__).resolve().parents[2]
+
+
+def _kill(proc: asyncio.subprocess.Process) -> None:
+    if proc.returncode is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.kill()
+
+
+async def _stream(proc: asyncio.subprocess.Process, rec_id: str) -> AsyncIterator[bytes]:
+    """The child's CSV as it comes; a download that ends early ends the child."""
+    assert proc.stdout is not None
+    try:
+        while chunk := await proc.stdout.read(1 << 16):
+            yield chunk
+        if (rc := await proc.wait()) != 0:
+            log.error("the CSV of recording %s ended early: its exporter exited %d", rec_id, rc)
+    finally:
+        _kill(proc)
 
 
 class RecordingOut(BaseModel):
@@ -52,11 +84,14 @@ async def get_csv(
     rec_id: str,
     user: ServiceOrAdmin,
     db: Db,
+    request: Request,
     decimate: Annotated[int, Query(ge=1, le=100000, description="keep every N-th sample")] = 1,
 ) -> StreamingResponse:
     """``t_s``, then ``m.j.{reference, position_motor, position_load, torque_command_Nm,
     torque_motor_Nm}`` for m in left, right and j in zeta, theta, phi, then
-    ``field_x_T, field_y_T, field_z_T`` (SI)."""
+    ``field_x_T, field_y_T, field_z_T`` (SI).  At most two downloads at once (429
+    ``busy``), each formatted by a child process, not by the server's (whose GIL a
+    STOP needs)."""
     path = await run_in_threadpool(recordings.get_path, db, rec_id)
     if path is None:
         raise ApiError(404, "not_found", f"no recording {rec_id!r}")
@@ -66,8 +101,24 @@ async def get_csv(
         raise ApiError(
             404, "not_found", f"recording {rec_id!r}: its files are no longer on the disk"
         )
+    children: set[asyncio.subprocess.Process] = getattr(request.app.state, "csv_children", set())
+    children = {p for p in children if p.returncode is None}
+    if len(children) >= CSV_DOWNLOADS_MAX:
+        raise ApiError(
+            429,
+            "busy",
+            f"{CSV_DOWNLOADS_MAX} recordings are being downloaded; try again when one has ended",
+        )
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "app.csv_export", str(path), str(decimate),
+        stdout=asyncio.subprocess.PIPE, cwd=ROOT, env=os.environ.copy(),
+    )  # fmt: skip
+    children.add(proc)
+    request.app.state.csv_children = children
+    body = _stream(proc, rec_id)
+    weakref.finalize(body, _kill, proc)  # a response never sent: its child ends too
     return StreamingResponse(
-        recordings.iter_csv(path, decimate),
+        body,
         media_type="text/csv",
         headers={"Content-Disposition": f'attachment; filename="{rec_id}.csv"'},
     )

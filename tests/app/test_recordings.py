@@ -468,3 +468,67 @@ def test_a_deletion_sweeps_only_old_leftovers(tmp_path, monkeypatch) -> None:
     assert not left.exists()
     assert sorted(p.name for p in root.iterdir()) == []
     db.close()
+
+
+def _rows_dir(tmp_path, n: int):
+    import numpy as np
+
+    from app import recordings as R
+
+    d = tmp_path / "rec"
+    d.mkdir()
+    rows = np.random.default_rng(1).normal(size=(n, len(R.COLUMNS)))
+    rows[:, 0] = np.arange(n) * 5e-4
+    (d / R.DATA_FILE).write_bytes(rows.tobytes())
+    return d
+
+
+def test_the_csv_is_formatted_by_a_child_that_ends_with_its_download(tmp_path) -> None:
+    """The server streams app.csv_export's output (its own GIL stays free for a STOP):
+    the same bytes as the in-process formatter, decimation included; a download that
+    ends early (the client gone) ends its child, which would otherwise wait on a full
+    pipe for ever."""
+    import asyncio
+    import sys
+
+    from app import recordings as R
+    from app.routes.recordings import ROOT, _stream
+
+    d = _rows_dir(tmp_path, 30000)
+
+    async def export(decimate: int, chunks: int | None):
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "app.csv_export", str(d), str(decimate),
+            stdout=asyncio.subprocess.PIPE, cwd=ROOT,
+        )  # fmt: skip
+        body = _stream(proc, "test")
+        got = []
+        async for chunk in body:
+            got.append(chunk)
+            if chunks is not None and len(got) >= chunks:
+                break
+        await body.aclose()
+        rc = await asyncio.wait_for(proc.wait(), 10)
+        return b"".join(got), rc
+
+    for decimate in (1, 7):
+        out, rc = asyncio.run(export(decimate, None))
+        assert rc == 0 and out == b"".join(R.iter_csv(d, decimate))
+    out, rc = asyncio.run(export(1, 1))  # one 64 KiB chunk of about 9 MB, then gone
+    assert rc != 0 and 0 < len(out) <= 1 << 16  # killed, not left waiting
+
+
+def test_at_most_two_downloads_run_at_once(api: Api) -> None:
+    from app.routes.recordings import CSV_DOWNLOADS_MAX
+
+    class Child:  # what the route looks at of a download's child: whether it has ended
+        returncode: int | None = None
+
+    rec = _one_session(api)
+    running = [Child() for _ in range(CSV_DOWNLOADS_MAX)]
+    api.app.state.csv_children = set(running)  # two downloads under way
+    r = api.get("svc", f"/recordings/{rec['id']}.csv")
+    assert r.status_code == 429 and r.json()["detail"]["code"] == "busy", r.text
+    assert "2 recordings are being downloaded" in r.json()["detail"]["message"]
+    running[0].returncode = 0  # one has ended
+    assert api.get("svc", f"/recordings/{rec['id']}.csv").status_code == 200
