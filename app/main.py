@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import gc
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -40,6 +41,10 @@ from app.settings import Settings
 from app.worker import StateHub, WorkerClient, WorkerConfig
 
 API = "/api/v1"
+#: the web process's GIL switch interval, s (CPython's default is 5 ms): the scene's
+#: threads (its frames, the contour's 40 ms redraw) hand the GIL back to the event loop,
+#: a STOP's, within a millisecond (the worker does the same for its loop)
+WEB_GIL_SWITCH_S = 0.001
 ROUTERS = (
     health,
     auth,
@@ -117,6 +122,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
         settings.ensure_data_dir()
         settings.signing_key()
+        sys.setswitchinterval(min(sys.getswitchinterval(), WEB_GIL_SWITCH_S))
         app.state.cfg = load_suite(settings.config_path())
         app.state.db = Database(settings.db_path)
         hub = StateHub()

@@ -78,7 +78,7 @@ async def list_recordings(
 @router.get(
     "/{rec_id}.csv",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/csv": {}}}, **errors(401, 403, 404)},
+    responses={200: {"content": {"text/csv": {}}}, **errors(401, 403, 404, 429)},
 )
 async def get_csv(
     rec_id: str,
