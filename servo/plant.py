@@ -27,6 +27,7 @@ ample at 1x real time (Ts = 500 µs), not a simulator's speed.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
@@ -92,54 +93,17 @@ class EmbeddedPlant:
         self._no_ref = np.zeros((1, sim.n, 3, 3))
         self._log = np.zeros((1, sim.n, 3, K.NLOG))
 
-    def _stage(self, stages: int, seed: int, enc, status, u, brake, log_row) -> None:
-        s = self.sim
+    def _stage(self, stages: int, seed: int, io: tuple, log_row: np.ndarray | None) -> None:
         log = self._log if log_row is None else log_row[None]
-        K.run(
-            1,
-            s.period_s,
-            int(s.timing.substeps),
-            s.modes,  # read by no plant stage
-            self._no_ref,
-            log,
-            0 if log_row is None else 1,
-            s.q,
-            s.qd,
-            s.z,
-            s.tau_prev,
-            s.cstate,
-            s.enc_hold,
-            s.mech,
-            s.fric,
-            s.motor,
-            s.ctrl,
-            s.locked,
-            s.friction_on,
-            s.tm0,
-            s.q_lin,
-            s.jac,
-            s.piston_phi,
-            s.piston_tau,
-            s.piston_n,
-            s.fault,
-            s.noise_counts,
-            seed,
-            status,
-            stages,
-            enc,
-            u,
-            brake,
-        )
+        self.sim._kernel(1, self._no_ref, log, 0 if log_row is None else 1, seed, stages, io)
 
     def sense(self, enc: np.ndarray, status: np.ndarray, log_row: np.ndarray | None) -> None:
         s = self.sim
-        seed = -1 if s._seeded else int(s.seed)
-        s._seeded = True
-        self._stage(K.STAGE_SENSE, seed, enc, status, s.u_io, s.brake_io, log_row)
+        self._stage(K.STAGE_SENSE, s._take_seed(), (enc, status, s.u_io, s.brake_io), log_row)
 
     def actuate(self, torque_Nm: np.ndarray, brake: np.ndarray, log_row: np.ndarray | None) -> None:
         s = self.sim
-        self._stage(K.STAGE_ACTUATE, -1, s.enc_io, s.status, torque_Nm, brake, log_row)
+        self._stage(K.STAGE_ACTUATE, -1, (s.enc_io, s.status, torque_Nm, brake), log_row)
 
     def joint_state(self, q: np.ndarray, qd: np.ndarray) -> None:
         q[...] = self.sim.q
@@ -169,6 +133,23 @@ def check_plant(plant: object, n: int, period_s: float) -> Plant:
 EMBEDDED, BOUNDARY = "embedded", "boundary"
 
 
+def load_factory(spec: str) -> Callable[[Simulator], object]:
+    """The ``factory`` of a ``module:factory`` plant, imported (not called: it may open
+    a connection to the drives); ValueError naming what is wrong."""
+    mod_name, sep, attr = spec.partition(":")
+    if not sep or not mod_name or not attr:
+        raise ValueError(
+            f"plant must be {EMBEDDED!r}, {BOUNDARY!r} or 'module:factory'; got {spec!r}"
+        )
+    try:
+        factory = getattr(importlib.import_module(mod_name), attr)
+    except Exception as exc:  # noqa: BLE001 - whatever its import raised, in one line
+        raise ValueError(f"plant {spec!r} cannot be loaded: {exc}") from exc
+    if not callable(factory):
+        raise ValueError(f"plant {spec!r}: not a factory (a callable of the simulator)")
+    return factory
+
+
 def plant_for(spec: str, sim: Simulator) -> Plant | None:
     """The plant ``sim``'s servo drives, by name: ``embedded`` (None: the twin's plant
     fused with the servo, the default), ``boundary`` (the twin's plant through the
@@ -179,15 +160,7 @@ def plant_for(spec: str, sim: Simulator) -> Plant | None:
         return None
     if spec == BOUNDARY:
         return EmbeddedPlant(sim)
-    mod_name, sep, attr = spec.partition(":")
-    if not sep or not mod_name or not attr:
-        raise ValueError(
-            f"plant must be {EMBEDDED!r}, {BOUNDARY!r} or 'module:factory'; got {spec!r}"
-        )
-    try:
-        factory = getattr(importlib.import_module(mod_name), attr)
-    except Exception as exc:  # noqa: BLE001 - whatever its import raised, in one line
-        raise ValueError(f"plant {spec!r} cannot be loaded: {exc}") from exc
+    factory = load_factory(spec)
     try:
         plant = factory(sim)
     except Exception as exc:  # noqa: BLE001 - a drive that does not answer, say

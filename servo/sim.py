@@ -392,7 +392,18 @@ class Simulator:
         count or servo period is refused (ValueError)."""
         self.plant = None if plant is None else check_plant(plant, self.n, self.period_s)
 
-    def _kernel(self, n_ticks: int, ref, log, log_every: int, seed: int, stages: int) -> None:
+    def _take_seed(self) -> int:
+        """The encoder noise's seed for the first run (its generator seeded once), -1 after."""
+        seed = -1 if self._seeded else int(self.seed)
+        self._seeded = True
+        return seed
+
+    def _kernel(
+        self, n_ticks: int, ref, log, log_every: int, seed: int, stages: int, io=None
+    ) -> None:
+        """servo.kernel.run on this simulator's arrays; ``io`` (enc, status, u, brake)
+        replaces the exchange arrays (a plant's own, behind the boundary)."""
+        enc, status, u, brake = io or (self.enc_io, self.status, self.u_io, self.brake_io)
         K.run(
             n_ticks,
             self.period_s,
@@ -422,11 +433,11 @@ class Simulator:
             self.fault,
             self.noise_counts,
             seed,
-            self.status,
+            status,
             stages,
-            self.enc_io,
-            self.u_io,
-            self.brake_io,
+            enc,
+            u,
+            brake,
         )
 
     def run(self, ref: np.ndarray, log_every: int = 1) -> SimLog:
@@ -439,9 +450,7 @@ class Simulator:
         raw = np.zeros((n_log, self.n, 3, K.NLOG))
         t0 = self.time_s
         if self.plant is None:
-            seed = -1 if self._seeded else int(self.seed)
-            self._seeded = True
-            self._kernel(n_ticks, ref, raw, log_every, seed, K.STAGE_ALL)
+            self._kernel(n_ticks, ref, raw, log_every, self._take_seed(), K.STAGE_ALL)
         else:
             self._run_through(self.plant, ref, raw, log_every, t0)
         self.time_s = t0 + n_ticks * self.period_s

@@ -60,10 +60,8 @@ def _check_plant(spec: str, twin: str) -> None:
     """A ``module:factory`` plant (MNS_PLANT) whose factory cannot be found: one line,
     exit 2, before the worker starts (the factory itself runs in the worker only: it may
     open a connection to the drives)."""
-    import importlib
-
     from app.settings import Settings
-    from servo.plant import BOUNDARY, EMBEDDED
+    from servo.plant import BOUNDARY, EMBEDDED, load_factory
 
     if spec == EMBEDDED:
         return
@@ -71,13 +69,10 @@ def _check_plant(spec: str, twin: str) -> None:
         raise ConfigError(f"MNS_PLANT {spec}: the live twin's (MNS_TWIN twin.live:LiveTwin) only")
     if spec == BOUNDARY:
         return
-    mod_name, _, attr = spec.partition(":")
     try:
-        factory = getattr(importlib.import_module(mod_name), attr)
-    except Exception as exc:  # noqa: BLE001 - whatever its import raised, in one line
-        raise ConfigError(f"MNS_PLANT {spec}: cannot be loaded ({exc})") from exc
-    if not callable(factory):
-        raise ConfigError(f"MNS_PLANT {spec}: not a factory (a callable of the simulator)")
+        load_factory(spec)
+    except ValueError as exc:
+        raise ConfigError(f"MNS_PLANT: {exc}") from exc
 
 
 def run(args: argparse.Namespace) -> int:

@@ -56,12 +56,12 @@ def _serve(tmp_path: Path, *args: str, env: dict | None = None) -> subprocess.Co
         (
             [],
             {"MNS_PLANT": "no_such_mod:connect"},
-            "MNS_PLANT no_such_mod:connect: cannot be loaded",
+            "MNS_PLANT: plant 'no_such_mod:connect' cannot be loaded",
         ),
         (
             [],
             {"MNS_PLANT": "servo.plant:EMBEDDED"},
-            "MNS_PLANT servo.plant:EMBEDDED: not a factory",
+            "MNS_PLANT: plant 'servo.plant:EMBEDDED': not a factory",
         ),
         (
             [],
