@@ -163,8 +163,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 server, feeder, _ = scene
                 if origin is not None:
                     await asyncio.get_running_loop().run_in_executor(None, origin.stop)
-                if feeder is not None:
-                    feeder.stop()
+                if feeder is not None:  # it waits for the frame it draws: off the loop
+                    await asyncio.get_running_loop().run_in_executor(None, feeder.stop)
                 server.stop()
             # the rows kept while the trail failed, then the queued writes, off the loop:
             # they may wait for the disk

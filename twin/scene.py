@@ -977,7 +977,8 @@ class SceneFeeder(threading.Thread):
         self.scene = scene
         self.get_snapshot = get_snapshot
         self.period = 1.0 / rate_hz
-        self._stop = threading.Event()
+        #: not ``_stop``: threading.Thread has a method of that name, which join() calls
+        self._halt = threading.Event()
         #: the 0.5 mT contour is drawn again once a second, if the magnets moved, on a
         #: thread of its own: its 40 ms would hold up a frame
         self._contours = threading.Thread(
@@ -989,7 +990,7 @@ class SceneFeeder(threading.Thread):
         self._contours.start()
 
     def _draw_contours(self) -> None:
-        while not self._stop.wait(CONTOUR_PERIOD_S):
+        while not self._halt.wait(CONTOUR_PERIOD_S):
             try:
                 self.scene.refresh_contour()
             except Exception:  # noqa: BLE001 - a bad contour must not kill the view
@@ -999,7 +1000,7 @@ class SceneFeeder(threading.Thread):
 
     def run(self) -> None:
         next_t = time.monotonic()
-        while not self._stop.is_set():
+        while not self._halt.is_set():
             snap = self.get_snapshot()
             if snap is not None:
                 try:
@@ -1009,12 +1010,18 @@ class SceneFeeder(threading.Thread):
 
                     logging.getLogger(__name__).exception("scene update failed")
             next_t += self.period
-            self._stop.wait(max(0.0, next_t - time.monotonic()))
+            self._halt.wait(max(0.0, next_t - time.monotonic()))
             if time.monotonic() - next_t > 1.0:
                 next_t = time.monotonic()
 
-    def stop(self) -> None:
-        self._stop.set()
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """End both threads and wait (up to ``timeout_s`` each) for the frame or contour
+        they are drawing: stopped before viser is, they queue nothing on its closed
+        connections."""
+        self._halt.set()
+        for t in (self, self._contours):
+            if t.is_alive() and t is not threading.current_thread():
+                t.join(timeout_s)
 
 
 def start_scene(

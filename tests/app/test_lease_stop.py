@@ -53,6 +53,9 @@ def test_the_lease_is_bound_to_the_login_not_only_to_the_name(api: Api) -> None:
         assert r.status_code == 409 and r.json()["detail"]["code"] == "lease_required", path
         assert "another login of cli" in r.json()["detail"]["message"], path
     assert "login" not in api.state()["lease"]  # the login's id is not published
+    # the lease lapses after 0.5 s without the holder's heartbeat; the refused requests
+    # above may take that long on a loaded machine (a flake under -n 2), so renew it
+    assert post(first, "/control/heartbeat", {}).status_code == 200
     r = post(first, "/auth/refresh")
     refreshed = {"Authorization": f"Bearer {r.json()['access_token']}"}
     assert post(refreshed, "/control/heartbeat", {}).status_code == 200  # the same login
