@@ -515,8 +515,9 @@ def run(
                     c = ctrl[m, j]
                     s = cstate[m, j]
                     e = ref[k, m, j, 0] - qm[j]
-                    # derivative of the error, first-order filter tau_d (Tustin-free
-                    # backward form), integrator with clamping anti-windup
+                    # derivative of the error (a backward difference), its first-order
+                    # filter tau_d pole-zero matched (below), integrator with clamping
+                    # anti-windup
                     de = (e - s[S_EPREV]) / period
                     s[S_EPREV] = e
                     # pole-zero matched first-order filter, as servo.pid documents it:
