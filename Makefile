@@ -48,13 +48,14 @@ warm: $(STAMP)
 # a Ctrl-C in the first ends it there (pytest's exit 2: interrupted, or tests that could
 # not be collected).
 # (--output-sync: GNU make 4, as Debian's.)
+# (--durations: the slowest tests named in the log, where the 20 minutes of CI go.)
 OFFLINE := tests/servo tests/twin
 test: $(STAMP) chromium
 	$(MAKE) --no-print-directory -j3 --output-sync lint typecheck warm
 	rc=0; \
-	$(BIN)/python -m pytest -q --timeout=900 -n 2 --dist loadfile $(OFFLINE) || rc=$$?; \
+	$(BIN)/python -m pytest -q --timeout=900 --durations=10 -n 2 --dist loadfile $(OFFLINE) || rc=$$?; \
 	if [ $$rc -eq 2 ]; then exit 2; fi; \
-	$(BIN)/python -m pytest -q --timeout=900 tests $(OFFLINE:%=--ignore=%) || rc=$$?; \
+	$(BIN)/python -m pytest -q --timeout=900 --durations=15 tests $(OFFLINE:%=--ignore=%) || rc=$$?; \
 	exit $$rc
 
 fuzz: $(STAMP)
