@@ -202,6 +202,30 @@ def with_pid(cfg, joint: str, kp: float, ki: float, kd: float):
     return cfg.model_copy(update={"controller": ctl.model_copy(update={"pid": pid})})
 
 
+def with_encoders(cfg, bits: int | None = None, noise_counts: float | None = None):
+    """A copy of ``cfg`` whose motor encoders (every joint's) have ``bits`` per revolution
+    and ``noise_counts`` rms of noise; None keeps the config's.  Validated as the config
+    file would be (bits 8-32, noise >= 0)."""
+    from servo.config import Motor, ServoTiming  # noqa: PLC0415
+
+    update: dict = {}
+    if noise_counts is not None:
+        update["servo"] = ServoTiming.model_validate(
+            {**cfg.servo.model_dump(), "encoder_noise_counts": noise_counts}
+        )
+    if bits is not None:
+        man = cfg.manipulator
+        joints = {}
+        for name in ("zeta", "theta", "phi"):
+            j = man.joints[name]
+            motor = Motor.model_validate({**j.motor.model_dump(), "encoder_bits": bits})
+            joints[name] = j.model_copy(update={"motor": motor})
+        update["manipulator"] = man.model_copy(
+            update={"joints": man.joints.model_copy(update=joints)}
+        )
+    return cfg.model_copy(update=update)
+
+
 def _sine(cfg, joint: str, controller: str):
     return run_experiment(
         cfg,
@@ -367,14 +391,105 @@ def report(res: PIDSearchResult) -> str:
     return "\n".join(lines)
 
 
-if __name__ == "__main__":  # pragma: no cover - a tool: python -m servo.pid_search
-    import sys
+#: The encoder sweep of :func:`encoder_sensitivity`: bits per motor revolution (the
+#: configs' 20 first), then encoder noise at the configs' resolution, counts rms.
+SWEEP_BITS: tuple[int, ...] = (20, 16, 14, 13, 12, 11, 10)
+SWEEP_NOISE_COUNTS: tuple[float, ...] = (1.0, 10.0, 100.0)
 
-    from twin.config import load_config
 
-    path = sys.argv[1] if len(sys.argv) > 1 else "configs/fixture.toml"
-    jnt = sys.argv[2] if len(sys.argv) > 2 else "phi"
-    r = search(
-        load_config(path), joint=jnt, progress=lambda k, n: print(f"{k}/{n}", file=sys.stderr)
+@dataclass(frozen=True)
+class EncoderCase:
+    """One row of the encoder sweep: the search's verdict with these encoders."""
+
+    encoder_bits: int
+    noise_counts: float
+    result: PIDSearchResult
+
+
+def encoder_sensitivity(
+    cfg,
+    joint: str = "phi",
+    bits: Sequence[int] = SWEEP_BITS,
+    noise_counts: Sequence[float] = SWEEP_NOISE_COUNTS,
+    workers: int = 2,
+    progress: Callable[[str], None] | None = None,
+) -> list[EncoderCase]:
+    """The search again with coarser or noisy motor encoders: the paper blames Fig. 11's
+    chatter on "measurement noise and drive train compliance", and the fixture's encoder
+    is not published (the configs assume 20 bits per revolution, issue #2).  Each bit
+    count with the config's noise, then each noise level with the config's bits."""
+    base_bits = cfg.manipulator.joints[joint].motor.encoder_bits
+    base_noise = cfg.servo.encoder_noise_counts
+    cases = [(b, base_noise) for b in bits] + [(base_bits, n) for n in noise_counts]
+    out = []
+    for b, n in cases:
+        if progress:
+            progress(f"encoder {b} bit, noise {n:g} counts")
+        r = search(with_encoders(cfg, b, n), joint=joint, workers=workers)
+        out.append(EncoderCase(b, n, r))
+    return out
+
+
+def sensitivity_report(cases: Sequence[EncoderCase]) -> str:
+    """The sweep as a table: how many PIDs meet the spec, the best one's and the CTC's
+    ``torque_hf_rms_Nm``, their ratio and whether item 3's claim holds."""
+    lines = [
+        "bits  noise_counts  meeting_spec  best_pid (kp/ki/kd)  pid_hf_Nm  ctc_hf_Nm  ratio  holds"
+    ]
+    for c in cases:
+        r, b = c.result, c.result.best
+        best = "none" if b is None else f"{b.kp:g}/{b.ki:g}/{b.kd:g}"
+        ph = "n/a" if b is None or b.torque_hf_rms_Nm is None else f"{b.torque_hf_rms_Nm:.4f}"
+        ch = "n/a" if r.ctc_torque_hf_rms_Nm is None else f"{r.ctc_torque_hf_rms_Nm:.4f}"
+        ratio = "n/a" if r.smoothness_ratio is None else f"{r.smoothness_ratio:.2f}"
+        lines.append(
+            f"{c.encoder_bits:<5} {c.noise_counts:<13g} {len(r.meeting_spec):<13} "
+            f"{best:<20} {ph:<10} {ch:<10} {ratio:<6} {r.holds}"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m servo.pid_search [CONFIG] [JOINT] [--encoder-bits N]
+    [--encoder-noise-counts X] [--encoder-sweep]``: the grid's table, or the sweep's."""
+    import argparse  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+
+    from pydantic import ValidationError  # noqa: PLC0415
+
+    from twin.config import load_config  # noqa: PLC0415
+
+    class Parser(argparse.ArgumentParser):
+        def error(self, message: str):  # one line, exit 2
+            self.exit(2, f"pid_search: {message}\n")
+
+    ap = Parser(prog="python -m servo.pid_search", description=main.__doc__)
+    ap.add_argument("config", nargs="?", default="configs/fixture.toml")
+    ap.add_argument("joint", nargs="?", default="phi", choices=sorted(JOINT_SPECS))
+    ap.add_argument("--encoder-bits", type=int, help="every motor encoder's bits per rev")
+    ap.add_argument("--encoder-noise-counts", type=float, help="encoder noise, counts rms")
+    ap.add_argument(
+        "--encoder-sweep", action="store_true", help="the search over SWEEP_BITS, SWEEP_NOISE"
     )
+    a = ap.parse_args(argv)
+    try:
+        cfg = load_config(a.config)
+    except (OSError, ValueError) as e:
+        ap.error(f"{a.config}: {' '.join(x.strip() for x in str(e).splitlines()[:3])}")
+    try:
+        cfg = with_encoders(cfg, a.encoder_bits, a.encoder_noise_counts)
+    except ValidationError as e:
+        err = e.errors()[0]
+        opt = "--encoder-bits" if err["loc"][-1] == "encoder_bits" else "--encoder-noise-counts"
+        ap.error(f"{opt}: {err['msg']}; got {err['input']}")
+    if a.encoder_sweep:
+        cases = encoder_sensitivity(cfg, a.joint, progress=lambda m: print(m, file=sys.stderr))
+        print(sensitivity_report(cases))
+        return 0
+    r = search(cfg, joint=a.joint, progress=lambda k, n: print(f"{k}/{n}", file=sys.stderr))
     print(report(r))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover - a tool: python -m servo.pid_search
+    raise SystemExit(main())

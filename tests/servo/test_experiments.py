@@ -183,7 +183,9 @@ def test_a_pd_holds_the_piston_on_its_error_alone(fixture_cfg):
     "CTC's comes within 60 ms of the velocity reversals, from the 60 % Coulomb compensation "
     "switching sign over its 1 rad/s boundary layer; its C(s) also lags at the 55 Hz cable "
     "mode (closed-loop damping 1.5 %) where the PID's derivative damps it (7.0 %); the "
-    "20-bit noiseless encoders give the derivative nothing to chatter on (docs/servo.md)",
+    "20-bit noiseless encoders give the derivative nothing to chatter on; with 10-bit "
+    "encoders the finding holds (5.5x, test_coarse_encoders_reproduce_the_papers_finding; "
+    "docs/servo.md)",
 )
 def test_paper_smoothness_finding(fixture_cfg):
     from servo import pid_search as ps
@@ -192,6 +194,49 @@ def test_paper_smoothness_finding(fixture_cfg):
     pid = ps.evaluate((fixture_cfg, "phi", g.kp, g.ki, g.kd))
     ctc = ps._sine(fixture_cfg, "phi", "ctc").metrics
     assert pid.torque_hf_rms_Nm >= ps.SMOOTHNESS_FACTOR * ctc.torque_hf_rms_Nm
+
+
+def test_with_encoders_changes_the_encoders_only(fixture_cfg):
+    from servo import pid_search as ps
+
+    c = ps.with_encoders(fixture_cfg, bits=12, noise_counts=3.0)
+    assert c.servo.encoder_noise_counts == 3.0
+    for name in ("zeta", "theta", "phi"):
+        assert c.manipulator.joints[name].motor.encoder_bits == 12
+        before = fixture_cfg.manipulator.joints[name].motor.model_dump()
+        after = c.manipulator.joints[name].motor.model_dump()
+        assert {k for k in before if before[k] != after[k]} <= {"encoder_bits"}
+    assert fixture_cfg.manipulator.joints["phi"].motor.encoder_bits == 20  # a copy
+    assert c.controller == fixture_cfg.controller and c.air_piston == fixture_cfg.air_piston
+    assert ps.with_encoders(fixture_cfg) == fixture_cfg
+
+
+def test_pid_search_cli_refuses_bad_encoders_in_one_line(capsys):
+    from servo import pid_search as ps
+
+    for argv, name in (
+        (["configs/fixture.toml", "phi", "--encoder-bits", "4"], "--encoder-bits"),
+        (["configs/fixture.toml", "phi", "--encoder-noise-counts", "nan"], "--encoder-noise"),
+        (["configs/fixture.toml", "elbow"], "joint"),
+        (["no/such.toml"], "no/such.toml"),
+    ):
+        with pytest.raises(SystemExit) as e:
+            ps.main(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and len(err.strip().splitlines()) == 1 and name in err, argv
+
+
+def test_coarse_encoders_reproduce_the_papers_finding(fixture_cfg):
+    """The paper lays Fig. 11's chatter on "measurement noise and drive train compliance".
+    With the configs' 20-bit encoders the twin's PIDs are smooth (the xfail above); with
+    10 bits per motor revolution (still 0.012 deg of Phi a count, 1/60 of the spec) every
+    PID that meets the spec chatters on the counts through its gains, at least 5x the
+    CTC (measured 5.48x: docs/img/pid_encoder_sweep_phi.txt), while the CTC still meets it."""
+    from servo import pid_search as ps
+
+    r = ps.search(ps.with_encoders(fixture_cfg, bits=10), joint="phi", workers=1)
+    assert r.ctc_meets_spec and r.meeting_spec  # PIDs do meet the spec: on smoothness
+    assert r.holds and r.smoothness_ratio >= ps.SMOOTHNESS_FACTOR
 
 
 # --- the suite -----------------------------------------------------------------------------
