@@ -469,7 +469,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--encoder-bits", type=int, help="every motor encoder's bits per rev")
     ap.add_argument("--encoder-noise-counts", type=float, help="encoder noise, counts rms")
     ap.add_argument(
-        "--encoder-sweep", action="store_true", help="the search over SWEEP_BITS, SWEEP_NOISE"
+        "--encoder-sweep",
+        action="store_true",
+        help=f"the search at {', '.join(map(str, SWEEP_BITS))} bits, then at noise "
+        f"{', '.join(f'{n:g}' for n in SWEEP_NOISE_COUNTS)} counts rms (a table)",
     )
     a = ap.parse_args(argv)
     try:

@@ -211,13 +211,14 @@ def test_with_encoders_changes_the_encoders_only(fixture_cfg):
     assert ps.with_encoders(fixture_cfg) == fixture_cfg
 
 
-def test_pid_search_cli_refuses_bad_encoders_in_one_line(capsys):
+def test_pid_search_cli_refuses_bad_encoders_in_one_line(capsys, fixture_path):
     from servo import pid_search as ps
 
+    f = str(fixture_path)
     for argv, name in (
-        (["configs/fixture.toml", "phi", "--encoder-bits", "4"], "--encoder-bits"),
-        (["configs/fixture.toml", "phi", "--encoder-noise-counts", "nan"], "--encoder-noise"),
-        (["configs/fixture.toml", "elbow"], "joint"),
+        ([f, "phi", "--encoder-bits", "4"], "--encoder-bits"),
+        ([f, "phi", "--encoder-noise-counts", "nan"], "--encoder-noise"),
+        ([f, "elbow"], "joint"),
         (["no/such.toml"], "no/such.toml"),
     ):
         with pytest.raises(SystemExit) as e:
