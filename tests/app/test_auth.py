@@ -509,7 +509,15 @@ def test_failed_logins_write_no_more_audit_rows_than_anonymous_refusals(api, mon
     monkeypatch.setattr(routes, "_failures", {})  # its lockout is not the next test's
 
     n = 200
+    before = len(api.audit(action="/auth/token"))  # the fixture's own logins
+    t0 = time.monotonic()
     for _ in range(n):
         api.c.post("/api/v1/auth/token", data={"username": "cli", "password": "wrong"})
-    rows = api.audit(action="/auth/token")
-    assert len(rows) <= errors.ANON_BURST + 20, len(rows)
+    elapsed = time.monotonic() - t0
+    flood = len(api.audit(action="/auth/token")) - before
+    # the bucket: a burst, then ANON_ROWS_PER_S refilled over the flood's own duration,
+    # 5 rows of slack (a fixed allowance of 20 failed on a slow machine: 80 rows, about
+    # 6 s); without the bucket all 200 would be written
+    bound = errors.ANON_BURST + errors.ANON_ROWS_PER_S * elapsed + 5
+    assert bound < n, f"the flood took {elapsed:.1f} s: too slow to tell a bound from none"
+    assert flood <= bound, (flood, elapsed)

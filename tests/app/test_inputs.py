@@ -67,8 +67,14 @@ def test_plan_moves_nothing(shared_api: Api) -> None:
     ],
 )
 def test_jog_rejects(api: Api, body, code) -> None:
-    api.post("svc", "/control/acquire", {})
-    r = api.post("svc", "/jog", body)
+    # the lease lapses after 0.5 s without a heartbeat, as it must; on a starved machine
+    # (CI once: 36 % steal, the acquire's audit row waiting on the disk) that passed
+    # between these two requests. This test is about the jog's checks: take it again
+    for _ in range(3):
+        assert api.post("svc", "/control/acquire", {}).status_code == 200
+        r = api.post("svc", "/jog", body)
+        if r.status_code != 409 or r.json()["detail"]["code"] != "lease_required":
+            break
     assert r.status_code == 422, r.text
     assert r.json()["detail"]["code"] == code
 
